@@ -21,8 +21,8 @@ from rosbags.rosbag2 import Reader
 from sensor_msgs.msg import Imu, JointState, MagneticField
 from std_msgs.msg import String
 
-from ros_testing import NodeProcess, RosProbe
-from tethered_uav_ros.nodes.common import (COMMAND, LATCHED, OK, SENSOR, STALE,
+from ros_testing import NodeProcess, RosProbe, wait_until
+from tethered_uav_ros.nodes.common import (COMMAND, DeviceThread, LATCHED, OK, SENSOR, STALE,
                                            MalformedMessage, ParameterError, RateMeter,
                                            Staleness, declare_validated, joint_state,
                                            joint_values, seconds_to_stamp, stamp_to_seconds)
@@ -141,6 +141,35 @@ def test_declare_validated_descriptor_and_runtime_rejection(probe):
     assert not node.set_parameters([Parameter('gain', value=11.0)])[0].successful
     assert node.set_parameters([Parameter('count', value=6)])[0].successful
     assert node.get_parameter('count').value == 6
+
+
+def test_device_thread_steps_survives_errors_and_stops(probe):
+    steps, calls = [], {'n': 0}
+
+    def step() -> None:
+        calls['n'] += 1
+        if calls['n'] == 3:
+            raise OSError('emulated device fault')
+        with loop.lock:
+            steps.append(calls['n'])
+        time.sleep(0.002)
+
+    loop = DeviceThread(probe.node, 'device', step, error_pause_s=0.0)
+    assert not loop.running
+    loop.start()
+    assert wait_until(lambda: len(steps) >= 10, 5.0)
+    # The fault of step 3 is counted and the loop went on past it.
+    assert loop.errors == 1 and 4 in steps and 3 not in steps
+    loop.stop()
+    assert not loop.running and loop.stopping
+    ended_at = calls['n']
+    time.sleep(0.05)
+    assert calls['n'] == ended_at
+
+
+def test_device_thread_rejects_a_negative_error_pause(probe):
+    with pytest.raises(ValueError, match='error_pause_s'):
+        DeviceThread(probe.node, 'device', lambda: None, error_pause_s=-1.0)
 
 
 def test_declare_validated_rejects_an_invalid_default_with_parameter_error(probe):
