@@ -248,10 +248,13 @@ class MissionClient:
 
         # Best effort receives from reliable and best-effort publishers alike; the latched
         # topics need transient local to get the value published before we joined.
-        self.node.create_subscription(JointState, 'tether/state', count('tether/state'), SENSOR)
-        self.node.create_subscription(Imu, 'mavlink/imu/raw', count('mavlink/imu/raw'), SENSOR)
-        self.node.create_subscription(TwistStamped, 'cmd/body_rate_thrust',
-                                      count('cmd/body_rate_thrust'), SENSOR)
+        # The counted streams (50-100 Hz) only show that the stack is up and commanding;
+        # :meth:`stop_counting` drops them then, since every message costs this client an
+        # executor callback on the CPU the flight stack shares.
+        self._counted = {
+            topic: self.node.create_subscription(msg_type, topic, count(topic), SENSOR)
+            for topic, msg_type in (('tether/state', JointState), ('mavlink/imu/raw', Imu),
+                                    ('cmd/body_rate_thrust', TwistStamped))}
         self.node.create_subscription(Bool, 'mavlink/armed', self._on_armed, LATCHED)
         self.node.create_subscription(String, 'mavlink/mode', self._on_mode, LATCHED)
         self.node.create_subscription(JointState, 'controller/error', self._on_error, SENSOR)
@@ -292,6 +295,13 @@ class MissionClient:
             if remaining <= 0:
                 return False
             self.executor.spin_once(timeout_sec=min(0.05, remaining))
+
+    def stop_counting(self, *topics: str) -> None:
+        """Unsubscribe from counted ``topics`` (their counts stay as they are)."""
+        for topic in topics:
+            subscription = self._counted.pop(topic, None)
+            if subscription is not None:
+                self.node.destroy_subscription(subscription)
 
     def call(self, client: Any, request: Any, timeout_s: float) -> Any:
         """Call a service and return its response (None on timeout)."""
@@ -356,6 +366,7 @@ class Mission:
             missing = [n for n, s in services.items() if not s.service_is_ready()]
             raise MissionError(EXIT_TIMEOUT, f'stack not ready after {self.params.stack_timeout_s}'
                                f' s: no messages on {silent}, no services {missing}')
+        c.stop_counting('tether/state', 'mavlink/imu/raw')
         self.log('stack is up')
 
     def _joint_state(self, names: Sequence[str], values: Sequence[float]) -> Any:
@@ -420,6 +431,7 @@ class Mission:
             if c.counts['cmd/body_rate_thrust'] == before:
                 raise MissionError(EXIT_ABORTED, 'engaged, but no cmd/body_rate_thrust arrived '
                                    f'within {p.engage_settle_s} s')
+            c.stop_counting('cmd/body_rate_thrust')
             self._call_with_retries('mavlink/set_offboard', c.offboard_client,
                                     c.Trigger.Request())
             self.arm_requested = True
