@@ -241,3 +241,45 @@ def test_config_errors_name_the_field():
     config, _ = make_config(initial_link_length_m=20.0)
     with pytest.raises(ValueError, match='initial_link_length_m'):
         HilSimulator(PARAMS, config)
+
+
+class _StateOnlyMotion:
+    """A motion without the batched evaluations: the simulator falls back to ``state``."""
+
+    def __init__(self, motion) -> None:
+        self._motion = motion
+
+    def state(self, t_s):
+        return self._motion.state(t_s)
+
+    def world_kinematics(self, t_s):
+        return self._motion.world_kinematics(t_s)
+
+
+def test_held_vehicle_on_a_ship_is_bit_identical_with_and_without_batched_platform():
+    # The held state is evaluated for 64 steps per call on a symbolic motion; the held
+    # trajectory and its IMU must equal the one-state-per-step path bit for bit (200 steps
+    # cross three batches).
+    ship = PlatformSpec(kind='ship', heave_amplitude_m=0.3, heave_frequency_rad_s=1.1,
+                        roll_amplitude_rad=0.08, roll_frequency_rad_s=0.7,
+                        pitch_amplitude_rad=0.05, pitch_frequency_rad_s=0.9,
+                        forward_speed_m_s=1.0, yaw_rate_rad_s=0.1)
+    sims = []
+    for batched in (True, False):
+        config, _ = make_config(platform=ship, dt_s=2e-3)
+        sim = HilSimulator(PARAMS, config)
+        if not batched:
+            sim.platform = sim.plant.platform = _StateOnlyMotion(sim.platform)
+        sims.append(sim)
+    try:
+        for _ in range(200):
+            samples = []
+            for sim in sims:
+                sim.step()
+                state = sim.plant.state
+                samples.append(np.concatenate([state.position_w, state.velocity_w,
+                                               *PlantVehicleIO(sim).imu_flu()]))
+            assert np.array_equal(samples[0], samples[1])
+    finally:
+        for sim in sims:
+            sim.close()

@@ -265,3 +265,78 @@ def test_rate_loop_is_a_pid_on_the_rate_error():
     scaled = RateLoop(gains, inertia_kg_m2=VEHICLE.inertia)
     np.testing.assert_allclose(scaled.torque([0.0, 0.0, 1.0], np.zeros(3), 1e-3),
                                VEHICLE.inertia @ [0.0, 0.0, 1.0])
+
+
+class _SingleTimeMotion:
+    """SHIP without ``world_kinematics_many``: the plant evaluates it one time at a time."""
+
+    def state(self, t_s):
+        return SHIP.state(t_s)
+
+    def world_kinematics(self, t_s):
+        return SHIP.world_kinematics(t_s)
+
+
+def _numpy_rk4_step(plant, inputs):
+    """The plant's RK4 step written on arrays, one platform evaluation per stage (reference)."""
+    h, t = plant.config.dt_s, plant.t_s
+    u = (inputs.thrust_n, *inputs.torque_flu_nm.tolist(), inputs.winch_force_n)
+    x = plant._x
+
+    def f(s, y):
+        kinematics = np.concatenate(SHIP.world_kinematics(s)).tolist()
+        return np.array(plant._derivative(kinematics, y.tolist(), u)[0])
+    k1 = f(t, x)
+    k2 = f(t + 0.5 * h, x + (0.5 * h) * k1)
+    k3 = f(t + 0.5 * h, x + (0.5 * h) * k2)
+    k4 = f(plant._t0 + (plant._steps + 1) * h, x + h * k3)
+    x = x + (h / 6.0) * (k1 + 2.0 * (k2 + k3) + k4)
+    rotation = x[6:15].reshape(3, 3)
+    x[6:15] = (rotation @ (1.5 * np.eye(3) - 0.5 * rotation.T @ rotation)).ravel()
+    return x
+
+
+@pytest.mark.parametrize('link_model', ['rigid', 'compliant'])
+def test_batched_platform_and_list_arithmetic_give_bit_identical_trajectories(link_model):
+    # The plant evaluates the platform for 64 steps per call and does RK4 on lists of floats;
+    # both must reproduce the one-time-at-a-time, array-based step bit for bit over a run
+    # that crosses several prefetch batches (200 steps) and a reset at an off-grid time.
+    params = SystemParams(VEHICLE, LINKS['bar'], ActuatorParams(inertia_kg_m2=1e-4))
+    config = PlantConfig(dt_s=2e-3, link_model=link_model)
+    start = _tether([2.0, 0.8, 0.2], [0.1, 0.3, -0.2], (0.1, 0.2, -0.1), (0.1, -0.2, 0.05))
+    fast = CartesianPlant.from_tether_state(params, SHIP, config, 0.3, start)
+    single = CartesianPlant.from_tether_state(params, _SingleTimeMotion(), config, 0.3, start)
+    rng = np.random.default_rng(4)
+    for index in range(200):
+        inputs = Inputs(MASS_KG * G + rng.normal(), rng.normal(scale=0.01, size=3),
+                        rng.normal())
+        if index == 120:
+            state = fast.state
+            moved = PlantState(t_s=state.t_s + 1.234567e-4, position_w=state.position_w,
+                               velocity_w=state.velocity_w, rotation_wr=state.rotation_wr,
+                               omega_r=state.omega_r, link_length_m=state.link_length_m,
+                               link_rate_m_s=state.link_rate_m_s)
+            fast.reset(moved)
+            single.reset(moved)
+        reference = _numpy_rk4_step(single, inputs)
+        fast.step(inputs)
+        single.step(inputs)
+        assert np.array_equal(single._x, reference)
+        assert np.array_equal(fast._x, single._x)
+    assert np.array_equal(fast.accelerations(fast.state, inputs)[0],
+                          single.accelerations(single.state, inputs)[0])
+
+
+def test_rotor_lag_on_floats_equals_the_array_formula():
+    from tethered_uav_ros.sim.actuators import RotorActuators
+    limit = np.array([0.5, 0.5, 0.2])
+    rotors = RotorActuators(0.03, VEHICLE, torque_limit_nm=limit)
+    torque = np.zeros(3)
+    gain = -np.expm1(-2e-3 / 0.03)
+    rng = np.random.default_rng(11)
+    for _ in range(100):
+        command = rng.normal(scale=0.4, size=3)
+        applied = rotors.update(2e-3, Inputs(10.0, command, 1.5))
+        torque = torque + gain * (np.clip(command, -limit, limit) - torque)
+        assert np.array_equal(applied.torque_flu_nm, torque)
+        assert isinstance(applied.thrust_n, float) and applied.winch_force_n == 1.5

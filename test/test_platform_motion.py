@@ -12,6 +12,8 @@ import numpy as np
 import pytest
 
 from tethered_uav_ros.core.frames import hat, rotation_from_euler_zyx
+from tethered_uav_ros.core.platform import PLATFORM_VECTOR_LAYOUT, PLATFORM_VECTOR_SIZE, \
+    PlatformState
 from tethered_uav_ros.sim.platform_motion import CirclePlatform, ConstantVelocityPlatform, \
     PlatformMotion, ShipPlatform, StaticPlatform
 
@@ -102,3 +104,33 @@ def test_invalid_motion_parameters_are_rejected():
         StaticPlatform([0.0, 0.0, 0.0], np.diag([1.0, 1.0, -1.0]))
     with pytest.raises(ValueError, match='pitch_amplitude_rad'):
         ShipPlatform(pitch_amplitude_rad=2.0)
+
+
+@pytest.mark.parametrize('name', ['circle_tangent', 'circle_fixed', 'ship', 'ship_straight'])
+def test_batched_kinematics_and_trusted_states_equal_the_single_validated_ones(name):
+    # The fast paths evaluate the same expression graph and skip only checks: the values
+    # must be bit-identical (the simulator's trajectories depend on it), not just close.
+    motion = MOTIONS[name]
+    times = [0.0, 0.7, 0.7 + 1e-3, 3.1, 12.4, -2.5]
+    for count in (1, len(times)):
+        rows = motion.world_kinematics_many(times[:count])
+        assert len(rows) == count
+        for t, row in zip(times, rows):
+            assert row == np.concatenate(motion.world_kinematics(t)).tolist()
+    for t, row in zip(times, motion.pose_rates_many(times)):
+        assert row == motion.state(t).as_vector()[:24].tolist()
+    for t in times:
+        raw = np.array(motion._function(t)).ravel()[:PLATFORM_VECTOR_SIZE]
+        validated = PlatformState.from_vector(raw)
+        fast = motion.state(t)
+        assert np.array_equal(fast.as_vector(), validated.as_vector())
+        assert motion.state(t) is fast  # the same instant is evaluated once
+        for field_name, _ in PLATFORM_VECTOR_LAYOUT:
+            assert getattr(fast, field_name).shape == getattr(validated, field_name).shape
+
+
+def test_trusted_platform_vector_still_rejects_non_finite_values():
+    vector = PlatformState().as_vector()
+    vector[16] = np.nan  # angular_velocity_c[1] (after p_C 3, R_C 9, v_C 3)
+    with pytest.raises(ValueError, match='angular_velocity_c'):
+        PlatformState.from_trusted_vector(vector)

@@ -11,6 +11,7 @@ leaves the rest at zero (Sect. 4.7.2).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -88,6 +89,29 @@ class PlatformState:
             values[name] = chunk.reshape(3, 3, order='F') if size == 9 else chunk
             offset += size
         return cls(**values)
+
+    @classmethod
+    def from_trusted_vector(cls, vector: np.ndarray) -> 'PlatformState':
+        """:meth:`from_vector` for internal sources whose ``R_C`` is a rotation by construction.
+
+        For the platform motions' compiled functions, evaluated at every simulator step:
+        checks finiteness only (one sum over ``vector``) and skips the conversions and the
+        rotation check of ``__post_init__`` (most of the construction's cost). The fields are
+        views of ``vector``, as with :meth:`from_vector`. Code that builds a state from
+        outside data uses the validating constructors.
+        """
+        vector = np.asarray(vector, dtype=float)
+        if vector.shape != (PLATFORM_VECTOR_SIZE,) or not math.isfinite(float(vector.sum())):
+            # The validating path names the offending field.
+            return cls.from_vector(vector)
+        state = object.__new__(cls)
+        offset = 0
+        for name, size in PLATFORM_VECTOR_LAYOUT:
+            chunk = vector[offset:offset + size]
+            object.__setattr__(state, name, chunk.reshape(3, 3, order='F') if size == 9
+                               else chunk)
+            offset += size
+        return state
 
     def as_vector(self) -> np.ndarray:
         """Flat vector in :data:`PLATFORM_VECTOR_LAYOUT` order (``R_C`` column-major)."""

@@ -29,6 +29,22 @@ def _lag_gain(dt_s: float, time_constant_s: float) -> float:
     return -math.expm1(-dt_s / time_constant_s)
 
 
+def trusted_inputs(thrust_n: float, torque_flu_nm: np.ndarray,
+                   winch_force_n: float = 0.0) -> Inputs:
+    """:class:`Inputs` without ``__post_init__``, for values the simulator derived itself.
+
+    Only for finite floats and a float array of shape ``(3,)`` computed from validated
+    inputs (lags, saturations, the winch geometry): validating them again costs more than
+    the rest of a simulator step's actuation. Anything from outside goes through
+    ``Inputs(...)``.
+    """
+    inputs = object.__new__(Inputs)
+    object.__setattr__(inputs, 'thrust_n', thrust_n)
+    object.__setattr__(inputs, 'torque_flu_nm', torque_flu_nm)
+    object.__setattr__(inputs, 'winch_force_n', winch_force_n)
+    return inputs
+
+
 def _time_constant(owner: str, value: float) -> float:
     value = float(value)
     if not (math.isfinite(value) and value >= 0.0):
@@ -55,6 +71,7 @@ class RotorActuators:
             raise ValueError(f'RotorActuators.torque_limit_nm={torque_limit_nm!r}: must be '
                              'finite and > 0 N m (scalar or per FLU axis)')
         self.torque_limit_nm = limit
+        self._torque_limit_list = limit.tolist()
         start = initial if initial is not None else Inputs(self.thrust_min_n, np.zeros(3))
         self._thrust_n = float(np.clip(start.thrust_n, self.thrust_min_n, self.thrust_max_n))
         self._torque_nm = np.clip(start.torque_flu_nm, -limit, limit)
@@ -63,11 +80,15 @@ class RotorActuators:
         """Advance the lags by ``dt_s`` [s] towards ``commanded``; return the applied inputs."""
         gain = _lag_gain(dt_s, self.time_constant_s)
         thrust_cmd = min(max(commanded.thrust_n, self.thrust_min_n), self.thrust_max_n)
-        torque_cmd = np.clip(commanded.torque_flu_nm, -self.torque_limit_nm,
-                             self.torque_limit_nm)
+        # Per component on floats, as np.clip and the array lag would compute them (the same
+        # operations, so the same bits) without numpy's overhead on 3 values; the lagged
+        # values of validated commands stay finite, so the result needs no new validation.
+        torque = [value + gain * (min(max(cmd, -limit), limit) - value) for value, cmd, limit
+                  in zip(self._torque_nm.tolist(), commanded.torque_flu_nm.tolist(),
+                         self._torque_limit_list)]
         self._thrust_n += gain * (thrust_cmd - self._thrust_n)
-        self._torque_nm = self._torque_nm + gain * (torque_cmd - self._torque_nm)
-        return Inputs(self._thrust_n, self._torque_nm.copy(), commanded.winch_force_n)
+        self._torque_nm = np.array(torque)
+        return trusted_inputs(self._thrust_n, np.array(torque), commanded.winch_force_n)
 
     @property
     def applied(self) -> tuple[float, np.ndarray]:

@@ -69,9 +69,10 @@ from tethered_uav_ros.core.platform import PlatformState
 from tethered_uav_ros.protocols import mavlink_px4 as px4
 from tethered_uav_ros.protocols.gimbal_board import GimbalBoardCalibration, GimbalCalibration
 from tethered_uav_ros.protocols.odrive_ascii import WinchGeometry
-from tethered_uav_ros.sim.actuators import RotorActuators, WinchActuator
+from tethered_uav_ros.sim.actuators import RotorActuators, WinchActuator, trusted_inputs
 from tethered_uav_ros.sim.device_emulators import GimbalBoardEmulator, ODriveAsciiEmulator
-from tethered_uav_ros.sim.plant import (LINK_MODELS, CartesianPlant, PlantConfig, PlantState)
+from tethered_uav_ros.sim.plant import (LINK_MODELS, CartesianPlant, PlantConfig, PlantState,
+                                        trusted_plant_state)
 from tethered_uav_ros.sim.platform_motion import (HEADING_MODES, CirclePlatform,
                                                   ConstantVelocityPlatform, PlatformMotion,
                                                   ShipPlatform, StaticPlatform)
@@ -90,6 +91,8 @@ _EMULATOR_MOTOR_TIME_CONSTANT_S = 1e-6
 #: command leaves a thrust error of 0.007 (m g - thrust_min), ~0.1 N for the 1.5 kg vehicle,
 #: below the observer's default link-force threshold of the attitude correction (0.5 N).
 _SPIN_UP_TIME_CONSTANTS = 5.0
+#: Held steps whose platform pose and twist are evaluated in one call (moving platforms).
+_HELD_PREFETCH_STEPS = 64
 
 
 def _finite(owner: str, name: str, value: float) -> None:
@@ -464,7 +467,14 @@ class PlantVehicleIO:
 
     def apply(self, thrust_n: float, torque_flu_nm: np.ndarray) -> None:
         """Store the autopilot's commanded thrust [N] and torque FLU [N m] for the rotors."""
-        self._sim._rotor_command = Inputs(float(thrust_n), np.asarray(torque_flu_nm, dtype=float))
+        thrust = float(thrust_n)
+        torque = np.asarray(torque_flu_nm, dtype=float)
+        # One finite sum instead of Inputs' per-field validation at the autopilot's rate;
+        # anything unusual (non-finite, wrong shape) still gets the full check.
+        if torque.shape == (3,) and math.isfinite(thrust + float(torque.sum())):
+            self._sim._rotor_command = trusted_inputs(thrust, torque.copy())
+        else:
+            self._sim._rotor_command = Inputs(thrust, torque)
 
 
 class HilSimulator:
@@ -489,7 +499,11 @@ class HilSimulator:
         cdel, sdel = math.cos(config.initial_azimuth_rad), math.sin(config.initial_azimuth_rad)
         # (4.1): d = [cos(delta) cos(phi), -sin(delta), cos(delta) sin(phi)] in F_C.
         self._held_r_c = length0 * np.array([cdel * cphi, -sdel, cdel * sphi])
-        self._held_length_m = length0
+        self._held_r_c_list = self._held_r_c.tolist()
+        self._held_cache: dict[float, list] = {}
+        # Simulation time on an integer step count (no drift from summing dt).
+        self._t0_s, self._steps, self._t_s = 0.0, 0, 0.0
+        self._held_length_m = float(length0)
         self._held_rotation = rot_z(config.initial_yaw_rad)
         self.plant = CartesianPlant(params, self.platform,
                                     PlantConfig(dt_s=config.dt_s, link_model=config.link_model),
@@ -509,8 +523,6 @@ class HilSimulator:
         self.released = False
         self.fault: str | None = None
         self.stats = RealtimeStats()
-        # Simulation time on an integer step count (no drift from summing dt).
-        self._t0_s, self._steps, self._t_s = 0.0, 0, 0.0
         # While held on a static platform the plant state is constant: no per-step reset.
         self._static_platform = isinstance(self.platform, StaticPlatform)
         vehicle = params.vehicle
@@ -619,26 +631,59 @@ class HilSimulator:
         winch_cmd_n = self.geometry.winch_force_n(self._motor_torque_nm) if active else 0.0
         winch_n = self._winch.update(dt_s, winch_cmd_n)
         if self._rotors is None:
-            return Inputs(0.0, np.zeros(3), winch_n)
+            return trusted_inputs(0.0, np.zeros(3), winch_n)
         applied = self._rotors.update(dt_s, self._rotor_command)
-        return Inputs(applied.thrust_n, applied.torque_flu_nm, winch_n)
+        return trusted_inputs(applied.thrust_n, applied.torque_flu_nm, winch_n)
 
     def _held_state(self, t_s: float) -> PlantState:
-        platform = self.platform.state(t_s)
-        rotation, omega = platform.rotation_wc, platform.angular_velocity_c
-        r_c = self._held_r_c
-        return PlantState(t_s=t_s, position_w=platform.position_w + rotation @ r_c,
-                          velocity_w=rotation @ (platform.velocity_c + np.cross(omega, r_c)),
-                          rotation_wr=self._held_rotation, omega_r=np.zeros(3),
-                          link_length_m=self._held_length_m, link_rate_m_s=0.0)
+        position_c, rotation, velocity_c, omega_c = self._held_platform(t_s)[:4]
+        wx, wy, wz = omega_c.tolist()
+        x, y, z = self._held_r_c_list
+        # omega_C x r_c on floats (np.cross costs ~10 us on 3-vectors, at every held step).
+        transport = np.array([wy * z - wz * y, wz * x - wx * z, wx * y - wy * x])
+        # Valid by construction (a finite platform pose, q0 and the level yaw checked at
+        # construction): built without PlantState's validation, as the plant's own states.
+        return trusted_plant_state(
+            float(t_s), position_c + rotation @ self._held_r_c,
+            rotation @ (velocity_c + transport), self._held_rotation, np.zeros(3),
+            self._held_length_m, 0.0)
+
+    def _held_platform(self, t_s: float) -> tuple[np.ndarray, ...]:
+        """``(p_C, R_C, v_C, omega_C, v_C', omega_C')`` at ``t_s``, from ``platform.state``.
+
+        A platform with ``pose_rates_many`` is evaluated at the next ``_HELD_PREFETCH_STEPS``
+        step times in one call (times computed as :meth:`step` computes them, so the keys
+        match bit for bit) and gives the same values.
+        """
+        many = getattr(self.platform, 'pose_rates_many', None)
+        row = self._held_cache.get(t_s)
+        if row is None and many is not None:
+            dt = self.config.dt_s
+            times = [self._t0_s + index * dt
+                     for index in range(self._steps, self._steps + _HELD_PREFETCH_STEPS)]
+            rows = many(times)
+            if all(math.isfinite(sum(values)) for values in rows):
+                self._held_cache = dict(zip(times, rows))
+                row = self._held_cache.get(t_s)
+        if row is None:
+            platform = self.platform.state(t_s)
+            return (platform.position_w, platform.rotation_wc, platform.velocity_c,
+                    platform.angular_velocity_c, platform.velocity_c_dot,
+                    platform.angular_velocity_c_dot)
+        vector = np.array(row)
+        # Views in the layout of PlatformState.from_vector (R_C column-major): the same
+        # memory layout, so the same products below.
+        return (vector[0:3], vector[3:12].reshape(3, 3, order='F'), vector[12:15],
+                vector[15:18], vector[18:21], vector[21:24])
 
     def _held_acceleration_w(self, t_s: float) -> np.ndarray:
         """``p_R''`` [m/s^2] of the point held fixed in ``F_C`` (rigid-body kinematics)."""
-        platform = self.platform.state(t_s)
-        omega = hat(platform.angular_velocity_c)
+        _, rotation, velocity_c, omega_c, velocity_c_dot, omega_c_dot = self._held_platform(t_s)
+        omega = hat(omega_c)
         r_c = self._held_r_c
-        return platform.acceleration_w + platform.rotation_wc @ (
-            hat(platform.angular_velocity_c_dot) @ r_c + omega @ (omega @ r_c))
+        # p_C'' = R_C (Omega_C v_C + v_C'), as PlatformState.acceleration_w.
+        acceleration_c_w = rotation @ (omega @ velocity_c + velocity_c_dot)
+        return acceleration_c_w + rotation @ (hat(omega_c_dot) @ r_c + omega @ (omega @ r_c))
 
     def _imu_sample(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         sample = self.imu.sample(self._t_s, self.plant, self._applied, self._imu_rng)

@@ -54,6 +54,8 @@ InputSource = Union[Inputs, Callable[[float], Inputs]]
 _P, _V, _R, _W, _L, _LD = slice(0, 3), slice(3, 6), slice(6, 15), slice(15, 18), 18, 19
 _STATE_SIZE = 20
 _THREE_HALVES_I = 1.5 * np.eye(3)
+#: Steps whose RK4 stage times the plant evaluates the platform at in one batch.
+_PREFETCH_STEPS = 64
 
 
 @dataclass(frozen=True, eq=False)
@@ -95,6 +97,24 @@ class PlantState:
         object.__setattr__(self, 'rotation_wr', rotation)
         if self.link_length_m <= 0.0:
             raise ValueError(f'PlantState.link_length_m={self.link_length_m!r}: must be > 0 m')
+
+
+def trusted_plant_state(t_s: float, position_w: np.ndarray, velocity_w: np.ndarray,
+                        rotation_wr: np.ndarray, omega_r: np.ndarray, link_length_m: float,
+                        link_rate_m_s: float) -> PlantState:
+    """:class:`PlantState` without ``__post_init__``, for the simulator's own states.
+
+    Only for values that are valid by construction: float ``t_s`` and lengths, finite float
+    arrays of the field shapes, an orthonormal ``rotation_wr``, ``link_length_m > 0`` (the
+    integrator's state, checked in :meth:`CartesianPlant.step`, or a held state built from
+    a validated platform state and validated initial values). Anything from outside goes
+    through ``PlantState(...)``.
+    """
+    state = object.__new__(PlantState)
+    state.__dict__.update(t_s=t_s, position_w=position_w, velocity_w=velocity_w,
+                          rotation_wr=rotation_wr, omega_r=omega_r, link_length_m=link_length_m,
+                          link_rate_m_s=link_rate_m_s)
+    return state
 
 
 @dataclass(frozen=True)
@@ -140,6 +160,9 @@ class CartesianPlant:
     """The reference plant (module docstring), integrated with classic RK4.
 
     Deterministic: the same initial state, platform and inputs give bit-identical results.
+    The platform is evaluated at each RK4 stage time; a platform with
+    ``world_kinematics_many`` (the symbolic motions) is evaluated for the stage times of the
+    next ``_PREFETCH_STEPS`` steps in one call, with the same values.
     ``step`` raises :class:`SingularityError` when the vehicle reaches ``O_C``
     (``|p_R - p_C| -> 0``) and ``FloatingPointError`` if the state ever becomes non-finite.
     """
@@ -163,6 +186,7 @@ class CartesianPlant:
         self._can_pull = params.link.can_pull
         self._can_push = params.link.can_push
         self._platform_cache: dict = {}
+        self._stage_cache: dict = {}
         self._last_inputs: InputSource | None = None
         self.reset(initial)
 
@@ -190,15 +214,11 @@ class CartesianPlant:
     @staticmethod
     def _unpack(t_s: float, x: np.ndarray) -> PlantState:
         # The integrator keeps x finite and R_R orthonormal (checked in step), so the
-        # validation of PlantState (~50 us, most of a step) is skipped here on purpose.
-        state = object.__new__(PlantState)
-        for name, value in (('t_s', t_s), ('position_w', x[_P].copy()),
-                            ('velocity_w', x[_V].copy()),
-                            ('rotation_wr', x[_R].reshape(3, 3).copy()),
-                            ('omega_r', x[_W].copy()), ('link_length_m', float(x[_L])),
-                            ('link_rate_m_s', float(x[_LD]))):
-            object.__setattr__(state, name, value)
-        return state
+        # validation of PlantState (~50 us, most of a step) is skipped here on purpose. The
+        # fields are views of one private copy of x.
+        y = x.copy()
+        return trusted_plant_state(t_s, y[_P], y[_V], y[_R].reshape(3, 3), y[_W],
+                                   float(y[_L]), float(y[_LD]))
 
     @property
     def state(self) -> PlantState:
@@ -215,6 +235,10 @@ class CartesianPlant:
     # --- dynamics ----------------------------------------------------------------------
 
     def _platform_kinematics(self, t_s: float) -> list:
+        """``(p_C, p_C', p_C'')`` at ``t_s`` as 9 floats (cached by time)."""
+        cached = self._stage_cache.get(t_s)
+        if cached is not None:
+            return cached
         cached = self._platform_cache.get(t_s)
         if cached is None:
             if len(self._platform_cache) > 8:
@@ -223,12 +247,37 @@ class CartesianPlant:
             self._platform_cache[t_s] = cached
         return cached
 
-    def _derivative(self, t_s: float, x: list, u: tuple) -> tuple[list, float, list]:
-        """``(x', f_L, p_R'')`` at ``(t_s, x)`` with inputs ``u = (f_R, tau(3), taubar_W)``.
+    def _stage_kinematics(self, t_s: float) -> list:
+        """The platform at an RK4 stage time ``t_s`` of the current step.
+
+        With a platform that evaluates many times per call (``world_kinematics_many``), a
+        miss fills :attr:`_stage_cache` with the stage times of the next
+        ``_PREFETCH_STEPS`` steps, computed exactly as :meth:`step` computes them (so the
+        keys match bit for bit and the values equal single evaluations).
+        """
+        cached = self._stage_cache.get(t_s)
+        if cached is not None:
+            return cached
+        many = getattr(self.platform, 'world_kinematics_many', None)
+        if many is None:
+            return self._platform_kinematics(t_s)
+        h, times = self.config.dt_s, []
+        for index in range(self._steps, self._steps + _PREFETCH_STEPS):
+            # The step's t, t + h/2 (its t_next is the next step's t).
+            t = self._t0 + index * h
+            times.extend((t, t + 0.5 * h))
+        times.append(self._t0 + (self._steps + _PREFETCH_STEPS) * h)
+        self._stage_cache = dict(zip(times, many(times)))
+        cached = self._stage_cache.get(t_s)
+        return cached if cached is not None else self._platform_kinematics(t_s)
+
+    def _derivative(self, platform: list, x: list, u: tuple) -> tuple[list, float, list]:
+        """``(x', f_L, p_R'')`` at ``x`` with the platform's ``(p_C, p_C', p_C'')`` (9 floats)
+        and inputs ``u = (f_R, tau(3), taubar_W)``.
 
         Scalar Python on purpose: for 3-vectors it is several times faster than numpy.
         """
-        pcx, pcy, pcz, vcx, vcy, vcz, acx, acy, acz = self._platform_kinematics(t_s)
+        pcx, pcy, pcz, vcx, vcy, vcz, acx, acy, acz = platform
         px, py, pz, vx, vy, vz, r00, r01, r02, r10, r11, r12, r20, r21, r22, \
             wx, wy, wz, length, length_dot = x
         thrust, tx, ty, tz, winch = u
@@ -296,7 +345,8 @@ class CartesianPlant:
         multiplier or the compliant link's spring force (module docstring).
         """
         derivative, f_link, acceleration = self._derivative(
-            state.t_s, self._pack(state).tolist(), _input_values(inputs))
+            self._platform_kinematics(state.t_s), self._pack(state).tolist(),
+            _input_values(inputs))
         return (np.array(acceleration), np.array(derivative[15:18]), float(derivative[19]),
                 float(f_link))
 
@@ -316,16 +366,22 @@ class CartesianPlant:
             u0, u_half, u1 = (_input_values(inputs(s)) for s in (t, t_half, t_next))
         else:
             u0 = u_half = u1 = _input_values(inputs)
-        x = self._x
-        k1 = np.array(self._derivative(t, x.tolist(), u0)[0])
-        k2 = np.array(self._derivative(t_half, (x + (0.5 * h) * k1).tolist(), u_half)[0])
-        k3 = np.array(self._derivative(t_half, (x + (0.5 * h) * k2).tolist(), u_half)[0])
-        k4 = np.array(self._derivative(t_next, (x + h * k3).tolist(), u1)[0])
-        x = x + (h / 6.0) * (k1 + 2.0 * (k2 + k3) + k4)
+        # On lists of floats: the same operations in the same order as on arrays (so the
+        # same bits), without numpy's per-call overhead on 20 values.
+        x = self._x.tolist()
+        derivative, stage = self._derivative, self._stage_kinematics
+        half = 0.5 * h
+        k1 = derivative(stage(t), x, u0)[0]
+        k2 = derivative(stage(t_half), [a + half * b for a, b in zip(x, k1)], u_half)[0]
+        k3 = derivative(stage(t_half), [a + half * b for a, b in zip(x, k2)], u_half)[0]
+        k4 = derivative(stage(t_next), [a + h * b for a, b in zip(x, k3)], u1)[0]
+        sixth = h / 6.0
+        x = np.array([a + sixth * (b1 + 2.0 * (b2 + b3) + b4)
+                      for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4)])
         if self.config.orthonormalize:
             rotation = x[_R].reshape(3, 3)
             x[_R] = (rotation @ (_THREE_HALVES_I - 0.5 * rotation.T @ rotation)).ravel()
-        if not np.all(np.isfinite(x)):
+        if not np.isfinite(x).all():
             raise FloatingPointError(f'CartesianPlant.step: state became non-finite at '
                                      f't={t_next} s: {x.tolist()}')
         self._x = x
@@ -424,10 +480,14 @@ def inverse_kinematics(position_w: np.ndarray, velocity_w: np.ndarray,
     """
     rotation_t = platform.rotation_wc.T
     r_c = rotation_t @ (np.asarray(position_w, dtype=float) - platform.position_w)
-    r_c_dot = (rotation_t @ (np.asarray(velocity_w, dtype=float) - platform.velocity_w)
-               - np.cross(platform.angular_velocity_c, r_c))
-    x, y, z = r_c
-    xd, yd, zd = r_c_dot
+    relative_c = (rotation_t @ (np.asarray(velocity_w, dtype=float)
+                                - platform.velocity_w)).tolist()
+    x, y, z = r_c.tolist()
+    wx, wy, wz = platform.angular_velocity_c.tolist()
+    # minus omega_C x r_c, on floats (np.cross costs ~10 us on 3-vectors)
+    xd = relative_c[0] - (wy * z - wz * y)
+    yd = relative_c[1] - (wz * x - wx * z)
+    zd = relative_c[2] - (wx * y - wy * x)
     length = math.sqrt(x * x + y * y + z * z)
     if length < MIN_LINK_LENGTH_M:
         raise SingularityError('link_length_zero', length)

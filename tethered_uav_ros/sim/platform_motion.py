@@ -10,12 +10,16 @@ The time-varying motions are written once as CasADi ``SX`` expressions of ``t``
 (``p_C(t)``, ``R_C(t)``); automatic differentiation gives
 ``omega_C = vee(R_C^T R_C')`` and every derivative exactly, compiled into one
 ``casadi.Function`` per motion, built in ``__init__`` and returning one packed vector.
+For the plant, a second small function gives the world kinematics, also mapped over many
+times in one call (:meth:`_SymbolicMotion.world_kinematics_many`, bit-identical to single
+calls): a CasADi call from Python costs ~15 us whatever it computes, so the plant evaluates
+the stage times of 64 steps at once.
 """
 
 from __future__ import annotations
 
 import math
-from typing import Protocol, runtime_checkable
+from typing import Protocol, Sequence, runtime_checkable
 
 import casadi as ca
 import numpy as np
@@ -138,20 +142,75 @@ class _SymbolicMotion:
             omega_c.append(ca.jacobian(omega_c[-1], t))
         packed = ca.vertcat(position_w, ca.reshape(rotation_wc, 9, 1),
                             *[x for pair in zip(velocity_c, omega_c) for x in pair])
-        self._function = ca.Function(type(self).__name__, [t], [packed])
+        # Dense outputs, so that DM.nonzeros() (the cheapest conversion to Python) has every
+        # entry, structural zeros included.
+        self._function = ca.Function(type(self).__name__, [t], [ca.densify(packed)])
         # A separate small function for the plant's per-stage call (about 3x cheaper).
-        self._kinematics = ca.Function(type(self).__name__ + '_kinematics', [t],
-                                       [ca.vertcat(position_w, velocity_w, acceleration_w)])
+        self._kinematics = ca.Function(
+            type(self).__name__ + '_kinematics', [t],
+            [ca.densify(ca.vertcat(position_w, velocity_w, acceleration_w))])
+        # The pose, the twist and its first derivatives alone (the simulator's held vehicle
+        # at every step): an eighth of the full function's instructions.
+        self._pose_rates = ca.Function(
+            type(self).__name__ + '_pose_rates', [t],
+            [ca.densify(ca.vertcat(position_w, ca.reshape(rotation_wc, 9, 1), velocity_c[0],
+                                   omega_c[0], velocity_c[1], omega_c[1]))])
+        # Mapped over many times in one call (built on first use per batch size): a CasADi
+        # call costs ~15 us of Python overhead whatever it computes, 9 values ~0.1 us.
+        self._batches: dict[tuple[str, int], ca.Function] = {}
+        # The last state() by time: the simulator asks for the same instant several times
+        # per step (truth topics, the tether state, the held vehicle and its IMU).
+        self._last_state: tuple[float, PlatformState] | None = None
 
     def state(self, t_s: float) -> PlatformState:
-        """``X_C^4`` at ``t_s`` (exact derivatives by automatic differentiation)."""
-        packed = self._function(float(t_s)).full().ravel()
-        return PlatformState.from_vector(packed[:PLATFORM_VECTOR_SIZE])
+        """``X_C^4`` at ``t_s`` (exact derivatives by automatic differentiation).
+
+        The returned state is shared with later calls at the same ``t_s``: do not modify
+        its arrays (as for :class:`StaticPlatform`).
+        """
+        t_s = float(t_s)
+        last = self._last_state
+        if last is not None and last[0] == t_s:
+            return last[1]
+        packed = np.array(self._function.call([t_s])[0].nonzeros())
+        state = PlatformState.from_trusted_vector(packed[:PLATFORM_VECTOR_SIZE])
+        self._last_state = (t_s, state)
+        return state
 
     def world_kinematics(self, t_s: float) -> WorldKinematics:
         """``(p_C, p_C', p_C'')`` in ``F_W``."""
-        packed = self._kinematics(float(t_s)).full().ravel()
+        packed = np.array(self._kinematics.call([float(t_s)])[0].nonzeros())
         return packed[0:3], packed[3:6], packed[6:9]
+
+    def world_kinematics_many(self, times_s: Sequence[float]) -> list[list[float]]:
+        """``(p_C, p_C', p_C'')`` flattened to 9 floats, at each of ``times_s`` [s].
+
+        Bit-identical to :meth:`world_kinematics` at each time (the same expression graph,
+        evaluated once per time by a mapped function, one per batch size), at a fraction of
+        the cost per time: the plant evaluates the stage times of many future steps at once.
+        """
+        return self._many(self._kinematics, times_s)
+
+    def pose_rates_many(self, times_s: Sequence[float]) -> list[list[float]]:
+        """``(p_C, R_C, v_C, omega_C, v_C', omega_C')`` as 24 floats (the first 24 of
+        :data:`~tethered_uav_ros.core.platform.PLATFORM_VECTOR_LAYOUT`, ``R_C``
+        column-major) at each of ``times_s`` [s].
+
+        Bit-identical to those entries of :meth:`state` (the same expression graph); for the
+        simulator's held vehicle, which needs only these at every step.
+        """
+        return self._many(self._pose_rates, times_s)
+
+    def _many(self, function: ca.Function, times_s: Sequence[float]) -> list[list[float]]:
+        count = len(times_s)
+        key = (function.name(), count)
+        batch = self._batches.get(key)
+        if batch is None:
+            batch = self._batches[key] = function.map(count)
+        width = function.size1_out(0)
+        # Dense width x count output, column-major: the values of each time are consecutive.
+        values = batch.call([np.array(times_s, dtype=float).reshape(1, count)])[0].nonzeros()
+        return [values[start:start + width] for start in range(0, width * count, width)]
 
 
 def _rz(angle):
