@@ -37,7 +37,7 @@
     dt_s: 0.002                  # s, RK4 step in real time: 500 Hz keeps the simulator
                                  # within one core beside the whole stack (the cable's
                                  # stiffest mode, ~280 rad/s, is well inside RK4's range)
-    autopilot_divider: 1         # the PX4-like rate loop runs every step (500 Hz)
+    autopilot_divider: 2         # the PX4-like rate loop every 2nd step (250 Hz)
     publish_rate_hz: 50.0        # Hz, platform/odom, platform/accel, sim/truth/*
     platform:
       kind: circle               # a ground vehicle driving a circle

@@ -204,8 +204,10 @@ class SimNode(Node):
         remote = p('px4.remote_port', 0, 'UDP port the autopilot sends to before it hears '
                    'from the bridge (0 = 14540 + instance)', 'port', min=0, max=65535)
         return HilConfig(
-            dt_s=p('dt_s', 1e-3, 'plant integration step (the autopilot runs once per step)',
-                   's', min=1e-4, max=0.01),
+            dt_s=p('dt_s', 1e-3, 'plant integration step', 's', min=1e-4, max=0.01),
+            autopilot_divider=p('autopilot_divider', HilConfig.autopilot_divider, 'the '
+                                'autopilot emulator (rate loop, telemetry) runs every N plant '
+                                'steps', 'steps', min=1, max=100),
             link_model=p('link_model', 'compliant', 'compliant (cable can go slack) or rigid',
                          'choice', choices=LINK_MODELS),
             platform=platform,
