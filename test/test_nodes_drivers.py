@@ -8,9 +8,11 @@ with a deadline; none of them is a timing assertion. The stale-command logic is 
 in-process with an injected clock.
 """
 
+import contextlib
 import math
 from pathlib import Path
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -22,12 +24,16 @@ from sensor_msgs.msg import JointState
 from ros_testing import NodeProcess, RosProbe
 from tethered_uav_ros.nodes.common import (COMMAND, ERROR, OK, SENSOR, STALE,
                                            WARN, joint_state, stamp_to_seconds)
-from tethered_uav_ros.nodes.winch_driver import CommandSupervisor, ReconnectBackoff
+from tethered_uav_ros.nodes.gimbal_driver import GimbalDriverNode
+from tethered_uav_ros.nodes.winch_driver import (CommandSupervisor, ReconnectBackoff,
+                                                 WinchDriverNode, disable_nagle,
+                                                 next_deadline_s)
 from tethered_uav_ros.protocols.gimbal_board import (GimbalBoardCalibration, GimbalCalibration,
                                                      GimbalStatus)
 from tethered_uav_ros.protocols.odrive_ascii import (AXIS_ERROR_WATCHDOG_TIMER_EXPIRED,
                                                      AXIS_STATE_CLOSED_LOOP_CONTROL,
-                                                     AXIS_STATE_IDLE, WinchGeometry)
+                                                     AXIS_STATE_IDLE, WinchGeometry,
+                                                     open_serial_port)
 from tethered_uav_ros.sim.device_emulators import GimbalBoardEmulator, ODriveAsciiEmulator
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -533,3 +539,168 @@ def test_help_prints_usage_and_exits_0_without_starting_ros(isolated_ros_env, mo
                             timeout=WAIT_S)
     assert result.returncode == 0, result.stderr
     assert result.stdout.startswith(f'usage: {module}') and 'port_url' in result.stdout
+
+
+# --------------------------------------------------------------------------------------------
+# In-process: the device thread (no polling timer, link drop, stop while blocked)
+# --------------------------------------------------------------------------------------------
+
+@contextlib.contextmanager
+def in_process(factory, params_text: str, tmp_path: Path):
+    """``factory()`` built in this process on the default context (never spun).
+
+    Nothing spins the node's executor, so whatever it publishes comes from its device
+    thread. The test may destroy the node itself; otherwise it is destroyed on exit.
+    """
+    import rclpy
+    params = tmp_path / 'in_process.yaml'
+    params.write_text(params_text)
+    # The isolated_ros_env fixture exported the domain id and LOCALHOST discovery.
+    rclpy.init(args=['--ros-args', '--params-file', str(params)])
+    node = None
+    try:
+        node = factory()
+        yield node
+    finally:
+        if node is not None and node.device.running:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+def executor_timer_periods_s(node) -> list[float]:
+    return sorted(timer.timer_period_ns * 1e-9 for timer in node.timers)
+
+
+def refused_url() -> str:
+    """A loopback port nothing listens on: every connection attempt is refused."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(('127.0.0.1', 0))
+        return f'socket://127.0.0.1:{sock.getsockname()[1]}'
+
+
+# Long enough that a reconnection wait that ignores the stop outlasts the stop's join bound
+# (read_timeout_s + 1 s for the gimbal, 6 * 2 * timeout_s + 1 s for the winch).
+LONG_BACKOFF = '    reconnect_min_s: 30.0\n    reconnect_max_s: 30.0\n'
+# Time given to the thread to get from the failed attempt (its log line) into the backoff
+# wait. Not an assertion on timing: on a slower machine the stop may land before the wait,
+# which passes for a correct driver too; it only weakens the check against a blocking sleep.
+SETTLE_S = 0.5
+
+
+def stop_during_backoff(probe, node) -> None:
+    """One refused connection, then the node is destroyed during the 30 s backoff wait."""
+    assert probe.spin_until(lambda: node.status()[2]['reconnect_failures'] >= 1)
+    probe.spin_until(lambda: False, timeout_s=SETTLE_S)
+    # Still one failure: the thread is waiting out the backoff, not retrying.
+    assert node.status()[2]['reconnect_failures'] == 1
+    node.destroy_node()
+    assert not node.device.running and node.device.errors == 0
+
+
+def test_next_deadline_keeps_the_grid_and_skips_missed_cycles():
+    # Exact binary fractions: no rounding in the comparisons.
+    assert next_deadline_s(1.0, 0.25, 1.0) == 1.25       # on time
+    assert next_deadline_s(1.0, 0.25, 1.125) == 1.25     # late within the period
+    assert next_deadline_s(1.0, 0.25, 1.25) == 1.5       # exactly one period late: skip one
+    assert next_deadline_s(1.0, 0.25, 1.875) == 2.0      # 3.5 periods late: one cycle, not 4
+    with pytest.raises(ValueError, match='period_s=0.0'):
+        next_deadline_s(1.0, 0.0, 1.0)
+    with pytest.raises(ValueError, match='deadline_s=-inf'):
+        next_deadline_s(-math.inf, 0.25, 1.0)
+
+
+def test_disable_nagle_sets_tcp_nodelay_on_a_socket_port():
+    def nodelay(port) -> int:
+        with socket.fromfd(port.fileno(), socket.AF_INET, socket.SOCK_STREAM) as sock:
+            return sock.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY)
+
+    with ODriveAsciiEmulator(MotorState(0.0, 0.0)) as emulator:
+        port = open_serial_port(emulator.url, 0.2)
+        try:
+            assert nodelay(port) == 0  # pyserial's default: the option matters
+            disable_nagle(port)
+            assert nodelay(port) != 0
+            # The duplicate descriptor was closed, the port still works.
+            port.write(b'f 0\n')
+            assert port.readline().endswith(b'\r\n')
+        finally:
+            port.close()
+
+
+def test_gimbal_driver_thread_publishes_without_executor_and_reconnects_after_a_drop(
+        isolated_ros_env, tmp_path, probe):
+    angles = Angles(0.3, -0.2)
+    calibration = GimbalBoardCalibration(ELEVATION_CAL, AZIMUTH_CAL)
+    emulator = GimbalBoardEmulator(angles, 100.0, calibration)
+    emulator.start()
+    params = GIMBAL_PARAMS.replace('URL', emulator.url) + '    read_timeout_s: 0.2\n'
+    try:
+        with in_process(GimbalDriverNode, params, tmp_path) as node:
+            # The only executor timer is the diagnostics one (0.1 s); no polling timer.
+            assert executor_timer_periods_s(node) == [pytest.approx(0.1, abs=1e-9)]
+            received = probe.listen('gimbal/joint_state')
+            assert probe.spin_until(lambda: len(received) >= 5), node.status()
+
+            # The link drops mid-stream: the thread counts it, reconnects and streams again.
+            emulator.stop()
+            assert probe.spin_until(lambda: node.status()[2]['link_errors'] >= 1)
+            assert node.status()[2]['connected'] is False
+            emulator = GimbalBoardEmulator(angles, 100.0, calibration, port=emulator.port)
+            emulator.start()
+            mark = len(received)
+            assert probe.spin_until(lambda: node.status()[2]['connects'] >= 2
+                                    and len(received) > mark + 5), node.status()
+            assert node.device.running and node.device.errors == 0
+
+            # A silent board leaves the thread in its wait on the port, which ends within
+            # read_timeout_s (0.2 s), well inside the 1 s given to the stop. The thread is
+            # stopped before destroy_node: closing a socket port would end the wait anyway,
+            # a serial device's would not.
+            emulator.set_silent(True)
+            assert probe.spin_until(lambda: node.status()[2]['age_s'] > 0.3)
+            node.device.stop(1.0)
+            assert not node.device.running and node.device.errors == 0
+            node.destroy_node()
+    finally:
+        emulator.stop()
+
+
+def test_gimbal_driver_stop_ends_a_reconnection_wait(isolated_ros_env, tmp_path, probe):
+    params = GIMBAL_PARAMS.replace('URL', refused_url()).replace(
+        '    reconnect_min_s: 0.05\n    reconnect_max_s: 0.2\n', LONG_BACKOFF)
+    with in_process(GimbalDriverNode, params, tmp_path) as node:
+        assert node.status()[1] == 'disconnected'
+        stop_during_backoff(probe, node)
+
+
+def test_winch_driver_cycles_in_its_thread_and_stops_while_the_device_is_silent(
+        isolated_ros_env, tmp_path, probe):
+    motor = MotorState(ZERO_TURNS + 11.25, 2.0)
+    with ODriveAsciiEmulator(motor) as emulator:
+        with in_process(WinchDriverNode, winch_params(emulator.url), tmp_path) as node:
+            # Only the diagnostics timer (0.1 s): the 40 Hz cycle is not an executor timer.
+            assert executor_timer_periods_s(node) == [pytest.approx(0.1, abs=1e-9)]
+            feedback = probe.listen('winch/joint_state')
+            # Armed and publishing with no executor spinning the node.
+            assert probe.spin_until(lambda: len(feedback) >= 5 and emulator.current_state
+                                    == AXIS_STATE_CLOSED_LOOP_CONTROL), node.status()
+            assert near(feedback[-1].position[0], LENGTH_AT_ZERO_M + 11.25 * METRES_PER_TURN)
+            assert node.state() == 'waiting_command'
+
+            # The device stops answering: requests time out in the thread, counted.
+            emulator.drop_replies(10 ** 6)
+            assert probe.spin_until(lambda: node.status()[2]['no_reply'] >= 2)
+            # The stop waits for the request in progress, then idles the axis (a write
+            # needs no reply) and closes the port.
+            node.destroy_node()
+            assert not node.device.running and node.device.errors == 0
+            assert probe.spin_until(lambda: emulator.current_state == AXIS_STATE_IDLE)
+            assert emulator.commanded_torque_nm == 0.0
+
+
+def test_winch_driver_stop_ends_a_reconnection_wait(isolated_ros_env, tmp_path, probe):
+    params = winch_params(refused_url()).replace(
+        '    reconnect_min_s: 0.05\n    reconnect_max_s: 0.2\n', LONG_BACKOFF)
+    with in_process(WinchDriverNode, params, tmp_path) as node:
+        assert node.state() == 'disconnected'
+        stop_during_backoff(probe, node)

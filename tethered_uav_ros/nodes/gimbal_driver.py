@@ -1,25 +1,35 @@
 """Node ``gimbal_driver``: the two-axis gimbal encoder board -> ``gimbal/joint_state``.
 
 A thin adapter on :mod:`tethered_uav_ros.protocols.gimbal_board` (see
-``docs/gimbal_protocol.md`` and ``docs/nodes_drivers.md``). A timer reads whatever bytes
-have arrived (non-blocking), feeds them to :class:`GimbalLineParser` and publishes every
-accepted line as ``sensor_msgs/JointState`` with names ``elevation`` (phi) and ``azimuth``
-(delta), positions [rad] in ``F_C`` (4.1), sensor-data QoS.
+``docs/gimbal_protocol.md`` and ``docs/nodes_drivers.md``). A :class:`DeviceThread` waits on
+the port (``select``, at most ``read_timeout_s``), reads whatever bytes have arrived, feeds them
+to :class:`GimbalLineParser` and publishes every accepted line at once, from that thread, as
+``sensor_msgs/JointState`` with names ``elevation`` (phi) and ``azimuth`` (delta), positions
+[rad] in ``F_C`` (4.1), sensor-data QoS. The executor runs only the diagnostics timer.
 
+- Threading: the device thread owns the port and the parser; the counters, rates and
+  staleness it updates are guarded by the thread's lock, under which the diagnostics timer
+  reads them. Stopping the node (SIGINT / SIGTERM, ``destroy_node``) wakes a reconnection
+  wait at once and otherwise waits at most ``read_timeout_s`` for the blocked read, then
+  closes the port. The port must be selectable: a serial device or ``socket://``.
 - Validity: a message is published only when both axes of the line are valid, so every
   message is one consistent, NaN-free sample of the link direction; lines with a faulty axis
   are counted per axis and reported on ``/diagnostics``.
-- Stamps: the host receive time of the read that delivered the line. When one read delivers
-  several lines, the older ones are stamped earlier by their device-clock spacing to the
-  newest (``device_time_us`` differences modulo 2^32), so the samples keep their spacing;
-  the device clock itself is not used as a time base (its offset and drift are unknown).
+- Stamps: the host receive time (node clock) of the read that delivered the line. When one
+  read delivers several lines, the older ones are stamped earlier by their device-clock
+  spacing to the newest (``device_time_us`` differences modulo 2^32), so the samples keep
+  their spacing; the device clock itself is not used as a time base (its offset and
+  drift are unknown).
 - Corrupt lines (by cause), sequence gaps, repeats and resyncs, the rate against
   ``expected_rate_hz`` and the age of the last sample go to ``/diagnostics``; a failed port
-  is reopened with a bounded exponential backoff.
+  (an error of the wait or the read, or an end of file) is closed and reopened with a bounded
+  exponential backoff, in the device thread.
 """
 
 from __future__ import annotations
 
+import select
+import threading
 import time
 from typing import Any, Mapping
 
@@ -27,10 +37,10 @@ from rclpy.node import Node
 from rclpy.time import Time
 from sensor_msgs.msg import JointState
 
-from tethered_uav_ros.nodes.common import (ERROR, OK, SENSOR, WARN, DiagnosticsPublisher,
-                                           ParameterError, ParameterSpec, RateMeter,
-                                           ReconnectBackoff, Staleness, declare_parameters,
-                                           joint_state, run_node)
+from tethered_uav_ros.nodes.common import (ERROR, OK, SENSOR, WARN, DeviceThread,
+                                           DiagnosticsPublisher, ParameterError, ParameterSpec,
+                                           RateMeter, ReconnectBackoff, Staleness,
+                                           declare_parameters, joint_state, run_node)
 from tethered_uav_ros.nodes.winch_driver import (DIAGNOSTICS_PERIOD_SPEC, PORT_URL_SPEC,
                                                  RECONNECT_SPECS, check_reconnect)
 from tethered_uav_ros.protocols.gimbal_board import (DEVICE_TIME_MODULUS, MAX_COUNTS,
@@ -47,8 +57,12 @@ JOINT_NAMES = (ELEVATION, AZIMUTH)
 READ_CHUNK_BYTES = 4096
 """Bytes asked for per read; reads repeat while they come back full."""
 
-MAX_READS_PER_POLL = 16
-"""Bounds one poll's work when the board streams faster than the node drains it."""
+MAX_READS_PER_WAKE = 16
+"""Bounds the bytes parsed between two waits when the board streams faster than the node
+drains it (the next wait returns at once, so nothing is lost)."""
+
+STOP_MARGIN_S = 1.0
+"""Added to ``read_timeout_s`` for the wait for the device thread when the node stops."""
 
 MAX_BACKDATE_S = 1.0
 """Lines of one read further apart than this on the device clock (a board reset in between)
@@ -78,8 +92,8 @@ GIMBAL_PARAMETERS: tuple[ParameterSpec, ...] = (
                   min=1.0, max=1000.0),
     ParameterSpec('stale_timeout_s', 0.1, 'age of the last published sample after which '
                   'diagnostics report STALE', 's', min=0.001, max=60.0),
-    ParameterSpec('poll_period_s', 0.005, 'period of the non-blocking port reads', 's',
-                  min=0.001, max=0.1),
+    ParameterSpec('read_timeout_s', 0.05, 'longest wait of the device thread for port data; '
+                  'bounds the time a stop waits for the thread', 's', min=0.001, max=1.0),
     *RECONNECT_SPECS,
     DIAGNOSTICS_PERIOD_SPEC,
 )
@@ -113,7 +127,10 @@ def backdates_ns(samples: list[GimbalSample]) -> list[int]:
 
 
 class GimbalDriverNode(Node):
-    """Adapts the ``$GMB`` byte stream of the encoder board to ``gimbal/joint_state``."""
+    """Adapts the ``$GMB`` byte stream of the encoder board to ``gimbal/joint_state``.
+
+    :attr:`device` is the :class:`DeviceThread` doing the port I/O; it starts with the node.
+    """
 
     NODE_NAME = 'gimbal_driver'
 
@@ -135,72 +152,111 @@ class GimbalDriverNode(Node):
         self._last_status = 0
         self._last_valid = True
         self._reported_problems = 0
+        # Set by destroy_node so that a reconnection wait ends at once.
+        self._wake = threading.Event()
 
         self._publisher = self.create_publisher(JointState, 'gimbal/joint_state', SENSOR)
-        self.create_timer(p['poll_period_s'], self._poll)
+        self.device = DeviceThread(self, 'port', self._step)
+        self._lock = self.device.lock
         self._diagnostics = DiagnosticsPublisher(self, self.get_name(),
                                                  hardware_id=p['port_url'],
                                                  period_s=p['diagnostics_period_s'])
-        self._diagnostics.add('gimbal', self._status)
+        self._diagnostics.add('gimbal', self.status)
+        self.device.start()
 
-    # --- port ----------------------------------------------------------------------------
+    # --- port (device thread) ------------------------------------------------------------
 
-    def _poll(self) -> None:
-        now_s = time.monotonic()
-        if self._port is None:
-            if self._backoff.ready(now_s):
-                self._connect(now_s)
+    def _step(self) -> None:
+        """One wait on the port and what it delivered; or one reconnection attempt."""
+        if self._wake.is_set():
+            # destroy_node is stopping the thread: no new connection.
+            return
+        port = self._port
+        if port is None:
+            self._reconnect()
             return
         try:
-            data = self._read_available()
-        except OSError as exc:
-            self._on_link_error(exc, now_s)
+            readable, _, _ = select.select([port], [], [], self.params['read_timeout_s'])
+            if not readable:
+                return
+            data = self._read_available(port)
+        except (OSError, ValueError) as exc:
+            # pyserial's SerialException (a lost device, a closed socket) is an OSError; a
+            # port closed under the wait makes select see fd -1, a ValueError.
+            self._on_link_error(exc)
             return
-        if data:
-            self._process(data, self.get_clock().now().nanoseconds)
+        if not data:
+            # Readable but empty is an end of file; waiting again would spin.
+            self._on_link_error(OSError('the port reports data but delivers none'))
+            return
+        receive_ns = self.get_clock().now().nanoseconds
+        with self._lock:
+            self._process(data, receive_ns)
 
-    def _connect(self, now_s: float) -> None:
+    def _reconnect(self) -> None:
+        now_s = time.monotonic()
+        with self._lock:
+            wait_s = self._backoff.next_attempt_s - now_s
+        if wait_s > 0.0:
+            self._wake.wait(wait_s)
+            return
         url = self.params['port_url']
         try:
-            # timeout 0: reads return at once with what has arrived.
-            self._port = open_serial_port(url, 0.0)
+            # timeout 0: reads return at once with what has arrived; select does the waiting.
+            port = open_serial_port(url, 0.0)
         except (OSError, ValueError) as exc:
-            delay_s = self._backoff.failure(now_s)
-            self.get_logger().warn(
-                f'{self.NODE_NAME}: cannot open {url} ({exc}). Check that the encoder board '
-                f'is powered and connected and port_url; retrying in {delay_s:.2f} s.',
-                throttle_duration_sec=10.0)
+            # pyserial's SerialException is an OSError; a malformed URL is a ValueError.
+            self._connect_failed(url, str(exc), now_s)
             return
-        # A new connection starts a new numbering; do not count the jump as a gap.
-        self.parser.reset_sequence()
-        self._backoff.success()
-        self.counts['connects'] += 1
+        try:
+            port.fileno()
+        except (OSError, ValueError) as exc:
+            # io.UnsupportedOperation (both): e.g. loop://, which select cannot wait on.
+            port.close()
+            self._connect_failed(url, f'the port cannot be waited on: {exc}', now_s)
+            return
+        with self._lock:
+            self._port = port
+            # A new connection starts a new numbering; do not count the jump as a gap.
+            self.parser.reset_sequence()
+            self._backoff.success()
+            self.counts['connects'] += 1
         self.get_logger().info(f'{self.NODE_NAME}: connected to {url}')
 
-    def _on_link_error(self, exc: OSError, now_s: float) -> None:
-        self.counts['link_errors'] += 1
+    def _connect_failed(self, url: str, cause: str, now_s: float) -> None:
+        with self._lock:
+            delay_s = self._backoff.failure(now_s)
+        self.get_logger().warn(
+            f'{self.NODE_NAME}: cannot open {url} ({cause}). Check that the encoder board '
+            'is powered and connected and port_url (a serial device or socket://); retrying '
+            f'in {delay_s:.2f} s.', throttle_duration_sec=10.0)
+
+    def _on_link_error(self, exc: Exception) -> None:
         try:
             self._port.close()
         except OSError:
             # The port is already broken; closing is only housekeeping.
             pass
-        self._port = None
-        delay_s = self._backoff.failure(now_s)
+        with self._lock:
+            self._port = None
+            self.counts['link_errors'] += 1
+            delay_s = self._backoff.failure(time.monotonic())
         self.get_logger().error(
             f"{self.NODE_NAME}: link to {self.params['port_url']} failed ({exc}). Check the "
             f'cable and power; reconnecting in {delay_s:.2f} s.', throttle_duration_sec=5.0)
 
-    def _read_available(self) -> bytes:
+    @staticmethod
+    def _read_available(port: SerialLike) -> bytes:
         chunks = []
-        for _ in range(MAX_READS_PER_POLL):
-            chunk = self._port.read(READ_CHUNK_BYTES)
+        for _ in range(MAX_READS_PER_WAKE):
+            chunk = port.read(READ_CHUNK_BYTES)
             if chunk:
                 chunks.append(chunk)
             if len(chunk) < READ_CHUNK_BYTES:
                 break
         return b''.join(chunks)
 
-    # --- samples -------------------------------------------------------------------------
+    # --- samples (device thread, under the lock) -----------------------------------------
 
     def _process(self, data: bytes, receive_ns: int) -> None:
         samples = self.parser.feed(data)
@@ -234,7 +290,12 @@ class GimbalDriverNode(Node):
 
     # --- diagnostics ---------------------------------------------------------------------
 
-    def _status(self) -> tuple[int, str, Mapping[str, Any]]:
+    def status(self) -> tuple[int, str, Mapping[str, Any]]:
+        """Level, message and key values of the ``/diagnostics`` status (any thread)."""
+        with self._lock:
+            return self._status_locked()
+
+    def _status_locked(self) -> tuple[int, str, Mapping[str, Any]]:
         now_s = time.monotonic()
         stats = self.parser.stats
         rate_hz = self._rate.rate_hz(now_s)
@@ -268,13 +329,16 @@ class GimbalDriverNode(Node):
         return level, '; '.join(problems) or 'ok', values
 
     def destroy_node(self) -> None:
-        """Close the port, then destroy the node."""
-        if self._port is not None:
+        """Stop the device thread, close the port, then destroy the node."""
+        self._wake.set()
+        self.device.stop(self.params['read_timeout_s'] + STOP_MARGIN_S)
+        with self._lock:
+            port, self._port = self._port, None
+        if port is not None:
             try:
-                self._port.close()
+                port.close()
             except OSError:
                 pass
-            self._port = None
         super().destroy_node()
 
 

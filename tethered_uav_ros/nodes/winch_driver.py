@@ -3,13 +3,14 @@
 A thin adapter on :mod:`tethered_uav_ros.protocols.odrive_ascii` (see ``docs/winch_odrive.md``
 and ``docs/nodes_drivers.md``):
 
-- polls the motor feedback (``f``) at ``feedback_rate_hz`` and publishes ``winch/joint_state``
-  (name ``link_length``: position ``l`` [m], velocity ``l'`` [m/s], sensor-data QoS, stamped
-  with the receive time of the reply) through :class:`WinchGeometry`;
+- requests the motor feedback (``f``) at ``feedback_rate_hz`` and publishes
+  ``winch/joint_state`` (name ``link_length``: position ``l`` [m], velocity ``l'`` [m/s],
+  sensor-data QoS, stamped with the node clock when the reply arrived) through
+  :class:`WinchGeometry`;
 - in active mode, arms the axis in closed-loop torque control with the firmware watchdog and
   turns ``winch/command`` (name ``link_length``, effort = ``taubar_W`` [N], (4.6)) into the
   motor torque ``direction * taubar_W * r_W / gear_ratio``, clamped to ``torque_limit_nm``. The
-  torque is re-sent on every poll, which also feeds the watchdog. A command older than
+  torque is re-sent every cycle, which also feeds the watchdog. A command older than
   ``command_timeout_s`` is held for ``hold_time_s``, then ramped to ``safe_torque_nm`` at
   ``ramp_rate_nm_s`` (:class:`CommandSupervisor`);
 - in read-only mode (the passive and fixed setups) it never writes to the device;
@@ -17,21 +18,34 @@ and ``docs/nodes_drivers.md``):
   replies and link state on ``/diagnostics``, and reconnects with a bounded exponential backoff
   when the port fails.
 
-All device I/O happens in one timer callback of the single-threaded executor, so the command
-subscription and the poll never run concurrently; a request blocks it for at most about
-``2 * timeout_s``.
+Threading: all device I/O runs in a :class:`DeviceThread`, never on the executor. Its cycle
+(torque, feedback request and reply, publish, the status read every ``status_period_s``,
+arming) starts on absolute deadlines every ``1 / feedback_rate_hz``; a late cycle skips the
+deadlines it missed (:func:`next_deadline_s`) instead of running them back to back. A
+request blocks only that thread (at most about ``2 * timeout_s``). The ``winch/command``
+callback only validates the message and stores it in the :class:`CommandSupervisor`; the
+supervisor, the counters and the link state are shared under the thread's lock, which is
+never held during a request, so neither the command callback nor the diagnostics timer
+waits for the device. A port error in the thread is a link error (reconnect), never a
+crash. Stopping the node (SIGINT / SIGTERM, ``destroy_node``) wakes the thread's wait, waits
+for the cycle in progress, then idles the axis (active mode) and closes the port.
+
+A ``socket://`` port (the emulator) gets ``TCP_NODELAY`` (:func:`disable_nagle`), without
+which every cycle waited up to 40 ms for a delayed TCP acknowledgement.
 """
 
 from __future__ import annotations
 
 import math
+import socket
+import threading
 import time
 from typing import Any, Mapping
 
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
-from tethered_uav_ros.nodes.common import (COMMAND, ERROR, OK, SENSOR, WARN,
+from tethered_uav_ros.nodes.common import (COMMAND, ERROR, OK, SENSOR, WARN, DeviceThread,
                                            DiagnosticsPublisher, MalformedMessage,
                                            ParameterError, ParameterSpec, RateMeter,
                                            ReconnectBackoff, Staleness, declare_parameters,
@@ -53,8 +67,15 @@ MODES = ('auto', 'active', 'read_only')
 ACTUATOR_MODES = ('active', 'passive', 'fixed')
 """Values of the shared ``actuator.mode`` (``config/*.yaml``)."""
 
-#: Feeds of the watchdog required per watchdog period: one late poll must not trip it.
+#: Feeds of the watchdog required per watchdog period: one late cycle must not trip it.
 MIN_FEEDS_PER_WATCHDOG_PERIOD = 2.0
+
+#: Requests of one cycle in the worst case (feedback, error and state reads, and the three
+#: read-backs of arming); a stop waits this many replies for the cycle in progress.
+MAX_REQUESTS_PER_CYCLE = 6
+
+#: Added to the stop wait [s]: the thread may not get the CPU at once on a loaded machine.
+STOP_MARGIN_S = 1.0
 
 
 # --------------------------------------------------------------------------------------------
@@ -117,8 +138,8 @@ WINCH_PARAMETERS: tuple[ParameterSpec, ...] = (
     ParameterSpec('gear_ratio', 1.0, 'motor turns per drum turn', '1', min=1.0e-3, max=1000.0),
     ParameterSpec('torque_limit_nm', 0.5, 'bound of |motor torque|; larger commands are '
                   'clamped and counted', 'N m', min=1.0e-6, max=100.0),
-    ParameterSpec('feedback_rate_hz', 50.0, 'feedback poll rate (also the torque re-send and '
-                  'watchdog feed rate)', 'Hz', min=1.0, max=1000.0),
+    ParameterSpec('feedback_rate_hz', 50.0, 'rate of the device cycle (feedback request, torque '
+                  're-send, watchdog feed)', 'Hz', min=1.0, max=1000.0),
     ParameterSpec('watchdog_timeout_s', 0.5, 'ODrive watchdog: the axis disarms when not fed '
                   'for this long', 's', min=0.01, max=10.0),
     ParameterSpec('command_timeout_s', 0.2, 'a command older than this is stale', 's',
@@ -163,7 +184,7 @@ class CommandSupervisor:
     - ``waiting_command``: before the first command, a ramp from 0 (the torque the axis is
       armed with) to ``safe_torque_nm``, counted from ``start_s``.
 
-    The ramp is a function of time, not of the number of calls, so the poll rate does not
+    The ramp is a function of time, not of the number of calls, so the cycle rate does not
     change it.
     """
 
@@ -240,14 +261,44 @@ def _check_parameters(values: Mapping[str, Any]) -> None:
     if feeds < MIN_FEEDS_PER_WATCHDOG_PERIOD:
         raise ParameterError('watchdog_timeout_s', values['watchdog_timeout_s'],
                              f'must be >= {MIN_FEEDS_PER_WATCHDOG_PERIOD:g} / feedback_rate_hz '
-                             f"({values['feedback_rate_hz']!r} Hz): the poll feeds the watchdog")
+                             f"({values['feedback_rate_hz']!r} Hz): each cycle feeds the watchdog")
     if values['mode'] == 'active' and values['actuator.mode'] != 'active':
         raise ParameterError('mode', 'active', f"must not be 'active' when actuator.mode is "
                              f"{values['actuator.mode']!r} (use 'auto' or 'read_only')")
 
 
+def disable_nagle(port: SerialLike) -> None:
+    """Send each request of a ``socket://`` port at once (``TCP_NODELAY``).
+
+    Without it the kernel holds a request written right after one that has no reply (``c``
+    then ``f``) until the peer acknowledges the first, and a peer delays that by up to 40 ms:
+    measured against the emulator, a torque + feedback cycle took 43 ms instead of 0.2 ms.
+    The option is set through a duplicate of pyserial's socket descriptor.
+    """
+    with socket.fromfd(port.fileno(), socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+
+
+def next_deadline_s(deadline_s: float, period_s: float, now_s: float) -> float:
+    """The first deadline of the grid ``deadline_s + k * period_s`` (k >= 1) after ``now_s`` [s].
+
+    A cycle that ran late skips the deadlines it missed instead of running them back to back,
+    so lateness never turns into a burst of requests, and the grid keeps its phase.
+    """
+    if not (math.isfinite(period_s) and period_s > 0.0):
+        raise ValueError(f'period_s={period_s!r}: must be finite and > 0')
+    if not (math.isfinite(deadline_s) and math.isfinite(now_s)):
+        raise ValueError(f'deadline_s={deadline_s!r}, now_s={now_s!r}: must be finite')
+    missed = max(0, math.floor((now_s - deadline_s) / period_s))
+    return deadline_s + (missed + 1) * period_s
+
+
 class WinchDriverNode(Node):
-    """Adapts ``winch/command`` and ``winch/joint_state`` to an :class:`ODriveAsciiClient`."""
+    """Adapts ``winch/command`` and ``winch/joint_state`` to an :class:`ODriveAsciiClient`.
+
+    :attr:`device` is the :class:`DeviceThread` running the device cycle; it starts with the
+    node.
+    """
 
     NODE_NAME = 'winch_driver'
 
@@ -266,6 +317,11 @@ class WinchDriverNode(Node):
             self.geometry, p['torque_limit_nm'], p['command_timeout_s'], p['hold_time_s'],
             p['safe_torque_nm'], p['ramp_rate_nm_s'], start_s=time.monotonic())
         self._backoff = ReconnectBackoff(p['reconnect_min_s'], p['reconnect_max_s'])
+        self._period_s = 1.0 / p['feedback_rate_hz']
+        # Set again when a connection is made: its first cycle runs at once.
+        self._deadline_s = time.monotonic()
+        # Set by destroy_node so that a deadline or reconnection wait ends at once.
+        self._wake = threading.Event()
 
         self._port: SerialLike | None = None
         self._client: ODriveAsciiClient | None = None
@@ -286,21 +342,29 @@ class WinchDriverNode(Node):
         self._feedback_stale = Staleness(max(5.0 / p['feedback_rate_hz'], p['timeout_s'] * 4.0))
 
         self._joint_pub = self.create_publisher(JointState, 'winch/joint_state', SENSOR)
+        self.device = DeviceThread(self, 'cycle', self._step)
+        self._lock = self.device.lock
         self.create_subscription(JointState, 'winch/command', self._on_command, COMMAND)
-        self.create_timer(1.0 / p['feedback_rate_hz'], self._poll)
         self._diagnostics = DiagnosticsPublisher(self, self.get_name(),
                                                  hardware_id=p['port_url'],
                                                  period_s=p['diagnostics_period_s'])
-        self._diagnostics.add('winch', self._status)
+        self._diagnostics.add('winch', self.status)
         mode = 'active (torque control)' if self.active else 'read-only (feedback only)'
         self.get_logger().info(f"{self.NODE_NAME}: {mode} on {p['port_url']} axis {p['axis']}")
+        self.device.start()
 
-    # --- commands ------------------------------------------------------------------------
+    def _count(self, name: str) -> None:
+        with self._lock:
+            self.counts[name] += 1
+
+    # --- commands (executor) -------------------------------------------------------------
 
     def _on_command(self, msg: JointState) -> None:
-        self._command_rate.tick()
+        now_s = time.monotonic()
+        with self._lock:
+            self._command_rate.tick(now_s)
         if not self.active:
-            self.counts['ignored_commands'] += 1
+            self._count('ignored_commands')
             self.get_logger().warn(
                 f"{self.NODE_NAME}: ignoring winch/command: the driver is read-only "
                 f"(mode={self.params['mode']!r}, actuator.mode={self.params['actuator.mode']!r})."
@@ -310,33 +374,54 @@ class WinchDriverNode(Node):
         try:
             force_n = joint_values(msg, [LINK_LENGTH], required=('effort',))[LINK_LENGTH].effort
         except MalformedMessage as exc:
-            self.counts['rejected_commands'] += 1
+            self._count('rejected_commands')
             self.get_logger().warn(
                 f'{self.NODE_NAME}: rejected winch/command ({exc}); it needs name '
                 f"'{LINK_LENGTH}' with a finite effort = taubar_W [N]. Check the publisher.",
                 throttle_duration_sec=5.0)
             return
-        clamps = self.supervisor.clamps
-        torque_nm = self.supervisor.command(force_n, time.monotonic())
-        if self.supervisor.clamps > clamps:
+        # Only stored: the device thread applies it on its next cycle.
+        with self._lock:
+            clamps = self.supervisor.clamps
+            torque_nm = self.supervisor.command(force_n, now_s)
+            clamped = self.supervisor.clamps > clamps
+        if clamped:
             self.get_logger().warn(
                 f'{self.NODE_NAME}: winch force {force_n:.4g} N needs '
                 f'{self.geometry.motor_torque_nm(force_n):.4g} N m, clamped to {torque_nm:.4g} '
                 'N m (torque_limit_nm). Reduce the commanded force or raise the limit.',
                 throttle_duration_sec=5.0)
 
-    # --- device cycle --------------------------------------------------------------------
+    # --- device cycle (device thread) ----------------------------------------------------
 
-    def _poll(self) -> None:
-        now_s = time.monotonic()
-        if self._client is None:
-            if self._backoff.ready(now_s):
-                self._connect(now_s)
+    def _step(self) -> None:
+        """Sleep until the next deadline and run one cycle; or one reconnection attempt."""
+        if self._wake.is_set():
+            # destroy_node is stopping the thread: no new connection or request.
             return
+        if self._client is None:
+            self._reconnect()
+            return
+        wait_s = self._deadline_s - time.monotonic()
+        if wait_s > 0.0 and self._wake.wait(wait_s):
+            return
+        now_s = time.monotonic()
+        self._deadline_s = next_deadline_s(self._deadline_s, self._period_s, now_s)
         try:
             self._cycle(now_s)
-        except LinkError as exc:
-            self._on_link_error(exc, now_s)
+        except (LinkError, OSError) as exc:
+            # LinkError wraps the port's OSError; a bare one is treated the same way.
+            self._on_link_error(exc)
+
+    def _reconnect(self) -> None:
+        now_s = time.monotonic()
+        with self._lock:
+            wait_s = self._backoff.next_attempt_s - now_s
+        if wait_s > 0.0:
+            self._wake.wait(wait_s)
+            return
+        self._connect(now_s)
+        self._deadline_s = time.monotonic()
 
     def _connect(self, now_s: float) -> None:
         url = self.params['port_url']
@@ -344,48 +429,64 @@ class WinchDriverNode(Node):
             port = open_serial_port(url, self.params['timeout_s'])
         except (OSError, ValueError) as exc:
             # pyserial's SerialException is an OSError; a malformed URL is a ValueError.
-            delay_s = self._backoff.failure(now_s)
-            self.get_logger().warn(
-                f'{self.NODE_NAME}: cannot open {url} ({exc}). Check that the motor '
-                f'controller is powered and connected and port_url; retrying in {delay_s:.2f} s.',
-                throttle_duration_sec=10.0)
+            self._open_failed(url, exc, now_s)
             return
-        self._port = port
-        self._client = ODriveAsciiClient(port, self.params['axis'], self.params['timeout_s'],
-                                         self.params['use_checksum'],
-                                         self.params['error_property'])
-        self._backoff.success()
-        self.counts['connects'] += 1
+        if url.startswith('socket://'):
+            try:
+                disable_nagle(port)
+            except OSError as exc:
+                port.close()
+                self._open_failed(url, exc, now_s)
+                return
+        client = ODriveAsciiClient(port, self.params['axis'], self.params['timeout_s'],
+                                   self.params['use_checksum'], self.params['error_property'])
+        with self._lock:
+            self._port = port
+            self._client = client
+            self._backoff.success()
+            self.counts['connects'] += 1
         self.get_logger().info(f'{self.NODE_NAME}: connected to {url}')
         try:
             self._check_status(now_s)
-        except LinkError as exc:
-            self._on_link_error(exc, now_s)
+        except (LinkError, OSError) as exc:
+            self._on_link_error(exc)
 
-    def _on_link_error(self, exc: LinkError, now_s: float) -> None:
-        self.counts['link_errors'] += 1
+    def _open_failed(self, url: str, exc: Exception, now_s: float) -> None:
+        with self._lock:
+            delay_s = self._backoff.failure(now_s)
+        self.get_logger().warn(
+            f'{self.NODE_NAME}: cannot open {url} ({exc}). Check that the motor '
+            f'controller is powered and connected and port_url; retrying in {delay_s:.2f} s.',
+            throttle_duration_sec=10.0)
+
+    def _on_link_error(self, exc: Exception) -> None:
         if self._port is not None:
             try:
                 self._port.close()
             except OSError:
                 # The port is already broken; closing is only housekeeping.
                 pass
-        self._port = None
-        self._client = None
-        self._armed = False
-        delay_s = self._backoff.failure(now_s)
+        with self._lock:
+            self.counts['link_errors'] += 1
+            self._port = None
+            self._client = None
+            self._armed = False
+            delay_s = self._backoff.failure(time.monotonic())
         self.get_logger().error(
             f"{self.NODE_NAME}: link to {self.params['port_url']} failed ({exc}); the ODrive "
             f'watchdog disarms the winch. Check the cable and power; reconnecting in '
             f'{delay_s:.2f} s.', throttle_duration_sec=5.0)
 
     def _cycle(self, now_s: float) -> None:
-        """One poll: torque (active and armed), feedback, and the periodic status read."""
+        """One cycle: torque (active and armed), feedback, and the periodic status read."""
         client = self._client
         if self.active and self._armed:
-            torque_nm, self._phase = self.supervisor.output(now_s)
+            with self._lock:
+                torque_nm, phase = self.supervisor.output(now_s)
             client.set_torque(torque_nm)
-            self._applied_torque_nm = torque_nm
+            with self._lock:
+                self._phase = phase
+                self._applied_torque_nm = torque_nm
         try:
             feedback = client.read_feedback()
         except LinkError:
@@ -393,31 +494,36 @@ class WinchDriverNode(Node):
         except ProtocolError as exc:
             self._on_reply_failure(exc)
         else:
-            self._reply_failed = False
             self._publish_feedback(feedback.pos_turns, feedback.vel_turns_s)
-        if now_s >= self._next_status_s:
+        # A stop requested during the feedback request does not wait for a status read too.
+        if now_s >= self._next_status_s and not self.device.stopping:
             self._check_status(now_s)
 
     def _publish_feedback(self, pos_turns: float, vel_turns_s: float) -> None:
-        self._last_length_m = self.geometry.length_m(pos_turns)
-        self._last_rate_m_s = self.geometry.rate_m_s(vel_turns_s)
+        length_m = self.geometry.length_m(pos_turns)
+        rate_m_s = self.geometry.rate_m_s(vel_turns_s)
         self._joint_pub.publish(joint_state(self.get_clock().now().to_msg(), [LINK_LENGTH],
-                                            position=[self._last_length_m],
-                                            velocity=[self._last_rate_m_s]))
-        self._feedback_rate.tick()
-        self._feedback_stale.mark()
+                                            position=[length_m], velocity=[rate_m_s]))
+        with self._lock:
+            self._reply_failed = False
+            self._last_length_m = length_m
+            self._last_rate_m_s = rate_m_s
+            self._feedback_rate.tick()
+            self._feedback_stale.mark()
 
     def _on_reply_failure(self, exc: ProtocolError) -> None:
         if isinstance(exc, CommandRejectedError):
-            self.counts['rejected_by_device'] += 1
+            name = 'rejected_by_device'
         elif isinstance(exc, NoReplyError):
-            self.counts['no_reply'] += 1
+            name = 'no_reply'
         else:
-            self.counts['bad_replies'] += 1
-        self._reply_failed = True
+            name = 'bad_replies'
+        with self._lock:
+            self.counts[name] += 1
+            self._reply_failed = True
         self.get_logger().warn(
             f'{self.NODE_NAME}: no valid reply from the motor controller ({exc}). Check the '
-            'baud rate, use_checksum and the cable; the node keeps polling.',
+            'baud rate, use_checksum and the cable; the node keeps requesting.',
             throttle_duration_sec=5.0)
 
     def _check_status(self, now_s: float) -> None:
@@ -438,13 +544,14 @@ class WinchDriverNode(Node):
                 and self.params['auto_clear_watchdog']):
             # Only the driver's own absence (a stall, a broken link) trips the watchdog; it
             # disarmed the axis safely, and re-arming starts from a zero torque.
-            self.counts['watchdog_trips'] += 1
+            with self._lock:
+                self.counts['watchdog_trips'] += 1
+                self._device_error_code = 0
+                self._armed = False
             self.get_logger().warn(
                 f'{self.NODE_NAME}: the ODrive watchdog expired (error 0x{code:X}): the driver '
                 'or the link stalled. Clearing it and re-arming; if it repeats, raise '
                 'watchdog_timeout_s or reduce the load.', throttle_duration_sec=5.0)
-            self._device_error_code = 0
-            self._armed = False
             try:
                 client.clear_errors()
                 self._arm()
@@ -453,17 +560,20 @@ class WinchDriverNode(Node):
             except ProtocolError as exc:
                 self._on_reply_failure(exc)
             return
-        if code and code != self._device_error_code:
-            self.counts['device_errors'] += 1
+        with self._lock:
+            previous = self._device_error_code
+            if code and code != previous:
+                self.counts['device_errors'] += 1
+            self._device_error_code = code
+            if code:
+                self._armed = False
+        if code and code != previous:
             self.get_logger().error(
                 f'{self.NODE_NAME}: motor controller reports axis error 0x{code:X}; the axis is '
                 'disarmed. Find the cause (odrivetool dump_errors), fix it and clear the error '
                 "(sc) or power-cycle; the driver re-arms once the error reads 0.")
-        elif not code and self._device_error_code:
+        elif not code and previous:
             self.get_logger().info(f'{self.NODE_NAME}: axis error cleared')
-        self._device_error_code = code
-        if code:
-            self._armed = False
 
     def _arm(self) -> None:
         """Closed-loop torque control with the watchdog; counts and logs a refusal."""
@@ -472,33 +582,41 @@ class WinchDriverNode(Node):
         except LinkError:
             raise
         except ProtocolError as exc:
-            self._armed = False
-            self.counts['arm_failures'] += 1
+            with self._lock:
+                self._armed = False
+                self.counts['arm_failures'] += 1
             self.get_logger().error(
                 f'{self.NODE_NAME}: could not arm the winch in torque control ({exc}). Check '
                 'the axis calibration and errors; retrying every status_period_s.',
                 throttle_duration_sec=5.0)
             return
-        self._armed = True
-        self._applied_torque_nm = 0.0
-        self.counts['arms'] += 1
+        with self._lock:
+            self._armed = True
+            self._applied_torque_nm = 0.0
+            self.counts['arms'] += 1
         self.get_logger().info(f'{self.NODE_NAME}: winch armed in torque control')
 
-    # --- diagnostics ---------------------------------------------------------------------
+    # --- diagnostics (executor) ----------------------------------------------------------
 
     def state(self) -> str:
         """``disconnected``, ``device_error``, ``no_reply``, ``ok`` or the command phase."""
-        if self._client is None:
-            return 'disconnected'
-        if self._device_error_code or (self.active and not self._armed):
-            return 'device_error'
-        if self._reply_failed:
-            return 'no_reply'
-        if not self.active:
-            return 'ok'
-        return self._phase
+        with self._lock:
+            if self._client is None:
+                return 'disconnected'
+            if self._device_error_code or (self.active and not self._armed):
+                return 'device_error'
+            if self._reply_failed:
+                return 'no_reply'
+            if not self.active:
+                return 'ok'
+            return self._phase
 
-    def _status(self) -> tuple[int, str, Mapping[str, Any]]:
+    def status(self) -> tuple[int, str, Mapping[str, Any]]:
+        """Level, message and key values of the ``/diagnostics`` status (any thread)."""
+        with self._lock:
+            return self._status_locked()
+
+    def _status_locked(self) -> tuple[int, str, Mapping[str, Any]]:
         now_s = time.monotonic()
         state = self.state()
         level = {'ok': OK, 'waiting_command': WARN, 'stale_hold': WARN,
@@ -527,21 +645,36 @@ class WinchDriverNode(Node):
         return level, state, values
 
     def destroy_node(self) -> None:
-        """Zero the torque and idle the axis (active mode), close the port, destroy the node."""
-        if self._client is not None:
-            if self.active:
+        """Stop the device thread; zero the torque and idle the axis (active mode) if the
+        thread has ended; close the port; destroy the node."""
+        self._wake.set()
+        self.device.stop(self._stop_wait_s())
+        with self._lock:
+            client, port = self._client, self._port
+            self._client = None
+            self._port = None
+        if client is not None:
+            if self.device.running:
+                # Requests from two threads would interleave on the port.
+                self.get_logger().warn(
+                    f'{self.NODE_NAME}: the device thread is still in a request; closing the '
+                    'port without idling the axis (the ODrive watchdog disarms it).')
+            elif self.active:
                 try:
-                    self._client.idle()
+                    client.idle()
                 except ProtocolError:
                     # Shutting down anyway; the watchdog disarms the axis if this was lost.
                     pass
             try:
-                self._port.close()
+                port.close()
             except OSError:
                 pass
-            self._client = None
-            self._port = None
         super().destroy_node()
+
+    def _stop_wait_s(self) -> float:
+        """How long a stop waits for the cycle in progress: its requests, each at most about
+        ``2 * timeout_s``, plus a margin for the scheduler of a loaded machine [s]."""
+        return MAX_REQUESTS_PER_CYCLE * 2.0 * self.params['timeout_s'] + STOP_MARGIN_S
 
 
 DESCRIPTION = ('Winch driver: ODrive ASCII motor controller <-> winch/command (effort = '
