@@ -1,19 +1,24 @@
-"""MavlinkBridgeCore against Px4Emulator over real UDP on 127.0.0.1 (free ports).
+"""MavlinkBridgeCore against Px4Emulator over real UDP on 127.0.0.1 (free ports), the setpoint
+stream on a simulated clock, and the ``mavlink_bridge`` node in-process.
 
 The emulator runs in its background thread at 500 Hz on the wall clock and flies a small
 rigid body of this file (rotation only, its centre held as on a gimbal test stand, so the
-accelerometer reads ``R^T g e3``). The bridge is driven from the test thread. Waits are
-bounded ("until this happens or N s"), so a broken behaviour fails instead of hanging;
-rates and delays are checked with tolerances stated where they are used.
+accelerometer reads ``R^T g e3``). The bridge is driven from the test thread, with commands
+at 50 Hz as the controller sends them. Waits are bounded ("until this happens or N s"), so a
+broken behaviour fails instead of hanging; rates and delays are checked with tolerances
+stated where they are used. The setpoint-stream tests use an in-memory transport and a
+simulated clock, so their timing checks are exact.
 """
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Callable, Iterator
 import contextlib
 from dataclasses import replace
 import math
 import socket
+import threading
 import time
 
 import numpy as np
@@ -33,6 +38,8 @@ HOVER_THRUST_N = 15.0
 OMEGA_FLU = np.array([0.3, -0.7, 1.1])
 THRUST_N = 11.0
 EMULATOR_RATE_HZ = 500.0
+#: The controller's command rate (config/*.yaml ``controller.rate_hz``).
+COMMAND_PERIOD_S = 0.02
 
 
 class StandBody:
@@ -126,11 +133,13 @@ class Rig:
 
     def drive(self, duration_s: float, until: Callable[[], bool] | None = None,
               command: bool = True) -> bool:
-        """Poll/tick the bridge (streaming the test command) until ``until`` or the time."""
+        """Poll/tick the bridge (the test command every 20 ms) until ``until`` or the time."""
         end_s = time.monotonic() + duration_s
+        next_command_s = -math.inf
         while True:
             now_s = time.monotonic()
-            if command:
+            if command and now_s >= next_command_s:
+                next_command_s = now_s + COMMAND_PERIOD_S
                 self.bridge.set_command(now_s, OMEGA_FLU, THRUST_N)
             self.bridge.poll(now_s)
             self.bridge.tick(now_s)
@@ -407,3 +416,434 @@ def test_emulator_failsafe_actions_in_step_mode(action):
             assert body.thrust_n < 0.05 * HOVER_THRUST_N
         finally:
             emulator.close()
+
+
+# --- the setpoint stream on a simulated clock (in-memory transport) --------------------------
+
+class MemoryTransport:
+    """In-memory ``ByteTransport``: keeps what the bridge sends with the simulated time."""
+
+    datagram = True
+
+    def __init__(self) -> None:
+        self.now_s = 0.0
+        self.inbox: deque[bytes] = deque()
+        self.sent: list[tuple[float, bytes]] = []
+
+    def recv(self) -> bytes:
+        return self.inbox.popleft() if self.inbox else b''
+
+    def fileno(self) -> None:
+        return None
+
+    def write(self, data: bytes) -> None:
+        self.sent.append((self.now_s, bytes(data)))
+
+    def close(self) -> None:
+        pass
+
+
+class SimBridge:
+    """A bridge on a simulated clock: every call sets the transport's time first."""
+
+    def __init__(self, **changes) -> None:
+        self.link = MemoryTransport()
+        config = BridgeConfig(thrust_model=THRUST_MODEL, timesync_rate_hz=0.0,
+                              highres_imu_rate_hz=0.0, **changes)
+        self.core = MavlinkBridgeCore(config, transport=self.link)
+        self.autopilot = px4.MavlinkCodec(1, 1)
+
+    def command(self, t_s: float, thrust_n: float) -> None:
+        self.link.now_s = t_s
+        self.core.set_command(t_s, OMEGA_FLU, thrust_n)
+
+    def tick(self, t_s: float) -> None:
+        self.link.now_s = t_s
+        self.core.poll(t_s)
+        self.core.tick(t_s)
+
+    def heartbeat_from_autopilot(self) -> None:
+        self.link.inbox.append(self.autopilot.pack(self.autopilot.mav.heartbeat_encode(
+            px4.MAV_TYPE_QUADROTOR, px4.MAV_AUTOPILOT_PX4, 0, 0, px4.MAV_STATE_STANDBY, 3)))
+
+    def setpoints(self) -> list[tuple[float, float]]:
+        """``(send time [s], thrust [N])`` of every SET_ATTITUDE_TARGET sent so far."""
+        codec = px4.MavlinkCodec(1, 1)
+        out = []
+        for t_s, data in self.link.sent:
+            for msg in codec.decode(data, datagram=True).messages:
+                if msg.get_type() == 'SET_ATTITUDE_TARGET':
+                    out.append((t_s, THRUST_MODEL.newtons_from_normalized(msg.thrust)[0]))
+        return out
+
+
+#: Thrust through the float32 normalized field (relative step 6e-8, see test_mavlink_px4).
+WIRE_RTOL = 1e-6
+
+
+def test_a_new_command_is_sent_at_once_not_at_the_next_stream_slot():
+    sim = SimBridge(command_timeout_s=0.5)
+    sim.tick(10.0)
+    assert sim.setpoints() == []
+    sim.command(10.0037, THRUST_N)
+    # Sent by set_command itself: no tick has run since the command arrived.
+    (sent_s, thrust_n), = sim.setpoints()
+    assert sent_s == 10.0037 and thrust_n == pytest.approx(THRUST_N, rel=WIRE_RTOL)
+    # The stream's next slot is one period (10 ms) after this send, not on an older grid.
+    assert sim.core.next_due_s(10.0037) == pytest.approx(10.0137, abs=1e-9)
+
+
+def test_the_stream_repeats_the_last_command_at_the_setpoint_rate_between_commands():
+    period_s, step_s = 0.01, 0.0005
+    sim = SimBridge(command_timeout_s=0.1, setpoint_rate_hz=1.0 / period_s)
+    # Commands at 50 Hz with distinct thrusts, then a 60 ms pause (still fresh), then more.
+    command_times = [10.0 + 0.02 * k for k in range(10)] + [10.24 + 0.02 * k for k in range(5)]
+    thrusts = {round(t, 6): 5.0 + 0.25 * k for k, t in enumerate(command_times)}
+    pending = deque(command_times)
+    end_s = 10.5
+    steps = int(round((end_s - 10.0) / step_s))
+    for i in range(steps + 1):
+        t_s = 10.0 + i * step_s
+        while pending and pending[0] <= t_s + 1e-12:
+            sim.command(t_s, thrusts[round(pending.popleft(), 6)])
+        sim.tick(t_s)
+    sent = sim.setpoints()
+    times = np.array([t for t, _ in sent])
+    # Every command goes out at its arrival time, carrying its own thrust.
+    by_time = {round(t_s, 6): thrust_n for t_s, thrust_n in sent}
+    for t_s, thrust_n in thrusts.items():
+        assert by_time[t_s] == pytest.approx(thrust_n, rel=WIRE_RTOL), t_s
+    # While fresh (until the last command + command_timeout_s) no gap exceeds one period;
+    # the repetition is sent at the first tick at or after its due time, so up to one
+    # simulated tick (0.5 ms) late.
+    fresh = times[times <= command_times[-1] + 0.1]
+    assert np.max(np.diff(fresh)) <= period_s + step_s + 1e-9
+    # ... and no setpoint is doubled: a command restarts the period, so with commands every
+    # two periods consecutive sends are a period apart (less the tick quantisation).
+    assert np.min(np.diff(fresh)) >= period_s - step_s - 1e-9
+    # Repetitions carry the latest command's thrust.
+    latest = 0.0
+    for t_s, thrust_n in sent:
+        latest = thrusts.get(round(t_s, 6), latest)
+        assert thrust_n == pytest.approx(latest, rel=WIRE_RTOL)
+    # After the last command turned stale (stale_action 'stop') the stream stopped.
+    assert times[-1] <= command_times[-1] + 0.1 + step_s
+
+
+def test_commands_closer_than_the_min_interval_wait_and_the_newest_is_sent():
+    sim = SimBridge(command_timeout_s=0.5, setpoint_min_interval_s=0.002)
+    sim.tick(9.9)  # the first HEARTBEAT: next one due at 10.9
+    sim.command(10.0, 5.0)
+    sim.command(10.0005, 6.0)
+    sim.command(10.001, 7.0)
+    assert [t for t, _ in sim.setpoints()] == [10.0]
+    assert sim.core.next_due_s(10.001) == pytest.approx(10.002, abs=1e-9)
+    sim.tick(10.0015)
+    sim.tick(10.0025)
+    assert [(t, pytest.approx(f, rel=WIRE_RTOL)) for t, f in sim.setpoints()] == [
+        (10.0, 5.0), (10.0025, 7.0)]
+    # A repetition does not hold the next command back: only new commands are spaced.
+    sim.tick(10.0125)
+    sim.command(10.013, 8.0)
+    assert [t for t, _ in sim.setpoints()][-2:] == [10.0125, 10.013]
+
+
+def test_next_due_is_after_every_tick_so_an_owner_waiting_for_it_never_spins():
+    sim = SimBridge(command_timeout_s=0.1, link_timeout_s=0.5, ack_timeout_s=0.05,
+                    command_retries=1)
+    checked = []
+
+    def run(start_s: float, end_s: float, step_s: float = 0.0005) -> None:
+        for i in range(int(round((end_s - start_s) / step_s))):
+            t_s = start_s + i * step_s
+            sim.tick(t_s)
+            due_s = sim.core.next_due_s(t_s)
+            # Later than now (a tick then has work), and at most a heartbeat period away.
+            assert t_s < due_s <= t_s + 1.0, (t_s, due_s, sim.core.status(t_s))
+            checked.append(t_s)
+
+    run(10.0, 10.1)                                   # no link, no command
+    sim.heartbeat_from_autopilot()
+    sim.tick(10.1)
+    assert sim.core.link_ok
+    first = sim.core.request_arm(True)
+    second = sim.core.request_arm(True)               # same id: queued behind the first
+    assert sim.core.next_due_s(10.1) == -math.inf     # a command waits to be sent
+    sim.command(10.1, THRUST_N)
+    run(10.1, 10.45)                                  # retries, timeouts, fresh then stale
+    assert first.done and second.done and sim.core.status(10.45).stale
+    run(10.45, 11.2)                                  # the link times out
+    assert not sim.core.link_ok
+    safe = SimBridge(command_timeout_s=0.1, stale_action='safe_command')
+    sim = safe
+    sim.command(20.0, THRUST_N)
+    run(20.0, 20.3)                                   # stale: the safe command streams
+    assert sim.core.status(20.3).safe_setpoints_sent > 0
+    assert len(checked) > 2000
+
+
+def test_set_command_reaches_the_autopilot_within_one_read():
+    """Over real UDP: the datagram is on the wire when set_command returns."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as peer:
+        peer.bind(('127.0.0.1', 0))
+        peer.settimeout(2.0)
+        bridge = MavlinkBridgeCore(BridgeConfig(
+            thrust_model=THRUST_MODEL,
+            connection_url=f'udpout:127.0.0.1:{peer.getsockname()[1]}'))
+        try:
+            bridge.set_command(time.monotonic(), OMEGA_FLU, THRUST_N)  # no tick, no poll
+            messages = px4.MavlinkCodec(1, 1).decode(peer.recv(65535), datagram=True).messages
+        finally:
+            bridge.close()
+    assert [m.get_type() for m in messages] == ['SET_ATTITUDE_TARGET']
+    assert THRUST_MODEL.newtons_from_normalized(messages[0].thrust)[0] == pytest.approx(
+        THRUST_N, rel=WIRE_RTOL)
+
+
+def test_wait_readable_blocks_until_a_datagram_arrives():
+    port = free_udp_port()
+    bridge = MavlinkBridgeCore(BridgeConfig(thrust_model=THRUST_MODEL,
+                                            connection_url=f'udpin:127.0.0.1:{port}'))
+    try:
+        assert bridge.fileno() is not None
+        assert not bridge.wait_readable(0.01)
+        autopilot = px4.MavlinkCodec(1, 1)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+            sock.sendto(autopilot.pack(autopilot.mav.heartbeat_encode(2, 12, 0, 0, 3, 3)),
+                        ('127.0.0.1', port))
+        assert bridge.wait_readable(2.0)
+        bridge.poll(time.monotonic())
+        assert bridge.link_ok
+    finally:
+        bridge.close()
+    # Without a descriptor the wait is a short sleep and the owner polls.
+    polled = MavlinkBridgeCore(BridgeConfig(thrust_model=THRUST_MODEL),
+                               transport=MemoryTransport())
+    assert polled.fileno() is None and polled.wait_readable(1.0)
+
+
+def test_min_interval_validation():
+    with pytest.raises(ValueError, match='setpoint_min_interval_s'):
+        BridgeConfig(thrust_model=THRUST_MODEL, setpoint_min_interval_s=0.02)
+    with pytest.raises(ValueError, match='setpoint_min_interval_s'):
+        BridgeConfig(thrust_model=THRUST_MODEL, setpoint_min_interval_s=-1e-3)
+
+
+# --- the emulator's magnetometer ---------------------------------------------------------------
+
+def _highres_imu_in_step_mode(mag_hz: float, duration_s: float) -> tuple[Px4Emulator, list]:
+    """HIGHRES_IMU at 100 Hz from ``step(t)`` every 2 ms of simulated time, as received."""
+    body = StandBody()
+    codec = px4.MavlinkCodec(255, 0)
+    received = []
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as peer:
+        peer.bind(('127.0.0.1', 0))
+        peer.setblocking(False)
+        config = EmulatorConfig(thrust_model=THRUST_MODEL, hover_thrust_n=HOVER_THRUST_N,
+                                listen_port=free_udp_port(), remote_port=peer.getsockname()[1],
+                                imu_default_hz=100.0, mag_hz=mag_hz)
+        emulator = Px4Emulator(config, body)
+        try:
+            for i in range(int(round(duration_s / 0.002))):
+                # A field that changes every step, so a held value is recognisable.
+                body.mag_enu_t = np.array([0.0, 2.2e-5, -4.2e-5]) * (1.0 + 1e-3 * i)
+                emulator.step(100.0 + 0.002 * i)
+                while True:
+                    try:
+                        data = peer.recv(65535)
+                    except BlockingIOError:
+                        break
+                    received += [m for m in codec.decode(data, datagram=True).messages
+                                 if m.get_type() == 'HIGHRES_IMU']
+        finally:
+            emulator.close()
+    return emulator, [px4.imu_sample_from_highres_imu(m) for m in received]
+
+
+def test_emulator_sets_the_mag_bits_only_for_new_magnetometer_samples():
+    emulator, samples = _highres_imu_in_step_mode(mag_hz=20.0, duration_s=1.0)
+    assert len(samples) == emulator.counters.highres_imu_sent == 100
+    both = px4.HIGHRES_IMU_UPDATED_ACCEL | px4.HIGHRES_IMU_UPDATED_GYRO
+    assert all(s.fields_updated & both == both for s in samples)
+    updates = [s for s in samples if s.mag_updated]
+    # 20 Hz over 1 s; the magnetometer is sampled on the 10 ms IMU grid, where float
+    # rounding of the due times can move one update to the next IMU sample.
+    assert len(updates) == emulator.counters.mag_samples_sent
+    assert 19 <= len(updates) <= 21
+    spacing_ms = np.diff([s.time_usec for s in updates]) / 1000.0
+    assert np.all(np.abs(spacing_ms - 50.0) <= 10.0 + 1e-6), spacing_ms
+    # Between updates the mag fields repeat the last new sample (float32 on the wire).
+    last = None
+    for sample in samples:
+        if sample.mag_updated:
+            last = sample.mag_frd_tesla
+        else:
+            np.testing.assert_allclose(sample.mag_frd_tesla, last, rtol=WIRE_RTOL)
+    assert len({tuple(s.mag_frd_tesla) for s in updates}) == len(updates)
+
+
+def test_emulator_mag_at_or_above_the_imu_rate_updates_every_message():
+    emulator, samples = _highres_imu_in_step_mode(mag_hz=250.0, duration_s=0.2)
+    assert samples and all(s.mag_updated for s in samples)
+    with pytest.raises(ValueError, match='mag_hz'):
+        EmulatorConfig(thrust_model=THRUST_MODEL, hover_thrust_n=HOVER_THRUST_N, mag_hz=0.0)
+
+
+# --- the mavlink_bridge node, in-process ---------------------------------------------------------
+
+NODE_WAIT_S = 15.0
+
+
+def wait_until(predicate: Callable[[], bool], timeout_s: float = NODE_WAIT_S,
+               action: Callable[[], None] | None = None) -> bool:
+    end_s = time.monotonic() + timeout_s
+    while time.monotonic() < end_s:
+        if action is not None:
+            action()
+        if predicate():
+            return True
+        time.sleep(0.005)
+    return predicate()
+
+
+class NodeRig:
+    """The bridge node and a probe node on one executor thread, and an emulator on UDP."""
+
+    def __init__(self, tmp_path, mag_hz: float) -> None:
+        import rclpy
+        from geometry_msgs.msg import TwistStamped
+        from rclpy.executors import SingleThreadedExecutor
+        from sensor_msgs.msg import Imu, MagneticField
+        from std_srvs.srv import SetBool, Trigger
+
+        from tethered_uav_ros.nodes.common import COMMAND, SENSOR
+        from tethered_uav_ros.nodes.mavlink_bridge import MavlinkBridgeNode
+
+        self._twist = TwistStamped
+        bridge_port, emulator_port = free_udp_port(), free_udp_port()
+        params = tmp_path / 'mavlink_bridge.yaml'
+        params.write_text(f"""/**:
+  ros__parameters:
+    vehicle:
+      mass: 1.5
+      inertia_diag: [0.03, 0.032, 0.05]
+      thrust_max: 30.0
+mavlink_bridge:
+  ros__parameters:
+    connection_url: udpin:127.0.0.1:{bridge_port}
+    highres_imu_rate_hz: 100.0
+""")
+        rclpy.init(args=['--ros-args', '--params-file', str(params)])
+        self.node = MavlinkBridgeNode()
+        self.probe = rclpy.create_node('test_probe_mavlink_bridge')
+        self.imu: list = []
+        self.mag: list = []
+        self.probe.create_subscription(Imu, 'mavlink/imu/raw', self.imu.append, SENSOR)
+        self.probe.create_subscription(MagneticField, 'mavlink/imu/mag', self.mag.append,
+                                       SENSOR)
+        self.command_pub = self.probe.create_publisher(TwistStamped, 'cmd/body_rate_thrust',
+                                                       COMMAND)
+        self.arm = self.probe.create_client(SetBool, 'mavlink/arm')
+        self.offboard = self.probe.create_client(Trigger, 'mavlink/set_offboard')
+        self.executor = SingleThreadedExecutor()
+        self.executor.add_node(self.node)
+        self.executor.add_node(self.probe)
+        self._stop = threading.Event()
+        self._spin_thread = threading.Thread(target=self._spin, daemon=True)
+        self._spin_thread.start()
+        self.vehicle = StandBody()
+        self.emulator = Px4Emulator(EmulatorConfig(
+            thrust_model=THRUST_MODEL, hover_thrust_n=HOVER_THRUST_N,
+            listen_port=emulator_port, remote_port=bridge_port, mag_hz=mag_hz), self.vehicle)
+        self.emulator.start(EMULATOR_RATE_HZ, on_step=self.vehicle.advance)
+        self._next_command_s = -math.inf
+
+    def _spin(self) -> None:
+        while not self._stop.is_set():
+            self.executor.spin_once(timeout_sec=0.05)
+
+    def stream(self) -> None:
+        """Publish the test command when 20 ms have passed since the last one."""
+        now_s = time.monotonic()
+        if now_s >= self._next_command_s:
+            self._next_command_s = now_s + COMMAND_PERIOD_S
+            msg = self._twist()
+            msg.twist.angular.x, msg.twist.angular.y, msg.twist.angular.z = OMEGA_FLU
+            msg.twist.linear.z = THRUST_N
+            self.command_pub.publish(msg)
+
+    def stream_for(self, duration_s: float) -> None:
+        wait_until(lambda: False, duration_s, action=self.stream)
+
+    def call(self, client, request, action=None):
+        assert wait_until(client.service_is_ready, action=action), client.srv_name
+        future = client.call_async(request)
+        assert wait_until(future.done, action=action), f'{client.srv_name} did not answer'
+        return future.result()
+
+    def close(self) -> None:
+        import rclpy
+        self.emulator.close()
+        self._stop.set()
+        self._spin_thread.join(timeout=2.0)
+        self.executor.shutdown()
+        self.node.destroy_node()
+        self.probe.destroy_node()
+        rclpy.try_shutdown()
+
+
+@pytest.fixture
+def node_rig(ros_domain_id, tmp_path) -> Iterator[NodeRig]:
+    r = NodeRig(tmp_path, mag_hz=20.0)
+    try:
+        yield r
+    finally:
+        r.close()
+
+
+def test_node_has_no_fast_timer_and_its_services_answer_after_the_ack(node_rig):
+    from std_srvs.srv import SetBool, Trigger
+
+    r = node_rig
+    assert wait_until(lambda: len(r.imu) >= 20)
+    # The link is served by the device thread; every executor timer is 20 Hz or slower.
+    assert r.node.device.running
+    periods_s = [timer.timer_period_ns * 1e-9 for timer in r.node.timers]
+    assert periods_s and min(periods_s) >= 0.05 - 1e-9, periods_s
+    # PX4 wants the offboard signal for COM_OF_LOSS_T (1 s) before switching to OFFBOARD.
+    r.stream_for(1.2)
+    assert r.emulator.last_setpoint is not None
+    np.testing.assert_allclose(r.emulator.last_setpoint.setpoint.omega_frd_radps,
+                               frames.vector_flu_to_frd(OMEGA_FLU), rtol=WIRE_RTOL)
+    result = r.call(r.offboard, Trigger.Request(), action=r.stream)
+    assert result.success, result.message
+    result = r.call(r.arm, SetBool.Request(data=True), action=r.stream)
+    assert result.success, result.message
+    assert r.emulator.armed and r.emulator.main_mode == px4.Px4MainMode.OFFBOARD
+    # The 20 Hz timer answering the services runs only while one waits.
+    assert wait_until(r.node._service_timer.is_canceled, action=r.stream)
+
+
+def test_node_publishes_mag_only_for_highres_imu_with_the_mag_bits(node_rig):
+    r = node_rig
+    assert wait_until(lambda: r.emulator.stream_interval_s(px4.MSG_ID_HIGHRES_IMU)
+                      == pytest.approx(0.01) and len(r.imu) >= 50)
+    r.emulator.stop()
+    counters = r.emulator.counters
+
+    def bridge_counts() -> tuple[int, int]:
+        with r.node.device.lock:
+            return r.node._imu_rate.count, r.node._mag_rate.count
+
+    # Loopback UDP delivers every datagram; wait until the bridge has read the last one.
+    assert wait_until(lambda: bridge_counts()[0] == counters.highres_imu_sent, 5.0), (
+        bridge_counts(), counters)
+    imu_count, mag_count = bridge_counts()
+    # One MagneticField per HIGHRES_IMU with the mag bits, none for the others (20 Hz
+    # magnetometer, 50 then 100 Hz IMU: about a fifth of the messages carry the bits).
+    assert mag_count == counters.mag_samples_sent
+    assert 0 < mag_count < 0.5 * imu_count
+    assert wait_until(lambda: len(r.mag) > 0, 5.0)
+    field = r.mag[-1].magnetic_field
+    np.testing.assert_allclose([field.x, field.y, field.z],
+                               frames.vector_flu_to_frd(r.vehicle.imu_flu()[2]), rtol=WIRE_RTOL)

@@ -242,3 +242,23 @@ def test_statustext_chunks():
     assert [len(c) for c in px4.statustext_chunks('x' * 120)] == [50, 50, 20]
     assert [len(c) for c in px4.statustext_chunks('x' * 100)] == [50, 50, 0]
     assert [len(c) for c in px4.statustext_chunks('x' * 50)] == [50]
+
+
+def test_highres_imu_mag_bits_mark_a_new_magnetometer_sample():
+    values = (np.array([0.4, -1.3, 9.7]), np.array([0.02, -0.05, 0.11]),
+              np.array([2.1e-5, -0.6e-5, -4.3e-5]))
+    fresh = px4.highres_imu_fields_from_flu(1000, *values)
+    held = px4.highres_imu_fields_from_flu(2000, *values, mag_updated=False)
+    accel_gyro = px4.HIGHRES_IMU_UPDATED_ACCEL | px4.HIGHRES_IMU_UPDATED_GYRO
+    assert fresh['fields_updated'] == accel_gyro | px4.HIGHRES_IMU_UPDATED_MAG == 0b111111111
+    assert held['fields_updated'] == accel_gyro == 0b000111111
+    codec = px4.MavlinkCodec(1, 1)
+    receiver = px4.MavlinkCodec(255, 0)
+    samples = [px4.imu_sample_from_highres_imu(receiver.decode(
+        codec.pack(codec.mav.highres_imu_encode(**fields)), datagram=True).messages[0])
+        for fields in (fresh, held)]
+    assert [s.mag_updated for s in samples] == [True, False]
+    # One or two of the three bits is not a complete new vector.
+    partial = px4.ImuSampleFrd(0, np.zeros(3), np.zeros(3), np.zeros(3),
+                               accel_gyro | 0b011000000)
+    assert not partial.mag_updated

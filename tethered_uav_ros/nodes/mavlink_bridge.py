@@ -1,18 +1,28 @@
 """Node ``mavlink_bridge``: the PX4 offboard link (``docs/mavlink.md``) as a ROS node.
 
 A thin adapter around :class:`tethered_uav_ros.protocols.mavlink_bridge_core.
-MavlinkBridgeCore`; a timer every ``poll_period_s`` (2-5 ms) calls ``poll`` and ``tick`` on
-``time.monotonic``.
+MavlinkBridgeCore` on ``time.monotonic``. The link is served by a
+:class:`~tethered_uav_ros.nodes.common.DeviceThread`, not by an executor timer: it blocks in
+``select()`` until the link is readable, the core's next transmission is due
+(``next_due_s``) or an executor callback wakes it, at most 20 ms, then runs ``poll`` and
+``tick`` under the thread's lock. Every core call of the executor callbacks holds the same
+lock (the core is not thread-safe).
 
 - Subscribes ``cmd/body_rate_thrust`` (``geometry_msgs/TwistStamped``, reliable, depth 1):
   ``twist.angular`` = body rates FLU [rad/s], ``twist.linear.z`` = thrust [N]
   (``linear.x``/``y`` are ignored). A message with a non-finite value is rejected and
-  counted; a valid one becomes the streamed setpoint. Staleness is measured from its
-  receive time.
-- Publishes ``mavlink/imu/raw`` (``sensor_msgs/Imu``, FRD as received, ``frame_id`` from
-  ``imu_frame_id``, default ``base_link_frd``; orientation not provided,
-  ``orientation_covariance[0] = -1``; other covariances 0 = unknown) and
-  ``mavlink/imu/mag`` (``sensor_msgs/MagneticField``, tesla, FRD), sensor QoS;
+  counted; a valid one is sent as SET_ATTITUDE_TARGET from the subscription callback at once
+  (unless the previous new command left less than ``setpoint_min_interval_s`` ago: then as
+  soon as that spacing has elapsed), and the device thread repeats it every
+  ``1 / setpoint_rate_hz`` after the last send while it is fresh. Staleness is measured from
+  its receive time (``command_timeout_s``, ``stale_action``).
+- Publishes, from the device thread as soon as a HIGHRES_IMU is read, ``mavlink/imu/raw``
+  (``sensor_msgs/Imu``, FRD as received, ``frame_id`` from ``imu_frame_id``, default
+  ``base_link_frd``; orientation not provided, ``orientation_covariance[0] = -1``; other
+  covariances 0 = unknown) for every HIGHRES_IMU, and ``mavlink/imu/mag``
+  (``sensor_msgs/MagneticField``, tesla, FRD) only for a HIGHRES_IMU whose
+  ``fields_updated`` has the three magnetometer bits set (PX4 sets them when the
+  magnetometer, slower than the IMU, has a new sample), sensor QoS;
   ``mavlink/armed`` (``std_msgs/Bool``) and ``mavlink/mode`` (``std_msgs/String``, e.g.
   ``OFFBOARD``, ``POSCTL``, ``AUTO.LOITER``), latched, on every change.
 - IMU stamps: the autopilot's ``time_usec`` mapped to the ROS clock through the TIMESYNC
@@ -21,17 +31,30 @@ MavlinkBridgeCore`; a timer every ``poll_period_s`` (2-5 ms) calls ``poll`` and 
   time never steps back (a few samples may then carry the previous stamp + 1 us).
 - Services ``mavlink/arm`` (``std_srvs/SetBool``) and ``mavlink/set_offboard``
   (``std_srvs/Trigger``) answer after the COMMAND_ACK (bounded retries, at most
-  ``service_timeout_s``). They are coroutines in their own callback group: while one waits,
-  the single-threaded executor keeps running the poll timer, so the link is never starved.
+  ``service_timeout_s``). They are coroutines; the request wakes the device thread, which
+  sends it at once. When it reads the final COMMAND_ACK it triggers a guard condition whose
+  callback resolves the coroutines from the executor thread (a few ms after the ACK); a
+  20 Hz timer, running only while a request waits, enforces ``service_timeout_s``. Both are
+  in their own callback group (a waiting coroutine holds the services' group).
 - STATUSTEXT goes to the log with its severity; the bridge's own events too.
-- ``/diagnostics``: link, stale flag, counters, rates, ACK results, TIMESYNC offset.
+- ``/diagnostics``: link, stale flag, counters, IMU and mag rates, ACK results, TIMESYNC
+  offset.
+- Parameters (read-only, each with description, unit and range): the shared ``/**`` block,
+  the link (``connection_url``, ``baud``, ids, ``heartbeat_type``), the stream
+  (``setpoint_rate_hz``, ``setpoint_min_interval_s``, ``command_timeout_s``,
+  ``stale_action``, ``safe_thrust_n``, ``safe_omega_flu_radps``), the thrust model,
+  ``highres_imu_rate_hz``, ``ack_timeout_s``, ``command_retries``, ``link_timeout_s``,
+  ``timesync_rate_hz``, ``service_timeout_s``, ``imu_frame_id``, ``diagnostics_period_s``.
+  There is no poll period: the device thread waits on the link.
 """
 
 from __future__ import annotations
 
 import math
+import select
+import socket
 import time
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 import numpy as np
 from geometry_msgs.msg import TwistStamped
@@ -43,14 +66,23 @@ from std_msgs.msg import Bool, String
 from std_srvs.srv import SetBool, Trigger
 
 from tethered_uav_ros.nodes.common import (COMMAND, ERROR, LATCHED, OK, SENSOR, WARN,
-                                           DiagnosticsPublisher, RateMeter,
+                                           DeviceThread, DiagnosticsPublisher, RateMeter,
                                            declare_system_parameters, declare_validated,
-                                           run_node, tolerate_shutdown)
+                                           run_node)
 from tethered_uav_ros.protocols import mavlink_px4 as px4
 from tethered_uav_ros.protocols.mavlink_bridge_core import (STALE_ACTIONS, BridgeCallbacks,
                                                             BridgeConfig, CommandHandle,
                                                             MavlinkBridgeCore)
 from tethered_uav_ros.protocols.mavlink_px4 import px4_mode_name
+
+#: Longest wait of the device thread [s]: everything the core schedules wakes it on time
+#: (``next_due_s``), so this only bounds the latency of what it cannot foresee.
+MAX_WAIT_S = 0.02
+#: Period of the timer that answers waiting services [s] (20 Hz, only while one waits).
+SERVICE_POLL_PERIOD_S = 0.05
+#: Pause of the device thread after a transport error [s]: a broken descriptor that stays
+#: readable must not turn the loop into a busy spin.
+TRANSPORT_ERROR_PAUSE_S = 0.01
 
 
 def log_with_severity(logger: Any, severity: int, text: str) -> None:
@@ -90,7 +122,8 @@ class MavlinkBridgeNode(Node):
 
     Streams cmd/body_rate_thrust as SET_ATTITUDE_TARGET; publishes mavlink/imu/raw,
     mavlink/imu/mag, mavlink/armed, mavlink/mode; services mavlink/arm and
-    mavlink/set_offboard (answered after COMMAND_ACK).
+    mavlink/set_offboard (answered after COMMAND_ACK). :attr:`device` is the
+    :class:`DeviceThread` serving the link; it starts with the node.
     """
 
     NODE_NAME = 'mavlink_bridge'
@@ -98,8 +131,6 @@ class MavlinkBridgeNode(Node):
     def __init__(self) -> None:
         super().__init__(self.NODE_NAME)
         config = self._declare_config()
-        self.poll_period_s = self._param('poll_period_s', 0.002, 'period of poll + tick', 's',
-                                         min=0.001, max=0.005)
         self.service_timeout_s = self._param(
             'service_timeout_s', 5.0, 'longest wait of mavlink/arm and mavlink/set_offboard '
             'for the ACK', 's', min=0.1, max=60.0)
@@ -113,6 +144,7 @@ class MavlinkBridgeNode(Node):
         self._armed_pub = self.create_publisher(Bool, 'mavlink/armed', LATCHED)
         self._mode_pub = self.create_publisher(String, 'mavlink/mode', LATCHED)
         self._imu_rate = RateMeter()
+        self._mag_rate = RateMeter()
         self._cmd_rate = RateMeter()
         self._last_stamp_ns = 0
         self._stamps_from_timesync = 0
@@ -128,16 +160,32 @@ class MavlinkBridgeNode(Node):
         except OSError as exc:
             raise ValueError(f'connection_url={config.connection_url!r}: cannot open the '
                              f'link ({exc})') from exc
-        # The link group (timer + command subscription) and the service group are separate:
-        # a service coroutine waiting for its ACK must not block the poll timer.
+        # The device thread sleeps in select() on the link and on this socket pair; an
+        # executor callback that makes a transmission due earlier writes a byte to wake it.
+        self._wake_rx, self._wake_tx = socket.socketpair()
+        self._wake_rx.setblocking(False)
+        self._wake_tx.setblocking(False)
+        # When the device thread will wake by itself [s, monotonic]; -inf while it runs.
+        self._wake_at_s = -math.inf
+        self.device = DeviceThread(self, 'link', self._step)
+        # Three groups: a service coroutine holds its group while it waits for the ACK, so
+        # neither the commands nor the timer that resolves its wait may share that group.
         link_group = MutuallyExclusiveCallbackGroup()
         service_group = MutuallyExclusiveCallbackGroup()
-        self.create_timer(self.poll_period_s, self._poll, callback_group=link_group)
+        ack_group = MutuallyExclusiveCallbackGroup()
         self.create_subscription(TwistStamped, 'cmd/body_rate_thrust', self._on_command,
                                  COMMAND, callback_group=link_group)
         self.create_service(SetBool, 'mavlink/arm', self._on_arm, callback_group=service_group)
         self.create_service(Trigger, 'mavlink/set_offboard', self._on_set_offboard,
                             callback_group=service_group)
+        self._service_timer = self.create_timer(SERVICE_POLL_PERIOD_S, self._resolve_pending,
+                                                callback_group=ack_group, autostart=False)
+        # Triggered by the device thread when a waited-for command is done, so the answer
+        # does not wait for the timer (which remains for service_timeout_s). rclpy itself
+        # triggers guard conditions from other threads (Executor.wake / create_task).
+        self._ack_guard = self.create_guard_condition(self._resolve_pending,
+                                                      callback_group=ack_group)
+        self._ack_signalled = False
         self._diagnostics = DiagnosticsPublisher(self, self.get_name(),
                                                  hardware_id=config.connection_url,
                                                  period_s=diagnostics_period_s)
@@ -147,8 +195,9 @@ class MavlinkBridgeNode(Node):
             f'{self.NODE_NAME}: {config.connection_url}, target {config.target_system}/'
             f'{config.target_component}, thrust model f_max '
             f'{config.thrust_model.max_thrust_n} N fac {config.thrust_model.fac}, '
-            f'setpoints at {config.setpoint_rate_hz} Hz, stale after '
+            f'setpoints at once and >= {config.setpoint_rate_hz} Hz, stale after '
             f'{config.command_timeout_s} s -> {config.stale_action}')
+        self.device.start()
 
     # --- parameters ---------------------------------------------------------------------------
 
@@ -184,8 +233,13 @@ class MavlinkBridgeNode(Node):
             heartbeat_type=p('heartbeat_type', px4.MAV_TYPE_GCS, 'MAV_TYPE of our HEARTBEAT '
                              '(6 GCS: PX4 arms only with a GCS; 18 with a real GCS present)',
                              'enum', min=0, max=255),
-            setpoint_rate_hz=p('setpoint_rate_hz', 100.0, 'SET_ATTITUDE_TARGET rate', 'Hz',
+            setpoint_rate_hz=p('setpoint_rate_hz', 100.0, 'lowest SET_ATTITUDE_TARGET rate '
+                               'while the command is fresh (repeats between commands)', 'Hz',
                                min=2.0, max=500.0),
+            setpoint_min_interval_s=p('setpoint_min_interval_s', 0.002, 'shortest spacing '
+                                      'of two new commands on the link; a sooner one waits '
+                                      'for it (0 = none; at most 1/setpoint_rate_hz)', 's',
+                                      min=0.0, max=0.5),
             command_timeout_s=p('command_timeout_s', 0.1, 'age after which the controller '
                                 'command is stale', 's', min=1e-3, max=10.0),
             stale_action=p('stale_action', 'stop', 'stop streaming (PX4 failsafe acts) or '
@@ -208,35 +262,80 @@ class MavlinkBridgeNode(Node):
                                'Hz', min=0.0, max=100.0))
 
     def destroy_node(self) -> None:
-        """Close the MAVLink link."""
+        """Stop the device thread, then close the MAVLink link."""
+        self.device.stop(MAX_WAIT_S + 1.0)
         self.core.close()
+        self._wake_rx.close()
+        self._wake_tx.close()
         super().destroy_node()
 
     # --- link ---------------------------------------------------------------------------------
 
-    @tolerate_shutdown
-    def _poll(self) -> None:
-        now = time.monotonic()
-        self.core.poll(now)
-        self.core.tick(now)
-        still_waiting = []
-        for handle, future, deadline in self._pending:
-            if handle.done or now >= deadline:
-                future.set_result(handle.done)
-            else:
-                still_waiting.append((handle, future, deadline))
-        self._pending = still_waiting
+    def _step(self) -> None:
+        """One round of the device thread: wait for the link or the next due time, serve it."""
+        lock = self.device.lock
+        with lock:
+            now = time.monotonic()
+            wake_at_s = min(self.core.next_due_s(now), now + MAX_WAIT_S)
+            self._wake_at_s = wake_at_s
+            errors = self.core.transport_errors
+            fd = self.core.fileno()
+        timeout_s = max(0.0, wake_at_s - now)
+        if fd is None:
+            # No descriptor to wait on: the core's wait polls the link.
+            self.core.wait_readable(timeout_s)
+        else:
+            readable, _, _ = select.select([fd, self._wake_rx], [], [], timeout_s)
+            if self._wake_rx in readable:
+                self._drain_wake()
+        with lock:
+            self._wake_at_s = -math.inf
+            now = time.monotonic()
+            self.core.poll(now)
+            self.core.tick(now)
+            failed = self.core.transport_errors != errors
+            if (self._pending and not self._ack_signalled
+                    and any(handle.done for handle, _, _ in self._pending)):
+                self._ack_signalled = True
+                self._ack_guard.trigger()
+        if failed and not self.device.stopping:
+            time.sleep(TRANSPORT_ERROR_PAUSE_S)
+
+    def _drain_wake(self) -> None:
+        try:
+            while self._wake_rx.recv(64):
+                pass
+        except BlockingIOError:
+            pass
+
+    def _wake_if_due_earlier(self, now_s: float) -> None:
+        """Wake the device thread when the core now has something due before its wake-up.
+
+        Called under the lock after an executor callback changed the core.
+        """
+        if self.core.next_due_s(now_s) < self._wake_at_s:
+            try:
+                self._wake_tx.send(b'\0')
+            except BlockingIOError:
+                # The socket buffer is full of wake-ups the thread has not read: it is awake.
+                pass
 
     def _on_command(self, msg: TwistStamped) -> None:
         w, f = msg.twist.angular, msg.twist.linear.z
         values = (w.x, w.y, w.z, f)
         if not all(math.isfinite(v) for v in values):
-            self._cmd_rejected += 1
+            with self.device.lock:
+                self._cmd_rejected += 1
             self.get_logger().error(f'{self.NODE_NAME}: rejected non-finite command {values}',
                                     throttle_duration_sec=2.0)
             return
-        self._cmd_rate.tick()
-        self.core.set_command(time.monotonic(), np.array([w.x, w.y, w.z]), f)
+        with self.device.lock:
+            now = time.monotonic()
+            self._cmd_rate.tick(now)
+            # Sends SET_ATTITUDE_TARGET now (see the module docstring); the device thread
+            # repeats it, and is woken if its next repetition is due before it would wake.
+            self.core.set_command(now, np.array([w.x, w.y, w.z]), f)
+            self._wake_if_due_earlier(now)
 
     def _ros_stamp_ns(self, time_usec: int, receive_s: float) -> int:
         """ROS time [ns] of an autopilot sample: TIMESYNC-mapped, else the receive time."""
@@ -252,6 +351,7 @@ class MavlinkBridgeNode(Node):
         return stamp_ns
 
     def _on_imu(self, sample: px4.ImuSampleFrd, receive_s: float) -> None:
+        """Publish one HIGHRES_IMU (device thread, under the lock, right after the read)."""
         self._imu_rate.tick(receive_s)
         stamp_ns = self._ros_stamp_ns(sample.time_usec, receive_s)
         imu = Imu()
@@ -264,6 +364,10 @@ class MavlinkBridgeNode(Node):
         imu.angular_velocity.x, imu.angular_velocity.y, imu.angular_velocity.z = (
             float(v) for v in g)
         self._imu_pub.publish(imu)
+        if not sample.mag_updated:
+            # PX4 semantics: without the mag bits the mag fields repeat an old sample.
+            return
+        self._mag_rate.tick(receive_s)
         mag = MagneticField()
         mag.header = imu.header
         b = sample.mag_frd_tesla
@@ -291,16 +395,45 @@ class MavlinkBridgeNode(Node):
 
     # --- services -----------------------------------------------------------------------------
 
-    async def _await_ack(self, name: str, handle: CommandHandle) -> tuple[bool, str]:
+    def _resolve_pending(self) -> None:
+        """Answer the waiting services whose command is done or timed out (executor thread).
+
+        Run by the ACK guard condition (the device thread saw a waited-for command finish)
+        and by the 20 Hz timer (``service_timeout_s``). The futures are resolved here, never
+        from the device thread: rclpy futures and tasks are not documented as thread-safe.
+        The timer stops while nothing waits.
+        """
+        now = time.monotonic()
+        with self.device.lock:
+            self._ack_signalled = False
+            finished = [(h, fut) for h, fut, deadline in self._pending
+                        if h.done or now >= deadline]
+            self._pending = [entry for entry in self._pending if not entry[0].done
+                             and now < entry[2]]
+            if not self._pending:
+                self._service_timer.cancel()
+            # A snapshot taken under the lock: the device thread keeps advancing the handle.
+            results = [(fut, h.done) for h, fut in finished]
+        for future, done in results:
+            future.set_result(done)
+
+    async def _await_ack(self, name: str, request: Callable[[], CommandHandle]
+                         ) -> tuple[bool, str]:
         future = Future()
-        self._pending.append((handle, future, time.monotonic() + self.service_timeout_s))
+        with self.device.lock:
+            handle = request()
+            self._pending.append((handle, future, time.monotonic() + self.service_timeout_s))
+            self._wake_if_due_earlier(time.monotonic())
+        if self._service_timer.is_canceled():
+            self._service_timer.reset()
         await future
-        ok = handle.ok
-        detail = (f'{name}: {handle.state.value} (MAV_RESULT {handle.result}, '
-                  f'{handle.attempts} attempts)')
-        if not handle.done:
+        with self.device.lock:
+            ok, done, state, result, attempts = (handle.ok, handle.done, handle.state.value,
+                                                 handle.result, handle.attempts)
+            self._acks[name] = state if done else 'waiting'
+        detail = f'{name}: {state} (MAV_RESULT {result}, {attempts} attempts)'
+        if not done:
             detail += f'; no final ACK within service_timeout_s={self.service_timeout_s} s'
-        self._acks[name] = handle.state.value if handle.done else 'waiting'
         if ok:
             self.get_logger().info(f'{self.NODE_NAME}: {detail}')
         else:
@@ -311,18 +444,22 @@ class MavlinkBridgeNode(Node):
                       response: SetBool.Response) -> SetBool.Response:
         name = 'arm' if request.data else 'disarm'
         response.success, response.message = await self._await_ack(
-            name, self.core.request_arm(bool(request.data)))
+            name, lambda: self.core.request_arm(bool(request.data)))
         return response
 
     async def _on_set_offboard(self, _request: Trigger.Request,
                                response: Trigger.Response) -> Trigger.Response:
         response.success, response.message = await self._await_ack(
-            'set_offboard', self.core.request_offboard())
+            'set_offboard', self.core.request_offboard)
         return response
 
     # --- diagnostics --------------------------------------------------------------------------
 
     def _link_status(self) -> tuple[int, str, Mapping[str, Any]]:
+        with self.device.lock:
+            return self._link_status_locked()
+
+    def _link_status_locked(self) -> tuple[int, str, Mapping[str, Any]]:
         now = time.monotonic()
         status = self.core.status(now)
         level, message = OK, 'link ok'
@@ -335,6 +472,7 @@ class MavlinkBridgeNode(Node):
             'mode': px4_mode_name(status.main_mode,
                                   self.core.heartbeat.sub_mode if self.core.heartbeat else 0),
             'imu_rate_hz': self._imu_rate.rate_hz(now), 'imu_received': self._imu_rate.count,
+            'mag_rate_hz': self._mag_rate.rate_hz(now), 'mag_received': self._mag_rate.count,
             'imu_stamps_from_timesync': self._stamps_from_timesync,
             'timesync_offset_ns': ('none' if status.timesync_offset_ns is None
                                    else status.timesync_offset_ns),
@@ -345,6 +483,10 @@ class MavlinkBridgeNode(Node):
         return level, message, values
 
     def _command_status(self) -> tuple[int, str, Mapping[str, Any]]:
+        with self.device.lock:
+            return self._command_status_locked()
+
+    def _command_status_locked(self) -> tuple[int, str, Mapping[str, Any]]:
         now = time.monotonic()
         status = self.core.status(now)
         level, message = OK, f'command {status.command_state}'

@@ -1,6 +1,7 @@
 """The MAVLink bridge to PX4 without ROS: heartbeat, commands, setpoint stream, telemetry.
 
-:class:`MavlinkBridgeCore` is driven by its owner's clock:
+:class:`MavlinkBridgeCore` is driven by its owner's clock and is not thread-safe (an owner
+with several threads serialises every call with one lock):
 
 - :meth:`MavlinkBridgeCore.poll` reads every pending packet (non-blocking) and dispatches it
   through a ``message type -> handler`` table after a source-id filter; malformed or
@@ -8,7 +9,13 @@
 - :meth:`MavlinkBridgeCore.tick` sends what is due: HEARTBEAT (1 Hz), TIMESYNC requests,
   COMMAND_LONG (re)transmissions and the SET_ATTITUDE_TARGET stream while the controller's
   command is fresh. A stale command stops the stream (PX4's offboard-loss failsafe then acts)
-  or is replaced by a configured safe command, with a status flag, a counter and an event.
+  or is replaced by a configured safe command, with a status flag, a counter and an event;
+- :meth:`MavlinkBridgeCore.set_command` sends a new command at once (no wait for the next
+  stream slot; new commands at most one per ``setpoint_min_interval_s``) and restarts the
+  stream's period from it, so the stream never falls below ``setpoint_rate_hz``;
+- :meth:`MavlinkBridgeCore.next_due_s` and :meth:`MavlinkBridgeCore.fileno` /
+  :meth:`MavlinkBridgeCore.wait_readable` let the owner block until the link is readable or
+  the next transmission is due, instead of polling on a fixed period.
 
 Commands (:meth:`request_offboard`, :meth:`request_arm`, :meth:`request_message_interval`)
 return a :class:`CommandHandle` whose state a small machine advances on COMMAND_ACK or ack
@@ -25,6 +32,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 import enum
 import math
+import select
 import time
 from typing import Any, Protocol
 
@@ -42,6 +50,9 @@ _TIMESYNC_FILTER_GAIN = 0.2
 _STATUSTEXT_PENDING = 8
 #: Upper bound of datagrams / chunks read per poll, so one poll stays bounded in time.
 _MAX_READS_PER_POLL = 2000
+#: Longest sleep of :meth:`MavlinkBridgeCore.wait_readable` on a transport without a file
+#: descriptor: such a link is polled, so this is its worst-case extra read latency.
+_NO_FD_POLL_S = 0.002
 
 
 class ByteTransport(Protocol):
@@ -51,6 +62,9 @@ class ByteTransport(Protocol):
 
     def recv(self) -> bytes:
         """Return pending bytes (one datagram for UDP), or ``b''`` when nothing is pending."""
+
+    def fileno(self) -> int | None:
+        """A descriptor ``select()`` reports readable when data is pending, or None."""
 
     def write(self, data: bytes) -> None:
         """Send ``data`` (best effort)."""
@@ -79,6 +93,15 @@ class MavutilTransport:
         if not data:
             return b''
         return bytes(data) if not isinstance(data, str) else data.encode('latin-1')
+
+    def fileno(self) -> int | None:
+        """The connection's current descriptor (UDP socket, serial device, TCP socket).
+
+        Read on every call: a reconnecting serial or TCP link gets a new one. None when
+        mavutil has none (then the bridge's owner polls).
+        """
+        fd = getattr(self._conn, 'fd', None)
+        return fd if isinstance(fd, int) and fd >= 0 else None
 
     def write(self, data: bytes) -> None:
         """Send through the mavutil connection."""
@@ -115,7 +138,15 @@ class BridgeConfig:
         heartbeat_type: MAV_TYPE of the bridge's HEARTBEAT; PX4 only counts MAV_TYPE_GCS (6)
             as a ground station (needed to arm), use another type when a real GCS is present.
         heartbeat_rate_hz: HEARTBEAT rate [Hz] (MAVLink expects 1 Hz).
-        setpoint_rate_hz: SET_ATTITUDE_TARGET stream rate [Hz]; PX4 wants 50..250.
+        setpoint_rate_hz: lowest SET_ATTITUDE_TARGET rate while the command is fresh [Hz]
+            (PX4 wants 50..250): the last command is repeated at this rate between new ones.
+        setpoint_min_interval_s: shortest spacing of two new commands on the link [s]: a
+            command that arrives sooner after the previous new one is sent when the spacing
+            has elapsed (the newest command then), so a controller publishing in bursts
+            cannot flood the link; 0 sends every command at once. Repetitions are not
+            spaced by it (they come ``1 / setpoint_rate_hz`` after the last send, and a new
+            command right after a repetition goes out at once). At most
+            ``1 / setpoint_rate_hz``.
         command_timeout_s: age [s] after which the controller's command is stale.
         stale_action: ``'stop'`` (stop streaming, PX4's failsafe acts) or ``'safe_command'``.
         safe_thrust_n, safe_omega_flu_radps: the safe command [N], FLU [rad/s].
@@ -139,6 +170,7 @@ class BridgeConfig:
     heartbeat_type: int = px4.MAV_TYPE_GCS
     heartbeat_rate_hz: float = 1.0
     setpoint_rate_hz: float = 100.0
+    setpoint_min_interval_s: float = 0.002
     command_timeout_s: float = 0.1
     stale_action: str = 'stop'
     safe_thrust_n: float = 0.0
@@ -172,6 +204,11 @@ class BridgeConfig:
             raise ValueError(
                 f'{owner}.setpoint_rate_hz={self.setpoint_rate_hz} must be in [2, 500] '
                 '(PX4 wants 50..250 Hz and at least 1/COM_OF_LOSS_T)')
+        if not (math.isfinite(self.setpoint_min_interval_s)
+                and 0.0 <= self.setpoint_min_interval_s <= 1.0 / self.setpoint_rate_hz):
+            raise ValueError(
+                f'{owner}.setpoint_min_interval_s={self.setpoint_min_interval_s} must be in '
+                f'[0, 1/setpoint_rate_hz = {1.0 / self.setpoint_rate_hz:.6g}] s')
         if self.stale_action not in STALE_ACTIONS:
             raise ValueError(f'{owner}.stale_action={self.stale_action!r} must be one of '
                              f'{STALE_ACTIONS}')
@@ -333,6 +370,7 @@ class _Command:
     time_s: float
     omega_flu_radps: np.ndarray
     thrust_n: float
+    sent: bool = False
 
 
 @dataclass
@@ -379,6 +417,8 @@ class MavlinkBridgeCore:
         self._ignored_types = frozenset({'ATTITUDE', 'ATTITUDE_TARGET'})
         self._heartbeat_schedule = _Schedule(1.0 / config.heartbeat_rate_hz)
         self._setpoint_schedule = _Schedule(1.0 / config.setpoint_rate_hz)
+        # When the last new command went out [s] (the spacing of setpoint_min_interval_s).
+        self._last_new_command_s = -math.inf
         self._timesync_schedule = (_Schedule(1.0 / config.timesync_rate_hz)
                                    if config.timesync_rate_hz > 0.0 else None)
         self._timesync = _Timesync()
@@ -419,8 +459,19 @@ class MavlinkBridgeCore:
             return None
         return (int(time_usec) * 1000 + self._timesync.offset_ns) * 1e-9
 
+    @property
+    def transport_errors(self) -> int:
+        """Number of OSErrors of the byte link so far (reads and writes)."""
+        return self._counters.transport_errors
+
     def set_command(self, now_s: float, omega_flu_radps: np.ndarray, thrust_n: float) -> None:
-        """Store the controller's latest command (body rates FLU [rad/s], thrust [N])."""
+        """Take the controller's latest command (body rates FLU [rad/s], thrust [N]).
+
+        It is sent at once as SET_ATTITUDE_TARGET, unless the previous new command went out
+        less than ``setpoint_min_interval_s`` ago (then :meth:`tick` sends the newest command
+        when that spacing has elapsed); :meth:`tick` repeats it ``1 / setpoint_rate_hz``
+        after the last send while it is fresh.
+        """
         omega = np.asarray(omega_flu_radps, dtype=float)
         if omega.shape != (3,) or not np.all(np.isfinite(omega)):
             raise ValueError(f'set_command: omega_flu_radps={omega_flu_radps} must be 3 finite '
@@ -431,6 +482,7 @@ class MavlinkBridgeCore:
             raise ValueError(f'set_command: now_s={now_s} must be finite')
         self._command = _Command(time_s=now_s, omega_flu_radps=omega.copy(),
                                  thrust_n=float(thrust_n))
+        self._stream_setpoint(now_s)
 
     def clear_command(self) -> None:
         """Forget the command (no stream, no safe command, not counted as stale)."""
@@ -469,7 +521,11 @@ class MavlinkBridgeCore:
     def wait_until(self, predicate: Callable[[], bool], timeout_s: float,
                    clock: Callable[[], float] = time.monotonic,
                    idle_s: float = 0.002) -> bool:
-        """Keep polling and ticking until ``predicate()`` holds; False on timeout."""
+        """Keep polling and ticking until ``predicate()`` holds; False on timeout.
+
+        Between rounds it waits until the link is readable or the next transmission is due,
+        at most ``idle_s`` (so ``predicate`` is re-evaluated at least that often).
+        """
         end_s = clock() + timeout_s
         while True:
             now_s = clock()
@@ -479,7 +535,59 @@ class MavlinkBridgeCore:
                 return True
             if now_s >= end_s:
                 return False
-            time.sleep(idle_s)
+            self.wait_readable(min(max(self.next_due_s(now_s) - now_s, 0.0), idle_s))
+
+    def fileno(self) -> int | None:
+        """The link's descriptor for ``select()`` (None: the link must be polled)."""
+        return self._transport.fileno()
+
+    def wait_readable(self, timeout_s: float) -> bool:
+        """Block until the link is readable or ``timeout_s`` [s] passed; True if readable.
+
+        Without a descriptor the link cannot be waited on: this sleeps at most 2 ms and
+        returns True, so the caller polls.
+        """
+        timeout_s = max(0.0, timeout_s)
+        fd = self._transport.fileno()
+        if fd is None:
+            time.sleep(min(timeout_s, _NO_FD_POLL_S))
+            return True
+        readable, _, _ = select.select([fd], [], [], timeout_s)
+        return bool(readable)
+
+    def next_due_s(self, now_s: float) -> float:
+        """When :meth:`tick` next has something to do [s, the caller's clock].
+
+        The earliest of: HEARTBEAT and TIMESYNC, the next setpoint (a new command, the
+        repetition, the safe command), the moment the command turns stale, the link
+        timeout, COMMAND_LONG (re)transmissions and ack deadlines (while the link is up:
+        a command cannot go out before). May lie in the past (then a tick is due now); after
+        :meth:`tick` at ``now_s`` it is later than ``now_s``, so an owner that waits for it
+        never spins. Incoming packets are not foreseen: wait for them with
+        :meth:`wait_readable` or :meth:`fileno`.
+        """
+        cfg = self.config
+        due_s = self._heartbeat_schedule.next_s
+        if self._timesync_schedule is not None:
+            due_s = min(due_s, self._timesync_schedule.next_s)
+        cmd = self._command
+        if cmd is not None:
+            if not self._stale:
+                # Stale once strictly older than the timeout: the next float after it.
+                due_s = min(due_s, math.nextafter(cmd.time_s + cfg.command_timeout_s,
+                                                  math.inf))
+            if not self._stale and not cmd.sent:
+                due_s = min(due_s, self._last_new_command_s + cfg.setpoint_min_interval_s)
+            elif not self._stale or cfg.stale_action == 'safe_command':
+                due_s = min(due_s, self._setpoint_schedule.next_s)
+        if self._link_ok:
+            due_s = min(due_s, math.nextafter(self._last_heartbeat_s + cfg.link_timeout_s,
+                                              math.inf))
+            if any(h.command not in self._inflight for h in self._queued):
+                return -math.inf
+            for handle in self._inflight.values():
+                due_s = min(due_s, handle.next_send_s, handle.deadline_s)
+        return due_s
 
     def status(self, now_s: float) -> BridgeStatus:
         """Health snapshot (see :class:`BridgeStatus`)."""
@@ -579,6 +687,9 @@ class MavlinkBridgeCore:
             self.callbacks.on_imu(sample, now_s)
 
     def _on_attitude_quaternion(self, msg: Any, now_s: float) -> None:
+        if self.callbacks.on_attitude is None:
+            # Nobody listens: skip the conversion (PX4 streams this at 50-100 Hz).
+            return
         q_wxyz = np.array([msg.q1, msg.q2, msg.q3, msg.q4], dtype=float)
         try:
             r_ned_frd = frames.rotation_from_quaternion_xyzw(
@@ -591,8 +702,7 @@ class MavlinkBridgeCore:
             time_boot_ms=int(msg.time_boot_ms),
             rotation_enu_flu=frames.rotation_ned_frd_to_enu_flu(r_ned_frd),
             omega_flu_radps=frames.vector_frd_to_flu(omega_frd))
-        if self.callbacks.on_attitude:
-            self.callbacks.on_attitude(sample, now_s)
+        self.callbacks.on_attitude(sample, now_s)
 
     def _on_statustext(self, msg: Any, now_s: float) -> None:
         text = msg.text
@@ -654,7 +764,7 @@ class MavlinkBridgeCore:
         self._stream_setpoint(now_s)
 
     def _check_link(self, now_s: float) -> None:
-        if self._link_ok and now_s - self._last_heartbeat_s > self.config.link_timeout_s:
+        if self._link_ok and now_s > self._last_heartbeat_s + self.config.link_timeout_s:
             self._link_ok = False
             self._counters.link_losses += 1
             self._event(px4.MavSeverity.CRITICAL,
@@ -669,7 +779,8 @@ class MavlinkBridgeCore:
         cmd = self._command
         if cmd is None:
             return
-        stale = now_s - cmd.time_s > self.config.command_timeout_s
+        # The same expression as in next_due_s, so the wake-up it predicts finds it stale.
+        stale = now_s > cmd.time_s + self.config.command_timeout_s
         if stale and not self._stale:
             self._counters.stale_events += 1
             action = ('stopping the setpoint stream (PX4 offboard-loss failsafe will act)'
@@ -684,7 +795,14 @@ class MavlinkBridgeCore:
         self._stale = stale
         if stale and self.config.stale_action == 'stop':
             return
-        if not self._setpoint_schedule.due(now_s):
+        if not stale and not cmd.sent:
+            # A new command goes out now (a repetition just before does not hold it back:
+            # only new commands are spaced); its repetitions follow one period later.
+            if now_s < self._last_new_command_s + self.config.setpoint_min_interval_s:
+                return
+            self._last_new_command_s = now_s
+            self._setpoint_schedule.next_s = now_s + self._setpoint_schedule.period_s
+        elif not self._setpoint_schedule.due(now_s):
             return
         if stale:
             omega = np.asarray(self.config.safe_omega_flu_radps, dtype=float)
@@ -702,6 +820,7 @@ class MavlinkBridgeCore:
         if stale:
             self._counters.safe_setpoints_sent += 1
         else:
+            cmd.sent = True
             self._counters.setpoints_sent += 1
 
     def _time_boot_ms(self, now_s: float) -> int:
@@ -734,20 +853,22 @@ class MavlinkBridgeCore:
                         f'{state.value} (result {handle.result}, {handle.attempts} attempts)')
 
     def _service_commands(self, now_s: float) -> None:
-        # COMMAND_ACK names only the command id, so one command per id is in flight.
-        if self._link_ok:
-            for handle in list(self._queued):
-                if handle.command not in self._inflight:
-                    self._queued.remove(handle)
-                    self._inflight[handle.command] = handle
         for handle in list(self._inflight.values()):
             if now_s >= handle.deadline_s:
                 if self._retries_left(handle):
                     handle.next_send_s = now_s
                 else:
                     self._finish(handle, CommandState.TIMED_OUT)
-                    continue
-            if now_s >= handle.next_send_s and self._link_ok:
+        if not self._link_ok:
+            return
+        # COMMAND_ACK names only the command id, so one command per id is in flight; one
+        # whose predecessor just timed out goes out in this same tick.
+        for handle in list(self._queued):
+            if handle.command not in self._inflight:
+                self._queued.remove(handle)
+                self._inflight[handle.command] = handle
+        for handle in self._inflight.values():
+            if now_s >= handle.next_send_s:
                 self._send(self._codec.mav.command_long_encode(
                     self.config.target_system, self.config.target_component, handle.command,
                     min(handle.attempts, 255), *handle.params))

@@ -78,6 +78,8 @@ TYPEMASK_RATES_AND_THRUST = TYPEMASK_ATTITUDE_IGNORE
 Q_IDENTITY_WXYZ = (1.0, 0.0, 0.0, 0.0)
 
 # --- HIGHRES_IMU fields_updated bits -------------------------------------------------------
+# PX4 sets each sensor's three bits together, in the message that carries a new sample of it:
+# accel and gyro in every message, the magnetometer only at its own (slower) rate.
 HIGHRES_IMU_UPDATED_ACCEL = 0b000000111
 HIGHRES_IMU_UPDATED_GYRO = 0b000111000
 HIGHRES_IMU_UPDATED_MAG = 0b111000000
@@ -369,7 +371,8 @@ class ImuSampleFrd:
         specific_force_frd_mps2: accelerometer (specific force) FRD [m/s^2], about
             ``(0, 0, -9.81)`` at rest.
         gyro_frd_radps: angular rate FRD [rad/s].
-        mag_frd_tesla: magnetic field FRD [T].
+        mag_frd_tesla: magnetic field FRD [T]; a new sample only when :attr:`mag_updated`,
+            else the last one repeated.
         fields_updated: HIGHRES_IMU ``fields_updated`` bits (which values are new).
     """
 
@@ -378,6 +381,11 @@ class ImuSampleFrd:
     gyro_frd_radps: np.ndarray
     mag_frd_tesla: np.ndarray
     fields_updated: int
+
+    @property
+    def mag_updated(self) -> bool:
+        """All three magnetometer bits are set: ``mag_frd_tesla`` is a new sample."""
+        return self.fields_updated & HIGHRES_IMU_UPDATED_MAG == HIGHRES_IMU_UPDATED_MAG
 
     def to_flu(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(specific_force_flu [m/s^2], gyro_flu [rad/s], mag_flu [T])`` via frames."""
@@ -398,8 +406,12 @@ def imu_sample_from_highres_imu(msg: Any) -> ImuSampleFrd:
 
 def highres_imu_fields_from_flu(
         time_usec: int, specific_force_flu_mps2: np.ndarray, gyro_flu_radps: np.ndarray,
-        mag_flu_tesla: np.ndarray) -> dict[str, float | int]:
-    """HIGHRES_IMU keyword fields (FRD, gauss) from FLU SI values (the emulator's encoder)."""
+        mag_flu_tesla: np.ndarray, mag_updated: bool = True) -> dict[str, float | int]:
+    """HIGHRES_IMU keyword fields (FRD, gauss) from FLU SI values (the emulator's encoder).
+
+    ``fields_updated`` always flags accel and gyro; the magnetometer bits only when
+    ``mag_updated`` (``mag_flu_tesla`` is then a new sample, else the last one repeated).
+    """
     acc = frames.vector_flu_to_frd(specific_force_flu_mps2)
     gyro = frames.vector_flu_to_frd(gyro_flu_radps)
     mag = gauss_from_tesla(frames.vector_flu_to_frd(mag_flu_tesla))
@@ -410,7 +422,7 @@ def highres_imu_fields_from_flu(
         'zmag': float(mag[2]), 'abs_pressure': 0.0, 'diff_pressure': 0.0,
         'pressure_alt': 0.0, 'temperature': 0.0,
         'fields_updated': (HIGHRES_IMU_UPDATED_ACCEL | HIGHRES_IMU_UPDATED_GYRO
-                           | HIGHRES_IMU_UPDATED_MAG),
+                           | (HIGHRES_IMU_UPDATED_MAG if mag_updated else 0)),
         'id': 0,
     }
 

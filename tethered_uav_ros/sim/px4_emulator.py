@@ -17,7 +17,10 @@ address the last packet came from). It follows the rules of ``PX4_OFFBOARD.md``:
   rate), torque and thrust saturation, first-order motor lag;
 - offboard-loss failsafe after ``COM_OF_LOSS_T`` (``COM_OBL_RC_ACT``: hold, land, disarm);
 - HIGHRES_IMU (FRD, gauss) at the requested interval (default 50 Hz, capped), ATTITUDE and
-  ATTITUDE_QUATERNION (NED/FRD), TIMESYNC answers and requests.
+  ATTITUDE_QUATERNION (NED/FRD), TIMESYNC answers and requests;
+- a magnetometer slower than the IMU, as on real hardware: it samples at ``mag_hz``
+  (default 20 Hz) and, as in PX4, only a HIGHRES_IMU carrying a new magnetometer sample sets
+  the ``fields_updated`` mag bits (the others repeat the last sample with the bits clear).
 
 :meth:`Px4Emulator.step` does everything for one instant (network I/O non-blocking), so a
 simulator calls it once per physics step; :meth:`Px4Emulator.start` runs it in a thread on the
@@ -99,6 +102,11 @@ class EmulatorConfig:
         attitude_gain_radps_per_rad: level-hold attitude P gain [1/s] (failsafe only).
         land_duration_s: thrust ramp from hover to zero during the land failsafe [s].
         imu_default_hz, imu_max_hz: HIGHRES_IMU default rate and cap [Hz] [IMU_INTEG_RATE].
+        mag_hz: magnetometer sample rate [Hz], checked at each HIGHRES_IMU (so at most the
+            IMU rate). 20 Hz by default: real PX4 magnetometers run at 50-100 Hz, but only
+            the update rate of the heading reference matters downstream, every mag message
+            costs a callback in imu_ingest and the estimator, and 20 Hz also exercises the
+            consumers' handling of a mag slower than the IMU.
         attitude_hz: ATTITUDE / ATTITUDE_QUATERNION default rate [Hz].
         heartbeat_hz: HEARTBEAT rate [Hz]; timesync_hz: TIMESYNC request rate [Hz].
     """
@@ -125,6 +133,7 @@ class EmulatorConfig:
     land_duration_s: float = 5.0
     imu_default_hz: float = 50.0
     imu_max_hz: float = 250.0
+    mag_hz: float = 20.0
     attitude_hz: float = 50.0
     heartbeat_hz: float = 1.0
     timesync_hz: float = 1.0
@@ -149,7 +158,7 @@ class EmulatorConfig:
                 raise ValueError(f'{owner}.{name}={value} must be in 1..255')
         for name in ('com_of_loss_t_s', 'gcs_timeout_s', 'motor_time_constant_s',
                      'attitude_gain_radps_per_rad', 'land_duration_s', 'imu_default_hz',
-                     'imu_max_hz', 'attitude_hz', 'heartbeat_hz', 'timesync_hz'):
+                     'imu_max_hz', 'mag_hz', 'attitude_hz', 'heartbeat_hz', 'timesync_hz'):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise ValueError(f'{owner}.{name}={value} must be finite and > 0')
@@ -244,6 +253,7 @@ class EmulatorCounters:
     commands: int = 0
     acks_sent: dict[int, list[int]] = field(default_factory=dict)
     highres_imu_sent: int = 0
+    mag_samples_sent: int = 0
     failsafes: int = 0
 
 
@@ -291,6 +301,8 @@ class Px4Emulator:
         self._streams: dict[int, _Stream] = {}
         self._heartbeat = _Stream(1.0 / config.heartbeat_hz)
         self._timesync = _Stream(1.0 / config.timesync_hz)
+        self._magnetometer = _Stream(1.0 / config.mag_hz)
+        self._mag_flu_tesla = np.zeros(3)
         self._reset_streams()
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -601,9 +613,16 @@ class Px4Emulator:
         if self._timesync.due(t_s):
             self._send(mav.timesync_encode(0, int(self._since_boot_s(t_s) * 1e9)))
         if self._streams[px4.MSG_ID_HIGHRES_IMU].due(t_s):
+            # The vehicle is sampled every time (its noise sequence does not depend on
+            # mag_hz); the magnetometer keeps its last sample between its own updates.
             force_flu, gyro_flu, mag_flu = self.vehicle.imu_flu()
+            mag_updated = self._magnetometer.due(t_s)
+            if mag_updated:
+                self._mag_flu_tesla = np.asarray(mag_flu, dtype=float).copy()
+                self.counters.mag_samples_sent += 1
             fields = px4.highres_imu_fields_from_flu(
-                int(self._since_boot_s(t_s) * 1e6), force_flu, gyro_flu, mag_flu)
+                int(self._since_boot_s(t_s) * 1e6), force_flu, gyro_flu, self._mag_flu_tesla,
+                mag_updated)
             self._send(mav.highres_imu_encode(**fields))
             self.counters.highres_imu_sent += 1
         attitude_due = self._streams[px4.MSG_ID_ATTITUDE].due(t_s)
