@@ -14,11 +14,13 @@ import subprocess
 import sys
 import time
 
+from builtin_interfaces.msg import Time
 from geometry_msgs.msg import AccelStamped, TwistStamped
 from nav_msgs.msg import Odometry
 import numpy as np
 import pytest
 from sensor_msgs.msg import Imu, JointState, MagneticField
+from std_msgs.msg import Bool
 from std_srvs.srv import SetBool
 
 from ros_testing import NodeProcess, RosProbe
@@ -29,7 +31,7 @@ from tethered_uav_ros.core.model import TetherState, vehicle_position_w
 from tethered_uav_ros.core.params import config_path
 from tethered_uav_ros.core.platform import PlatformState
 from tethered_uav_ros.estimation.hgo import DEFAULT_MAGNETIC_FIELD_ENU_T
-from tethered_uav_ros.nodes.common import (COMMAND, ERROR, SENSOR, joint_state,
+from tethered_uav_ros.nodes.common import (COMMAND, ERROR, LATCHED, SENSOR, joint_state,
                                            stamp_to_seconds)
 from tethered_uav_ros.nodes.conversions import (compensator_joint_state, platform_accel,
                                                 platform_odometry, tether_joint_state,
@@ -138,8 +140,10 @@ class Feeder:
             self._last = now
             self.publish()
 
-    def publish(self) -> None:
-        stamp = self.node.get_clock().now().to_msg()
+    def publish(self, stamp=None) -> None:
+        """One sample of every enabled input, stamped ``stamp`` (default: the clock now)."""
+        if stamp is None:
+            stamp = self.node.get_clock().now().to_msg()
         pubs = self.pubs
         pubs['platform'].publish(platform_odometry(stamp, PLATFORM, 'odom', 'platform'))
         pubs['accel'].publish(platform_accel(stamp, PLATFORM, 'platform'))
@@ -164,6 +168,43 @@ class Feeder:
             pubs['vehicle'].publish(vehicle_odometry(stamp, STATE, PLATFORM, 'odom',
                                                      'base_link'))
             self.sent_stamps.add(stamp_to_seconds(stamp))
+
+
+class StampClock:
+    """Synthetic stamps ``k * period_ms`` after a whole second of the probe's clock.
+
+    Whole milliseconds survive the nodes' float-seconds round trip (the error is ~0.1 us),
+    so :meth:`index` maps a received stamp back to its ``k`` exactly.
+    """
+
+    def __init__(self, probe: Probe, period_ms: int) -> None:
+        self.base_sec = probe.node.get_clock().now().to_msg().sec
+        self.period_ms = period_ms
+        self.k = 0
+
+    def next(self) -> Time:
+        ms = self.k * self.period_ms
+        self.k += 1
+        return Time(sec=self.base_sec + ms // 1000, nanosec=(ms % 1000) * 1_000_000)
+
+    def index(self, stamp: Time) -> float:
+        """``k`` of ``stamp`` (fractional for a stamp off this clock's grid)."""
+        ms = round((stamp.sec - self.base_sec) * 1000 + stamp.nanosec / 1e6, 3)
+        return ms / self.period_ms
+
+
+class Pacer:
+    """Calls ``action`` at most once per ``period_s`` of wall time (from spin_until)."""
+
+    def __init__(self, period_s: float, action) -> None:
+        self.period_s, self.action = period_s, action
+        self._last = -math.inf
+
+    def __call__(self) -> None:
+        now = time.monotonic()
+        if now - self._last >= self.period_s:
+            self._last = now
+            self.action()
 
 
 def status(probe: Probe, name: str) -> dict:
@@ -280,7 +321,9 @@ def test_controller_engage_commands_references_and_stale_hold(probe, processes,
     assert reference[-1].position[4] == pytest.approx(YAW, abs=EXACT_TOL)
     rejected = status(probe, 'controller: control')['rejected_references']
 
-    # Stale estimate: hold the last thrust with zero rates, then stop commanding.
+    # Stale estimate: hold the last thrust with zero rates, then stop commanding; without
+    # estimates only the watchdog steps.
+    watchdog_steps = int(status(probe, 'controller: control')['watchdog_steps'])
     feeder.estimate = False
     start = len(commands)
 
@@ -300,11 +343,138 @@ def test_controller_engage_commands_references_and_stale_hold(probe, processes,
                             == 'stale_stopped', WAIT_S, feeder.paced), probe.diagnostics
     assert status(probe, 'controller: control')['_level'] == str(ERROR)
     assert status(probe, 'controller: control')['rejected_references'] == rejected
+    assert int(status(probe, 'controller: control')['watchdog_steps']) > watchdog_steps
     count = len(commands)
     assert not probe.spin_until(lambda: len(commands) > count, 0.5, feeder.paced)
     result = probe.call(engage, SetBool.Request(data=False), feeder.paced)
     assert result.success
 
+    assert node.stop(timeout_s=EXIT_TIMEOUT_S) == 0
+
+
+def test_estimator_publishes_on_imu_samples_at_publish_rate(probe, processes,
+                                                            isolated_ros_env, tmp_path):
+    """IMU at 100 Hz (stamps 10 ms apart) -> tether/state at 50 Hz on IMU stamps, no timer.
+
+    Each round publishes every input for stamp ``k`` (the IMU first, so the IMU sample is the
+    newest one when it arrives). A warm-up feeds only even ``k``, so the publish grid (20 ms)
+    starts on an even stamp; then both ``k`` are fed, odd before even. Every estimate must
+    carry an IMU stamp, two apart (the grid restarts on the odd ones after a lost sample).
+    """
+    node = NodeProcess('estimator', isolated_ros_env, tmp_path,
+                       params_text=params_text(ESTIMATOR_BLOCK))
+    processes.append(node)
+    tether = probe.listen(JointState, 'tether/state', SENSOR)
+    feeder = Feeder(probe, sensors=True, estimate=False)
+    clock = StampClock(probe, period_ms=10)
+
+    def even_only() -> None:
+        clock.k += clock.k % 2
+        feeder.publish(clock.next())
+        clock.k += 1
+
+    assert probe.spin_until(lambda: int(status(probe, 'estimator: estimate').get(
+        'published', 0)) > 5, START_TIMEOUT_S, Pacer(0.02, even_only)), node.stderr()
+    # Start-up may need the watchdog (a due IMU sample withheld until every input arrived).
+    by_watchdog = status(probe, 'estimator: estimate')['published_by_watchdog']
+
+    def both() -> None:
+        clock.k += clock.k % 2 == 0
+        feeder.publish(clock.next())
+        feeder.publish(clock.next())
+
+    start = len(tether)
+    assert probe.spin_until(lambda: len(tether) > start + 40, WAIT_S, Pacer(0.02, both))
+    indices = [clock.index(msg.header.stamp) for msg in tether[start:]]
+    assert all(k == int(k) for k in indices), indices
+    # One estimate per two IMU samples: 50 Hz. Never one apart (100 Hz); a lost sample makes
+    # one step 3 or 4, the median stays 2 (a 25 Hz output would give 4).
+    steps = np.diff(indices)
+    assert np.all(steps >= 2) and np.median(steps) == 2.0, indices
+    assert probe.spin_until(lambda: int(status(probe, 'estimator: estimate').get(
+        'published', 0)) > start + 40, WAIT_S, Pacer(0.02, both))
+    assert status(probe, 'estimator: estimate')['published_by_watchdog'] == by_watchdog
+
+    # Without the IMU (fresh until its 0.5 s timeout) the watchdog publishes the estimate
+    # predicted to the newest encoder sample.
+    feeder.imu_enabled = False
+    assert probe.spin_until(lambda: int(status(probe, 'estimator: estimate').get(
+        'published_by_watchdog', 0)) >= 1, WAIT_S, Pacer(0.02, both)), probe.diagnostics
+    # SIGINT while messages are still being taken can end rclpy with an error (exit 1, a
+    # shutdown race outside the node's code): let the last ones drain first.
+    probe.spin_until(lambda: False, 0.3)
+    assert node.stop(timeout_s=EXIT_TIMEOUT_S) == 0
+
+
+def test_controller_steps_on_estimates_at_most_at_rate_hz(probe, processes,
+                                                          isolated_ros_env, tmp_path):
+    """Commands follow the estimates (their stamps), the watchdog streams between them.
+
+    Estimate stamps are 10 ms apart (``k``); ``rate_hz`` is 50 Hz, so the controller steps
+    on every other estimate and its ``dt`` is 20 ms; at 40 ms between estimates ``dt``
+    follows the estimator to 40 ms.
+    """
+    node = NodeProcess('controller', isolated_ros_env, tmp_path,
+                       params_text=params_text(CONTROLLER_BLOCK))
+    processes.append(node)
+    commands = probe.listen(TwistStamped, 'cmd/body_rate_thrust', COMMAND)
+    engage = probe.node.create_client(SetBool, 'controller/engage')
+    armed = probe.node.create_publisher(Bool, 'mavlink/armed', LATCHED)
+    armed.publish(Bool(data=False))
+    feeder = Feeder(probe, sensors=False, estimate=True)
+    clock = StampClock(probe, period_ms=10)
+
+    def every(step: int):
+        def action() -> None:
+            clock.k += -clock.k % step
+            feeder.publish(clock.next())
+        return action
+
+    # Pre-arm hold with an estimate every 100 ms of wall time: the hold is streamed by the
+    # watchdog in between, stamped with the newest estimate.
+    slow = Pacer(0.1, every(2))
+    assert probe.spin_until(lambda: status(probe, 'controller: inputs').get('_level') == '0',
+                            START_TIMEOUT_S, slow), node.stderr()
+    result = probe.call(engage, SetBool.Request(data=True), slow)
+    assert result.success, result.message
+    assert probe.spin_until(lambda: len(commands) > 12, WAIT_S, slow), node.stderr()
+    hold = list(commands)
+    for command in hold:
+        assert command.twist.linear.z == pytest.approx(MASS * G, abs=EXACT_TOL)
+        w = command.twist.angular
+        assert (w.x, w.y, w.z) == (0.0, 0.0, 0.0)
+    stamps = {clock.index(command.header.stamp) for command in hold}
+    assert stamps <= set(range(clock.k))
+    assert len(hold) > len(stamps)
+    assert probe.spin_until(lambda: int(status(probe, 'controller: control').get(
+        'watchdog_steps', 0)) > 0, WAIT_S, slow)
+
+    # Armed, estimates at 100 Hz (odd then even k every 20 ms): tracking steps on every other
+    # one (one 10 ms after the last step is < 0.75 / rate_hz: skipped). Rounds every 20 ms of
+    # wall time keep the watchdog (1.5 / rate_hz = 30 ms after a step) from stepping on an
+    # odd one between rounds.
+    armed.publish(Bool(data=True))
+    both = Pacer(0.02, lambda: (feeder.publish(clock.next()), feeder.publish(clock.next())))
+    clock.k += clock.k % 2 == 0
+    first = clock.k
+    count = len(commands)
+    assert probe.spin_until(lambda: len(commands) > count + 40, WAIT_S, both), node.stderr()
+    tracked = sorted({clock.index(c.header.stamp) for c in commands
+                      if clock.index(c.header.stamp) >= first})
+    assert len(tracked) > 10 and all(k == int(k) for k in tracked), tracked
+    # Two apart, or three after a lost estimate (then the odd one is used).
+    steps = np.diff(tracked)
+    assert np.all(steps >= 2) and np.median(steps) == 2.0, tracked
+    # dt = 20 ms; a lost estimate adds 0.1 x 10 ms, decaying: 2 ms allows two in a row.
+    assert float(status(probe, 'controller: control')['dt_s']) == pytest.approx(0.02, abs=2e-3)
+
+    # An estimate every 40 ms of stamp time: dt, the mean interval, goes to 40 ms.
+    assert probe.spin_until(lambda: float(status(probe, 'controller: control').get(
+        'dt_s', 0.0)) > 0.035, WAIT_S, Pacer(0.04, every(4))), probe.diagnostics
+    assert float(status(probe, 'controller: control')['dt_s']) <= 0.04 + 1e-6
+    # SIGINT while messages are still being taken can end rclpy with an error (exit 1, a
+    # shutdown race outside the node's code): let the last ones drain first.
+    probe.spin_until(lambda: False, 0.3)
     assert node.stop(timeout_s=EXIT_TIMEOUT_S) == 0
 
 

@@ -60,6 +60,23 @@ stamped with the last estimate's stamp; if a fresh estimate returns within that 
 controller is re-engaged with the held thrust (no thrust jump) and tracking resumes; after it
 the node disengages (stops publishing, PX4's offboard-loss failsafe takes over) and must be
 engaged again. Both are reported as ERROR on ``/diagnostics``.
+
+Triggering: an engaged controller steps in the callback that completes a new estimate (the
+second of ``tether/state`` and ``vehicle/odom`` with a new stamp), so every command follows
+its estimate with no timer wait and is stamped with it. ``rate_hz`` bounds the step rate: an
+estimate stamped less than ``0.75 / rate_hz`` after the last stepped one is skipped (an
+estimator at ``rate_hz`` or a multiple of it gives exactly ``rate_hz``; stamp jitter below a
+quarter period never skips one). The controller's ``dt`` (the horizon of the command, over
+which the compensator advances) is the running mean (weight 0.1, about 10 steps) of the
+intervals between stepped estimate stamps, from ``1 / rate_hz`` at engage; intervals over
+``3 / rate_hz`` are gaps (lost estimates, a stale hold) and do not enter it, so ``dt`` stays
+in ``[0.75, 3] / rate_hz``. The next interval is unknown when the command is computed, and
+the mean follows the estimator's actual rate where one late or lost estimate would not.
+A watchdog timer at 20 Hz (half the bridge's default ``command_timeout_s``, 0.1 s) runs
+the step when none ran for ``1.5 / rate_hz``: with the estimate still fresh it steps again on
+the estimate of the last step (the pre-arm hold, or tracking at that estimate, keeping the
+command stream alive; a newer estimate that the rate bound skipped is left to the next
+step), with the estimate stale it runs the stale hold and stop above (then at 20 Hz).
 """
 
 from __future__ import annotations
@@ -114,6 +131,18 @@ DEFAULT_POLES = {4: [-4.0, -5.0, -6.0, -7.0], 2: [-4.0, -6.0]}
 START_TOLERANCE = 1e-3
 #: Estimates (tether/state, vehicle/odom) kept while waiting for the matching partner.
 _PAIRING_DEPTH = 20
+#: An estimate stamped less than this many control periods after the last stepped one is
+#: skipped (the step rate stays at most rate_hz; a quarter period of stamp jitter is taken).
+_MIN_STEP_PERIODS = 0.75
+#: Weight of a new estimate interval in the running mean that is the controller's dt.
+_DT_WEIGHT = 0.1
+#: Estimate intervals longer than this many control periods are gaps, not the estimate rate.
+_MAX_INTERVAL_PERIODS = 3.0
+#: Watchdog period [s]: half the bridge's default command_timeout_s (0.1 s), so the command
+#: stream never pauses long enough to be called stale while the estimate is fresh.
+_WATCHDOG_PERIOD_S = 0.05
+#: The watchdog steps when no step ran for this many control periods.
+_WATCHDOG_PERIODS = 1.5
 _ANGLES = ('elevation', 'azimuth', 'yaw', 'thrust_angle')
 
 
@@ -160,8 +189,9 @@ class ControllerNode(Node):
         if self.output not in OUTPUTS_OF[self.kind]:
             raise ParameterError('output', self.output, f'controller {self.kind!r} supports '
                                  f'outputs {list(OUTPUTS_OF[self.kind])}')
-        self.rate_hz = declare_validated(self, 'rate_hz', 100.0, 'control rate', 'Hz',
-                                         min=1.0, max=1000.0, read_only=True)
+        self.rate_hz = declare_validated(
+            self, 'rate_hz', 100.0, 'largest control rate (steps follow the estimates; dt '
+            'about 1/rate_hz)', 'Hz', min=1.0, max=1000.0, read_only=True)
         self.transition_s = declare_validated(
             self, 'transition_duration_s', 3.0, 'duration of the smooth transition to a '
             'setpoint', 's', min=0.05, max=600.0, read_only=True)
@@ -231,6 +261,12 @@ class ControllerNode(Node):
         self._rejected = 0
         self._rejected_reported = 0
         self._last_rejection = ''
+        self._period_s = 1.0 / self.rate_hz
+        self._dt_s = self._period_s
+        self._stepped_stamp_s = -math.inf
+        self._stepped_at_s = -math.inf
+        self._stepped = None
+        self._watchdog_steps = 0
         self._step_rate = RateMeter()
         self._step_ms = math.nan
         self._max_step_ms = 0.0
@@ -253,7 +289,7 @@ class ControllerNode(Node):
                                  COMMAND)
         self.create_subscription(Bool, 'mavlink/armed', self._on_armed, LATCHED)
         self.create_service(SetBool, 'controller/engage', self._on_engage)
-        self.create_timer(1.0 / self.rate_hz, self._step)
+        self.create_timer(_WATCHDOG_PERIOD_S, self._watchdog)
         self._diagnostics = DiagnosticsPublisher(self, self.get_name(),
                                                  hardware_id='controller',
                                                  period_s=diagnostics_period_s)
@@ -351,6 +387,7 @@ class ControllerNode(Node):
             return
         self._estimate = (stamp_s, state, link_force)
         self._stale['estimate'].mark()
+        self._on_estimate(stamp_s)
 
     def _on_platform(self, msg: Odometry) -> None:
         try:
@@ -555,6 +592,7 @@ class ControllerNode(Node):
         self._reference_from_engage = True
         self._busy_until = -math.inf
         self._engaged, self._hold_since, self._last = True, None, None
+        self._dt_s, self._stepped = self._period_s, None
         outputs = dict(zip(self.names, np.round(initial, 4).tolist()))
         if self._prearm():
             self._tracking, self._status = False, 'prearm_hold'
@@ -649,13 +687,36 @@ class ControllerNode(Node):
 
     # --- the control step ----------------------------------------------------------------
 
-    def _step(self) -> None:
+    def _on_estimate(self, stamp_s: float) -> None:
+        """Step on the new estimate at ``stamp_s`` [s] unless it is too soon (module doc)."""
         if not self._engaged:
             return
+        interval_s = stamp_s - self._stepped_stamp_s
+        if interval_s < _MIN_STEP_PERIODS * self._period_s:
+            return
+        if interval_s <= _MAX_INTERVAL_PERIODS * self._period_s:
+            self._dt_s += _DT_WEIGHT * (interval_s - self._dt_s)
+        self._stepped_stamp_s = stamp_s
+        self._stepped = self._estimate
+        self._step(self._estimate)
+
+    def _watchdog(self) -> None:
+        """Step without a new estimate: hold streams and the stale logic (module doc)."""
+        if self._engaged and (time.monotonic() - self._stepped_at_s
+                              >= _WATCHDOG_PERIODS * self._period_s):
+            self._watchdog_steps += 1
+            # An estimate the rate bound skipped is left to the next step, which uses it.
+            self._step(self._estimate if self._stepped is None else self._stepped)
+
+    def _step(self, estimate: tuple[float, TetherState, float | None]) -> None:
+        """One control step on ``estimate`` (stamp [s], state, link force [N])."""
+        if not self._engaged:
+            return
+        self._stepped_at_s = time.monotonic()
         if self._fresh():
             self._stale_step()
             return
-        stamp_s, state, link_force = self._estimate
+        stamp_s, state, link_force = estimate
         t = stamp_s - self._epoch_s
         if self._prearm():
             if self._tracking:
@@ -677,7 +738,7 @@ class ControllerNode(Node):
             self.get_logger().info('estimate fresh again: tracking resumed')
         flat = flat_outputs_from_trajectory(self._reference, t, self._fixed_length)
         started = time.perf_counter()
-        command = self.controller.update(t, state, self._platform, flat, 1.0 / self.rate_hz)
+        command = self.controller.update(t, state, self._platform, flat, self._dt_s)
         self._step_ms = 1e3 * (time.perf_counter() - started)
         self._max_step_ms = max(self._max_step_ms, self._step_ms)
         self._step_rate.tick()
@@ -742,7 +803,8 @@ class ControllerNode(Node):
         self._rejected_reported = self._rejected
         values = {'controller': self.kind, 'output': self.output, 'engaged': self._engaged,
                   'status': self._status, 'reference_source': self._source,
-                  'rate_hz': self._step_rate.rate_hz(), 'step_time_ms': self._step_ms,
+                  'rate_hz': self._step_rate.rate_hz(), 'dt_s': self._dt_s,
+                  'watchdog_steps': self._watchdog_steps, 'step_time_ms': self._step_ms,
                   'max_step_time_ms': self._max_step_ms, 'singularity_margin': self._margin,
                   'rejected_references': self._rejected, 'last_rejection': self._last_rejection}
         if self._status in ('stale_hold', 'stale_stopped'):

@@ -18,6 +18,22 @@ the platform's odometry (``p_R = p_C + l R_C d`` lives where ``p_C`` does; ``odo
 continuous frame, before the first one), or in ``world_frame_id`` when that is set, and then
 ``platform/odom`` in any other frame is rejected.
 
+Triggering: the IMU drives the output. The publish times form a grid spaced by
+``1 / publish_rate_hz`` on the IMU's stamp clock; the IMU callback that feeds a sample at or
+past the next grid time (up to a quarter period early, so that stamp jitter of an IMU running
+at exactly ``publish_rate_hz`` does not skip every other sample) publishes at once, with no
+timer wait. The stamp is the newest accepted sample's, which is that IMU sample's unless an
+encoder sample is newer. A sample more than a quarter period past its grid time (the first
+one, one after a lost sample or a gap) restarts the grid at itself, so publishes stay about a
+period apart (the controller skips an estimate less than 0.75 of its period after the last
+one it used). A watchdog timer (period ``max(0.1 s, 1 / publish_rate_hz)``)
+covers the IMU's absence: when no IMU sample was accepted for one watchdog period it runs the
+same publish step, so the stale inputs are reported (and nothing is published) once the IMU
+is stale, and until then (an IMU silence between the watchdog period and
+``stale_timeout.imu_s``; none with the defaults, both 0.1 s) the estimate predicted to the
+newest sample (an encoder's) is published at the watchdog's rate. A stamp is never published
+twice (the controller would drop the repeat).
+
 Start-up (general mode): once a magnetometer sample, an IMU sample and every encoder sample
 have arrived, the observer is initialised quasi-statically (Sect. 4.8.3): ``q`` from the
 encoders with zero rates, ``R_R`` from the TRIAD of the accelerometer (taken as gravity) and
@@ -68,6 +84,11 @@ INPUTS = ('imu', 'mag', 'winch', 'gimbal', 'platform', 'platform_accel', 'inputs
 _START_MIN_SIN = 0.1
 #: World frame of vehicle/odom before the first platform/odom (REP-105's continuous frame).
 DEFAULT_WORLD_FRAME = 'odom'
+#: IMU stamp jitter taken as on time around a publish time [fraction of the period].
+_JITTER_FRACTION = 0.25
+#: Shortest period of the watchdog that publishes (or reports) without IMU samples [s]; it
+#: acts after an IMU silence of one watchdog period, longer than a late batch of samples.
+_WATCHDOG_PERIOD_S = 0.1
 
 
 def _positive_values(count: int) -> Callable[[Any], bool]:
@@ -100,7 +121,8 @@ class EstimatorNode(Node):
                                       "encoders, Sect. 4.7) or 'planar' (IMU only, Sect. 4.8)",
                                       'choice', choices=MODES, read_only=True)
         rate_hz = declare_validated(self, 'publish_rate_hz', 100.0, 'rate of tether/state and '
-                                    'vehicle/odom', 'Hz', min=1.0, max=1000.0, read_only=True)
+                                    'vehicle/odom (on imu/data stamps)', 'Hz', min=1.0,
+                                    max=1000.0, read_only=True)
         self.required_world_frame = declare_validated(
             self, 'world_frame_id', '', "world frame of vehicle/odom (REP-105); '' = the "
             "frame of platform/odom ('odom' before the first one); a name = platform/odom "
@@ -138,7 +160,11 @@ class EstimatorNode(Node):
         self._platform: PlatformState = PlatformState.static()
         self._initialized = self.mode == 'planar'
         self._t_estimate = -math.inf
+        self._period_s = 1.0 / rate_hz
+        self._next_publish_s = -math.inf
+        self._published_stamp_s = -math.inf
         self._published = 0
+        self._published_by_watchdog = 0
         self._withheld_reason = 'no samples yet'
         self._last_estimate = None
 
@@ -152,7 +178,8 @@ class EstimatorNode(Node):
         self.create_subscription(AccelStamped, 'platform/accel', self._on_platform_accel,
                                  SENSOR)
         self.create_subscription(JointState, 'controller/compensator', self._on_inputs, SENSOR)
-        self.create_timer(1.0 / rate_hz, self._publish)
+        self._watchdog_s = max(_WATCHDOG_PERIOD_S, self._period_s)
+        self.create_timer(self._watchdog_s, self._watchdog)
         self._diagnostics = DiagnosticsPublisher(self, self.get_name(), hardware_id='estimator',
                                                  period_s=diagnostics_period_s)
         self._diagnostics.add('inputs', self._inputs_status)
@@ -278,6 +305,8 @@ class EstimatorNode(Node):
         if self._ready_to_feed():
             self.observer.update_imu(sample)
             self._t_estimate = max(self._t_estimate, sample.t_s)
+            if self._publish_due(sample.t_s):
+                self._publish()
 
     def _on_winch(self, msg: JointState) -> None:
         try:
@@ -392,13 +421,33 @@ class EstimatorNode(Node):
             needed.append('platform')
         return [name for name in needed if self._stale[name].level() != OK]
 
-    def _publish(self) -> None:
+    def _publish_due(self, t_s: float) -> bool:
+        """Whether the IMU sample at ``t_s`` [s] reaches the next publish time; advances it."""
+        jitter_s = _JITTER_FRACTION * self._period_s
+        if t_s < self._next_publish_s - jitter_s:
+            return False
+        if t_s > self._next_publish_s + jitter_s:
+            # The first sample, or one after a lost sample or a gap: keeping the old grid
+            # would put the next publish less than a period after this one.
+            self._next_publish_s = t_s + self._period_s
+        else:
+            self._next_publish_s += self._period_s
+        return True
+
+    def _watchdog(self) -> None:
+        """The publish step without IMU samples (reports stale inputs, predicts to encoders)."""
+        if self._stale['imu'].age_s() >= self._watchdog_s:
+            if self._publish():
+                self._published_by_watchdog += 1
+
+    def _publish(self) -> bool:
+        """Publish the estimate at the newest accepted sample; False if withheld or a repeat."""
         stale = self.stale_inputs()
         if stale:
             self._withheld_reason = 'stale: ' + ', '.join(stale)
-            return
-        if not self._initialized or not math.isfinite(self._t_estimate):
-            return
+            return False
+        if not self._initialized or not self._t_estimate > self._published_stamp_s:
+            return False
         estimate = self.observer.estimate(self._t_estimate)
         self._last_estimate = estimate
         stamp = self._t_estimate
@@ -407,7 +456,9 @@ class EstimatorNode(Node):
         self._odom_pub.publish(vehicle_odometry(stamp, estimate.state, platform,
                                                 self.world_frame_id, self.base_frame_id))
         self._published += 1
+        self._published_stamp_s = stamp
         self._withheld_reason = ''
+        return True
 
     # --- diagnostics ---------------------------------------------------------------------
 
@@ -428,6 +479,7 @@ class EstimatorNode(Node):
 
     def _estimate_status(self) -> tuple[int, str, Mapping[str, Any]]:
         values: dict[str, Any] = {'mode': self.mode, 'published': self._published,
+                                  'published_by_watchdog': self._published_by_watchdog,
                                   'publishing': not self._withheld_reason,
                                   'initialized': self._initialized}
         estimate = self._last_estimate
