@@ -418,6 +418,47 @@ def test_emulator_failsafe_actions_in_step_mode(action):
             emulator.close()
 
 
+def test_emulator_hardware_clock_stamps_telemetry_and_timesync():
+    """With ``clock``, time_usec and TIMESYNC follow that clock, not the simulated time.
+
+    The simulated time runs 10x faster than the (fake) hardware clock here; a real-time
+    simulator that lags behind the wall clock is the same situation in the other direction.
+    """
+    hardware = {'now_s': 50.0}
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as peer:
+        peer.bind(('127.0.0.1', 0))
+        peer.settimeout(1.0)
+        config = EmulatorConfig(thrust_model=THRUST_MODEL, hover_thrust_n=HOVER_THRUST_N,
+                                listen_port=free_udp_port(), remote_port=peer.getsockname()[1])
+        emulator = Px4Emulator(config, StandBody(), clock=lambda: hardware['now_s'])
+        codec = px4.MavlinkCodec(255, 0)
+        try:
+            t_s = 100.0
+            emulator.step(t_s)
+            for _ in range(100):
+                t_s += 0.01
+                hardware['now_s'] += 0.001
+                emulator.step(t_s)
+            ts1 = 123_456_789
+            peer.sendto(codec.pack(codec.mav.timesync_encode(0, ts1)),
+                        ('127.0.0.1', emulator.port))
+            emulator.step(t_s + 0.01)
+            seen_usec, answer = [], None
+            while answer is None:
+                for msg in codec.decode(peer.recv(4096), datagram=True).messages:
+                    if msg.get_type() == 'HIGHRES_IMU':
+                        seen_usec.append(int(msg.time_usec))
+                    elif msg.get_type() == 'TIMESYNC' and int(msg.ts1) == ts1:
+                        answer = int(msg.tc1)
+        finally:
+            emulator.close()
+        # 1 s of simulated time took 0.1 s of the hardware clock: the stamps span ~0.1 s
+        # (within one 1 ms clock tick), and so does the TIMESYNC answer.
+        assert seen_usec and max(seen_usec) <= 101_000
+        assert max(seen_usec) - min(seen_usec) > 50_000
+        assert abs(answer - 100_000_000) <= 1_000_000
+
+
 # --- the setpoint stream on a simulated clock (in-memory transport) --------------------------
 
 class MemoryTransport:

@@ -343,7 +343,11 @@ class MavlinkBridgeNode(Node):
         local_s = self.core.autopilot_usec_to_local_s(time_usec)
         stamp_ns = now_ns
         if local_s is not None and abs(local_s - receive_s) < 1.0:
-            # monotonic -> ROS clock through the current difference of the two clocks.
+            # A sample is never taken after it was received: a TIMESYNC offset that is off by
+            # more than the link latency (a noisy first sample, a drifting autopilot clock)
+            # must not stamp it in the future. monotonic -> ROS clock through the current
+            # difference of the two clocks.
+            local_s = min(local_s, receive_s)
             stamp_ns = now_ns + int(round((local_s - time.monotonic()) * 1e9))
             self._stamps_from_timesync += 1
         stamp_ns = max(stamp_ns, self._last_stamp_ns + 1000)

@@ -39,9 +39,10 @@ from tethered_uav_ros.nodes.common import (ERROR, OK, SENSOR, WARN, DiagnosticsP
 from tethered_uav_ros.protocols import mavlink_px4 as px4
 from tethered_uav_ros.protocols.mavlink_px4 import px4_mode_name
 from tethered_uav_ros.protocols.gimbal_board import MAX_COUNTS, GimbalCalibration
-from tethered_uav_ros.sim.hil import (DEFAULT_GIMBAL_PORT, DEFAULT_WINCH_PORT, PLATFORM_KINDS,
-                                      GimbalSettings, HilConfig, HilSimulator, HilTruth,
-                                      ImuSettings, PlatformSpec, WinchSettings)
+from tethered_uav_ros.sim.hil import (AUTOPILOT_CLOCKS, DEFAULT_GIMBAL_PORT,
+                                      DEFAULT_WINCH_PORT, PLATFORM_KINDS, GimbalSettings,
+                                      HilConfig, HilSimulator, HilTruth, ImuSettings,
+                                      PlatformSpec, WinchSettings)
 from tethered_uav_ros.sim.plant import LINK_MODELS
 from tethered_uav_ros.sim.platform_motion import HEADING_MODES
 from tethered_uav_ros.sim.px4_emulator import OffboardLossAction
@@ -205,6 +206,9 @@ class SimNode(Node):
                    'from the bridge (0 = 14540 + instance)', 'port', min=0, max=65535)
         return HilConfig(
             dt_s=p('dt_s', 1e-3, 'plant integration step', 's', min=1e-4, max=0.01),
+            autopilot_clock=p('px4.clock', 'wall', 'clock of the autopilot emulator: wall '
+                              '(monotonic, like autopilot hardware) or simulation (the '
+                              'simulated time)', 'choice', choices=AUTOPILOT_CLOCKS),
             autopilot_divider=p('autopilot_divider', HilConfig.autopilot_divider, 'the '
                                 'autopilot emulator (rate loop, telemetry) runs every N plant '
                                 'steps', 'steps', min=1, max=100),

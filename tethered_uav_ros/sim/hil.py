@@ -290,6 +290,10 @@ class GimbalSettings:
         return GimbalBoardCalibration(elevation=self.elevation, azimuth=self.azimuth)
 
 
+#: Clocks of the autopilot emulator (:attr:`HilConfig.autopilot_clock`).
+AUTOPILOT_CLOCKS = ('wall', 'simulation')
+
+
 @dataclass(frozen=True)
 class HilConfig:
     """Settings of :class:`HilSimulator`.
@@ -316,6 +320,9 @@ class HilConfig:
         initial_link_length_m, initial_elevation_rad, initial_azimuth_rad: ``q0`` where the
             vehicle is held before arming (a fixed link uses ``actuator.fixed_length``).
         initial_yaw_rad: the held vehicle's yaw (level attitude) [rad].
+        autopilot_clock: ``wall`` (the emulator stamps its messages and answers TIMESYNC
+            with ``time.monotonic``, as autopilot hardware does; for real-time runs) or
+            ``simulation`` (with the simulated time; deterministic, for lock-step tests).
         real_time_factor: simulated seconds per wall-clock second in :meth:`run_realtime`.
         max_lag_s: :meth:`run_realtime` gives up catching up (resynchronises the deadlines)
             when it falls this far behind [s].
@@ -324,6 +331,7 @@ class HilConfig:
 
     dt_s: float = 1e-3
     autopilot_divider: int = 2
+    autopilot_clock: str = 'simulation'
     link_model: str = 'compliant'
     platform: PlatformSpec = field(default_factory=PlatformSpec)
     rotor_time_constant_s: float = 0.03
@@ -360,6 +368,9 @@ class HilConfig:
                 or not 1 <= self.autopilot_divider <= 100):
             raise ValueError(f'{owner}.autopilot_divider={self.autopilot_divider!r}: must be an '
                              'int in 1..100')
+        if self.autopilot_clock not in AUTOPILOT_CLOCKS:
+            raise ValueError(f'{owner}.autopilot_clock={self.autopilot_clock!r}: must be one '
+                             f'of {AUTOPILOT_CLOCKS}')
         if self.rotor_time_constant_s < 0.0:
             raise ValueError(f'{owner}.rotor_time_constant_s={self.rotor_time_constant_s!r}: '
                              'must be >= 0 s (0 = no lag)')
@@ -536,7 +547,9 @@ class HilSimulator:
             torque_limit_nm=config.torque_limit_nm,
             motor_time_constant_s=_EMULATOR_MOTOR_TIME_CONSTANT_S,
             imu_max_hz=max(250.0, config.imu.rate_hz))
-        self.emulator = Px4Emulator(self.emulator_config, PlantVehicleIO(self))
+        self.emulator = Px4Emulator(self.emulator_config, PlantVehicleIO(self),
+                                    time.monotonic if config.autopilot_clock == 'wall'
+                                    else None)
         try:
             self.winch_emulator = ODriveAsciiEmulator(
                 self._winch_state, port=config.winch_port, axis=config.winch.axis,

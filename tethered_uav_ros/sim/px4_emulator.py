@@ -273,9 +273,21 @@ class _Stream:
 class Px4Emulator:
     """PX4-like MAVLink autopilot flying a :class:`VehicleIO` (see the module docstring)."""
 
-    def __init__(self, config: EmulatorConfig, vehicle: VehicleIO) -> None:
+    def __init__(self, config: EmulatorConfig, vehicle: VehicleIO,
+                 clock: Callable[[], float] | None = None) -> None:
+        """``clock``: the autopilot's hardware clock [s] (e.g. ``time.monotonic``) that
+        stamps ``time_usec`` / ``time_boot_ms`` and answers TIMESYNC; ``None``: the time
+        ``t_s`` passed to :meth:`step` (deterministic, for lock-step simulation).
+
+        A real autopilot's clock runs at wall-clock rate whatever the plant does. A
+        real-time simulator that runs slightly slower than real time (or drops behind and
+        resynchronises) would otherwise give a clock that drifts against the companion's,
+        and every TIMESYNC update would step the bridge's mapped IMU stamps.
+        """
         self.config = config
         self.vehicle = vehicle
+        self._clock = clock
+        self._boot_clock_s: float | None = None
         self._codec = px4.MavlinkCodec(config.system_id, config.component_id)
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._sock.bind((config.host, config.bind_port))
@@ -372,6 +384,8 @@ class Px4Emulator:
         """Receive, run the failsafe logic and the rate loop, actuate, send telemetry."""
         if self._boot_s is None:
             self._boot_s = t_s
+            if self._clock is not None:
+                self._boot_clock_s = self._clock()
         dt_s = 0.0 if self._previous_s is None else max(0.0, t_s - self._previous_s)
         self._previous_s = t_s
         self._receive(t_s)
@@ -384,7 +398,11 @@ class Px4Emulator:
         return int(self._since_boot_s(t_s) * 1e3) & 0xFFFFFFFF
 
     def _since_boot_s(self, t_s: float) -> float:
-        return 0.0 if self._boot_s is None else t_s - self._boot_s
+        if self._boot_s is None:
+            return 0.0
+        if self._clock is not None:
+            return self._clock() - self._boot_clock_s
+        return t_s - self._boot_s
 
     def _receive(self, t_s: float) -> None:
         while True:
