@@ -38,6 +38,7 @@
                                  # within one core beside the whole stack (the cable's
                                  # stiffest mode, ~280 rad/s, is well inside RK4's range)
     autopilot_divider: 2         # the PX4-like rate loop every 2nd step (250 Hz)
+    steps_per_wake: 2            # the real-time loop sleeps every 2nd step (4 ms)
     publish_rate_hz: 50.0        # Hz, platform/odom, platform/accel, sim/truth/*
     platform:
       kind: ship                 # the deck of a moving boat
@@ -84,6 +85,8 @@
       min_link_force_n: 2.0      # N; below it the attitude is predicted only (4.106): (4.80)
                                  # uses the commanded thrust, which leads the produced one by
                                  # the rotor lag and the command latency (~1 N in transients)
+      input_delay_s: 0.05        # s; f_R acting at an IMU sample = the command stamped
+                                 # 50 ms earlier (command link ~20 ms + 30 ms rotor lag)
 /**/controller:
   ros__parameters:
     rate_loop_bandwidth_rad_s: [9.0, 9.0, 8.5]  # rad/s, K_w of the simulator's PX4-like rate

@@ -357,9 +357,9 @@ def test_estimator_publishes_on_imu_samples_at_publish_rate(probe, processes,
     """IMU at 100 Hz (stamps 10 ms apart) -> tether/state at 50 Hz on IMU stamps, no timer.
 
     Each round publishes every input for stamp ``k`` (the IMU first, so the IMU sample is the
-    newest one when it arrives). A warm-up feeds only even ``k``, so the publish grid (20 ms)
-    starts on an even stamp; then both ``k`` are fed, odd before even. Every estimate must
-    carry an IMU stamp, two apart (the grid restarts on the odd ones after a lost sample).
+    newest one when it arrives). A warm-up feeds only even ``k``, so publishing (at least 15 ms
+    after the last published stamp) starts on an even stamp; then both ``k`` are fed, odd
+    before even. Every estimate must carry an IMU stamp, two apart (odd after a lost sample).
     """
     node = NodeProcess('estimator', isolated_ros_env, tmp_path,
                        params_text=params_text(ESTIMATOR_BLOCK))

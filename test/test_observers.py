@@ -372,3 +372,37 @@ def test_hgo_discretisation_is_exact_for_jittered_periods():
                         e[:r, 2 * r:] @ hgo.gain / dt)
             for got, want in zip((phi, g0, g0_gain, g1_gain), expected):
                 assert np.abs(got - want).max() <= 1e-8 * max(1.0, np.abs(want).max())
+
+
+def test_input_delay_pairs_samples_with_the_thrust_produced_then():
+    """A level vehicle hovering at rest (f_R = m g, slack cable: the IMU reads g). The
+    controller commands 20 N at t = 0.3 s, produced 50 ms later; the samples up to 0.34 s
+    still read hover. With ``input_delay_s = 0.05`` they are paired with the hover thrust
+    (|f_L| = 0: prediction only); with 0 the 20 N command gives (4.80) a phantom 5.3 N link
+    force along z_R, which the trusted attitude's gate must reject sample after sample."""
+    from tethered_uav_ros.core.platform import PlatformState
+    from tethered_uav_ros.sim.sensors import ImuMeasurement
+
+    params = load_system_params(config_path('cable'))
+    hover_n = params.vehicle.mass_kg * params.gravity_m_s2
+
+    def fly(delay_s: float) -> GeneralObserver:
+        observer = GeneralObserver(params, GeneralObserverConfig(min_link_force_n=2.0,
+                                                                 input_delay_s=delay_s))
+        observer.set_platform(PlatformState.static(), 0.0)
+        observer.initialize(0.0, TetherState(q=[2.0, 0.9, 0.0], q_dot=np.zeros(3),
+                                             rotation_wr=np.eye(3), omega_r=np.zeros(3)),
+                            attitude_trusted=True)
+        field = np.array(observer.config.magnetic_field_enu_t)
+        for k in range(1, 86):
+            t = 0.004 * k
+            observer.set_inputs(t, hover_n if t < 0.3 else 20.0, 0.0, 0.0)
+            observer.update_imu(ImuMeasurement(t, np.array([0.0, 0.0, params.gravity_m_s2]),
+                                               np.zeros(3), field))
+        return observer
+
+    assert fly(0.05).rejected_attitude_measurements == 0
+    # The 11 samples from 0.300 s to 0.340 s, each paired with the unproduced 20 N.
+    assert fly(0.0).rejected_attitude_measurements == 11
+    with pytest.raises(ValueError, match='input_delay_s'):
+        GeneralObserverConfig(input_delay_s=-0.01)

@@ -31,6 +31,7 @@ Estimates are saturated to the operating region after every step (against peakin
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Optional, Sequence
 
@@ -54,6 +55,12 @@ MAX_PERIOD_OVER_EPS = 1.0
 DEFAULT_MAGNETIC_FIELD_ENU_T = (0.0, 2.2e-5, -4.2e-5)
 #: Time stamps closer than this [s] are the same instant.
 _TIME_TOLERANCE_S = 1e-9
+
+
+#: Largest ``GeneralObserverConfig.input_delay_s`` [s].
+MAX_INPUT_DELAY_S = 0.5
+#: Inputs remembered for ``input_delay_s`` (0.64 s of 100 Hz commands).
+_INPUT_HISTORY_LENGTH = 64
 
 
 def check_hurwitz(owner: str, alphas: Sequence[float]) -> tuple:
@@ -265,6 +272,14 @@ class GeneralObserverConfig:
             as converged; after ``reacquire_after_s`` of consecutive rejections the gate
             opens again (the estimate, not the measurements, is then taken to be wrong).
         reacquire_after_s: see ``max_correction_rad`` [s].
+        input_delay_s: the inputs ``f_R``, ``taubar_W`` acting at a sample time ``t`` are
+            taken as those set with a stamp ``<= t - input_delay_s`` [s] (the newest such,
+            from a short history). 0: the newest inputs set at or before ``t`` (the theory's
+            known inputs, exact when ``set_inputs`` receives the applied values). On a real
+            vehicle the inputs are the controller's commands, stamped when computed and
+            produced later (command link + rotor lag); pairing an IMU sample with a command
+            that is not yet produced, or with whatever command arrived last, puts the thrust
+            error into the link direction of (4.80) and hence into the attitude.
         converged_innovation: the filtered ``|w - C zhat|`` [m or rad] below which a channel
             counts as converged.
         health_time_constant_s: time constant of those health filters [s].
@@ -285,6 +300,7 @@ class GeneralObserverConfig:
     converged_attitude_rad: float = 0.02
     max_correction_rad: float = 0.3
     reacquire_after_s: float = 1.0
+    input_delay_s: float = 0.0
     converged_innovation: float = 0.01
     health_time_constant_s: float = 0.2
     attitude: AttitudeFilterConfig = field(default_factory=AttitudeFilterConfig)
@@ -299,6 +315,10 @@ class GeneralObserverConfig:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0.0):
                 raise ValueError(f'{owner}.{name}={value!r}: must be finite and > 0')
+        if not (isinstance(self.input_delay_s, (int, float)) and math.isfinite(self.input_delay_s)
+                and 0.0 <= self.input_delay_s <= MAX_INPUT_DELAY_S):
+            raise ValueError(f'{owner}.input_delay_s={self.input_delay_s!r}: must be in '
+                             f'[0, {MAX_INPUT_DELAY_S}] s')
         object.__setattr__(self, 'alphas', check_hurwitz(f'{owner}.alphas', self.alphas))
         if len(self.alphas) != 2:
             raise ValueError(f'{owner}.alphas={self.alphas!r}: needs 2 values (second order)')
@@ -360,6 +380,9 @@ class GeneralObserver:
         self._thrust_n = 0.0
         self._thrust_rate_n_s = 0.0
         self._winch_force_n = 0.0
+        #: ``(t_s, f_R, taubar_W)`` of the recent ``set_inputs`` calls, oldest first.
+        self._input_history: deque[tuple[float, float, float]] = deque(
+            maxlen=_INPUT_HISTORY_LENGTH)
         self._times = dict.fromkeys(('imu_s', 'link_length_s', 'gimbal_s', 'inputs_s',
                                      'platform_s'))
         self._t_first_encoder: Optional[float] = None
@@ -398,6 +421,10 @@ class GeneralObserver:
             raise ValueError(f'GeneralObserver.set_inputs{values!r}: must be finite')
         self._thrust_n, self._thrust_rate_n_s, self._winch_force_n, self._times['inputs_s'] = (
             values)
+        if self._input_history and values[3] < self._input_history[-1][0]:
+            # Out of order (an older command arriving late): the history stays sorted.
+            return
+        self._input_history.append((values[3], values[0], values[2]))
 
     def set_platform(self, platform_state: PlatformState, t_s: float | None = None) -> None:
         """The platform motion ``X_C`` used by the model and by ``d_W = R_C d``."""
@@ -436,7 +463,7 @@ class GeneralObserver:
 
     def _measured_attitude(self, t_s: float, meas: ImuSample) -> Optional[np.ndarray]:
         m = self.params.vehicle.mass_kg
-        force_flu = link_force_vector_flu(meas.specific_force_flu, self._thrust_n, m)
+        force_flu = link_force_vector_flu(meas.specific_force_flu, self._inputs_at(t_s)[0], m)
         if float(np.linalg.norm(force_flu)) < self.config.min_link_force_n:
             return None
         z = self.hgo.predict(t_s)
@@ -505,11 +532,24 @@ class GeneralObserver:
         """``(q'', f_L)`` of (4.11)-(4.12) at the estimate (zeros at a singularity)."""
         state = TetherState(q=z[:, 0], q_dot=z[:, 1], rotation_wr=self.attitude.predict(t_s),
                             omega_r=self.attitude.omega_flu_rad_s)
-        inputs = Inputs(self._thrust_n, np.zeros(3), self._winch_force_n)
+        thrust_n, winch_force_n = self._inputs_at(t_s)
+        inputs = Inputs(thrust_n, np.zeros(3), winch_force_n)
         try:
             return forward_dynamics(state, inputs, self._platform, self.params)
         except SingularityError:
             return np.zeros(3), 0.0
+
+    def _inputs_at(self, t_s: float) -> tuple[float, float]:
+        """``(f_R, taubar_W)`` acting at ``t_s`` (``input_delay_s``); the oldest if none."""
+        history = self._input_history
+        if not history:
+            return self._thrust_n, self._winch_force_n
+        t_acting = t_s - self.config.input_delay_s
+        # Newest first: the wanted entry is normally among the last few.
+        for t_set, thrust_n, winch_force_n in reversed(history):
+            if t_set <= t_acting:
+                return thrust_n, winch_force_n
+        return history[0][1], history[0][2]
 
     def _sigma(self, t_s: float) -> np.ndarray:
         z = self.hgo.predict(t_s)

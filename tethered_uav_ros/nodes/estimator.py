@@ -18,15 +18,14 @@ the platform's odometry (``p_R = p_C + l R_C d`` lives where ``p_C`` does; ``odo
 continuous frame, before the first one), or in ``world_frame_id`` when that is set, and then
 ``platform/odom`` in any other frame is rejected.
 
-Triggering: the IMU drives the output. The publish times form a grid spaced by
-``1 / publish_rate_hz`` on the IMU's stamp clock; the IMU callback that feeds a sample at or
-past the next grid time (up to a quarter period early, so that stamp jitter of an IMU running
-at exactly ``publish_rate_hz`` does not skip every other sample) publishes at once, with no
-timer wait. The stamp is the newest accepted sample's, which is that IMU sample's unless an
-encoder sample is newer. A sample more than a quarter period past its grid time (the first
-one, one after a lost sample or a gap) restarts the grid at itself, so publishes stay about a
-period apart (the controller skips an estimate less than 0.75 of its period after the last
-one it used). A watchdog timer (period ``max(0.1 s, 1 / publish_rate_hz)``)
+Triggering: the IMU drives the output. The IMU callback that feeds a sample at least
+``(1 - 0.25) / publish_rate_hz`` after the last published stamp publishes at once, with no
+timer wait (IMU at 100 Hz and ``publish_rate_hz: 50``: every other sample). The quarter period
+of slack keeps the rate when the IMU runs at exactly ``publish_rate_hz`` with stamp jitter;
+counting from the last published stamp (not from a fixed grid) keeps it when the IMU stamps
+jitter by several milliseconds (a loaded autopilot link), where a grid restarted by every late
+sample loses estimates. The stamp is the newest accepted sample's, which is that IMU sample's
+unless an encoder sample is newer. A watchdog timer (period ``max(0.1 s, 1 / publish_rate_hz)``)
 covers the IMU's absence: when no IMU sample was accepted for one watchdog period it runs the
 same publish step, so the stale inputs are reported (and nothing is published) once the IMU
 is stale, and until then (an IMU silence between the watchdog period and
@@ -65,14 +64,13 @@ from tethered_uav_ros.core.frames import E3
 from tethered_uav_ros.core.model import TetherState
 from tethered_uav_ros.core.platform import PlatformState
 from tethered_uav_ros.estimation.attitude import AttitudeFilterConfig, triad
-from tethered_uav_ros.estimation.hgo import (DEFAULT_MAGNETIC_FIELD_ENU_T, GeneralObserver,
-                                             GeneralObserverConfig)
+from tethered_uav_ros.estimation.hgo import (DEFAULT_MAGNETIC_FIELD_ENU_T, MAX_INPUT_DELAY_S,
+                                             GeneralObserver, GeneralObserverConfig)
 from tethered_uav_ros.estimation.planar import PlanarObserver, PlanarObserverConfig
 from tethered_uav_ros.nodes.common import (ERROR, OK, SENSOR, STALE, WARN, DiagnosticsPublisher,
                                            MalformedMessage, ParameterError, RateMeter,
                                            Staleness, declare_system_parameters,
-                                           declare_validated, run_node,
-                                           stamp_to_seconds)
+                                           declare_validated, run_node, stamp_to_seconds)
 from tethered_uav_ros.nodes.conversions import (
     compensator_from_msg, gimbal_from_msg, imu_from_msg,
     link_length_from_msg, platform_state_from_msgs, tether_joint_state, vehicle_odometry)
@@ -84,7 +82,7 @@ INPUTS = ('imu', 'mag', 'winch', 'gimbal', 'platform', 'platform_accel', 'inputs
 _START_MIN_SIN = 0.1
 #: World frame of vehicle/odom before the first platform/odom (REP-105's continuous frame).
 DEFAULT_WORLD_FRAME = 'odom'
-#: IMU stamp jitter taken as on time around a publish time [fraction of the period].
+#: Slack of the publish period for IMU stamp jitter [fraction of the period].
 _JITTER_FRACTION = 0.25
 #: Shortest period of the watchdog that publishes (or reports) without IMU samples [s]; it
 #: acts after an IMU silence of one watchdog period, longer than a late batch of samples.
@@ -161,7 +159,7 @@ class EstimatorNode(Node):
         self._initialized = self.mode == 'planar'
         self._t_estimate = -math.inf
         self._period_s = 1.0 / rate_hz
-        self._next_publish_s = -math.inf
+        self._last_due_s = -math.inf
         self._published_stamp_s = -math.inf
         self._published = 0
         self._published_by_watchdog = 0
@@ -170,6 +168,10 @@ class EstimatorNode(Node):
 
         self._tether_pub = self.create_publisher(JointState, 'tether/state', SENSOR)
         self._odom_pub = self.create_publisher(Odometry, 'vehicle/odom', SENSOR)
+        # Shallow queues on purpose (SENSOR, depth 5 = 50 ms of a 100 Hz stream): a node that
+        # falls behind drops old samples instead of working through a backlog, which would
+        # delay every estimate and pair IMU samples with inputs (f_R) from other times; with
+        # a depth of 50 a SITL flight diverged that way.
         self.create_subscription(Imu, 'imu/data', self._on_imu, SENSOR)
         self.create_subscription(MagneticField, 'imu/mag', self._on_mag, SENSOR)
         self.create_subscription(JointState, 'winch/joint_state', self._on_winch, SENSOR)
@@ -212,6 +214,10 @@ class EstimatorNode(Node):
                 self, 'observer.min_link_force_n', general.min_link_force_n, 'below this |f_L| '
                 'the attitude is predicted only (4.106)', 'N', min=1e-3, max=1e3,
                 read_only=True),
+            'input_delay_s': declare_validated(
+                self, 'observer.input_delay_s', general.input_delay_s, 'f_R acting at a '
+                'sample is the controller/compensator value stamped this much earlier (command '
+                'link + rotor lag)', 's', min=0.0, max=MAX_INPUT_DELAY_S, read_only=True),
             'max_link_rate_m_s': declare_validated(
                 self, 'observer.max_link_rate_m_s', general.max_link_rate_m_s,
                 "saturation of l' (peaking)", 'm/s', min=1e-3, max=100.0, read_only=True),
@@ -422,16 +428,10 @@ class EstimatorNode(Node):
         return [name for name in needed if self._stale[name].level() != OK]
 
     def _publish_due(self, t_s: float) -> bool:
-        """Whether the IMU sample at ``t_s`` [s] reaches the next publish time; advances it."""
-        jitter_s = _JITTER_FRACTION * self._period_s
-        if t_s < self._next_publish_s - jitter_s:
+        """Whether the IMU sample at ``t_s`` [s] is due (module docstring); records it."""
+        if t_s < self._last_due_s + (1.0 - _JITTER_FRACTION) * self._period_s:
             return False
-        if t_s > self._next_publish_s + jitter_s:
-            # The first sample, or one after a lost sample or a gap: keeping the old grid
-            # would put the next publish less than a period after this one.
-            self._next_publish_s = t_s + self._period_s
-        else:
-            self._next_publish_s += self._period_s
+        self._last_due_s = t_s
         return True
 
     def _watchdog(self) -> None:

@@ -39,13 +39,15 @@ from rosbags.interfaces import (Qos, QosDurability, QosHistory, QosLiveliness, Q
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
-from tethered_uav_ros.nodes.common import (COMMAND, LATCHED, OK, SENSOR, WARN,
+from tethered_uav_ros.nodes.common import (COMMAND, LATCHED, OK, SENSOR_BUFFERED, WARN,
                                            DiagnosticsPublisher, ParameterError, RateMeter,
                                            declare_validated, run_node)
 
 #: Jazzy bag metadata version (ROS_CONVENTIONS "Bags").
 BAG_VERSION = 9
-PROFILES: dict[str, QoSProfile] = {'sensor': SENSOR, 'command': COMMAND, 'latched': LATCHED}
+#: ``sensor`` subscribes with a deep queue: a recorder that is briefly late loses nothing.
+PROFILES: dict[str, QoSProfile] = {'sensor': SENSOR_BUFFERED, 'command': COMMAND,
+                                   'latched': LATCHED}
 
 
 @dataclass(frozen=True)
