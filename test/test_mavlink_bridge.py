@@ -28,8 +28,8 @@ from tethered_uav_ros.core import frames
 from tethered_uav_ros.protocols import mavlink_px4 as px4
 from tethered_uav_ros.protocols.mavlink_bridge_core import (
     BridgeCallbacks, BridgeConfig, CommandState, MavlinkBridgeCore)
-from tethered_uav_ros.sim.px4_emulator import (
-    EmulatorConfig, OffboardLossAction, Px4Emulator)
+from tethered_uav_ros.sim.px4_emulator import (CLOCK_SLEW_FRACTION, EmulatorConfig,
+                                               OffboardLossAction, Px4Emulator)
 
 GRAVITY_MPS2 = 9.81
 THRUST_MODEL = px4.ThrustModel(max_thrust_n=30.0, fac=0.3)
@@ -287,6 +287,18 @@ def test_bridge_recovers_after_link_loss():
         assert r.drive(1.0, lambda: len(r.recorder.imu) > count + 10, command=False)
 
 
+def test_attitude_streams_switched_off_and_left_alone():
+    with rig({'attitude_rate_hz': 0.0}) as r:
+        assert r.drive(3.0, lambda: r.emulator.stream_interval_s(px4.MSG_ID_ATTITUDE) is None
+                       and r.emulator.stream_interval_s(px4.MSG_ID_ATTITUDE_QUATERNION)
+                       is None, command=False)
+    with rig() as r:
+        # The default (< 0) requests nothing: the autopilot keeps streaming them.
+        assert r.drive(1.0, lambda: r.bridge.link_ok, command=False)
+        r.drive(0.3, command=False)
+        assert r.emulator.stream_interval_s(px4.MSG_ID_ATTITUDE) is not None
+
+
 def test_highres_imu_rate_values_and_cap():
     tilted = frames.rotation_from_euler_zyx(0.4, -0.2, 0.3)
     with rig({'highres_imu_rate_hz': 100.0}, vehicle=StandBody(tilted)) as r:
@@ -418,45 +430,69 @@ def test_emulator_failsafe_actions_in_step_mode(action):
             emulator.close()
 
 
-def test_emulator_hardware_clock_stamps_telemetry_and_timesync():
-    """With ``clock``, time_usec and TIMESYNC follow that clock, not the simulated time.
+def test_emulator_clock_is_disciplined_to_the_wall_clock():
+    """With ``clock``, time_usec and TIMESYNC follow that clock, smoothly.
 
-    The simulated time runs 10x faster than the (fake) hardware clock here; a real-time
-    simulator that lags behind the wall clock is the same situation in the other direction.
+    The (fake) wall clock runs 5 % faster than the simulated time (a real-time simulator at a
+    real-time factor of 0.95), then jumps 0.2 s ahead (a resynchronisation of the simulator's
+    deadlines). The autopilot clock must stay on the wall clock's rate, absorb the jump at
+    most CLOCK_SLEW_FRACTION faster than the simulated time (no stamp step), and answer
+    TIMESYNC on the same clock.
     """
-    hardware = {'now_s': 50.0}
+    wall = {'now_s': 50.0}
+    dt_s = 0.01
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as peer:
         peer.bind(('127.0.0.1', 0))
-        peer.settimeout(1.0)
+        peer.setblocking(False)
         config = EmulatorConfig(thrust_model=THRUST_MODEL, hover_thrust_n=HOVER_THRUST_N,
-                                listen_port=free_udp_port(), remote_port=peer.getsockname()[1])
-        emulator = Px4Emulator(config, StandBody(), clock=lambda: hardware['now_s'])
+                                listen_port=free_udp_port(), remote_port=peer.getsockname()[1],
+                                imu_default_hz=100.0)
+        emulator = Px4Emulator(config, StandBody(), clock=lambda: wall['now_s'])
         codec = px4.MavlinkCodec(255, 0)
-        try:
-            t_s = 100.0
-            emulator.step(t_s)
-            for _ in range(100):
-                t_s += 0.01
-                hardware['now_s'] += 0.001
+        usec = []
+
+        def drain() -> list:
+            messages = []
+            with contextlib.suppress(BlockingIOError):
+                while True:
+                    messages += codec.decode(peer.recv(65536), datagram=True).messages
+            return messages
+
+        def run(steps: int) -> None:
+            t_s = emulator._previous_s
+            for _ in range(steps):
+                t_s += dt_s
+                wall['now_s'] += 1.05 * dt_s
                 emulator.step(t_s)
+                usec.extend(int(m.time_usec) for m in drain() if m.get_type() == 'HIGHRES_IMU')
+
+        try:
+            emulator.step(100.0)
+            run(200)
+            # 2 s of simulated time (from the boot step's sample) = 2.1 s of wall time: the
+            # clock followed the wall clock (within its 1 us resolution).
+            assert (usec[-1] - usec[0]) * 1e-6 == pytest.approx(2.1, abs=1e-5)
+            before_jump = len(usec)
+            wall['now_s'] += 0.2
+            # Net catch-up: (1 + slew) - 1.05 = 5 % of the simulated time, 4 s for 0.2 s.
+            run(500)
+            steps = np.diff(usec[before_jump - 1:]) * 1e-6
+            # No step: each interval at most (1 + slew) * 1.05 of the sample period; and the
+            # 0.2 s were absorbed (the last interval is the plain 5 % fast rate again).
+            assert steps.max() <= dt_s * (1.0 + CLOCK_SLEW_FRACTION) + 2e-6
+            assert steps[-1] == pytest.approx(1.05 * dt_s, abs=2e-6)
+            assert (wall['now_s'] - 50.0) - usec[-1] * 1e-6 < 2 * dt_s
             ts1 = 123_456_789
             peer.sendto(codec.pack(codec.mav.timesync_encode(0, ts1)),
                         ('127.0.0.1', emulator.port))
-            emulator.step(t_s + 0.01)
-            seen_usec, answer = [], None
-            while answer is None:
-                for msg in codec.decode(peer.recv(4096), datagram=True).messages:
-                    if msg.get_type() == 'HIGHRES_IMU':
-                        seen_usec.append(int(msg.time_usec))
-                    elif msg.get_type() == 'TIMESYNC' and int(msg.ts1) == ts1:
-                        answer = int(msg.tc1)
+            emulator.step(emulator._previous_s + dt_s)
+            answers = [int(m.tc1) for m in drain()
+                       if m.get_type() == 'TIMESYNC' and int(m.ts1) == ts1]
+            assert len(answers) == 1
+            answer = answers[0]
+            assert abs(answer * 1e-9 - (wall['now_s'] - 50.0)) < 2 * dt_s
         finally:
             emulator.close()
-        # 1 s of simulated time took 0.1 s of the hardware clock: the stamps span ~0.1 s
-        # (within one 1 ms clock tick), and so does the TIMESYNC answer.
-        assert seen_usec and max(seen_usec) <= 101_000
-        assert max(seen_usec) - min(seen_usec) > 50_000
-        assert abs(answer - 100_000_000) <= 1_000_000
 
 
 # --- the setpoint stream on a simulated clock (in-memory transport) --------------------------

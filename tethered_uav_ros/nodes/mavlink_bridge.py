@@ -43,8 +43,9 @@ lock (the core is not thread-safe).
   the link (``connection_url``, ``baud``, ids, ``heartbeat_type``), the stream
   (``setpoint_rate_hz``, ``setpoint_min_interval_s``, ``command_timeout_s``,
   ``stale_action``, ``safe_thrust_n``, ``safe_omega_flu_radps``), the thrust model,
-  ``highres_imu_rate_hz``, ``ack_timeout_s``, ``command_retries``, ``link_timeout_s``,
-  ``timesync_rate_hz``, ``service_timeout_s``, ``imu_frame_id``, ``diagnostics_period_s``.
+  ``highres_imu_rate_hz``, ``attitude_rate_hz``, ``ack_timeout_s``, ``command_retries``,
+  ``link_timeout_s``, ``timesync_rate_hz``, ``service_timeout_s``, ``imu_frame_id``,
+  ``diagnostics_period_s``.
   There is no poll period: the device thread waits on the link.
 """
 
@@ -252,6 +253,9 @@ class MavlinkBridgeNode(Node):
                                          rule_text='must be 3 finite numbers')),
             highres_imu_rate_hz=p('highres_imu_rate_hz', 200.0, 'HIGHRES_IMU rate requested '
                                   '(0 = autopilot default)', 'Hz', min=0.0, max=1000.0),
+            attitude_rate_hz=p('attitude_rate_hz', 0.0, 'ATTITUDE + ATTITUDE_QUATERNION rate '
+                               'requested on this link (0 = off: unused by the bridge; < 0 = '
+                               'autopilot default)', 'Hz', min=-1.0, max=1000.0),
             ack_timeout_s=p('ack_timeout_s', 0.5, 'wait for COMMAND_ACK before a retry', 's',
                             min=0.01, max=10.0),
             command_retries=p('command_retries', 3, 'retransmissions of a command', 'count',

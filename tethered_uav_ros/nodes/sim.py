@@ -207,8 +207,9 @@ class SimNode(Node):
         return HilConfig(
             dt_s=p('dt_s', 1e-3, 'plant integration step', 's', min=1e-4, max=0.01),
             autopilot_clock=p('px4.clock', 'wall', 'clock of the autopilot emulator: wall '
-                              '(monotonic, like autopilot hardware) or simulation (the '
-                              'simulated time)', 'choice', choices=AUTOPILOT_CLOCKS),
+                              '(disciplined to the monotonic clock, like autopilot hardware) '
+                              'or simulation (the simulated time)', 'choice',
+                              choices=AUTOPILOT_CLOCKS),
             autopilot_divider=p('autopilot_divider', HilConfig.autopilot_divider, 'the '
                                 'autopilot emulator (rate loop, telemetry) runs every N plant '
                                 'steps', 'steps', min=1, max=100),
@@ -242,6 +243,9 @@ class SimNode(Node):
                                   min=-1.5, max=1.5),
             initial_yaw_rad=p('initial.yaw', 0.0, 'held yaw (level attitude)', 'rad',
                               min=-math.pi, max=math.pi),
+            steps_per_wake=p('steps_per_wake', 1, 'plant steps per wake-up of the real-time '
+                             'loop (2 halves its wake-up cost for dt of jitter)', 'steps',
+                             min=1, max=50),
             real_time_factor=p('real_time_factor', 1.0, 'simulated seconds per wall-clock '
                                'second', '1', min=0.01, max=10.0),
             seed=p('seed', 0, 'seed of the IMU and encoder noise', '1', min=0, max=2 ** 31 - 1))

@@ -152,6 +152,10 @@ class BridgeConfig:
         safe_thrust_n, safe_omega_flu_radps: the safe command [N], FLU [rad/s].
         highres_imu_rate_hz: HIGHRES_IMU rate requested when the link comes up [Hz];
             0 leaves the autopilot's default.
+        attitude_rate_hz: ATTITUDE and ATTITUDE_QUATERNION rate requested when the link comes
+            up [Hz]; 0 switches them off on this link (the bridge does not use them, and
+            decoding ~100 messages/s costs CPU and serial bandwidth), < 0 leaves the
+            autopilot's default.
         ack_timeout_s: wait for a COMMAND_ACK before retransmitting [s].
         command_retries: retransmissions after the first try (timeouts and
             TEMPORARILY_REJECTED answers both use one).
@@ -176,6 +180,7 @@ class BridgeConfig:
     safe_thrust_n: float = 0.0
     safe_omega_flu_radps: tuple[float, float, float] = (0.0, 0.0, 0.0)
     highres_imu_rate_hz: float = 200.0
+    attitude_rate_hz: float = -1.0
     ack_timeout_s: float = 0.5
     command_retries: int = 3
     link_timeout_s: float = 3.0
@@ -222,6 +227,8 @@ class BridgeConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
                 raise ValueError(f'{owner}.{name}={value} must be finite and >= 0')
+        if not math.isfinite(self.attitude_rate_hz):
+            raise ValueError(f'{owner}.attitude_rate_hz={self.attitude_rate_hz} must be finite')
         if not 0 <= self.command_retries <= 20:
             raise ValueError(f'{owner}.command_retries={self.command_retries} must be in 0..20')
 
@@ -432,6 +439,9 @@ class MavlinkBridgeCore:
         self._intervals_hz: dict[int, float] = {}
         if config.highres_imu_rate_hz > 0.0:
             self._intervals_hz[px4.MSG_ID_HIGHRES_IMU] = config.highres_imu_rate_hz
+        if config.attitude_rate_hz >= 0.0:
+            for msg_id in (px4.MSG_ID_ATTITUDE, px4.MSG_ID_ATTITUDE_QUATERNION):
+                self._intervals_hz[msg_id] = config.attitude_rate_hz
         self._inflight: dict[int, CommandHandle] = {}
         self._queued: deque[CommandHandle] = deque()
         self._start_s: float | None = None

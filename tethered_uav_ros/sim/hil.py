@@ -320,12 +320,17 @@ class HilConfig:
         initial_link_length_m, initial_elevation_rad, initial_azimuth_rad: ``q0`` where the
             vehicle is held before arming (a fixed link uses ``actuator.fixed_length``).
         initial_yaw_rad: the held vehicle's yaw (level attitude) [rad].
-        autopilot_clock: ``wall`` (the emulator stamps its messages and answers TIMESYNC
-            with ``time.monotonic``, as autopilot hardware does; for real-time runs) or
-            ``simulation`` (with the simulated time; deterministic, for lock-step tests).
+        autopilot_clock: ``wall`` (the emulator's clock, which stamps its messages and
+            answers TIMESYNC, is disciplined to ``time.monotonic`` as autopilot hardware runs
+            on wall time; for real-time runs; see :class:`~tethered_uav_ros.sim.px4_emulator.
+            Px4Emulator`) or ``simulation`` (the simulated time; deterministic, for
+            lock-step tests).
         real_time_factor: simulated seconds per wall-clock second in :meth:`run_realtime`.
         max_lag_s: :meth:`run_realtime` gives up catching up (resynchronises the deadlines)
             when it falls this far behind [s].
+        steps_per_wake: :meth:`run_realtime` sleeps once per this many steps (1: before
+            every step). Each wake-up of a Python thread costs about as much CPU as a plant
+            step; 2 halves that cost for at most ``(steps_per_wake - 1) dt`` of timing jitter.
         seed: seeds the IMU and gimbal noise (independent streams).
     """
 
@@ -353,6 +358,7 @@ class HilConfig:
     initial_yaw_rad: float = 0.0
     real_time_factor: float = 1.0
     max_lag_s: float = 0.1
+    steps_per_wake: int = 1
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -368,6 +374,10 @@ class HilConfig:
                 or not 1 <= self.autopilot_divider <= 100):
             raise ValueError(f'{owner}.autopilot_divider={self.autopilot_divider!r}: must be an '
                              'int in 1..100')
+        if (isinstance(self.steps_per_wake, bool) or not isinstance(self.steps_per_wake, int)
+                or not 1 <= self.steps_per_wake <= 50):
+            raise ValueError(f'{owner}.steps_per_wake={self.steps_per_wake!r}: must be an int '
+                             'in 1..50')
         if self.autopilot_clock not in AUTOPILOT_CLOCKS:
             raise ValueError(f'{owner}.autopilot_clock={self.autopilot_clock!r}: must be one '
                              f'of {AUTOPILOT_CLOCKS}')
@@ -713,10 +723,11 @@ class HilSimulator:
         """Step on the wall clock until ``duration_s`` [s of simulated time] or :meth:`stop`.
 
         Step ``k`` is due at ``start + k dt / real_time_factor`` (absolute deadlines, so a
-        late sleep does not accumulate); the loop sleeps until the next deadline, counts a
-        step that ends after it as an overrun and catches up back to back, and resets the
-        deadlines (a resync) when it is more than ``max_lag_s`` behind. ``on_step(t_s)`` is
-        called after every step. Returns :attr:`stats` (also updated while running).
+        late sleep does not accumulate); after every ``steps_per_wake`` steps the loop sleeps
+        until the next deadline, counts a group that ends after it as an overrun and catches
+        up back to back, and resets the deadlines (a resync) when it is more than
+        ``max_lag_s`` behind. ``on_step(t_s)`` is called after every step. Returns
+        :attr:`stats` (also updated while running).
         """
         if duration_s is not None and not (math.isfinite(duration_s) and duration_s >= 0.0):
             raise ValueError(f'run_realtime: duration_s={duration_s!r} must be finite and >= 0')
@@ -732,6 +743,8 @@ class HilSimulator:
                 on_step(self.t_s)
             k += 1
             self.stats.steps += 1
+            if k % self.config.steps_per_wake:
+                continue
             now = time.monotonic()
             deadline = start + k * period
             if now > deadline:

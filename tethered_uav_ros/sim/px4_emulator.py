@@ -270,24 +270,39 @@ class _Stream:
         return True
 
 
+#: Largest rate difference [fraction] of the autopilot clock against the wall clock it is
+#: disciplined to (:class:`Px4Emulator`): IMU stamp intervals stay within 10 % of the sample
+#: period, and a 0.1 s lag of the simulator is absorbed in 1 s.
+CLOCK_SLEW_FRACTION = 0.1
+#: A lag of the autopilot clock behind the wall clock beyond this is stepped forward [s].
+CLOCK_STEP_S = 0.5
+
+
 class Px4Emulator:
     """PX4-like MAVLink autopilot flying a :class:`VehicleIO` (see the module docstring)."""
 
     def __init__(self, config: EmulatorConfig, vehicle: VehicleIO,
                  clock: Callable[[], float] | None = None) -> None:
-        """``clock``: the autopilot's hardware clock [s] (e.g. ``time.monotonic``) that
-        stamps ``time_usec`` / ``time_boot_ms`` and answers TIMESYNC; ``None``: the time
-        ``t_s`` passed to :meth:`step` (deterministic, for lock-step simulation).
+        """``clock``: the wall clock [s] (e.g. ``time.monotonic``) the autopilot's own clock is
+        disciplined to; ``None``: the autopilot clock is the time ``t_s`` passed to
+        :meth:`step` (deterministic, for lock-step simulation).
 
-        A real autopilot's clock runs at wall-clock rate whatever the plant does. A
-        real-time simulator that runs slightly slower than real time (or drops behind and
+        The autopilot clock stamps ``time_usec`` / ``time_boot_ms`` and answers TIMESYNC. A
+        real autopilot's clock runs at wall-clock rate whatever the plant does; a real-time
+        simulator that runs slightly slower than real time (or drops behind and
         resynchronises) would otherwise give a clock that drifts against the companion's,
-        and every TIMESYNC update would step the bridge's mapped IMU stamps.
+        and every TIMESYNC update would step the bridge's mapped IMU stamps. Stamping with
+        ``clock()`` itself would instead copy the simulator's scheduling jitter (samples
+        emitted in a catch-up burst 0.1 ms apart). So the autopilot clock advances with the
+        simulated time and is steered towards ``clock()`` at most
+        :data:`CLOCK_SLEW_FRACTION` faster or slower (a lag beyond :data:`CLOCK_STEP_S` is
+        stepped forward at once; the clock never steps back).
         """
         self.config = config
         self.vehicle = vehicle
         self._clock = clock
         self._boot_clock_s: float | None = None
+        self._autopilot_s = 0.0
         self._codec = px4.MavlinkCodec(config.system_id, config.component_id)
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._sock.bind((config.host, config.bind_port))
@@ -388,6 +403,8 @@ class Px4Emulator:
                 self._boot_clock_s = self._clock()
         dt_s = 0.0 if self._previous_s is None else max(0.0, t_s - self._previous_s)
         self._previous_s = t_s
+        if self._clock is not None:
+            self._discipline_clock(dt_s)
         self._receive(t_s)
         self._check_offboard_loss(t_s)
         self._control(t_s, dt_s)
@@ -397,11 +414,20 @@ class Px4Emulator:
         """Emulator time since boot [ms]."""
         return int(self._since_boot_s(t_s) * 1e3) & 0xFFFFFFFF
 
+    def _discipline_clock(self, dt_s: float) -> None:
+        self._autopilot_s += dt_s
+        error_s = (self._clock() - self._boot_clock_s) - self._autopilot_s
+        if error_s > CLOCK_STEP_S:
+            self._autopilot_s += error_s
+        else:
+            slew_s = CLOCK_SLEW_FRACTION * dt_s
+            self._autopilot_s += min(max(error_s, -slew_s), slew_s)
+
     def _since_boot_s(self, t_s: float) -> float:
         if self._boot_s is None:
             return 0.0
         if self._clock is not None:
-            return self._clock() - self._boot_clock_s
+            return self._autopilot_s
         return t_s - self._boot_s
 
     def _receive(self, t_s: float) -> None:
