@@ -76,6 +76,10 @@
                                  # the rotor lag and the command latency (~1 N in transients)
       input_delay_s: 0.05        # s; f_R acting at an IMU sample = the command stamped
                                  # 50 ms earlier (command link ~20 ms + 30 ms rotor lag)
+      attitude_kp_1_s: 1.5       # 1/s; the TRIAD correction's time constant 0.67 s: slower
+                                 # than the default 4 so that the transient errors of
+                                 # (4.80) in manoeuvres average out (the gyro carries)
+      attitude_ki_1_s2: 0.5625   # 1/s^2 = kp^2 / 4 (critically damped bias loop)
 /**/controller:
   ros__parameters:
     rate_loop_bandwidth_rad_s: [9.0, 9.0, 8.5]  # rad/s, K_w of the simulator's PX4-like rate

@@ -87,8 +87,7 @@ def ros_domain_id() -> Iterator[int]:
                     os.environ[name] = value
 
 
-@pytest.fixture
-def isolated_ros_env(ros_domain_id: int) -> dict[str, str]:
+def ros_subprocess_env(ros_domain_id: int) -> dict[str, str]:
     """Return an environment for subprocesses that use ROS, isolated as described above.
 
     It is a copy of this process's environment with LOCALHOST discovery, the session's
@@ -103,6 +102,12 @@ def isolated_ros_env(ros_domain_id: int) -> dict[str, str]:
     env['PYTHONUNBUFFERED'] = '1'
     env['MPLBACKEND'] = 'Agg'
     return env
+
+
+@pytest.fixture
+def isolated_ros_env(ros_domain_id: int) -> dict[str, str]:
+    """:func:`ros_subprocess_env` of the session's domain."""
+    return ros_subprocess_env(ros_domain_id)
 
 
 @pytest.fixture

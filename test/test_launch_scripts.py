@@ -451,12 +451,19 @@ def test_mission_parameters_and_trajectory_shape(tmp_path):
     names, t, positions = mission.trajectory_waypoints(params)
     assert t[0] == 0.0 and t[-1] == pytest.approx(4.0) and np.all(np.diff(t) > 0)
     force = positions[:, names.index('link_force')]
-    # Raised cosine of amplitude 2 N: 6 N at t = 0 and every period, 8 N at half periods.
-    assert force[0] == pytest.approx(6.0) and force.max() == pytest.approx(8.0)
+    # Raised cosine of amplitude 2 N under the sin^4 envelope: 6 N at both ends, 6 N at the
+    # full period (t = 2 s), at most 8 N, and above 6 N in between.
+    assert force[0] == pytest.approx(6.0) and force[-1] == pytest.approx(6.0)
     assert force[list(t).index(2.0)] == pytest.approx(6.0)
+    assert 6.0 < force.max() <= 8.0 + 1e-12
     azimuth = positions[:, names.index('azimuth')]
-    # Figure-eight about the setpoint; after the ramp period the full amplitude is reached.
-    assert azimuth.max() - 0.1 == pytest.approx(params.azimuth_amplitude_rad)
+    # Figure-eight about the setpoint, within its amplitude, from and back to the setpoint
+    # at rest: the envelope's sin^4 makes the first samples (and the last) ~(t/D)^4 small.
+    assert 0.0 < azimuth.max() - 0.1 <= params.azimuth_amplitude_rad
+    for name in ('link_force', 'elevation', 'azimuth'):
+        values = positions[:, names.index(name)]
+        assert values[0] == values[-1] == pytest.approx(params.setpoint[name])
+        assert abs(values[1] - values[0]) < 1e-3 and abs(values[-2] - values[-1]) < 1e-3
     assert np.all(positions[:, names.index('link_length')] == 2.5)
     with pytest.raises(ValueError, match=r'engage_settle_s=0\.5: must be > 1 s'):
         mission.MissionParams(engage_settle_s=0.5)

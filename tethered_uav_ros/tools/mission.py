@@ -180,24 +180,29 @@ def load_params(config_path: Path | None, namespace: str = 'tether',
 
 
 def trajectory_waypoints(params: MissionParams) -> tuple[list[str], np.ndarray, np.ndarray]:
-    """The trajectory as ``(names, times_s, positions[k, name])``, starting at the setpoint.
+    """The trajectory as ``(names, times_s, positions[k, name])``, from and back to the setpoint.
 
-    ``f_L(t) = f0 + A_f (1 - cos(2 pi t / T)) / 2`` (raised cosine: starts at the setpoint
-    with zero slope), ``elevation = e0 + A_e r(t) sin(4 pi t / T)`` and
-    ``azimuth = a0 + A_a r(t) sin(2 pi t / T)`` with the smooth ramp
-    ``r(t) = (1 - cos(pi min(t, T) / T)) / 2``, so every output starts at the setpoint with
-    zero slope and the controller's spline needs no jump; other outputs stay constant.
+    ``f_L(t) = f0 + A_f w(t) (1 - cos(2 pi t / T)) / 2``, ``elevation = e0 + A_e w(t)
+    sin(4 pi t / T)`` and ``azimuth = a0 + A_a w(t) sin(2 pi t / T)`` over the trajectory's
+    duration ``D``, with the envelope ``w(t) = sin(pi t / D)^4``: every output leaves and
+    returns to the setpoint with zero velocity, acceleration and jerk, whatever ``D`` is. The
+    DFL's position channels are of relative degree 4 (Sect. 4.5): a trajectory that stopped
+    mid-motion (a velocity step when the controller holds the last waypoint) would ask for an
+    unbounded snap; measured in the SITL flight, where the last second of a figure-eight cut
+    at full speed diverged. Other outputs stay constant.
     """
     names = list(params.setpoint)
-    n = int(math.floor(params.trajectory_duration_s / params.waypoint_dt_s + 1e-9)) + 1
+    duration_s = params.trajectory_duration_s
+    n = int(math.floor(duration_s / params.waypoint_dt_s + 1e-9)) + 1
     t = params.waypoint_dt_s * np.arange(n)
     period = params.period_s
-    ramp = 0.5 * (1.0 - np.cos(np.pi * np.minimum(t, period) / period))
+    envelope = np.sin(np.pi * np.clip(t / duration_s, 0.0, 1.0)) ** 4
     positions = np.tile([float(params.setpoint[name]) for name in names], (n, 1))
     motion = {
-        TENSION_NAME: params.tension_amplitude_n * 0.5 * (1.0 - np.cos(2 * np.pi * t / period)),
-        'elevation': params.elevation_amplitude_rad * ramp * np.sin(4 * np.pi * t / period),
-        'azimuth': params.azimuth_amplitude_rad * ramp * np.sin(2 * np.pi * t / period),
+        TENSION_NAME: (params.tension_amplitude_n * envelope * 0.5
+                       * (1.0 - np.cos(2 * np.pi * t / period))),
+        'elevation': params.elevation_amplitude_rad * envelope * np.sin(4 * np.pi * t / period),
+        'azimuth': params.azimuth_amplitude_rad * envelope * np.sin(2 * np.pi * t / period),
     }
     for name, offset in motion.items():
         if name in names:

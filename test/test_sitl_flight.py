@@ -1,0 +1,147 @@
+"""End-to-end software-in-the-loop flights: the main job, short, for the cable and bar configs.
+
+Each test runs ``scripts/run_sim.sh CONFIG --sitl --duration 20`` exactly as a user does: the
+simulator node (plant, moving platform, PX4-like autopilot over MAVLink/UDP, ODrive-ASCII
+winch and encoder board over TCP, all on 127.0.0.1), the whole node set in separate
+processes, the mission client (engage, OFFBOARD, arm, setpoint, trajectory relative to the
+moving platform, disarm), the bag recorder, and the offline analysis of that bag. The
+assertions read the analysis' ``summary.json`` (tracking and link force against the
+simulator's ground truth, estimator errors, message rates) and the bag itself.
+
+The flights use fixed ports (the simulator's SITL ports), so they run one after the other;
+the session's ROS domain keeps them apart from other stacks.
+"""
+
+import json
+import os
+from pathlib import Path
+import subprocess
+
+import pytest
+import yaml
+
+from conftest import ros_subprocess_env
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+RUN_SIM = REPO_ROOT / 'scripts' / 'run_sim.sh'
+FLIGHT_S = 20.0
+# Start-up (~8 s), the flight, the stop and the analysis take ~45 s on the 2-core machine;
+# the bound only turns a hang into a failure.
+RUN_TIMEOUT_S = 240.0
+
+# Tracking bounds (actual = simulator truth, reference = controller/reference) over the
+# mission: the reference is rebased on the estimate and ramps in, then follows a +-2 N
+# tension profile and a figure-eight relative to the moving platform. Measured on the
+# 2-core machine in six flights (closing note of issue 6): RMS link_length 0.017-0.06 m,
+# elevation 0.018-0.035 rad, azimuth 0.015-0.045 rad, link force 0.07-0.2 N. The bounds are
+# about 2.5x the worst of those, so a diverging or oscillating flight (RMS of metres and
+# radians) fails while the run-to-run spread of a real-time stack on 2 cores passes.
+TRACKING_RMS_BOUNDS = {'link_length': 0.15, 'elevation': 0.08, 'azimuth': 0.10,
+                       'link_force': 0.5}
+# Estimator errors (estimate - truth), measured 0.004-0.012 m, 0.003-0.004 rad,
+# 0.0005-0.002 rad and an attitude of 0.012-0.03 rad; bounds 2.5x the worst.
+ESTIMATION_RMS_BOUNDS = {'position.link_length': 0.03, 'position.elevation': 0.01,
+                         'position.azimuth': 0.005, 'attitude_angle': 0.075}
+# Rates: the simulator and nine Python processes share the 2 cores, and rclpy costs ~0.5 ms of
+# CPU per message; measured mean rates are 75-98 % of the configured ones (the estimator and
+# controller, which drop samples when late, the lowest). Means must reach 70 % (a stalled or
+# halved stream fails), none may exceed 110 % (a doubled publisher fails), and no 1 s window
+# may fall below 30 % (a stall of a second fails).
+MEAN_RATE_FRACTION = 0.7
+WINDOW_RATE_FRACTION = 0.3
+
+
+def _node_block(config: dict, node: str) -> dict:
+    return config.get(f'/**/{node}', {}).get('ros__parameters', {})
+
+
+def expected_rates_hz(config_name: str) -> dict[str, float]:
+    """Topic -> rate [Hz] the config asks for (node defaults where the file is silent)."""
+    config = yaml.safe_load((REPO_ROOT / 'config' / f'{config_name}.yaml').read_text())
+    sim, est = _node_block(config, 'sim'), _node_block(config, 'estimator')
+    ctrl, bridge = _node_block(config, 'controller'), _node_block(config, 'mavlink_bridge')
+    winch = _node_block(config, 'winch_driver')
+    sim_hz, est_hz, ctrl_hz = sim['publish_rate_hz'], est['publish_rate_hz'], ctrl['rate_hz']
+    return {
+        'tether/state': est_hz, 'vehicle/odom': est_hz,
+        'sim/truth/tether_state': sim_hz, 'sim/truth/vehicle_odom': sim_hz,
+        'sim/truth/wrench': sim_hz, 'platform/odom': sim_hz,
+        'controller/reference': ctrl_hz, 'controller/error': ctrl_hz,
+        'controller/compensator': ctrl_hz, 'cmd/body_rate_thrust': ctrl_hz,
+        'cmd/wrench': ctrl_hz, 'winch/command': ctrl_hz,
+        # The winch driver's default feedback rate (50 Hz) unless the file sets one.
+        'winch/joint_state': winch.get('feedback_rate_hz', 50.0),
+        'gimbal/joint_state': sim['gimbal']['rate_hz'],
+        'imu/data': bridge['highres_imu_rate_hz'],
+    }
+
+
+@pytest.fixture(scope='module')
+def flights(tmp_path_factory, ros_domain_id):
+    """Run each config's flight once (lazily) and keep its outcome for the tests."""
+    results = {}
+
+    def fly(config_name: str):
+        if config_name not in results:
+            run_dir = tmp_path_factory.mktemp(f'sitl_{config_name}')
+            proc = subprocess.run(
+                ['bash', str(RUN_SIM), config_name, '--sitl', '--duration', str(FLIGHT_S),
+                 '--run-dir', str(run_dir)],
+                cwd=REPO_ROOT, env=ros_subprocess_env(ros_domain_id), capture_output=True,
+                text=True, timeout=RUN_TIMEOUT_S)
+            summary_path = run_dir / 'report' / 'summary.json'
+            summary = None
+            if summary_path.exists():
+                summary = json.loads(summary_path.read_text())
+            results[config_name] = (proc, run_dir, summary)
+        return results[config_name]
+
+    return fly
+
+
+def _explain(proc, run_dir: Path) -> str:
+    logs = run_dir / 'logs'
+    tails = []
+    if logs.is_dir():
+        for log in sorted(logs.glob('*.log')):
+            lines = log.read_text(errors='replace').splitlines()
+            tails.append(f'--- {log.name}\n' + '\n'.join(lines[-8:]))
+    return (f'run_sim.sh exit {proc.returncode}\nstdout:\n{proc.stdout[-4000:]}\n'
+            f'stderr:\n{proc.stderr[-2000:]}\n' + '\n'.join(tails))
+
+
+@pytest.mark.parametrize('config_name', ['cable', 'bar'])
+def test_sitl_flight_reaches_and_tracks_the_reference(flights, config_name):
+    proc, run_dir, summary = flights(config_name)
+    assert proc.returncode == 0, _explain(proc, run_dir)
+    assert 'mission' in proc.stdout and 'success' in proc.stdout, _explain(proc, run_dir)
+    assert summary is not None, _explain(proc, run_dir)
+    tracking = summary['tracking']
+    for name, bound in TRACKING_RMS_BOUNDS.items():
+        assert tracking[name]['n'] > 0.5 * FLIGHT_S * 50.0, (name, tracking[name])
+        assert tracking[name]['rms'] < bound, (name, tracking[name], _explain(proc, run_dir))
+    estimation = summary['estimation']
+    for name, bound in ESTIMATION_RMS_BOUNDS.items():
+        assert estimation[name]['rms'] < bound, (name, estimation[name])
+    for name in ('outputs_vs_reference.png', 'estimator_errors.png', 'link_force.png'):
+        assert (run_dir / 'report' / name).stat().st_size > 10_000, name
+
+
+@pytest.mark.parametrize('config_name', ['cable', 'bar'])
+def test_sitl_bag_holds_every_expected_topic_at_its_rate(flights, config_name):
+    proc, run_dir, summary = flights(config_name)
+    assert summary is not None, _explain(proc, run_dir)
+    rates = summary['rates']
+    namespace = '/tether/'
+    for topic, rate_hz in expected_rates_hz(config_name).items():
+        stats = rates.get(namespace + topic)
+        assert stats is not None, f'{topic} missing from the bag: {sorted(rates)}'
+        assert stats['mean_hz'] > MEAN_RATE_FRACTION * rate_hz, (topic, rate_hz, stats)
+        # No topic runs faster than configured either (a doubled publisher would).
+        assert stats['mean_hz'] < 1.1 * rate_hz, (topic, rate_hz, stats)
+        assert stats['min_window_hz'] >= WINDOW_RATE_FRACTION * rate_hz, (topic, rate_hz,
+                                                                          stats)
+    assert rates['/diagnostics']['count'] > FLIGHT_S, rates['/diagnostics']
+    for latched in ('mavlink/armed', 'mavlink/mode'):
+        assert rates[namespace + latched]['count'] >= 2, (latched, rates[namespace + latched])
+    assert os.path.isfile(run_dir / 'bag' / 'metadata.yaml')
