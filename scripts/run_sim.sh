@@ -1,33 +1,30 @@
 #!/usr/bin/env bash
 # The simulated tethered flight, the project's main job.
 #
-# usage: scripts/run_sim.sh [CONFIG] [SCENARIO ARGS...]
-#        scripts/run_sim.sh [CONFIG] --sitl [--duration S] [--run-dir DIR]
+# usage: scripts/run_sim.sh [CONFIG] [--duration S] [--run-dir DIR]
+#        scripts/run_sim.sh [CONFIG] --in-process [SCENARIO ARGS...]
 #
 #   CONFIG         config/<CONFIG>.yaml (default: cable).
+#   --duration S   seconds of flight after arming (default: 30).
+#   --run-dir DIR  logs, bag and report go here (default: runs/<date>-<time>-<CONFIG>).
+#   --sitl         accepted for compatibility: the software-in-the-loop flight is the default.
 #
-# By default: the in-process flight (tools/scenario.py, no ROS): plan the mission relative to
-# the moving platform, check its feasibility, fly the flatness feed-forward open loop and
-# the configuration's controller closed loop on the reference plant, optionally on the
-# observers (--estimator observer); see `python -m tethered_uav_ros.tools.scenario --help`.
-# Report: results/scenario/<CONFIG>/summary.md and closed_loop.png.
+# The software-in-the-loop flight (the main job): the simulator node emulates the PX4
+# autopilot (MAVLink over UDP), the winch motor controller (ODrive ASCII over TCP) and the
+# gimbal encoder board (line protocol over TCP), all on 127.0.0.1; the whole node set runs
+# against it exactly as on the vehicle (scripts/launch_stack.sh), the mission client engages
+# the controller, enters OFFBOARD, arms, reaches the tether setpoint and flies a tension
+# profile and a figure-eight relative to the moving platform (tools/mission.py), then
+# disarms. Everything is recorded; the bag is analysed at the end (tools/analyze_bag.py:
+# tracking and link-force RMS against ground truth, estimator errors, command latency,
+# message rates, PNG plots and summary.md in DIR/report/).
 #
-#   --sitl         the full software-in-the-loop flight over ROS, MAVLink and the device
-#                  protocols instead (see below). KNOWN ISSUE: it does not yet stay stable
-#                  over a whole mission (docs/simulator.md, "Status of the full
-#                  software-in-the-loop flight").
-#   --duration S   (--sitl) seconds of flight after arming (default: 30).
-#   --run-dir DIR  (--sitl) logs, bag and report go here (default:
-#                  runs/<date>-<time>-<CONFIG>).
-#
-# Software in the loop: the simulator node emulates the PX4 autopilot (MAVLink over UDP), the
-# winch motor controller (ODrive ASCII over TCP) and the gimbal encoder board (line protocol
-# over TCP), all on 127.0.0.1; the whole node set runs against it exactly as on the vehicle
-# (scripts/launch_stack.sh), the mission client engages the controller, enters OFFBOARD, arms,
-# reaches the tether setpoint and flies a tension profile relative to the moving platform
-# (tools/mission.py). Everything is recorded; the bag is analysed at the end
-# (tools/analyze_bag.py: tracking and link-force RMS against ground truth, estimator errors,
-# command latency, message rates, PNG plots and summary.md).
+#   --in-process   the same mission planned and flown in one process without ROS
+#                  (tools/scenario.py): flatness feasibility, the feed-forward open loop and
+#                  the configuration's controller closed loop on the reference plant,
+#                  optionally on the observers (--estimator observer); see
+#                  `python -m tethered_uav_ros.tools.scenario --help`. Report:
+#                  results/scenario/<CONFIG>/summary.md and closed_loop.png.
 #
 # Exit status: that of the mission (0 success; see tools/mission.py), else of the analysis.
 set -euo pipefail
@@ -46,17 +43,18 @@ if [[ "${1:-}" == -h || "${1:-}" == --help ]]; then
     sed -n '2,/^set -euo/p' "${BASH_SOURCE[0]}" | sed '$d' | sed 's/^# \{0,1\}//'
     exit 0
 fi
-if [[ "${1:-}" != --sitl ]]; then
+if [[ "${1:-}" == --in-process ]]; then
+    shift
     export MPLBACKEND="${MPLBACKEND:-Agg}"
     exec "$PYTHON" -m tethered_uav_ros.tools.scenario --config "$CONFIG" "$@"
 fi
-shift
 DURATION_S=30
 RUN_DIR=""
 while [[ $# -gt 0 ]]; do
     case "$1" in
         --duration) DURATION_S=$2; shift 2 ;;
         --run-dir) RUN_DIR=$2; shift 2 ;;
+        --sitl) shift ;;
         *) echo "run_sim.sh: unknown argument '$1' (see --help)" >&2; exit 2 ;;
     esac
 done

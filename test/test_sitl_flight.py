@@ -1,6 +1,6 @@
 """End-to-end software-in-the-loop flights: the main job, short, for the cable and bar configs.
 
-Each test runs ``scripts/run_sim.sh CONFIG --sitl --duration 20`` exactly as a user does: the
+Each test runs ``scripts/run_sim.sh CONFIG --duration 20`` (the main job) as a user does: the
 simulator node (plant, moving platform, PX4-like autopilot over MAVLink/UDP, ODrive-ASCII
 winch and encoder board over TCP, all on 127.0.0.1), the whole node set in separate
 processes, the mission client (engage, OFFBOARD, arm, setpoint, trajectory relative to the
@@ -85,8 +85,8 @@ def flights(tmp_path_factory, ros_domain_id):
         if config_name not in results:
             run_dir = tmp_path_factory.mktemp(f'sitl_{config_name}')
             proc = subprocess.run(
-                ['bash', str(RUN_SIM), config_name, '--sitl', '--duration', str(FLIGHT_S),
-                 '--run-dir', str(run_dir)],
+                ['bash', str(RUN_SIM), config_name, '--duration', str(FLIGHT_S), '--run-dir',
+                 str(run_dir)],
                 cwd=REPO_ROOT, env=ros_subprocess_env(ros_domain_id), capture_output=True,
                 text=True, timeout=RUN_TIMEOUT_S)
             summary_path = run_dir / 'report' / 'summary.json'
