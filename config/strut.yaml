@@ -39,7 +39,9 @@
                                  # stiffest mode, ~280 rad/s, is well inside RK4's range)
     autopilot_divider: 2         # the PX4-like rate loop every 2nd step (250 Hz)
     steps_per_wake: 2            # the real-time loop sleeps every 2nd step (4 ms)
-    publish_rate_hz: 50.0        # Hz, platform/odom, platform/accel, sim/truth/*
+    publish_rate_hz: 25.0        # Hz, platform/odom, platform/accel, sim/truth/*: a deck
+                                 # or a ground vehicle moves slowly (0.2-0.8 rad/s), and each
+                                 # message costs every subscriber ~0.5 ms of CPU
     platform:
       kind: static
     initial:
@@ -69,7 +71,8 @@
 /**/estimator:
   ros__parameters:
     mode: general              # general (IMU + 3 encoders) | planar (IMU only)
-    publish_rate_hz: 50.0      # Hz, tether/state and vehicle/odom
+    publish_rate_hz: 33.3      # Hz, tether/state and vehicle/odom: every 3rd IMU sample
+                               # (each message costs every subscriber ~0.5 ms of CPU)
     observer:
       min_link_force_n: 2.0      # N; below it the attitude is predicted only (4.106): (4.80)
                                  # uses the commanded thrust, which leads the produced one by
@@ -86,10 +89,10 @@
                                    # loop: P/(J+D) = 0.30/0.032, 0.50/0.055, and 1/t63 of its
                                    # step response with the 30 ms rotor lag (9.1, 9.1, 8.5)
     controller: dfl               # dfl | hierarchical | sfl
-    rate_hz: 50.0                  # Hz: the poles are -4..-7 1/s, 50 Hz is ample and keeps
-                                   # the stack within 2 cores
+    rate_hz: 33.3                  # Hz, one step per estimate: the poles are -1.5..-3 1/s
+                                   # and the rate loop ~9 rad/s, 33 Hz is ample
     stale_timeout:
-      estimate_s: 0.2              # s, 10 samples at 50 Hz (a loaded 2-core SITL machine
+      estimate_s: 0.2              # s, 6 estimates at 33 Hz (a loaded 2-core SITL machine
                                    # delays single estimates by up to ~0.1 s)
     poles:                         # 1/s. The DFL's 4th-order gains (product of the poles:
                                    # 840 for -4..-7) multiply the estimation noise into

@@ -209,7 +209,10 @@ def test_estimator_errors_including_attitude(full_report):
     assert est['position.elevation']['max_abs'] == pytest.approx(0.0, abs=TOL)
     assert est['velocity.elevation']['rms'] == pytest.approx(ELEVATION_RATE_ESTIMATE_RAD_S,
                                                              abs=TOL)
-    assert est['velocity.elevation']['mean'] == pytest.approx(0.0, abs=TOL)
+    # The flight window ends at the last reference (an even sample): 999 samples, one
+    # alternating sign unpaired, so the mean is 0.2 / 999.
+    assert est['velocity.elevation']['mean'] == pytest.approx(
+        ELEVATION_RATE_ESTIMATE_RAD_S / (int(DURATION_S * 100) - 1), abs=TOL)
     assert est['link_force']['max_abs'] == pytest.approx(LINK_FORCE_ESTIMATE_N, abs=TOL)
     # The estimate samples coincide with truth samples, so nlerp is exact; the rest is the
     # float64 error of arccos near 1 (~1e-8 rad on a 0.05 rad angle).
@@ -285,3 +288,33 @@ def test_a_bag_with_a_subset_of_topics_skips_and_says_so(tmp_path, capsys):
 
 def test_not_a_bag_exits_2(tmp_path):
     assert analyze_bag.main([str(tmp_path)]) == 2
+
+
+def test_estimation_statistics_cover_the_flight_window_only():
+    """Estimator errors count only while controller/reference flows (the flight): a held or
+    falling vehicle before and after it (here: 1 m of error) must not enter them."""
+    def topic(name, stamps_s, key, values):
+        data = analyze_bag.TopicData(name=NS + name, msgtype='sensor_msgs/msg/JointState')
+        for t_s, value in zip(stamps_s, values):
+            data.bag_ns.append(int(round(t_s * 1e9)))
+            data.stamp_ns.append(int(round(t_s * 1e9)))
+            data.rows.append({key: float(value)})
+        return data
+
+    t = np.arange(0.0, 10.0, 0.01)
+    in_flight = (t >= 3.0) & (t <= 7.0)
+    error_m = np.where(in_flight, 0.01, 1.0)
+    truth = topic('sim/truth/tether_state', t, 'position.link_length', np.full(t.size, 2.0))
+    estimate = topic('tether/state', t, 'position.link_length', 2.0 + error_m)
+    flight = t[in_flight]
+    reference = topic('controller/reference', flight, 'position.link_length',
+                      np.full(flight.size, 2.0))
+    topics = {d.name: d for d in (truth, estimate, reference)}
+    assert analyze_bag.flight_window(topics) == pytest.approx((3.0, 7.0))
+    stats = analyze_bag.analyze(topics).summary['estimation']['position.link_length']
+    assert stats['n'] == flight.size
+    assert stats['max_abs'] == pytest.approx(0.01, abs=1e-12)
+    # Without a reference the whole bag counts (and a note says so).
+    result = analyze_bag.analyze({d.name: d for d in (truth, estimate)})
+    assert result.summary['estimation']['position.link_length']['max_abs'] == pytest.approx(1.0)
+    assert any('whole bag' in note for note in result.notes)

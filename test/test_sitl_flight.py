@@ -43,7 +43,7 @@ TRACKING_RMS_BOUNDS = {'link_length': 0.15, 'elevation': 0.08, 'azimuth': 0.10,
 ESTIMATION_RMS_BOUNDS = {'position.link_length': 0.03, 'position.elevation': 0.01,
                          'position.azimuth': 0.005, 'attitude_angle': 0.075}
 # Rates: the simulator and nine Python processes share the 2 cores, and rclpy costs ~0.5 ms of
-# CPU per message; measured mean rates are 75-98 % of the configured ones (the estimator and
+# CPU per message; measured mean rates are 78-100 % of the configured ones (the estimator and
 # controller, which drop samples when late, the lowest). Means must reach 70 % (a stalled or
 # halved stream fails), none may exceed 110 % (a doubled publisher fails), and no 1 s window
 # may fall below 30 % (a stall of a second fails).
@@ -118,7 +118,8 @@ def test_sitl_flight_reaches_and_tracks_the_reference(flights, config_name):
     assert summary is not None, _explain(proc, run_dir)
     tracking = summary['tracking']
     for name, bound in TRACKING_RMS_BOUNDS.items():
-        assert tracking[name]['n'] > 0.5 * FLIGHT_S * 50.0, (name, tracking[name])
+        assert tracking[name]['n'] > 0.5 * FLIGHT_S * expected_rates_hz(config_name)[
+            'controller/reference'], (name, tracking[name])
         assert tracking[name]['rms'] < bound, (name, tracking[name], _explain(proc, run_dir))
     estimation = summary['estimation']
     for name, bound in ESTIMATION_RMS_BOUNDS.items():

@@ -291,7 +291,7 @@ class GimbalDriverNode(Node):
     # --- diagnostics ---------------------------------------------------------------------
 
     def status(self) -> tuple[int, str, Mapping[str, Any]]:
-        """Level, message and key values of the ``/diagnostics`` status (any thread)."""
+        """Return the ``/diagnostics`` status: level, message and key values (any thread)."""
         with self._lock:
             return self._status_locked()
 

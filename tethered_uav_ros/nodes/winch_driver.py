@@ -612,7 +612,7 @@ class WinchDriverNode(Node):
             return self._phase
 
     def status(self) -> tuple[int, str, Mapping[str, Any]]:
-        """Level, message and key values of the ``/diagnostics`` status (any thread)."""
+        """Return the ``/diagnostics`` status: level, message and key values (any thread)."""
         with self._lock:
             return self._status_locked()
 
@@ -645,8 +645,10 @@ class WinchDriverNode(Node):
         return level, state, values
 
     def destroy_node(self) -> None:
-        """Stop the device thread; zero the torque and idle the axis (active mode) if the
-        thread has ended; close the port; destroy the node."""
+        """Stop the device thread, make the axis safe, close the port, destroy the node.
+
+        The torque is zeroed and the axis idled (active mode) only if the thread has ended.
+        """
         self._wake.set()
         self.device.stop(self._stop_wait_s())
         with self._lock:
@@ -672,8 +674,11 @@ class WinchDriverNode(Node):
         super().destroy_node()
 
     def _stop_wait_s(self) -> float:
-        """How long a stop waits for the cycle in progress: its requests, each at most about
-        ``2 * timeout_s``, plus a margin for the scheduler of a loaded machine [s]."""
+        """Return how long a stop waits for the cycle in progress [s].
+
+        Its requests, each at most about ``2 * timeout_s``, plus a margin for the scheduler
+        of a loaded machine.
+        """
         return MAX_REQUESTS_PER_CYCLE * 2.0 * self.params['timeout_s'] + STOP_MARGIN_S
 
 

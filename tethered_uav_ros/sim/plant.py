@@ -272,8 +272,9 @@ class CartesianPlant:
         return cached if cached is not None else self._platform_kinematics(t_s)
 
     def _derivative(self, platform: list, x: list, u: tuple) -> tuple[list, float, list]:
-        """``(x', f_L, p_R'')`` at ``x`` with the platform's ``(p_C, p_C', p_C'')`` (9 floats)
-        and inputs ``u = (f_R, tau(3), taubar_W)``.
+        """Return ``(x', f_L, p_R'')`` at ``x``.
+
+        ``platform`` holds ``(p_C, p_C', p_C'')`` (9 floats), ``u = (f_R, tau(3), taubar_W)``.
 
         Scalar Python on purpose: for 3-vectors it is several times faster than numpy.
         """

@@ -192,9 +192,10 @@ class _SymbolicMotion:
         return self._many(self._kinematics, times_s)
 
     def pose_rates_many(self, times_s: Sequence[float]) -> list[list[float]]:
-        """``(p_C, R_C, v_C, omega_C, v_C', omega_C')`` as 24 floats (the first 24 of
-        :data:`~tethered_uav_ros.core.platform.PLATFORM_VECTOR_LAYOUT`, ``R_C``
-        column-major) at each of ``times_s`` [s].
+        """Return ``(p_C, R_C, v_C, omega_C, v_C', omega_C')`` at each of ``times_s`` [s].
+
+        24 floats each: the first 24 of
+        :data:`~tethered_uav_ros.core.platform.PLATFORM_VECTOR_LAYOUT`, ``R_C`` column-major.
 
         Bit-identical to those entries of :meth:`state` (the same expression graph); for the
         simulator's held vehicle, which needs only these at every step.

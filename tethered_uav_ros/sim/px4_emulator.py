@@ -283,9 +283,11 @@ class Px4Emulator:
 
     def __init__(self, config: EmulatorConfig, vehicle: VehicleIO,
                  clock: Callable[[], float] | None = None) -> None:
-        """``clock``: the wall clock [s] (e.g. ``time.monotonic``) the autopilot's own clock is
-        disciplined to; ``None``: the autopilot clock is the time ``t_s`` passed to
-        :meth:`step` (deterministic, for lock-step simulation).
+        """Bind the MAVLink endpoint; ``clock`` is the wall clock the autopilot follows.
+
+        ``clock`` [s] (e.g. ``time.monotonic``): the autopilot's own clock is disciplined
+        to it; ``None``: the autopilot clock is the time ``t_s`` passed to :meth:`step`
+        (deterministic, for lock-step simulation).
 
         The autopilot clock stamps ``time_usec`` / ``time_boot_ms`` and answers TIMESYNC. A
         real autopilot's clock runs at wall-clock rate whatever the plant does; a real-time

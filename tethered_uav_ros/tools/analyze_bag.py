@@ -300,10 +300,36 @@ def _tracking(topics: Mapping[str, TopicData], result: Analysis) -> None:
     result.summary['tracking'] = section
 
 
+def flight_window(topics: Mapping[str, TopicData]) -> tuple[float, float] | None:
+    """Stamps [s] of the first and last ``controller/reference``: while the controller flew.
+
+    Outside it the estimator still runs (on a held vehicle before arming, on a falling one
+    after the disarm at the end of a mission), and its errors there say nothing about flight.
+    """
+    reference = find_topic(topics, TOPICS['reference'])
+    if reference is None or len(reference.rows) < 2:
+        return None
+    t = reference.times_s()
+    return float(t.min()), float(t.max())
+
+
+def _windowed_stats(t: np.ndarray, err: np.ndarray,
+                    window: tuple[float, float] | None) -> dict[str, float]:
+    if window is not None:
+        inside = (t >= window[0]) & (t <= window[1])
+        t, err = t[inside], err[inside]
+    return error_stats(err)
+
+
 def _estimation(topics: Mapping[str, TopicData], result: Analysis) -> None:
     estimate = find_topic(topics, TOPICS['estimate'])
     truth = find_topic(topics, TOPICS['truth'])
     section: dict[str, Any] = {}
+    window = flight_window(topics)
+    if window is None:
+        result.notes.append('estimation: no controller/reference, statistics over the whole bag')
+    else:
+        section['window_s'] = [window[0], window[1]]
     series = result.series.setdefault('estimation', {})
     if estimate is None or truth is None:
         result.skip('tether state estimation', [t for t, d in ((TOPICS['estimate'], estimate),
@@ -317,13 +343,13 @@ def _estimation(topics: Mapping[str, TopicData], result: Analysis) -> None:
                 if est is None or tru is None:
                     continue
                 t, err = difference_at(est[0], *est, *tru)
-                section[f'{array_name}.{name}'] = error_stats(err)
+                section[f'{array_name}.{name}'] = _windowed_stats(t, err, window)
                 series[f'{array_name}.{name}'] = (t, err)
         est = _joint(estimate, 'effort', 'link_length')
         tru = _joint(truth, 'effort', 'link_length')
         if est is not None and tru is not None:
             t, err = difference_at(est[0], *est, *tru)
-            section['link_force'] = error_stats(err)
+            section['link_force'] = _windowed_stats(t, err, window)
             series['link_force'] = (t, err)
     odom = find_topic(topics, TOPICS['odom'])
     truth_odom = find_topic(topics, TOPICS['truth_odom'])
@@ -335,7 +361,7 @@ def _estimation(topics: Mapping[str, TopicData], result: Analysis) -> None:
         t = odom.times_s()
         q_true = interpolate_quaternions(t, truth_odom.times_s(), truth_odom.values('quat_wxyz'))
         angle = quaternion_error_angle(odom.values('quat_wxyz'), q_true)
-        section['attitude_angle'] = error_stats(angle)
+        section['attitude_angle'] = _windowed_stats(t, angle, window)
         series['attitude_angle'] = (t, angle)
     if section:
         result.summary['estimation'] = section
