@@ -311,6 +311,15 @@ def test_estimation_statistics_cover_the_flight_window_only():
                       np.full(flight.size, 2.0))
     topics = {d.name: d for d in (truth, estimate, reference)}
     assert analyze_bag.flight_window(topics) == pytest.approx((3.0, 7.0))
+    # With the autopilot's armed state: the window starts at the arming (a controller that
+    # published references while it was still held before, then paused, is left out), and
+    # the in-flight rates count only what came after.
+    armed = topic('mavlink/armed', [0.0, 4.0], 'data', [0.0, 1.0])
+    with_armed = {**topics, armed.name: armed}
+    assert analyze_bag.flight_window(with_armed) == pytest.approx((4.0, 7.0))
+    flight_rates = analyze_bag.analyze(with_armed).summary['flight_rates']
+    assert flight_rates[NS + 'tether/state']['count'] == 301
+    assert flight_rates[NS + 'tether/state']['mean_hz'] == pytest.approx(100.0)
     stats = analyze_bag.analyze(topics).summary['estimation']['position.link_length']
     assert stats['n'] == flight.size
     assert stats['max_abs'] == pytest.approx(0.01, abs=1e-12)

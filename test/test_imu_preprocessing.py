@@ -186,8 +186,20 @@ def test_magnetometer_conversion_and_validation():
     assert isinstance(pre.process((0.0, (0.0, 0.0, -G), (0.0, 0.0, 0.0))), ImuResult)
 
 
+def test_magnetometer_gaps_are_judged_by_the_magnetometer_rate_band():
+    # A 20 Hz magnetometer (PX4's mag is slower than its IMU) is no gap, whatever the IMU's
+    # min_rate_hz (50 Hz here); a 0.5 s silence is one (below mag_min_rate_hz = 5 Hz).
+    pre = _uncalibrated(min_rate_hz=50.0)
+    for k in range(20):
+        assert isinstance(pre.process_mag((0.05 * k, (2e-5, 0.0, 4e-5))), MagResult)
+    assert pre.mag_gaps == 0
+    assert isinstance(pre.process_mag((0.95 + 0.5, (2e-5, 0.0, 4e-5))), MagResult)
+    assert pre.mag_gaps == 1
+
+
 @pytest.mark.parametrize('overrides, field', [
     ({'source_frame': 'ned'}, 'source_frame'),
+    ({'mag_min_rate_hz': 600.0}, 'mag_min_rate_hz'),
     ({'min_rate_hz': 500.0, 'max_rate_hz': 400.0}, 'min_rate_hz'),
     ({'nominal_rate_hz': 10.0}, 'nominal_rate_hz'),
     ({'calibration_duration_s': -1.0}, 'calibration_duration_s'),

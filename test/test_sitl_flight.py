@@ -133,15 +133,19 @@ def test_sitl_bag_holds_every_expected_topic_at_its_rate(flights, config_name):
     proc, run_dir, summary = flights(config_name)
     assert summary is not None, _explain(proc, run_dir)
     rates = summary['rates']
+    # In flight (from the arming to the last controller/reference): before it the controller
+    # holds (no reference) and the simulator holds the vehicle.
+    flight = summary['flight_rates']
     namespace = '/tether/'
     for topic, rate_hz in expected_rates_hz(config_name).items():
-        stats = rates.get(namespace + topic)
-        assert stats is not None, f'{topic} missing from the bag: {sorted(rates)}'
-        assert stats['mean_hz'] > MEAN_RATE_FRACTION * rate_hz, (topic, rate_hz, stats)
+        assert namespace + topic in rates, f'{topic} missing from the bag: {sorted(rates)}'
+        stats = flight[namespace + topic]
+        mean_hz = stats.get('mean_hz', 0.0)
+        assert mean_hz > MEAN_RATE_FRACTION * rate_hz, (topic, rate_hz, stats)
         # No topic runs faster than configured either (a doubled publisher would).
-        assert stats['mean_hz'] < 1.1 * rate_hz, (topic, rate_hz, stats)
-        assert stats['min_window_hz'] >= WINDOW_RATE_FRACTION * rate_hz, (topic, rate_hz,
-                                                                          stats)
+        assert mean_hz < 1.1 * rate_hz, (topic, rate_hz, stats)
+        assert stats.get('min_window_hz', 0.0) >= WINDOW_RATE_FRACTION * rate_hz, (
+            topic, rate_hz, stats)
     assert rates['/diagnostics']['count'] > FLIGHT_S, rates['/diagnostics']
     for latched in ('mavlink/armed', 'mavlink/mode'):
         assert rates[namespace + latched]['count'] >= 2, (latched, rates[namespace + latched])

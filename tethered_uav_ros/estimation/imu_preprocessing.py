@@ -128,6 +128,9 @@ class ImuIngestConfig:
       ``1 / max_rate_hz`` to the previous accepted one is rejected (duplicate or burst); a gap
       longer than ``1 / min_rate_hz`` is counted and restarts a running calibration, but the
       sample after it is accepted, since rejecting it would only lengthen the gap.
+    - ``mag_min_rate_hz`` / ``mag_max_rate_hz``: the same band for the magnetometer, which
+      is usually slower than the IMU (PX4 publishes a new magnetometer sample with 20-100 Hz;
+      HIGHRES_IMU's ``fields_updated`` says which).
     - ``nominal_rate_hz``: sample rate used to turn noise densities into variances.
     - ``calibration_duration_s``: stationary time averaged for the gyro bias; 0 disables the
       calibration (bias taken as zero).
@@ -144,6 +147,7 @@ class ImuIngestConfig:
     min_rate_hz: float = 50.0
     max_rate_hz: float = 2000.0
     nominal_rate_hz: float = 250.0
+    mag_min_rate_hz: float = 5.0
     mag_max_rate_hz: float = 500.0
     calibration_duration_s: float = 2.0
     stationary_accel_tolerance_m_s2: float = 0.5
@@ -157,7 +161,7 @@ class ImuIngestConfig:
         _require(self.source_frame in SOURCE_FRAMES, 'source_frame', self.source_frame,
                  f'must be one of {list(SOURCE_FRAMES)}')
         for name in ('accel_range_m_s2', 'gyro_range_rad_s', 'mag_range_tesla', 'min_rate_hz',
-                     'max_rate_hz', 'nominal_rate_hz', 'mag_max_rate_hz',
+                     'max_rate_hz', 'nominal_rate_hz', 'mag_min_rate_hz', 'mag_max_rate_hz',
                      'stationary_accel_tolerance_m_s2', 'stationary_gyro_threshold_rad_s',
                      'gravity_m_s2'):
             value = getattr(self, name)
@@ -170,6 +174,8 @@ class ImuIngestConfig:
                      'must be finite and >= 0')
         _require(self.min_rate_hz < self.max_rate_hz, 'min_rate_hz', self.min_rate_hz,
                  f'must be < max_rate_hz={self.max_rate_hz!r}')
+        _require(self.mag_min_rate_hz < self.mag_max_rate_hz, 'mag_min_rate_hz',
+                 self.mag_min_rate_hz, f'must be < mag_max_rate_hz={self.mag_max_rate_hz!r}')
         _require(self.min_rate_hz <= self.nominal_rate_hz <= self.max_rate_hz,
                  'nominal_rate_hz', self.nominal_rate_hz,
                  f'must lie in [min_rate_hz, max_rate_hz]=[{self.min_rate_hz!r}, '
@@ -250,7 +256,7 @@ class ImuPreprocessor:
     def __init__(self, config: ImuIngestConfig) -> None:
         self.config = config
         self._imu_gate = _RateGate(config.max_rate_hz, config.min_rate_hz)
-        self._mag_gate = _RateGate(config.mag_max_rate_hz, config.min_rate_hz)
+        self._mag_gate = _RateGate(config.mag_max_rate_hz, config.mag_min_rate_hz)
         self.rejected: dict[str, int] = {cause.value: 0 for cause in IMU_REJECT_CAUSES}
         self.mag_rejected: dict[str, int] = {cause.value: 0 for cause in MAG_REJECT_CAUSES}
         self.accepted = 0

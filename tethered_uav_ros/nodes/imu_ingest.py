@@ -36,6 +36,8 @@ _CONFIG_PARAMETERS: dict[str, tuple[str, str, float, float]] = {
     'min_rate_hz': ('lowest expected IMU rate; longer gaps are counted', 'Hz', 0.1, 1.0e5),
     'max_rate_hz': ('highest expected IMU rate; closer samples are rejected', 'Hz', 0.1, 1.0e5),
     'nominal_rate_hz': ('IMU rate used for the noise variances', 'Hz', 0.1, 1.0e5),
+    'mag_min_rate_hz': ('lowest expected magnetometer rate; longer gaps are counted', 'Hz',
+                        0.1, 1.0e5),
     'mag_max_rate_hz': ('highest expected magnetometer rate', 'Hz', 0.1, 1.0e5),
     'calibration_duration_s': ('stationary time averaged for the gyro bias (0 disables)', 's',
                                0.0, 600.0),

@@ -57,6 +57,7 @@ TOPICS = {
     'odom': 'vehicle/odom',
     'truth_odom': 'sim/truth/vehicle_odom',
     'cmd': 'cmd/body_rate_thrust',
+    'armed': 'mavlink/armed',
 }
 
 
@@ -117,6 +118,8 @@ def _extract(msgtype: str, msg: Any) -> dict[str, Any]:
         p = msg.pose.pose.position
         row['quat_wxyz'] = np.array([q.w, q.x, q.y, q.z], dtype=float)
         row['position'] = np.array([p.x, p.y, p.z], dtype=float)
+    elif msgtype == 'std_msgs/msg/Bool':
+        row['data'] = float(msg.data)
     return row
 
 
@@ -301,15 +304,25 @@ def _tracking(topics: Mapping[str, TopicData], result: Analysis) -> None:
 
 
 def flight_window(topics: Mapping[str, TopicData]) -> tuple[float, float] | None:
-    """Stamps [s] of the first and last ``controller/reference``: while the controller flew.
+    """Times [s] while the controller flew: ``controller/reference`` after the arming.
 
-    Outside it the estimator still runs (on a held vehicle before arming, on a falling one
-    after the disarm at the end of a mission), and its errors there say nothing about flight.
+    From the first reference at or after the first ``mavlink/armed`` true (any reference
+    when the bag has no armed state) to the last reference. Outside it the estimator still
+    runs (on a held vehicle before arming, on a falling one after the disarm at the end of a
+    mission) and the controller may pause (a pre-arm hold), so errors and rates there say
+    nothing about the flight.
     """
     reference = find_topic(topics, TOPICS['reference'])
     if reference is None or len(reference.rows) < 2:
         return None
     t = reference.times_s()
+    armed = find_topic(topics, TOPICS['armed'])
+    if armed is not None and armed.has('data'):
+        armed_at = armed.times_s()[armed.values('data') > 0.5]
+        if armed_at.size:
+            t = t[t >= armed_at.min()]
+            if t.size < 2:
+                return None
     return float(t.min()), float(t.max())
 
 
@@ -394,6 +407,15 @@ def _latency(topics: Mapping[str, TopicData], result: Analysis) -> None:
 def _rates(topics: Mapping[str, TopicData], result: Analysis) -> None:
     result.summary['rates'] = {name: rate_stats(data.bag_ns)
                                for name, data in sorted(topics.items())}
+    window = flight_window(topics)
+    if window is None:
+        return
+    # The same statistics over the flight window (receive times; the window's bounds are
+    # stamps, which lead them by the latency, negligible against 1 s rate windows).
+    lo, hi = int(window[0] * 1e9), int(window[1] * 1e9)
+    result.summary['flight_rates'] = {
+        name: rate_stats([ns for ns in data.bag_ns if lo <= ns <= hi])
+        for name, data in sorted(topics.items())}
 
 
 def analyze(topics: Mapping[str, TopicData]) -> Analysis:
@@ -540,11 +562,17 @@ def summary_markdown(summary: Mapping[str, Any], plots: Sequence[str]) -> str:
                 _fmt(stats.get(k, math.nan)) for k in ('p50_ms', 'p90_ms', 'p99_ms', 'max_ms'))
                 + ' |')
         lines.append('')
-    lines += ['## Message rates', '', '| topic | count | mean [Hz] | min over 1 s [Hz] |',
-              '|---|---|---|---|']
+    flight = summary.get('flight_rates', {})
+    lines += ['## Message rates', '', 'Whole bag, and in flight (from the arming to the last '
+              'controller/reference).', '',
+              '| topic | count | mean [Hz] | min over 1 s [Hz] | in flight: mean [Hz] | '
+              'min over 1 s [Hz] |', '|---|---|---|---|---|---|']
     for topic, stats in summary['rates'].items():
+        during = flight.get(topic, {})
         lines.append(f"| {topic} | {stats['count']} | {_fmt(stats.get('mean_hz', math.nan))} | "
-                     f"{_fmt(stats.get('min_window_hz', math.nan))} |")
+                     f"{_fmt(stats.get('min_window_hz', math.nan))} | "
+                     f"{_fmt(during.get('mean_hz', math.nan))} | "
+                     f"{_fmt(during.get('min_window_hz', math.nan))} |")
     lines.append('')
     if summary['notes']:
         lines += ['## Skipped', ''] + [f'- {note}' for note in summary['notes']] + ['']
@@ -589,6 +617,13 @@ def short_summary(summary: Mapping[str, Any]) -> str:
         if stats.get('n'):
             lines.append(f"latency {key}: p50 {_fmt(stats['p50_ms'])} ms, "
                          f"p99 {_fmt(stats['p99_ms'])} ms, max {_fmt(stats['max_ms'])} ms")
+    rates = summary.get('flight_rates') or summary.get('rates', {})
+    if rates:
+        where = 'in flight' if 'flight_rates' in summary else 'whole bag'
+        # One line, names without the namespace (the report has the table).
+        lines.append(f'rates [Hz] {where}: ' + ', '.join(
+            f"{name.split('/', 2)[-1] if name.count('/') >= 2 else name.lstrip('/')} "
+            f"{stats['mean_hz']:.3g}" for name, stats in rates.items() if 'mean_hz' in stats))
     lines += [f'skipped: {note}' for note in summary['notes']]
     return '\n'.join(lines)
 
