@@ -85,3 +85,24 @@ def test_broken_file_makes_each_node_exit_2(node, block, name, value, rule, isol
     output = process.output()
     assert code == 2, f'{node}: exit code {code}: {output[-1500:]}'
     assert name in output and str(value) in output and rule in output, output
+
+
+@pytest.mark.parametrize('node', ['sim', 'gimbal_driver'])
+def test_misspelled_parameter_makes_the_node_exit_2_naming_it(node, isolated_ros_env,
+                                                              tmp_path):
+    """ROS ignores a parameter no node declares; ours refuse it (a typo would otherwise leave
+    the default in force silently, as ``autopilot_divider`` once was). The shared ``/**``
+    system block stays allowed for every node (the first test starts them all with it)."""
+    document = yaml.safe_load(config_path('cable').read_text())
+    block = document.setdefault(f'/**/{node}', {}).setdefault('ros__parameters', {})
+    block['expected_rate_hzz'] = 100.0
+    typo = tmp_path / 'typo_cable.yaml'
+    typo.write_text(yaml.safe_dump(document))
+    process = NodeProcess(node, isolated_ros_env, tmp_path, ['--params-file', str(typo)])
+    code = process.wait(STARTUP_TIMEOUT_S)
+    if code is None:
+        process.stop()
+        pytest.fail(f'{node} kept running with the unknown parameter expected_rate_hzz')
+    output = process.output()
+    assert code == 2, f'{node}: exit code {code}: {output[-1500:]}'
+    assert 'unknown parameter' in output and 'expected_rate_hzz' in output, output

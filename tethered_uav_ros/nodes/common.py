@@ -434,6 +434,23 @@ def node_usage(name: str, node_factory: Callable, description: str | None = None
                    'the rule.')
 
 
+#: Parameter prefixes a node may receive without declaring them: rclpy's own QoS overrides.
+_FOREIGN_PARAMETER_PREFIXES = ('qos_overrides.',)
+
+
+def undeclared_parameters(node: Node) -> list[str]:
+    """Names given to ``node`` (params file, ``-p``) that it did not declare, sorted.
+
+    ROS ignores them silently, so a misspelled name leaves the default in force without a
+    word. The shared system parameters (``/**`` block: gravity, vehicle, link, actuator) are
+    exempt: every node receives them, and only the nodes that model the system declare them.
+    """
+    given = getattr(node, '_parameter_overrides', {})
+    return sorted(name for name in given
+                  if not node.has_parameter(name) and name not in SYSTEM_PARAMETERS
+                  and not name.startswith(_FOREIGN_PARAMETER_PREFIXES))
+
+
 def run_node(node_factory: Callable[[], Node], args: Sequence[str] | None = None, *,
              node_name: str | None = None, description: str | None = None,
              parameters: Iterable['ParameterSpec'] = ()) -> None:
@@ -457,6 +474,15 @@ def run_node(node_factory: Callable[[], Node], args: Sequence[str] | None = None
             ValueError) as exc:
         rclpy.logging.get_logger(name).fatal(
             f'{name}: invalid parameter {exc}. Fix it in the params file.')
+        rclpy.try_shutdown()
+        sys.exit(EXIT_INVALID_PARAMETER)
+    unknown = undeclared_parameters(node)
+    if unknown:
+        rclpy.logging.get_logger(name).fatal(
+            f'{name}: unknown parameter(s) {", ".join(unknown)} in the params file: this node '
+            f'does not declare them (a typo, or a block meant for another node?). Run '
+            f'`{name} --help` for its parameters and fix the file.')
+        node.destroy_node()
         rclpy.try_shutdown()
         sys.exit(EXIT_INVALID_PARAMETER)
     try:
