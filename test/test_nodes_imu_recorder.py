@@ -167,6 +167,24 @@ def test_device_thread_steps_survives_errors_and_stops(probe):
     assert calls['n'] == ended_at
 
 
+def test_device_thread_wait_ends_at_stop(probe):
+    waits = []
+
+    def step() -> None:
+        started = time.monotonic()
+        stopped = loop.wait(30.0)
+        waits.append((stopped, time.monotonic() - started))
+
+    loop = DeviceThread(probe.node, 'device', step)
+    assert not loop.wait(0.0)
+    loop.start()
+    time.sleep(0.1)
+    loop.stop()
+    assert not loop.running
+    # The 30 s wait ended with the stop (bound: a loaded machine's scheduling, not 30 s).
+    assert waits and waits[-1][0] and waits[-1][1] < 5.0
+
+
 def test_device_thread_rejects_a_negative_error_pause(probe):
     with pytest.raises(ValueError, match='error_pause_s'):
         DeviceThread(probe.node, 'device', lambda: None, error_pause_s=-1.0)

@@ -399,6 +399,13 @@ class DeviceThread:
         """:meth:`stop` was called (a blocking ``step`` may check this to return early)."""
         return self._stop.is_set()
 
+    def wait(self, timeout_s: float) -> bool:
+        """Sleep up to ``timeout_s`` [s] inside ``step``; :meth:`stop` ends it at once.
+
+        Returns :attr:`stopping` (True: return from ``step`` without new device work).
+        """
+        return self._stop.wait(max(0.0, timeout_s))
+
     def _run(self) -> None:
         while not self._stop.is_set() and self._node.context.ok():
             try:

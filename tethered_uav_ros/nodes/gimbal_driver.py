@@ -29,7 +29,6 @@ to :class:`GimbalLineParser` and publishes every accepted line at once, from tha
 from __future__ import annotations
 
 import select
-import threading
 import time
 from typing import Any, Mapping
 
@@ -152,8 +151,6 @@ class GimbalDriverNode(Node):
         self._last_status = 0
         self._last_valid = True
         self._reported_problems = 0
-        # Set by destroy_node so that a reconnection wait ends at once.
-        self._wake = threading.Event()
 
         self._publisher = self.create_publisher(JointState, 'gimbal/joint_state', SENSOR)
         self.device = DeviceThread(self, 'port', self._step)
@@ -168,7 +165,7 @@ class GimbalDriverNode(Node):
 
     def _step(self) -> None:
         """One wait on the port and what it delivered; or one reconnection attempt."""
-        if self._wake.is_set():
+        if self.device.stopping:
             # destroy_node is stopping the thread: no new connection.
             return
         port = self._port
@@ -198,7 +195,7 @@ class GimbalDriverNode(Node):
         with self._lock:
             wait_s = self._backoff.next_attempt_s - now_s
         if wait_s > 0.0:
-            self._wake.wait(wait_s)
+            self.device.wait(wait_s)
             return
         url = self.params['port_url']
         try:
@@ -330,7 +327,6 @@ class GimbalDriverNode(Node):
 
     def destroy_node(self) -> None:
         """Stop the device thread, close the port, then destroy the node."""
-        self._wake.set()
         self.device.stop(self.params['read_timeout_s'] + STOP_MARGIN_S)
         with self._lock:
             port, self._port = self._port, None

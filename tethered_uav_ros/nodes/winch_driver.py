@@ -38,7 +38,6 @@ from __future__ import annotations
 
 import math
 import socket
-import threading
 import time
 from typing import Any, Mapping
 
@@ -320,8 +319,6 @@ class WinchDriverNode(Node):
         self._period_s = 1.0 / p['feedback_rate_hz']
         # Set again when a connection is made: its first cycle runs at once.
         self._deadline_s = time.monotonic()
-        # Set by destroy_node so that a deadline or reconnection wait ends at once.
-        self._wake = threading.Event()
 
         self._port: SerialLike | None = None
         self._client: ODriveAsciiClient | None = None
@@ -396,14 +393,14 @@ class WinchDriverNode(Node):
 
     def _step(self) -> None:
         """Sleep until the next deadline and run one cycle; or one reconnection attempt."""
-        if self._wake.is_set():
+        if self.device.stopping:
             # destroy_node is stopping the thread: no new connection or request.
             return
         if self._client is None:
             self._reconnect()
             return
         wait_s = self._deadline_s - time.monotonic()
-        if wait_s > 0.0 and self._wake.wait(wait_s):
+        if wait_s > 0.0 and self.device.wait(wait_s):
             return
         now_s = time.monotonic()
         self._deadline_s = next_deadline_s(self._deadline_s, self._period_s, now_s)
@@ -418,7 +415,7 @@ class WinchDriverNode(Node):
         with self._lock:
             wait_s = self._backoff.next_attempt_s - now_s
         if wait_s > 0.0:
-            self._wake.wait(wait_s)
+            self.device.wait(wait_s)
             return
         self._connect(now_s)
         self._deadline_s = time.monotonic()
@@ -649,7 +646,6 @@ class WinchDriverNode(Node):
 
         The torque is zeroed and the axis idled (active mode) only if the thread has ended.
         """
-        self._wake.set()
         self.device.stop(self._stop_wait_s())
         with self._lock:
             client, port = self._client, self._port
