@@ -33,11 +33,13 @@ RUN_TIMEOUT_S = 240.0
 # mission: the reference is rebased on the estimate and ramps in, then follows a +-2 N
 # tension profile and a figure-eight relative to the moving platform. Measured on the
 # 2-core machine in six flights (closing note of issue 6): RMS link_length 0.017-0.06 m,
-# elevation 0.018-0.035 rad, azimuth 0.015-0.045 rad, link force 0.07-0.2 N. The bounds are
-# about 2.5x the worst of those, so a diverging or oscillating flight (RMS of metres and
-# radians) fails while the run-to-run spread of a real-time stack on 2 cores passes.
+# elevation 0.012-0.035 rad, azimuth 0.007-0.045 rad, link force 0.07-0.2 N, except for two
+# flights of ten where the cable snatched taut just after the release (two samples of 6-12 N
+# within 0.05 s: 0.55 N RMS over the flight). The bounds are about 2x the worst of those, so
+# a diverging or oscillating flight (RMS of metres, radians and 5-8 N) fails while the
+# run-to-run spread of a real-time stack on 2 cores passes.
 TRACKING_RMS_BOUNDS = {'link_length': 0.15, 'elevation': 0.08, 'azimuth': 0.10,
-                       'link_force': 0.5}
+                       'link_force': 1.0}
 # Estimator errors (estimate - truth), measured 0.004-0.012 m, 0.003-0.004 rad,
 # 0.0005-0.002 rad and an attitude of 0.012-0.03 rad; bounds 2.5x the worst.
 ESTIMATION_RMS_BOUNDS = {'position.link_length': 0.03, 'position.elevation': 0.01,
