@@ -269,7 +269,7 @@ def test_estimator_hover_malformed_stale_and_sigint(probe, processes, isolated_r
     feeder.imu_enabled = True
     assert probe.spin_until(lambda: len(tether) > count, WAIT_S, feeder.paced)
 
-    assert node.stop(timeout_s=EXIT_TIMEOUT_S) == 0
+    assert node.stop(timeout_s=EXIT_TIMEOUT_S) == 0, node.stderr()[-3000:]
 
 
 def test_controller_engage_commands_references_and_stale_hold(probe, processes,
@@ -349,7 +349,7 @@ def test_controller_engage_commands_references_and_stale_hold(probe, processes,
     result = probe.call(engage, SetBool.Request(data=False), feeder.paced)
     assert result.success
 
-    assert node.stop(timeout_s=EXIT_TIMEOUT_S) == 0
+    assert node.stop(timeout_s=EXIT_TIMEOUT_S) == 0, node.stderr()[-3000:]
 
 
 def test_estimator_publishes_on_imu_samples_at_publish_rate(probe, processes,
@@ -403,7 +403,7 @@ def test_estimator_publishes_on_imu_samples_at_publish_rate(probe, processes,
     # SIGINT while messages are still being taken can end rclpy with an error (exit 1, a
     # shutdown race outside the node's code): let the last ones drain first.
     probe.spin_until(lambda: False, 0.3)
-    assert node.stop(timeout_s=EXIT_TIMEOUT_S) == 0
+    assert node.stop(timeout_s=EXIT_TIMEOUT_S) == 0, node.stderr()[-3000:]
 
 
 def test_controller_steps_on_estimates_at_most_at_rate_hz(probe, processes,
@@ -475,7 +475,7 @@ def test_controller_steps_on_estimates_at_most_at_rate_hz(probe, processes,
     # SIGINT while messages are still being taken can end rclpy with an error (exit 1, a
     # shutdown race outside the node's code): let the last ones drain first.
     probe.spin_until(lambda: False, 0.3)
-    assert node.stop(timeout_s=EXIT_TIMEOUT_S) == 0
+    assert node.stop(timeout_s=EXIT_TIMEOUT_S) == 0, node.stderr()[-3000:]
 
 
 def test_broken_params_exit_2_naming_parameter_value_and_rule(isolated_ros_env, processes,

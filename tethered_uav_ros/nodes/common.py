@@ -441,6 +441,20 @@ def node_usage(name: str, node_factory: Callable, description: str | None = None
                    'the rule.')
 
 
+#: Longest wait [s] for rclpy's shutdown to complete after an error raised during it.
+SHUTDOWN_RACE_WAIT_S = 0.5
+
+
+def _shutting_down(wait_s: float) -> bool:
+    """Whether the default context shuts down within ``wait_s`` [s]."""
+    deadline = time.monotonic() + wait_s
+    while rclpy.ok():
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(0.01)
+    return True
+
+
 #: Parameter prefixes a node may receive without declaring them: rclpy's own QoS overrides.
 _FOREIGN_PARAMETER_PREFIXES = ('qos_overrides.',)
 
@@ -499,9 +513,11 @@ def run_node(node_factory: Callable[[], Node], args: Sequence[str] | None = None
         pass
     except RuntimeError:
         # A SIGINT that lands while the executor takes a message makes rclpy raise a plain
-        # RuntimeError from the shut-down context (seen with several sensor streams); that
-        # is still the requested shutdown, so it ends with exit code 0.
-        if rclpy.ok():
+        # RuntimeError ("Unable to convert call argument") from the context being shut down
+        # (seen with several sensor streams); that is still the requested shutdown, so it
+        # ends with exit code 0. The signal handler may not have finished shutting the
+        # context down when the error surfaces (seen on a loaded machine), hence the wait.
+        if not _shutting_down(SHUTDOWN_RACE_WAIT_S):
             raise
     finally:
         node.destroy_node()
