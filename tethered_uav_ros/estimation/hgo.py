@@ -377,10 +377,8 @@ class GeneralObserver:
         self.attitude = ComplementaryAttitudeFilter(cfg.attitude)
         self._field_w = np.array(cfg.magnetic_field_enu_t)
         self._platform = PlatformState.static()
-        self._thrust_n = 0.0
-        self._thrust_rate_n_s = 0.0
-        self._winch_force_n = 0.0
-        #: ``(t_s, f_R, taubar_W)`` of the recent ``set_inputs`` calls, oldest first.
+        #: ``(t_s, f_R, taubar_W)`` of the recent ``set_inputs`` calls, oldest first: the one
+        #: record of the inputs (``f_R'`` is not used by this observer's model).
         self._input_history: deque[tuple[float, float, float]] = deque(
             maxlen=_INPUT_HISTORY_LENGTH)
         self._times = dict.fromkeys(('imu_s', 'link_length_s', 'gimbal_s', 'inputs_s',
@@ -419,8 +417,7 @@ class GeneralObserver:
         values = (float(thrust_n), float(thrust_rate_n_s), float(winch_force_n), float(t_s))
         if not all(math.isfinite(v) for v in values):
             raise ValueError(f'GeneralObserver.set_inputs{values!r}: must be finite')
-        self._thrust_n, self._thrust_rate_n_s, self._winch_force_n, self._times['inputs_s'] = (
-            values)
+        self._times['inputs_s'] = values[3]
         if self._input_history and values[3] < self._input_history[-1][0]:
             # Out of order (an older command arriving late): the history stays sorted.
             return
@@ -540,10 +537,13 @@ class GeneralObserver:
             return np.zeros(3), 0.0
 
     def _inputs_at(self, t_s: float) -> tuple[float, float]:
-        """``(f_R, taubar_W)`` acting at ``t_s`` (``input_delay_s``); the oldest if none."""
+        """``(f_R, taubar_W)`` acting at ``t_s`` (``input_delay_s``); the oldest if none.
+
+        Zero before the first ``set_inputs`` (``update_imu`` corrects nothing until then).
+        """
         history = self._input_history
         if not history:
-            return self._thrust_n, self._winch_force_n
+            return 0.0, 0.0
         t_acting = t_s - self.config.input_delay_s
         # Newest first: the wanted entry is normally among the last few.
         for t_set, thrust_n, winch_force_n in reversed(history):
