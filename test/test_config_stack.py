@@ -70,20 +70,27 @@ def set_dotted(tree: dict, dotted: str, value) -> None:
     tree[leaf] = value
 
 
-@pytest.mark.parametrize('node, block, name, value, rule', BROKEN, ids=[b[0] for b in BROKEN])
-def test_broken_file_makes_each_node_exit_2(node, block, name, value, rule, isolated_ros_env,
-                                            tmp_path):
+def exit_output_of(node: str, block: str, name: str, value, env, tmp_path) -> str:
+    """config/cable.yaml with ``name: value`` set in ``block``: the node must exit 2 at start;
+    returns its output (the FATAL line)."""
     document = yaml.safe_load(config_path('cable').read_text())
     set_dotted(document.setdefault(block, {}).setdefault('ros__parameters', {}), name, value)
-    broken = tmp_path / 'broken_cable.yaml'
-    broken.write_text(yaml.safe_dump(document))
-    process = NodeProcess(node, isolated_ros_env, tmp_path, ['--params-file', str(broken)])
+    edited = tmp_path / 'edited_cable.yaml'
+    edited.write_text(yaml.safe_dump(document))
+    process = NodeProcess(node, env, tmp_path, ['--params-file', str(edited)])
     code = process.wait(STARTUP_TIMEOUT_S)
     if code is None:
         process.stop()
         pytest.fail(f'{node} kept running with {name} = {value!r}')
     output = process.output()
     assert code == 2, f'{node}: exit code {code}: {output[-1500:]}'
+    return output
+
+
+@pytest.mark.parametrize('node, block, name, value, rule', BROKEN, ids=[b[0] for b in BROKEN])
+def test_broken_file_makes_each_node_exit_2(node, block, name, value, rule, isolated_ros_env,
+                                            tmp_path):
+    output = exit_output_of(node, block, name, value, isolated_ros_env, tmp_path)
     assert name in output and str(value) in output and rule in output, output
 
 
@@ -93,16 +100,6 @@ def test_misspelled_parameter_makes_the_node_exit_2_naming_it(node, isolated_ros
     """ROS ignores a parameter no node declares; ours refuse it (a typo would otherwise leave
     the default in force silently, as ``autopilot_divider`` once was). The shared ``/**``
     system block stays allowed for every node (the first test starts them all with it)."""
-    document = yaml.safe_load(config_path('cable').read_text())
-    block = document.setdefault(f'/**/{node}', {}).setdefault('ros__parameters', {})
-    block['expected_rate_hzz'] = 100.0
-    typo = tmp_path / 'typo_cable.yaml'
-    typo.write_text(yaml.safe_dump(document))
-    process = NodeProcess(node, isolated_ros_env, tmp_path, ['--params-file', str(typo)])
-    code = process.wait(STARTUP_TIMEOUT_S)
-    if code is None:
-        process.stop()
-        pytest.fail(f'{node} kept running with the unknown parameter expected_rate_hzz')
-    output = process.output()
-    assert code == 2, f'{node}: exit code {code}: {output[-1500:]}'
+    output = exit_output_of(node, f'/**/{node}', 'expected_rate_hzz', 100.0, isolated_ros_env,
+                            tmp_path)
     assert 'unknown parameter' in output and 'expected_rate_hzz' in output, output
