@@ -44,10 +44,11 @@ from tethered_uav_ros.core.params import (ACTUATOR_MODES, LINK_TYPES, STANDARD_G
 
 #: Sensor streams: keep-last 5, best effort, volatile (a late or lost sample is not resent).
 SENSOR: QoSProfile = qos_profile_sensor_data
-#: Sensor streams a node must not lose when it is briefly late (the estimator's inputs, the
-#: recorder): best effort and volatile like :data:`SENSOR`, with a deeper queue (depth 50:
-#: 0.5 s of a 100 Hz stream). Depth does not enter QoS compatibility, so these subscribers
-#: match every :data:`SENSOR` publisher.
+#: Sensor streams a node must not lose when it is briefly late and that it does not act on in
+#: real time (the recorder): best effort and volatile like :data:`SENSOR`, with a deeper queue
+#: (depth 50: 0.5 s of a 100 Hz stream). Depth does not enter QoS compatibility, so these
+#: subscribers match every :data:`SENSOR` publisher. Not for a real-time consumer: the
+#: estimator with it worked through stale backlogs and a SITL flight diverged.
 SENSOR_BUFFERED = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50,
                              reliability=ReliabilityPolicy.BEST_EFFORT,
                              durability=DurabilityPolicy.VOLATILE)
