@@ -327,3 +327,16 @@ def test_estimation_statistics_cover_the_flight_window_only():
     result = analyze_bag.analyze({d.name: d for d in (truth, estimate)})
     assert result.summary['estimation']['position.link_length']['max_abs'] == pytest.approx(1.0)
     assert any('whole bag' in note for note in result.notes)
+
+
+def test_armed_state_is_read_from_the_bag(tmp_path):
+    """mavlink/armed (std_msgs/Bool, no header: bag time) read back from a real bag."""
+    bag = tmp_path / 'armed'
+    with Writer(bag, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        conn = writer.add_connection(NS + 'mavlink/armed', 'std_msgs/msg/Bool', typestore=TS)
+        for t_ns, value in ((T0_NS, False), (T0_NS + 2_000_000_000, True)):
+            msg = TS.types['std_msgs/msg/Bool'](data=value)
+            writer.write(conn, t_ns, TS.serialize_cdr(msg, msg.__msgtype__))
+    armed = analyze_bag.read_bag(bag)[NS + 'mavlink/armed']
+    assert armed.values('data').tolist() == [0.0, 1.0]
+    assert armed.times_s().tolist() == pytest.approx([T0_NS * 1e-9, T0_NS * 1e-9 + 2.0])

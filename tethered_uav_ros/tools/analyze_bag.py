@@ -137,7 +137,7 @@ def read_bag(bag_dir: Path) -> dict[str, TopicData]:
             data = topics[connection.topic]
             data.bag_ns.append(int(bag_ns))
             if connection.msgtype in ('sensor_msgs/msg/JointState', 'nav_msgs/msg/Odometry',
-                                      'geometry_msgs/msg/TwistStamped'):
+                                      'geometry_msgs/msg/TwistStamped', 'std_msgs/msg/Bool'):
                 msg = typestore.deserialize_cdr(raw, connection.msgtype)
                 data.stamp_ns.append(_stamp_ns(msg))
                 data.rows.append(_extract(connection.msgtype, msg))
