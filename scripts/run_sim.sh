@@ -7,6 +7,9 @@
 #   CONFIG         config/<CONFIG>.yaml (default: cable).
 #   --duration S   seconds of flight after arming (default: 30).
 #   --run-dir DIR  logs, bag and report go here (default: runs/<date>-<time>-<CONFIG>).
+#   --ports free   the simulator and the drivers use free ports picked for this run (written
+#                  to DIR/ports.yaml) instead of the config's fixed SITL ports, so several
+#                  flights can run side by side on one machine (each in its own ROS_DOMAIN_ID).
 #   --sitl         accepted for compatibility: the software-in-the-loop flight is the default.
 #
 # The software-in-the-loop flight (the main job): the simulator node emulates the PX4
@@ -50,10 +53,15 @@ if [[ "${1:-}" == --in-process ]]; then
 fi
 DURATION_S=30
 RUN_DIR=""
+PORTS=config
 while [[ $# -gt 0 ]]; do
     case "$1" in
         --duration) DURATION_S=$2; shift 2 ;;
         --run-dir) RUN_DIR=$2; shift 2 ;;
+        --ports)
+            [[ "${2:-}" == free || "${2:-}" == config ]] \
+                || { echo "run_sim.sh: --ports takes 'free' or 'config'" >&2; exit 2; }
+            PORTS=$2; shift 2 ;;
         --sitl) shift ;;
         *) echo "run_sim.sh: unknown argument '$1' (see --help)" >&2; exit 2 ;;
     esac
@@ -74,8 +82,46 @@ TOPICS=(tether/state vehicle/odom sim/truth/tether_state sim/truth/vehicle_odom
         cmd/body_rate_thrust cmd/wrench winch/command winch/joint_state gimbal/joint_state
         imu/data platform/odom mavlink/armed mavlink/mode /diagnostics)
 
+PORT_PARAMS=()
+if [[ $PORTS == free ]]; then
+    # Ports the kernel hands out now (bound to 127.0.0.1, then released): a later bind can in
+    # principle lose the race to another program, which the simulator then reports at start.
+    "$PYTHON" - "$RUN_DIR/ports.yaml" <<'PORTS_PY'
+import socket
+import sys
+
+
+def free(kind):
+    with socket.socket(socket.AF_INET, kind) as sock:
+        sock.bind(('127.0.0.1', 0))
+        return sock.getsockname()[1]
+
+
+winch, gimbal = free(socket.SOCK_STREAM), free(socket.SOCK_STREAM)
+listen, remote = free(socket.SOCK_DGRAM), free(socket.SOCK_DGRAM)
+with open(sys.argv[1], 'w') as out:
+    out.write(f'''# Free ports picked by run_sim.sh --ports free for this run.
+/**/sim:
+  ros__parameters:
+    winch: {{port: {winch}}}
+    gimbal: {{port: {gimbal}}}
+    px4: {{listen_port: {listen}, remote_port: {remote}}}
+/**/mavlink_bridge:
+  ros__parameters:
+    connection_url: udpin:127.0.0.1:{remote}
+/**/winch_driver:
+  ros__parameters:
+    port_url: socket://127.0.0.1:{winch}
+/**/gimbal_driver:
+  ros__parameters:
+    port_url: socket://127.0.0.1:{gimbal}
+''')
+PORTS_PY
+    PORT_PARAMS=(--params "$RUN_DIR/ports.yaml")
+fi
+
 echo "run_sim.sh: $CONFIG, ${DURATION_S} s of flight, ROS_DOMAIN_ID=$ROS_DOMAIN_ID, run in $RUN_DIR"
-"$ROOT/scripts/launch_stack.sh" "$CONFIG" --run-dir "$RUN_DIR" --no-setup \
+"$ROOT/scripts/launch_stack.sh" "$CONFIG" --run-dir "$RUN_DIR" --no-setup "${PORT_PARAMS[@]}" \
     --record "${TOPICS[@]}" > "$RUN_DIR/launch.log" 2>&1 &
 LAUNCHER=$!
 

@@ -8,8 +8,8 @@ moving platform, disarm), the bag recorder, and the offline analysis of that bag
 assertions read the analysis' ``summary.json`` (tracking and link force against the
 simulator's ground truth, estimator errors, message rates) and the bag itself.
 
-The flights use fixed ports (the simulator's SITL ports), so they run one after the other;
-the session's ROS domain keeps them apart from other stacks.
+The flights use free ports (``--ports free``) and the session's ROS domain, so they keep out
+of the way of a stack running beside the suite.
 """
 
 import json
@@ -88,7 +88,7 @@ def flights(tmp_path_factory, ros_domain_id):
             run_dir = tmp_path_factory.mktemp(f'sitl_{config_name}')
             proc = subprocess.run(
                 ['bash', str(RUN_SIM), config_name, '--duration', str(FLIGHT_S), '--run-dir',
-                 str(run_dir)],
+                 str(run_dir), '--ports', 'free'],
                 cwd=REPO_ROOT, env=ros_subprocess_env(ros_domain_id), capture_output=True,
                 text=True, timeout=RUN_TIMEOUT_S)
             summary_path = run_dir / 'report' / 'summary.json'
