@@ -3,7 +3,7 @@
 Builds :class:`~tethered_uav_ros.sim.hil.HilSimulator` as the ``sim`` node does for a params
 file (``config/cable.yaml`` by default: ship platform, compliant cable, ``dt_s`` 0.002; the
 node's parameter names and defaults), flies it through a real
-:class:`~tethered_uav_ros.protocols.mavlink_bridge_core.MavlinkBridgeCore` on 127.0.0.1 (free
+:class:`~tethered_uav_ros.drivers.mavlink_bridge.MavlinkBridgeCore` on 127.0.0.1 (free
 ports) clocked on *simulated* time (so the run is as fast as the CPU allows and the same on
 any machine): link up, offboard, arm, spin-up and release, then a hover command streamed at
 50 Hz. It times ``step()`` while the vehicle is held before arming, and in that flying state:
@@ -30,16 +30,17 @@ import socket
 import statistics
 import time
 from collections import defaultdict
+from dataclasses import replace
 from typing import Any, Callable
 
 import numpy as np
 
 from tethered_uav_ros.core.params import config_path, load_parameter_file, system_params_from_dict
+from tethered_uav_ros.core.specs import build
+from tethered_uav_ros.drivers.mavlink_bridge import BridgeConfig, MavlinkBridgeCore
 from tethered_uav_ros.protocols import mavlink_px4 as px4
-from tethered_uav_ros.protocols.gimbal_board import GimbalCalibration
-from tethered_uav_ros.protocols.mavlink_bridge_core import BridgeConfig, MavlinkBridgeCore
-from tethered_uav_ros.sim.hil import (GimbalSettings, HilConfig, HilSimulator, ImuSettings,
-                                      PlatformSpec, WinchSettings)
+from tethered_uav_ros.sim.hil import HilConfig, HilSimulator
+from tethered_uav_ros.sim.hil import hil_config as sim_hil_config
 
 #: The bridge's setpoint stream and poll period [s of simulated time] (the controller's 50 Hz).
 BRIDGE_PERIOD_S = 0.02
@@ -54,61 +55,14 @@ def free_udp_port() -> int:
 
 
 def hil_config(flat: dict, listen_port: int, remote_port: int) -> HilConfig:
-    """The ``HilConfig`` of ``SimNode._declare_config`` for the params ``flat`` (dotted keys).
+    """The ``HilConfig`` the ``sim`` node builds for the params ``flat`` (dotted keys).
 
-    Same parameter names and defaults as the node; only the ports are free ones here.
+    Same parameter names, defaults and rules as the node (``sim.hil.hil_config`` over the
+    specs); only the ports are free ones here, and the autopilot runs on simulated time.
     """
-    def p(name: str, default: Any) -> Any:
-        return flat.get(name, default)
-
-    def axis(prefix: str) -> GimbalCalibration:
-        return GimbalCalibration(zero_offset_counts=p(f'{prefix}.zero_offset_counts', 0),
-                                 direction=p(f'{prefix}.direction', 1),
-                                 counts_per_rev=p(f'{prefix}.counts_per_rev', 4096))
-
-    platform = PlatformSpec(
-        kind=p('platform.kind', 'static'), position_w=tuple(p('platform.position', [0.0] * 3)),
-        yaw_rad=p('platform.yaw', 0.0), velocity_w=tuple(p('platform.velocity', [0.0] * 3)),
-        circle_radius_m=p('platform.circle_radius', 2.0),
-        circle_rate_rad_s=p('platform.circle_rate', 0.2),
-        circle_heading=p('platform.circle_heading', 'tangent'),
-        heave_amplitude_m=p('platform.heave_amplitude', 0.0),
-        heave_frequency_rad_s=p('platform.heave_frequency', 0.0),
-        roll_amplitude_rad=p('platform.roll_amplitude', 0.0),
-        roll_frequency_rad_s=p('platform.roll_frequency', 0.0),
-        pitch_amplitude_rad=p('platform.pitch_amplitude', 0.0),
-        pitch_frequency_rad_s=p('platform.pitch_frequency', 0.0),
-        forward_speed_m_s=p('platform.forward_speed', 0.0),
-        yaw_rate_rad_s=p('platform.yaw_rate', 0.0))
-    imu = ImuSettings(
-        rate_hz=p('imu.rate_hz', 200.0),
-        accel_noise_density_m_s2_rt_hz=p('imu.accel_noise_density', 2.0e-3),
-        accel_bias_flu_m_s2=tuple(p('imu.accel_bias', [0.0] * 3)),
-        accel_bias_random_walk_m_s3_rt_hz=p('imu.accel_bias_random_walk', 1.0e-4),
-        gyro_noise_density_rad_s_rt_hz=p('imu.gyro_noise_density', 1.0e-4),
-        gyro_bias_flu_rad_s=tuple(p('imu.gyro_bias', [0.0] * 3)),
-        gyro_bias_random_walk_rad_s2_rt_hz=p('imu.gyro_bias_random_walk', 1.0e-5),
-        mag_noise_density_t_rt_hz=p('imu.mag_noise_density', 1.0e-8))
-    winch = WinchSettings(direction=p('winch.direction', 1), zero_turns=p('winch.zero_turns', 0.0),
-                          length_at_zero_m=p('winch.length_at_zero_m', 0.0),
-                          gear_ratio=p('winch.gear_ratio', 1.0), axis=p('winch.axis', 0),
-                          time_constant_s=p('winch.time_constant_s', 0.0))
-    gimbal = GimbalSettings(elevation=axis('gimbal.elevation'), azimuth=axis('gimbal.azimuth'),
-                            rate_hz=p('gimbal.rate_hz', 200.0),
-                            noise_std_counts=p('gimbal.noise_std_counts', 0.0))
-    return HilConfig(
-        dt_s=p('dt_s', 1e-3), link_model=p('link_model', 'compliant'), platform=platform,
-        rotor_time_constant_s=p('rotor_time_constant_s', 0.03),
-        torque_limit_nm=tuple(p('torque_limit_nm', [1.0, 1.0, 0.5])), imu=imu, winch=winch,
-        gimbal=gimbal, px4_instance=p('px4.instance', 0), px4_listen_port=listen_port,
-        px4_remote_port=remote_port, winch_port=0, gimbal_port=0,
-        thrust_model_fac=p('px4.thrust_model_fac', 0.0),
-        com_of_loss_t_s=p('px4.com_of_loss_t_s', 1.0),
-        offboard_loss_action=p('px4.offboard_loss_action', 0),
-        initial_link_length_m=p('initial.link_length', 2.0),
-        initial_elevation_rad=p('initial.elevation', 0.8),
-        initial_azimuth_rad=p('initial.azimuth', 0.0), initial_yaw_rad=p('initial.yaw', 0.0),
-        real_time_factor=p('real_time_factor', 1.0), seed=p('seed', 0))
+    config = sim_hil_config(lambda cls, prefix, given: build(cls, flat, prefix, given))
+    return replace(config, px4_listen_port=listen_port, px4_remote_port=remote_port,
+                   winch_port=0, gimbal_port=0, autopilot_clock='simulation')
 
 
 class SimTimeFlight:

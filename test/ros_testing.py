@@ -202,7 +202,7 @@ class RosProbe:
         """Keep the newest key values of every /diagnostics status, plus ``_level`` and
         ``_message``, in :attr:`diagnostics` (and hand each status to :meth:`on_status`)."""
         from diagnostic_msgs.msg import DiagnosticArray
-        from tethered_uav_ros.nodes.common import DIAGNOSTICS_QOS
+        from tethered_uav_ros.ros.qos import DIAGNOSTICS_QOS
         self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diagnostics,
                                       DIAGNOSTICS_QOS)
 

@@ -22,13 +22,13 @@ from tethered_uav_ros.core.frames import rotation_from_euler_zyx
 from tethered_uav_ros.core.model import TetherState, vehicle_position_w, vehicle_velocity_w
 from tethered_uav_ros.core.params import config_path, load_parameter_file
 from tethered_uav_ros.core.platform import PlatformState
-from tethered_uav_ros.nodes.common import (MalformedMessage, ParameterError,
-                                           declare_system_parameters, joint_state)
 from tethered_uav_ros.nodes.conversions import (
     body_rate_thrust, compensator_from_msg, compensator_joint_state,
     gimbal_from_msg, imu_from_msg, link_length_from_msg, platform_accel, platform_odometry,
     platform_state_from_msgs, setpoint_from_msg, tether_joint_state, tether_state_from_msgs,
     vehicle_odometry, waypoints_from_msg, winch_command, wrench)
+from tethered_uav_ros.ros.messages import MalformedMessage, joint_state
+from tethered_uav_ros.ros.parameters import ParameterError, declare_system_parameters
 
 TOL = 1e-12
 STAMP_S = 1234.5678

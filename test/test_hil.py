@@ -21,7 +21,7 @@ import pytest
 from tethered_uav_ros.core.params import config_path, load_system_params
 from tethered_uav_ros.protocols import mavlink_px4 as px4
 from tethered_uav_ros.protocols.gimbal_board import GimbalCalibration, GimbalLineParser
-from tethered_uav_ros.protocols.mavlink_bridge_core import BridgeConfig, MavlinkBridgeCore
+from tethered_uav_ros.drivers.mavlink_bridge import BridgeConfig, MavlinkBridgeCore
 from tethered_uav_ros.protocols.odrive_ascii import ODriveAsciiClient, open_serial_port
 from tethered_uav_ros.sim.hil import (GimbalSettings, HilConfig, HilSimulator, ImuSettings,
                                       PlatformSpec, PlantVehicleIO, WinchSettings)
@@ -60,7 +60,7 @@ def make_config(**changes) -> tuple[HilConfig, int]:
     bridge_port = free_udp_port()
     config = HilConfig(px4_listen_port=free_udp_port(), px4_remote_port=bridge_port,
                        winch_port=0, gimbal_port=0, winch=WINCH, gimbal=GIMBAL,
-                       initial_azimuth_rad=0.1, seed=7)
+                       initial_azimuth_rad=0.1, seed=7, autopilot_clock='simulation')
     return replace(config, **changes), bridge_port
 
 
@@ -239,7 +239,7 @@ def test_config_errors_name_the_field():
     with pytest.raises(ValueError, match='autopilot_divider'):
         HilConfig(autopilot_divider=0)
     config, _ = make_config(initial_link_length_m=20.0)
-    with pytest.raises(ValueError, match='initial_link_length_m'):
+    with pytest.raises(ValueError, match='initial.link_length'):
         HilSimulator(PARAMS, config)
 
 

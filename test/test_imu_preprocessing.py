@@ -6,13 +6,15 @@ import numpy as np
 import pytest
 
 from tethered_uav_ros.core import frames
+from tethered_uav_ros.core.errors import InvalidParameterError
+from tethered_uav_ros.core.params import STANDARD_GRAVITY_M_S2
 from tethered_uav_ros.estimation.imu_preprocessing import (NOT_PROVIDED_COVARIANCE,
                                                            CalibrationState, ImuIngestConfig,
                                                            ImuPreprocessor, ImuResult,
                                                            MagResult, Rejected, RejectCause,
                                                            source_frame_for)
 
-G = 9.80665
+G = STANDARD_GRAVITY_M_S2
 # Exact arithmetic: the FRD -> FLU map only flips signs, so results must match to rounding.
 EXACT = 1e-12
 
@@ -207,8 +209,7 @@ def test_magnetometer_gaps_are_judged_by_the_magnetometer_rate_band():
     ({'stationary_accel_tolerance_m_s2': 10.0}, 'stationary_accel_tolerance_m_s2'),
 ])
 def test_config_validation_names_field_value_and_rule(overrides, field):
-    with pytest.raises(ValueError) as info:
+    with pytest.raises(InvalidParameterError) as info:
         ImuIngestConfig(**overrides)
-    message = str(info.value)
-    assert message.startswith(f'{field}=') and 'must' in message
-    assert repr(overrides[field]) in message
+    assert info.value.name == field and 'must' in info.value.rule
+    assert repr(overrides[field]) in str(info.value)

@@ -284,7 +284,8 @@ class FakeStack:
         from std_srvs.srv import SetBool, Trigger
         from trajectory_msgs.msg import JointTrajectory
 
-        from tethered_uav_ros.nodes.common import LATCHED, SENSOR, joint_state
+        from tethered_uav_ros.ros.messages import joint_state
+        from tethered_uav_ros.ros.qos import LATCHED, SENSOR
 
         self.context = Context()
         rclpy.init(context=self.context)

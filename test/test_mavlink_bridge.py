@@ -26,8 +26,8 @@ import pytest
 
 from tethered_uav_ros.core import frames
 from tethered_uav_ros.protocols import mavlink_px4 as px4
-from tethered_uav_ros.protocols.mavlink_bridge_core import (
-    BridgeCallbacks, BridgeConfig, CommandState, MavlinkBridgeCore)
+from tethered_uav_ros.drivers.mavlink_bridge import (BridgeCallbacks, BridgeConfig, CommandState,
+                                                     MavlinkBridgeCore)
 from tethered_uav_ros.sim.px4_emulator import (CLOCK_SLEW_FRACTION, EmulatorConfig,
                                                OffboardLossAction, Px4Emulator)
 
@@ -288,12 +288,13 @@ def test_bridge_recovers_after_link_loss():
 
 
 def test_attitude_streams_switched_off_and_left_alone():
-    with rig({'attitude_rate_hz': 0.0}) as r:
+    # The default (0, the node's default too) switches them off.
+    with rig() as r:
         assert r.drive(3.0, lambda: r.emulator.stream_interval_s(px4.MSG_ID_ATTITUDE) is None
                        and r.emulator.stream_interval_s(px4.MSG_ID_ATTITUDE_QUATERNION)
                        is None, command=False)
-    with rig() as r:
-        # The default (< 0) requests nothing: the autopilot keeps streaming them.
+    with rig({'attitude_rate_hz': -1.0}) as r:
+        # < 0 requests nothing: the autopilot keeps streaming them.
         assert r.drive(1.0, lambda: r.bridge.link_ok, command=False)
         r.drive(0.3, command=False)
         assert r.emulator.stream_interval_s(px4.MSG_ID_ATTITUDE) is not None
@@ -793,7 +794,7 @@ class NodeRig:
         from sensor_msgs.msg import Imu, MagneticField
         from std_srvs.srv import SetBool, Trigger
 
-        from tethered_uav_ros.nodes.common import COMMAND, SENSOR
+        from tethered_uav_ros.ros.qos import COMMAND, SENSOR
         from tethered_uav_ros.nodes.mavlink_bridge import MavlinkBridgeNode
 
         self._twist = TwistStamped

@@ -22,12 +22,13 @@ import pytest
 from sensor_msgs.msg import JointState
 
 from ros_testing import NodeProcess, RosProbe
-from tethered_uav_ros.nodes.common import (COMMAND, ERROR, OK, SENSOR, STALE,
-                                           WARN, joint_state, stamp_to_seconds)
+from tethered_uav_ros.drivers.device_link import ReconnectBackoff
+from tethered_uav_ros.drivers.winch import CommandLimits, CommandSupervisor, next_deadline_s
 from tethered_uav_ros.nodes.gimbal_driver import GimbalDriverNode
-from tethered_uav_ros.nodes.winch_driver import (CommandSupervisor, ReconnectBackoff,
-                                                 WinchDriverNode, disable_nagle,
-                                                 next_deadline_s)
+from tethered_uav_ros.nodes.winch_driver import WinchDriverNode, disable_nagle
+from tethered_uav_ros.ros.diagnostics import ERROR, OK, STALE, WARN
+from tethered_uav_ros.ros.messages import joint_state, stamp_to_seconds
+from tethered_uav_ros.ros.qos import COMMAND, SENSOR
 from tethered_uav_ros.protocols.gimbal_board import (GimbalBoardCalibration, GimbalCalibration,
                                                      GimbalStatus)
 from tethered_uav_ros.protocols.odrive_ascii import (AXIS_ERROR_WATCHDOG_TIMER_EXPIRED,
@@ -182,8 +183,9 @@ def near(a: float, b: float, tol: float = PRINT_TOL) -> bool:
 
 def _supervisor() -> CommandSupervisor:
     geometry = WinchGeometry(RADIUS_M, DIRECTION, ZERO_TURNS, LENGTH_AT_ZERO_M, GEAR)
-    return CommandSupervisor(geometry, TORQUE_LIMIT_NM, command_timeout_s=0.3, hold_time_s=0.6,
-                             safe_torque_nm=SAFE_TORQUE_NM, ramp_rate_nm_s=0.3, start_s=0.0)
+    limits = CommandLimits(TORQUE_LIMIT_NM, command_timeout_s=0.3, hold_time_s=0.6,
+                           safe_torque_nm=SAFE_TORQUE_NM, ramp_rate_nm_s=0.3)
+    return CommandSupervisor(geometry, limits, start_s=0.0)
 
 
 def test_command_supervisor_converts_clamps_holds_then_ramps():
@@ -206,7 +208,7 @@ def test_command_supervisor_converts_clamps_holds_then_ramps():
     with pytest.raises(ValueError, match='winch_force_n=nan'):
         sup.command(math.nan, 32.0)
     with pytest.raises(ValueError, match='safe_torque_nm=0.5'):
-        CommandSupervisor(sup.geometry, 0.2, 0.3, 0.6, 0.5, 0.3, 0.0)
+        CommandLimits(0.2, 0.3, 0.6, 0.5, 0.3)
 
 
 def test_reconnect_backoff_doubles_up_to_the_bound_and_resets():
@@ -510,8 +512,7 @@ def test_gimbal_driver_angles_faults_invalid_axes_silence_and_link_loss(
      "invalid parameter mode='active': must not be 'active' when actuator.mode is 'fixed'"),
     ('gimbal_driver', 'gimbal_driver:\n  ros__parameters:\n    elevation:\n'
      '      zero_offset_counts: 5000\n',
-     'invalid parameter elevation.zero_offset_counts=5000: must be < '
-     'elevation.counts_per_rev (4096)'),
+     'invalid parameter elevation.zero_offset_counts=5000: must be < counts_per_rev (4096)'),
     ('gimbal_driver', 'gimbal_driver:\n  ros__parameters:\n    expected_rate_hz: 100\n',
      'invalid parameter expected_rate_hz=100: must be a double (write 100.0, not 100)'),
 ], ids=['winch-cross-rule', 'winch-range', 'winch-mode-vs-actuator', 'gimbal-cross-rule',

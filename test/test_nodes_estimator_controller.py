@@ -31,8 +31,9 @@ from tethered_uav_ros.core.model import TetherState, vehicle_position_w
 from tethered_uav_ros.core.params import config_path
 from tethered_uav_ros.core.platform import PlatformState
 from tethered_uav_ros.estimation.hgo import DEFAULT_MAGNETIC_FIELD_ENU_T
-from tethered_uav_ros.nodes.common import (COMMAND, ERROR, LATCHED, SENSOR, joint_state,
-                                           stamp_to_seconds)
+from tethered_uav_ros.ros.diagnostics import ERROR
+from tethered_uav_ros.ros.messages import joint_state, stamp_to_seconds
+from tethered_uav_ros.ros.qos import COMMAND, LATCHED, SENSOR
 from tethered_uav_ros.nodes.conversions import (compensator_joint_state, platform_accel,
                                                 platform_odometry, tether_joint_state,
                                                 vehicle_odometry)

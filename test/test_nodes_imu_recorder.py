@@ -22,10 +22,12 @@ from sensor_msgs.msg import Imu, JointState, MagneticField
 from std_msgs.msg import String
 
 from ros_testing import NodeProcess, RosProbe, wait_until
-from tethered_uav_ros.nodes.common import (COMMAND, DeviceThread, LATCHED, OK, SENSOR, STALE,
-                                           MalformedMessage, ParameterError, RateMeter,
-                                           Staleness, declare_validated, joint_state,
-                                           joint_values, seconds_to_stamp, stamp_to_seconds)
+from tethered_uav_ros.ros.device_thread import DeviceThread
+from tethered_uav_ros.ros.diagnostics import OK, STALE, RateMeter, Staleness
+from tethered_uav_ros.ros.messages import (MalformedMessage, joint_state, joint_values,
+                                           seconds_to_stamp, stamp_to_seconds)
+from tethered_uav_ros.ros.parameters import ParameterError, declare_validated
+from tethered_uav_ros.ros.qos import COMMAND, LATCHED, SENSOR
 
 # Generous bounds for discovery and start-up on a loaded 2-core machine; the waits end as
 # soon as their condition holds (typically 1-3 s), the bound only turns a hang into a failure.
@@ -65,11 +67,12 @@ def imu_msg(stamp_s: float, accel, gyro, frame_id: str = 'imu_frd') -> Imu:
 
 
 class ImuFeeder:
-    """Publishes raw IMU messages with strictly increasing stamps (10 ms apart)."""
+    """Publishes raw IMU messages with strictly increasing stamps (>= 10 ms apart) at the
+    wall clock's time, which is the nodes' clock (they reject implausible stamps)."""
 
     def __init__(self, probe: Probe, accel=(1.0, 2.0, 3.0), gyro=(0.1, 0.2, 0.3)) -> None:
         self.pub = probe.node.create_publisher(Imu, 'mavlink/imu/raw', SENSOR)
-        self.stamp_s = 1000.0
+        self.stamp_s = time.time()
         self.accel, self.gyro = accel, gyro
         self.frame_id = 'imu_frd'
         self.sent_stamps: set[tuple[int, int]] = set()
@@ -89,7 +92,7 @@ class ImuFeeder:
 
     def publish(self, accel=None, gyro=None, stamp_s=None) -> None:
         if stamp_s is None:
-            self.stamp_s += 0.01
+            self.stamp_s = max(time.time(), self.stamp_s + 0.01)
             stamp_s = self.stamp_s
         msg = imu_msg(stamp_s, accel or self.accel, gyro or self.gyro, self.frame_id)
         self.sent_stamps.add((msg.header.stamp.sec, msg.header.stamp.nanosec))
@@ -135,9 +138,9 @@ def test_declare_validated_descriptor_and_runtime_rejection(probe):
 
     result = node.set_parameters([Parameter('mode', value='c')])[0]
     assert not result.successful
-    assert result.reason == "mode='c' violates must be one of ['a', 'b']"
+    assert result.reason == "mode='c': must be one of ['a', 'b']"
     result = node.set_parameters([Parameter('count', value=5)])[0]
-    assert not result.successful and result.reason == 'count=5 violates must be even'
+    assert not result.successful and result.reason == 'count=5: must be even'
     assert not node.set_parameters([Parameter('gain', value=11.0)])[0].successful
     assert node.set_parameters([Parameter('count', value=6)])[0].successful
     assert node.get_parameter('count').value == 6
@@ -292,11 +295,12 @@ def test_imu_ingest_converts_to_flu_rejects_bad_samples_and_stops_on_sigint(
     field = mags[-1].magnetic_field
     np.testing.assert_allclose([field.x, field.y, field.z], [2e-5, -1e-5, -4e-5], atol=1e-18)
 
-    # NaN samples (fresh stamps) and out-of-order samples (a stamp long past) until the
-    # node reports both causes; best effort may drop a sample, so they are repeated.
+    # NaN samples (fresh stamps) and out-of-order samples (0.5 s before the last one, a
+    # plausible age) until the node reports both causes; best effort may drop a sample, so
+    # they are repeated.
     def publish_bad():
         feeder.publish(accel=(math.nan, 0.0, 9.8))
-        feeder.publish(stamp_s=1.0)
+        feeder.publish(stamp_s=feeder.stamp_s - 0.5)
 
     def both_counted():
         status = _imu_status(probe)

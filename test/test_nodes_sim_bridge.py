@@ -18,7 +18,7 @@ from std_msgs.msg import String
 from std_srvs.srv import SetBool, Trigger
 
 from ros_testing import NodeProcess, RosProbe
-from tethered_uav_ros.nodes.common import COMMAND, LATCHED, SENSOR
+from tethered_uav_ros.ros.qos import COMMAND, LATCHED, SENSOR
 from tethered_uav_ros.nodes.mavlink_bridge import log_with_severity
 from tethered_uav_ros.protocols.mavlink_px4 import px4_mode_name
 from tethered_uav_ros.protocols import mavlink_px4 as px4

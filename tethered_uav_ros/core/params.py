@@ -19,20 +19,12 @@ import numpy as np
 import yaml
 
 from tethered_uav_ros.core.errors import InvalidParameterError
+from tethered_uav_ros.core.specs import (FINITE, Spec, check_fields, field_specs, param, require,
+                                         vector)
 
 LINK_TYPES = ('cable', 'strut', 'bar')
 ACTUATOR_MODES = ('active', 'passive', 'fixed')
 STANDARD_GRAVITY_M_S2 = 9.80665
-
-
-def _require(name: str, value: object, ok: bool, rule: str) -> None:
-    if not ok:
-        raise InvalidParameterError(name, value, rule)
-
-
-def _finite(name: str, value: float) -> None:
-    _require(name, value, isinstance(value, (int, float)) and math.isfinite(value),
-             'must be a finite number')
 
 
 @dataclass(frozen=True)
@@ -42,48 +34,57 @@ class VehicleParams:
     Attributes:
         mass_kg: ``m_R`` [kg], > 0.
         inertia_kg_m2: ``J_R`` [kg m^2] in ``F_R`` as a row-major 3x3 tuple; symmetric
-            positive definite.
+            positive definite (parameters ``vehicle.inertia_diag`` and
+            ``vehicle.inertia_offdiag``, :data:`INERTIA_SPECS`).
         thrust_min_n, thrust_max_n: collective thrust bounds [N], ``0 <= min < max``.
         max_tilt_rad: largest angle between ``z_R`` and ``z_W`` allowed in planning [rad].
-        max_body_rate_rad_s: largest body-rate norm allowed in planning [rad/s].
+        max_body_rate_rad_s: largest body-rate norm allowed in planning [rad/s]; the MAVLink
+            bridge also clamps commanded rates to it.
     """
 
-    mass_kg: float
+    mass_kg: float = param(description='vehicle mass m_R', unit='kg', above=0.0, name='mass',
+                           ros_type='double')
     inertia_kg_m2: tuple
-    thrust_min_n: float = 0.0
-    thrust_max_n: float = 40.0
-    max_tilt_rad: float = 1.2
-    max_body_rate_rad_s: float = 6.0
+    thrust_min_n: float = param(0.0, description='minimum collective thrust', unit='N',
+                                min=0.0, note='unidirectional thrust', name='thrust_min')
+    thrust_max_n: float = param(40.0, description='maximum collective thrust', unit='N',
+                                above=0.0, name='thrust_max')
+    max_tilt_rad: float = param(1.2, description='planning limit of the tilt of z_R',
+                                unit='rad', above=0.0, max=math.pi, name='max_tilt')
+    max_body_rate_rad_s: float = param(6.0, description='limit of |omega_R| (planning; the '
+                                       'bridge clamps commanded rates to it)', unit='rad/s',
+                                       above=0.0, name='max_body_rate')
 
     def __post_init__(self) -> None:
-        _finite('vehicle.mass', self.mass_kg)
-        _require('vehicle.mass', self.mass_kg, self.mass_kg > 0.0, 'must be > 0 kg')
+        check_fields(self, 'vehicle.')
         inertia = np.asarray(self.inertia_kg_m2, dtype=float)
-        _require('vehicle.inertia', self.inertia_kg_m2, inertia.shape == (3, 3),
-                 'must be a 3x3 matrix [kg m^2]')
-        _require('vehicle.inertia', self.inertia_kg_m2, bool(np.all(np.isfinite(inertia))),
-                 'must be finite')
-        _require('vehicle.inertia', self.inertia_kg_m2,
-                 bool(np.allclose(inertia, inertia.T, rtol=0.0, atol=1e-12)),
-                 'must be symmetric')
-        _require('vehicle.inertia', self.inertia_kg_m2,
-                 bool(np.all(np.linalg.eigvalsh(inertia) > 0.0)), 'must be positive definite')
+        require(inertia.shape == (3, 3), 'vehicle.inertia', self.inertia_kg_m2,
+                'must be a 3x3 matrix [kg m^2]')
+        require(bool(np.all(np.isfinite(inertia))), 'vehicle.inertia', self.inertia_kg_m2,
+                'must be finite')
+        require(bool(np.allclose(inertia, inertia.T, rtol=0.0, atol=1e-12)), 'vehicle.inertia',
+                self.inertia_kg_m2, 'must be symmetric')
+        require(bool(np.all(np.linalg.eigvalsh(inertia) > 0.0)), 'vehicle.inertia',
+                self.inertia_kg_m2, 'must be positive definite')
         object.__setattr__(self, 'inertia_kg_m2', tuple(map(tuple, inertia.tolist())))
-        for name in ('thrust_min_n', 'thrust_max_n', 'max_tilt_rad', 'max_body_rate_rad_s'):
-            _finite(f'vehicle.{name}', getattr(self, name))
-        _require('vehicle.thrust_min', self.thrust_min_n, self.thrust_min_n >= 0.0,
-                 'must be >= 0 N (unidirectional thrust)')
-        _require('vehicle.thrust_max', self.thrust_max_n, self.thrust_max_n > self.thrust_min_n,
-                 'must be > vehicle.thrust_min')
-        _require('vehicle.max_tilt', self.max_tilt_rad, 0.0 < self.max_tilt_rad <= math.pi,
-                 'must be in (0, pi] rad')
-        _require('vehicle.max_body_rate', self.max_body_rate_rad_s,
-                 self.max_body_rate_rad_s > 0.0, 'must be > 0 rad/s')
+        require(self.thrust_max_n > self.thrust_min_n, 'vehicle.thrust_max', self.thrust_max_n,
+                'must be > vehicle.thrust_min')
 
     @property
     def inertia(self) -> np.ndarray:
         """``J_R`` as a 3x3 array [kg m^2]."""
         return np.array(self.inertia_kg_m2)
+
+
+#: The two parameters that give ``VehicleParams.inertia_kg_m2``: the diagonal (required) and
+#: the off-diagonal ``(xy, xz, yz)`` of ``J_R`` in ``F_R`` (FLU).
+INERTIA_SPECS = {
+    'vehicle.inertia_diag': (None, Spec('J_R diagonal (xx, yy, zz) in F_R (FLU)', 'kg m^2',
+                                        rules=(vector(3, above=0.0),),
+                                        ros_type='double_array')),
+    'vehicle.inertia_offdiag': ((0.0, 0.0, 0.0), Spec('J_R off-diagonal (xy, xz, yz)',
+                                                      'kg m^2', rules=(vector(3),))),
+}
 
 
 @dataclass(frozen=True)
@@ -98,34 +99,33 @@ class LinkParams:
         stiffness_n_m, damping_n_s_m: of the compliant link model of the simulator.
     """
 
-    link_type: str = 'cable'
-    force_min_n: float = 0.5
-    force_max_n: float = 50.0
-    length_min_m: float = 0.2
-    length_max_m: float = 10.0
-    stiffness_n_m: float = 2.0e4
-    damping_n_s_m: float = 50.0
+    link_type: str = param('cable', description='link type', unit='choice',
+                           choices=LINK_TYPES, name='type')
+    force_min_n: float = param(0.5, description='lower bound of f_L (positive = tension)',
+                               unit='N', rules=(FINITE,), name='force_min')
+    force_max_n: float = param(50.0, description='upper bound of f_L', unit='N',
+                               rules=(FINITE,), name='force_max')
+    length_min_m: float = param(0.2, description='shortest usable link', unit='m', above=0.0,
+                                note='l = 0 is singular', name='length_min')
+    length_max_m: float = param(10.0, description='longest usable link', unit='m', above=0.0,
+                                name='length_max')
+    stiffness_n_m: float = param(2.0e4, description='link stiffness (simulator)', unit='N/m',
+                                 above=0.0, name='stiffness')
+    damping_n_s_m: float = param(50.0, description='link damping (simulator)', unit='N s/m',
+                                 min=0.0, name='damping')
 
     def __post_init__(self) -> None:
-        _require('link.type', self.link_type, self.link_type in LINK_TYPES,
-                 f'must be one of {LINK_TYPES}')
-        for name in ('force_min_n', 'force_max_n', 'length_min_m', 'length_max_m',
-                     'stiffness_n_m', 'damping_n_s_m'):
-            _finite(f'link.{name}', getattr(self, name))
-        _require('link.force_max', self.force_max_n, self.force_max_n > self.force_min_n,
-                 'must be > link.force_min')
+        check_fields(self, 'link.')
+        require(self.force_max_n > self.force_min_n, 'link.force_max', self.force_max_n,
+                'must be > link.force_min')
         if self.link_type == 'cable':
-            _require('link.force_min', self.force_min_n, self.force_min_n > 0.0,
-                     'a cable must stay taut: the minimum tension must be > 0 N')
+            require(self.force_min_n > 0.0, 'link.force_min', self.force_min_n,
+                    'a cable must stay taut: the minimum tension must be > 0 N')
         elif self.link_type == 'strut':
-            _require('link.force_max', self.force_max_n, self.force_max_n <= 0.0,
-                     'a strut only pushes: the force bound must be <= 0 N (compression)')
-        _require('link.length_min', self.length_min_m, self.length_min_m > 0.0,
-                 'must be > 0 m (l = 0 is singular)')
-        _require('link.length_max', self.length_max_m, self.length_max_m > self.length_min_m,
-                 'must be > link.length_min')
-        _require('link.stiffness', self.stiffness_n_m, self.stiffness_n_m > 0.0, 'must be > 0')
-        _require('link.damping', self.damping_n_s_m, self.damping_n_s_m >= 0.0, 'must be >= 0')
+            require(self.force_max_n <= 0.0, 'link.force_max', self.force_max_n,
+                    'a strut only pushes: the force bound must be <= 0 N (compression)')
+        require(self.length_max_m > self.length_min_m, 'link.length_max', self.length_max_m,
+                'must be > link.length_min')
 
     @property
     def can_pull(self) -> bool:
@@ -146,33 +146,30 @@ class ActuatorParams:
         mode: ``active`` (torque ``tau_W`` commanded), ``passive`` (constant torque
             ``tau_W'``, e.g. a constant-torque spring) or ``fixed`` (constant length).
         inertia_kg_m2: ``J_W`` [kg m^2], > 0 (active, passive).
-        radius_m: ``r_W`` [m], > 0.
+        radius_m: ``r_W`` [m].
         passive_torque_nm: ``tau_W'`` [N m] of the passive actuator.
         fixed_length_m: the constant link length of the fixed case [m].
         max_torque_nm: torque bound of the active actuator [N m].
     """
 
-    mode: str = 'active'
-    inertia_kg_m2: float = 1.0e-3
-    radius_m: float = 0.02
-    passive_torque_nm: float = 0.0
-    fixed_length_m: float = 0.0
-    max_torque_nm: float = 2.0
+    mode: str = param('active', description='link actuator', unit='choice',
+                      choices=ACTUATOR_MODES)
+    inertia_kg_m2: float = param(1.0e-3, description='winch inertia J_W', unit='kg m^2',
+                                 above=0.0, name='inertia')
+    radius_m: float = param(0.02, description='winch drum radius r_W', unit='m', min=1.0e-4,
+                            max=10.0, name='radius')
+    passive_torque_nm: float = param(0.0, description="passive torque tau_W'", unit='N m',
+                                     rules=(FINITE,), name='passive_torque')
+    fixed_length_m: float = param(0.0, description='length of a fixed link', unit='m',
+                                  min=0.0, name='fixed_length')
+    max_torque_nm: float = param(2.0, description='winch torque bound', unit='N m', above=0.0,
+                                 name='max_torque')
 
     def __post_init__(self) -> None:
-        _require('actuator.mode', self.mode, self.mode in ACTUATOR_MODES,
-                 f'must be one of {ACTUATOR_MODES}')
-        for name in ('inertia_kg_m2', 'radius_m', 'passive_torque_nm', 'fixed_length_m',
-                     'max_torque_nm'):
-            _finite(f'actuator.{name}', getattr(self, name))
-        _require('actuator.inertia', self.inertia_kg_m2, self.inertia_kg_m2 > 0.0,
-                 'must be > 0 kg m^2')
-        _require('actuator.radius', self.radius_m, self.radius_m > 0.0, 'must be > 0 m')
-        _require('actuator.max_torque', self.max_torque_nm, self.max_torque_nm > 0.0,
-                 'must be > 0 N m')
+        check_fields(self, 'actuator.')
         if self.mode == 'fixed':
-            _require('actuator.fixed_length', self.fixed_length_m, self.fixed_length_m > 0.0,
-                     'a fixed-length link needs its length > 0 m')
+            require(self.fixed_length_m > 0.0, 'actuator.fixed_length', self.fixed_length_m,
+                    'a fixed-length link needs its length > 0 m')
 
     @property
     def jbar_kg(self) -> float:
@@ -197,42 +194,42 @@ class SystemParams:
     vehicle: VehicleParams
     link: LinkParams = field(default_factory=LinkParams)
     actuator: ActuatorParams = field(default_factory=ActuatorParams)
-    gravity_m_s2: float = STANDARD_GRAVITY_M_S2
+    gravity_m_s2: float = param(STANDARD_GRAVITY_M_S2, description='gravity magnitude g '
+                                '(world -g e3)', unit='m/s^2', above=0.0, name='gravity')
 
     def __post_init__(self) -> None:
-        _finite('gravity', self.gravity_m_s2)
-        _require('gravity', self.gravity_m_s2, self.gravity_m_s2 > 0.0, 'must be > 0 m/s^2')
+        check_fields(self)
         if self.actuator.mode == 'fixed':
             length = self.actuator.fixed_length_m
-            _require('actuator.fixed_length', length,
-                     self.link.length_min_m <= length <= self.link.length_max_m,
-                     'must lie in [link.length_min, link.length_max]')
+            require(self.link.length_min_m <= length <= self.link.length_max_m,
+                    'actuator.fixed_length', length,
+                    'must lie in [link.length_min, link.length_max]')
 
 
-#: Dotted parameter name -> (dataclass, field name); the YAML files and nodes use these names.
-_NAMES = {
-    'vehicle.mass': ('vehicle', 'mass_kg'),
-    'vehicle.inertia_diag': ('vehicle', None),
-    'vehicle.inertia_offdiag': ('vehicle', None),
-    'vehicle.thrust_min': ('vehicle', 'thrust_min_n'),
-    'vehicle.thrust_max': ('vehicle', 'thrust_max_n'),
-    'vehicle.max_tilt': ('vehicle', 'max_tilt_rad'),
-    'vehicle.max_body_rate': ('vehicle', 'max_body_rate_rad_s'),
-    'link.type': ('link', 'link_type'),
-    'link.force_min': ('link', 'force_min_n'),
-    'link.force_max': ('link', 'force_max_n'),
-    'link.length_min': ('link', 'length_min_m'),
-    'link.length_max': ('link', 'length_max_m'),
-    'link.stiffness': ('link', 'stiffness_n_m'),
-    'link.damping': ('link', 'damping_n_s_m'),
-    'actuator.mode': ('actuator', 'mode'),
-    'actuator.inertia': ('actuator', 'inertia_kg_m2'),
-    'actuator.radius': ('actuator', 'radius_m'),
-    'actuator.passive_torque': ('actuator', 'passive_torque_nm'),
-    'actuator.fixed_length': ('actuator', 'fixed_length_m'),
-    'actuator.max_torque': ('actuator', 'max_torque_nm'),
-    'gravity': ('system', 'gravity_m_s2'),
-}
+#: Group of the shared system parameters -> (dataclass, prefix of its parameter names).
+SYSTEM_GROUPS = {'vehicle': (VehicleParams, 'vehicle.'), 'link': (LinkParams, 'link.'),
+                 'actuator': (ActuatorParams, 'actuator.'), 'system': (SystemParams, '')}
+
+
+def system_parameter_specs() -> dict[str, tuple[object, Spec]]:
+    """Every shared system parameter: dotted name -> (default or None if required, spec).
+
+    In the order of the ``/**`` block of ``config/*.yaml``: gravity, vehicle, link, actuator.
+    """
+    table: dict[str, tuple[object, Spec]] = {}
+    for group in ('system', 'vehicle', 'link', 'actuator'):
+        cls, prefix = SYSTEM_GROUPS[group]
+        for entry in field_specs(cls, prefix):
+            table[entry.name] = (None if entry.required else entry.default, entry.spec)
+        if group == 'vehicle':
+            table.update(INERTIA_SPECS)
+    return table
+
+
+#: Dotted parameter name -> (group, field name); the YAML files and nodes use these names.
+_NAMES = {entry.name: (group, entry.field) for group, (cls, prefix) in SYSTEM_GROUPS.items()
+          for entry in field_specs(cls, prefix)}
+_NAMES.update({name: ('vehicle', None) for name in INERTIA_SPECS})
 SYSTEM_PARAMETER_NAMES = tuple(_NAMES)
 _DOTTED = {entry: name for name, entry in _NAMES.items() if entry[1] is not None}
 
@@ -257,9 +254,9 @@ def system_params_from_dict(values: dict) -> SystemParams:
     if diag is None:
         raise InvalidParameterError('vehicle.inertia_diag', None, 'is required [kg m^2]')
     offdiag = values.get('vehicle.inertia_offdiag', (0.0, 0.0, 0.0))
-    _require('vehicle.inertia_diag', diag, len(diag) == 3, 'must have 3 values [kg m^2]')
-    _require('vehicle.inertia_offdiag', offdiag, len(offdiag) == 3,
-             'must have 3 values (xy, xz, yz) [kg m^2]')
+    require(len(diag) == 3, 'vehicle.inertia_diag', diag, 'must have 3 values [kg m^2]')
+    require(len(offdiag) == 3, 'vehicle.inertia_offdiag', offdiag,
+            'must have 3 values (xy, xz, yz) [kg m^2]')
     jxy, jxz, jyz = (float(v) for v in offdiag)
     groups['vehicle']['inertia_kg_m2'] = (
         (float(diag[0]), jxy, jxz), (jxy, float(diag[1]), jyz), (jxz, jyz, float(diag[2])))

@@ -22,9 +22,8 @@ from typing import NamedTuple, Sequence
 import numpy as np
 
 from tethered_uav_ros.core import frames
-
-#: Standard gravity [m/s^2] (the default magnitude the stationary check compares against).
-STANDARD_GRAVITY_M_S2 = 9.80665
+from tethered_uav_ros.core.params import STANDARD_GRAVITY_M_S2
+from tethered_uav_ros.core.specs import check_fields, param, require
 #: Samples needed at least in a calibration window, so a short window at a low rate still
 #: averages the noise down by a factor of ``sqrt(10)`` or more.
 MIN_CALIBRATION_SAMPLES = 10
@@ -112,14 +111,12 @@ class MagResult:
     mag_covariance: tuple[float, ...]
 
 
-def _require(condition: bool, field: str, value: object, rule: str) -> None:
-    if not condition:
-        raise ValueError(f'{field}={value!r}: {rule}')
-
-
 @dataclass(frozen=True)
 class ImuIngestConfig:
     """Parameters of :class:`ImuPreprocessor` (SI units; frames as named).
+
+    The bounds are physical plausibility limits (datasheet full scales and rates of MEMS
+    IMUs), not tuning limits.
 
     - ``source_frame``: body frame of the raw samples, ``'frd'`` (PX4) or ``'flu'``.
     - ``accel_range_m_s2`` / ``gyro_range_rad_s`` / ``mag_range_tesla``: per-axis full scale;
@@ -140,49 +137,56 @@ class ImuIngestConfig:
       densities; ``mag_noise_tesla``: standard deviation of one magnetometer sample.
     """
 
-    source_frame: str = 'frd'
-    accel_range_m_s2: float = 16.0 * STANDARD_GRAVITY_M_S2
-    gyro_range_rad_s: float = math.radians(2000.0)
-    mag_range_tesla: float = 1.0e-3
-    min_rate_hz: float = 50.0
-    max_rate_hz: float = 2000.0
-    nominal_rate_hz: float = 250.0
-    mag_min_rate_hz: float = 5.0
-    mag_max_rate_hz: float = 500.0
-    calibration_duration_s: float = 2.0
-    stationary_accel_tolerance_m_s2: float = 0.5
-    stationary_gyro_threshold_rad_s: float = 0.1
-    gravity_m_s2: float = STANDARD_GRAVITY_M_S2
-    accel_noise_density_m_s2_sqrt_hz: float = 2.0e-3
-    gyro_noise_density_rad_s_sqrt_hz: float = 2.0e-4
-    mag_noise_tesla: float = 5.0e-7
+    source_frame: str = param('frd', description="body frame of the raw samples unless a "
+                              "frame_id ends in '_frd'", unit='frame name',
+                              choices=SOURCE_FRAMES)
+    accel_range_m_s2: float = param(16.0 * STANDARD_GRAVITY_M_S2, description='accelerometer '
+                                    'full scale per axis', unit='m/s^2', min=1.0, max=2000.0)
+    gyro_range_rad_s: float = param(math.radians(2000.0), description='gyroscope full scale '
+                                    'per axis', unit='rad/s', min=0.1, max=100.0)
+    mag_range_tesla: float = param(1.0e-3, description='magnetometer full scale per axis',
+                                   unit='T', min=1.0e-6, max=0.1)
+    min_rate_hz: float = param(50.0, description='lowest expected IMU rate; longer gaps are '
+                               'counted', unit='Hz', min=0.1, max=1.0e5)
+    max_rate_hz: float = param(2000.0, description='highest expected IMU rate; closer samples '
+                               'are rejected', unit='Hz', min=0.1, max=1.0e5)
+    nominal_rate_hz: float = param(250.0, description='IMU rate used for the noise variances',
+                                   unit='Hz', min=0.1, max=1.0e5)
+    mag_min_rate_hz: float = param(5.0, description='lowest expected magnetometer rate; longer '
+                                   'gaps are counted', unit='Hz', min=0.1, max=1.0e5)
+    mag_max_rate_hz: float = param(500.0, description='highest expected magnetometer rate',
+                                   unit='Hz', min=0.1, max=1.0e5)
+    calibration_duration_s: float = param(2.0, description='stationary time averaged for the '
+                                          'gyro bias (0 disables)', unit='s', min=0.0,
+                                          max=600.0)
+    stationary_accel_tolerance_m_s2: float = param(0.5, description='stationary when | |a| - '
+                                                   'g | is below this', unit='m/s^2',
+                                                   min=1.0e-3, max=5.0,
+                                                   note='below gravity: free fall must not pass')
+    stationary_gyro_threshold_rad_s: float = param(0.1, description='stationary when |omega| '
+                                                   'is below this', unit='rad/s', min=1.0e-4,
+                                                   max=1.0)
+    gravity_m_s2: float = param(STANDARD_GRAVITY_M_S2, description='local gravity magnitude',
+                                unit='m/s^2', min=9.7, max=9.9)
+    accel_noise_density_m_s2_sqrt_hz: float = param(2.0e-3, description='accelerometer '
+                                                    'white-noise density',
+                                                    unit='m/s^2/sqrt(Hz)', min=0.0, max=1.0)
+    gyro_noise_density_rad_s_sqrt_hz: float = param(2.0e-4, description='gyroscope '
+                                                    'white-noise density',
+                                                    unit='rad/s/sqrt(Hz)', min=0.0, max=1.0)
+    mag_noise_tesla: float = param(5.0e-7, description='magnetometer noise standard deviation',
+                                   unit='T', min=0.0, max=1.0e-3)
 
     def __post_init__(self) -> None:
-        _require(self.source_frame in SOURCE_FRAMES, 'source_frame', self.source_frame,
-                 f'must be one of {list(SOURCE_FRAMES)}')
-        for name in ('accel_range_m_s2', 'gyro_range_rad_s', 'mag_range_tesla', 'min_rate_hz',
-                     'max_rate_hz', 'nominal_rate_hz', 'mag_min_rate_hz', 'mag_max_rate_hz',
-                     'stationary_accel_tolerance_m_s2', 'stationary_gyro_threshold_rad_s',
-                     'gravity_m_s2'):
-            value = getattr(self, name)
-            _require(math.isfinite(value) and value > 0.0, name, value,
-                     'must be finite and > 0')
-        for name in ('calibration_duration_s', 'accel_noise_density_m_s2_sqrt_hz',
-                     'gyro_noise_density_rad_s_sqrt_hz', 'mag_noise_tesla'):
-            value = getattr(self, name)
-            _require(math.isfinite(value) and value >= 0.0, name, value,
-                     'must be finite and >= 0')
-        _require(self.min_rate_hz < self.max_rate_hz, 'min_rate_hz', self.min_rate_hz,
-                 f'must be < max_rate_hz={self.max_rate_hz!r}')
-        _require(self.mag_min_rate_hz < self.mag_max_rate_hz, 'mag_min_rate_hz',
-                 self.mag_min_rate_hz, f'must be < mag_max_rate_hz={self.mag_max_rate_hz!r}')
-        _require(self.min_rate_hz <= self.nominal_rate_hz <= self.max_rate_hz,
-                 'nominal_rate_hz', self.nominal_rate_hz,
-                 f'must lie in [min_rate_hz, max_rate_hz]=[{self.min_rate_hz!r}, '
-                 f'{self.max_rate_hz!r}]')
-        _require(self.stationary_accel_tolerance_m_s2 < self.gravity_m_s2,
-                 'stationary_accel_tolerance_m_s2', self.stationary_accel_tolerance_m_s2,
-                 f'must be < gravity_m_s2={self.gravity_m_s2!r} (free fall would pass otherwise)')
+        check_fields(self)
+        require(self.min_rate_hz < self.max_rate_hz, 'min_rate_hz', self.min_rate_hz,
+                f'must be < max_rate_hz={self.max_rate_hz!r}')
+        require(self.mag_min_rate_hz < self.mag_max_rate_hz, 'mag_min_rate_hz',
+                self.mag_min_rate_hz, f'must be < mag_max_rate_hz={self.mag_max_rate_hz!r}')
+        require(self.min_rate_hz <= self.nominal_rate_hz <= self.max_rate_hz,
+                'nominal_rate_hz', self.nominal_rate_hz,
+                f'must lie in [min_rate_hz, max_rate_hz]=[{self.min_rate_hz!r}, '
+                f'{self.max_rate_hz!r}]')
 
     def accel_covariance(self) -> tuple[float, ...]:
         """Diagonal accelerometer covariance [(m/s^2)^2], ``N_a^2 f_nominal`` per axis."""

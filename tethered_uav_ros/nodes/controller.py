@@ -109,16 +109,18 @@ from tethered_uav_ros.core.model import TetherState
 from tethered_uav_ros.core.platform import PlatformState
 from tethered_uav_ros.core.trajectories import (Constant, SetpointSchedule, Stacked,
                                                 WaypointSpline, select)
-from tethered_uav_ros.nodes.common import (COMMAND, ERROR, LATCHED, OK, SENSOR, STALE, WARN,
-                                           DiagnosticsPublisher, MalformedMessage,
-                                           ParameterError, RateMeter, Staleness,
-                                           declare_system_parameters, declare_validated,
-                                           joint_state, run_node,
-                                           seconds_to_stamp, stamp_to_seconds)
 from tethered_uav_ros.nodes.conversions import (
     body_rate_thrust, compensator_joint_state,
     platform_state_from_msgs, setpoint_from_msg, tether_state_from_msgs, waypoints_from_msg,
     winch_command, wrench)
+from tethered_uav_ros.ros.diagnostics import (ERROR, OK, STALE, WARN, DiagnosticsPublisher,
+                                              RateMeter, Staleness)
+from tethered_uav_ros.ros.messages import (MalformedMessage, joint_state, seconds_to_stamp,
+                                           stamp_to_seconds)
+from tethered_uav_ros.ros.parameters import (ParameterError, declare_system_parameters,
+                                             declare_validated)
+from tethered_uav_ros.ros.process import run_node
+from tethered_uav_ros.ros.qos import COMMAND, LATCHED, SENSOR
 
 CONTROLLERS = ('dfl', 'hierarchical', 'sfl')
 OUTPUTS_OF = {'dfl': ('a', 'b', 'c', 'fixed'), 'hierarchical': ('a', 'b', 'c'),

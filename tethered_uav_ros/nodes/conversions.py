@@ -27,7 +27,7 @@ Frames and conventions (REP-103 / REP-105, THEORY_NOTES section 1):
   torque [N m] in FLU.
 
 Quaternions appear only here: ROS order ``[x, y, z, w]``. Every parser raises
-:class:`~tethered_uav_ros.nodes.common.MalformedMessage` naming the problem (missing names,
+:class:`~tethered_uav_ros.ros.messages.MalformedMessage` naming the problem (missing names,
 non-finite values, a quaternion that is not of unit norm) rather than returning NaN.
 """
 
@@ -48,7 +48,7 @@ from tethered_uav_ros.core.frames import (quaternion_xyzw_from_rotation,
                                           rotation_from_quaternion_xyzw)
 from tethered_uav_ros.core.model import TetherState, vehicle_position_w, vehicle_velocity_w
 from tethered_uav_ros.core.platform import PlatformState
-from tethered_uav_ros.nodes.common import (MalformedMessage, joint_state, seconds_to_stamp,
+from tethered_uav_ros.ros.messages import (MalformedMessage, joint_state, seconds_to_stamp,
                                            stamp_to_seconds)
 
 TETHER_NAMES = ('link_length', 'elevation', 'azimuth')

@@ -67,13 +67,16 @@ from tethered_uav_ros.estimation.attitude import AttitudeFilterConfig, triad
 from tethered_uav_ros.estimation.hgo import (DEFAULT_MAGNETIC_FIELD_ENU_T, MAX_INPUT_DELAY_S,
                                              GeneralObserver, GeneralObserverConfig)
 from tethered_uav_ros.estimation.planar import PlanarObserver, PlanarObserverConfig
-from tethered_uav_ros.nodes.common import (ERROR, OK, SENSOR, STALE, WARN, DiagnosticsPublisher,
-                                           MalformedMessage, ParameterError, RateMeter,
-                                           Staleness, declare_system_parameters,
-                                           declare_validated, run_node, stamp_to_seconds)
 from tethered_uav_ros.nodes.conversions import (
     compensator_from_msg, gimbal_from_msg, imu_from_msg,
     link_length_from_msg, platform_state_from_msgs, tether_joint_state, vehicle_odometry)
+from tethered_uav_ros.ros.diagnostics import (ERROR, OK, STALE, WARN, DiagnosticsPublisher,
+                                              RateMeter, Staleness)
+from tethered_uav_ros.ros.messages import MalformedMessage, stamp_to_seconds
+from tethered_uav_ros.ros.parameters import (ParameterError, declare_system_parameters,
+                                             declare_validated)
+from tethered_uav_ros.ros.process import run_node
+from tethered_uav_ros.ros.qos import SENSOR
 
 MODES = ('general', 'planar')
 INPUTS = ('imu', 'mag', 'winch', 'gimbal', 'platform', 'platform_accel', 'inputs')

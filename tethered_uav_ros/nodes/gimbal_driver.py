@@ -36,17 +36,21 @@ from rclpy.node import Node
 from rclpy.time import Time
 from sensor_msgs.msg import JointState
 
-from tethered_uav_ros.nodes.common import (ERROR, OK, SENSOR, WARN, DeviceThread,
-                                           DiagnosticsPublisher, ParameterError, ParameterSpec,
-                                           RateMeter, ReconnectBackoff, Staleness,
-                                           declare_parameters, joint_state, run_node)
-from tethered_uav_ros.nodes.winch_driver import (DIAGNOSTICS_PERIOD_SPEC, PORT_URL_SPEC,
-                                                 RECONNECT_SPECS, check_reconnect)
-from tethered_uav_ros.protocols.gimbal_board import (DEVICE_TIME_MODULUS, MAX_COUNTS,
-                                                     CorruptCause, GimbalBoardCalibration,
-                                                     GimbalCalibration, GimbalLineParser,
-                                                     GimbalSample, GimbalStatus)
+from tethered_uav_ros.core.health import DiagnosticsSettings
+from tethered_uav_ros.drivers.device_link import DeviceLinkConfig, ReconnectBackoff
+from tethered_uav_ros.drivers.gimbal import (MIN_RATE_FRACTION, EncoderAxisConfig,
+                                             GimbalDriverConfig, backdates_ns)
+from tethered_uav_ros.protocols.gimbal_board import (CorruptCause, GimbalBoardCalibration,
+                                                     GimbalLineParser, GimbalSample,
+                                                     GimbalStatus)
 from tethered_uav_ros.protocols.odrive_ascii import SerialLike, open_serial_port
+from tethered_uav_ros.ros.device_thread import DeviceThread
+from tethered_uav_ros.ros.diagnostics import (ERROR, OK, WARN, DiagnosticsPublisher,
+                                              RateMeter, Staleness, StartupReport)
+from tethered_uav_ros.ros.messages import joint_state
+from tethered_uav_ros.ros.parameters import config_entries, declare_config
+from tethered_uav_ros.ros.process import run_node
+from tethered_uav_ros.ros.qos import SENSOR
 
 ELEVATION = 'elevation'
 AZIMUTH = 'azimuth'
@@ -63,66 +67,11 @@ drains it (the next wait returns at once, so nothing is lost)."""
 STOP_MARGIN_S = 1.0
 """Added to ``read_timeout_s`` for the wait for the device thread when the node stops."""
 
-MAX_BACKDATE_S = 1.0
-"""Lines of one read further apart than this on the device clock (a board reset in between)
-are stamped with the receive time instead of being backdated."""
-
-MIN_RATE_FRACTION = 0.8
-"""Diagnostics warn when the accepted-line rate is below this fraction of expected_rate_hz
-(20 % leaves room for the rate meter's window quantisation at low rates)."""
-
-
-def _axis_specs(axis: str, what: str) -> tuple[ParameterSpec, ...]:
-    return (
-        ParameterSpec(f'{axis}.zero_offset_counts', 0, f'raw {what} reading at angle zero '
-                      '(must be < counts_per_rev)', 'counts', min=0, max=MAX_COUNTS),
-        ParameterSpec(f'{axis}.direction', 1, f'+1 when the {what} counts grow with the angle, '
-                      'else -1', 'sign', choices=(1, -1)),
-        ParameterSpec(f'{axis}.counts_per_rev', 4096, f'{what} encoder counts per revolution',
-                      'counts', min=2, max=MAX_COUNTS + 1),
-    )
-
-
-GIMBAL_PARAMETERS: tuple[ParameterSpec, ...] = (
-    PORT_URL_SPEC,
-    *_axis_specs(ELEVATION, 'elevation (axis 0)'),
-    *_axis_specs(AZIMUTH, 'azimuth (axis 1)'),
-    ParameterSpec('expected_rate_hz', 200.0, 'line rate the board is configured for', 'Hz',
-                  min=1.0, max=1000.0),
-    ParameterSpec('stale_timeout_s', 0.1, 'age of the last published sample after which '
-                  'diagnostics report STALE', 's', min=0.001, max=60.0),
-    ParameterSpec('read_timeout_s', 0.05, 'longest wait of the device thread for port data; '
-                  'bounds the time a stop waits for the thread', 's', min=0.001, max=1.0),
-    *RECONNECT_SPECS,
-    DIAGNOSTICS_PERIOD_SPEC,
-)
-
-
-def _calibration(values: Mapping[str, Any], axis: str) -> GimbalCalibration:
-    counts_per_rev = values[f'{axis}.counts_per_rev']
-    zero = values[f'{axis}.zero_offset_counts']
-    if zero >= counts_per_rev:
-        raise ParameterError(f'{axis}.zero_offset_counts', zero,
-                             f'must be < {axis}.counts_per_rev ({counts_per_rev})')
-    return GimbalCalibration(zero_offset_counts=zero, direction=values[f'{axis}.direction'],
-                             counts_per_rev=counts_per_rev)
-
-
-def backdates_ns(samples: list[GimbalSample]) -> list[int]:
-    """How much earlier than the receive time each sample of one read is stamped [ns].
-
-    The newest sample gets 0; an older one its device-clock distance to the newest
-    (``device_time_us`` differences modulo 2^32), or 0 when that exceeds
-    :data:`MAX_BACKDATE_S` (the board was reset in between).
-    """
-    if not samples:
-        return []
-    newest_us = samples[-1].device_time_us
-    backdates = []
-    for sample in samples:
-        behind_us = (newest_us - sample.device_time_us) % DEVICE_TIME_MODULUS
-        backdates.append(behind_us * 1000 if behind_us <= MAX_BACKDATE_S * 1e6 else 0)
-    return backdates
+#: Everything ``--help`` lists, in the order of ``docs/nodes_drivers.md``.
+GIMBAL_PARAMETERS = (config_entries(DeviceLinkConfig)
+                     + config_entries(EncoderAxisConfig, f'{ELEVATION}.')
+                     + config_entries(EncoderAxisConfig, f'{AZIMUTH}.')
+                     + config_entries(GimbalDriverConfig) + config_entries(DiagnosticsSettings))
 
 
 class GimbalDriverNode(Node):
@@ -135,16 +84,17 @@ class GimbalDriverNode(Node):
 
     def __init__(self) -> None:
         super().__init__(self.NODE_NAME)
-        p = declare_parameters(self, GIMBAL_PARAMETERS)
-        check_reconnect(p)
-        self.params = p
-        self.calibration = GimbalBoardCalibration(elevation=_calibration(p, ELEVATION),
-                                                  azimuth=_calibration(p, AZIMUTH))
+        self.link = declare_config(self, DeviceLinkConfig)
+        axes = {axis: declare_config(self, EncoderAxisConfig, prefix=f'{axis}.').calibration()
+                for axis in JOINT_NAMES}
+        self.calibration = GimbalBoardCalibration(**axes)
+        self.config = declare_config(self, GimbalDriverConfig, apply=self._apply_config)
+        diagnostics = declare_config(self, DiagnosticsSettings)
         self.parser = GimbalLineParser(self.calibration)
-        self._backoff = ReconnectBackoff(p['reconnect_min_s'], p['reconnect_max_s'])
+        self._backoff = ReconnectBackoff(self.link.reconnect_min_s, self.link.reconnect_max_s)
         self._port: SerialLike | None = None
         self._rate = RateMeter()
-        self._stale = Staleness(p['stale_timeout_s'])
+        self._stale = Staleness(self.config.stale_timeout_s)
         self.counts: dict[str, int] = {name: 0 for name in (
             'published', 'invalid_lines', 'invalid_elevation', 'invalid_azimuth',
             'board_resets', 'connects', 'link_errors')}
@@ -156,10 +106,20 @@ class GimbalDriverNode(Node):
         self.device = DeviceThread(self, 'port', self._step)
         self._lock = self.device.lock
         self._diagnostics = DiagnosticsPublisher(self, self.get_name(),
-                                                 hardware_id=p['port_url'],
-                                                 period_s=p['diagnostics_period_s'])
+                                                 hardware_id=self.link.port_url,
+                                                 period_s=diagnostics.diagnostics_period_s)
         self._diagnostics.add('gimbal', self.status)
+        self.startup = StartupReport(
+            self, f'encoder board at {self.config.expected_rate_hz:g} Hz, '
+            f'{self.calibration.elevation.counts_per_rev} / '
+            f'{self.calibration.azimuth.counts_per_rev} counts per revolution',
+            [f'lines from {self.link.port_url}'], self._diagnostics)
         self.device.start()
+
+    def _apply_config(self, config: GimbalDriverConfig) -> None:
+        with self._lock:
+            self.config = config
+            self._stale.timeout_s = config.stale_timeout_s
 
     # --- port (device thread) ------------------------------------------------------------
 
@@ -173,7 +133,7 @@ class GimbalDriverNode(Node):
             self._reconnect()
             return
         try:
-            readable, _, _ = select.select([port], [], [], self.params['read_timeout_s'])
+            readable, _, _ = select.select([port], [], [], self.config.read_timeout_s)
             if not readable:
                 return
             data = self._read_available(port)
@@ -197,7 +157,7 @@ class GimbalDriverNode(Node):
         if wait_s > 0.0:
             self.device.wait(wait_s)
             return
-        url = self.params['port_url']
+        url = self.link.port_url
         try:
             # timeout 0: reads return at once with what has arrived; select does the waiting.
             port = open_serial_port(url, 0.0)
@@ -239,7 +199,7 @@ class GimbalDriverNode(Node):
             self.counts['link_errors'] += 1
             delay_s = self._backoff.failure(time.monotonic())
         self.get_logger().error(
-            f"{self.NODE_NAME}: link to {self.params['port_url']} failed ({exc}). Check the "
+            f"{self.NODE_NAME}: link to {self.link.port_url} failed ({exc}). Check the "
             f'cable and power; reconnecting in {delay_s:.2f} s.', throttle_duration_sec=5.0)
 
     @staticmethod
@@ -267,6 +227,7 @@ class GimbalDriverNode(Node):
                 continue
             stamp = Time(nanoseconds=receive_ns - behind_ns,
                          clock_type=self.get_clock().clock_type).to_msg()
+            self.startup.arrived(f'lines from {self.link.port_url}')
             self._publisher.publish(joint_state(stamp, JOINT_NAMES,
                                                 position=[sample.elevation_rad,
                                                           sample.azimuth_rad]))
@@ -305,9 +266,9 @@ class GimbalDriverNode(Node):
             level, problems = WARN, [f'{new_problems} corrupt, invalid or missing lines']
         if not self._last_valid:
             level, problems = WARN, problems + ['encoder fault in the last line']
-        if rate_hz < MIN_RATE_FRACTION * self.params['expected_rate_hz']:
+        if rate_hz < MIN_RATE_FRACTION * self.config.expected_rate_hz:
             level, problems = WARN, problems + [f'rate {rate_hz:.4g} Hz below expected '
-                                                f"{self.params['expected_rate_hz']:.4g} Hz"]
+                                                f"{self.config.expected_rate_hz:.4g} Hz"]
         if self._stale.level(now_s) > OK:
             level, problems = self._stale.level(now_s), ['no valid samples within '
                                                          'stale_timeout_s'] + problems
@@ -315,7 +276,7 @@ class GimbalDriverNode(Node):
             level, problems = ERROR, ['disconnected']
         values: dict[str, Any] = {
             'connected': self._port is not None, 'rate_hz': rate_hz,
-            'expected_rate_hz': self.params['expected_rate_hz'], 'age_s': self._stale.age_s(now_s),
+            'expected_rate_hz': self.config.expected_rate_hz, 'age_s': self._stale.age_s(now_s),
             'lines_ok': stats.lines_ok, 'corrupt_total': stats.corrupt_total,
             'seq_gaps': stats.seq_gaps, 'lines_missed': stats.lines_missed,
             'seq_repeats': stats.seq_repeats, 'seq_resyncs': stats.seq_resyncs,
@@ -327,7 +288,7 @@ class GimbalDriverNode(Node):
 
     def destroy_node(self) -> None:
         """Stop the device thread, close the port, then destroy the node."""
-        self.device.stop(self.params['read_timeout_s'] + STOP_MARGIN_S)
+        self.device.stop(self.config.read_timeout_s + STOP_MARGIN_S)
         with self._lock:
             port, self._port = self._port, None
         if port is not None:

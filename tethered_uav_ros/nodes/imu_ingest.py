@@ -7,56 +7,52 @@ Subscribes ``mavlink/imu/raw`` (``sensor_msgs/Imu``) and ``mavlink/imu/mag``
 a message's ``frame_id`` ends in ``_frd``. IMU samples are published once the start-up gyro
 bias calibration has finished. All the work is done by
 :class:`tethered_uav_ros.estimation.imu_preprocessing.ImuPreprocessor`; this node only adapts
-messages and parameters. Health (rates, rejections by cause, calibration, staleness) goes to
-``/diagnostics``.
+messages and parameters. A message stamped implausibly far from its receive time
+(``stamp_limits.*``) is dropped and counted before it reaches the preprocessor, so one bad
+stamp never makes later samples look out of order. Health (rates, rejections by cause,
+calibration, staleness, dropped stamps) goes to ``/diagnostics``; ``stale_timeout_s`` and the
+stamp limits are tunable at run time.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any, Mapping
 
 from rclpy.node import Node
 from sensor_msgs.msg import Imu, MagneticField
 
-from tethered_uav_ros.estimation.imu_preprocessing import (SOURCE_FRAMES, ImuIngestConfig,
-                                                           ImuPreprocessor, Rejected,
-                                                           source_frame_for)
-from tethered_uav_ros.nodes.common import (OK, SENSOR, WARN, DiagnosticsPublisher, RateMeter,
-                                           Staleness, declare_validated, run_node,
-                                           stamp_to_seconds)
+from tethered_uav_ros.core.health import DiagnosticsSettings, StampLimits
+from tethered_uav_ros.core.specs import FRAME_NAME, check_fields, param
+from tethered_uav_ros.estimation.imu_preprocessing import (ImuIngestConfig, ImuPreprocessor,
+                                                           Rejected, source_frame_for)
+from tethered_uav_ros.ros.diagnostics import (OK, WARN, DiagnosticsPublisher, RateMeter,
+                                              Staleness, StartupReport)
+from tethered_uav_ros.ros.messages import StampCheck, stamp_to_seconds
+from tethered_uav_ros.ros.parameters import config_entries, declare_config
+from tethered_uav_ros.ros.process import run_node
+from tethered_uav_ros.ros.qos import SENSOR
 
-_DEFAULTS = ImuIngestConfig()
-
-#: ``ImuIngestConfig`` field -> (description, unit, min, max). The bounds are physical
-#: plausibility limits (datasheet full scales and rates of MEMS IMUs), not tuning limits.
-_CONFIG_PARAMETERS: dict[str, tuple[str, str, float, float]] = {
-    'accel_range_m_s2': ('accelerometer full scale per axis', 'm/s^2', 1.0, 2000.0),
-    'gyro_range_rad_s': ('gyroscope full scale per axis', 'rad/s', 0.1, 100.0),
-    'mag_range_tesla': ('magnetometer full scale per axis', 'T', 1.0e-6, 0.1),
-    'min_rate_hz': ('lowest expected IMU rate; longer gaps are counted', 'Hz', 0.1, 1.0e5),
-    'max_rate_hz': ('highest expected IMU rate; closer samples are rejected', 'Hz', 0.1, 1.0e5),
-    'nominal_rate_hz': ('IMU rate used for the noise variances', 'Hz', 0.1, 1.0e5),
-    'mag_min_rate_hz': ('lowest expected magnetometer rate; longer gaps are counted', 'Hz',
-                        0.1, 1.0e5),
-    'mag_max_rate_hz': ('highest expected magnetometer rate', 'Hz', 0.1, 1.0e5),
-    'calibration_duration_s': ('stationary time averaged for the gyro bias (0 disables)', 's',
-                               0.0, 600.0),
-    'stationary_accel_tolerance_m_s2': ('stationary when | |a| - g | is below this', 'm/s^2',
-                                        1.0e-3, 5.0),
-    'stationary_gyro_threshold_rad_s': ('stationary when |omega| is below this', 'rad/s',
-                                        1.0e-4, 1.0),
-    'gravity_m_s2': ('local gravity magnitude', 'm/s^2', 9.7, 9.9),
-    'accel_noise_density_m_s2_sqrt_hz': ('accelerometer white-noise density', 'm/s^2/sqrt(Hz)',
-                                         0.0, 1.0),
-    'gyro_noise_density_rad_s_sqrt_hz': ('gyroscope white-noise density', 'rad/s/sqrt(Hz)',
-                                         0.0, 1.0),
-    'mag_noise_tesla': ('magnetometer noise standard deviation', 'T', 0.0, 1.0e-3),
-}
+IMU_TOPIC = 'mavlink/imu/raw'
+MAG_TOPIC = 'mavlink/imu/mag'
 
 
-def _non_empty(value: str) -> bool:
-    """Return whether ``value`` is a non-empty string."""
-    return bool(value)
+@dataclass(frozen=True)
+class ImuIngestSettings:
+    """What the node adds to :class:`ImuIngestConfig`: the output frame and staleness."""
+
+    frame_id: str = param('base_link', description='frame_id of the published FLU messages',
+                          unit='frame name', rules=(FRAME_NAME,))
+    stale_timeout_s: float = param(0.5, description='input age after which diagnostics report '
+                                   'STALE', unit='s', min=1.0e-3, max=60.0, tunable=True)
+
+    def __post_init__(self) -> None:
+        check_fields(self)
+
+
+#: Everything ``--help`` lists.
+IMU_INGEST_PARAMETERS = (config_entries(ImuIngestConfig) + config_entries(ImuIngestSettings)
+                         + config_entries(StampLimits) + config_entries(DiagnosticsSettings))
 
 
 class ImuIngestNode(Node):
@@ -66,48 +62,51 @@ class ImuIngestNode(Node):
 
     def __init__(self) -> None:
         super().__init__(self.NODE_NAME)
-        values: dict[str, Any] = {
-            'source_frame': declare_validated(
-                self, 'source_frame', _DEFAULTS.source_frame,
-                "body frame of the raw samples unless a frame_id ends in '_frd'", 'frame name',
-                choices=SOURCE_FRAMES, read_only=True)}
-        for name, (description, unit, low, high) in _CONFIG_PARAMETERS.items():
-            # Read-only: they define the sensor; a change would invalidate the calibration.
-            values[name] = declare_validated(self, name, float(getattr(_DEFAULTS, name)),
-                                             description, unit, min=low, max=high,
-                                             read_only=True)
-        self.config = ImuIngestConfig(**values)
-        self.frame_id = declare_validated(
-            self, 'frame_id', 'base_link', 'frame_id of the published FLU messages',
-            'frame name', rule=_non_empty, rule_text='must be a non-empty string',
-            read_only=True)
-        stale_timeout_s = declare_validated(
-            self, 'stale_timeout_s', 0.5, 'input age after which diagnostics report STALE', 's',
-            min=1.0e-3, max=60.0, read_only=True)
-        diagnostics_period_s = declare_validated(
-            self, 'diagnostics_period_s', 1.0, 'period of the /diagnostics status', 's',
-            min=0.01, max=60.0, read_only=True)
+        # Read-only: they define the sensor; a change would invalidate the calibration.
+        self.config = declare_config(self, ImuIngestConfig)
+        self.settings = declare_config(self, ImuIngestSettings, apply=self._apply_settings)
+        self.frame_id = self.settings.frame_id
+        self._stamps = StampCheck(self, declare_config(self, StampLimits,
+                                                       apply=self._apply_stamp_limits))
+        diagnostics = declare_config(self, DiagnosticsSettings)
 
         self.preprocessor = ImuPreprocessor(self.config)
         self._imu_rate = RateMeter()
         self._mag_rate = RateMeter()
-        self._imu_stale = Staleness(stale_timeout_s)
-        self._mag_stale = Staleness(stale_timeout_s)
+        self._imu_stale = Staleness(self.settings.stale_timeout_s)
+        self._mag_stale = Staleness(self.settings.stale_timeout_s)
         self._reported_rejections = 0
         self._reported_mag_rejections = 0
 
         self._imu_pub = self.create_publisher(Imu, 'imu/data', SENSOR)
         self._mag_pub = self.create_publisher(MagneticField, 'imu/mag', SENSOR)
-        self.create_subscription(Imu, 'mavlink/imu/raw', self._on_imu, SENSOR)
-        self.create_subscription(MagneticField, 'mavlink/imu/mag', self._on_mag, SENSOR)
+        self.create_subscription(Imu, IMU_TOPIC, self._on_imu, SENSOR)
+        self.create_subscription(MagneticField, MAG_TOPIC, self._on_mag, SENSOR)
         self._diagnostics = DiagnosticsPublisher(self, self.get_name(), hardware_id='imu',
-                                                 period_s=diagnostics_period_s)
+                                                 period_s=diagnostics.diagnostics_period_s)
         self._diagnostics.add('imu', self._imu_status)
         self._diagnostics.add('mag', self._mag_status)
+        calibration = (f'gyro bias calibration over {self.config.calibration_duration_s:g} s '
+                       'of rest' if self.config.calibration_duration_s > 0.0
+                       else 'no gyro bias calibration')
+        self.startup = StartupReport(
+            self, f'{self.config.source_frame.upper()} -> FLU in {self.frame_id}, '
+            f'{calibration}', [IMU_TOPIC, MAG_TOPIC], self._diagnostics)
+
+    def _apply_settings(self, settings: ImuIngestSettings) -> None:
+        self.settings = settings
+        self._imu_stale.timeout_s = settings.stale_timeout_s
+        self._mag_stale.timeout_s = settings.stale_timeout_s
+
+    def _apply_stamp_limits(self, limits: StampLimits) -> None:
+        self._stamps.limits = limits
 
     def _on_imu(self, msg: Imu) -> None:
         self._imu_rate.tick()
         self._imu_stale.mark()
+        self.startup.arrived(IMU_TOPIC)
+        if not self._stamps.plausible(msg.header.stamp, IMU_TOPIC):
+            return
         a, w = msg.linear_acceleration, msg.angular_velocity
         result = self.preprocessor.process(
             (stamp_to_seconds(msg.header.stamp), (a.x, a.y, a.z), (w.x, w.y, w.z)),
@@ -134,6 +133,9 @@ class ImuIngestNode(Node):
     def _on_mag(self, msg: MagneticField) -> None:
         self._mag_rate.tick()
         self._mag_stale.mark()
+        self.startup.arrived(MAG_TOPIC)
+        if not self._stamps.plausible(msg.header.stamp, MAG_TOPIC):
+            return
         m = msg.magnetic_field
         result = self.preprocessor.process_mag(
             (stamp_to_seconds(msg.header.stamp), (m.x, m.y, m.z)),
@@ -171,6 +173,7 @@ class ImuIngestNode(Node):
             'calibration_restarts': pre.calibration_restarts, 'gaps': pre.gaps,
             'source_frame': self.config.source_frame}
         values.update({f'rejected_{cause}': n for cause, n in pre.rejected.items()})
+        values.update(self._stamps.gate.counts())
         bias = pre.gyro_bias_flu_rad_s
         values.update({'gyro_bias_x_rad_s': bias[0], 'gyro_bias_y_rad_s': bias[1],
                        'gyro_bias_z_rad_s': bias[2]})
@@ -196,7 +199,7 @@ class ImuIngestNode(Node):
 
 def main(args: list[str] | None = None) -> None:
     """Console-script entry point ``imu_ingest``."""
-    run_node(ImuIngestNode, args)
+    run_node(ImuIngestNode, args, parameters=IMU_INGEST_PARAMETERS)
 
 
 if __name__ == '__main__':

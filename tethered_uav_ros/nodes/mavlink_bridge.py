@@ -1,8 +1,8 @@
 """Node ``mavlink_bridge``: the PX4 offboard link (``docs/mavlink.md``) as a ROS node.
 
-A thin adapter around :class:`tethered_uav_ros.protocols.mavlink_bridge_core.
+A thin adapter around the ROS-free core :class:`tethered_uav_ros.drivers.mavlink_bridge.
 MavlinkBridgeCore` on ``time.monotonic``. The link is served by a
-:class:`~tethered_uav_ros.nodes.common.DeviceThread`, not by an executor timer: it blocks in
+:class:`~tethered_uav_ros.ros.device_thread.DeviceThread`, not by an executor timer: it blocks in
 ``select()`` until the link is readable, the core's next transmission is due
 (``next_due_s``) or an executor callback wakes it, at most 20 ms, then runs ``poll`` and
 ``tick`` under the thread's lock. Every core call of the executor callbacks holds the same
@@ -10,8 +10,11 @@ lock (the core is not thread-safe).
 
 - Subscribes ``cmd/body_rate_thrust`` (``geometry_msgs/TwistStamped``, reliable, depth 1):
   ``twist.angular`` = body rates FLU [rad/s], ``twist.linear.z`` = thrust [N]
-  (``linear.x``/``y`` are ignored). A message with a non-finite value is rejected and
-  counted; a valid one is sent as SET_ATTITUDE_TARGET from the subscription callback at once
+  (``linear.x``/``y`` are ignored). A message with a non-finite value, or stamped implausibly
+  far from its receive time (``stamp_limits.*``; a zero stamp counts as unstamped), is
+  rejected and counted; body rates above ``vehicle.max_body_rate`` (norm) are scaled down to
+  it and the thrust is clamped to the thrust model's ``[0, f_max]``, both counted. A valid
+  one is sent as SET_ATTITUDE_TARGET from the subscription callback at once
   (unless the previous new command left less than ``setpoint_min_interval_s`` ago: then as
   soon as that spacing has elapsed), and the device thread repeats it every
   ``1 / setpoint_rate_hz`` after the last send while it is fresh. Staleness is measured from
@@ -19,7 +22,8 @@ lock (the core is not thread-safe).
 - Publishes, from the device thread as soon as a HIGHRES_IMU is read, ``mavlink/imu/raw``
   (``sensor_msgs/Imu``, FRD as received, ``frame_id`` from ``imu_frame_id``, default
   ``base_link_frd``; orientation not provided, ``orientation_covariance[0] = -1``; other
-  covariances 0 = unknown) for every HIGHRES_IMU, and ``mavlink/imu/mag``
+  covariances 0 = unknown) for every HIGHRES_IMU with finite values (a non-finite one is
+  counted, ``rx_nonfinite``, and dropped), and ``mavlink/imu/mag``
   (``sensor_msgs/MagneticField``, tesla, FRD) only for a HIGHRES_IMU whose
   ``fields_updated`` has the three magnetometer bits set (PX4 sets them when the
   magnetometer, slower than the IMU, has a new sample), sensor QoS;
@@ -39,13 +43,15 @@ lock (the core is not thread-safe).
 - STATUSTEXT goes to the log with its severity; the bridge's own events too.
 - ``/diagnostics``: link, stale flag, counters, IMU and mag rates, ACK results, TIMESYNC
   offset.
-- Parameters (read-only, each with description, unit and range): the shared ``/**`` block,
-  the link (``connection_url``, ``baud``, ids, ``heartbeat_type``), the stream
+- Parameters (each with description, unit and range; ``--help`` lists them): the shared
+  ``/**`` block, the link (``connection_url``, ``baud``, ids, ``heartbeat_type``), the stream
   (``setpoint_rate_hz``, ``setpoint_min_interval_s``, ``command_timeout_s``,
   ``stale_action``, ``safe_thrust_n``, ``safe_omega_flu_radps``), the thrust model,
   ``highres_imu_rate_hz``, ``attitude_rate_hz``, ``ack_timeout_s``, ``command_retries``,
   ``link_timeout_s``, ``timesync_rate_hz``, ``service_timeout_s``, ``imu_frame_id``,
-  ``diagnostics_period_s``.
+  ``stamp_limits.*``, ``diagnostics_period_s``. Tunable at run time: ``command_timeout_s``,
+  ``stale_action``, the safe command, ``ack_timeout_s``, ``command_retries``,
+  ``link_timeout_s``, ``service_timeout_s`` and the stamp limits; the others are read-only.
   There is no poll period: the device thread waits on the link.
 """
 
@@ -55,6 +61,7 @@ import math
 import select
 import socket
 import time
+from dataclasses import dataclass
 from typing import Any, Callable, Mapping
 
 import numpy as np
@@ -66,15 +73,63 @@ from sensor_msgs.msg import Imu, MagneticField
 from std_msgs.msg import Bool, String
 from std_srvs.srv import SetBool, Trigger
 
-from tethered_uav_ros.nodes.common import (COMMAND, ERROR, LATCHED, OK, SENSOR, WARN,
-                                           DeviceThread, DiagnosticsPublisher, RateMeter,
-                                           declare_system_parameters, declare_validated,
-                                           run_node)
+from tethered_uav_ros.core.health import DiagnosticsSettings, StampLimits
+from tethered_uav_ros.core.specs import FRAME_NAME, check_fields, param
+from tethered_uav_ros.drivers.mavlink_bridge import (TUNABLE_FIELDS, BridgeCallbacks,
+                                                     BridgeConfig, CommandHandle,
+                                                     MavlinkBridgeCore)
 from tethered_uav_ros.protocols import mavlink_px4 as px4
-from tethered_uav_ros.protocols.mavlink_bridge_core import (STALE_ACTIONS, BridgeCallbacks,
-                                                            BridgeConfig, CommandHandle,
-                                                            MavlinkBridgeCore)
 from tethered_uav_ros.protocols.mavlink_px4 import px4_mode_name
+from tethered_uav_ros.ros.device_thread import DeviceThread
+from tethered_uav_ros.ros.diagnostics import (ERROR, OK, WARN, DiagnosticsPublisher,
+                                              RateMeter, StartupReport)
+from tethered_uav_ros.ros.messages import StampCheck
+from tethered_uav_ros.ros.parameters import (config_entries, declare_config,
+                                             declare_system_parameters, system_entries)
+from tethered_uav_ros.ros.process import run_node
+from tethered_uav_ros.ros.qos import COMMAND, LATCHED, SENSOR
+
+COMMAND_TOPIC = 'cmd/body_rate_thrust'
+HEARTBEAT = 'the autopilot HEARTBEAT'
+
+
+@dataclass(frozen=True)
+class ThrustModelSettings:
+    """The thrust model's parameters as the node takes them (0 = ``vehicle.thrust_max``)."""
+
+    max_thrust_n: float = param(0.0, description='collective thrust at normalized thrust 1 '
+                                '(0 = vehicle.thrust_max)', unit='N', min=0.0, max=1e5,
+                                name='thrust_model.max_thrust_n')
+    fac: float = param(0.0, description='THR_MDL_FAC of the thrust curve', unit='1', min=0.0,
+                       max=1.0, name='thrust_model.fac')
+
+    def __post_init__(self) -> None:
+        check_fields(self)
+
+    def model(self, thrust_max_n: float) -> px4.ThrustModel:
+        """The thrust model, full throttle at ``max_thrust_n`` or else ``thrust_max_n``."""
+        return px4.ThrustModel(self.max_thrust_n if self.max_thrust_n > 0.0 else thrust_max_n,
+                               self.fac)
+
+
+@dataclass(frozen=True)
+class BridgeNodeSettings:
+    """What the node adds to the bridge: its services and the frame of the raw IMU."""
+
+    service_timeout_s: float = param(5.0, description='longest wait of mavlink/arm and '
+                                     'mavlink/set_offboard for the ACK', unit='s', min=0.1,
+                                     max=60.0, tunable=True)
+    imu_frame_id: str = param('base_link_frd', description='frame_id of the raw IMU messages '
+                              '(FRD as received)', unit='frame name', rules=(FRAME_NAME,))
+
+    def __post_init__(self) -> None:
+        check_fields(self)
+
+
+#: Everything ``--help`` lists.
+BRIDGE_PARAMETERS = (system_entries() + config_entries(ThrustModelSettings)
+                     + config_entries(BridgeConfig) + config_entries(BridgeNodeSettings)
+                     + config_entries(StampLimits) + config_entries(DiagnosticsSettings))
 
 #: Longest wait of the device thread [s]: everything the core schedules wakes it on time
 #: (``next_due_s``), so this only bounds the latency of what it cannot foresee.
@@ -108,16 +163,6 @@ def _severity_name(severity: int) -> str:
         return f'SEVERITY_{severity}'
 
 
-def _non_empty(value: str) -> bool:
-    """Return whether ``value`` is a non-empty string."""
-    return bool(value)
-
-
-def _finite_vector3(value: Any) -> bool:
-    """Return whether ``value`` is three finite numbers."""
-    return len(value) == 3 and all(math.isfinite(v) for v in value)
-
-
 class MavlinkBridgeNode(Node):
     """PX4 offboard link over MAVLink (thrust + body rates).
 
@@ -132,14 +177,13 @@ class MavlinkBridgeNode(Node):
     def __init__(self) -> None:
         super().__init__(self.NODE_NAME)
         config = self._declare_config()
-        self.service_timeout_s = self._param(
-            'service_timeout_s', 5.0, 'longest wait of mavlink/arm and mavlink/set_offboard '
-            'for the ACK', 's', min=0.1, max=60.0)
-        self.imu_frame_id = self._param('imu_frame_id', 'base_link_frd', 'frame_id of the raw '
-                                        'IMU messages (FRD as received)', 'frame name',
-                                        rule=_non_empty, rule_text='must be a non-empty string')
-        diagnostics_period_s = self._param('diagnostics_period_s', 1.0, 'period of the '
-                                           '/diagnostics status', 's', min=0.01, max=60.0)
+        self.settings = declare_config(self, BridgeNodeSettings, apply=self._apply_settings)
+        self.imu_frame_id = self.settings.imu_frame_id
+        self.service_timeout_s = self.settings.service_timeout_s
+        self._stamps = StampCheck(self, declare_config(self, StampLimits,
+                                                       apply=self._apply_stamp_limits),
+                                  allow_unstamped=True)
+        diagnostics = declare_config(self, DiagnosticsSettings)
         self._imu_pub = self.create_publisher(Imu, 'mavlink/imu/raw', SENSOR)
         self._mag_pub = self.create_publisher(MagneticField, 'mavlink/imu/mag', SENSOR)
         self._armed_pub = self.create_publisher(Bool, 'mavlink/armed', LATCHED)
@@ -174,7 +218,7 @@ class MavlinkBridgeNode(Node):
         link_group = MutuallyExclusiveCallbackGroup()
         service_group = MutuallyExclusiveCallbackGroup()
         ack_group = MutuallyExclusiveCallbackGroup()
-        self.create_subscription(TwistStamped, 'cmd/body_rate_thrust', self._on_command,
+        self.create_subscription(TwistStamped, COMMAND_TOPIC, self._on_command,
                                  COMMAND, callback_group=link_group)
         self.create_service(SetBool, 'mavlink/arm', self._on_arm, callback_group=service_group)
         self.create_service(Trigger, 'mavlink/set_offboard', self._on_set_offboard,
@@ -189,81 +233,44 @@ class MavlinkBridgeNode(Node):
         self._ack_signalled = False
         self._diagnostics = DiagnosticsPublisher(self, self.get_name(),
                                                  hardware_id=config.connection_url,
-                                                 period_s=diagnostics_period_s)
+                                                 period_s=diagnostics.diagnostics_period_s)
         self._diagnostics.add('link', self._link_status)
         self._diagnostics.add('command', self._command_status)
-        self.get_logger().info(
-            f'{self.NODE_NAME}: {config.connection_url}, target {config.target_system}/'
-            f'{config.target_component}, thrust model f_max '
-            f'{config.thrust_model.max_thrust_n} N fac {config.thrust_model.fac}, '
-            f'setpoints at once and >= {config.setpoint_rate_hz} Hz, stale after '
-            f'{config.command_timeout_s} s -> {config.stale_action}')
+        self.startup = StartupReport(
+            self, f'{config.connection_url}, target {config.target_system}/'
+            f'{config.target_component}, thrust model f_max {config.thrust_model.max_thrust_n} N '
+            f'fac {config.thrust_model.fac}, rates limited to {config.max_body_rate_rad_s} rad/s,'
+            f' setpoints at once and >= {config.setpoint_rate_hz} Hz, stale after '
+            f'{config.command_timeout_s} s -> {config.stale_action}', [HEARTBEAT, COMMAND_TOPIC],
+            self._diagnostics)
         self.device.start()
 
     # --- parameters ---------------------------------------------------------------------------
 
-    def _param(self, name: str, default: Any, description: str, unit: str, **rules: Any) -> Any:
-        return declare_validated(self, name, default, description, unit, read_only=True,
-                                 **rules)
-
     def _declare_config(self) -> BridgeConfig:
-        p = self._param
         # The whole shared block is validated (a broken config file stops every node that
-        # models the system); the bridge uses the vehicle's full-throttle thrust.
-        thrust_max = declare_system_parameters(self).vehicle.thrust_max_n
-        max_thrust = p('thrust_model.max_thrust_n', 0.0, 'collective thrust at normalized '
-                       'thrust 1 (0 = vehicle.thrust_max)', 'N', min=0.0, max=1e5)
-        thrust_model = px4.ThrustModel(max_thrust if max_thrust > 0.0 else thrust_max,
-                                       p('thrust_model.fac', 0.0, 'THR_MDL_FAC of the '
-                                         'thrust curve', '1', min=0.0, max=1.0))
-        return BridgeConfig(
-            thrust_model=thrust_model,
-            connection_url=p('connection_url', 'udpin:127.0.0.1:14540', "pymavlink URL: "
-                             "'udpin:127.0.0.1:14540' (PX4 SITL), 'udpout:HOST:PORT' or a "
-                             'serial device', 'url', rule=_non_empty,
-                             rule_text='must be a non-empty string'),
-            baud=p('baud', 921600, 'serial baud rate (ignored for UDP)', 'baud', min=1,
-                   max=20000000),
-            source_system=p('source_system', 255, 'our MAVLink system id (not PX4s)', 'id',
-                            min=1, max=255),
-            source_component=p('source_component', 0, 'our MAVLink component id', 'id',
-                               min=0, max=255),
-            target_system=p('target_system', 1, 'PX4 MAV_SYS_ID', 'id', min=1, max=255),
-            target_component=p('target_component', 1, 'PX4 component (1 = autopilot)', 'id',
-                               min=0, max=255),
-            heartbeat_type=p('heartbeat_type', px4.MAV_TYPE_GCS, 'MAV_TYPE of our HEARTBEAT '
-                             '(6 GCS: PX4 arms only with a GCS; 18 with a real GCS present)',
-                             'enum', min=0, max=255),
-            setpoint_rate_hz=p('setpoint_rate_hz', 100.0, 'lowest SET_ATTITUDE_TARGET rate '
-                               'while the command is fresh (repeats between commands)', 'Hz',
-                               min=2.0, max=500.0),
-            setpoint_min_interval_s=p('setpoint_min_interval_s', 0.002, 'shortest spacing '
-                                      'of two new commands on the link; a sooner one waits '
-                                      'for it (0 = none; at most 1/setpoint_rate_hz)', 's',
-                                      min=0.0, max=0.5),
-            command_timeout_s=p('command_timeout_s', 0.1, 'age after which the controller '
-                                'command is stale', 's', min=1e-3, max=10.0),
-            stale_action=p('stale_action', 'stop', 'stop streaming (PX4 failsafe acts) or '
-                           'send the safe command', 'choice', choices=STALE_ACTIONS),
-            safe_thrust_n=p('safe_thrust_n', 0.0, 'thrust of the safe command', 'N', min=0.0,
-                            max=1e5),
-            safe_omega_flu_radps=tuple(p('safe_omega_flu_radps', [0.0, 0.0, 0.0], 'body rates '
-                                         'FLU of the safe command', 'rad/s',
-                                         rule=_finite_vector3,
-                                         rule_text='must be 3 finite numbers')),
-            highres_imu_rate_hz=p('highres_imu_rate_hz', 200.0, 'HIGHRES_IMU rate requested '
-                                  '(0 = autopilot default)', 'Hz', min=0.0, max=1000.0),
-            attitude_rate_hz=p('attitude_rate_hz', 0.0, 'ATTITUDE + ATTITUDE_QUATERNION rate '
-                               'requested on this link (0 = off: unused by the bridge; < 0 = '
-                               'autopilot default)', 'Hz', min=-1.0, max=1000.0),
-            ack_timeout_s=p('ack_timeout_s', 0.5, 'wait for COMMAND_ACK before a retry', 's',
-                            min=0.01, max=10.0),
-            command_retries=p('command_retries', 3, 'retransmissions of a command', 'count',
-                              min=0, max=20),
-            link_timeout_s=p('link_timeout_s', 3.0, 'no autopilot HEARTBEAT this long = link '
-                             'lost', 's', min=0.1, max=60.0),
-            timesync_rate_hz=p('timesync_rate_hz', 1.0, 'TIMESYNC request rate (0 = off)',
-                               'Hz', min=0.0, max=100.0))
+        # models the system); the bridge uses the vehicle's full-throttle thrust and rate limit.
+        vehicle = declare_system_parameters(self).vehicle
+        thrust = declare_config(self, ThrustModelSettings)
+        return declare_config(self, BridgeConfig, apply=self._apply_config, given={
+            'thrust_model': thrust.model(vehicle.thrust_max_n),
+            'max_body_rate_rad_s': vehicle.max_body_rate_rad_s})
+
+    def _apply_config(self, config: BridgeConfig) -> None:
+        with self.device.lock:
+            self.core.reconfigure(config)
+            self._wake_if_due_earlier(time.monotonic())
+        self.get_logger().info(f'{self.NODE_NAME}: settings changed: ' + ', '.join(
+            f'{name}={getattr(config, name)!r}' for name in TUNABLE_FIELDS))
+
+    def _apply_settings(self, settings: BridgeNodeSettings) -> None:
+        with self.device.lock:
+            self.settings = settings
+            self.service_timeout_s = settings.service_timeout_s
+
+    def _apply_stamp_limits(self, limits: StampLimits) -> None:
+        with self.device.lock:
+            self._stamps.limits = limits
 
     def destroy_node(self) -> None:
         """Stop the device thread, then close the MAVLink link."""
@@ -327,19 +334,30 @@ class MavlinkBridgeNode(Node):
     def _on_command(self, msg: TwistStamped) -> None:
         w, f = msg.twist.angular, msg.twist.linear.z
         values = (w.x, w.y, w.z, f)
-        if not all(math.isfinite(v) for v in values):
-            with self.device.lock:
+        with self.device.lock:
+            plausible = self._stamps.plausible(msg.header.stamp, COMMAND_TOPIC)
+            finite = all(math.isfinite(v) for v in values)
+            if not (plausible and finite):
                 self._cmd_rejected += 1
+        if not plausible:
+            return
+        if not finite:
             self.get_logger().error(f'{self.NODE_NAME}: rejected non-finite command {values}',
                                     throttle_duration_sec=2.0)
             return
+        self.startup.arrived(COMMAND_TOPIC)
         with self.device.lock:
             now = time.monotonic()
             self._cmd_rate.tick(now)
             # Sends SET_ATTITUDE_TARGET now (see the module docstring); the device thread
             # repeats it, and is woken if its next repetition is due before it would wake.
-            self.core.set_command(now, np.array([w.x, w.y, w.z]), f)
+            clamped = self.core.set_command(now, np.array([w.x, w.y, w.z]), f)
             self._wake_if_due_earlier(now)
+        if clamped:
+            self.get_logger().warn(
+                f'{self.NODE_NAME}: body rates {values[:3]} rad/s exceed vehicle.max_body_rate '
+                f'= {self.core.config.max_body_rate_rad_s} rad/s: scaled down to it. Check the '
+                'controller (gains, estimate).', throttle_duration_sec=2.0)
 
     def _ros_stamp_ns(self, time_usec: int, receive_s: float) -> int:
         """ROS time [ns] of an autopilot sample: TIMESYNC-mapped, else the receive time."""
@@ -383,6 +401,7 @@ class MavlinkBridgeNode(Node):
         self._mag_pub.publish(mag)
 
     def _on_heartbeat(self, state: px4.HeartbeatState, _receive_s: float) -> None:
+        self.startup.arrived(HEARTBEAT)
         if state.armed != self._armed:
             self._armed = state.armed
             self._armed_pub.publish(Bool(data=state.armed))
@@ -486,7 +505,8 @@ class MavlinkBridgeNode(Node):
                                    else status.timesync_offset_ns),
             'rx_messages': status.rx_messages, 'rx_bad_packets': status.rx_bad_packets,
             'rx_foreign': status.rx_foreign, 'rx_unhandled': status.rx_unhandled,
-            'rx_invalid': status.rx_invalid, 'transport_errors': status.transport_errors}
+            'rx_invalid': status.rx_invalid, 'rx_nonfinite': status.rx_nonfinite,
+            'transport_errors': status.transport_errors, 'pack_errors': status.pack_errors}
         values.update({f'ack_{name}': state for name, state in self._acks.items()})
         return level, message, values
 
@@ -513,12 +533,13 @@ class MavlinkBridgeNode(Node):
             'commands_received': self._cmd_rate.count, 'commands_rejected': self._cmd_rejected,
             'setpoints_sent': status.setpoints_sent,
             'safe_setpoints_sent': status.safe_setpoints_sent,
-            'thrust_clamped': status.thrust_clamped}
+            'thrust_clamped': status.thrust_clamped, 'rate_clamped': status.rate_clamped,
+            **self._stamps.gate.counts()}
 
 
 def main(args: list[str] | None = None) -> None:
     """Console-script entry point ``mavlink_bridge``."""
-    run_node(MavlinkBridgeNode, args)
+    run_node(MavlinkBridgeNode, args, parameters=BRIDGE_PARAMETERS)
 
 
 if __name__ == '__main__':

@@ -25,75 +25,31 @@ to ``/diagnostics``.
 
 from __future__ import annotations
 
-import importlib
-import os
 import sys
-from dataclasses import dataclass
 from typing import Any, Mapping
 
 from rclpy.node import Node
-from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile
 from rosbags.interfaces import (Qos, QosDurability, QosHistory, QosLiveliness, QosReliability,
                                 QosTime)
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
-from tethered_uav_ros.nodes.common import (COMMAND, LATCHED, OK, SENSOR_BUFFERED, WARN,
-                                           DiagnosticsPublisher, ParameterError, RateMeter,
-                                           declare_validated, run_node)
+from tethered_uav_ros.core.health import DiagnosticsSettings
+from tethered_uav_ros.ros.diagnostics import (OK, WARN, DiagnosticsPublisher, RateMeter,
+                                              StartupReport)
+from tethered_uav_ros.ros.parameters import ParameterError, config_entries, declare_config
+from tethered_uav_ros.ros.process import run_node
+from tethered_uav_ros.ros.qos import COMMAND, LATCHED, SENSOR_BUFFERED
+from tethered_uav_ros.tools.recording import RecorderConfig, RecordingPlan, message_class
 
 #: Jazzy bag metadata version (ROS_CONVENTIONS "Bags").
 BAG_VERSION = 9
 #: ``sensor`` subscribes with a deep queue: a recorder that is briefly late loses nothing.
 PROFILES: dict[str, QoSProfile] = {'sensor': SENSOR_BUFFERED, 'command': COMMAND,
                                    'latched': LATCHED}
-
-
-@dataclass(frozen=True)
-class RecordingPlan:
-    """What to record: one ``(topic, type, profile name)`` per topic, validated together."""
-
-    bag_path: str
-    topics: tuple[str, ...]
-    types: tuple[str, ...]
-    profiles: tuple[str, ...]
-
-    def __post_init__(self) -> None:
-        if not self.topics:
-            raise ValueError(f'topics={list(self.topics)!r}: must name at least one topic')
-        if len(set(self.topics)) != len(self.topics):
-            raise ValueError(f'topics={list(self.topics)!r}: must not repeat a topic')
-        if len(self.types) != len(self.topics):
-            raise ValueError(f'types={list(self.types)!r}: must have one type per topic '
-                             f'({len(self.topics)} topics)')
-        if len(self.profiles) != len(self.topics):
-            raise ValueError(f'profiles={list(self.profiles)!r}: must have one per topic')
-
-    @classmethod
-    def from_parameters(cls, bag_path: str, topics: list[str], types: list[str],
-                        qos_overrides: list[str]) -> RecordingPlan:
-        """Build the plan; ``qos_overrides`` entries are ``'<topic>=<profile>'``."""
-        overrides: dict[str, str] = {}
-        for entry in qos_overrides:
-            topic, sep, profile = entry.partition('=')
-            if not sep or profile not in PROFILES or topic not in topics:
-                raise ValueError(f'qos_overrides={qos_overrides!r}: entry {entry!r} must be '
-                                 f"'<one of topics>=<one of {list(PROFILES)}>'")
-            overrides[topic] = profile
-        return cls(bag_path, tuple(topics), tuple(types),
-                   tuple(overrides.get(topic, 'sensor') for topic in topics))
-
-
-def message_class(type_name: str) -> Any:
-    """The rclpy message class of ``'pkg/msg/Type'``."""
-    package, sep, name = type_name.partition('/msg/')
-    if not sep or not package or not name:
-        raise ValueError(f"type {type_name!r}: must be written 'pkg/msg/Type'")
-    try:
-        return getattr(importlib.import_module(f'{package}.msg'), name)
-    except (ImportError, AttributeError) as exc:
-        raise ValueError(f'type {type_name!r}: no such installed message type') from exc
+#: Everything ``--help`` lists.
+RECORDER_PARAMETERS = config_entries(RecorderConfig) + config_entries(DiagnosticsSettings)
 
 
 def bag_qos(profile: QoSProfile) -> Qos:
@@ -106,11 +62,6 @@ def bag_qos(profile: QoSProfile) -> Qos:
                liveliness_lease_duration=zero, avoid_ros_namespace_conventions=False)
 
 
-def _path_is_free(path: str) -> bool:
-    """Return whether ``path`` is non-empty and does not exist yet."""
-    return bool(path) and not os.path.exists(path)
-
-
 class RecorderNode(Node):
     """Subscribes serialized messages and appends them to one MCAP bag."""
 
@@ -119,23 +70,10 @@ class RecorderNode(Node):
     def __init__(self) -> None:
         super().__init__(self.NODE_NAME)
         self._writer: Writer | None = None
-        bag_path = declare_validated(self, 'bag_path', 'bag', 'bag folder to create', 'path',
-                                     rule=_path_is_free,
-                                     rule_text='must be a path that does not exist yet '
-                                     '(rosbags never overwrites a bag)', read_only=True)
-        topics = declare_validated(self, 'topics', [], 'topics to record', 'topic names',
-                                   read_only=True, param_type=Parameter.Type.STRING_ARRAY)
-        types = declare_validated(self, 'types', [], 'message type per topic, pkg/msg/Type',
-                                  'type names', read_only=True,
-                                  param_type=Parameter.Type.STRING_ARRAY)
-        qos_overrides = declare_validated(
-            self, 'qos_overrides', [], "'<topic>=<sensor|command|latched>' entries",
-            'topic=profile', read_only=True, param_type=Parameter.Type.STRING_ARRAY)
-        diagnostics_period_s = declare_validated(
-            self, 'diagnostics_period_s', 1.0, 'period of the /diagnostics status', 's',
-            min=0.01, max=60.0, read_only=True)
-        self.plan = RecordingPlan.from_parameters(bag_path, list(topics), list(types),
-                                                  list(qos_overrides))
+        config = declare_config(self, RecorderConfig)
+        diagnostics = declare_config(self, DiagnosticsSettings)
+        self.plan = RecordingPlan.from_config(config)
+        bag_path = config.bag_path
         typestore = get_typestore(Stores.ROS2_JAZZY)
         classes = []
         for type_name in self.plan.types:
@@ -162,16 +100,20 @@ class RecorderNode(Node):
             self._rates[resolved] = RateMeter()
             self.create_subscription(cls, resolved, self._make_callback(resolved, connection),
                                      profile, raw=True)
-        self.get_logger().info(f'recording {list(self.counts)} to {bag_path}')
         self._diagnostics = DiagnosticsPublisher(self, self.get_name(), hardware_id='bag',
-                                                 period_s=diagnostics_period_s)
+                                                 period_s=diagnostics.diagnostics_period_s)
         self._diagnostics.add('bag', self._status)
+        # "recording" in this line is what scripts and tests wait for.
+        self.startup = StartupReport(self, f'recording {len(self.counts)} topics to '
+                                     f'{bag_path}', list(self.counts), self._diagnostics)
 
     def _make_callback(self, topic: str, connection: Any) -> Any:
         def on_message(data: bytes) -> None:
             if self._writer is None:
                 return
             self._writer.write(connection, self.get_clock().now().nanoseconds, data)
+            if not self.counts[topic]:
+                self.startup.arrived(topic)
             self.counts[topic] += 1
             self._rates[topic].tick()
         return on_message
@@ -198,7 +140,7 @@ class RecorderNode(Node):
 
 def main(args: list[str] | None = None) -> None:
     """Console-script entry point ``recorder``."""
-    run_node(RecorderNode, args)
+    run_node(RecorderNode, args, parameters=RECORDER_PARAMETERS)
 
 
 if __name__ == '__main__':

@@ -1,7 +1,9 @@
 """Node ``winch_driver``: the winch motor controller (ODrive ASCII) <-> ``winch/*`` topics.
 
-A thin adapter on :mod:`tethered_uav_ros.protocols.odrive_ascii` (see ``docs/winch_odrive.md``
-and ``docs/nodes_drivers.md``):
+A thin adapter of the ROS-free core :mod:`tethered_uav_ros.drivers.winch` (configuration,
+:class:`~tethered_uav_ros.drivers.winch.CommandSupervisor`) on
+:mod:`tethered_uav_ros.protocols.odrive_ascii` (see ``docs/winch_odrive.md`` and
+``docs/nodes_drivers.md``):
 
 - requests the motor feedback (``f``) at ``feedback_rate_hz`` and publishes
   ``winch/joint_state`` (name ``link_length``: position ``l`` [m], velocity ``l'`` [m/s],
@@ -12,7 +14,9 @@ and ``docs/nodes_drivers.md``):
   motor torque ``direction * taubar_W * r_W / gear_ratio``, clamped to ``torque_limit_nm``. The
   torque is re-sent every cycle, which also feeds the watchdog. A command older than
   ``command_timeout_s`` is held for ``hold_time_s``, then ramped to ``safe_torque_nm`` at
-  ``ramp_rate_nm_s`` (:class:`CommandSupervisor`);
+  ``ramp_rate_nm_s`` (:class:`CommandSupervisor`). These limits are tunable at run time
+  (``ros2 param set``); a command whose stamp is implausibly far from its receive time
+  (``stamp_limits.*``; a zero stamp counts as unstamped) is dropped and counted;
 - in read-only mode (the passive and fixed setups) it never writes to the device;
 - reports rates, command staleness, clamps, rejected commands, the device error code, missing
   replies and link state on ``/diagnostics``, and reconnects with a bounded exponential backoff
@@ -44,30 +48,27 @@ from typing import Any, Mapping
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
-from tethered_uav_ros.nodes.common import (COMMAND, ERROR, OK, SENSOR, WARN, DeviceThread,
-                                           DiagnosticsPublisher, MalformedMessage,
-                                           ParameterError, ParameterSpec, RateMeter,
-                                           ReconnectBackoff, Staleness, declare_parameters,
-                                           joint_state, joint_values,
-                                           run_node)
+from tethered_uav_ros.core.health import DiagnosticsSettings, StampLimits
+from tethered_uav_ros.drivers.device_link import DeviceLinkConfig, ReconnectBackoff
+from tethered_uav_ros.drivers.winch import (CommandLimits, CommandSupervisor, WinchDriverConfig,
+                                            next_deadline_s)
 from tethered_uav_ros.protocols.odrive_ascii import (AXIS_ERROR_WATCHDOG_TIMER_EXPIRED,
                                                      AXIS_STATE_CLOSED_LOOP_CONTROL,
                                                      CommandRejectedError, LinkError,
                                                      NoReplyError, ODriveAsciiClient,
-                                                     ProtocolError, SerialLike, WinchGeometry,
+                                                     ProtocolError, SerialLike,
                                                      open_serial_port)
+from tethered_uav_ros.ros.device_thread import DeviceThread
+from tethered_uav_ros.ros.diagnostics import (ERROR, OK, WARN, DiagnosticsPublisher,
+                                              RateMeter, Staleness, StartupReport)
+from tethered_uav_ros.ros.messages import (MalformedMessage, StampCheck, joint_state,
+                                           joint_values)
+from tethered_uav_ros.ros.parameters import config_entries, declare_config
+from tethered_uav_ros.ros.process import run_node
+from tethered_uav_ros.ros.qos import COMMAND, SENSOR
 
 LINK_LENGTH = 'link_length'
 """Joint name of the link length on ``winch/command`` and ``winch/joint_state``."""
-
-MODES = ('auto', 'active', 'read_only')
-"""``mode`` values; ``auto`` follows the shared ``actuator.mode``."""
-
-ACTUATOR_MODES = ('active', 'passive', 'fixed')
-"""Values of the shared ``actuator.mode`` (``config/*.yaml``)."""
-
-#: Feeds of the watchdog required per watchdog period: one late cycle must not trip it.
-MIN_FEEDS_PER_WATCHDOG_PERIOD = 2.0
 
 #: Requests of one cycle in the worst case (feedback, error and state reads, and the three
 #: read-backs of arming); a stop waits this many replies for the cycle in progress.
@@ -76,194 +77,10 @@ MAX_REQUESTS_PER_CYCLE = 6
 #: Added to the stop wait [s]: the thread may not get the CPU at once on a loaded machine.
 STOP_MARGIN_S = 1.0
 
-
-# --------------------------------------------------------------------------------------------
-# Parameters and command line (shared with gimbal_driver)
-# --------------------------------------------------------------------------------------------
-
-def _is_finite(value: float) -> bool:
-    """Return whether ``value`` is a finite number."""
-    return math.isfinite(value)
-
-
-def _non_empty(value: str) -> bool:
-    """Return whether ``value`` is a non-empty string."""
-    return bool(value)
-
-
-PORT_URL_SPEC = ParameterSpec(
-    'port_url', '/dev/ttyACM0',
-    "serial device or pyserial URL, e.g. '/dev/ttyACM0' or 'socket://127.0.0.1:PORT'", 'url',
-    rule=_non_empty, rule_text='must be a non-empty string')
-DIAGNOSTICS_PERIOD_SPEC = ParameterSpec(
-    'diagnostics_period_s', 1.0, 'period of the /diagnostics status', 's', min=0.01, max=60.0)
-RECONNECT_SPECS = (
-    ParameterSpec('reconnect_min_s', 0.2, 'first delay before reopening a failed port', 's',
-                  min=0.01, max=60.0),
-    ParameterSpec('reconnect_max_s', 5.0, 'longest delay between reconnection attempts', 's',
-                  min=0.01, max=600.0),
-)
-
-
-def check_reconnect(values: Mapping[str, Any]) -> None:
-    """Cross-check of the backoff bounds; :class:`ParameterError` if max < min."""
-    if values['reconnect_max_s'] < values['reconnect_min_s']:
-        raise ParameterError('reconnect_max_s', values['reconnect_max_s'],
-                             f"must be >= reconnect_min_s ({values['reconnect_min_s']!r})")
-
-
-WINCH_PARAMETERS: tuple[ParameterSpec, ...] = (
-    PORT_URL_SPEC,
-    ParameterSpec('axis', 0, 'ODrive axis driving the winch', 'axis number', choices=(0, 1)),
-    ParameterSpec('timeout_s', 0.05, 'reply timeout of one request (a request blocks at most '
-                  'about twice this)', 's', min=0.001, max=2.0),
-    ParameterSpec('use_checksum', True, 'append checksums so the device drops corrupted '
-                  'commands and corrupted replies are detected', 'bool'),
-    ParameterSpec('error_property', 'error', "axis error property: 'error' (firmware 0.5) or "
-                  "'active_errors' (0.6)", 'name', choices=('error', 'active_errors')),
-    ParameterSpec('mode', 'auto', "'active' commands torque; 'read_only' only reads feedback "
-                  "(passive and fixed setups); 'auto' follows actuator.mode", 'choice',
-                  choices=MODES),
-    ParameterSpec('actuator.mode', 'active', 'link actuator of the setup (shared with the '
-                  'other nodes)', 'choice', choices=ACTUATOR_MODES),
-    ParameterSpec('actuator.radius', 0.02, 'drum radius r_W (shared with the other nodes)', 'm',
-                  min=1.0e-4, max=10.0),
-    ParameterSpec('direction', 1, '+1 if positive motor turns unwind the drum (l grows), '
-                  'else -1', 'sign', choices=(1, -1)),
-    ParameterSpec('zero_turns', 0.0, 'motor position at which the link length is '
-                  'length_at_zero_m', 'turns', rule=_is_finite, rule_text='must be finite'),
-    ParameterSpec('length_at_zero_m', 0.0, 'link length l at zero_turns', 'm', min=0.0,
-                  max=1000.0),
-    ParameterSpec('gear_ratio', 1.0, 'motor turns per drum turn', '1', min=1.0e-3, max=1000.0),
-    ParameterSpec('torque_limit_nm', 0.5, 'bound of |motor torque|; larger commands are '
-                  'clamped and counted', 'N m', min=1.0e-6, max=100.0),
-    ParameterSpec('feedback_rate_hz', 50.0, 'rate of the device cycle (feedback request, torque '
-                  're-send, watchdog feed)', 'Hz', min=1.0, max=1000.0),
-    ParameterSpec('watchdog_timeout_s', 0.5, 'ODrive watchdog: the axis disarms when not fed '
-                  'for this long', 's', min=0.01, max=10.0),
-    ParameterSpec('command_timeout_s', 0.2, 'a command older than this is stale', 's',
-                  min=0.001, max=10.0),
-    ParameterSpec('hold_time_s', 0.5, 'a stale command is held this long before the ramp',
-                  's', min=0.0, max=60.0),
-    ParameterSpec('safe_torque_nm', 0.0, 'motor torque reached after a stale command (and '
-                  'before the first one)', 'N m', min=-100.0, max=100.0),
-    ParameterSpec('ramp_rate_nm_s', 0.5, 'rate of the ramp to safe_torque_nm', 'N m/s',
-                  min=1.0e-6, max=1000.0),
-    ParameterSpec('status_period_s', 0.2, 'period of the axis error and state reads', 's',
-                  min=0.01, max=10.0),
-    ParameterSpec('auto_clear_watchdog', True, 'clear a watchdog-only error (the driver or '
-                  'link stalled) and re-arm; other errors need the operator', 'bool'),
-    *RECONNECT_SPECS,
-    DIAGNOSTICS_PERIOD_SPEC,
-)
-
-
-# --------------------------------------------------------------------------------------------
-# Stale-command protection (pure, no ROS)
-# --------------------------------------------------------------------------------------------
-
-def _approach(start: float, target: float, max_step: float) -> float:
-    """``start`` moved towards ``target`` by at most ``max_step`` (>= 0)."""
-    if abs(target - start) <= max_step:
-        return target
-    return start + math.copysign(max_step, target - start)
-
-
-class CommandSupervisor:
-    """Winch force commands -> motor torque [N m], with clamping and stale-command protection.
-
-    A command ``taubar_W`` [N] becomes ``geometry.motor_torque_nm(taubar_W)`` (4.6), clamped to
-    ``+-torque_limit_nm`` (each clamped command is counted). :meth:`output` gives the torque to
-    apply at a time ``now_s`` (monotonic seconds), by the age of the last command:
-
-    - ``ok``: age <= ``command_timeout_s``: the commanded torque;
-    - ``stale_hold``: up to ``hold_time_s`` longer: still the commanded torque, so a late
-      command does not make the winch jerk;
-    - ``stale_ramp``: then a ramp at ``ramp_rate_nm_s`` to ``safe_torque_nm``, kept after;
-    - ``waiting_command``: before the first command, a ramp from 0 (the torque the axis is
-      armed with) to ``safe_torque_nm``, counted from ``start_s``.
-
-    The ramp is a function of time, not of the number of calls, so the cycle rate does not
-    change it.
-    """
-
-    def __init__(self, geometry: WinchGeometry, torque_limit_nm: float,
-                 command_timeout_s: float, hold_time_s: float, safe_torque_nm: float,
-                 ramp_rate_nm_s: float, start_s: float) -> None:
-        checks = (('torque_limit_nm', torque_limit_nm, torque_limit_nm > 0.0, 'must be > 0'),
-                  ('command_timeout_s', command_timeout_s, command_timeout_s > 0.0,
-                   'must be > 0'),
-                  ('hold_time_s', hold_time_s, hold_time_s >= 0.0, 'must be >= 0'),
-                  ('ramp_rate_nm_s', ramp_rate_nm_s, ramp_rate_nm_s > 0.0, 'must be > 0'),
-                  ('safe_torque_nm', safe_torque_nm, abs(safe_torque_nm) <= torque_limit_nm,
-                   f'|safe_torque_nm| must be <= torque_limit_nm ({torque_limit_nm!r})'))
-        for name, value, ok, rule in checks:
-            if not (math.isfinite(value) and ok):
-                raise ValueError(f'{name}={value!r}: {rule}')
-        self.geometry = geometry
-        self.torque_limit_nm = float(torque_limit_nm)
-        self.command_timeout_s = float(command_timeout_s)
-        self.hold_time_s = float(hold_time_s)
-        self.safe_torque_nm = float(safe_torque_nm)
-        self.ramp_rate_nm_s = float(ramp_rate_nm_s)
-        self._start_s = float(start_s)
-        self._command_s: float | None = None
-        self.commanded_force_n = math.nan
-        self.commanded_torque_nm = 0.0
-        self.clamps = 0
-
-    def command(self, winch_force_n: float, now_s: float) -> float:
-        """Accept a command ``taubar_W`` [N] received at ``now_s``; return the motor torque."""
-        if not math.isfinite(winch_force_n):
-            raise ValueError(f'winch_force_n={winch_force_n!r}: must be finite')
-        torque_nm = self.geometry.motor_torque_nm(winch_force_n)
-        if abs(torque_nm) > self.torque_limit_nm:
-            torque_nm = math.copysign(self.torque_limit_nm, torque_nm)
-            self.clamps += 1
-        self.commanded_force_n = float(winch_force_n)
-        self.commanded_torque_nm = torque_nm
-        self._command_s = float(now_s)
-        return torque_nm
-
-    def command_age_s(self, now_s: float) -> float:
-        """Seconds since the last command (``inf`` before the first)."""
-        return math.inf if self._command_s is None else now_s - self._command_s
-
-    def output(self, now_s: float) -> tuple[float, str]:
-        """Motor torque to apply at ``now_s`` [N m] and the phase name (see the class)."""
-        if self._command_s is None:
-            ramp_s = max(0.0, now_s - self._start_s)
-            return (_approach(0.0, self.safe_torque_nm, self.ramp_rate_nm_s * ramp_s),
-                    'waiting_command')
-        age_s = now_s - self._command_s
-        if age_s <= self.command_timeout_s:
-            return self.commanded_torque_nm, 'ok'
-        ramp_s = age_s - self.command_timeout_s - self.hold_time_s
-        if ramp_s <= 0.0:
-            return self.commanded_torque_nm, 'stale_hold'
-        return (_approach(self.commanded_torque_nm, self.safe_torque_nm,
-                          self.ramp_rate_nm_s * ramp_s), 'stale_ramp')
-
-
-# --------------------------------------------------------------------------------------------
-# Node
-# --------------------------------------------------------------------------------------------
-
-def _check_parameters(values: Mapping[str, Any]) -> None:
-    """Rules between parameters; :class:`ParameterError` names the one to fix."""
-    check_reconnect(values)
-    if abs(values['safe_torque_nm']) > values['torque_limit_nm']:
-        raise ParameterError('safe_torque_nm', values['safe_torque_nm'],
-                             f"|safe_torque_nm| must be <= torque_limit_nm "
-                             f"({values['torque_limit_nm']!r})")
-    feeds = values['feedback_rate_hz'] * values['watchdog_timeout_s']
-    if feeds < MIN_FEEDS_PER_WATCHDOG_PERIOD:
-        raise ParameterError('watchdog_timeout_s', values['watchdog_timeout_s'],
-                             f'must be >= {MIN_FEEDS_PER_WATCHDOG_PERIOD:g} / feedback_rate_hz '
-                             f"({values['feedback_rate_hz']!r} Hz): each cycle feeds the watchdog")
-    if values['mode'] == 'active' and values['actuator.mode'] != 'active':
-        raise ParameterError('mode', 'active', f"must not be 'active' when actuator.mode is "
-                             f"{values['actuator.mode']!r} (use 'auto' or 'read_only')")
+#: Everything ``--help`` lists, in the order of ``docs/nodes_drivers.md``.
+WINCH_PARAMETERS = (config_entries(DeviceLinkConfig) + config_entries(WinchDriverConfig)
+                    + config_entries(CommandLimits) + config_entries(StampLimits)
+                    + config_entries(DiagnosticsSettings))
 
 
 def disable_nagle(port: SerialLike) -> None:
@@ -278,20 +95,6 @@ def disable_nagle(port: SerialLike) -> None:
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
 
 
-def next_deadline_s(deadline_s: float, period_s: float, now_s: float) -> float:
-    """The first deadline of the grid ``deadline_s + k * period_s`` (k >= 1) after ``now_s`` [s].
-
-    A cycle that ran late skips the deadlines it missed instead of running them back to back,
-    so lateness never turns into a burst of requests, and the grid keeps its phase.
-    """
-    if not (math.isfinite(period_s) and period_s > 0.0):
-        raise ValueError(f'period_s={period_s!r}: must be finite and > 0')
-    if not (math.isfinite(deadline_s) and math.isfinite(now_s)):
-        raise ValueError(f'deadline_s={deadline_s!r}, now_s={now_s!r}: must be finite')
-    missed = max(0, math.floor((now_s - deadline_s) / period_s))
-    return deadline_s + (missed + 1) * period_s
-
-
 class WinchDriverNode(Node):
     """Adapts ``winch/command`` and ``winch/joint_state`` to an :class:`ODriveAsciiClient`.
 
@@ -303,20 +106,19 @@ class WinchDriverNode(Node):
 
     def __init__(self) -> None:
         super().__init__(self.NODE_NAME)
-        p = declare_parameters(self, WINCH_PARAMETERS)
-        _check_parameters(p)
-        self.params = p
-        self.active = (p['mode'] == 'active'
-                       or (p['mode'] == 'auto' and p['actuator.mode'] == 'active'))
-        self.geometry = WinchGeometry(
-            radius_m=p['actuator.radius'], direction=p['direction'],
-            zero_turns=p['zero_turns'], length_at_zero_m=p['length_at_zero_m'],
-            gear_ratio=p['gear_ratio'])
+        self.link = declare_config(self, DeviceLinkConfig)
+        self.config = declare_config(self, WinchDriverConfig)
+        self.active = self.config.active
+        self.geometry = self.config.geometry()
         self.supervisor = CommandSupervisor(
-            self.geometry, p['torque_limit_nm'], p['command_timeout_s'], p['hold_time_s'],
-            p['safe_torque_nm'], p['ramp_rate_nm_s'], start_s=time.monotonic())
-        self._backoff = ReconnectBackoff(p['reconnect_min_s'], p['reconnect_max_s'])
-        self._period_s = 1.0 / p['feedback_rate_hz']
+            self.geometry, declare_config(self, CommandLimits, apply=self._apply_limits),
+            start_s=time.monotonic())
+        self._stamps = StampCheck(self, declare_config(self, StampLimits,
+                                                       apply=self._apply_stamp_limits),
+                                  allow_unstamped=True)
+        diagnostics = declare_config(self, DiagnosticsSettings)
+        self._backoff = ReconnectBackoff(self.link.reconnect_min_s, self.link.reconnect_max_s)
+        self._period_s = 1.0 / self.config.feedback_rate_hz
         # Set again when a connection is made: its first cycle runs at once.
         self._deadline_s = time.monotonic()
 
@@ -333,22 +135,37 @@ class WinchDriverNode(Node):
         self.counts: dict[str, int] = {name: 0 for name in (
             'connects', 'link_errors', 'arms', 'arm_failures', 'watchdog_trips',
             'device_errors', 'no_reply', 'bad_replies', 'rejected_by_device',
-            'rejected_commands', 'ignored_commands')}
+            'rejected_commands', 'ignored_commands', 'nonfinite_feedback')}
         self._feedback_rate = RateMeter()
         self._command_rate = RateMeter()
-        self._feedback_stale = Staleness(max(5.0 / p['feedback_rate_hz'], p['timeout_s'] * 4.0))
+        self._feedback_stale = Staleness(max(5.0 / self.config.feedback_rate_hz,
+                                             self.config.timeout_s * 4.0))
 
         self._joint_pub = self.create_publisher(JointState, 'winch/joint_state', SENSOR)
         self.device = DeviceThread(self, 'cycle', self._step)
         self._lock = self.device.lock
         self.create_subscription(JointState, 'winch/command', self._on_command, COMMAND)
         self._diagnostics = DiagnosticsPublisher(self, self.get_name(),
-                                                 hardware_id=p['port_url'],
-                                                 period_s=p['diagnostics_period_s'])
+                                                 hardware_id=self.link.port_url,
+                                                 period_s=diagnostics.diagnostics_period_s)
         self._diagnostics.add('winch', self.status)
         mode = 'active (torque control)' if self.active else 'read-only (feedback only)'
-        self.get_logger().info(f"{self.NODE_NAME}: {mode} on {p['port_url']} axis {p['axis']}")
+        waits = [f'the motor controller on {self.link.port_url}']
+        if self.active:
+            waits.append('winch/command')
+        self.startup = StartupReport(
+            self, f'{mode}, axis {self.config.axis}, torque limit '
+            f'{self.supervisor.limits.torque_limit_nm:g} N m', waits, self._diagnostics)
         self.device.start()
+
+    def _apply_limits(self, limits: CommandLimits) -> None:
+        with self._lock:
+            self.supervisor.reconfigure(limits)
+        self.get_logger().info(f'{self.NODE_NAME}: command limits now {limits}')
+
+    def _apply_stamp_limits(self, limits: StampLimits) -> None:
+        with self._lock:
+            self._stamps.limits = limits
 
     def _count(self, name: str) -> None:
         with self._lock:
@@ -364,9 +181,13 @@ class WinchDriverNode(Node):
             self._count('ignored_commands')
             self.get_logger().warn(
                 f"{self.NODE_NAME}: ignoring winch/command: the driver is read-only "
-                f"(mode={self.params['mode']!r}, actuator.mode={self.params['actuator.mode']!r})."
+                f"(mode={self.config.mode!r}, actuator.mode={self.config.actuator_mode!r})."
                 " Set actuator.mode: active for a torque-controlled winch.",
                 throttle_duration_sec=10.0)
+            return
+        with self._lock:
+            plausible = self._stamps.plausible(msg.header.stamp, 'winch/command')
+        if not plausible:
             return
         try:
             force_n = joint_values(msg, [LINK_LENGTH], required=('effort',))[LINK_LENGTH].effort
@@ -377,6 +198,7 @@ class WinchDriverNode(Node):
                 f"'{LINK_LENGTH}' with a finite effort = taubar_W [N]. Check the publisher.",
                 throttle_duration_sec=5.0)
             return
+        self.startup.arrived('winch/command')
         # Only stored: the device thread applies it on its next cycle.
         with self._lock:
             clamps = self.supervisor.clamps
@@ -421,9 +243,9 @@ class WinchDriverNode(Node):
         self._deadline_s = time.monotonic()
 
     def _connect(self, now_s: float) -> None:
-        url = self.params['port_url']
+        url = self.link.port_url
         try:
-            port = open_serial_port(url, self.params['timeout_s'])
+            port = open_serial_port(url, self.config.timeout_s)
         except (OSError, ValueError) as exc:
             # pyserial's SerialException is an OSError; a malformed URL is a ValueError.
             self._open_failed(url, exc, now_s)
@@ -435,8 +257,8 @@ class WinchDriverNode(Node):
                 port.close()
                 self._open_failed(url, exc, now_s)
                 return
-        client = ODriveAsciiClient(port, self.params['axis'], self.params['timeout_s'],
-                                   self.params['use_checksum'], self.params['error_property'])
+        client = ODriveAsciiClient(port, self.config.axis, self.config.timeout_s,
+                                   self.config.use_checksum, self.config.error_property)
         with self._lock:
             self._port = port
             self._client = client
@@ -470,7 +292,7 @@ class WinchDriverNode(Node):
             self._armed = False
             delay_s = self._backoff.failure(time.monotonic())
         self.get_logger().error(
-            f"{self.NODE_NAME}: link to {self.params['port_url']} failed ({exc}); the ODrive "
+            f"{self.NODE_NAME}: link to {self.link.port_url} failed ({exc}); the ODrive "
             f'watchdog disarms the winch. Check the cable and power; reconnecting in '
             f'{delay_s:.2f} s.', throttle_duration_sec=5.0)
 
@@ -499,6 +321,13 @@ class WinchDriverNode(Node):
     def _publish_feedback(self, pos_turns: float, vel_turns_s: float) -> None:
         length_m = self.geometry.length_m(pos_turns)
         rate_m_s = self.geometry.rate_m_s(vel_turns_s)
+        if not (math.isfinite(length_m) and math.isfinite(rate_m_s)):
+            # A reply like 'inf 0' parses as numbers; nothing non-finite is published.
+            with self._lock:
+                self.counts['nonfinite_feedback'] += 1
+                self._reply_failed = True
+            return
+        self.startup.arrived(f'the motor controller on {self.link.port_url}')
         self._joint_pub.publish(joint_state(self.get_clock().now().to_msg(), [LINK_LENGTH],
                                             position=[length_m], velocity=[rate_m_s]))
         with self._lock:
@@ -525,7 +354,7 @@ class WinchDriverNode(Node):
 
     def _check_status(self, now_s: float) -> None:
         """Read the error bitfield (and in active mode the state); re-arm when allowed."""
-        self._next_status_s = now_s + self.params['status_period_s']
+        self._next_status_s = now_s + self.config.status_period_s
         client = self._client
         try:
             code = client.read_errors()
@@ -538,7 +367,7 @@ class WinchDriverNode(Node):
             self._on_reply_failure(exc)
             return
         if (code == AXIS_ERROR_WATCHDOG_TIMER_EXPIRED and self.active
-                and self.params['auto_clear_watchdog']):
+                and self.config.auto_clear_watchdog):
             # Only the driver's own absence (a stall, a broken link) trips the watchdog; it
             # disarmed the axis safely, and re-arming starts from a zero torque.
             with self._lock:
@@ -575,7 +404,7 @@ class WinchDriverNode(Node):
     def _arm(self) -> None:
         """Closed-loop torque control with the watchdog; counts and logs a refusal."""
         try:
-            self._client.configure_torque_control(self.params['watchdog_timeout_s'])
+            self._client.configure_torque_control(self.config.watchdog_timeout_s)
         except LinkError:
             raise
         except ProtocolError as exc:
@@ -635,6 +464,7 @@ class WinchDriverNode(Node):
             'length_m': self._last_length_m, 'rate_m_s': self._last_rate_m_s,
             'reconnect_failures': self._backoff.failures}
         values.update(self.counts)
+        values.update(self._stamps.gate.counts())
         if stats is not None:
             values.update({'malformed_lines': stats.malformed_lines,
                            'checksum_errors': stats.checksum_errors,
@@ -675,7 +505,7 @@ class WinchDriverNode(Node):
         Its requests, each at most about ``2 * timeout_s``, plus a margin for the scheduler
         of a loaded machine.
         """
-        return MAX_REQUESTS_PER_CYCLE * 2.0 * self.params['timeout_s'] + STOP_MARGIN_S
+        return MAX_REQUESTS_PER_CYCLE * 2.0 * self.config.timeout_s + STOP_MARGIN_S
 
 
 DESCRIPTION = ('Winch driver: ODrive ASCII motor controller <-> winch/command (effort = '

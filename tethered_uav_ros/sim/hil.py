@@ -65,7 +65,9 @@ from tethered_uav_ros.core.errors import SingularityError
 from tethered_uav_ros.core.frames import hat, rot_z
 from tethered_uav_ros.core.model import Inputs
 from tethered_uav_ros.core.params import SystemParams
+from tethered_uav_ros.core.specs import check_fields, param, require, vector
 from tethered_uav_ros.core.platform import PlatformState
+from tethered_uav_ros.drivers.gimbal import EncoderAxisConfig
 from tethered_uav_ros.protocols import mavlink_px4 as px4
 from tethered_uav_ros.protocols.gimbal_board import GimbalBoardCalibration, GimbalCalibration
 from tethered_uav_ros.protocols.odrive_ascii import WinchGeometry
@@ -95,29 +97,6 @@ _SPIN_UP_TIME_CONSTANTS = 5.0
 _HELD_PREFETCH_STEPS = 64
 
 
-def _finite(owner: str, name: str, value: float) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise ValueError(f'{owner}.{name}={value!r}: must be a finite number')
-
-
-def _vector3(owner: str, name: str, value) -> tuple:
-    values = tuple(float(v) for v in value)
-    if len(values) != 3 or not all(math.isfinite(v) for v in values):
-        raise ValueError(f'{owner}.{name}={value!r}: must be 3 finite values')
-    return values
-
-
-def _port(owner: str, name: str, value: int | None, allow_none: bool) -> None:
-    # UDP ports of the autopilot link are explicit (None = from the instance); the TCP
-    # servers accept 0 (any free port).
-    if value is None and allow_none:
-        return
-    low = 1 if allow_none else 0
-    if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= 65535:
-        raise ValueError(f'{owner}.{name}={value!r}: must be an int in [{low}, 65535]'
-                         + (' or None' if allow_none else ''))
-
-
 @dataclass(frozen=True)
 class PlatformSpec:
     """The platform motion by kind and numbers (``sim/platform_motion.py``).
@@ -137,41 +116,45 @@ class PlatformSpec:
         forward_speed_m_s, yaw_rate_rad_s: the ship's speed along its heading and turn rate.
     """
 
-    kind: str = 'static'
-    position_w: tuple = (0.0, 0.0, 0.0)
-    yaw_rad: float = 0.0
-    velocity_w: tuple = (0.0, 0.0, 0.0)
-    circle_radius_m: float = 2.0
-    circle_rate_rad_s: float = 0.2
-    circle_heading: str = 'tangent'
-    heave_amplitude_m: float = 0.0
-    heave_frequency_rad_s: float = 0.0
-    roll_amplitude_rad: float = 0.0
-    roll_frequency_rad_s: float = 0.0
-    pitch_amplitude_rad: float = 0.0
-    pitch_frequency_rad_s: float = 0.0
-    forward_speed_m_s: float = 0.0
-    yaw_rate_rad_s: float = 0.0
+    kind: str = param('static', description='platform motion', unit='choice',
+                      choices=PLATFORM_KINDS)
+    position_w: tuple = param((0.0, 0.0, 0.0), description='p_C at t = 0 (circle: the '
+                              'centre) in the world frame ENU', unit='m', rules=(vector(3),),
+                              name='position')
+    yaw_rad: float = param(0.0, description='heading of F_C', unit='rad', min=-10.0, max=10.0,
+                           name='yaw')
+    velocity_w: tuple = param((0.0, 0.0, 0.0), description='world velocity of the '
+                              'constant_velocity platform', unit='m/s', rules=(vector(3),),
+                              name='velocity')
+    circle_radius_m: float = param(2.0, description='circle radius', unit='m', min=1e-3,
+                                   max=1e4, name='circle_radius')
+    circle_rate_rad_s: float = param(0.2, description='circle angular rate', unit='rad/s',
+                                     min=-10.0, max=10.0, name='circle_rate')
+    circle_heading: str = param('tangent', description='heading of F_C on the circle',
+                                unit='choice', choices=HEADING_MODES)
+    heave_amplitude_m: float = param(0.0, description='ship heave amplitude', unit='m',
+                                     min=0.0, max=20.0, name='heave_amplitude')
+    heave_frequency_rad_s: float = param(0.0, description='ship heave frequency',
+                                         unit='rad/s', min=0.0, max=20.0,
+                                         name='heave_frequency')
+    roll_amplitude_rad: float = param(0.0, description='ship roll amplitude', unit='rad',
+                                      min=0.0, max=1.0, name='roll_amplitude')
+    roll_frequency_rad_s: float = param(0.0, description='ship roll frequency', unit='rad/s',
+                                        min=0.0, max=20.0, name='roll_frequency')
+    pitch_amplitude_rad: float = param(0.0, description='ship pitch amplitude', unit='rad',
+                                       min=0.0, max=1.0, name='pitch_amplitude')
+    pitch_frequency_rad_s: float = param(0.0, description='ship pitch frequency',
+                                         unit='rad/s', min=0.0, max=20.0,
+                                         name='pitch_frequency')
+    forward_speed_m_s: float = param(0.0, description='ship speed along its heading',
+                                     unit='m/s', min=-50.0, max=50.0, name='forward_speed')
+    yaw_rate_rad_s: float = param(0.0, description='ship turn rate', unit='rad/s', min=-5.0,
+                                  max=5.0, name='yaw_rate')
 
     def __post_init__(self) -> None:
-        owner = 'PlatformSpec'
-        if self.kind not in PLATFORM_KINDS:
-            raise ValueError(f'{owner}.kind={self.kind!r}: must be one of {PLATFORM_KINDS}')
-        if self.circle_heading not in HEADING_MODES:
-            raise ValueError(f'{owner}.circle_heading={self.circle_heading!r}: must be one of '
-                             f'{HEADING_MODES}')
+        check_fields(self, 'platform.')
         for name in ('position_w', 'velocity_w'):
-            object.__setattr__(self, name, _vector3(owner, name, getattr(self, name)))
-        for name in ('yaw_rad', 'circle_radius_m', 'circle_rate_rad_s', 'heave_amplitude_m',
-                     'heave_frequency_rad_s', 'roll_amplitude_rad', 'roll_frequency_rad_s',
-                     'pitch_amplitude_rad', 'pitch_frequency_rad_s', 'forward_speed_m_s',
-                     'yaw_rate_rad_s'):
-            _finite(owner, name, getattr(self, name))
-        if self.circle_radius_m <= 0.0:
-            raise ValueError(f'{owner}.circle_radius_m={self.circle_radius_m!r}: must be > 0 m')
-        if abs(self.pitch_amplitude_rad) >= 0.5 * math.pi:
-            raise ValueError(f'{owner}.pitch_amplitude_rad={self.pitch_amplitude_rad!r}: must '
-                             'be < pi/2 rad in magnitude')
+            object.__setattr__(self, name, tuple(float(v) for v in getattr(self, name)))
 
     def build(self) -> PlatformMotion:
         """The :class:`PlatformMotion` of this spec."""
@@ -202,20 +185,38 @@ class ImuSettings:
     the bridge requests (200 Hz by default).
     """
 
-    rate_hz: float = 200.0
-    accel_noise_density_m_s2_rt_hz: float = 2.0e-3
-    accel_bias_flu_m_s2: tuple = (0.0, 0.0, 0.0)
-    accel_bias_random_walk_m_s3_rt_hz: float = 1.0e-4
-    gyro_noise_density_rad_s_rt_hz: float = 1.0e-4
-    gyro_bias_flu_rad_s: tuple = (0.0, 0.0, 0.0)
-    gyro_bias_random_walk_rad_s2_rt_hz: float = 1.0e-5
-    mag_noise_density_t_rt_hz: float = 1.0e-8
+    rate_hz: float = param(200.0, description='IMU sample rate the noise is scaled for',
+                           unit='Hz', min=1.0, max=1000.0)
+    accel_noise_density_m_s2_rt_hz: float = param(2.0e-3, description='accelerometer white '
+                                                  'noise', unit='m/s^2/sqrt(Hz)', min=0.0,
+                                                  max=1.0, name='accel_noise_density')
+    accel_bias_flu_m_s2: tuple = param((0.0, 0.0, 0.0), description='constant accelerometer '
+                                       'bias FLU', unit='m/s^2', rules=(vector(3),),
+                                       name='accel_bias')
+    accel_bias_random_walk_m_s3_rt_hz: float = param(1.0e-4, description='accelerometer bias '
+                                                     'random walk', unit='m/s^3/sqrt(Hz)',
+                                                     min=0.0, max=1.0,
+                                                     name='accel_bias_random_walk')
+    gyro_noise_density_rad_s_rt_hz: float = param(1.0e-4, description='gyroscope white noise',
+                                                  unit='rad/s/sqrt(Hz)', min=0.0, max=1.0,
+                                                  name='gyro_noise_density')
+    gyro_bias_flu_rad_s: tuple = param((0.0, 0.0, 0.0), description='constant gyroscope bias '
+                                       'FLU', unit='rad/s', rules=(vector(3),),
+                                       name='gyro_bias')
+    gyro_bias_random_walk_rad_s2_rt_hz: float = param(1.0e-5, description='gyroscope bias '
+                                                      'random walk', unit='rad/s^2/sqrt(Hz)',
+                                                      min=0.0, max=1.0,
+                                                      name='gyro_bias_random_walk')
+    mag_noise_density_t_rt_hz: float = param(1.0e-8, description='magnetometer white noise',
+                                             unit='T/sqrt(Hz)', min=0.0, max=1e-3,
+                                             name='mag_noise_density')
     magnetic_field_enu_t: tuple = DEFAULT_MAGNETIC_FIELD_ENU_T
 
     def __post_init__(self) -> None:
+        check_fields(self, 'imu.')
         for name in ('accel_bias_flu_m_s2', 'gyro_bias_flu_rad_s', 'magnetic_field_enu_t'):
-            object.__setattr__(self, name, _vector3('ImuSettings', name, getattr(self, name)))
-        # ImuModel validates the scalars; building one here reports a bad value at once.
+            object.__setattr__(self, name, tuple(float(v) for v in getattr(self, name)))
+        # ImuModel validates the field vector; building one here reports a bad value at once.
         self.build()
 
     def build(self) -> ImuModel:
@@ -239,21 +240,20 @@ class WinchSettings:
     the lag of the motor's torque loop (0 = none; an ODrive current loop is ~kHz).
     """
 
-    direction: int = 1
-    zero_turns: float = 0.0
-    length_at_zero_m: float = 0.0
-    gear_ratio: float = 1.0
-    axis: int = 0
-    time_constant_s: float = 0.0
+    direction: int = param(1, description='+1 if positive motor turns unwind the drum',
+                           unit='sign', choices=(1, -1))
+    zero_turns: float = param(0.0, description='motor position at length_at_zero_m',
+                              unit='turns', min=-1e6, max=1e6)
+    length_at_zero_m: float = param(0.0, description='link length at zero_turns', unit='m',
+                                    min=0.0, max=1000.0)
+    gear_ratio: float = param(1.0, description='motor turns per drum turn', unit='1',
+                              min=1e-3, max=1000.0)
+    axis: int = param(0, description='ODrive axis of the winch', unit='axis', choices=(0, 1))
+    time_constant_s: float = param(0.0, description='torque-loop lag (0 = none)', unit='s',
+                                   min=0.0, max=1.0)
 
     def __post_init__(self) -> None:
-        if self.axis not in (0, 1):
-            raise ValueError(f'WinchSettings.axis={self.axis!r}: must be 0 or 1')
-        _finite('WinchSettings', 'time_constant_s', self.time_constant_s)
-        if self.time_constant_s < 0.0:
-            raise ValueError(f'WinchSettings.time_constant_s={self.time_constant_s!r}: must be '
-                             '>= 0 s')
-        self.geometry(1.0)
+        check_fields(self, 'winch.')
 
     def geometry(self, radius_m: float) -> WinchGeometry:
         """The :class:`WinchGeometry` with drum radius ``radius_m`` [m]."""
@@ -272,17 +272,13 @@ class GimbalSettings:
 
     elevation: GimbalCalibration = _DEFAULT_AXIS_CALIBRATION
     azimuth: GimbalCalibration = _DEFAULT_AXIS_CALIBRATION
-    rate_hz: float = 200.0
-    noise_std_counts: float = 0.0
+    rate_hz: float = param(200.0, description='encoder board line rate', unit='Hz', min=1.0,
+                           max=1000.0)
+    noise_std_counts: float = param(0.0, description='Gaussian encoder noise', unit='counts',
+                                    min=0.0, max=1e4)
 
     def __post_init__(self) -> None:
-        _finite('GimbalSettings', 'rate_hz', self.rate_hz)
-        if not 0.0 < self.rate_hz <= 1000.0:
-            raise ValueError(f'GimbalSettings.rate_hz={self.rate_hz!r}: must be in (0, 1000] Hz')
-        _finite('GimbalSettings', 'noise_std_counts', self.noise_std_counts)
-        if self.noise_std_counts < 0.0:
-            raise ValueError(f'GimbalSettings.noise_std_counts={self.noise_std_counts!r}: must '
-                             'be >= 0')
+        check_fields(self, 'gimbal.')
 
     @property
     def calibration(self) -> GimbalBoardCalibration:
@@ -311,7 +307,7 @@ class HilConfig:
             and the rotors'.
         imu, winch, gimbal: the sensors and devices.
         px4_instance: SITL instance ``N`` (binds 14580 + N, sends to 14540 + N).
-        px4_listen_port, px4_remote_port: explicit UDP ports (None = from the instance).
+        px4_listen_port, px4_remote_port: explicit UDP ports (0 = from the instance).
         winch_port, gimbal_port: TCP ports of the device emulators (0 = any free one).
         thrust_model_fac: the emulator's ``THR_MDL_FAC``; full throttle is
             ``vehicle.thrust_max``. The bridge's thrust model must be the same.
@@ -334,81 +330,103 @@ class HilConfig:
         seed: seeds the IMU and gimbal noise (independent streams).
     """
 
-    dt_s: float = 1e-3
-    autopilot_divider: int = 2
-    autopilot_clock: str = 'simulation'
-    link_model: str = 'compliant'
+    dt_s: float = param(1e-3, description='plant integration step', unit='s', min=1e-4,
+                        max=0.01)
+    autopilot_divider: int = param(2, description='the autopilot emulator (rate loop, '
+                                   'telemetry) runs every N plant steps', unit='steps', min=1,
+                                   max=100)
+    autopilot_clock: str = param('wall', description='clock of the autopilot emulator: wall '
+                                 '(disciplined to the monotonic clock, like autopilot '
+                                 'hardware) or simulation (the simulated time)', unit='choice',
+                                 choices=AUTOPILOT_CLOCKS, name='px4.clock')
+    link_model: str = param('compliant', description='compliant (cable can go slack) or rigid',
+                            unit='choice', choices=LINK_MODELS)
     platform: PlatformSpec = field(default_factory=PlatformSpec)
-    rotor_time_constant_s: float = 0.03
-    torque_limit_nm: tuple = (1.0, 1.0, 0.5)
+    rotor_time_constant_s: float = param(0.03, description='rotor thrust/torque lag',
+                                         unit='s', min=0.0, max=1.0)
+    torque_limit_nm: tuple = param((1.0, 1.0, 0.5), description='body torque saturation '
+                                   '(roll, pitch, yaw)', unit='N m',
+                                   rules=(vector(3, above=0.0),))
     imu: ImuSettings = field(default_factory=ImuSettings)
     winch: WinchSettings = field(default_factory=WinchSettings)
     gimbal: GimbalSettings = field(default_factory=GimbalSettings)
-    px4_instance: int = 0
-    px4_listen_port: int | None = None
-    px4_remote_port: int | None = None
-    winch_port: int = DEFAULT_WINCH_PORT
-    gimbal_port: int = DEFAULT_GIMBAL_PORT
-    thrust_model_fac: float = 0.0
-    com_of_loss_t_s: float = 1.0
-    offboard_loss_action: int = int(OffboardLossAction.HOLD)
-    initial_link_length_m: float = 2.0
-    initial_elevation_rad: float = 0.8
-    initial_azimuth_rad: float = 0.0
-    initial_yaw_rad: float = 0.0
-    real_time_factor: float = 1.0
+    px4_instance: int = param(0, description='PX4 SITL instance N', unit='index', min=0,
+                              max=100, name='px4.instance')
+    px4_listen_port: int = param(0, description='UDP port the autopilot binds (0 = 14580 + '
+                                 'instance)', unit='port', min=0, max=65535,
+                                 name='px4.listen_port')
+    px4_remote_port: int = param(0, description='UDP port the autopilot sends to before it '
+                                 'hears from the bridge (0 = 14540 + instance)', unit='port',
+                                 min=0, max=65535, name='px4.remote_port')
+    winch_port: int = param(DEFAULT_WINCH_PORT, description='TCP port of the ODrive emulator '
+                            '(0 = any free one)', unit='port', min=0, max=65535,
+                            name='winch.port')
+    gimbal_port: int = param(DEFAULT_GIMBAL_PORT, description='TCP port of the encoder board '
+                             'emulator (0 = any free one)', unit='port', min=0, max=65535,
+                             name='gimbal.port')
+    thrust_model_fac: float = param(0.0, description='THR_MDL_FAC of the emulated PX4 (full '
+                                    'throttle = vehicle.thrust_max)', unit='1', min=0.0,
+                                    max=1.0, name='px4.thrust_model_fac')
+    com_of_loss_t_s: float = param(1.0, description='COM_OF_LOSS_T offboard timeout',
+                                   unit='s', min=0.01, max=60.0, name='px4.com_of_loss_t_s')
+    offboard_loss_action: int = param(int(OffboardLossAction.HOLD), description='COM_OBL_RC_ACT'
+                                      ': 0 hold, 4 land, 7 disarm', unit='enum',
+                                      choices=tuple(int(a) for a in OffboardLossAction),
+                                      name='px4.offboard_loss_action')
+    initial_link_length_m: float = param(2.0, description='link length where the vehicle is '
+                                         'held before arming (fixed link: '
+                                         'actuator.fixed_length)', unit='m', min=1e-3,
+                                         max=1e4, name='initial.link_length')
+    initial_elevation_rad: float = param(0.8, description='held elevation phi in F_C',
+                                         unit='rad', min=-math.pi, max=math.pi,
+                                         name='initial.elevation')
+    initial_azimuth_rad: float = param(0.0, description='held azimuth delta in F_C',
+                                       unit='rad', min=-1.5, max=1.5,
+                                       note='away from the pole +-pi/2 of (4.1)',
+                                       name='initial.azimuth')
+    initial_yaw_rad: float = param(0.0, description='held yaw (level attitude)', unit='rad',
+                                   min=-math.pi, max=math.pi, name='initial.yaw')
+    real_time_factor: float = param(1.0, description='simulated seconds per wall-clock second',
+                                    unit='1', min=0.01, max=10.0)
     max_lag_s: float = 0.1
-    steps_per_wake: int = 1
-    seed: int = 0
+    steps_per_wake: int = param(1, description='plant steps per wake-up of the real-time loop '
+                                '(2 halves its wake-up cost for dt of jitter)', unit='steps',
+                                min=1, max=50)
+    seed: int = param(0, description='seed of the IMU and encoder noise', unit='1', min=0,
+                      max=2 ** 31 - 1)
 
     def __post_init__(self) -> None:
-        owner = 'HilConfig'
-        for name in ('dt_s', 'rotor_time_constant_s', 'thrust_model_fac', 'com_of_loss_t_s',
-                     'initial_link_length_m', 'initial_elevation_rad', 'initial_azimuth_rad',
-                     'initial_yaw_rad', 'real_time_factor', 'max_lag_s'):
-            _finite(owner, name, getattr(self, name))
-        for name in ('dt_s', 'com_of_loss_t_s', 'real_time_factor', 'max_lag_s'):
-            if getattr(self, name) <= 0.0:
-                raise ValueError(f'{owner}.{name}={getattr(self, name)!r}: must be > 0')
-        if (isinstance(self.autopilot_divider, bool) or not isinstance(self.autopilot_divider, int)
-                or not 1 <= self.autopilot_divider <= 100):
-            raise ValueError(f'{owner}.autopilot_divider={self.autopilot_divider!r}: must be an '
-                             'int in 1..100')
-        if (isinstance(self.steps_per_wake, bool) or not isinstance(self.steps_per_wake, int)
-                or not 1 <= self.steps_per_wake <= 50):
-            raise ValueError(f'{owner}.steps_per_wake={self.steps_per_wake!r}: must be an int '
-                             'in 1..50')
-        if self.autopilot_clock not in AUTOPILOT_CLOCKS:
-            raise ValueError(f'{owner}.autopilot_clock={self.autopilot_clock!r}: must be one '
-                             f'of {AUTOPILOT_CLOCKS}')
-        if self.rotor_time_constant_s < 0.0:
-            raise ValueError(f'{owner}.rotor_time_constant_s={self.rotor_time_constant_s!r}: '
-                             'must be >= 0 s (0 = no lag)')
-        if self.link_model not in LINK_MODELS:
-            raise ValueError(f'{owner}.link_model={self.link_model!r}: must be one of '
-                             f'{LINK_MODELS}')
-        limit = _vector3(owner, 'torque_limit_nm', self.torque_limit_nm)
-        if min(limit) <= 0.0:
-            raise ValueError(f'{owner}.torque_limit_nm={self.torque_limit_nm!r}: must be > 0')
-        object.__setattr__(self, 'torque_limit_nm', limit)
-        if not 0.0 <= self.thrust_model_fac <= 1.0:
-            raise ValueError(f'{owner}.thrust_model_fac={self.thrust_model_fac!r}: must be in '
-                             '[0, 1]')
-        if self.offboard_loss_action not in [int(a) for a in OffboardLossAction]:
-            raise ValueError(f'{owner}.offboard_loss_action={self.offboard_loss_action!r}: must '
-                             f'be one of {[int(a) for a in OffboardLossAction]}')
-        if isinstance(self.px4_instance, bool) or not 0 <= self.px4_instance <= 100:
-            raise ValueError(f'{owner}.px4_instance={self.px4_instance!r}: must be in 0..100')
-        _port(owner, 'px4_listen_port', self.px4_listen_port, True)
-        _port(owner, 'px4_remote_port', self.px4_remote_port, True)
-        _port(owner, 'winch_port', self.winch_port, False)
-        _port(owner, 'gimbal_port', self.gimbal_port, False)
-        if self.initial_link_length_m <= 0.0:
-            raise ValueError(f'{owner}.initial_link_length_m={self.initial_link_length_m!r}: '
-                             'must be > 0 m')
-        if abs(math.cos(self.initial_azimuth_rad)) < 1e-3:
-            raise ValueError(f'{owner}.initial_azimuth_rad={self.initial_azimuth_rad!r}: must '
-                             'be away from +-pi/2 (the pole of (4.1))')
+        check_fields(self)
+        require(math.isfinite(self.max_lag_s) and self.max_lag_s > 0.0, 'max_lag_s',
+                self.max_lag_s, 'must be finite and > 0')
+        object.__setattr__(self, 'torque_limit_nm',
+                           tuple(float(v) for v in self.torque_limit_nm))
+
+
+#: The parameter groups of :class:`HilConfig` as the ``sim`` node declares them:
+#: (dataclass, prefix of its parameter names).
+HIL_PARAMETER_GROUPS = ((HilConfig, ''), (PlatformSpec, 'platform.'), (ImuSettings, 'imu.'),
+                        (WinchSettings, 'winch.'), (GimbalSettings, 'gimbal.'),
+                        (EncoderAxisConfig, 'gimbal.elevation.'),
+                        (EncoderAxisConfig, 'gimbal.azimuth.'))
+
+Reader = Callable[[type, str, dict], object]
+"""``read(cls, prefix, given)``: one group of parameters as an instance of ``cls``."""
+
+
+def hil_config(read: Reader) -> HilConfig:
+    """:class:`HilConfig` from its parameters, each group read by ``read`` (see :data:`Reader`).
+
+    The ``sim`` node reads through the ROS declaration
+    (``tethered_uav_ros.ros.parameters.declare_config``), a tool from a params file
+    (``tethered_uav_ros.core.specs.build``); both get the same names, defaults and rules.
+    """
+    axes = {axis: read(EncoderAxisConfig, f'gimbal.{axis}.', {}).calibration()
+            for axis in ('elevation', 'azimuth')}
+    return read(HilConfig, '', {
+        'platform': read(PlatformSpec, 'platform.', {}), 'imu': read(ImuSettings, 'imu.', {}),
+        'winch': read(WinchSettings, 'winch.', {}),
+        'gimbal': read(GimbalSettings, 'gimbal.', axes)})
 
 
 @dataclass(frozen=True, eq=False)
@@ -511,10 +529,9 @@ class HilSimulator:
         actuator, link = params.actuator, params.link
         length0 = (actuator.fixed_length_m if actuator.mode == 'fixed'
                    else config.initial_link_length_m)
-        if not link.length_min_m <= length0 <= link.length_max_m:
-            raise ValueError(f'HilConfig.initial_link_length_m={length0!r}: must lie in '
-                             f'[link.length_min, link.length_max] = [{link.length_min_m}, '
-                             f'{link.length_max_m}] m')
+        require(link.length_min_m <= length0 <= link.length_max_m, 'initial.link_length',
+                length0, f'must lie in [link.length_min, link.length_max] = '
+                f'[{link.length_min_m}, {link.length_max_m}] m')
         self.platform = config.platform.build()
         cphi, sphi = math.cos(config.initial_elevation_rad), math.sin(config.initial_elevation_rad)
         cdel, sdel = math.cos(config.initial_azimuth_rad), math.sin(config.initial_azimuth_rad)
@@ -551,7 +568,8 @@ class HilSimulator:
         hover_n = min(vehicle.mass_kg * params.gravity_m_s2, vehicle.thrust_max_n)
         self.emulator_config = EmulatorConfig(
             thrust_model=thrust_model, hover_thrust_n=hover_n, instance=config.px4_instance,
-            listen_port=config.px4_listen_port, remote_port=config.px4_remote_port,
+            listen_port=config.px4_listen_port or None,
+            remote_port=config.px4_remote_port or None,
             com_of_loss_t_s=config.com_of_loss_t_s,
             offboard_loss_action=OffboardLossAction(config.offboard_loss_action),
             torque_limit_nm=config.torque_limit_nm,

@@ -231,7 +231,7 @@ class MissionClient:
         from std_srvs.srv import SetBool, Trigger
         from trajectory_msgs.msg import JointTrajectory
 
-        from tethered_uav_ros.nodes.common import LATCHED, SENSOR
+        from tethered_uav_ros.ros.qos import LATCHED, SENSOR
 
         self._rclpy = rclpy
         self.log = log

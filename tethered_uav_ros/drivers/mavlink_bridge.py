@@ -1,133 +1,84 @@
 """The MAVLink bridge to PX4 without ROS: heartbeat, commands, setpoint stream, telemetry.
 
+The application on top of the message-level protocol modules (``docs/mavlink.md``):
+:mod:`~tethered_uav_ros.protocols.mavlink_px4` (ids, codec, thrust model, HIGHRES_IMU),
+:mod:`~tethered_uav_ros.protocols.mavlink_setpoints` (the rates + thrust setpoint),
+:mod:`~tethered_uav_ros.protocols.mavlink_commands` (COMMAND_LONG kinds and their protocol),
+:mod:`~tethered_uav_ros.protocols.mavlink_telemetry` (attitude, STATUSTEXT, TIMESYNC) and
+:mod:`~tethered_uav_ros.protocols.mavlink_transport` (the byte link).
+
 :class:`MavlinkBridgeCore` is driven by its owner's clock and is not thread-safe (an owner
 with several threads serialises every call with one lock):
 
 - :meth:`MavlinkBridgeCore.poll` reads every pending packet (non-blocking) and dispatches it
-  through a ``message type -> handler`` table after a source-id filter; malformed or
-  unexpected packets are counted, never raised;
+  through a ``message type -> handler`` table after a source-id filter; malformed, unexpected
+  or unusable packets (non-finite HIGHRES_IMU values, a handler that cannot read a field)
+  are counted and dropped, never raised and never passed on;
 - :meth:`MavlinkBridgeCore.tick` sends what is due: HEARTBEAT (1 Hz), TIMESYNC requests,
   COMMAND_LONG (re)transmissions and the SET_ATTITUDE_TARGET stream while the controller's
   command is fresh. A stale command stops the stream (PX4's offboard-loss failsafe then acts)
   or is replaced by a configured safe command, with a status flag, a counter and an event;
-- :meth:`MavlinkBridgeCore.set_command` sends a new command at once (no wait for the next
-  stream slot; new commands at most one per ``setpoint_min_interval_s``) and restarts the
-  stream's period from it, so the stream never falls below ``setpoint_rate_hz``;
+- :meth:`MavlinkBridgeCore.set_command` bounds a new command (rates to
+  ``max_body_rate_rad_s``, thrust to the thrust model's range, non-finite values refused),
+  sends it at once (new commands at most one per ``setpoint_min_interval_s``) and restarts the
+  stream's period from it, so the stream never falls below ``setpoint_rate_hz``; a packing
+  error is counted, never raised;
 - :meth:`MavlinkBridgeCore.next_due_s` and :meth:`MavlinkBridgeCore.fileno` /
   :meth:`MavlinkBridgeCore.wait_readable` let the owner block until the link is readable or
-  the next transmission is due, instead of polling on a fixed period.
+  the next transmission is due, instead of polling on a fixed period;
+- :meth:`MavlinkBridgeCore.reconfigure` takes the run-time tunable settings.
 
 Commands (:meth:`request_offboard`, :meth:`request_arm`, :meth:`request_message_interval`)
-return a :class:`CommandHandle` whose state a small machine advances on COMMAND_ACK or ack
-timeout with bounded retries; :meth:`wait_for` is a blocking helper that keeps polling.
-
-The protocol facts (ids, type-mask semantics, thrust model, frames) live in
-:mod:`tethered_uav_ros.protocols.mavlink_px4`; see ``docs/mavlink.md``.
+return a :class:`~tethered_uav_ros.protocols.mavlink_commands.CommandHandle`;
+:meth:`wait_for` is a blocking helper that keeps polling.
 """
 
 from __future__ import annotations
 
-from collections import deque
-from collections.abc import Callable
-from dataclasses import dataclass, field
-import enum
 import math
 import select
+import struct
 import time
-from typing import Any, Protocol
+from collections.abc import Callable
+from dataclasses import dataclass, fields
+from typing import Any
 
 import numpy as np
 
-from tethered_uav_ros.core import frames
+from tethered_uav_ros.core.params import VehicleParams
+from tethered_uav_ros.core.specs import NON_EMPTY, check_fields, param, require, shared, vector
 from tethered_uav_ros.protocols import mavlink_px4 as px4
+from tethered_uav_ros.protocols.mavlink_commands import (ArmDisarmCommand, CommandHandle,
+                                                         CommandService, CommandState,
+                                                         MavCommand, MessageIntervalCommand,
+                                                         SetModeCommand)
+from tethered_uav_ros.protocols.mavlink_setpoints import RatesThrustSetpoint
+from tethered_uav_ros.protocols.mavlink_telemetry import (AttitudeSample, StatustextAssembler,
+                                                          TimesyncEstimator, attitude_sample)
+from tethered_uav_ros.protocols.mavlink_transport import ByteTransport, MavutilTransport
+
+__all__ = ['STALE_ACTIONS', 'BridgeConfig', 'BridgeCallbacks', 'BridgeStatus',
+           'MavlinkBridgeCore', 'CommandHandle', 'CommandState']
 
 STALE_ACTIONS = ('stop', 'safe_command')
-#: How many outstanding TIMESYNC requests are remembered to match answers.
-_TIMESYNC_OUTSTANDING = 8
-#: Weight of a new TIMESYNC sample in the offset filter (first sample taken as is).
-_TIMESYNC_FILTER_GAIN = 0.2
-#: Multi-chunk STATUSTEXTs being assembled at once (oldest dropped beyond this).
-_STATUSTEXT_PENDING = 8
 #: Upper bound of datagrams / chunks read per poll, so one poll stays bounded in time.
 _MAX_READS_PER_POLL = 2000
 #: Longest sleep of :meth:`MavlinkBridgeCore.wait_readable` on a transport without a file
 #: descriptor: such a link is polled, so this is its worst-case extra read latency.
 _NO_FD_POLL_S = 0.002
-
-
-class ByteTransport(Protocol):
-    """Byte link under the bridge (UDP, serial, ...); non-blocking."""
-
-    datagram: bool
-
-    def recv(self) -> bytes:
-        """Return pending bytes (one datagram for UDP), or ``b''`` when nothing is pending."""
-
-    def fileno(self) -> int | None:
-        """A descriptor ``select()`` reports readable when data is pending, or None."""
-
-    def write(self, data: bytes) -> None:
-        """Send ``data`` (best effort)."""
-
-    def close(self) -> None:
-        """Release the link."""
-
-
-class MavutilTransport:
-    """:class:`ByteTransport` over a pymavlink ``mavutil`` connection (udpin/udpout/serial/tcp).
-
-    Only the byte I/O of ``mavutil`` is used; packing and parsing are done by
-    :class:`~tethered_uav_ros.protocols.mavlink_px4.MavlinkCodec` (MAVLink 2, common dialect)
-    so the process-wide mavutil dialect and protocol version are irrelevant.
-    """
-
-    def __init__(self, url: str, baud: int) -> None:
-        from pymavlink import mavutil
-
-        self._conn = mavutil.mavlink_connection(url, baud=baud, autoreconnect=True)
-        self.datagram = isinstance(self._conn, mavutil.mavudp)
-
-    def recv(self) -> bytes:
-        """Non-blocking read (``mavudp`` is non-blocking; serial reads what is waiting)."""
-        data = self._conn.recv(4096)
-        if not data:
-            return b''
-        return bytes(data) if not isinstance(data, str) else data.encode('latin-1')
-
-    def fileno(self) -> int | None:
-        """The connection's current descriptor (UDP socket, serial device, TCP socket).
-
-        Read on every call: a reconnecting serial or TCP link gets a new one. None when
-        mavutil has none (then the bridge's owner polls).
-        """
-        fd = getattr(self._conn, 'fd', None)
-        return fd if isinstance(fd, int) and fd >= 0 else None
-
-    def write(self, data: bytes) -> None:
-        """Send through the mavutil connection."""
-        self._conn.write(data)
-
-    def close(self) -> None:
-        """Close the mavutil connection."""
-        self._conn.close()
-
-
-def _validate_id(owner: str, name: str, value: int) -> None:
-    if not 0 <= value <= 255:
-        raise ValueError(f'{owner}.{name}={value} must be in 0..255')
-
-
-def _validate_positive(owner: str, name: str, value: float) -> None:
-    if not (math.isfinite(value) and value > 0.0):
-        raise ValueError(f'{owner}.{name}={value} must be finite and > 0')
+#: What a message handler may raise on a decoded message with unusable content.
+_CONTENT_ERRORS = (ValueError, TypeError, ArithmeticError, AttributeError, IndexError,
+                   KeyError, struct.error)
 
 
 @dataclass(frozen=True)
 class BridgeConfig:
-    """Configuration of :class:`MavlinkBridgeCore`.
+    """Configuration of :class:`MavlinkBridgeCore` (the ``mavlink_bridge`` node parameters).
 
     Attributes:
         thrust_model: newtons <-> PX4 normalized thrust of the vehicle flown.
+        max_body_rate_rad_s: commanded body rates are scaled down to this norm
+            (``vehicle.max_body_rate``) [rad/s].
         connection_url: pymavlink connection string: ``udpin:127.0.0.1:14540`` (listen where
             PX4 SITL sends, reply to the learned address), ``udpout:127.0.0.1:14580`` or a
             serial device such as ``/dev/ttyACM0`` (with ``baud``).
@@ -165,131 +116,77 @@ class BridgeConfig:
     """
 
     thrust_model: px4.ThrustModel
-    connection_url: str = 'udpin:127.0.0.1:14540'
-    baud: int = 921600
-    source_system: int = 255
-    source_component: int = 0
-    target_system: int = 1
-    target_component: int = 1
-    heartbeat_type: int = px4.MAV_TYPE_GCS
+    max_body_rate_rad_s: float = shared(VehicleParams, 'max_body_rate_rad_s', 'vehicle.')
+    connection_url: str = param('udpin:127.0.0.1:14540', description="pymavlink URL: "
+                                "'udpin:127.0.0.1:14540' (PX4 SITL), 'udpout:HOST:PORT' or a "
+                                'serial device', unit='url', rules=(NON_EMPTY,))
+    baud: int = param(921600, description='serial baud rate (ignored for UDP)', unit='baud',
+                      min=1, max=20000000)
+    source_system: int = param(255, description="our MAVLink system id (not PX4's)",
+                               unit='id', min=1, max=255)
+    source_component: int = param(0, description='our MAVLink component id', unit='id',
+                                  min=0, max=255)
+    target_system: int = param(1, description='PX4 MAV_SYS_ID', unit='id', min=1, max=255)
+    target_component: int = param(1, description='PX4 component (1 = autopilot; 0 = any)',
+                                  unit='id', min=0, max=255)
+    heartbeat_type: int = param(px4.MAV_TYPE_GCS, description='MAV_TYPE of our HEARTBEAT (6 '
+                                'GCS: PX4 arms only with a GCS; 18 with a real GCS present)',
+                                unit='enum', min=0, max=255)
     heartbeat_rate_hz: float = 1.0
-    setpoint_rate_hz: float = 100.0
-    setpoint_min_interval_s: float = 0.002
-    command_timeout_s: float = 0.1
-    stale_action: str = 'stop'
-    safe_thrust_n: float = 0.0
-    safe_omega_flu_radps: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    highres_imu_rate_hz: float = 200.0
-    attitude_rate_hz: float = -1.0
-    ack_timeout_s: float = 0.5
-    command_retries: int = 3
-    link_timeout_s: float = 3.0
-    timesync_rate_hz: float = 1.0
+    setpoint_rate_hz: float = param(100.0, description='lowest SET_ATTITUDE_TARGET rate while '
+                                    'the command is fresh (repeats between commands)',
+                                    unit='Hz', min=2.0, max=500.0,
+                                    note='PX4 wants 50..250 Hz and at least 1/COM_OF_LOSS_T')
+    setpoint_min_interval_s: float = param(0.002, description='shortest spacing of two new '
+                                           'commands on the link; a sooner one waits for it '
+                                           '(0 = none; at most 1/setpoint_rate_hz)', unit='s',
+                                           min=0.0, max=0.5)
+    command_timeout_s: float = param(0.1, description='age after which the controller '
+                                     'command is stale', unit='s', min=1e-3, max=10.0,
+                                     tunable=True)
+    stale_action: str = param('stop', description='stop streaming (PX4 failsafe acts) or send '
+                              'the safe command', unit='choice', choices=STALE_ACTIONS,
+                              tunable=True)
+    safe_thrust_n: float = param(0.0, description='thrust of the safe command', unit='N',
+                                 min=0.0, max=1e5, tunable=True)
+    safe_omega_flu_radps: tuple[float, float, float] = param(
+        (0.0, 0.0, 0.0), description='body rates FLU of the safe command', unit='rad/s',
+        rules=(vector(3),), tunable=True)
+    highres_imu_rate_hz: float = param(200.0, description='HIGHRES_IMU rate requested (0 = '
+                                       'autopilot default)', unit='Hz', min=0.0, max=1000.0)
+    attitude_rate_hz: float = param(0.0, description='ATTITUDE + ATTITUDE_QUATERNION rate '
+                                    'requested on this link (0 = off: unused by the bridge; '
+                                    '< 0 = autopilot default)', unit='Hz', min=-1.0,
+                                    max=1000.0)
+    ack_timeout_s: float = param(0.5, description='wait for COMMAND_ACK before a retry',
+                                 unit='s', min=0.01, max=10.0, tunable=True)
+    command_retries: int = param(3, description='retransmissions of a command', unit='count',
+                                 min=0, max=20, tunable=True)
+    link_timeout_s: float = param(3.0, description='no autopilot HEARTBEAT this long = link '
+                                  'lost', unit='s', min=0.1, max=60.0, tunable=True)
+    timesync_rate_hz: float = param(1.0, description='TIMESYNC request rate (0 = off)',
+                                    unit='Hz', min=0.0, max=100.0)
     timesync_max_rtt_s: float = 0.05
 
     def __post_init__(self) -> None:
-        owner = 'BridgeConfig'
-        if not isinstance(self.thrust_model, px4.ThrustModel):
-            raise ValueError(f'{owner}.thrust_model={self.thrust_model!r} must be a ThrustModel')
-        if not self.connection_url:
-            raise ValueError(f'{owner}.connection_url={self.connection_url!r} must not be empty')
-        if self.baud <= 0:
-            raise ValueError(f'{owner}.baud={self.baud} must be > 0')
-        for name in ('source_system', 'source_component', 'target_system',
-                     'target_component', 'heartbeat_type'):
-            _validate_id(owner, name, getattr(self, name))
-        if self.source_system == self.target_system:
-            raise ValueError(
-                f'{owner}.source_system={self.source_system} must differ from target_system '
-                '(PX4 drops commands that claim its own ids)')
-        for name in ('heartbeat_rate_hz', 'command_timeout_s', 'ack_timeout_s',
-                     'link_timeout_s', 'timesync_max_rtt_s'):
-            _validate_positive(owner, name, getattr(self, name))
-        if not (math.isfinite(self.setpoint_rate_hz) and 2.0 <= self.setpoint_rate_hz <= 500.0):
-            raise ValueError(
-                f'{owner}.setpoint_rate_hz={self.setpoint_rate_hz} must be in [2, 500] '
-                '(PX4 wants 50..250 Hz and at least 1/COM_OF_LOSS_T)')
-        if not (math.isfinite(self.setpoint_min_interval_s)
-                and 0.0 <= self.setpoint_min_interval_s <= 1.0 / self.setpoint_rate_hz):
-            raise ValueError(
-                f'{owner}.setpoint_min_interval_s={self.setpoint_min_interval_s} must be in '
-                f'[0, 1/setpoint_rate_hz = {1.0 / self.setpoint_rate_hz:.6g}] s')
-        if self.stale_action not in STALE_ACTIONS:
-            raise ValueError(f'{owner}.stale_action={self.stale_action!r} must be one of '
-                             f'{STALE_ACTIONS}')
-        if not math.isfinite(self.safe_thrust_n) or self.safe_thrust_n < 0.0:
-            raise ValueError(f'{owner}.safe_thrust_n={self.safe_thrust_n} must be finite, >= 0')
-        if (len(self.safe_omega_flu_radps) != 3
-                or not all(math.isfinite(v) for v in self.safe_omega_flu_radps)):
-            raise ValueError(f'{owner}.safe_omega_flu_radps={self.safe_omega_flu_radps} must '
-                             'be 3 finite values')
-        for name in ('highres_imu_rate_hz', 'timesync_rate_hz'):
+        check_fields(self)
+        require(isinstance(self.thrust_model, px4.ThrustModel), 'thrust_model',
+                self.thrust_model, 'must be a ThrustModel')
+        require(self.source_system != self.target_system, 'source_system', self.source_system,
+                'must differ from target_system (PX4 drops commands that claim its own ids)')
+        for name in ('heartbeat_rate_hz', 'timesync_max_rtt_s'):
             value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0.0):
-                raise ValueError(f'{owner}.{name}={value} must be finite and >= 0')
-        if not math.isfinite(self.attitude_rate_hz):
-            raise ValueError(f'{owner}.attitude_rate_hz={self.attitude_rate_hz} must be finite')
-        if not 0 <= self.command_retries <= 20:
-            raise ValueError(f'{owner}.command_retries={self.command_retries} must be in 0..20')
+            require(math.isfinite(value) and value > 0.0, name, value, 'must be finite, > 0')
+        require(self.setpoint_min_interval_s <= 1.0 / self.setpoint_rate_hz,
+                'setpoint_min_interval_s', self.setpoint_min_interval_s,
+                f'must be <= 1/setpoint_rate_hz = {1.0 / self.setpoint_rate_hz:.6g} s')
+        object.__setattr__(self, 'safe_omega_flu_radps',
+                           tuple(float(v) for v in self.safe_omega_flu_radps))
 
 
-class CommandState(enum.Enum):
-    """Where a COMMAND_LONG request stands."""
-
-    QUEUED = 'queued'  # not sent yet (link down, or a same-id command is in flight)
-    WAITING = 'waiting'  # sent, waiting for COMMAND_ACK
-    ACCEPTED = 'accepted'
-    FAILED = 'failed'  # refused (DENIED, UNSUPPORTED, ...) or retries used up
-    TIMED_OUT = 'timed_out'  # no ACK after every retry
-
-
-class CommandHandle:
-    """A COMMAND_LONG request and its outcome (advanced by the bridge, read by the caller).
-
-    Attributes:
-        command: MAV_CMD id; params: param1..param7.
-        state: :class:`CommandState`; result: last MAV_RESULT received (None before).
-        attempts: transmissions so far.
-    """
-
-    def __init__(self, command: int, params: tuple[float, ...]) -> None:
-        self.command = command
-        self.params = params
-        self.state = CommandState.QUEUED
-        self.result: int | None = None
-        self.attempts = 0
-        self.next_send_s = -math.inf
-        self.deadline_s = math.inf
-
-    @property
-    def done(self) -> bool:
-        """True once accepted, failed or timed out."""
-        return self.state in (CommandState.ACCEPTED, CommandState.FAILED,
-                              CommandState.TIMED_OUT)
-
-    @property
-    def ok(self) -> bool:
-        """True when the autopilot accepted the command."""
-        return self.state is CommandState.ACCEPTED
-
-    def __repr__(self) -> str:
-        return (f'CommandHandle(command={self.command}, params={self.params}, '
-                f'state={self.state.value}, result={self.result}, attempts={self.attempts})')
-
-
-@dataclass(frozen=True)
-class AttitudeSample:
-    """ATTITUDE_QUATERNION converted to the project frames.
-
-    Attributes:
-        time_boot_ms: autopilot time since boot [ms].
-        rotation_enu_flu: attitude, FLU body -> ENU world.
-        omega_flu_radps: body rates FLU [rad/s].
-    """
-
-    time_boot_ms: int
-    rotation_enu_flu: np.ndarray
-    omega_flu_radps: np.ndarray
+#: The fields :meth:`MavlinkBridgeCore.reconfigure` may change (the tunable parameters).
+TUNABLE_FIELDS = tuple(f.name for f in fields(BridgeConfig)
+                       if getattr(f.metadata.get('tethered_uav_ros.spec'), 'tunable', False))
 
 
 @dataclass(frozen=True)
@@ -297,7 +194,8 @@ class BridgeCallbacks:
     """Optional receivers of what the bridge learns (called from :meth:`poll` / :meth:`tick`).
 
     Attributes:
-        on_imu: ``(sample FRD SI, local receive time [s])`` per HIGHRES_IMU.
+        on_imu: ``(sample FRD SI, local receive time [s])`` per HIGHRES_IMU with finite
+            values.
         on_attitude: ``(sample ENU/FLU, local receive time [s])`` per ATTITUDE_QUATERNION.
         on_heartbeat: ``(state, local receive time [s])`` per autopilot HEARTBEAT.
         on_statustext: ``(severity, text, local receive time [s])`` per STATUSTEXT.
@@ -328,9 +226,12 @@ class BridgeStatus:
         stale_events: fresh -> stale transitions.
         setpoints_sent, safe_setpoints_sent: SET_ATTITUDE_TARGET messages sent.
         thrust_clamped: setpoints whose thrust was clamped to ``[0, f_max]``.
+        rate_clamped: commands whose body rates were scaled down to the limit.
+        pack_errors: messages that could not be packed (counted, not sent).
         rx_messages: decoded messages; rx_bad_packets: malformed packets or fragments;
         rx_foreign: messages from other system/component ids; rx_unhandled: message types
-        without a handler; rx_invalid: decoded messages with unusable content.
+        without a handler; rx_invalid: decoded messages with unusable content;
+        rx_nonfinite: HIGHRES_IMU messages with a non-finite value (dropped).
         transport_errors: OSErrors of the byte link.
         timesync_offset_ns: local - autopilot time offset estimate [ns] (None before any).
     """
@@ -347,11 +248,14 @@ class BridgeStatus:
     setpoints_sent: int
     safe_setpoints_sent: int
     thrust_clamped: int
+    rate_clamped: int
+    pack_errors: int
     rx_messages: int
     rx_bad_packets: int
     rx_foreign: int
     rx_unhandled: int
     rx_invalid: int
+    rx_nonfinite: int
     transport_errors: int
     timesync_offset_ns: int | None
 
@@ -364,19 +268,21 @@ class _Counters:
     setpoints_sent: int = 0
     safe_setpoints_sent: int = 0
     thrust_clamped: int = 0
+    rate_clamped: int = 0
+    pack_errors: int = 0
     rx_messages: int = 0
     rx_bad_packets: int = 0
     rx_foreign: int = 0
     rx_unhandled: int = 0
     rx_invalid: int = 0
+    rx_nonfinite: int = 0
     transport_errors: int = 0
 
 
 @dataclass
 class _Command:
     time_s: float
-    omega_flu_radps: np.ndarray
-    thrust_n: float
+    setpoint: RatesThrustSetpoint
     sent: bool = False
 
 
@@ -394,12 +300,6 @@ class _Schedule:
         self.next_s = (now_s + self.period_s if now_s - self.next_s > self.period_s
                        else self.next_s + self.period_s)
         return True
-
-
-@dataclass
-class _Timesync:
-    outstanding: deque = field(default_factory=lambda: deque(maxlen=_TIMESYNC_OUTSTANDING))
-    offset_ns: int | None = None
 
 
 class MavlinkBridgeCore:
@@ -428,8 +328,8 @@ class MavlinkBridgeCore:
         self._last_new_command_s = -math.inf
         self._timesync_schedule = (_Schedule(1.0 / config.timesync_rate_hz)
                                    if config.timesync_rate_hz > 0.0 else None)
-        self._timesync = _Timesync()
-        self._statustext_chunks: dict[int, dict[int, str]] = {}
+        self._timesync = TimesyncEstimator(config.timesync_max_rtt_s)
+        self._statustext = StatustextAssembler()
         self._command: _Command | None = None
         self._stale = False
         self._link_ok = False
@@ -442,8 +342,7 @@ class MavlinkBridgeCore:
         if config.attitude_rate_hz >= 0.0:
             for msg_id in (px4.MSG_ID_ATTITUDE, px4.MSG_ID_ATTITUDE_QUATERNION):
                 self._intervals_hz[msg_id] = config.attitude_rate_hz
-        self._inflight: dict[int, CommandHandle] = {}
-        self._queued: deque[CommandHandle] = deque()
+        self._commands = CommandService(config.ack_timeout_s, config.command_retries)
         self._start_s: float | None = None
 
     # --- public API -------------------------------------------------------------------------
@@ -474,52 +373,66 @@ class MavlinkBridgeCore:
         """Number of OSErrors of the byte link so far (reads and writes)."""
         return self._counters.transport_errors
 
-    def set_command(self, now_s: float, omega_flu_radps: np.ndarray, thrust_n: float) -> None:
+    def reconfigure(self, config: BridgeConfig) -> None:
+        """Take new values of the tunable settings (:data:`TUNABLE_FIELDS`).
+
+        :raises ValueError: ``config`` differs in a setting that needs a restart.
+        """
+        fixed = [f.name for f in fields(BridgeConfig) if f.name not in TUNABLE_FIELDS
+                 and getattr(config, f.name) != getattr(self.config, f.name)]
+        if fixed:
+            raise ValueError(f'reconfigure: {fixed} need a restart of the bridge')
+        self.config = config
+        self._commands.ack_timeout_s = config.ack_timeout_s
+        self._commands.retries = config.command_retries
+
+    def set_command(self, now_s: float, omega_flu_radps: np.ndarray, thrust_n: float) -> bool:
         """Take the controller's latest command (body rates FLU [rad/s], thrust [N]).
 
-        It is sent at once as SET_ATTITUDE_TARGET, unless the previous new command went out
-        less than ``setpoint_min_interval_s`` ago (then :meth:`tick` sends the newest command
-        when that spacing has elapsed); :meth:`tick` repeats it ``1 / setpoint_rate_hz``
-        after the last send while it is fresh.
+        The rates are scaled down to ``max_body_rate_rad_s`` (counted in ``rate_clamped``);
+        the thrust is clamped to the thrust model's range when sent. It is sent at once as
+        SET_ATTITUDE_TARGET, unless the previous new command went out less than
+        ``setpoint_min_interval_s`` ago (then :meth:`tick` sends the newest command when that
+        spacing has elapsed); :meth:`tick` repeats it ``1 / setpoint_rate_hz`` after the last
+        send while it is fresh. Returns whether the rates were clamped.
+
+        :raises ValueError: a non-finite rate, thrust or time (the command is not taken).
         """
-        omega = np.asarray(omega_flu_radps, dtype=float)
-        if omega.shape != (3,) or not np.all(np.isfinite(omega)):
-            raise ValueError(f'set_command: omega_flu_radps={omega_flu_radps} must be 3 finite '
-                             'values')
-        if not math.isfinite(thrust_n):
-            raise ValueError(f'set_command: thrust_n={thrust_n} must be finite')
         if not math.isfinite(now_s):
             raise ValueError(f'set_command: now_s={now_s} must be finite')
-        self._command = _Command(time_s=now_s, omega_flu_radps=omega.copy(),
-                                 thrust_n=float(thrust_n))
+        setpoint = RatesThrustSetpoint.bounded(omega_flu_radps, thrust_n,
+                                               self.config.max_body_rate_rad_s)
+        self._counters.rate_clamped += int(setpoint.rate_clamped)
+        self._command = _Command(time_s=now_s, setpoint=setpoint)
         self._stream_setpoint(now_s)
+        return setpoint.rate_clamped
 
     def clear_command(self) -> None:
         """Forget the command (no stream, no safe command, not counted as stale)."""
         self._command = None
         self._stale = False
 
+    def request(self, command: MavCommand) -> CommandHandle:
+        """Queue any COMMAND_LONG kind; sent while the link is up, with retries."""
+        return self._commands.submit(command)
+
     def request_offboard(self) -> CommandHandle:
         """MAV_CMD_DO_SET_MODE(custom, OFFBOARD); stream setpoints >= 1 s before asking."""
-        return self._enqueue(px4.MAV_CMD_DO_SET_MODE,
-                             (px4.DO_SET_MODE_PARAM1_CUSTOM, float(px4.Px4MainMode.OFFBOARD)))
+        return self.request(SetModeCommand.offboard())
 
     def request_mode(self, main_mode: int, sub_mode: int = 0) -> CommandHandle:
         """MAV_CMD_DO_SET_MODE for any PX4 main/sub mode (e.g. AUTO.LOITER to hand back)."""
-        return self._enqueue(px4.MAV_CMD_DO_SET_MODE,
-                             (px4.DO_SET_MODE_PARAM1_CUSTOM, float(main_mode), float(sub_mode)))
+        return self.request(SetModeCommand(main_mode, sub_mode))
 
     def request_arm(self, arm: bool) -> CommandHandle:
         """MAV_CMD_COMPONENT_ARM_DISARM (param1 1 arm / 0 disarm, no force value)."""
-        return self._enqueue(px4.MAV_CMD_COMPONENT_ARM_DISARM, (1.0 if arm else 0.0,))
+        return self.request(ArmDisarmCommand(arm))
 
     def request_message_interval(self, msg_id: int, rate_hz: float) -> CommandHandle:
         """MAV_CMD_SET_MESSAGE_INTERVAL; remembered and re-requested after a link loss."""
-        if not 0 <= msg_id <= 0xFFFFFF:
-            raise ValueError(f'request_message_interval: msg_id={msg_id} is not a message id')
-        interval_us = px4.message_interval_us(rate_hz)
+        command = MessageIntervalCommand(msg_id, rate_hz)
         self._intervals_hz[msg_id] = rate_hz
-        return self._enqueue(px4.MAV_CMD_SET_MESSAGE_INTERVAL, (float(msg_id), interval_us))
+        return self.request(command)
 
     def wait_for(self, handle: CommandHandle, timeout_s: float,
                  clock: Callable[[], float] = time.monotonic,
@@ -592,11 +505,7 @@ class MavlinkBridgeCore:
                 due_s = min(due_s, self._setpoint_schedule.next_s)
         if self._link_ok:
             due_s = min(due_s, math.nextafter(self._last_heartbeat_s + cfg.link_timeout_s,
-                                              math.inf))
-            if any(h.command not in self._inflight for h in self._queued):
-                return -math.inf
-            for handle in self._inflight.values():
-                due_s = min(due_s, handle.next_send_s, handle.deadline_s)
+                                              math.inf), self._commands.next_due_s())
         return due_s
 
     def status(self, now_s: float) -> BridgeStatus:
@@ -610,9 +519,11 @@ class MavlinkBridgeCore:
             command_state=self._command_state(), stale=self._stale,
             stale_events=c.stale_events, setpoints_sent=c.setpoints_sent,
             safe_setpoints_sent=c.safe_setpoints_sent, thrust_clamped=c.thrust_clamped,
+            rate_clamped=c.rate_clamped, pack_errors=c.pack_errors,
             rx_messages=c.rx_messages, rx_bad_packets=c.rx_bad_packets,
             rx_foreign=c.rx_foreign, rx_unhandled=c.rx_unhandled, rx_invalid=c.rx_invalid,
-            transport_errors=c.transport_errors, timesync_offset_ns=self._timesync.offset_ns)
+            rx_nonfinite=c.rx_nonfinite, transport_errors=c.transport_errors,
+            timesync_offset_ns=self._timesync.offset_ns)
 
     def close(self) -> None:
         """Close the byte link."""
@@ -649,7 +560,13 @@ class MavlinkBridgeCore:
             if msg.get_type() not in self._ignored_types:
                 self._counters.rx_unhandled += 1
             return 0
-        handler(msg, now_s)
+        try:
+            handler(msg, now_s)
+        except _CONTENT_ERRORS:
+            # A field the handler cannot use (a value out of any range it converts): the
+            # message is dropped and counted; the link goes on.
+            self._counters.rx_invalid += 1
+            return 0
         return 1
 
     def _on_heartbeat(self, msg: Any, now_s: float) -> None:
@@ -674,25 +591,20 @@ class MavlinkBridgeCore:
         if int(msg.target_system) not in (0, self.config.source_system):
             self._counters.rx_foreign += 1
             return
-        handle = self._inflight.get(int(msg.command))
+        handle = self._commands.on_ack(int(msg.command), int(msg.result), now_s)
         if handle is None:
             self._counters.rx_invalid += 1
-            return
-        result = int(msg.result)
-        handle.result = result
-        if result == px4.MavResult.ACCEPTED:
-            self._finish(handle, CommandState.ACCEPTED)
-        elif result == px4.MavResult.IN_PROGRESS:
-            handle.deadline_s = now_s + self.config.ack_timeout_s
-        elif result == px4.MavResult.TEMPORARILY_REJECTED and self._retries_left(handle):
-            # Try again later: PX4 rejects temporarily, e.g. OFFBOARD before the stream.
-            handle.deadline_s = math.inf
-            handle.next_send_s = now_s + self.config.ack_timeout_s
-        else:
-            self._finish(handle, CommandState.FAILED)
+        elif handle.done and not handle.ok:
+            self._report_failure(handle)
 
     def _on_highres_imu(self, msg: Any, now_s: float) -> None:
         sample = px4.imu_sample_from_highres_imu(msg)
+        values = (sample.specific_force_frd_mps2, sample.gyro_frd_radps)
+        mag_bad = sample.mag_updated and not np.all(np.isfinite(sample.mag_frd_tesla))
+        if mag_bad or not all(np.all(np.isfinite(v)) for v in values):
+            # PX4 marks missing sensor data with NaN; nothing non-finite is passed on.
+            self._counters.rx_nonfinite += 1
+            return
         if self.callbacks.on_imu:
             self.callbacks.on_imu(sample, now_s)
 
@@ -700,59 +612,24 @@ class MavlinkBridgeCore:
         if self.callbacks.on_attitude is None:
             # Nobody listens: skip the conversion (PX4 streams this at 50-100 Hz).
             return
-        q_wxyz = np.array([msg.q1, msg.q2, msg.q3, msg.q4], dtype=float)
-        try:
-            r_ned_frd = frames.rotation_from_quaternion_xyzw(
-                frames.quaternion_xyzw_from_wxyz(q_wxyz))
-        except ValueError:
-            self._counters.rx_invalid += 1
-            return
-        omega_frd = np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed], dtype=float)
-        sample = AttitudeSample(
-            time_boot_ms=int(msg.time_boot_ms),
-            rotation_enu_flu=frames.rotation_ned_frd_to_enu_flu(r_ned_frd),
-            omega_flu_radps=frames.vector_frd_to_flu(omega_frd))
-        self.callbacks.on_attitude(sample, now_s)
+        self.callbacks.on_attitude(attitude_sample(msg), now_s)
 
     def _on_statustext(self, msg: Any, now_s: float) -> None:
-        text = msg.text
-        if isinstance(text, (bytes, bytearray)):
-            text = bytes(text).split(b'\0', 1)[0].decode('utf-8', 'replace')
-        text = str(text)
-        text_id = int(getattr(msg, 'id', 0))
-        if text_id != 0:
-            # Multi-chunk text: collect until the chunk shorter than 50 characters.
-            chunks = self._statustext_chunks.pop(text_id, {})
-            chunks[int(getattr(msg, 'chunk_seq', 0))] = text
-            if len(text) == px4.STATUSTEXT_MAX_CHARS:
-                self._statustext_chunks[text_id] = chunks
-                while len(self._statustext_chunks) > _STATUSTEXT_PENDING:
-                    self._statustext_chunks.pop(next(iter(self._statustext_chunks)))
-                return
-            text = ''.join(chunks[seq] for seq in sorted(chunks))
-        if self.callbacks.on_statustext:
+        text = self._statustext.add(msg)
+        if text is not None and self.callbacks.on_statustext:
             self.callbacks.on_statustext(int(msg.severity), text, now_s)
 
     def _on_timesync(self, msg: Any, now_s: float) -> None:
-        now_ns = int(now_s * 1e9)
         tc1, ts1 = int(msg.tc1), int(msg.ts1)
         if tc1 == 0:
             # The autopilot asks: answer with our clock, echoing its ts1.
-            self._send(self._codec.mav.timesync_encode(now_ns, ts1))
+            self._send(self._codec.mav.timesync_encode(int(now_s * 1e9), ts1))
             return
-        if ts1 not in self._timesync.outstanding:
+        if not self._timesync.is_ours(ts1):
             self._counters.rx_invalid += 1
             return
-        self._timesync.outstanding.remove(ts1)
-        rtt_ns = now_ns - ts1
-        if rtt_ns < 0 or rtt_ns > self.config.timesync_max_rtt_s * 1e9:
-            return
-        sample = px4.timesync_offset_ns(ts1, tc1, now_ns)
-        previous = self._timesync.offset_ns
-        self._timesync.offset_ns = (sample if previous is None else
-                                    int(round(previous + _TIMESYNC_FILTER_GAIN
-                                              * (sample - previous))))
-        if self.callbacks.on_timesync:
+        rtt_ns = self._timesync.answer(tc1, ts1, now_s)
+        if rtt_ns is not None and self.callbacks.on_timesync:
             self.callbacks.on_timesync(self._timesync.offset_ns, rtt_ns)
 
     # --- sending ------------------------------------------------------------------------------
@@ -767,9 +644,7 @@ class MavlinkBridgeCore:
                 self.config.heartbeat_type, px4.MAV_AUTOPILOT_INVALID, 0, 0,
                 px4.MAV_STATE_ACTIVE, 3))
         if self._timesync_schedule is not None and self._timesync_schedule.due(now_s):
-            ts1 = int(now_s * 1e9)
-            self._timesync.outstanding.append(ts1)
-            self._send(self._codec.mav.timesync_encode(0, ts1))
+            self._send(self._codec.mav.timesync_encode(0, self._timesync.request(now_s)))
         self._service_commands(now_s)
         self._stream_setpoint(now_s)
 
@@ -784,6 +659,11 @@ class MavlinkBridgeCore:
         if self._command is None:
             return 'none'
         return 'stale' if self._stale else 'fresh'
+
+    def _safe_setpoint(self) -> RatesThrustSetpoint:
+        return RatesThrustSetpoint.bounded(self.config.safe_omega_flu_radps,
+                                           self.config.safe_thrust_n,
+                                           self.config.max_body_rate_rad_s)
 
     def _stream_setpoint(self, now_s: float) -> None:
         cmd = self._command
@@ -814,84 +694,69 @@ class MavlinkBridgeCore:
             self._setpoint_schedule.next_s = now_s + self._setpoint_schedule.period_s
         elif not self._setpoint_schedule.due(now_s):
             return
-        if stale:
-            omega = np.asarray(self.config.safe_omega_flu_radps, dtype=float)
-            thrust_n = self.config.safe_thrust_n
-        else:
-            omega, thrust_n = cmd.omega_flu_radps, cmd.thrust_n
-        fields, clamped = px4.attitude_target_from_rates_thrust(
-            omega, thrust_n, self.config.thrust_model, self.config.target_system,
+        setpoint = self._safe_setpoint() if stale else cmd.setpoint
+        msg, thrust_clamped = setpoint.encode(
+            self._codec.mav, self.config.thrust_model, self.config.target_system,
             self.config.target_component, self._time_boot_ms(now_s))
-        self._send(self._codec.mav.set_attitude_target_encode(
-            fields.time_boot_ms, fields.target_system, fields.target_component,
-            fields.type_mask, list(fields.q_wxyz), fields.body_roll_rate,
-            fields.body_pitch_rate, fields.body_yaw_rate, fields.thrust))
-        self._counters.thrust_clamped += int(clamped)
+        sent = self._send(msg)
+        if not stale:
+            # Marked sent even when it could not be packed: retried at the next repetition,
+            # not in a busy loop.
+            cmd.sent = True
+        if not sent:
+            return
+        self._counters.thrust_clamped += int(thrust_clamped)
         if stale:
             self._counters.safe_setpoints_sent += 1
         else:
-            cmd.sent = True
             self._counters.setpoints_sent += 1
 
     def _time_boot_ms(self, now_s: float) -> int:
         start = self._start_s if self._start_s is not None else now_s
         return int((now_s - start) * 1000.0) & 0xFFFFFFFF
 
-    def _enqueue(self, command: int, params: tuple[float, ...]) -> CommandHandle:
-        padded = tuple(params) + (0.0,) * (7 - len(params))
-        handle = CommandHandle(command, padded)
-        self._queued.append(handle)
-        return handle
-
     def _request_all_intervals(self) -> None:
-        pending = {int(h.params[0]) for h in [*self._queued, *self._inflight.values()]
+        pending = {int(h.params[0]) for h in self._commands.pending()
                    if h.command == px4.MAV_CMD_SET_MESSAGE_INTERVAL}
         for msg_id, rate_hz in self._intervals_hz.items():
-            if msg_id in pending:
-                continue
-            self._enqueue(px4.MAV_CMD_SET_MESSAGE_INTERVAL,
-                          (float(msg_id), px4.message_interval_us(rate_hz)))
+            if msg_id not in pending:
+                self.request(MessageIntervalCommand(msg_id, rate_hz))
 
-    def _retries_left(self, handle: CommandHandle) -> bool:
-        return handle.attempts <= self.config.command_retries
-
-    def _finish(self, handle: CommandHandle, state: CommandState) -> None:
-        handle.state = state
-        self._inflight.pop(handle.command, None)
-        if state is not CommandState.ACCEPTED:
-            self._event(px4.MavSeverity.WARNING, f'command {handle.command} '
-                        f'{state.value} (result {handle.result}, {handle.attempts} attempts)')
+    def _report_failure(self, handle: CommandHandle) -> None:
+        self._event(px4.MavSeverity.WARNING, f'command {handle.command} {handle.state.value} '
+                    f'(result {handle.result}, {handle.attempts} attempts)')
 
     def _service_commands(self, now_s: float) -> None:
-        for handle in list(self._inflight.values()):
-            if now_s >= handle.deadline_s:
-                if self._retries_left(handle):
-                    handle.next_send_s = now_s
-                else:
-                    self._finish(handle, CommandState.TIMED_OUT)
+        for handle in self._commands.expire(now_s):
+            self._report_failure(handle)
         if not self._link_ok:
             return
-        # COMMAND_ACK names only the command id, so one command per id is in flight; one
-        # whose predecessor just timed out goes out in this same tick.
-        for handle in list(self._queued):
-            if handle.command not in self._inflight:
-                self._queued.remove(handle)
-                self._inflight[handle.command] = handle
-        for handle in self._inflight.values():
-            if now_s >= handle.next_send_s:
-                self._send(self._codec.mav.command_long_encode(
-                    self.config.target_system, self.config.target_component, handle.command,
-                    min(handle.attempts, 255), *handle.params))
-                handle.attempts += 1
-                handle.state = CommandState.WAITING
-                handle.next_send_s = math.inf
-                handle.deadline_s = now_s + self.config.ack_timeout_s
+        for handle in self._commands.due(now_s):
+            self._send(self._codec.mav.command_long_encode(
+                self.config.target_system, self.config.target_component, handle.command,
+                min(handle.attempts, 255), *handle.params))
 
-    def _send(self, msg: Any) -> None:
+    def _send(self, msg: Any) -> bool:
+        """Pack and write ``msg``; False (counted) when it cannot be packed.
+
+        A write error is counted in ``transport_errors`` (the message counts as sent: UDP is
+        best effort anyway).
+        """
         try:
-            self._transport.write(self._codec.pack(msg))
+            data = self._codec.pack(msg)
+        except (struct.error, OverflowError, ValueError, TypeError) as exc:
+            self._counters.pack_errors += 1
+            count = self._counters.pack_errors
+            if count & (count - 1) == 0:
+                # Logged at the 1st, 2nd, 4th, 8th ... error: visible, never a flood.
+                self._event(px4.MavSeverity.ERROR, f'cannot pack {msg.get_type()} ({exc}); '
+                            f'not sent ({count} so far). This is a bug: please report it.')
+            return False
+        try:
+            self._transport.write(data)
         except OSError:
             self._counters.transport_errors += 1
+        return True
 
     def _event(self, severity: int, text: str) -> None:
         if self.callbacks.on_event:

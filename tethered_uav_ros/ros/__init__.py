@@ -1,0 +1,1 @@
+"""rclpy infrastructure shared by the nodes (QoS, parameters, diagnostics, process, threads)."""

@@ -1,0 +1,187 @@
+"""Running a node executable: ``--help``, argument checks, start, spin, shutdown, exit codes.
+
+:func:`run_node` is the Jazzy start / spin / shutdown pattern of every node of the package:
+
+- ``-h`` / ``--help`` prints the usage and the parameter list (name, default, unit, rules,
+  tunable or read-only) and exits 0 without starting ROS;
+- a missing or unreadable params file, or one that is not valid YAML, ends with one line
+  naming the file and the problem and exit code :data:`EXIT_INVALID_PARAMETER` (rcl would
+  raise a traceback and exit 1);
+- the ``-p name:=value`` arguments win over the params files (see
+  :func:`tethered_uav_ros.ros.parameters.use_command_line`);
+- an invalid parameter makes the process log one FATAL line naming the parameter, the value
+  and the rule and exit with :data:`EXIT_INVALID_PARAMETER`; so does a parameter the node
+  does not declare;
+- SIGINT and SIGTERM end the spin cleanly with exit code 0.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+from typing import Callable, Iterable, Sequence
+
+import rclpy
+import yaml
+from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
+from rclpy.executors import ExternalShutdownException
+from rclpy.impl.implementation_singleton import rclpy_implementation
+from rclpy.node import Node
+
+from tethered_uav_ros.ros.parameters import (ParameterEntry, ParameterError, parameters_help,
+                                             undeclared_parameters, use_command_line)
+
+#: Exit code of a node whose parameters are invalid (argparse's "usage error" code).
+EXIT_INVALID_PARAMETER = 2
+
+#: Longest wait [s] for rclpy's shutdown to complete after an error raised during it.
+SHUTDOWN_RACE_WAIT_S = 0.5
+
+
+def _help_requested(argv: Sequence[str]) -> bool:
+    """Whether ``-h`` / ``--help`` stands before the ROS arguments (``--ros-args``)."""
+    user_args = list(argv)[:list(argv).index('--ros-args')] if '--ros-args' in argv else argv
+    return '-h' in user_args or '--help' in user_args
+
+
+def node_usage(name: str, node_factory: Callable, description: str | None = None,
+               parameters: Iterable[ParameterEntry] = ()) -> str:
+    """Usage text of a node executable: how to run it, what it does, its parameters."""
+    doc = (description or node_factory.__doc__ or '').strip()
+    text = (f'usage: {name} [-h] [--ros-args --params-file FILE | -p NAME:=VALUE ...]\n\n'
+            f'{doc}\n\n')
+    entries = tuple(parameters)
+    if entries:
+        return text + parameters_help(entries)
+    return text + ('Parameters are declared with descriptions, units and ranges; an invalid '
+                   'value makes the node exit with code 2 naming the parameter, the value and '
+                   'the rule.')
+
+
+def params_files(argv: Sequence[str]) -> list[str]:
+    """The ``--params-file FILE`` arguments inside the ``--ros-args`` segments of ``argv``."""
+    files, ros = [], False
+    for index, arg in enumerate(argv):
+        if arg == '--ros-args':
+            ros = True
+        elif arg == '--':
+            ros = False
+        elif ros and arg == '--params-file' and index + 1 < len(argv):
+            files.append(argv[index + 1])
+    return files
+
+
+def params_file_problem(path: str) -> str | None:
+    """Why rcl could not read params file ``path`` (one line), or None when it looks valid."""
+    file = Path(path)
+    if not file.is_file():
+        return f'params file {path} does not exist (check the path)'
+    try:
+        document = yaml.safe_load(file.read_text(encoding='utf-8'))
+    except OSError as exc:
+        return f'params file {path} cannot be read: {exc.strerror}'
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, 'problem_mark', None)
+        where = f' at line {mark.line + 1}, column {mark.column + 1}' if mark else ''
+        problem = getattr(exc, 'problem', None) or type(exc).__name__
+        return f'params file {path} is not valid YAML: {problem}{where}'
+    if document is not None and not isinstance(document, dict):
+        return (f'params file {path} must map node names to blocks '
+                "('/**:', '/**/node:', each with 'ros__parameters:')")
+    return None
+
+
+def _exit_invalid(name: str, text: str) -> None:
+    print(f'{name}: {text}', file=sys.stderr)
+    sys.exit(EXIT_INVALID_PARAMETER)
+
+
+def _shutting_down(wait_s: float) -> bool:
+    """Whether the default context shuts down within ``wait_s`` [s]."""
+    deadline = time.monotonic() + wait_s
+    while rclpy.ok():
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(0.01)
+    return True
+
+
+def tolerate_shutdown(callback: Callable[[Node], None]) -> Callable[[Node], None]:
+    """Wrap a timer callback so a publish racing the SIGINT shutdown does not crash the node.
+
+    rclpy's signal handler invalidates the context while a callback may be running; its next
+    ``publish`` then raises ``RCLError`` ("publisher's context is invalid"), which would end
+    the process with a traceback and exit code 1 instead of 0. Errors while the context is
+    still valid propagate unchanged.
+    """
+    def wrapper(node: Node) -> None:
+        try:
+            callback(node)
+        except Exception:
+            if node.context.ok():
+                raise
+
+    wrapper.__name__, wrapper.__doc__ = callback.__name__, callback.__doc__
+    return wrapper
+
+
+def run_node(node_factory: Callable[[], Node], args: Sequence[str] | None = None, *,
+             node_name: str | None = None, description: str | None = None,
+             parameters: Iterable[ParameterEntry] = ()) -> None:
+    """Start rclpy, build the node and spin it until SIGINT / SIGTERM (exit code 0).
+
+    Building the node validates its parameters; an invalid one (type, range, rule, or the
+    core dataclass' ``ValueError``) is reported as a FATAL line
+    ``"<node>: invalid parameter <name>=<value>: <rule>. Fix it in the params file ..."`` and the
+    process exits with :data:`EXIT_INVALID_PARAMETER`.
+    """
+    name = node_name or getattr(node_factory, 'NODE_NAME', None) or node_factory.__name__
+    argv = list(sys.argv[1:] if args is None else args)
+    if _help_requested(argv):
+        # Before rclpy.init: --help never starts ROS (the package-build test relies on it).
+        print(node_usage(name, node_factory, description, parameters))
+        sys.exit(0)
+    for path in params_files(argv):
+        problem = params_file_problem(path)
+        if problem is not None:
+            _exit_invalid(name, problem)
+    use_command_line(argv)
+    try:
+        rclpy.init(args=args)
+    except rclpy_implementation.RCLError as exc:
+        # rcl's own argument and params-file errors: its first line names the cause.
+        _exit_invalid(name, f'cannot start: {str(exc).splitlines()[0]}')
+    try:
+        node = node_factory()
+    except (ParameterError, InvalidParameterValueException, InvalidParameterTypeException,
+            ValueError) as exc:
+        rclpy.logging.get_logger(name).fatal(
+            f'{name}: invalid parameter {exc}. Fix it in the params file (or the -p value).')
+        rclpy.try_shutdown()
+        sys.exit(EXIT_INVALID_PARAMETER)
+    unknown = undeclared_parameters(node)
+    if unknown:
+        rclpy.logging.get_logger(name).fatal(
+            f'{name}: unknown parameter(s) {", ".join(unknown)} in the params file: this node '
+            f'does not declare them (a typo, or a block meant for another node?). Run '
+            f'`{name} --help` for its parameters and fix the file.')
+        node.destroy_node()
+        rclpy.try_shutdown()
+        sys.exit(EXIT_INVALID_PARAMETER)
+    try:
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        # SIGINT / SIGTERM: rclpy's signal handler shut the context down; a normal exit.
+        pass
+    except RuntimeError:
+        # A SIGINT that lands while the executor takes a message makes rclpy raise a plain
+        # RuntimeError ("Unable to convert call argument") from the context being shut down
+        # (seen with several sensor streams); that is still the requested shutdown, so it
+        # ends with exit code 0. The signal handler may not have finished shutting the
+        # context down when the error surfaces (seen on a loaded machine), hence the wait.
+        if not _shutting_down(SHUTDOWN_RACE_WAIT_S):
+            raise
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
