@@ -33,6 +33,7 @@ ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 TL_PROG=launch_stack
 # shellcheck source=scripts/lib_launch.sh
 source "$ROOT/scripts/lib_launch.sh"
+tl_restore_signals "${BASH_SOURCE[0]}" "$@"
 
 usage() {
     sed -n '2,/^set -euo/p' "${BASH_SOURCE[0]}" | sed '$d' | sed 's/^# \{0,1\}//'

@@ -59,6 +59,21 @@ TL_DEFAULT_RECORD_TOPICS="$(printf '%s\n' "${!TL_TOPIC_TYPES[@]}" | sort | tr '\
 
 tl_log() { echo "${TL_PROG:-lib_launch}: $*" >&2; }
 
+# tl_restore_signals SCRIPT ARGS...: re-execute the script with SIGINT and SIGTERM at their
+# default disposition when it was started with either ignored. A process started as a
+# background job of a non-interactive shell, under nohup or by a parent that set SIG_IGN
+# inherits SIGINT ignored, and bash can neither trap nor reset a signal ignored at entry, so
+# the script could not be stopped with SIGINT. The mask comes from /proc (SigIgn: bit n-1 is
+# signal n); after the re-exec it is clear, so this runs once.
+tl_restore_signals() {
+    local ignored
+    ignored=$(awk '/^SigIgn:/ {print $2}' "/proc/$$/status" 2>/dev/null || echo 0)
+    # SIGINT = 2, SIGTERM = 15.
+    if (((16#${ignored:-0} & ((1 << 1) | (1 << 14))) != 0)); then
+        exec env --default-signal=INT,TERM "$BASH" "$@"
+    fi
+}
+
 tl_die() {
     local status=$1
     shift
@@ -196,10 +211,10 @@ tl_supervisor_init() {
 tl_start() {
     local name=$1 log=$2
     shift 2
-    # env resets SIGINT to its default: a launcher started in the background by a script
-    # inherits SIGINT ignored, and the node would inherit that and ignore the forwarded SIGINT.
-    # env execs, so $! is the node's own PID.
-    env --default-signal=INT "$@" >"$log" 2>&1 </dev/null &
+    # env resets SIGINT and SIGTERM to their defaults (tl_restore_signals already did for this
+    # shell; this keeps a node safe from what it would otherwise inherit). env execs, so $! is
+    # the node's own PID.
+    env --default-signal=INT,TERM "$@" >"$log" 2>&1 </dev/null &
     local pid=$!
     TL_NAMES+=("$name")
     TL_PIDS+=("$pid")

@@ -22,6 +22,7 @@ ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 TL_PROG=record_bag
 # shellcheck source=scripts/lib_launch.sh
 source "$ROOT/scripts/lib_launch.sh"
+tl_restore_signals "${BASH_SOURCE[0]}" "$@"
 
 if [[ $# -eq 0 || "$1" == -h || "$1" == --help ]]; then
     sed -n '2,/^set -euo/p' "${BASH_SOURCE[0]}" | sed '$d' | sed 's/^# \{0,1\}//'

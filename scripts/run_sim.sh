@@ -29,10 +29,18 @@
 #                  `python -m tethered_uav_ros.tools.scenario --help`. Report:
 #                  results/scenario/<CONFIG>/summary.md and closed_loop.png.
 #
-# Exit status: that of the mission (0 success; see tools/mission.py), else of the analysis.
+# SIGINT / SIGTERM (to the script's PID or its process group, whatever the parent's signal
+# dispositions) are forwarded once to the mission as SIGINT, so its stop sequence runs; then
+# the stack is stopped (the bag is finalised) and the bag is analysed as after a flight.
+#
+# Exit status: 130 (SIGINT) or 143 (SIGTERM) when interrupted; else that of the mission
+# (0 success; see tools/mission.py), else of the analysis.
 set -euo pipefail
 
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+# shellcheck source=scripts/lib_launch.sh
+source "$ROOT/scripts/lib_launch.sh"
+tl_restore_signals "${BASH_SOURCE[0]}" "$@"
 cd "$ROOT"
 "$ROOT/scripts/setup_venv.sh"
 PYTHON="$ROOT/.venv/bin/python"
@@ -121,23 +129,60 @@ PORTS_PY
 fi
 
 echo "run_sim.sh: $CONFIG, ${DURATION_S} s of flight, ROS_DOMAIN_ID=$ROS_DOMAIN_ID, run in $RUN_DIR"
+# Job control: the launcher and the mission get process groups of their own, so a terminal's
+# Ctrl-C reaches only this script, which forwards exactly one signal to each (a second SIGINT
+# would interrupt the mission's stop sequence); and their SIGINT is not ignored as that of a
+# plain background job of a script is.
+set -m
+INTERRUPTED=""
+trap 'INTERRUPTED=INT' INT
+trap 'INTERRUPTED=TERM' TERM
 "$ROOT/scripts/launch_stack.sh" "$CONFIG" --run-dir "$RUN_DIR" --no-setup "${PORT_PARAMS[@]}" \
-    --record "${TOPICS[@]}" > "$RUN_DIR/launch.log" 2>&1 &
+    --record "${TOPICS[@]}" > "$RUN_DIR/launch.log" 2>&1 < /dev/null &
 LAUNCHER=$!
-
-stop_stack() {
-    if kill -0 "$LAUNCHER" 2> /dev/null; then
-        kill -TERM "$LAUNCHER" 2> /dev/null || true
-        wait "$LAUNCHER" 2> /dev/null || true
-    fi
-}
-trap 'stop_stack; exit 130' INT TERM
-
-mission_rc=0
 "$PYTHON" -m tethered_uav_ros.tools.mission --config "$CONFIG" --duration "$DURATION_S" \
-    || mission_rc=$?
-stop_stack
+    < /dev/null &
+MISSION=$!
+
+# wait_for PID TIMEOUT_S: wait until PID ends or TIMEOUT_S passed (a signal does not end it).
+wait_for() {
+    local deadline=$((SECONDS + $2))
+    while kill -0 "$1" 2> /dev/null && ((SECONDS < deadline)); do
+        sleep 0.1
+    done
+    ! kill -0 "$1" 2> /dev/null
+}
+
+# Until the mission ends; SIGINT / SIGTERM to this script are forwarded to it once (as
+# SIGINT: its stop sequence runs), then escalated after MISSION_STOP_TIMEOUT_S.
+MISSION_STOP_TIMEOUT_S=30
+forwarded=""
+while kill -0 "$MISSION" 2> /dev/null; do
+    wait "$MISSION" 2> /dev/null || true
+    if [[ -n "$INTERRUPTED" && -z "$forwarded" ]]; then
+        forwarded=1
+        echo "run_sim.sh: SIG$INTERRUPTED: stopping the mission (pid $MISSION) and the stack" >&2
+        kill -INT "$MISSION" 2> /dev/null || true
+        if ! wait_for "$MISSION" "$MISSION_STOP_TIMEOUT_S"; then
+            echo "run_sim.sh: the mission did not end ${MISSION_STOP_TIMEOUT_S} s after" \
+                "SIGINT: SIGTERM, then SIGKILL" >&2
+            kill -TERM "$MISSION" 2> /dev/null || true
+            wait_for "$MISSION" 5 || kill -KILL "$MISSION" 2> /dev/null || true
+        fi
+    fi
+done
+mission_rc=0
+wait "$MISSION" 2> /dev/null || mission_rc=$?
+
+if kill -0 "$LAUNCHER" 2> /dev/null; then
+    kill -TERM "$LAUNCHER" 2> /dev/null || true
+fi
+# The launcher stops every node (SIGINT, escalating) and so finalises the bag.
+while kill -0 "$LAUNCHER" 2> /dev/null; do
+    wait "$LAUNCHER" 2> /dev/null || true
+done
 trap - INT TERM
+set +m
 echo "run_sim.sh: stack stopped; $(tail -n 1 "$RUN_DIR/launch.log")"
 
 analysis_rc=0
@@ -145,6 +190,11 @@ analysis_rc=0
     --config "$(ls "$ROOT/config/$CONFIG.yaml" 2> /dev/null || echo "$CONFIG")" \
     || analysis_rc=$?
 echo "run_sim.sh: report in $RUN_DIR/report/summary.md (logs in $RUN_DIR/logs)"
+if [[ -n "$INTERRUPTED" ]]; then
+    echo "run_sim.sh: interrupted by SIG$INTERRUPTED (mission exit $mission_rc)" >&2
+    [[ $INTERRUPTED == INT ]] && exit 130
+    exit 143
+fi
 if [[ $mission_rc -ne 0 ]]; then
     echo "run_sim.sh: the mission failed (exit $mission_rc); see the logs above" >&2
     exit "$mission_rc"

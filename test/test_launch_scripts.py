@@ -103,14 +103,29 @@ def _wait_for(condition, timeout_s: float = START_TIMEOUT_S) -> bool:
     return False
 
 
-class Launcher:
-    """scripts/launch_stack.sh as a subprocess; stderr in a file."""
+def ignoring_int_and_term() -> None:
+    """``preexec_fn``: start the child with SIGINT and SIGTERM ignored, as a background job of
+    a script, ``nohup`` or a service manager would (ROS_CONVENTIONS: signals ignored at
+    entry stay ignored, and bash cannot trap them)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
 
-    def __init__(self, args, env, tmp_path: Path) -> None:
+
+class Launcher:
+    """scripts/launch_stack.sh as a subprocess; stderr in a file.
+
+    ``ignore_signals`` starts it with SIGINT and SIGTERM ignored; ``own_group`` in a process
+    group of its own (to signal the group).
+    """
+
+    def __init__(self, args, env, tmp_path: Path, ignore_signals: bool = False,
+                 own_group: bool = False) -> None:
         self.stderr_path = tmp_path / 'launcher.err'
         with open(self.stderr_path, 'w') as err:
-            self.process = subprocess.Popen(['bash', str(LAUNCH), *args], cwd=REPO_ROOT,
-                                            env=env, stdout=err, stderr=err)
+            self.process = subprocess.Popen(
+                ['bash', str(LAUNCH), *args], cwd=REPO_ROOT, env=env, stdout=err, stderr=err,
+                stdin=subprocess.DEVNULL, start_new_session=own_group,
+                preexec_fn=ignoring_int_and_term if ignore_signals else None)
 
     def stderr(self) -> str:
         return self.stderr_path.read_text()
@@ -184,6 +199,35 @@ def test_sigint_is_forwarded_and_nodes_get_args_logs_and_pid_file(
     statuses = (run_dir / 'status').read_text().split()
     assert statuses == ['well', str(pids['well']), '0', 'well2', str(pids['well2']), '0'] or \
         statuses == ['well2', str(pids['well2']), '0', 'well', str(pids['well']), '0']
+
+
+@pytest.mark.parametrize('sig, target', [(signal.SIGINT, 'pid'), (signal.SIGTERM, 'pid'),
+                                         (signal.SIGINT, 'group')])
+def test_launcher_stops_on_sigint_and_sigterm_even_when_its_parent_ignored_them(
+        isolated_ros_env, stand_ins, tmp_path, cleanup_pids, sig, target):
+    """Started with SIGINT and SIGTERM ignored (failed before the launcher restored them:
+    it could not trap SIGINT and ran on), to its PID or to its process group."""
+    env = _launch_env(isolated_ros_env, stand_ins)
+    _, out = stand_ins
+    run_dir = tmp_path / 'run'
+    launcher = Launcher(['cable', '--no-setup', '--module-prefix', 'standins', '--nodes',
+                         'well well2', '--run-dir', str(run_dir), '--timeout', '5'], env,
+                        tmp_path, ignore_signals=True, own_group=target == 'group')
+    assert _wait_for(lambda: (out / 'well.json').exists() and (out / 'well2.json').exists()), \
+        launcher.stderr()
+    pids = _pids(run_dir)
+    cleanup_pids.extend(pids.values())
+    if target == 'group':
+        os.killpg(launcher.process.pid, sig)
+    else:
+        launcher.process.send_signal(sig)
+    assert launcher.wait() == 0, launcher.stderr()
+    assert not any(_alive(p) for p in pids.values())
+    for name in ('well', 'well2'):
+        # Exactly one SIGINT each (a group signal reaches the launcher only), and the nodes
+        # did not inherit SIGINT ignored.
+        assert (out / f'{name}.sigint').exists(), launcher.stderr()
+        assert 'default_int_handler' in json.loads((out / f'{name}.json').read_text())['sigint']
 
 
 def test_a_node_ignoring_sigint_and_sigterm_is_killed_after_the_timeout(
@@ -484,9 +528,12 @@ def test_record_bag_sh_records_with_the_real_recorder_and_stops_cleanly(
     bag = tmp_path / 'bags' / 'flight'
     err_path = tmp_path / 'record.err'
     with open(err_path, 'w') as err:
+        # Started with SIGINT and SIGTERM ignored (as by a script's background job): the
+        # script must still stop on SIGINT (it did not before it restored them).
         process = subprocess.Popen(['bash', str(RECORD), str(bag), '--no-setup', 'tether/state',
                                     'mavlink/armed', 'mavlink/imu/raw'], cwd=REPO_ROOT,
-                                   env=isolated_ros_env, stdout=err, stderr=err)
+                                   env=isolated_ros_env, stdout=err, stderr=err,
+                                   stdin=subprocess.DEVNULL, preexec_fn=ignoring_int_and_term)
     deadline = time.monotonic() + START_TIMEOUT_S
     # The recorder reports itself in its log once its subscriptions exist; then let it get
     # a few messages of each stream.

@@ -15,7 +15,9 @@ of the way of a stack running beside the suite.
 import json
 import os
 from pathlib import Path
+import signal
 import subprocess
+import time
 
 import pytest
 import yaml
@@ -152,3 +154,56 @@ def test_sitl_bag_holds_every_expected_topic_at_its_rate(flights, config_name):
     for latched in ('mavlink/armed', 'mavlink/mode'):
         assert rates[namespace + latched]['count'] >= 2, (latched, rates[namespace + latched])
     assert os.path.isfile(run_dir / 'bag' / 'metadata.yaml')
+
+
+def _ignoring_int_and_term() -> None:
+    """``preexec_fn``: the child starts with SIGINT and SIGTERM ignored, as a background job
+    of a script, a process under ``nohup`` or some service managers start it."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+
+
+def _alive(pid: int) -> bool:
+    status = Path(f'/proc/{pid}/status')
+    return status.exists() and 'zombie' not in status.read_text().lower()
+
+
+def test_sigint_to_run_sim_pid_stops_mission_and_stack_and_analyses_the_bag(
+        tmp_path, ros_domain_id):
+    """SIGINT to run_sim.sh's PID alone (not its group), with SIGINT ignored by its parent:
+    the mission is interrupted (its stop sequence runs), every node stops, the bag is
+    analysed, and the exit code says the run was interrupted. Before the fix the trap waited
+    for the foreground mission, and the whole stack flew on for the rest of the flight."""
+    run_dir = tmp_path / 'run'
+    out = tmp_path / 'run_sim.out'
+    with open(out, 'w') as sink:
+        proc = subprocess.Popen(
+            ['bash', str(RUN_SIM), 'cable', '--duration', '120', '--run-dir', str(run_dir),
+             '--ports', 'free'], cwd=REPO_ROOT, env=ros_subprocess_env(ros_domain_id),
+            stdout=sink, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+            preexec_fn=_ignoring_int_and_term)
+    pids = {}
+    try:
+        deadline = time.monotonic() + RUN_TIMEOUT_S
+        # In flight: the mission reports the vehicle armed in OFFBOARD.
+        while time.monotonic() < deadline and proc.poll() is None \
+                and 'armed=True' not in out.read_text(errors='replace'):
+            time.sleep(0.2)
+        assert proc.poll() is None and 'armed=True' in out.read_text(), out.read_text()
+        pids = {line.split()[0]: int(line.split()[1])
+                for line in (run_dir / 'pids').read_text().splitlines() if line}
+        proc.send_signal(signal.SIGINT)
+        code = proc.wait(timeout=RUN_TIMEOUT_S)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        for pid in pids.values():
+            if _alive(pid):
+                os.kill(pid, signal.SIGKILL)
+    text = out.read_text(errors='replace')
+    assert code == 130, text
+    assert 'interrupted' in text, text
+    assert not [name for name, pid in pids.items() if _alive(pid)], text
+    assert (run_dir / 'bag' / 'metadata.yaml').is_file(), text
+    assert (run_dir / 'report' / 'summary.md').is_file(), text
