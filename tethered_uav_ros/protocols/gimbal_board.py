@@ -327,37 +327,54 @@ class GimbalLineParser:
         self._buffer.clear()
 
     def feed(self, data: bytes) -> list[GimbalSample]:
-        """Append received bytes; return the samples of every complete valid line."""
-        self._buffer += data
+        """Append received bytes; return the samples of every complete valid line.
+
+        Linear in the bytes buffered: each byte is scanned a bounded number of times (the next
+        newline is found once per line, the ``$`` before it counted in one pass), and the
+        buffer is shortened once per call.
+        """
+        buffer = self._buffer
+        buffer += data
+        size = len(buffer)
         samples = []
+        cursor = 0
+        # The first newline at or after the sentence start; ``size`` when there is none.
+        newline = -1
         while True:
-            start = self._buffer.find(b'$')
+            start = buffer.find(b'$', cursor)
             if start < 0:
-                self.stats.bytes_discarded += len(self._buffer)
-                self._buffer.clear()
-                return samples
-            if start > 0:
-                self.stats.bytes_discarded += start
-                del self._buffer[:start]
-            end = self._buffer.find(b'\n')
-            next_start = self._buffer.find(b'$', 1)
-            if next_start > 0 and (end < 0 or next_start < end):
-                # A new sentence began before this one ended: bytes were lost in between.
-                self.stats.corrupt[CorruptCause.TRUNCATED] += 1
-                del self._buffer[:next_start]
-                continue
-            if end < 0:
-                if len(self._buffer) > MAX_LINE_BYTES:
+                self.stats.bytes_discarded += size - cursor
+                cursor = size
+                break
+            self.stats.bytes_discarded += start - cursor
+            if newline < start:
+                newline = buffer.find(b'\n', start)
+                if newline < 0:
+                    newline = size
+            last_start = buffer.rfind(b'$', start, newline)
+            if last_start > start:
+                # New sentences began before this one ended: bytes were lost in between.
+                # Every '$' before the last one before the line end starts a cut sentence
+                # (counted in C, so a flood of '$' costs no Python loop per byte).
+                self.stats.corrupt[CorruptCause.TRUNCATED] += buffer.count(b'$', start,
+                                                                           last_start)
+                start = last_start
+            if newline == size:
+                if size - start > MAX_LINE_BYTES:
                     # No terminator within the longest valid line: drop it so the buffer
                     # stays bounded whatever the device sends.
                     self.stats.corrupt[CorruptCause.TOO_LONG] += 1
-                    self._buffer.clear()
-                return samples
-            line = bytes(self._buffer[:end + 1])
-            del self._buffer[:end + 1]
+                    cursor = size
+                else:
+                    cursor = start
+                break
+            line = bytes(buffer[start:newline + 1])
+            cursor = newline + 1
             sample = self._accept_line(line)
             if sample is not None:
                 samples.append(sample)
+        del buffer[:cursor]
+        return samples
 
     def _accept_line(self, line: bytes) -> GimbalSample | None:
         try:
