@@ -145,9 +145,9 @@ def test_non_finite_highres_imu_is_counted_and_never_passed_on(field):
     bridge.poll(0.0)
     # NaN fields were published on mavlink/imu/raw before.
     assert bridge.status(0.0).rx_nonfinite == 2 and len(received) == 1
-    assert all(np.all(np.isfinite(v)) for v in (received[0].specific_force_frd_mps2,
-                                                 received[0].gyro_frd_radps,
-                                                 received[0].mag_frd_tesla))
+    sample = received[0]
+    values = (sample.specific_force_frd_mps2, sample.gyro_frd_radps, sample.mag_frd_tesla)
+    assert all(np.all(np.isfinite(v)) for v in values)
 
 
 def test_rates_thrust_setpoint_keeps_small_rates_and_refuses_a_bad_limit():
