@@ -7,6 +7,8 @@ overridden with free ones so the test cannot collide with anything else on the m
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import yaml
 
@@ -103,3 +105,76 @@ def test_misspelled_parameter_makes_the_node_exit_2_naming_it(node, isolated_ros
     output = exit_output_of(node, f'/**/{node}', 'expected_rate_hzz', 100.0, isolated_ros_env,
                             tmp_path)
     assert 'unknown parameter' in output and 'expected_rate_hzz' in output, output
+
+
+def _exit_2_output(node: str, ros_args: list[str], env, tmp_path) -> str:
+    """Start ``node`` with ``ros_args``; it must exit 2; return stdout + stderr."""
+    process = NodeProcess(node, env, tmp_path, ros_args)
+    code = process.wait(STARTUP_TIMEOUT_S)
+    if code is None:
+        process.stop()
+        pytest.fail(f'{node} kept running with {ros_args}')
+    output = process.all_output()
+    assert code == 2, f'{node}: exit code {code}: {output[-1500:]}'
+    return output
+
+
+@pytest.mark.parametrize('order', ['before', 'after'])
+def test_command_line_value_wins_over_the_params_file_node_block(order, isolated_ros_env,
+                                                                 tmp_path):
+    """config/cable.yaml sets expected_rate_hz in the /**/gimbal_driver block; rcl let that
+    win over -p whatever the order (the invalid -5.0 ran with the file's 100.0)."""
+    config = ['--params-file', str(config_path('cable'))]
+    override = ['-p', 'expected_rate_hz:=-5.0']
+    args = override + config if order == 'before' else config + override
+    output = _exit_2_output('gimbal_driver', args, isolated_ros_env, tmp_path)
+    assert 'expected_rate_hz=-5.0: must lie in [1.0, 1000.0]' in output, output
+
+
+def test_a_valid_command_line_value_is_used_and_the_replacement_logged(isolated_ros_env,
+                                                                       tmp_path):
+    process = NodeProcess('gimbal_driver', isolated_ros_env, tmp_path,
+                          ['--params-file', str(config_path('cable')), '-p',
+                           'expected_rate_hz:=50.0', '-p', 'port_url:=socket://127.0.0.1:9'])
+    try:
+        assert wait_until(lambda: 'waiting for' in process.output()
+                          or process.process.poll() is not None, STARTUP_TIMEOUT_S)
+    finally:
+        code = process.stop()
+    output = process.output()
+    assert code == 0, output
+    assert ('expected_rate_hz=50.0 from the command line (-p) replaces expected_rate_hz=100.0 '
+            'of the params file') in output, output
+    assert 'encoder board at 50 Hz' in output, output
+
+
+def test_a_command_line_type_mismatch_exits_2_naming_the_rule(isolated_ros_env, tmp_path):
+    output = _exit_2_output('controller', ['--params-file', str(config_path('cable')), '-p',
+                                           'rate_hz:=fast'], isolated_ros_env, tmp_path)
+    assert "rate_hz='fast': must be a double" in output, output
+
+
+@pytest.mark.parametrize('text, words', [
+    ('/**:\n  ros__parameters:\n    link: [\n', 'is not valid YAML'),
+    ('- a\n- b\n', 'must map node names to blocks')])
+def test_a_broken_params_file_exits_2_with_one_line(text, words, isolated_ros_env, tmp_path):
+    broken = tmp_path / 'broken.yaml'
+    broken.write_text(text)
+    output = _exit_2_output('winch_driver', ['--params-file', str(broken)], isolated_ros_env,
+                            tmp_path)
+    assert 'Traceback' not in output and f'{broken} {words}' in output, output
+    assert len(output.strip().splitlines()) == 1, output
+
+
+def test_a_missing_params_file_exits_2_with_one_line(isolated_ros_env, tmp_path):
+    missing = tmp_path / 'no_such.yaml'
+    output = _exit_2_output('sim', ['--params-file', str(missing)], isolated_ros_env, tmp_path)
+    assert 'Traceback' not in output and f'{missing} does not exist' in output, output
+    assert len(output.strip().splitlines()) == 1, output
+
+
+def test_a_nan_mass_is_reported_with_its_name(isolated_ros_env, tmp_path):
+    """``vehicle.mass: .nan`` was reported as 'vehicle.mass=None: is required'."""
+    output = exit_output_of('mavlink_bridge', '/**', 'vehicle.mass', math.nan,
+                            isolated_ros_env, tmp_path)
+    assert 'vehicle.mass=nan: must be a finite number' in output, output

@@ -318,6 +318,32 @@ def test_imu_ingest_converts_to_flu_rejects_bad_samples_and_stops_on_sigint(
     assert node.stop(signal.SIGINT, EXIT_TIMEOUT_S) == 0, node.stderr()
 
 
+@pytest.mark.timeout(90)
+def test_imu_ingest_drops_one_far_future_stamp_and_keeps_the_next_samples(
+        probe, isolated_ros_env, tmp_path, processes):
+    """One sample stamped 1 h ahead used to be accepted, and every later sample rejected as
+    out of order until the clock caught up: the sensor was gone for an hour."""
+    node = NodeProcess('imu_ingest', isolated_ros_env, tmp_path, params_text=IMU_PARAMS)
+    processes.append(node)
+    feeder = ImuFeeder(probe)
+    outputs: list[Imu] = []
+    probe.node.create_subscription(Imu, 'imu/data', outputs.append, SENSOR)
+    assert probe.spin_until(lambda: outputs, action=feeder.paced), node.stderr()
+
+    def future_counted() -> bool:
+        return int(_imu_status(probe).get('stamps_in_future', 0)) >= 1
+
+    # Repeated until counted (best effort may drop one); the feeder's stamps stay at now.
+    assert probe.spin_until(future_counted, action=lambda: (
+        feeder.publish(stamp_s=time.time() + 3600.0), feeder.paced())), probe.diagnostics
+    outputs.clear()
+    assert probe.spin_until(lambda: len(outputs) >= 5, action=feeder.paced), probe.diagnostics
+    assert all(stamp_to_seconds(m.header.stamp) < time.time() + 1.0 for m in outputs)
+    status = _imu_status(probe)
+    assert int(status['rejected_timestamp_order']) == 0, status
+    assert node.stop(signal.SIGINT, EXIT_TIMEOUT_S) == 0, node.stderr()
+
+
 # --------------------------------------------------------------------------------------------
 # recorder as a process
 # --------------------------------------------------------------------------------------------

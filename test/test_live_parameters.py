@@ -1,0 +1,127 @@
+"""Live tuning with the ROS tools: a parameter client (as ``ros2 param``) against running nodes.
+
+The winch driver runs as a process (no device: its port refuses, it keeps reconnecting) and
+an in-process rclpy node talks to it through the parameter services, as ``ros2 param
+describe / set / get`` do. What must hold:
+
+- tunable parameters are writable and say so; the others are read-only and say that they
+  need a restart;
+- a valid change takes effect (observed on ``/diagnostics``: a winch command is clamped to
+  the new torque limit);
+- an invalid change is refused with its rule as the reason, by the same rules as at start-up
+  (a range, and a rule between two parameters), and the value in force is unchanged.
+"""
+
+from __future__ import annotations
+
+import pytest
+from rcl_interfaces.msg import ParameterType
+from rclpy.parameter import Parameter
+from rclpy.parameter_client import AsyncParameterClient
+
+from ros_testing import NodeProcess, RosProbe
+from tethered_uav_ros.ros.messages import joint_state
+from tethered_uav_ros.ros.qos import COMMAND
+
+START_TIMEOUT_S = 30.0
+POLL_S = 0.05
+NAMESPACE = '/live'
+#: 1 N of winch force at r_W = 0.05 m, gear 1: 0.05 N m per N of force.
+RADIUS_M = 0.05
+PARAMS = f"""/**:
+  ros__parameters:
+    actuator: {{mode: active, radius: {RADIUS_M}}}
+/**/winch_driver:
+  ros__parameters:
+    port_url: socket://127.0.0.1:9
+    reconnect_min_s: 1.0
+    torque_limit_nm: 0.2
+    diagnostics_period_s: 0.1
+"""
+
+
+class Probe(RosProbe):
+    def __init__(self) -> None:
+        super().__init__('live_parameter_probe', START_TIMEOUT_S, POLL_S)
+        self.record_diagnostics()
+        self.client = AsyncParameterClient(self.node, f'{NAMESPACE}/winch_driver')
+
+    def wait(self, future):
+        assert self.spin_until(future.done), 'the parameter service did not answer'
+        return future.result()
+
+    def winch(self, key: str) -> str | None:
+        return self.diagnostics.get('winch_driver: winch', {}).get(key)
+
+
+@pytest.fixture
+def probe(isolated_ros_env):
+    p = Probe()
+    yield p
+    p.close()
+
+
+@pytest.fixture
+def winch(isolated_ros_env, tmp_path, probe):
+    node = NodeProcess('winch_driver', isolated_ros_env, tmp_path,
+                       ['-r', f'__ns:={NAMESPACE}'], params_text=PARAMS)
+    assert probe.spin_until(lambda: probe.client.services_are_ready()
+                            and probe.winch('state') is not None), node.output()
+    yield node
+    assert node.stop() == 0, node.output()
+
+
+def test_descriptors_say_what_is_tunable_and_what_needs_a_restart(probe, winch):
+    names = ['torque_limit_nm', 'hold_time_s', 'stamp_limits.max_age_s', 'port_url',
+             'feedback_rate_hz']
+    descriptors = {d.name: d for d in probe.wait(probe.client.describe_parameters(names))
+                   .descriptors}
+    for name in ('torque_limit_nm', 'hold_time_s', 'stamp_limits.max_age_s'):
+        assert not descriptors[name].read_only and 'tunable' in descriptors[name].description
+    for name in ('port_url', 'feedback_rate_hz'):
+        assert descriptors[name].read_only and 'restart' in descriptors[name].description
+    limit = descriptors['torque_limit_nm']
+    assert limit.type == ParameterType.PARAMETER_DOUBLE and '[N m]' in limit.description
+    assert (limit.floating_point_range[0].from_value,
+            limit.floating_point_range[0].to_value) == (1e-6, 100.0)
+
+
+def _set(probe: Probe, name: str, value) -> tuple[bool, str]:
+    (result,) = probe.wait(probe.client.set_parameters([Parameter(name, value=value)])).results
+    return result.successful, result.reason
+
+
+def _get(probe: Probe, name: str):
+    (value,) = probe.wait(probe.client.get_parameters([name])).values
+    return value.double_value
+
+
+def test_a_valid_change_takes_effect_and_an_invalid_one_is_refused_with_its_rule(probe, winch):
+    command_pub = probe.node.create_publisher(type(joint_state(0.0, ['x'])), f'{NAMESPACE}/'
+                                              'winch/command', COMMAND)
+    # 8 N needs 0.4 N m: clamped to the 0.2 N m of the params file.
+    force_n = 8.0
+
+    def command():
+        command_pub.publish(joint_state(0.0, ['link_length'], effort=[force_n]))
+
+    assert probe.spin_until(lambda: probe.winch('commanded_torque_nm') == '0.2', action=command)
+
+    assert _set(probe, 'torque_limit_nm', 0.5) == (True, '')
+    assert _get(probe, 'torque_limit_nm') == 0.5
+    # In effect at once: the next command is clamped to the new limit no more.
+    assert probe.spin_until(lambda: probe.winch('commanded_torque_nm') == '0.4', action=command)
+
+    # The range is the descriptor's too, so rclpy refuses it first, naming the range.
+    ok, reason = _set(probe, 'torque_limit_nm', -1.0)
+    assert not ok and 'torque_limit_nm' in reason and '1e-06' in reason and '100.0' in reason
+    ok, reason = _set(probe, 'safe_torque_nm', 0.7)
+    assert not ok and reason == ('safe_torque_nm=0.7: |safe_torque_nm| must be <= '
+                                 'torque_limit_nm (0.5)')
+    ok, reason = _set(probe, 'torque_limit_nm', 7)
+    assert not ok, 'an integer for a double parameter must be refused'
+    ok, reason = _set(probe, 'port_url', 'socket://127.0.0.1:10')
+    assert not ok and 'read-only' in reason.lower()
+    assert _get(probe, 'torque_limit_nm') == 0.5
+    assert probe.spin_until(lambda: probe.winch('commanded_torque_nm') == '0.4', action=command)
+    assert winch.alive(), winch.output()
