@@ -128,7 +128,8 @@ class BridgeNodeSettings:
 
 #: Everything ``--help`` lists.
 BRIDGE_PARAMETERS = (system_entries() + config_entries(ThrustModelSettings)
-                     + config_entries(BridgeConfig) + config_entries(BridgeNodeSettings)
+                     + config_entries(BridgeConfig, skip=('max_body_rate_rad_s',))
+                     + config_entries(BridgeNodeSettings)
                      + config_entries(StampLimits) + config_entries(DiagnosticsSettings))
 
 #: Longest wait of the device thread [s]: everything the core schedules wakes it on time
