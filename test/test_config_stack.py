@@ -79,14 +79,7 @@ def exit_output_of(node: str, block: str, name: str, value, env, tmp_path) -> st
     set_dotted(document.setdefault(block, {}).setdefault('ros__parameters', {}), name, value)
     edited = tmp_path / 'edited_cable.yaml'
     edited.write_text(yaml.safe_dump(document))
-    process = NodeProcess(node, env, tmp_path, ['--params-file', str(edited)])
-    code = process.wait(STARTUP_TIMEOUT_S)
-    if code is None:
-        process.stop()
-        pytest.fail(f'{node} kept running with {name} = {value!r}')
-    output = process.output()
-    assert code == 2, f'{node}: exit code {code}: {output[-1500:]}'
-    return output
+    return _exit_2_output(node, ['--params-file', str(edited)], env, tmp_path)
 
 
 @pytest.mark.parametrize('node, block, name, value, rule', BROKEN, ids=[b[0] for b in BROKEN])

@@ -22,6 +22,7 @@ import math
 import numpy as np
 import pytest
 
+from fakes import MemoryLink
 from tethered_uav_ros.drivers.mavlink_bridge import (BridgeCallbacks, BridgeConfig,
                                                      MavlinkBridgeCore)
 from tethered_uav_ros.estimation.imu_preprocessing import (ImuIngestConfig, ImuPreprocessor,
@@ -197,26 +198,6 @@ def test_fuzz_gimbal_parser_never_raises_stays_bounded_and_keeps_every_intact_li
 # --------------------------------------------------------------------------------------------
 # MAVLink through the bridge core
 # --------------------------------------------------------------------------------------------
-
-class MemoryLink:
-    datagram = True
-
-    def __init__(self) -> None:
-        self.inbox: list[bytes] = []
-        self.sent: list[bytes] = []
-
-    def recv(self) -> bytes:
-        return self.inbox.pop(0) if self.inbox else b''
-
-    def fileno(self) -> None:
-        return None
-
-    def write(self, data: bytes) -> None:
-        self.sent.append(bytes(data))
-
-    def close(self) -> None:
-        pass
-
 
 def _float(rng: np.random.Generator) -> float:
     return float(rng.choice(EXTREMES)) if rng.random() < 0.3 else float(rng.normal(0.0, 50.0))

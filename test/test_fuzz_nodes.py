@@ -25,6 +25,7 @@ import pytest
 from geometry_msgs.msg import TwistStamped
 from sensor_msgs.msg import Imu, JointState, MagneticField
 
+from fakes import MemoryLink
 from tethered_uav_ros.core.params import config_path
 from tethered_uav_ros.protocols import mavlink_px4 as px4
 from tethered_uav_ros.protocols.gimbal_board import GimbalFrame, encode_gimbal_line
@@ -181,28 +182,6 @@ def test_fuzz_imu_ingest_callbacks(isolated_ros_env, tmp_path):
         for msg in mag_out.messages:
             f = msg.magnetic_field
             assert all(math.isfinite(v) for v in (f.x, f.y, f.z))
-
-
-class MemoryLink:
-    """The bridge core's byte link, in memory (swapped in under the device lock)."""
-
-    datagram = True
-
-    def __init__(self) -> None:
-        self.inbox: list[bytes] = []
-        self.sent: list[bytes] = []
-
-    def recv(self) -> bytes:
-        return self.inbox.pop(0) if self.inbox else b''
-
-    def fileno(self) -> None:
-        return None
-
-    def write(self, data: bytes) -> None:
-        self.sent.append(bytes(data))
-
-    def close(self) -> None:
-        pass
 
 
 def _twist(rng: np.random.Generator) -> TwistStamped:

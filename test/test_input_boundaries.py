@@ -18,6 +18,7 @@ import struct
 import numpy as np
 import pytest
 
+from fakes import MemoryLink
 from tethered_uav_ros.core.health import StampGate, StampLimits
 from tethered_uav_ros.drivers.mavlink_bridge import (BridgeCallbacks, BridgeConfig,
                                                      MavlinkBridgeCore)
@@ -32,28 +33,6 @@ THRUST_MODEL = px4.ThrustModel(max_thrust_n=30.0, fac=0.3)
 MAX_RATE = 5.0
 # SET_ATTITUDE_TARGET carries the rates as float32: relative rounding 2^-24 ~ 6e-8.
 FLOAT32_RTOL = 1e-6
-
-
-class MemoryLink:
-    """In-memory byte link of the bridge core: what it sends, and datagrams to receive."""
-
-    datagram = True
-
-    def __init__(self) -> None:
-        self.inbox: list[bytes] = []
-        self.sent: list[bytes] = []
-
-    def recv(self) -> bytes:
-        return self.inbox.pop(0) if self.inbox else b''
-
-    def fileno(self) -> None:
-        return None
-
-    def write(self, data: bytes) -> None:
-        self.sent.append(bytes(data))
-
-    def close(self) -> None:
-        pass
 
 
 def _bridge(callbacks: BridgeCallbacks | None = None) -> tuple[MavlinkBridgeCore, MemoryLink]:
