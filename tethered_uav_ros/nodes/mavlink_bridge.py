@@ -31,8 +31,10 @@ lock (the core is not thread-safe).
   ``OFFBOARD``, ``POSCTL``, ``AUTO.LOITER``), latched, on every change.
 - IMU stamps: the autopilot's ``time_usec`` mapped to the ROS clock through the TIMESYNC
   offset once one is available (sample time, free of the link latency), else the receive
-  time. Stamps are kept strictly increasing, so the switch from receive time to sample
-  time never steps back (a few samples may then carry the previous stamp + 1 us).
+  time; a mapped time 1 s or more from the receive time is implausible, counted
+  (``imu_stamps_implausible``) and replaced by the receive time. Stamps are kept strictly
+  increasing, so the switch from receive time to sample time never steps back (a few
+  samples may then carry the previous stamp + 1 us).
 - Services ``mavlink/arm`` (``std_srvs/SetBool``) and ``mavlink/set_offboard``
   (``std_srvs/Trigger``) answer after the COMMAND_ACK (bounded retries, at most
   ``service_timeout_s``). They are coroutines; the request wakes the device thread, which
@@ -194,6 +196,7 @@ class MavlinkBridgeNode(Node):
         self._cmd_rate = RateMeter()
         self._last_stamp_ns = 0
         self._stamps_from_timesync = 0
+        self._implausible_imu_stamps = 0
         self._cmd_rejected = 0
         self._armed: bool | None = None
         self._mode: str | None = None
@@ -373,6 +376,10 @@ class MavlinkBridgeNode(Node):
             local_s = min(local_s, receive_s)
             stamp_ns = now_ns + int(round((local_s - time.monotonic()) * 1e9))
             self._stamps_from_timesync += 1
+        elif local_s is not None:
+            # A mapped sample time a second or more from its receipt is not plausible (a
+            # stale offset, an autopilot reboot): the receive time stands in, counted.
+            self._implausible_imu_stamps += 1
         stamp_ns = max(stamp_ns, self._last_stamp_ns + 1000)
         self._last_stamp_ns = stamp_ns
         return stamp_ns
@@ -502,6 +509,7 @@ class MavlinkBridgeNode(Node):
             'imu_rate_hz': self._imu_rate.rate_hz(now), 'imu_received': self._imu_rate.count,
             'mag_rate_hz': self._mag_rate.rate_hz(now), 'mag_received': self._mag_rate.count,
             'imu_stamps_from_timesync': self._stamps_from_timesync,
+            'imu_stamps_implausible': self._implausible_imu_stamps,
             'timesync_offset_ns': ('none' if status.timesync_offset_ns is None
                                    else status.timesync_offset_ns),
             'rx_messages': status.rx_messages, 'rx_bad_packets': status.rx_bad_packets,
