@@ -560,7 +560,17 @@ def test_record_bag_sh_records_with_the_real_recorder_and_stops_cleanly(
         stack.executor.spin_once(timeout_sec=POLL_S)
     process.send_signal(signal.SIGINT)
     stack.spin_while(process, EXIT_TIMEOUT_S)
-    assert process.poll() == 0, err_path.read_text() + (log.read_text() if log.exists() else '')
+    code = process.poll()
+    if code is None:
+        # It did not stop: end the script and the recorder it started, then fail.
+        pids = Path(f'{bag}.pids')
+        recorders = [int(line.split()[1]) for line in pids.read_text().splitlines()
+                     if line] if pids.exists() else []
+        for pid in [process.pid, *recorders]:
+            if _alive(pid):
+                os.kill(pid, signal.SIGKILL)
+        process.wait()
+    assert code == 0, err_path.read_text() + (log.read_text() if log.exists() else '')
     with Reader(bag) as reader:
         counts = {c.topic: c.msgcount for c in reader.connections}
     assert counts['/tether/mavlink/armed'] == 1  # latched, published before the recorder
