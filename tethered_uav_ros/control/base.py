@@ -32,14 +32,18 @@ COMMAND_STATUSES = ('tracking', 'saturated', 'singularity_hold')
 
 def _finite_float(name: str, value: float) -> float:
     value = float(value)
-    if not np.isfinite(value):
+    if not math.isfinite(value):
         raise ValueError(f'Command.{name}={value}: must be finite')
     return value
 
 
 def _finite_vec3(name: str, value) -> np.ndarray:
-    array = np.asarray(value, dtype=float).reshape(-1)
-    if array.shape != (3,) or not np.all(np.isfinite(array)):
+    # Plain-float checks: a command is built at every control step, and numpy's reductions
+    # on 3 values cost more than the control law's arithmetic.
+    array = np.asarray(value, dtype=float)
+    if array.shape != (3,):
+        array = array.reshape(-1)
+    if array.shape != (3,) or not all(map(math.isfinite, array.tolist())):
         raise ValueError(f'Command.{name}={array.tolist()}: must be 3 finite values')
     return array
 
@@ -101,7 +105,7 @@ class Command:
             raise ValueError(f'Command.status={self.status!r}: must be one of '
                              f'{COMMAND_STATUSES}')
         margin = float(self.singularity_margin)
-        if np.isnan(margin):
+        if math.isnan(margin):
             raise ValueError('Command.singularity_margin=nan: must not be NaN')
         object.__setattr__(self, 'singularity_margin', margin)
         for name in ('thrust_bounds_n', 'winch_force_bounds_n'):

@@ -11,23 +11,32 @@ turns each output into a chain of integrators with the error poles of :class:`Po
 
 from __future__ import annotations
 
+import functools
+import math
 from dataclasses import dataclass, fields
+from types import SimpleNamespace
 from typing import TYPE_CHECKING
 
+import casadi as ca
 import numpy as np
 
 from tethered_uav_ros.control.base import Command, PoleGains, check_update
-from tethered_uav_ros.control.extended_model import ExtendedModel
+from tethered_uav_ros.control.extended_model import (MARGIN_NAMES, OUTPUT_SETS,
+                                                     REQUIRED_ACTUATOR_MODE, ROTATION_MODELS,
+                                                     ExtendedModel, parametric_model)
+from tethered_uav_ros.core.codegen import CodegenSettings, Kernel, VectorLayout
 from tethered_uav_ros.core.frames import (E3, link_direction, rotation_from_thrust_axis_and_yaw,
-                                          vee, wrap_angle, yaw_from_rotation)
+                                          vee, yaw_from_rotation)
 from tethered_uav_ros.core.model import TetherState
 from tethered_uav_ros.core.params import SystemParams
-from tethered_uav_ros.core.platform import PlatformState
+from tethered_uav_ros.core.platform import PLATFORM_VECTOR_SIZE, PlatformState
+from tethered_uav_ros.core.symbolic import MODEL_CONSTANT_SIZE, STATE_SIZE, ModelConstants
 
 if TYPE_CHECKING:
     from tethered_uav_ros.core.flatness import FlatOutputs
 
 _Q_INDEX = {'link_length': 0, 'elevation': 1, 'azimuth': 2}
+_NO_WINCH = {'winch_force_n': None, 'winch_force_rate_n_s': None}
 
 
 @dataclass(frozen=True)
@@ -101,35 +110,220 @@ class DflLimits:
                 'thrust_link_angle': self.min_thrust_link_angle}[margin_name]
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    # numpy.cross costs ~20 us per call; this is in the 1 kHz loop.
-    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2],
-                     a[0] * b[1] - a[1] * b[0]])
+#: Scalars of :class:`DflLimits` the generated law reads (in this order of the ``limits``
+#: input); the guards of the margins follow in :data:`~.extended_model.MARGIN_NAMES` order.
+_LIMIT_NAMES = ('thrust_min_n', 'thrust_max_n', 'torque_max_nm', 'body_rate_max_rad_s',
+                'winch_force_max_n', 'max_condition_number')
+#: Sweeps of the one-sided Jacobi iteration for the singular values of ``E`` (4x4 or 5x5):
+#: cyclic Jacobi converges quadratically, and 5 sweeps already reach the accuracy of LAPACK's
+#: SVD for ``cond(E) < 1e8`` on random matrices; 6 leave a margin (tested).
+JACOBI_SWEEPS = 6
 
 
-def _clamped_polynomial(value: float, rate: float, accel: float, dt: float, low: float,
-                        high: float) -> tuple[float, float, float, float, bool]:
+_NUMERIC = SimpleNamespace(both=lambda a, b: a and b, either=lambda a, b: a or b,
+                           negate=lambda a: not a, select=lambda c, a, b: a if c else b,
+                           lower=min, upper=max)
+_SYMBOLIC = SimpleNamespace(both=ca.logic_and, either=ca.logic_or, negate=ca.logic_not,
+                            select=ca.if_else, lower=ca.fmin, upper=ca.fmax)
+
+
+def _clamped_polynomial(value, rate, accel, dt, low, high):
     """One period of the double integrator ``value'' = accel`` with a clamp and anti-windup.
 
     At a bound with the rate pointing outwards, the rate is zeroed and the acceleration is
     kept only if it points inwards (integration stops in the saturating direction); a
     polynomial leaving the bound during the period ends on the bound with zero rate.
-    Returns ``(rate_used, accel_used, value_end, rate_end, saturated)``.
+    Returns ``(rate_used, accel_used, value_end, rate_end, saturated)``. One definition for
+    plain floats (``saturated`` a bool) and CasADi expressions (the generated law of
+    :func:`dfl_law`, ``saturated`` 0 or 1).
     """
-    saturated = False
-    if value >= high and rate >= 0.0:
-        saturated = rate > 0.0 or accel > 0.0
-        rate, accel = 0.0, min(accel, 0.0)
-    elif value <= low and rate <= 0.0:
-        saturated = rate < 0.0 or accel < 0.0
-        rate, accel = 0.0, max(accel, 0.0)
+    op = _SYMBOLIC if any(isinstance(v, ca.SX) for v in (value, rate, accel, dt, low, high)) \
+        else _NUMERIC
+    at_high = op.both(value >= high, rate >= 0.0)
+    at_low = op.both(op.negate(at_high), op.both(value <= low, rate <= 0.0))
+    saturated = op.select(at_high, op.either(rate > 0.0, accel > 0.0),
+                          op.select(at_low, op.either(rate < 0.0, accel < 0.0), False))
+    rate = op.select(op.either(at_high, at_low), 0.0, rate)
+    accel = op.select(at_high, op.lower(accel, 0.0),
+                      op.select(at_low, op.upper(accel, 0.0), accel))
     end = value + rate * dt + 0.5 * accel * dt * dt
     end_rate = rate + accel * dt
-    if end > high:
-        end, end_rate, saturated = high, 0.0, True
-    elif end < low:
-        end, end_rate, saturated = low, 0.0, True
-    return rate, accel, end, end_rate, saturated
+    above = end > high
+    below = op.both(op.negate(above), end < low)
+    outside = op.either(above, below)
+    end = op.select(above, high, op.select(below, low, end))
+    end_rate = op.select(outside, 0.0, end_rate)
+    return rate, accel, end, end_rate, op.either(saturated, outside)
+
+
+def _wrap_angle(angle):
+    """:func:`~tethered_uav_ros.core.frames.wrap_angle` in CasADi: ``(-pi, pi]``.
+
+    numpy's floor modulo: C ``fmod`` plus the divisor for negative remainders.
+    """
+    remainder = ca.fmod(angle + np.pi, 2.0 * np.pi)
+    wrapped = ca.if_else(remainder < 0.0, remainder + 2.0 * np.pi, remainder) - np.pi
+    return ca.if_else(wrapped == -np.pi, np.pi, wrapped)
+
+
+def singular_values(matrix, sweeps: int = JACOBI_SWEEPS) -> list:
+    """Singular values of a square CasADi matrix by the one-sided (Hestenes) Jacobi method.
+
+    Each rotation of the column pair ``(a_i, a_j)`` with ``alpha = |a_i|^2``,
+    ``beta = |a_j|^2``, ``gamma = a_i . a_j`` makes them orthogonal
+    (``zeta = (beta - alpha) / (2 gamma)``, ``t = sign(zeta) / (|zeta| + sqrt(1 + zeta^2))``);
+    after the sweeps the column norms are the singular values. A fixed sweep count keeps it
+    a plain expression graph for the generated code.
+    """
+    columns = [matrix[:, j] for j in range(matrix.size2())]
+    for _ in range(sweeps):
+        for i in range(len(columns) - 1):
+            for j in range(i + 1, len(columns)):
+                a, b = columns[i], columns[j]
+                alpha, beta, gamma = ca.dot(a, a), ca.dot(b, b), ca.dot(a, b)
+                zeta = (beta - alpha) / (2.0 * gamma)
+                t = ca.if_else(zeta >= 0.0, 1.0, -1.0) / (ca.fabs(zeta)
+                                                          + ca.sqrt(1.0 + zeta * zeta))
+                t = ca.if_else(gamma == 0.0, 0.0, t)
+                c = 1.0 / ca.sqrt(1.0 + t * t)
+                s = c * t
+                columns[i], columns[j] = c * a - s * b, s * a + c * b
+    return [ca.norm_2(column) for column in columns]
+
+
+def _all_finite(vector):
+    """1 when every entry of a CasADi vector is finite, else 0.
+
+    ``|x| <= DBL_MAX`` is false for infinities and NaN.
+    """
+    return ca.mmin(ca.fabs(vector) <= np.finfo(float).max)
+
+
+def _clamp_norm(vector, bound):
+    norm = ca.norm_2(vector)
+    clamped = norm > bound
+    return vector * ca.if_else(clamped, bound / norm, 1.0), clamped
+
+
+@dataclass(frozen=True, eq=False)
+class DflLaw:
+    """The whole control step of :class:`DflController` as one ``casadi.Function``.
+
+    ``function(x) -> y`` with ``x`` and ``y`` laid out by :attr:`inputs` and :attr:`outputs`
+    (:class:`~tethered_uav_ros.core.codegen.VectorLayout`). Inputs: the extended state
+    ``s``, the platform vector, the model constants and ``K_w`` (so one library serves every
+    vehicle), the reference jets (output by output, ``y_d .. y_d^(r)``), the gain
+    coefficients ``a_{i,k}`` (output by output, ``k = 0..r-1``), ``virtual_input_offset``
+    (added to ``v`` of (4.56): integral action or a disturbance estimate enter there), the
+    limits (:data:`_LIMIT_NAMES`) and guards, ``dt``, the previous ``ubar`` and whether there
+    is one. Gains, limits and offsets are inputs, so changing them never regenerates code.
+    Outputs: whether the extended model's values and all values are finite (1 / 0), the
+    singularity margin, ``cond(E)``, the extended model's packed ``[b; vec E; xi; margins]``,
+    ``ubar``, the thrust's rate, acceleration and saturation, the body rates, the torque,
+    the rotational saturation, the winch force's rate, acceleration and saturation (zeros
+    without an active winch) and the compensator at the period's end.
+    """
+
+    output: str
+    rotation_model: str
+    function: ca.Function
+    inputs: VectorLayout
+    outputs: VectorLayout
+
+
+@functools.lru_cache(maxsize=None)
+def dfl_law(output: str, rotation_model: str) -> DflLaw:
+    """Build the law (4.54)-(4.56) with its guards and clamps, once per process.
+
+    One output set and rotation model; the guards and clamps are those of the class
+    docstring of :class:`DflController`.
+    """
+    model = parametric_model(output, rotation_model)
+    names, degrees = model.output_names, model.relative_degrees
+    n, nc = len(names), model.compensator_size
+    active = nc == 4
+    margin_names = MARGIN_NAMES[output]
+    inputs = VectorLayout((
+        ('state', STATE_SIZE + nc), ('platform', PLATFORM_VECTOR_SIZE),
+        ('model', MODEL_CONSTANT_SIZE), ('rate_loop_bandwidth', 3),
+        ('reference', sum(r + 1 for r in degrees)), ('gains', sum(degrees)),
+        ('virtual_input_offset', n), ('limits', len(_LIMIT_NAMES)),
+        ('guards', len(margin_names)), ('dt', 1), ('previous_ubar', n), ('has_previous', 1)))
+    x = ca.SX.sym('x', inputs.size)
+    part = inputs.split(x)
+    s, theta, k_w = part['state'], part['model'], part['rate_loop_bandwidth']
+    limits = dict(zip(_LIMIT_NAMES, ca.vertsplit(part['limits'])))
+    dt = part['dt']
+    packed = model.packed_function(s, part['platform'], theta, k_w)
+    layout = model.layout
+    b = packed[layout.b]
+    e_matrix = ca.reshape(packed[layout.e], n, n)
+    margin = ca.mmin(packed[layout.margins] / part['guards'])
+    values = singular_values(e_matrix)
+    smallest, largest = ca.mmin(ca.vertcat(*values)), ca.mmax(ca.vertcat(*values))
+    # A singular E (smallest singular value 0, or not a number) has cond(E) = inf.
+    condition = ca.if_else(smallest > 0.0, largest / smallest, np.inf)
+    margin = ca.fmin(margin, limits['max_condition_number'] / condition)
+
+    v, reference, gains = [], part['reference'], part['gains']
+    ref_at = gain_at = 0
+    for i, (name, degree) in enumerate(zip(names, degrees)):
+        jet = reference[ref_at:ref_at + degree + 1]
+        error = jet[0:degree] - packed[layout.xi[i]]
+        if name == 'yaw':
+            error = ca.vertcat(_wrap_angle(error[0]), error[1:])
+        v.append(jet[degree] + ca.dot(gains[gain_at:gain_at + degree], error))
+        ref_at, gain_at = ref_at + degree + 1, gain_at + degree
+    ubar = ca.solve(e_matrix, ca.vertcat(*v) + part['virtual_input_offset'] - b)
+    applied = ca.if_else(part['has_previous'] > 0.5, 1.5 * ubar - 0.5 * part['previous_ubar'],
+                         ubar)
+
+    omega, comp = s[15:18], s[STATE_SIZE:]
+    inertia = ModelConstants.from_vector(theta, REQUIRED_ACTUATOR_MODE[output]).inertia
+    gyroscopic = ca.cross(omega, inertia @ omega)
+    w = applied[1:4]
+    if rotation_model == 'torque':
+        torque = ca.fmin(ca.fmax(w, -limits['torque_max_nm']), limits['torque_max_nm'])
+        torque_clamped = ca.logic_or(ca.logic_or(torque[0] != w[0], torque[1] != w[1]),
+                                     torque[2] != w[2])
+        rates, rate_clamped = _clamp_norm(
+            omega + ca.solve(inertia, torque - gyroscopic) * dt, limits['body_rate_max_rad_s'])
+        rotation_saturated = ca.logic_or(torque_clamped, rate_clamped)
+    else:
+        rates, rotation_saturated = _clamp_norm(w, limits['body_rate_max_rad_s'])
+        torque = inertia @ (k_w * (rates - omega)) + gyroscopic
+    thrust_rate, thrust_accel, thrust_end, thrust_end_rate, thrust_saturated = \
+        _clamped_polynomial(comp[0], comp[1], applied[0], dt, limits['thrust_min_n'],
+                            limits['thrust_max_n'])
+    compensator = [thrust_end, thrust_end_rate]
+    winch = [ca.SX(0.0)] * 3
+    if active:
+        bound = limits['winch_force_max_n']
+        winch_rate, winch_accel, winch_end, winch_end_rate, winch_saturated = \
+            _clamped_polynomial(comp[2], comp[3], applied[4], dt, -bound, bound)
+        winch = [winch_rate, winch_accel, winch_saturated]
+        compensator += [winch_end, winch_end_rate]
+    results = ca.vertcat(ubar, thrust_rate, thrust_accel, thrust_saturated, rates, torque,
+                         rotation_saturated, *winch, *compensator)
+    outputs = VectorLayout((
+        ('model_finite', 1), ('finite', 1), ('margin', 1), ('condition_number', 1),
+        ('packed', layout.size), ('ubar', n), ('thrust_rate', 1), ('thrust_accel', 1),
+        ('thrust_saturated', 1), ('body_rates', 3), ('torque', 3), ('rotation_saturated', 1),
+        ('winch_rate', 1), ('winch_accel', 1), ('winch_saturated', 1), ('compensator', nc)))
+    y = ca.vertcat(_all_finite(packed), _all_finite(ca.vertcat(packed, margin, results)),
+                   margin, condition, packed, results)
+    function = ca.Function(f'dfl_law_{output}_{rotation_model}', [x],
+                           [ca.densify(ca.cse(y))], ['x'], ['y'])
+    return DflLaw(output, rotation_model, function, inputs, outputs)
+
+
+def prebuild_kernels(settings: CodegenSettings | None = None) -> list:
+    """The kernels of every output set and rotation model.
+
+    ``python -m tethered_uav_ros.core.codegen`` builds them into the cache.
+    """
+    return [Kernel(dfl_law(output, rotation).function, settings)
+            for output in OUTPUT_SETS for rotation in ROTATION_MODELS]
 
 
 class DflController:
@@ -183,34 +377,110 @@ class DflController:
 
     def __init__(self, params: SystemParams, output: str = 'a', gains: PoleGains | None = None,
                  rotation_model: str = 'torque', rate_loop_bandwidth_rad_s=None,
-                 limits: DflLimits | None = None) -> None:
+                 limits: DflLimits | None = None, *,
+                 codegen: CodegenSettings | None = None) -> None:
         self.params = params
         self.model = ExtendedModel(params, output, rotation_model, rate_loop_bandwidth_rad_s)
         self.output = output
         self.rotation_model = rotation_model
         self.output_names = self.model.output_names
-        self.gains = gains if gains is not None else PoleGains.uniform(self.output_names)
-        missing = [name for name in self.output_names if name not in self.gains.poles]
-        if missing:
-            raise ValueError(f'gains={self.gains.poles!r}: no poles for outputs {missing}')
-        self.limits = limits if limits is not None else DflLimits.from_params(params)
-        self._coefficients = [self.gains.coefficients(name) for name in self.output_names]
         self._degrees = self.model.relative_degrees
-        self._guards = np.array([self.limits.guard(name) for name in self.model.margin_names])
-        self._function = self.model.function
-        self._layout = self.model.layout
         self._inertia = params.vehicle.inertia
         self._active = self.model.compensator_size == 4
-        self._compensator = np.zeros(self.model.compensator_size)
+        law = dfl_law(output, rotation_model)
+        self._kernel = Kernel(law.function, codegen)
+        self._x = law.inputs.split(self._kernel.input)
+        self._out = law.outputs.slices()
+        self._index = {name: piece.start for name, piece in self._out.items()}
+        state = self._x['state']
+        # A column-major 3x3 view of the state's vec(R_R): one copy per step fills it.
+        self._x_rotation = state[6:15].reshape(3, 3, order='F')
+        self._x['model'][:] = self.model.model_constants
+        self._x['rate_loop_bandwidth'][:] = self.model.bandwidth_vector
+        self.gains = gains if gains is not None else PoleGains.uniform(self.output_names)
+        self.limits = limits if limits is not None else DflLimits.from_params(params)
+        self.virtual_input_offset = np.zeros(len(self.output_names))
+        self._reference_plan, start = [], 0
+        q_positions, q_rows, q_columns = [], [], []
+        for name, degree in zip(self.output_names, self._degrees):
+            self._reference_plan.append((name, degree, slice(start, start + degree + 1)))
+            if name in _Q_INDEX:
+                q_positions.extend(range(start, start + degree + 1))
+                q_rows.extend(range(degree + 1))
+                q_columns.extend([_Q_INDEX[name]] * (degree + 1))
+            start += degree + 1
+        # FlatOutputs.q (5, 3) goes in with one gather; the other jets one by one.
+        self._q_plan = (np.array(q_positions), np.array(q_rows), np.array(q_columns))
+        self._jet_plan = [(name, degree, piece) for name, degree, piece in self._reference_plan
+                          if name not in _Q_INDEX]
+        self._trajectory_plans: dict = {}
+        self._platform: PlatformState | None = None
+        self._compensator = [0.0] * self.model.compensator_size
         self._engaged = False
         self._hold = False
         self._margin = 0.0
-        self._last_ubar = None
+        #: ``cond(E)`` of the last tracking step (``nan`` before the first).
+        self.condition_number = math.nan
+
+    @property
+    def backend(self) -> str:
+        """``'compiled'`` (generated C code) or ``'interpreted'`` (CasADi's virtual machine)."""
+        return self._kernel.backend
+
+    @property
+    def backend_reason(self) -> str:
+        """Why :attr:`backend` is used (the library, or why it could not be compiled)."""
+        return self._kernel.backend_reason
+
+    @property
+    def gains(self) -> PoleGains:
+        """The error poles; assigning new ones takes effect at the next step."""
+        return self._gains
+
+    @gains.setter
+    def gains(self, gains: PoleGains) -> None:
+        if not isinstance(gains, PoleGains):
+            raise ValueError(f'gains={gains!r}: must be a PoleGains')
+        missing = [name for name in self.output_names if name not in gains.poles]
+        if missing:
+            raise ValueError(f'gains={gains.poles!r}: no poles for outputs {missing}')
+        self._x['gains'][:] = np.concatenate([gains.coefficients(name)
+                                              for name in self.output_names])
+        self._gains = gains
+
+    @property
+    def limits(self) -> DflLimits:
+        """The bounds and guards; assigning new ones takes effect at the next step."""
+        return self._limits
+
+    @limits.setter
+    def limits(self, limits: DflLimits) -> None:
+        if not isinstance(limits, DflLimits):
+            raise ValueError(f'limits={limits!r}: must be a DflLimits')
+        self._x['limits'][:] = [getattr(limits, name) for name in _LIMIT_NAMES]
+        self._x['guards'][:] = [limits.guard(name) for name in self.model.margin_names]
+        self._thrust_bounds = (limits.thrust_min_n, limits.thrust_max_n)
+        self._winch_bounds = (-limits.winch_force_max_n, limits.winch_force_max_n)
+        self._limits = limits
+
+    @property
+    def virtual_input_offset(self) -> np.ndarray:
+        """Term added to ``v`` of (4.56), one per output (zero unless set)."""
+        return self._x['virtual_input_offset'].copy()
+
+    @virtual_input_offset.setter
+    def virtual_input_offset(self, offset) -> None:
+        values = np.asarray(offset, dtype=float).reshape(-1)
+        if values.shape != (len(self.output_names),) or not np.all(np.isfinite(values)):
+            raise ValueError(f'virtual_input_offset={offset!r}: must be '
+                             f'{len(self.output_names)} finite values (one per output '
+                             f'{self.output_names})')
+        self._x['virtual_input_offset'][:] = values
 
     @property
     def compensator(self) -> np.ndarray:
         """``(f_R [N], f_R' [N/s], taubar_W [N], taubar_W' [N/s])`` or ``(f_R, f_R')``."""
-        return self._compensator.copy()
+        return np.array(self._compensator)
 
     @property
     def holding(self) -> bool:
@@ -225,12 +495,15 @@ class DflController:
         f_l = 0.0 if link_force_estimate is None else float(link_force_estimate)
         if not np.isfinite(f_l):
             raise ValueError(f'link_force_estimate={link_force_estimate}: must be finite')
+        mass, gravity = self.params.vehicle.mass_kg, self.params.gravity_m_s2
         if thrust_n is None:
             d_w = platform.rotation_wc @ link_direction(state.q[1], state.q[2])
-            mass = self.params.vehicle.mass_kg
-            force = (mass * (self.params.gravity_m_s2 * E3 + platform.acceleration_w)
-                     + f_l * d_w)
-            thrust = float(state.rotation_wr[:, 2] @ force)
+            with np.errstate(over='ignore', invalid='ignore'):
+                force = mass * (gravity * E3 + platform.acceleration_w) + f_l * d_w
+                thrust = float(state.rotation_wr[:, 2] @ force)
+            if not math.isfinite(thrust):
+                # An overflowing platform state: the hover thrust is the defined fallback.
+                thrust = mass * gravity
         else:
             thrust = float(thrust_n)
             if not np.isfinite(thrust):
@@ -239,10 +512,10 @@ class DflController:
         if self._active:
             compensator += [float(np.clip(-f_l, -limits.winch_force_max_n,
                                           limits.winch_force_max_n)), 0.0]
-        self._compensator = np.array(compensator)
+        self._compensator = compensator
         self._engaged = True
         self._hold = False
-        self._last_ubar = None
+        self._x['has_previous'][0] = 0.0
 
     def update(self, t: float, state: TetherState, platform: PlatformState,
                reference: FlatOutputs, dt: float) -> Command:
@@ -250,69 +523,98 @@ class DflController:
         dt = check_update('DflController', self._engaged, dt)
         if self._hold:
             return self._hold_command(state)
-        x = np.concatenate((state.q, state.q_dot, state.rotation_wr.reshape(-1, order='F'),
-                            state.omega_r, self._compensator))
-        packed = np.asarray(self._function(x, platform.as_vector())).reshape(-1)
-        if not np.all(np.isfinite(packed)):
-            return self._enter_hold(state, 0.0)
-        layout, n = self._layout, self.model.input_size
-        b = packed[layout.b]
-        e_matrix = packed[layout.e].reshape(n, n, order='F')
-        margin = float(np.min(packed[layout.margins] / self._guards))
-        margin = min(margin, self.limits.max_condition_number / np.linalg.cond(e_matrix))
+        packed = self._x['reference']
+        positions, rows, columns = self._q_plan
+        q = np.asarray(reference.q, dtype=float)
+        if q.ndim != 2 or q.shape[0] < 5:
+            # Names the first channel that lacks a derivative (the generic check below).
+            for name, degree, _ in self._reference_plan:
+                if name in _Q_INDEX:
+                    self._reference_jet(reference, name, degree)
+        packed[positions] = q[rows, columns]
+        for name, degree, piece in self._jet_plan:
+            packed[piece] = self._reference_jet(reference, name, degree)[:degree + 1]
+        return self._step(state, platform, dt)
+
+    def update_from_trajectory(self, t: float, state: TetherState, platform: PlatformState,
+                               trajectory, dt: float) -> Command:
+        """:meth:`update` with the reference jets of ``trajectory`` at ``t`` [s].
+
+        ``trajectory`` has ``names`` and ``evaluate(t, order)`` (the interface of
+        :mod:`~tethered_uav_ros.core.trajectories`); the command equals that of ``update`` on
+        ``flat_outputs_from_trajectory(trajectory, t)`` (a missing ``azimuth`` is 0), without
+        building the :class:`~tethered_uav_ros.core.flatness.FlatOutputs`.
+        """
+        dt = check_update('DflController', self._engaged, dt)
+        if self._hold:
+            return self._hold_command(state)
+        names = tuple(trajectory.names)
+        plan = self._trajectory_plans.get(names)
+        if plan is None:
+            plan = self._trajectory_plans[names] = self._trajectory_plan(names)
+        positions, rows, columns = plan
+        jets = trajectory.evaluate(t, 4)
+        self._x['reference'][positions] = jets[rows, columns]
+        return self._step(state, platform, dt)
+
+    def _trajectory_plan(self, names: tuple) -> tuple:
+        """Where each reference entry comes from in a trajectory's jets (rows = orders)."""
+        positions, rows, columns = [], [], []
+        self._x['reference'][:] = 0.0
+        for name, degree, piece in self._reference_plan:
+            if name not in names:
+                if name == 'azimuth':
+                    continue
+                raise ValueError(f'reference {name}: the trajectory has no channel {name!r} '
+                                 f'(channels {names})')
+            positions.extend(range(piece.start, piece.stop))
+            rows.extend(range(degree + 1))
+            columns.extend([names.index(name)] * (degree + 1))
+        return np.array(positions), np.array(rows), np.array(columns)
+
+    def _step(self, state: TetherState, platform: PlatformState, dt: float) -> Command:
+        """Pack the state, run the law's kernel, check it and build the command."""
+        x = self._x
+        packed_state = x['state']
+        packed_state[0:3] = state.q
+        packed_state[3:6] = state.q_dot
+        self._x_rotation[...] = state.rotation_wr
+        packed_state[15:] = (*state.omega_r.tolist(), *self._compensator)
+        if platform is not self._platform:
+            # PlatformState is immutable: its vector is packed once per new state.
+            x['platform'][:] = platform.as_vector()
+            self._platform = platform
+        x['dt'][0] = dt
+        values = self._kernel().tolist()
+        index = self._index
+        margin = values[index['margin']]
+        if not values[index['finite']]:
+            return self._enter_hold(state, margin if values[index['model_finite']] else 0.0)
         if not margin >= 1.0:
             return self._enter_hold(state, margin)
-        v = np.empty(n)
-        for i, (name, degree, coefficients, sl) in enumerate(
-                zip(self.output_names, self._degrees, self._coefficients, layout.xi)):
-            jet = self._reference_jet(reference, name, degree)
-            error = jet[:degree] - packed[sl]
-            if name == 'yaw':
-                error[0] = wrap_angle(error[0])
-            v[i] = jet[degree] + coefficients @ error
-        ubar = np.linalg.solve(e_matrix, v - b)
-        if not np.all(np.isfinite(ubar)):
-            return self._enter_hold(state, margin)
         self._margin = margin
-        applied = ubar if self._last_ubar is None else 1.5 * ubar - 0.5 * self._last_ubar
-        self._last_ubar = ubar
-        return self._apply(state, applied, dt, margin)
-
-    def _apply(self, state: TetherState, ubar: np.ndarray, dt: float,
-               margin: float) -> Command:
-        limits, inertia, omega = self.limits, self._inertia, state.omega_r
-        gyroscopic = _cross(omega, inertia @ omega)
-        w = ubar[1:4]
-        if self.rotation_model == 'torque':
-            torque = np.clip(w, -limits.torque_max_nm, limits.torque_max_nm)
-            rotation_saturated = bool(np.any(torque != w))
-            rates = omega + np.linalg.solve(inertia, torque - gyroscopic) * dt
-            rates, rate_clamped = self._clamp_rates(rates)
-            rotation_saturated = rotation_saturated or rate_clamped
-        else:
-            rates, rotation_saturated = self._clamp_rates(w)
-            torque = inertia @ (self.model.rate_loop_bandwidth_rad_s * (rates - omega)) \
-                + gyroscopic
+        self.condition_number = values[index['condition_number']]
+        ubar = self._out['ubar']
+        x['previous_ubar'][:] = values[ubar.start:ubar.stop]
+        x['has_previous'][0] = 1.0
         comp = self._compensator
-        thrust_bounds = (limits.thrust_min_n, limits.thrust_max_n)
-        rate, accel, end, end_rate, thrust_saturated = _clamped_polynomial(
-            comp[0], comp[1], ubar[0], dt, *thrust_bounds)
-        winch = dict(winch_force_n=None, winch_force_rate_n_s=None)
-        winch_saturated = False
-        new = [end, end_rate]
+        saturated = (values[index['thrust_saturated']] or values[index['rotation_saturated']]
+                     or values[index['winch_saturated']])
+        winch = _NO_WINCH
         if self._active:
-            winch_bounds = (-limits.winch_force_max_n, limits.winch_force_max_n)
-            w_rate, w_accel, w_end, w_end_rate, winch_saturated = _clamped_polynomial(
-                comp[2], comp[3], ubar[4], dt, *winch_bounds)
-            winch = dict(winch_force_n=comp[2], winch_force_rate_n_s=w_rate,
-                         winch_force_accel_n_s2=w_accel, winch_force_bounds_n=winch_bounds)
-            new += [w_end, w_end_rate]
-        saturated = rotation_saturated or thrust_saturated or winch_saturated
-        command = Command(thrust_n=comp[0], thrust_rate_n_s=rate, body_rates_flu=rates,
-                          torque_flu_nm=torque, status='saturated' if saturated else 'tracking',
-                          singularity_margin=margin, thrust_accel_n_s2=accel,
-                          thrust_bounds_n=thrust_bounds, **winch)
-        self._compensator = np.array(new)
+            winch = dict(winch_force_n=comp[2], winch_force_rate_n_s=values[index['winch_rate']],
+                         winch_force_accel_n_s2=values[index['winch_accel']],
+                         winch_force_bounds_n=self._winch_bounds)
+        rates, torque = index['body_rates'], index['torque']
+        command = Command(thrust_n=comp[0], thrust_rate_n_s=values[index['thrust_rate']],
+                          body_rates_flu=np.array(values[rates:rates + 3]),
+                          torque_flu_nm=np.array(values[torque:torque + 3]),
+                          status='saturated' if saturated else 'tracking',
+                          singularity_margin=margin,
+                          thrust_accel_n_s2=values[index['thrust_accel']],
+                          thrust_bounds_n=self._thrust_bounds, **winch)
+        compensator = self._out['compensator']
+        self._compensator = values[compensator.start:compensator.stop]
         return command
 
     def _clamp_rates(self, rates: np.ndarray) -> tuple[np.ndarray, bool]:
@@ -348,9 +650,12 @@ class DflController:
         level = rotation_from_thrust_axis_and_yaw(E3, yaw_from_rotation(rotation))
         attitude_error = -0.5 * vee(level.T @ rotation - rotation.T @ level)
         rates, _ = self._clamp_rates(limits.hold_attitude_gain_1_s * attitude_error)
-        torque = np.clip(inertia @ (limits.hold_rate_gain_1_s * (rates - omega))
-                         + _cross(omega, inertia @ omega),
-                         -limits.torque_max_nm, limits.torque_max_nm)
+        with np.errstate(over='ignore', invalid='ignore'):
+            torque = np.clip(inertia @ (limits.hold_rate_gain_1_s * (rates - omega))
+                             + np.cross(omega, inertia @ omega),
+                             -limits.torque_max_nm, limits.torque_max_nm)
+        # An overflowing rate estimate (inf - inf) leaves no defined torque: none is applied.
+        torque[~np.isfinite(torque)] = 0.0
         comp = self._compensator
         winch = dict(winch_force_n=None, winch_force_rate_n_s=None)
         if self._active:

@@ -46,6 +46,7 @@ Outputs (``output``):
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, fields
 from typing import TYPE_CHECKING
 
@@ -235,6 +236,9 @@ class HierarchicalController:
             force = self._mass * (self.params.gravity_m_s2 * E3 + platform.acceleration_w) \
                 + f_l * d_w
             thrust = float(state.rotation_wr[:, 2] @ force)
+            if not math.isfinite(thrust):
+                # An overflowing platform state: the hover thrust is the defined fallback.
+                thrust = self._mass * self.params.gravity_m_s2
         else:
             thrust = float(thrust_n)
             if not np.isfinite(thrust):
@@ -250,12 +254,20 @@ class HierarchicalController:
                reference: FlatOutputs, dt: float) -> Command:
         """The command for ``[t, t + dt]``: (4.34)-(4.42) (module docstring)."""
         dt = check_update('HierarchicalController', self._engaged, dt)
-        limits, gains_kp, gains_kd = self.limits, self._kp_q, self._kd_q
         try:
             nominal = self.flatness_map.evaluate(reference, platform)
             check_regular(state.q)
-        except SingularityError:
+        except (SingularityError, FloatingPointError):
+            # FloatingPointError: the map overflowed away from its singularities (an absurd
+            # reference or platform state); the hold is the defined outcome.
             return self._hold(state, 0.0)
+        with np.errstate(over='ignore', invalid='ignore'):
+            return self._track(state, platform, reference, nominal, dt)
+
+    def _track(self, state: TetherState, platform: PlatformState, reference: FlatOutputs,
+               nominal, dt: float) -> Command:
+        """(4.34)-(4.42) at a regular point; the hold when a value is not finite."""
+        limits, gains_kp, gains_kd = self.limits, self._kp_q, self._kd_q
         q, q_dot = state.q, state.q_dot
         error = reference.q[0] - q
         error[1] = wrap_angle(error[1])
@@ -286,17 +298,22 @@ class HierarchicalController:
         rotation_star = rotation_from_thrust_axis_and_yaw(z_star, yaw_d)
         thrust = float(np.clip(norm, limits.thrust_min_n, limits.thrust_max_n))
         saturated = thrust != norm
-        winch = dict(winch_force_n=None, winch_force_rate_n_s=None)
+        winch, winch_force = dict(winch_force_n=None, winch_force_rate_n_s=None), 0.0
         if self._active:
             raw = self._jbar * q_ddot_star[0] - f_l_d
             winch_force = float(np.clip(raw, -limits.winch_force_max_n,
                                         limits.winch_force_max_n))
             saturated = saturated or winch_force != raw
-            winch = self._winch(winch_force)
-            self._last_winch = winch_force
         rates, torque, rotation_saturated = self._attitude(state, rotation_star,
                                                            nominal.state.omega_r,
                                                            nominal.omega_dot)
+        if not (np.isfinite(rates).all() and np.isfinite(torque).all()
+                and math.isfinite(thrust) and math.isfinite(winch_force)):
+            # An overflowing state (e.g. absurd body rates): no defined command but the hold.
+            return self._hold(state, margin)
+        if self._active:
+            winch = self._winch(winch_force)
+            self._last_winch = winch_force
         self._last_thrust = thrust
         if not (saturated or rotation_saturated):
             # Anti-windup: integrate only while no actuator bound is active.
@@ -339,9 +356,12 @@ class HierarchicalController:
         level = rotation_from_thrust_axis_and_yaw(E3, yaw_from_rotation(rotation))
         attitude_error = -0.5 * vee(level.T @ rotation - rotation.T @ level)
         rates, _ = self._clamp_rates(limits.hold_attitude_gain_1_s * attitude_error)
-        torque = np.clip(inertia @ (limits.hold_rate_gain_1_s * (rates - omega))
-                         + np.cross(omega, inertia @ omega),
-                         -limits.torque_max_nm, limits.torque_max_nm)
+        with np.errstate(over='ignore', invalid='ignore'):
+            torque = np.clip(inertia @ (limits.hold_rate_gain_1_s * (rates - omega))
+                             + np.cross(omega, inertia @ omega),
+                             -limits.torque_max_nm, limits.torque_max_nm)
+        # An overflowing rate estimate (inf - inf) leaves no defined torque: none is applied.
+        torque[~np.isfinite(torque)] = 0.0
         winch = self._winch(self._last_winch) if self._active else dict(
             winch_force_n=None, winch_force_rate_n_s=None)
         return Command(thrust_n=self._last_thrust, thrust_rate_n_s=0.0, body_rates_flu=rates,

@@ -37,7 +37,10 @@ Singularity guard: while ``|cos(phi + theta)| < min_cos_thrust_link`` the contro
 ``theta`` channel, whose row of the decoupling matrix stays regular, keeps tracking its
 reference, which moves the vehicle out of the singular set whenever the reference itself is
 regular. The hold is not latched (the law is static). ``singularity_margin`` is
-``|cos(phi + theta)| / min_cos_thrust_link``. Every returned number is finite.
+``|cos(phi + theta)| / min_cos_thrust_link``. Every returned number is finite: where the
+arithmetic itself fails (an overflowing state), the command is ``'singularity_hold'`` with
+the last thrust, zero body rates and zero torque, and the controllers' own states stay as
+they were.
 """
 
 from __future__ import annotations
@@ -154,6 +157,19 @@ def _engage_thrust(params: SystemParams, limits, thrust_n: float | None) -> floa
     return min(max(thrust, limits.thrust_min_n), limits.thrust_max_n)
 
 
+#: What an absurd (overflowing) state raises in the float arithmetic of the laws: overflow
+#: of ``**``, a math domain error (``sin(inf)``), or the Command refusing a non-finite value.
+_NUMERIC_FAILURES = (ArithmeticError, ValueError)
+
+
+def _numeric_hold(limits: PlanarSflLimits, thrust_n: float) -> Command:
+    """The command when the law has no finite value: the last thrust, no rates, no torque."""
+    return Command(thrust_n=thrust_n, thrust_rate_n_s=0.0, body_rates_flu=np.zeros(3),
+                   torque_flu_nm=np.zeros(3), winch_force_n=None, winch_force_rate_n_s=None,
+                   status='singularity_hold', singularity_margin=0.0,
+                   thrust_bounds_n=(limits.thrust_min_n, limits.thrust_max_n))
+
+
 def _check_update(owner: str, engaged: bool, dt: float, reference: FlatOutputs) -> float:
     """Validate the arguments of a planar controller's ``update``; return ``dt`` [s]."""
     dt = check_update(owner, engaged, dt)
@@ -198,6 +214,14 @@ class PlanarSflController:
                reference: FlatOutputs, dt: float) -> Command:
         """The command for ``[t, t + dt]`` (module docstring)."""
         dt = _check_update('PlanarSflController', self._engaged, dt, reference)
+        saved = (self._last_v2, self._last_thrust)
+        try:
+            return self._law(state, reference, dt)
+        except _NUMERIC_FAILURES:
+            self._last_v2, self._last_thrust = None, saved[1]
+            return _numeric_hold(self.limits, saved[1])
+
+    def _law(self, state: TetherState, reference: FlatOutputs, dt: float) -> Command:
         gains, limits = self.gains, self.limits
         a1, a2, a3 = self._a1, self._a2, self._a3
         phi, phi_dot = float(state.q[1]), float(state.q_dot[1])
@@ -344,6 +368,14 @@ class PlanarDflController:
                reference: FlatOutputs, dt: float) -> Command:
         """The command for ``[t, t + dt]``; advances ``(f_R, f_R')`` by ``dt``."""
         dt = _check_update('PlanarDflController', self._engaged, dt, reference)
+        saved = (self._thrust, self._thrust_rate)
+        try:
+            return self._law(state, reference, dt)
+        except _NUMERIC_FAILURES:
+            self._thrust, self._thrust_rate, self._last_ubar = saved[0], 0.0, None
+            return _numeric_hold(self.limits, saved[0])
+
+    def _law(self, state: TetherState, reference: FlatOutputs, dt: float) -> Command:
         limits = self.limits
         a1, a2, a3 = self._a1, self._a2, self._a3
         f, fd = self._thrust, self._thrust_rate

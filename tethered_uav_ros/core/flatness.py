@@ -61,6 +61,7 @@ the chain depends on them before anything else is read.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Callable, Mapping, Sequence
@@ -578,30 +579,46 @@ _CHANNELS = ('link_length', 'elevation', 'azimuth')
 
 def _jets_to_flat(jets: np.ndarray, names: Sequence[str],
                   fixed_length: float | None) -> FlatOutputs:
-    index = {name: i for i, name in enumerate(names)}
     if jets.shape[0] < 5:
         raise ValueError(f'trajectory jet has {jets.shape[0]} rows: the flatness maps need '
                          'derivatives up to the 4th (5 rows)')
+    q_columns, optional = _flat_plan(tuple(names), fixed_length)
     q = np.zeros((5, 3))
+    if fixed_length is not None:
+        q[0, 0] = fixed_length
+    for column, source in q_columns:
+        q[:, column] = jets[:5, source]
+    fields = {key: None if column is None else jets[:3, column] for key, column in optional}
+    if not np.isfinite(jets[:5]).all():
+        # FlatOutputs names the non-finite field (a channel it ignores may be the bad one).
+        return FlatOutputs(q=q, **fields)
+    # Finite and of the right shapes by construction: FlatOutputs' own checks are skipped
+    # (they cost more than the trajectory's evaluation at every control step).
+    flat = object.__new__(FlatOutputs)
+    object.__setattr__(flat, 'q', q)
+    for key, jet in fields.items():
+        object.__setattr__(flat, key, jet)
+    return flat
+
+
+@functools.lru_cache(maxsize=256)
+def _flat_plan(names: tuple, fixed_length: float | None) -> tuple:
+    """Which trajectory columns fill ``q`` and the optional jets of :class:`FlatOutputs`."""
+    index = {name: i for i, name in enumerate(names)}
     if fixed_length is not None:
         if 'link_length' in index:
             raise ValueError(f'fixed_length={fixed_length}: the trajectory also has a '
                              '\'link_length\' channel; give one or the other')
-        q[0, 0] = fixed_length
-    elif 'link_length' in index:
-        q[:, 0] = jets[:5, index['link_length']]
-    else:
+    elif 'link_length' not in index:
         raise ValueError(f'trajectory names {tuple(names)}: need \'link_length\' or '
                          'fixed_length')
     if 'elevation' not in index:
         raise ValueError(f'trajectory names {tuple(names)}: need \'elevation\'')
-    q[:, 1] = jets[:5, index['elevation']]
-    if 'azimuth' in index:
-        q[:, 2] = jets[:5, index['azimuth']]
-    optional = {key: jets[:3, index[name]] if name in index else None
-                for key, name in (('force', 'link_force'), ('thrust_angle', 'thrust_angle'),
-                                  ('yaw', 'yaw'))}
-    return FlatOutputs(q=q, **optional)
+    q_columns = tuple((column, index[name]) for column, name in enumerate(_CHANNELS)
+                      if name in index)
+    optional = tuple((key, index.get(name)) for key, name in (
+        ('force', 'link_force'), ('thrust_angle', 'thrust_angle'), ('yaw', 'yaw')))
+    return q_columns, optional
 
 
 def flat_outputs_from_trajectory(traj, t: float,
@@ -614,7 +631,8 @@ def flat_outputs_from_trajectory(traj, t: float,
     case), and, when present, ``link_force``, ``thrust_angle`` and ``yaw`` (first three rows).
     Other channels are ignored.
     """
-    return _jets_to_flat(np.asarray(traj.evaluate(t, 4)), tuple(traj.names), fixed_length)
+    return _jets_to_flat(np.asarray(traj.evaluate(t, 4), dtype=float), tuple(traj.names),
+                         fixed_length)
 
 
 # --- feasibility (4.4.3.1, THEORY_NOTES section 3) -----------------------------------------

@@ -4,6 +4,12 @@ The controllers build their extended models and Lie derivatives from the express
 (THEORY_NOTES section 4); :class:`SymbolicModel` also compiles them into ``casadi.Function``
 objects for numeric evaluation.
 
+The model's constants (mass, gravity, winch inertia, passive force, inertia matrix) enter
+either as numbers (a :class:`~tethered_uav_ros.core.params.SystemParams`) or as symbols
+(:meth:`ModelConstants.symbolic`): generated C code keeps them as inputs
+(:data:`MODEL_CONSTANT_LAYOUT`, filled by :func:`model_constant_vector`), so one compiled
+library serves every vehicle and a changed parameter never needs a new one.
+
 Solving (4.10) in closed form: the columns of ``J_q`` are ``d``, ``l cos(delta) u_phi`` and
 ``l u_delta`` with ``(d, u_phi, u_delta)`` orthonormal, so projecting the first three rows on
 that basis and adding the fourth gives (with ``a = -m abar_x - m g R_C^T e3 + f_R R_C^T R_R e3``)::
@@ -19,13 +25,67 @@ the same solution as ``W^{-1}`` (4.11)-(4.12) (tested against it), with the sing
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import casadi as ca
+import numpy as np
 
 from tethered_uav_ros.core.params import SystemParams
 from tethered_uav_ros.core.platform import PLATFORM_VECTOR_LAYOUT, PLATFORM_VECTOR_SIZE
 
 STATE_SIZE = 18   # q(3), q'(3), vec(R_R) column-major (9), omega_R (3)
 INPUT_SIZE = 5    # f_R, tau_R (3), taubar_W
+#: The model constants as a vector: ``m`` [kg], ``g`` [m/s^2], ``Jbar_W`` [kg], the passive
+#: force ``taubar_W'`` [N] and ``J_R`` [kg m^2] column-major (FLU).
+MODEL_CONSTANT_LAYOUT = (('mass_kg', 1), ('gravity_m_s2', 1), ('jbar_kg', 1),
+                         ('passive_force_n', 1), ('inertia_kg_m2', 9))
+MODEL_CONSTANT_SIZE = sum(size for _, size in MODEL_CONSTANT_LAYOUT)
+
+
+@dataclass(frozen=True, eq=False)
+class ModelConstants:
+    """The constants of (4.10)-(4.15) the expressions use: numbers or CasADi symbols.
+
+    ``mode`` is the link actuator (``active``, ``passive``, ``fixed``): it selects the
+    structure of the equations, so it is never a symbol.
+    """
+
+    mass_kg: object
+    gravity_m_s2: object
+    jbar_kg: object
+    passive_force_n: object
+    inertia: object
+    mode: str
+
+    @classmethod
+    def of(cls, params: SystemParams) -> 'ModelConstants':
+        """The numbers of ``params``."""
+        return cls(params.vehicle.mass_kg, params.gravity_m_s2, params.actuator.jbar_kg,
+                   params.actuator.passive_force_n, ca.DM(params.vehicle.inertia),
+                   params.actuator.mode)
+
+    @classmethod
+    def from_vector(cls, vector, mode: str) -> 'ModelConstants':
+        """The constants in a CasADi vector laid out as :data:`MODEL_CONSTANT_LAYOUT`."""
+        return cls(vector[0], vector[1], vector[2], vector[3],
+                   ca.reshape(vector[4:MODEL_CONSTANT_SIZE], 3, 3), mode)
+
+    @classmethod
+    def symbolic(cls, mode: str) -> tuple['ModelConstants', ca.SX]:
+        """Constants as symbols, and the vector of them (:data:`MODEL_CONSTANT_LAYOUT`)."""
+        theta = ca.SX.sym('theta', MODEL_CONSTANT_SIZE)
+        return cls.from_vector(theta, mode), theta
+
+
+def model_constant_vector(params: SystemParams) -> np.ndarray:
+    """The values of :meth:`ModelConstants.symbolic`'s vector for ``params``."""
+    return np.concatenate(([params.vehicle.mass_kg, params.gravity_m_s2,
+                            params.actuator.jbar_kg, params.actuator.passive_force_n],
+                           params.vehicle.inertia.reshape(-1, order='F')))
+
+
+def _constants(params) -> ModelConstants:
+    return params if isinstance(params, ModelConstants) else ModelConstants.of(params)
 
 
 def hat(v):
@@ -90,34 +150,36 @@ def acceleration_bias(q, q_dot, platform):
             + hat(p['angular_velocity_c_dot']) @ r + jq_dot_qdot)
 
 
-def link_dynamics(q, q_dot, rotation_wr, thrust, winch_force, platform, params: SystemParams):
+def link_dynamics(q, q_dot, rotation_wr, thrust, winch_force, platform,
+                  params: SystemParams | ModelConstants):
     """``(q'', f_L)`` of (4.11)-(4.12) in closed form (module docstring).
 
     ``winch_force`` is ``taubar_W`` (active); passive actuators use ``taubar_W'`` and the
-    fixed-length case ignores it.
+    fixed-length case ignores it. ``params``: numbers or :class:`ModelConstants`.
     """
+    constants = _constants(params)
     p = unpack_platform(platform)
-    m = params.vehicle.mass_kg
+    m = constants.mass_kg
     e3 = ca.DM([0, 0, 1])
     a = (-m * acceleration_bias(q, q_dot, platform)
-         - m * params.gravity_m_s2 * p['rotation_wc'].T @ e3
+         - m * constants.gravity_m_s2 * p['rotation_wc'].T @ e3
          + thrust * p['rotation_wc'].T @ rotation_wr @ e3)
     d, u_phi, u_delta = link_basis(q)
     d_a = ca.dot(d, a)
     phi_ddot = ca.dot(u_phi, a) / (m * q[0] * ca.cos(q[2]))
     delta_ddot = ca.dot(u_delta, a) / (m * q[0])
-    mode = params.actuator.mode
+    mode = constants.mode
     if mode == 'fixed':
         return ca.vertcat(0, phi_ddot, delta_ddot), d_a
     if mode == 'passive':
-        winch_force = params.actuator.passive_force_n
-    length_ddot = (d_a + winch_force) / (m + params.actuator.jbar_kg)
+        winch_force = constants.passive_force_n
+    length_ddot = (d_a + winch_force) / (m + constants.jbar_kg)
     return ca.vertcat(length_ddot, phi_ddot, delta_ddot), d_a - m * length_ddot
 
 
-def rigid_body_angular_acceleration(omega, torque, params: SystemParams):
+def rigid_body_angular_acceleration(omega, torque, params: SystemParams | ModelConstants):
     """``omega_R'`` of (4.3) in FLU: ``J^{-1}(tau - omega x J omega)``."""
-    inertia = ca.DM(params.vehicle.inertia)
+    inertia = _constants(params).inertia
     return ca.solve(inertia, torque - ca.cross(omega, inertia @ omega))
 
 

@@ -17,19 +17,32 @@ not restrict the names. Time is in seconds; ``[t_start, t_end]`` is the interval
 trajectory is specified (infinite for periodic or constant ones) and outside it every channel
 holds its boundary value with zero derivatives.
 
-Pure numpy/scipy: no ROS import.
+Evaluation: the polynomial pieces (:class:`WaypointSpline`, :class:`SetpointSchedule`) are
+evaluated by Horner's rule on tables of derivative coefficients built once per piece
+(:func:`_derivative_table`), vectorised in numpy for many times and, for one time (the
+controllers' path), in generated code (:class:`_JetEvaluator`, a
+:class:`~tethered_uav_ros.core.codegen.Kernel`) that performs the same operations in the same
+order, so both return the same numbers.
+
+No ROS import.
 """
 
 from __future__ import annotations
 
+import functools
 import math
+import threading
 from abc import ABC, abstractmethod
+from bisect import bisect_right
 from dataclasses import dataclass, field
 from typing import Iterable, Mapping, Protocol, runtime_checkable
 
+import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike
-from scipy.interpolate import BSpline, make_interp_spline
+from scipy.interpolate import make_interp_spline
+
+from tethered_uav_ros.core.codegen import CodegenSettings, Kernel
 
 MAX_ORDER = 4
 """Highest derivative returned: the 4th of ``(l, phi, delta)`` needed by (4.22)-(4.23)."""
@@ -209,16 +222,117 @@ def _polynomial_jets(coeffs: np.ndarray, tau: np.ndarray, duration: np.ndarray,
 
     Returns shape ``(m, order + 1)``; row k is ``p^(k)(tau) / duration^k`` (chain rule).
     """
-    out = np.empty((tau.shape[0], order + 1))
-    degree = coeffs.shape[1] - 1
-    for k in range(order + 1):
-        factors = np.array([_falling_factorial(i, k) for i in range(k, degree + 1)])
-        derivative = coeffs[:, k:] * factors
-        value = derivative[:, -1].copy()
-        for j in range(derivative.shape[1] - 2, -1, -1):
-            value = value * tau + derivative[:, j]
-        out[:, k] = value / duration ** k
-    return out
+    tables = np.array([_derivative_table(c) for c in coeffs]).reshape(
+        -1, _HERMITE_DEGREE + 1, MAX_ORDER + 1)
+    divisors = np.array([_duration_powers(float(d)) for d in duration]).reshape(
+        -1, MAX_ORDER + 1)
+    return _horner(tables, tau, divisors)[:, :order + 1]
+
+
+_TERMS = _HERMITE_DEGREE + 1
+_DERIVATIVE_FACTORS = np.array([[_falling_factorial(k + j, k) for k in range(MAX_ORDER + 1)]
+                                for j in range(_TERMS)])
+
+
+def _derivative_table(coefficients: np.ndarray) -> np.ndarray:
+    """``D[j, k] = c_{k+j} (k+j)!/j!`` (zero for ``k + j > 9``), shape (10, 5).
+
+    Column ``k`` holds the coefficients of the ``k``-th derivative of ``sum c_i u^i``, so
+    ``p^(k)(u) = sum_j D[j, k] u^j``; zero-padded, every column runs the same Horner loop
+    (``0 * u + x`` is ``x`` exactly).
+    """
+    padded = np.zeros(_TERMS + MAX_ORDER)
+    padded[:_TERMS] = coefficients
+    shifted = np.array([[padded[k + j] for k in range(MAX_ORDER + 1)] for j in range(_TERMS)])
+    return shifted * _DERIVATIVE_FACTORS
+
+
+def _duration_powers(duration: float) -> list:
+    """``duration^k`` for ``k = 0..4``: the chain-rule divisors of a piece in ``tau``."""
+    return [duration ** k for k in range(MAX_ORDER + 1)]
+
+
+def _horner(tables: np.ndarray, u: np.ndarray, scales: np.ndarray) -> np.ndarray:
+    """Jets ``(m, 5)`` of ``m`` pieces: tables (m, 10, 5), local times (m,), divisors (m, 5).
+
+    Horner's rule from the highest power: ``v = D[9]; v = v u + D[j]`` for ``j = 8..0``,
+    then ``v / scale`` (:func:`_jet_function` performs the same operations).
+    """
+    value = tables[:, _TERMS - 1, :].copy()
+    for j in range(_TERMS - 2, -1, -1):
+        value = value * u[:, None] + tables[:, j, :]
+    return value / scales
+
+
+@functools.lru_cache(maxsize=None)
+def _jet_function(n: int) -> ca.Function:
+    """``x = [u (n); tables (n, 10, 5); divisors (n, 5)] -> jets (5, n)`` row-major.
+
+    The operations of :func:`_horner`, in the same order.
+    """
+    x = ca.SX.sym('x', n * (1 + _TERMS * (MAX_ORDER + 1) + MAX_ORDER + 1))
+    tables = n
+    divisors = n + n * _TERMS * (MAX_ORDER + 1)
+    out = []
+    for k in range(MAX_ORDER + 1):
+        for c in range(n):
+            entry = tables + c * _TERMS * (MAX_ORDER + 1) + k
+            value = x[entry + (_TERMS - 1) * (MAX_ORDER + 1)]
+            for j in range(_TERMS - 2, -1, -1):
+                value = value * x[c] + x[entry + j * (MAX_ORDER + 1)]
+            out.append(value / x[divisors + c * (MAX_ORDER + 1) + k])
+    return ca.Function(f'trajectory_jets_{n}', [x], [ca.vertcat(*out)], ['x'], ['jets'])
+
+
+class _JetEvaluator:
+    """One time's jets of ``n`` channels, each on its current piece, in generated code.
+
+    :meth:`set_piece` loads a channel's table and divisors when its piece changes (keyed by
+    the caller); :meth:`jets` evaluates at the given local times. A lock keeps concurrent
+    evaluations of one trajectory apart (the buffers are shared).
+    """
+
+    def __init__(self, n: int, settings: CodegenSettings | None = None) -> None:
+        self.kernel = Kernel(_jet_function(n), settings)
+        x = self.kernel.input
+        width = _TERMS * (MAX_ORDER + 1)
+        self._u = x[:n]
+        self._tables = x[n:n + n * width].reshape(n, _TERMS, MAX_ORDER + 1)
+        self._divisors = x[n + n * width:].reshape(n, MAX_ORDER + 1)
+        self._jets = self.kernel.output.reshape(MAX_ORDER + 1, n)
+        self._keys: list = [None] * n
+        self.lock = threading.Lock()
+
+    def loaded(self, channel: int, key) -> bool:
+        """Whether ``channel``'s loaded piece is the one named ``key``."""
+        return self._keys[channel] == key
+
+    def set_piece(self, channel: int, key, table: np.ndarray, divisors) -> None:
+        """Load ``channel``'s piece (its table and divisors) under the name ``key``."""
+        self._tables[channel] = table
+        self._divisors[channel] = divisors
+        self._keys[channel] = key
+
+    def jets(self, u: list, order: int) -> np.ndarray:
+        """Jets ``(order + 1, n)`` at the local times ``u`` of the loaded pieces."""
+        self._u[:] = u
+        self.kernel()
+        return self._jets[:order + 1].copy()
+
+
+def _held_table(value: float) -> np.ndarray:
+    """The table of the constant ``value`` (with ``u = 0`` and unit divisors)."""
+    table = np.zeros((_TERMS, MAX_ORDER + 1))
+    table[0, 0] = value
+    return table
+
+
+_UNIT_DIVISORS = [1.0] * (MAX_ORDER + 1)
+
+
+def prebuild_kernels(settings: CodegenSettings | None = None) -> list:
+    """The jet kernels of trajectories with 1..8 channels."""
+    return [_JetEvaluator(n, settings).kernel for n in range(1, 9)]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -238,8 +352,7 @@ class _TrajectoryBase(ABC):
 
     def evaluate(self, t: float, order: int = MAX_ORDER) -> np.ndarray:
         """Jet at time ``t`` [s]: shape ``(order + 1, n_channels)``, row k = k-th derivative."""
-        time = _check_scalar("t", t)
-        return self._jets(np.array([time]), _check_order(order))[0]
+        return self._jet(_check_scalar("t", t), _check_order(order))
 
     def evaluate_many(self, ts: ArrayLike, order: int = MAX_ORDER) -> np.ndarray:
         """Jets at times ``ts`` [s]: shape ``(len(ts), order + 1, n_channels)``, vectorised."""
@@ -248,6 +361,10 @@ class _TrajectoryBase(ABC):
     @abstractmethod
     def _jets(self, ts: np.ndarray, order: int) -> np.ndarray:
         """Jets at finite 1-D ``ts`` for a validated ``order``."""
+
+    def _jet(self, t: float, order: int) -> np.ndarray:
+        """Jet at one finite ``t`` for a validated ``order`` (overridden where cheaper)."""
+        return self._jets(np.array([t]), order)[0]
 
 
 @dataclass(frozen=True, eq=False)
@@ -276,6 +393,12 @@ class Constant(_TrajectoryBase):
         out = np.zeros((ts.shape[0], order + 1, self.n_channels))
         out[:, 0, :] = self.values
         return out
+
+    def _jet(self, t: float, order: int) -> np.ndarray:
+        return self._jets(_ONE_TIME, order)[0]
+
+
+_ONE_TIME = np.zeros(1)
 
 
 @dataclass(frozen=True, eq=False)
@@ -476,7 +599,9 @@ class WaypointSpline(_TrajectoryBase):
     names: tuple[str, ...]
     times: np.ndarray
     values: np.ndarray
-    _spline: BSpline = field(init=False, repr=False)
+    _tables: np.ndarray = field(init=False, repr=False)
+    _times_list: list = field(init=False, repr=False)
+    _evaluator: list = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         names = _check_names("names", self.names)
@@ -508,7 +633,18 @@ class WaypointSpline(_TrajectoryBase):
         object.__setattr__(self, "values", values)
         rest = [(k, np.zeros(n)) for k in range(1, MAX_ORDER + 1)]
         spline = make_interp_spline(times, values, k=SPLINE_DEGREE, bc_type=(rest, rest))
-        object.__setattr__(self, "_spline", spline)
+        # The spline's pieces between waypoints (its knots) in the local time u = t - t_i:
+        # Taylor coefficients f^(j)(t_i+) / j! from the B-spline (right limits at the knots),
+        # then the derivative tables of _horner, shape (pieces, channels, 10, 5).
+        left = times[:-1]
+        taylor = np.stack([spline(left, nu=j) / math.factorial(j)
+                           for j in range(SPLINE_DEGREE + 1)], axis=-1)
+        tables = np.array([[_derivative_table(taylor[i, c]) for c in range(n)]
+                           for i in range(left.size)])
+        tables.setflags(write=False)
+        object.__setattr__(self, "_tables", tables)
+        object.__setattr__(self, "_times_list", times.tolist())
+        object.__setattr__(self, "_evaluator", [])
 
     @property
     def t_start(self) -> float:
@@ -521,16 +657,37 @@ class WaypointSpline(_TrajectoryBase):
         return float(self.times[-1])
 
     def _jets(self, ts: np.ndarray, order: int) -> np.ndarray:
-        clipped = np.clip(ts, self.times[0], self.times[-1])
         inside = (ts > self.times[0]) & (ts < self.times[-1])
         out = np.zeros((ts.shape[0], order + 1, self.n_channels))
-        out[:, 0, :] = self._spline(clipped)
-        # Pin the waypoint values exactly where the spline holds them (ends and outside).
+        # The waypoint values exactly where the spline holds them (ends and outside).
         out[ts <= self.times[0], 0, :] = self.values[0]
         out[ts >= self.times[-1], 0, :] = self.values[-1]
-        for k in range(1, order + 1):
-            out[inside, k, :] = self._spline(clipped[inside], nu=k)
+        if np.any(inside):
+            piece = np.searchsorted(self.times, ts[inside], side="right") - 1
+            u = ts[inside] - self.times[piece]
+            n = self.n_channels
+            jets = _horner(self._tables[piece].reshape(-1, _TERMS, MAX_ORDER + 1),
+                           np.repeat(u, n), np.ones((u.size * n, MAX_ORDER + 1)))
+            out[inside] = jets.reshape(u.size, n, MAX_ORDER + 1)[:, :, :order + 1] \
+                .transpose(0, 2, 1)
         return out
+
+    def _jet(self, t: float, order: int) -> np.ndarray:
+        times = self.times
+        if not times[0] < t < times[-1]:
+            out = np.zeros((order + 1, self.n_channels))
+            out[0] = self.values[0] if t <= times[0] else self.values[-1]
+            return out
+        if not self._evaluator:
+            self._evaluator.append(_JetEvaluator(self.n_channels))
+        evaluator = self._evaluator[0]
+        piece = bisect_right(self._times_list, t) - 1
+        with evaluator.lock:
+            if not evaluator.loaded(0, piece):
+                for channel in range(self.n_channels):
+                    evaluator.set_piece(channel, piece, self._tables[piece, channel],
+                                        _UNIT_DIVISORS)
+            return evaluator.jets([t - self._times_list[piece]] * self.n_channels, order)
 
 
 @dataclass(frozen=True, eq=False, init=False)
@@ -571,6 +728,9 @@ class Stacked(_TrajectoryBase):
     def _jets(self, ts: np.ndarray, order: int) -> np.ndarray:
         return np.concatenate([part.evaluate_many(ts, order) for part in self.parts], axis=2)
 
+    def _jet(self, t: float, order: int) -> np.ndarray:
+        return np.concatenate([part.evaluate(t, order) for part in self.parts], axis=1)
+
 
 @dataclass(frozen=True, eq=False)
 class Selected(_TrajectoryBase):
@@ -603,6 +763,9 @@ class Selected(_TrajectoryBase):
 
     def _jets(self, ts: np.ndarray, order: int) -> np.ndarray:
         return self.source.evaluate_many(ts, order)[:, :, self._columns]
+
+    def _jet(self, t: float, order: int) -> np.ndarray:
+        return self.source.evaluate(t, order)[:, self._columns]
 
 
 def select(trajectory: Trajectory, names: Iterable[str]) -> Selected:
@@ -651,6 +814,21 @@ class _ChannelPlan:
     durations: np.ndarray
     goals: np.ndarray
     coeffs: np.ndarray
+    tables: np.ndarray = field(init=False, repr=False)
+    divisors: np.ndarray = field(init=False, repr=False)
+    bounds: tuple = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        tables = np.array([_derivative_table(c) for c in self.coeffs]).reshape(
+            -1, _TERMS, MAX_ORDER + 1)
+        divisors = np.array([_duration_powers(d) for d in self.durations.tolist()]).reshape(
+            -1, MAX_ORDER + 1)
+        object.__setattr__(self, "tables", tables)
+        object.__setattr__(self, "divisors", divisors)
+        # (starts, ends, goals) as floats for the one-time path.
+        object.__setattr__(self, "bounds", (self.starts.tolist(),
+                                            (self.starts + self.durations).tolist(),
+                                            self.goals.tolist()))
 
     def jets(self, ts: np.ndarray, order: int) -> np.ndarray:
         """Jets of this channel at ``ts``, shape ``(len(ts), order + 1)``."""
@@ -666,9 +844,23 @@ class _ChannelPlan:
         if np.any(active):
             segment = index[active]
             tau = (ts[active] - self.starts[segment]) / self.durations[segment]
-            out[active] = _polynomial_jets(self.coeffs[segment], tau, self.durations[segment],
-                                           order)
+            out[active] = _horner(self.tables[segment], tau,
+                                  self.divisors[segment])[:, :order + 1]
         return out
+
+    def piece_at(self, t: float) -> tuple:
+        """``(key, tau)`` of the piece ruling at ``t``.
+
+        A segment index and its normalised time, or the held value (``('held', value)``)
+        and 0.
+        """
+        starts, ends, goals = self.bounds
+        index = bisect_right(starts, t) - 1
+        if index < 0:
+            return ('held', self.initial), 0.0
+        if t < ends[index]:
+            return index, (t - starts[index]) / float(self.durations[index])
+        return ('held', goals[index]), 0.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -688,6 +880,7 @@ class SetpointSchedule(_TrajectoryBase):
     initial: np.ndarray
     transitions: tuple[Transition, ...] = ()
     _plans: tuple[_ChannelPlan, ...] = field(init=False, repr=False)
+    _evaluator: list = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         names = _check_names("names", self.names)
@@ -705,6 +898,7 @@ class SetpointSchedule(_TrajectoryBase):
                                  f"previous transition time {transitions[index - 1].time!r}")
         object.__setattr__(self, "transitions", transitions)
         object.__setattr__(self, "_plans", tuple(self._plan(c) for c in range(n)))
+        object.__setattr__(self, "_evaluator", [])
 
     @staticmethod
     def _as_transition(index: int, item: Transition | tuple) -> Transition:
@@ -774,6 +968,22 @@ class SetpointSchedule(_TrajectoryBase):
 
     def _jets(self, ts: np.ndarray, order: int) -> np.ndarray:
         return np.stack([plan.jets(ts, order) for plan in self._plans], axis=2)
+
+    def _jet(self, t: float, order: int) -> np.ndarray:
+        if not self._evaluator:
+            self._evaluator.append(_JetEvaluator(self.n_channels))
+        evaluator = self._evaluator[0]
+        local = []
+        with evaluator.lock:
+            for channel, plan in enumerate(self._plans):
+                key, tau = plan.piece_at(t)
+                if not evaluator.loaded(channel, key):
+                    if isinstance(key, tuple):
+                        evaluator.set_piece(channel, key, _held_table(key[1]), _UNIT_DIVISORS)
+                    else:
+                        evaluator.set_piece(channel, key, plan.tables[key], plan.divisors[key])
+                local.append(tau)
+            return evaluator.jets(local, order)
 
 
 __all__ = [

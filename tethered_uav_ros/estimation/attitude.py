@@ -18,6 +18,16 @@ the gyroscope in Mahony's passive complementary filter on SO(3) with gyro-bias e
 discretised on the group (``Rhat <- Rhat exp(dt [.]x)``, so ``Rhat`` stays a rotation). The
 correction is skipped while ``|f_L|`` is below a threshold (4.106) or the link is nearly
 parallel to the magnetic field: the filter then integrates the gyro only.
+
+A stamp gap up to ``max_gap_s`` is integrated in sub-steps of at most ``max_period_s``; a
+longer one is not integrated at all (the gyro says nothing about a gap of minutes, and the
+sub-steps would take unbounded time): the estimate restarts from the measured attitude the
+caller passes (:class:`~tethered_uav_ros.estimation.hgo.GeneralObserver` passes the one of
+the accelerometer and the magnetometer), so every step takes at most
+``ceil(max_gap_s / max_period_s)`` sub-steps.
+
+The per-sample arithmetic is written on plain floats (row-major 3x3 tuples): an order of
+magnitude cheaper than numpy on 3-vectors, at the IMU rate.
 """
 
 from __future__ import annotations
@@ -28,17 +38,70 @@ from typing import Optional
 
 import numpy as np
 
-from tethered_uav_ros.core.frames import E3, hat, orthonormalize, vee
+from tethered_uav_ros.core.frames import E3, orthonormalize
+
+#: Largest ``max_gap_s / max_period_s``: the bound on the sub-steps of one update.
+MAX_SUBSTEPS = 1000
+_IDENTITY = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
+
+
+def exp9(x: float, y: float, z: float) -> tuple:
+    """``exp([v]x)`` (row-major 9-tuple) by Rodrigues' formula; second order below 1e-8 rad.
+
+    ``I + s [v]x + c [v]x^2`` with ``s = sin|v|/|v|``, ``c = (1 - cos|v|)/|v|^2`` and
+    ``[v]x^2 = v v^T - |v|^2 I``.
+    """
+    squared = x * x + y * y + z * z
+    angle = math.sqrt(squared)
+    if angle < 1e-8:
+        s, c = 1.0, 0.5
+    else:
+        s, c = math.sin(angle) / angle, (1.0 - math.cos(angle)) / squared
+    xy, xz, yz = c * x * y, c * x * z, c * y * z
+    return (1.0 - c * (y * y + z * z), xy - s * z, xz + s * y,
+            xy + s * z, 1.0 - c * (x * x + z * z), yz - s * x,
+            xz - s * y, yz + s * x, 1.0 - c * (x * x + y * y))
+
+
+def matmul9(a: tuple, b: tuple) -> tuple:
+    """Product of two row-major 3x3 tuples."""
+    a0, a1, a2, a3, a4, a5, a6, a7, a8 = a
+    b0, b1, b2, b3, b4, b5, b6, b7, b8 = b
+    return (a0 * b0 + a1 * b3 + a2 * b6, a0 * b1 + a1 * b4 + a2 * b7, a0 * b2 + a1 * b5 + a2 * b8,
+            a3 * b0 + a4 * b3 + a5 * b6, a3 * b1 + a4 * b4 + a5 * b7, a3 * b2 + a4 * b5 + a5 * b8,
+            a6 * b0 + a7 * b3 + a8 * b6, a6 * b1 + a7 * b4 + a8 * b7, a6 * b2 + a7 * b5 + a8 * b8)
+
+
+def transpose_matmul9(a: tuple, b: tuple) -> tuple:
+    """``a^T b`` of two row-major 3x3 tuples."""
+    a0, a1, a2, a3, a4, a5, a6, a7, a8 = a
+    b0, b1, b2, b3, b4, b5, b6, b7, b8 = b
+    return (a0 * b0 + a3 * b3 + a6 * b6, a0 * b1 + a3 * b4 + a6 * b7, a0 * b2 + a3 * b5 + a6 * b8,
+            a1 * b0 + a4 * b3 + a7 * b6, a1 * b1 + a4 * b4 + a7 * b7, a1 * b2 + a4 * b5 + a7 * b8,
+            a2 * b0 + a5 * b3 + a8 * b6, a2 * b1 + a5 * b4 + a8 * b7, a2 * b2 + a5 * b5 + a8 * b8)
+
+
+def matvec9(a: tuple, v) -> tuple:
+    """``a v`` for a row-major 3x3 tuple and a 3-sequence."""
+    x, y, z = v
+    return (a[0] * x + a[1] * y + a[2] * z, a[3] * x + a[4] * y + a[5] * z,
+            a[6] * x + a[7] * y + a[8] * z)
+
+
+def _cross(a, b) -> tuple:
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def angle_between9(a: tuple, b: tuple) -> float:
+    """Angle [rad] of the rotation ``a^T b`` (row-major tuples), in ``[0, pi]``."""
+    trace = sum(x * y for x, y in zip(a, b))
+    return math.acos(max(-1.0, min(1.0, 0.5 * (trace - 1.0))))
 
 
 def so3_exp(rotation_vector: np.ndarray) -> np.ndarray:
     """``exp([v]x)`` by Rodrigues' formula (second-order series near ``|v| = 0``)."""
-    angle = float(np.linalg.norm(rotation_vector))
-    k = hat(rotation_vector)
-    if angle < 1e-8:
-        return np.eye(3) + k + 0.5 * k @ k
-    return (np.eye(3) + (math.sin(angle) / angle) * k
-            + ((1.0 - math.cos(angle)) / angle ** 2) * k @ k)
+    x, y, z = np.asarray(rotation_vector, dtype=float).reshape(3).tolist()
+    return np.array(exp9(x, y, z)).reshape(3, 3)
 
 
 def rotation_angle(rotation: np.ndarray) -> float:
@@ -52,6 +115,31 @@ def link_force_vector_flu(specific_force_flu: np.ndarray, thrust_n: float,
     return thrust_n * E3 - mass_kg * np.asarray(specific_force_flu, dtype=float)
 
 
+def triad9(primary_body, primary_world, secondary_body, secondary_world,
+           min_sin_angle: float) -> Optional[tuple]:
+    """:func:`triad` on 3-sequences of floats; the rotation as a row-major 9-tuple."""
+    frames = []
+    for first, second in ((primary_body, secondary_body), (primary_world, secondary_world)):
+        norm1 = math.sqrt(first[0] * first[0] + first[1] * first[1] + first[2] * first[2])
+        norm2 = math.sqrt(second[0] * second[0] + second[1] * second[1]
+                          + second[2] * second[2])
+        if not (norm1 > 0.0 and norm2 > 0.0):
+            return None
+        s1 = (first[0] / norm1, first[1] / norm1, first[2] / norm1)
+        cross = _cross(s1, (second[0] / norm2, second[1] / norm2, second[2] / norm2))
+        norm = math.sqrt(cross[0] * cross[0] + cross[1] * cross[1] + cross[2] * cross[2])
+        if not norm >= min_sin_angle:
+            return None
+        s2 = (cross[0] / norm, cross[1] / norm, cross[2] / norm)
+        s3 = _cross(s1, s2)
+        # Columns s1, s2, s3 of S, row-major.
+        frames.append((s1[0], s2[0], s3[0], s1[1], s2[1], s3[1], s1[2], s2[2], s3[2]))
+    world, body = frames[1], frames[0]
+    # R = S^W S^R^T: entry (i, j) = row i of S^W . row j of S^R.
+    return tuple(world[3 * i] * body[3 * j] + world[3 * i + 1] * body[3 * j + 1]
+                 + world[3 * i + 2] * body[3 * j + 2] for i in range(3) for j in range(3))
+
+
 def triad(primary_body: np.ndarray, primary_world: np.ndarray, secondary_body: np.ndarray,
           secondary_world: np.ndarray, min_sin_angle: float) -> Optional[np.ndarray]:
     """``R`` with ``R b1 = w1`` exactly and ``R b2`` as close to ``w2`` as possible.
@@ -60,16 +148,14 @@ def triad(primary_body: np.ndarray, primary_world: np.ndarray, secondary_body: n
     ``R = S^W S^R^T``. Returns ``None`` when either pair is nearly parallel
     (``|s1 x b2| < min_sin_angle`` for unit vectors), where the construction is undefined.
     """
-    frames = []
-    for first, second in ((primary_body, secondary_body), (primary_world, secondary_world)):
-        s1 = first / np.linalg.norm(first)
-        cross = np.cross(s1, second / np.linalg.norm(second))
-        norm = float(np.linalg.norm(cross))
-        if norm < min_sin_angle:
-            return None
-        s2 = cross / norm
-        frames.append(np.column_stack((s1, s2, np.cross(s1, s2))))
-    return frames[1] @ frames[0].T
+    vectors = [np.asarray(v, dtype=float).reshape(3).tolist()
+               for v in (primary_body, primary_world, secondary_body, secondary_world)]
+    rotation = triad9(vectors[0], vectors[1], vectors[2], vectors[3], min_sin_angle)
+    return None if rotation is None else np.array(rotation).reshape(3, 3)
+
+
+def _finite(values) -> bool:
+    return all(map(math.isfinite, values))
 
 
 @dataclass(frozen=True)
@@ -90,6 +176,8 @@ class AttitudeFilterConfig:
             attitude error is still large).
         initial_gyro_bias_flu_rad_s: the bias estimate at start [rad/s] (e.g. from the
             ingest's stationary calibration).
+        max_gap_s: longest stamp gap [s] integrated with the gyro (module docstring);
+            ``>= max_period_s`` and at most :data:`MAX_SUBSTEPS` periods.
     """
 
     kp_1_s: float = 4.0
@@ -97,9 +185,10 @@ class AttitudeFilterConfig:
     max_period_s: float = 0.02
     max_gyro_bias_rad_s: float = 0.1
     initial_gyro_bias_flu_rad_s: tuple = (0.0, 0.0, 0.0)
+    max_gap_s: float = 0.5
 
     def __post_init__(self) -> None:
-        for name in ('kp_1_s', 'ki_1_s2', 'max_period_s', 'max_gyro_bias_rad_s'):
+        for name in ('kp_1_s', 'ki_1_s2', 'max_period_s', 'max_gyro_bias_rad_s', 'max_gap_s'):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value)):
                 raise ValueError(f'AttitudeFilterConfig.{name}={value!r}: must be finite')
@@ -116,6 +205,11 @@ class AttitudeFilterConfig:
         if self.max_gyro_bias_rad_s <= 0.0:
             raise ValueError(f'AttitudeFilterConfig.max_gyro_bias_rad_s='
                              f'{self.max_gyro_bias_rad_s!r}: must be > 0 rad/s')
+        if not (self.max_period_s <= self.max_gap_s
+                <= MAX_SUBSTEPS * self.max_period_s):
+            raise ValueError(f'AttitudeFilterConfig.max_gap_s={self.max_gap_s!r}: must be in '
+                             f'[max_period_s, {MAX_SUBSTEPS} * max_period_s] = '
+                             f'[{self.max_period_s:g}, {MAX_SUBSTEPS * self.max_period_s:g}] s')
         bias = np.asarray(self.initial_gyro_bias_flu_rad_s, dtype=float)
         if bias.shape != (3,) or not np.all(np.isfinite(bias)):
             raise ValueError(f'AttitudeFilterConfig.initial_gyro_bias_flu_rad_s={bias!r}: '
@@ -129,80 +223,135 @@ class ComplementaryAttitudeFilter:
     def __init__(self, config: AttitudeFilterConfig,
                  rotation_wr: Optional[np.ndarray] = None) -> None:
         self.config = config
-        self._rotation = np.eye(3) if rotation_wr is None else orthonormalize(
-            np.asarray(rotation_wr, dtype=float))
-        self._bias = np.array(config.initial_gyro_bias_flu_rad_s)
+        self._rotation = _IDENTITY
+        if rotation_wr is not None:
+            self.reset(rotation_wr)
+        self._bias = tuple(config.initial_gyro_bias_flu_rad_s)
         self._t_s: Optional[float] = None
-        self._gyro = np.zeros(3)
+        self._gyro = (0.0, 0.0, 0.0)
         self.last_correction_rad = math.nan
+        #: Gaps longer than ``max_gap_s`` (restarts from the measurement, module docstring).
+        self.gaps = 0
 
     @property
     def rotation_wr(self) -> np.ndarray:
         """``Rhat_R`` (FLU body -> ENU world) at :attr:`t_s`."""
-        return self._rotation.copy()
+        return np.array(self._rotation).reshape(3, 3)
+
+    @property
+    def rotation_row_major(self) -> tuple:
+        """``Rhat_R`` at :attr:`t_s` as a row-major 9-tuple."""
+        return self._rotation
 
     @property
     def gyro_bias_flu_rad_s(self) -> np.ndarray:
         """``bhat`` [rad/s] (FLU)."""
-        return self._bias.copy()
+        return np.array(self._bias)
 
     @property
     def omega_flu_rad_s(self) -> np.ndarray:
         """Bias-corrected body rate of the last sample [rad/s] (FLU)."""
-        return self._gyro - self._bias
+        return np.array(self.omega_tuple)
+
+    @property
+    def omega_tuple(self) -> tuple:
+        """:attr:`omega_flu_rad_s` as floats."""
+        (g0, g1, g2), (b0, b1, b2) = self._gyro, self._bias
+        return (g0 - b0, g1 - b1, g2 - b2)
 
     @property
     def t_s(self) -> Optional[float]:
         """Time of the last sample [s] (``None`` before the first)."""
         return self._t_s
 
-    def reset(self, rotation_wr: np.ndarray) -> None:
-        """Set the attitude estimate (the bias estimate is kept)."""
-        self._rotation = orthonormalize(np.asarray(rotation_wr, dtype=float))
+    def finite(self) -> bool:
+        """Whether the attitude, the bias and the last gyro sample are finite numbers."""
+        return _finite(self._rotation) and _finite(self._bias) and _finite(self._gyro)
 
-    def update(self, t_s: float, gyro_flu: np.ndarray,
-               measured_rotation_wr: Optional[np.ndarray]) -> bool:
+    def reset(self, rotation_wr) -> None:
+        """Set the attitude estimate (the bias estimate is kept); ``ValueError`` if not finite."""
+        matrix = np.asarray(rotation_wr, dtype=float).reshape(3, 3)
+        if not np.all(np.isfinite(matrix)):
+            raise ValueError(f'rotation_wr={matrix.tolist()}: must be finite')
+        self._rotation = tuple(orthonormalize(matrix).reshape(-1).tolist())
+
+    def clear_bias(self) -> None:
+        """Restart the bias estimate from the configured initial value."""
+        self._bias = tuple(self.config.initial_gyro_bias_flu_rad_s)
+
+    def update(self, t_s: float, gyro_flu,
+               measured_rotation_wr=None) -> bool:
         """Advance to ``t_s`` with the gyro sample and, if given, correct towards ``R_y``.
 
         The rate over the interval since the previous sample is the mean of the two samples
         (trapezoidal rule: second order in ``dt``, where holding either sample is first).
-        Returns ``False`` (and does nothing) for a sample not later than the previous one.
+        ``measured_rotation_wr``: a 3x3 array or a row-major 9-sequence. Returns ``False``
+        (and changes nothing) for a sample not later than the previous one, or one whose
+        result would not be finite (an absurd rate).
         """
-        gyro = np.asarray(gyro_flu, dtype=float)
+        gyro = tuple(np.asarray(gyro_flu, dtype=float).reshape(3).tolist())
+        t_s = float(t_s)
+        measured = None
+        if measured_rotation_wr is not None:
+            measured = tuple(np.asarray(measured_rotation_wr, dtype=float).reshape(-1).tolist())
+        if not (_finite(gyro) and math.isfinite(t_s)):
+            return False
         if self._t_s is None:
-            self._t_s, self._gyro = float(t_s), gyro
+            self._t_s, self._gyro = t_s, gyro
             return True
-        dt = float(t_s) - self._t_s
+        dt = t_s - self._t_s
         if not dt > 0.0:
             return False
-        rate = 0.5 * (gyro + self._gyro)
-        correction = np.zeros(3)
-        if measured_rotation_wr is not None:
+        config = self.config
+        if dt > config.max_gap_s:
+            if measured is not None:
+                self.reset(np.array(measured).reshape(3, 3))
+            self.gaps += 1
+            self.last_correction_rad = math.nan
+            self._t_s, self._gyro = t_s, gyro
+            return True
+        rate = tuple(0.5 * (a + b) for a, b in zip(gyro, self._gyro))
+        correction = (0.0, 0.0, 0.0)
+        rotation, bias = self._rotation, self._bias
+        last_correction = self.last_correction_rad
+        if measured is not None:
             # The measurement belongs to t_s: compare it with the attitude propagated to t_s,
             # not with the previous sample's (that one-sample lag cost ~1e-3 rad while
             # rotating).
-            predicted = self._rotation @ so3_exp(dt * (rate - self._bias))
-            error = predicted.T @ measured_rotation_wr
-            correction = vee(0.5 * (error - error.T))
-            self.last_correction_rad = rotation_angle(error)
+            predicted = matmul9(rotation, exp9(*(dt * (r - b) for r, b in zip(rate, bias))))
+            error = transpose_matmul9(predicted, measured)
+            correction = (0.5 * (error[7] - error[5]), 0.5 * (error[2] - error[6]),
+                          0.5 * (error[3] - error[1]))
+            last_correction = math.acos(max(-1.0, min(1.0, 0.5 * (
+                error[0] + error[4] + error[8] - 1.0))))
         # A gap longer than the configured period is integrated in sub-steps so the
         # correction's discretisation stays in its validated range.
-        steps = max(1, math.ceil(dt / self.config.max_period_s))
+        steps = max(1, math.ceil(dt / config.max_period_s))
         h = dt / steps
+        kp, ki, bound = config.kp_1_s, config.ki_1_s2, config.max_gyro_bias_rad_s
         for _ in range(steps):
-            self._rotation = self._rotation @ so3_exp(
-                h * (rate - self._bias + self.config.kp_1_s * correction))
-            self._bias = np.clip(self._bias - h * self.config.ki_1_s2 * correction,
-                                 -self.config.max_gyro_bias_rad_s,
-                                 self.config.max_gyro_bias_rad_s)
+            rotation = matmul9(rotation, exp9(*(h * (r - b + kp * c)
+                                                for r, b, c in zip(rate, bias, correction))))
+            bias = tuple(min(bound, max(-bound, b - h * ki * c))
+                         for b, c in zip(bias, correction))
         # One Newton step of the polar decomposition removes the rounding drift cheaply.
-        self._rotation = self._rotation @ (1.5 * np.eye(3)
-                                           - 0.5 * self._rotation.T @ self._rotation)
-        self._t_s, self._gyro = float(t_s), gyro
+        gram = transpose_matmul9(rotation, rotation)
+        rotation = matmul9(rotation, tuple((1.5 if i % 4 == 0 else 0.0) - 0.5 * g
+                                           for i, g in enumerate(gram)))
+        if not (_finite(rotation) and _finite(bias)):
+            return False
+        self._rotation, self._bias = rotation, bias
+        self.last_correction_rad = last_correction
+        self._t_s, self._gyro = t_s, gyro
         return True
+
+    def predict_row_major(self, t_s: float) -> tuple:
+        """:meth:`predict` as a row-major 9-tuple."""
+        if self._t_s is None or not t_s > self._t_s:
+            return self._rotation
+        dt = t_s - self._t_s
+        return matmul9(self._rotation, exp9(*(dt * w for w in self.omega_tuple)))
 
     def predict(self, t_s: float) -> np.ndarray:
         """``Rhat_R`` propagated with the last bias-corrected rate to ``t_s`` (no update)."""
-        if self._t_s is None or t_s <= self._t_s:
-            return self.rotation_wr
-        return self._rotation @ so3_exp((t_s - self._t_s) * (self._gyro - self._bias))
+        return np.array(self.predict_row_major(t_s)).reshape(3, 3)

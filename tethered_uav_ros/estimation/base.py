@@ -169,3 +169,16 @@ class StateEstimator(Protocol):
 
     def estimate(self, t_s: float) -> Estimate:
         """The state estimate predicted to ``t_s`` [s] (no later measurement is used)."""
+
+
+class EstimatorFailure(ValueError):
+    """No finite estimate exists (e.g. a poisoned internal state or an overflowing model).
+
+    ``cause`` names it (``state_not_finite``, ``state_invalid``); the observer restarts the
+    affected parts from its next samples, so a caller publishes nothing for this request,
+    reports the failure and asks again later.
+    """
+
+    def __init__(self, cause: str, detail: str) -> None:
+        self.cause = cause
+        super().__init__(f'estimate unavailable ({cause}): {detail}')

@@ -30,24 +30,27 @@ Estimates are saturated to the operating region after every step (against peakin
 
 from __future__ import annotations
 
+import functools
 import math
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Optional, Sequence
 
+import casadi as ca
 import numpy as np
 from scipy.linalg import expm
 
-from tethered_uav_ros.core.errors import SingularityError
-from tethered_uav_ros.core.frames import link_direction, wrap_angle
-from tethered_uav_ros.core.model import Inputs, TetherState, forward_dynamics
+from tethered_uav_ros.core.codegen import CodegenSettings, Kernel, VectorLayout
+from tethered_uav_ros.core.model import MIN_COS_AZIMUTH, MIN_LINK_LENGTH_M, TetherState
 from tethered_uav_ros.core.params import SystemParams
-from tethered_uav_ros.core.platform import PlatformState
+from tethered_uav_ros.core.platform import PLATFORM_VECTOR_SIZE, PlatformState
+from tethered_uav_ros.core.symbolic import (MODEL_CONSTANT_SIZE, ModelConstants, hat,
+                                            link_dynamics, model_constant_vector)
 from tethered_uav_ros.estimation.attitude import (
-    AttitudeFilterConfig, ComplementaryAttitudeFilter, link_force_vector_flu, rotation_angle,
-    triad)
+    AttitudeFilterConfig, ComplementaryAttitudeFilter, angle_between9, matvec9, triad9)
 from tethered_uav_ros.estimation.base import (
-    Estimate, EstimatorHealth, GimbalSample, ImuSample, LinkLengthSample, SensorTimes)
+    Estimate, EstimatorFailure, EstimatorHealth, GimbalSample, ImuSample, LinkLengthSample,
+    SensorTimes)
 
 #: Largest sample period relative to ``eps`` accepted by the configurations (module doc).
 MAX_PERIOD_OVER_EPS = 1.0
@@ -75,15 +78,27 @@ def check_hurwitz(owner: str, alphas: Sequence[float]) -> tuple:
     return values
 
 
-def _taylor_step(order: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """``exp(A dt)`` and ``int_0^dt exp(A s) ds`` of the ``order`` chain of integrators."""
-    phi = np.zeros((order, order))
-    gamma = np.zeros((order, order))
-    for i in range(order):
-        for k in range(order - i):
-            phi[i, i + k] = dt ** k / math.factorial(k)
-            gamma[i, i + k] = dt ** (k + 1) / math.factorial(k + 1)
-    return phi, gamma
+def _taylor(z: list, forcing: list, dt: float) -> list:
+    """Exact step of the chain of integrators with the forcing held.
+
+    ``exp(A dt) z + int_0^dt exp(A s) ds forcing``, i.e. ``sum_k dt^k/k! z_{i+k} +
+    dt^(k+1)/(k+1)! f_{i+k}``.
+    """
+    order = len(z)
+    powers = [1.0]
+    for k in range(1, order + 1):
+        powers.append(powers[-1] * dt / k)
+    return [sum(powers[k] * z[i + k] + powers[k + 1] * forcing[i + k]
+                for k in range(order - i)) for i in range(order)]
+
+
+def _wrap(angle: float) -> float:
+    """:func:`~tethered_uav_ros.core.frames.wrap_angle` on a float: ``(-pi, pi]``.
+
+    Python's float modulo is numpy's floor modulo.
+    """
+    wrapped = (angle + math.pi) % (2.0 * math.pi) - math.pi
+    return math.pi if wrapped == -math.pi else wrapped
 
 
 #: Resolution of the sample periods the discretisations are cached for [s].
@@ -95,7 +110,8 @@ class ChainHighGainObserver:
 
     Channels are updated separately at their own sample times (asynchronous sensors); each
     keeps its time, its last measurement (for the first-order hold) and its last forcing
-    ``u = B sigma + lambda`` (for :meth:`predict`).
+    ``u = B sigma + lambda`` (for :meth:`predict`). The per-sample arithmetic runs on floats
+    (the chains are 2 or 3 long); :attr:`z` is the ``(n, r)`` array of the estimates.
 
     Args:
         order: ``r`` >= 1.
@@ -122,13 +138,16 @@ class ChainHighGainObserver:
         self.upper = np.broadcast_to(np.asarray(upper, dtype=float), (n_channels, order))
         if np.any(self.lower >= self.upper):
             raise ValueError('ChainHighGainObserver: every lower bound must be < its upper')
+        self._bounds = [list(zip(low, high)) for low, high in
+                        zip(self.lower.tolist(), self.upper.tolist())]
         self.z = np.zeros((n_channels, order))
         self.t_s = np.full(n_channels, math.nan)
         self._y_prev: list = [None] * n_channels
-        self._forcing = np.zeros((n_channels, order))
+        self._forcing = [[0.0] * order for _ in range(n_channels)]
         self._cache: dict = {}
         self._quantum_exponential: np.ndarray | None = None
         self._block: np.ndarray | None = None
+        self._powers: list | None = None
         self.eps_s = math.nan
         self.set_eps(eps_s)
 
@@ -139,6 +158,7 @@ class ChainHighGainObserver:
         if eps_s != self.eps_s:
             self.eps_s = float(eps_s)
             self.gain = np.array([a / self.eps_s ** (i + 1) for i, a in enumerate(self.alphas)])
+            self._gain_list = self.gain.tolist()
             self._cache.clear()
             self._quantum_exponential = None
 
@@ -146,21 +166,29 @@ class ChainHighGainObserver:
         """Whether ``channel`` has a state (by :meth:`initialize`)."""
         return not math.isnan(self.t_s[channel])
 
+    def finite(self, channel: int) -> bool:
+        """Whether ``channel``'s state, time and last forcing are finite numbers."""
+        return (math.isfinite(self.t_s[channel])
+                and all(map(math.isfinite, self.z[channel].tolist()))
+                and all(map(math.isfinite, self._forcing[channel])))
+
     def initialize(self, channel: int, t_s: float, values: Sequence[float],
                    measurement: Optional[float] = None) -> None:
         """Set ``channel``'s state at ``t_s``; ``measurement`` starts the first-order hold."""
-        self.z[channel] = self._saturate(channel, np.asarray(values, dtype=float))
+        self.z[channel] = self._saturate(channel, [float(v) for v in values])
         self.t_s[channel] = float(t_s)
         self._y_prev[channel] = measurement
-        self._forcing[channel] = 0.0
+        self._forcing[channel] = [0.0] * self.order
 
-    def _matrices(self, dt: float) -> tuple:
+    def _coefficients(self, dt: float) -> tuple:
+        """``(phi, g0, g0 H, g1 H / dt)`` as nested float lists (module docstring)."""
         # Exact for any dt, without a matrix exponential per sample (which took half a core
         # in the node: real stamps jitter, so the periods differ at every sample):
         # exp(M dt) = exp(M k h) exp(M d) with h = DT_QUANTUM_S, k = round(dt / h) and
         # |d| <= h / 2. exp(M k h) is the k-th power of the one-quantum exponential (computed
         # once per gain, cached per k); exp(M d) is its third-order Taylor series: with
-        # |M| ~ alpha_2 / eps^2 <= 1e4 1/s^2 the neglected term is below 1e-8.
+        # |M| ~ alpha_2 / eps^2 <= 1e4 1/s^2 the neglected term is below 1e-8. Only the first
+        # r rows are needed: they are cached per k as the rows of exp(M k h) M^j / j!, j <= 3.
         r = self.order
         if self._quantum_exponential is None:
             f = np.diag(np.ones(r - 1), 1)
@@ -170,37 +198,52 @@ class ChainHighGainObserver:
             self._block[:r, r:2 * r] = np.eye(r)
             self._block[r:2 * r, 2 * r:] = np.eye(r)
             self._quantum_exponential = expm(self._block * DT_QUANTUM_S)
+            block = self._block
+            self._powers = [np.eye(3 * r), block, block @ block / 2.0,
+                            block @ block @ block / 6.0]
         key = max(1, round(dt / DT_QUANTUM_S))
-        e = self._cache.get(key)
-        if e is None:
-            e = np.linalg.matrix_power(self._quantum_exponential, key)
+        rows = self._cache.get(key)
+        if rows is None:
+            top = np.linalg.matrix_power(self._quantum_exponential, key)[:r]
+            rows = [(top @ power).reshape(-1).tolist() for power in self._powers]
             if len(self._cache) > 1024:
                 self._cache.clear()
-            self._cache[key] = e
-        residual = self._block * (dt - key * DT_QUANTUM_S)
-        if residual.any():
-            e = e @ (np.eye(3 * r) + residual @ (np.eye(3 * r) + residual @ (
-                np.eye(3 * r) + residual / 3.0) / 2.0))
-        phi, g0, g1 = e[:r, :r], e[:r, r:2 * r], e[:r, 2 * r:]
-        return phi, g0, g0 @ self.gain, g1 @ self.gain / dt
+            self._cache[key] = rows
+        d = dt - key * DT_QUANTUM_S
+        e = [a0 + d * (a1 + d * (a2 + d * a3)) for a0, a1, a2, a3 in zip(*rows)]
+        width = 3 * r
+        phi = [e[i * width:i * width + r] for i in range(r)]
+        g0 = [e[i * width + r:i * width + 2 * r] for i in range(r)]
+        g1 = [e[i * width + 2 * r:(i + 1) * width] for i in range(r)]
+        gain = self._gain_list
+        g0h = [sum(a * b for a, b in zip(row, gain)) for row in g0]
+        g1h = [sum(a * b for a, b in zip(row, gain)) / dt for row in g1]
+        return phi, g0, g0h, g1h
 
-    def _saturate(self, channel: int, z: np.ndarray) -> np.ndarray:
-        z = np.clip(z, self.lower[channel], self.upper[channel])
+    def _matrices(self, dt: float) -> tuple:
+        """``(Phi, G0, G0 H, G1 H / dt)`` of the module docstring as numpy arrays."""
+        phi, g0, g0h, g1h = self._coefficients(dt)
+        return np.array(phi), np.array(g0), np.array(g0h), np.array(g1h)
+
+    def _saturate(self, channel: int, z: list) -> list:
+        z = [min(max(value, low), high) for value, (low, high) in zip(z, self._bounds[channel])]
         if self.angular[channel]:
-            z[0] = wrap_angle(z[0])
+            z[0] = _wrap(z[0])
         return z
+
+    def predict_channel(self, channel: int, t_s: float) -> list:
+        """``channel``'s estimate at ``t_s`` (floats) by the exact open-loop step."""
+        z = self.z[channel].tolist()
+        dt = t_s - float(self.t_s[channel])
+        if not dt > 0.0:
+            return z
+        return self._saturate(channel, _taylor(z, self._forcing[channel], dt))
 
     def predict(self, t_s: float) -> np.ndarray:
         """``(n, r)`` estimates at ``t_s`` by the exact open-loop step with the last forcing."""
-        out = self.z.copy()
-        for ch in range(self.n_channels):
-            dt = t_s - self.t_s[ch]
-            if dt > 0.0:
-                phi, gamma = _taylor_step(self.order, dt)
-                out[ch] = self._saturate(ch, phi @ self.z[ch] + gamma @ self._forcing[ch])
-        return out
+        return np.array([self.predict_channel(ch, t_s) for ch in range(self.n_channels)])
 
-    def step(self, channel: int, t_s: float, forcing: np.ndarray,
+    def step(self, channel: int, t_s: float, forcing: Sequence[float],
              measurement: Optional[float]) -> Optional[float]:
         """Advance ``channel`` to ``t_s`` with forcing ``u = B sigma + lambda`` held.
 
@@ -209,28 +252,29 @@ class ChainHighGainObserver:
         (``None`` without a measurement, or if ``t_s`` is not after the channel's time, in
         which case nothing changes).
         """
-        dt = float(t_s) - self.t_s[channel]
+        dt = float(t_s) - float(self.t_s[channel])
         if not dt > _TIME_TOLERANCE_S:
             return None
-        forcing = np.asarray(forcing, dtype=float)
-        z = self.z[channel]
+        forcing = [float(f) for f in forcing]
+        z = self.z[channel].tolist()
         innovation = None
         if measurement is None:
-            phi, gamma = _taylor_step(self.order, dt)
-            z_new = phi @ z + gamma @ forcing
+            z_new = _taylor(z, forcing, dt)
         else:
             y1 = float(measurement)
             y0 = self._y_prev[channel]
-            predicted = self.predict(t_s)[channel, 0]
-            innovation = y1 - predicted
+            innovation = y1 - self.predict_channel(channel, t_s)[0]
             if self.angular[channel]:
-                innovation = wrap_angle(innovation)
-                y1 = z[0] + wrap_angle(y1 - z[0])
-                y0 = y1 if y0 is None else y1 - wrap_angle(measurement - y0)
+                innovation = _wrap(innovation)
+                y1 = z[0] + _wrap(y1 - z[0])
+                y0 = y1 if y0 is None else y1 - _wrap(measurement - y0)
             elif y0 is None:
                 y0 = y1
-            phi, g0, g0h, g1h = self._matrices(dt)
-            z_new = phi @ z + g0 @ forcing + g0h * y0 + g1h * (y1 - y0)
+            phi, g0, g0h, g1h = self._coefficients(dt)
+            slope = y1 - y0
+            z_new = [sum(a * b for a, b in zip(phi[i], z))
+                     + sum(a * b for a, b in zip(g0[i], forcing))
+                     + g0h[i] * y0 + g1h[i] * slope for i in range(self.order)]
         self._y_prev[channel] = None if measurement is None else float(measurement)
         self.z[channel] = self._saturate(channel, z_new)
         self.t_s[channel] = float(t_s)
@@ -346,6 +390,54 @@ class GeneralObserverConfig:
         object.__setattr__(self, 'magnetic_field_enu_t', tuple(h.tolist()))
 
 
+#: The general observer's model kernel: ``(q'', f_L)`` of (4.11)-(4.12) at the estimate with
+#: the attitude predicted by the filter's last rate (``R exp(dt [omega]x)``, Rodrigues with
+#: the second-order series below 1e-8 rad like
+#: :func:`~tethered_uav_ros.estimation.attitude.so3_exp`).
+OBSERVER_MODEL_INPUTS = VectorLayout((
+    ('q', 3), ('q_dot', 3), ('rotation', 9), ('rate', 3), ('dt', 1), ('thrust', 1),
+    ('winch', 1), ('platform', PLATFORM_VECTOR_SIZE), ('model', MODEL_CONSTANT_SIZE)))
+OBSERVER_MODEL_OUTPUTS = VectorLayout((('q_ddot', 3), ('link_force', 1), ('rotation', 9)))
+
+
+@functools.lru_cache(maxsize=None)
+def observer_model_function(mode: str) -> ca.Function:
+    """The model kernel of :data:`OBSERVER_MODEL_INPUTS` for a link-actuator ``mode``.
+
+    Rotations are row-major, the model constants inputs.
+    """
+    x = ca.SX.sym('x', OBSERVER_MODEL_INPUTS.size)
+    part = OBSERVER_MODEL_INPUTS.split(x)
+    rotation = ca.reshape(part['rotation'], 3, 3).T
+    v = part['dt'] * part['rate']
+    angle = ca.norm_2(v)
+    small = angle < 1e-8
+    sine = ca.if_else(small, 1.0, ca.sin(angle) / angle)
+    versine = ca.if_else(small, 0.5, (1.0 - ca.cos(angle)) / (angle * angle))
+    skew = hat(v)
+    predicted = rotation @ (ca.DM.eye(3) + sine * skew + versine * (skew @ skew))
+    q_ddot, f_l = link_dynamics(part['q'], part['q_dot'], predicted, part['thrust'],
+                                part['winch'], part['platform'],
+                                ModelConstants.from_vector(part['model'], mode))
+    y = ca.vertcat(q_ddot, f_l, ca.reshape(predicted.T, 9, 1))
+    return ca.Function(f'observer_model_{mode}', [x], [ca.densify(ca.cse(y))], ['x'], ['y'])
+
+
+def prebuild_kernels(settings: CodegenSettings | None = None) -> list:
+    """The model kernels of the three link-actuator modes."""
+    return [Kernel(observer_model_function(mode), settings)
+            for mode in ('active', 'passive', 'fixed')]
+
+
+def _vector3(value) -> tuple:
+    """Three floats of a sample field, or ``ValueError`` / ``TypeError``."""
+    x, y, z = np.asarray(value, dtype=float).reshape(3).tolist()
+    return x, y, z
+
+
+_SAMPLE_ERRORS = (TypeError, ValueError, AttributeError)
+
+
 class GeneralObserver:
     """Attitude filter + HGO of the general model (Sect. 4.7), :class:`StateEstimator`.
 
@@ -355,12 +447,26 @@ class GeneralObserver:
       for a cable, ``-`` for a strut and, for a bar, the sign of the accelerometer's link
       force ``d_W^T Rhat (f_R e3 - m w5)`` with the current attitude estimate (the sign that
       keeps the measured attitude near the estimate; both candidates are 180 deg apart).
+      After a stamp gap longer than ``attitude.max_gap_s`` the attitude restarts from the
+      accelerometer (taken as gravity) and the magnetometer (TRIAD with ``e3`` and ``h_W``),
+      unconverged, so the outlier gate does not reject the measurements that follow.
     - Encoder sample: one HGO step (4.85) of its channel(s) with ``sigma`` = the model's
       ``q''`` (4.11) at the estimate, with the estimated attitude, the applied inputs and the
       platform; ``f_L`` of the estimate comes from the same model (4.12).
+
+    The model is a generated kernel (:mod:`~tethered_uav_ros.core.codegen`; :attr:`backend`
+    and :attr:`backend_reason` say which backend runs it).
+
+    Robustness: a sample with a missing or non-finite field is rejected and counted in
+    :attr:`rejected_samples` (nothing else changes); a step whose result would not be finite
+    (absurd rates, an overflowing platform state) is not applied; a channel or attitude whose
+    stored state is not finite (a poisoned state) restarts from its next sample, counted in
+    :attr:`restarts`. :meth:`estimate` raises :class:`~.base.EstimatorFailure` when no finite
+    estimate exists; the update methods never raise for any sample.
     """
 
-    def __init__(self, params: SystemParams, config: GeneralObserverConfig) -> None:
+    def __init__(self, params: SystemParams, config: GeneralObserverConfig, *,
+                 codegen: CodegenSettings | None = None) -> None:
         self.params, self.config = params, config
         cfg = config
         inf = math.inf
@@ -375,14 +481,19 @@ class GeneralObserver:
         self.hgo = ChainHighGainObserver(2, 3, cfg.alphas, first_eps, (False, True, False),
                                          lower, upper)
         self.attitude = ComplementaryAttitudeFilter(cfg.attitude)
-        self._field_w = np.array(cfg.magnetic_field_enu_t)
-        self._platform = PlatformState.static()
+        self._field_w = tuple(float(v) for v in cfg.magnetic_field_enu_t)
+        self._mass = params.vehicle.mass_kg
+        self._kernel = Kernel(observer_model_function(params.actuator.mode), codegen)
+        self._x = OBSERVER_MODEL_INPUTS.split(self._kernel.input)
+        self._x['model'][:] = model_constant_vector(params)
+        self._out = OBSERVER_MODEL_OUTPUTS.slices()
+        self._times = dict.fromkeys(('imu_s', 'link_length_s', 'gimbal_s', 'inputs_s',
+                                     'platform_s'))
+        self.set_platform(PlatformState.static())
         #: ``(t_s, f_R, taubar_W)`` of the recent ``set_inputs`` calls, oldest first: the one
         #: record of the inputs (``f_R'`` is not used by this observer's model).
         self._input_history: deque[tuple[float, float, float]] = deque(
             maxlen=_INPUT_HISTORY_LENGTH)
-        self._times = dict.fromkeys(('imu_s', 'link_length_s', 'gimbal_s', 'inputs_s',
-                                     'platform_s'))
         self._t_first_encoder: Optional[float] = None
         self._prediction_only = True
         self._sign = {'cable': 1, 'strut': -1}.get(params.link.link_type, 0)
@@ -390,7 +501,22 @@ class GeneralObserver:
         self._attitude_converged_once = False
         self._first_rejection_s: Optional[float] = None
         self.rejected_attitude_measurements = 0
+        #: Samples rejected for a missing or non-finite field, per sensor.
+        self.rejected_samples = {'imu': 0, 'link_length': 0, 'gimbal': 0}
+        #: Restarts of a poisoned channel or attitude, and steps not applied because their
+        #: result would not have been finite.
+        self.restarts = 0
         self._innovation = np.full(3, math.inf)
+
+    @property
+    def backend(self) -> str:
+        """Backend of the model kernel: ``'compiled'`` or ``'interpreted'``."""
+        return self._kernel.backend
+
+    @property
+    def backend_reason(self) -> str:
+        """Why :attr:`backend` is used."""
+        return self._kernel.backend_reason
 
     # --- inputs ------------------------------------------------------------------------
 
@@ -426,6 +552,8 @@ class GeneralObserver:
     def set_platform(self, platform_state: PlatformState, t_s: float | None = None) -> None:
         """The platform motion ``X_C`` used by the model and by ``d_W = R_C d``."""
         self._platform = platform_state
+        self._x['platform'][:] = platform_state.as_vector()
+        self._rotation_wc = tuple(platform_state.rotation_wc.reshape(-1).tolist())
         if t_s is not None:
             self._times['platform_s'] = float(t_s)
 
@@ -433,12 +561,28 @@ class GeneralObserver:
 
     def update_imu(self, meas: ImuSample) -> None:
         """Attitude step: gyro prediction, corrected by (4.80)-(4.83) when ``|f_L|`` allows."""
-        t_s = float(meas.t_s)
+        try:
+            t_s = float(meas.t_s)
+            accel, gyro = _vector3(meas.specific_force_flu), _vector3(meas.gyro_flu)
+            mag = _vector3(meas.mag_flu_tesla)
+        except _SAMPLE_ERRORS:
+            self.rejected_samples['imu'] += 1
+            return
+        if not all(map(math.isfinite, (t_s, *accel, *gyro, *mag))):
+            self.rejected_samples['imu'] += 1
+            return
+        attitude = self.attitude
+        if not attitude.finite():
+            self._restart_attitude(accel, mag)
+        gap = attitude.t_s is not None and t_s - attitude.t_s > self.config.attitude.max_gap_s
         measured = None
-        if self._times['inputs_s'] is not None and self.hgo.initialized(1):
-            measured = self._measured_attitude(t_s, meas)
-        if measured is not None and self._attitude_converged_once:
-            if rotation_angle(self.attitude.predict(t_s).T @ measured) \
+        if gap:
+            measured = triad9(accel, (0.0, 0.0, 1.0), mag, self._field_w,
+                              self.config.min_sin_link_field)
+        elif self._times['inputs_s'] is not None and self.hgo.initialized(1):
+            measured = self._measured_attitude(t_s, accel, mag)
+        if measured is not None and self._attitude_converged_once and not gap:
+            if angle_between9(attitude.predict_row_major(t_s), measured) \
                     > self.config.max_correction_rad:
                 if self._first_rejection_s is None:
                     self._first_rejection_s = t_s
@@ -450,64 +594,113 @@ class GeneralObserver:
             else:
                 self._first_rejection_s = None
         self._prediction_only = measured is None
-        if self.attitude.update(t_s, meas.gyro_flu, measured):
+        if attitude.update(t_s, gyro, measured):
             self._times['imu_s'] = t_s
-            if measured is not None:
+            if gap:
+                self._attitude_converged_once = False
+                self._attitude_residual = math.inf
+                self._first_rejection_s = None
+            elif measured is not None:
                 self._attitude_residual = self._filtered(self._attitude_residual,
-                                                         self.attitude.last_correction_rad)
+                                                         attitude.last_correction_rad)
                 if self._attitude_residual < self.config.converged_attitude_rad:
                     self._attitude_converged_once = True
+        elif attitude.t_s is not None and t_s > attitude.t_s:
+            # Later, finite, yet its step would not be finite: an absurd rate.
+            self.restarts += 1
 
-    def _measured_attitude(self, t_s: float, meas: ImuSample) -> Optional[np.ndarray]:
-        m = self.params.vehicle.mass_kg
-        force_flu = link_force_vector_flu(meas.specific_force_flu, self._inputs_at(t_s)[0], m)
-        if float(np.linalg.norm(force_flu)) < self.config.min_link_force_n:
+    def _restart_attitude(self, accel: tuple, mag: tuple) -> None:
+        """Replace a non-finite attitude state (module docstring of the class)."""
+        measured = triad9(accel, (0.0, 0.0, 1.0), mag, self._field_w,
+                          self.config.min_sin_link_field)
+        filter_config = self.config.attitude
+        self.attitude = ComplementaryAttitudeFilter(
+            filter_config, None if measured is None else np.array(measured).reshape(3, 3))
+        self._attitude_converged_once = False
+        self._attitude_residual = math.inf
+        self._first_rejection_s = None
+        self.restarts += 1
+
+    def _measured_attitude(self, t_s: float, accel: tuple, mag: tuple) -> Optional[tuple]:
+        m = self._mass
+        thrust = self._inputs_at(t_s)[0]
+        # f_R e3 - m w5 (4.80), link_force_vector_flu on floats.
+        force = (0.0 - m * accel[0], 0.0 - m * accel[1], thrust - m * accel[2])
+        if math.sqrt(force[0] ** 2 + force[1] ** 2 + force[2] ** 2) \
+                < self.config.min_link_force_n:
             return None
-        z = self.hgo.predict(t_s)
-        d_w = self._platform.rotation_wc @ link_direction(z[1, 0], z[2, 0])
+        phi = self.hgo.predict_channel(1, t_s)[0]
+        delta = self.hgo.predict_channel(2, t_s)[0]
+        cos_delta = math.cos(delta)
+        d_w = matvec9(self._rotation_wc, (cos_delta * math.cos(phi), -math.sin(delta),
+                                          cos_delta * math.sin(phi)))
         sign = self._sign
         if self.params.link.link_type == 'bar':
-            projected = float(d_w @ self.attitude.predict(t_s) @ force_flu)
-            sign = int(np.sign(projected)) or (self._sign or 1)
+            body = matvec9(self.attitude.predict_row_major(t_s), force)
+            projected = d_w[0] * body[0] + d_w[1] * body[1] + d_w[2] * body[2]
+            sign = (1 if projected > 0.0 else -1 if projected < 0.0 else 0) or (self._sign or 1)
             self._sign = sign
-        return triad(sign * force_flu, d_w, np.asarray(meas.mag_flu_tesla, dtype=float),
-                     self._field_w, self.config.min_sin_link_field)
+        return triad9((sign * force[0], sign * force[1], sign * force[2]), d_w, mag,
+                      self._field_w, self.config.min_sin_link_field)
 
     def update_link_length(self, meas: LinkLengthSample) -> None:
         """HGO step of the ``l`` channel (4.85)."""
-        if self._channel_step(0, float(meas.t_s), float(meas.length_m)):
-            self._times['link_length_s'] = float(meas.t_s)
+        try:
+            t_s, length = float(meas.t_s), float(meas.length_m)
+        except _SAMPLE_ERRORS:
+            self.rejected_samples['link_length'] += 1
+            return
+        if not (math.isfinite(t_s) and math.isfinite(length)):
+            self.rejected_samples['link_length'] += 1
+            return
+        if self._channel_step(0, t_s, length):
+            self._times['link_length_s'] = t_s
 
     def update_gimbal(self, meas: GimbalSample) -> None:
         """HGO step of the ``phi`` and ``delta`` channels (4.85)."""
-        t_s = float(meas.t_s)
+        try:
+            t_s = float(meas.t_s)
+            angles = (float(meas.elevation_rad), float(meas.azimuth_rad))
+        except _SAMPLE_ERRORS:
+            self.rejected_samples['gimbal'] += 1
+            return
+        if not all(map(math.isfinite, (t_s, *angles))):
+            self.rejected_samples['gimbal'] += 1
+            return
         # Both channels normally share their start time: one model evaluation serves both.
         cache: dict = {}
-        done = [self._channel_step(ch, t_s, float(y), cache)
-                for ch, y in ((1, meas.elevation_rad), (2, meas.azimuth_rad))]
+        done = [self._channel_step(ch, t_s, y, cache) for ch, y in zip((1, 2), angles)]
         if any(done):
             self._times['gimbal_s'] = t_s
 
     def _channel_step(self, channel: int, t_s: float, y: float,
                       cache: Optional[dict] = None) -> bool:
-        if not math.isfinite(y):
-            return False
         if self._t_first_encoder is None:
             self._t_first_encoder = t_s
         self._switch_gain(t_s)
-        if not self.hgo.initialized(channel):
-            self.hgo.initialize(channel, t_s, (y, 0.0), y)
+        hgo = self.hgo
+        if not hgo.initialized(channel):
+            hgo.initialize(channel, t_s, (y, 0.0), y)
             return True
-        t_start = self.hgo.t_s[channel]
+        if not hgo.finite(channel):
+            hgo.initialize(channel, t_s, (y, 0.0), y)
+            self.restarts += 1
+            return True
+        t_start = float(hgo.t_s[channel])
         if not t_s > t_start:
             return False
         cache = {} if cache is None else cache
         if t_start not in cache:
             cache[t_start] = self._sigma(t_start)
         sigma = cache[t_start]
-        innovation = self.hgo.step(channel, t_s, np.array([0.0, sigma[channel]]), y)
+        innovation = hgo.step(channel, t_s, (0.0, sigma[channel]), y)
         if innovation is None:
             return False
+        if not (hgo.finite(channel) and math.isfinite(innovation)):
+            # The model at an absurd platform or attitude state: restart from the sample.
+            hgo.initialize(channel, t_s, (y, 0.0), y)
+            self.restarts += 1
+            return True
         self._innovation[channel] = self._filtered(self._innovation[channel], abs(innovation))
         return True
 
@@ -525,16 +718,26 @@ class GeneralObserver:
 
     # --- the model ---------------------------------------------------------------------
 
-    def _model(self, t_s: float, z: np.ndarray) -> tuple[np.ndarray, float]:
-        """``(q'', f_L)`` of (4.11)-(4.12) at the estimate (zeros at a singularity)."""
-        state = TetherState(q=z[:, 0], q_dot=z[:, 1], rotation_wr=self.attitude.predict(t_s),
-                            omega_r=self.attitude.omega_flu_rad_s)
-        thrust_n, winch_force_n = self._inputs_at(t_s)
-        inputs = Inputs(thrust_n, np.zeros(3), winch_force_n)
-        try:
-            return forward_dynamics(state, inputs, self._platform, self.params)
-        except SingularityError:
-            return np.zeros(3), 0.0
+    def _model(self, t_s: float, z: list) -> tuple[list, float, list]:
+        """``(q'', f_L, R_R)`` of (4.11)-(4.12) at the estimate, attitude predicted to ``t_s``.
+
+        ``z`` holds each channel's ``[y, y']``; ``q'' = 0``, ``f_L = 0`` at a singularity of
+        (4.10).
+        """
+        x, attitude = self._x, self.attitude
+        x['q'][:] = (z[0][0], z[1][0], z[2][0])
+        x['q_dot'][:] = (z[0][1], z[1][1], z[2][1])
+        x['rotation'][:] = attitude.rotation_row_major
+        x['rate'][:] = attitude.omega_tuple
+        t_attitude = attitude.t_s
+        x['dt'][0] = t_s - t_attitude if t_attitude is not None and t_s > t_attitude else 0.0
+        x['thrust'][0], x['winch'][0] = self._inputs_at(t_s)
+        values = self._kernel().tolist()
+        out = self._out
+        rotation = values[out['rotation']]
+        if abs(z[0][0]) < MIN_LINK_LENGTH_M or abs(math.cos(z[2][0])) < MIN_COS_AZIMUTH:
+            return [0.0, 0.0, 0.0], 0.0, rotation
+        return values[out['q_ddot']], values[out['link_force'].start], rotation
 
     def _inputs_at(self, t_s: float) -> tuple[float, float]:
         """``(f_R, taubar_W)`` acting at ``t_s`` (``input_delay_s``); the oldest if none.
@@ -551,12 +754,14 @@ class GeneralObserver:
                 return thrust_n, winch_force_n
         return history[0][1], history[0][2]
 
-    def _sigma(self, t_s: float) -> np.ndarray:
-        z = self.hgo.predict(t_s)
-        for ch in range(3):
-            if not self.hgo.initialized(ch):
-                z[ch] = (self._default_length(), 0.0) if ch == 0 else (0.0, 0.0)
-        return self._model(t_s, z)[0]
+    def _predicted(self, t_s: float) -> list:
+        """Each channel's ``[y, y']`` at ``t_s`` (a default for the uninitialised ones)."""
+        hgo = self.hgo
+        return [hgo.predict_channel(ch, t_s) if hgo.initialized(ch) else
+                [self._default_length() if ch == 0 else 0.0, 0.0] for ch in range(3)]
+
+    def _sigma(self, t_s: float) -> list:
+        return self._model(t_s, self._predicted(t_s))[0]
 
     def _default_length(self) -> float:
         if self._fixed:
@@ -566,14 +771,19 @@ class GeneralObserver:
     # --- output ------------------------------------------------------------------------
 
     def estimate(self, t_s: float) -> Estimate:
-        """Predicted estimate at ``t_s``; ``f_L`` from the model at that estimate."""
-        z = self.hgo.predict(t_s)
-        for ch in range(3):
-            if not self.hgo.initialized(ch):
-                z[ch] = (self._default_length(), 0.0) if ch == 0 else (0.0, 0.0)
-        state = TetherState(q=z[:, 0], q_dot=z[:, 1], rotation_wr=self.attitude.predict(t_s),
-                            omega_r=self.attitude.omega_flu_rad_s)
-        link_force = self._model(t_s, z)[1]
+        """Predicted estimate at ``t_s``; ``f_L`` from the model at that estimate.
+
+        Raises:
+            EstimatorFailure: no finite estimate exists (class docstring).
+        """
+        t_s = float(t_s)
+        z = self._predicted(t_s)
+        _, link_force, rotation = self._model(t_s, z)
+        omega = self.attitude.omega_tuple
+        numbers = (t_s, link_force, *z[0], *z[1], *z[2], *rotation, *omega)
+        if not all(map(math.isfinite, numbers)):
+            raise EstimatorFailure('state_not_finite', 'the predicted state or the model\'s '
+                                   'link force is not finite')
         cfg = self.config
         # A fixed-length link has no winch encoder: its l channel may never be initialised
         # and is not part of the test (l is the known constant).
@@ -583,9 +793,16 @@ class GeneralObserver:
                      and self._attitude_residual < cfg.converged_attitude_rad
                      and bool(np.all(self._innovation[1:] < cfg.converged_innovation))
                      and (self._fixed or self._innovation[0] < cfg.converged_innovation))
+        try:
+            state = TetherState(q=(z[0][0], z[1][0], z[2][0]),
+                                q_dot=(z[0][1], z[1][1], z[2][1]),
+                                rotation_wr=np.array(rotation).reshape(3, 3),
+                                omega_r=np.array(omega))
+        except ValueError as exc:
+            raise EstimatorFailure('state_invalid', str(exc)) from exc
         health = EstimatorHealth(converged=converged, prediction_only=self._prediction_only,
                                  eta_sign=self._sign,
                                  sign_confirmed=self.params.link.link_type != 'bar',
                                  last_update=SensorTimes(**self._times))
-        return Estimate(t_s=float(t_s), state=state, link_force_n=link_force,
+        return Estimate(t_s=t_s, state=state, link_force_n=link_force,
                         gyro_bias_flu_rad_s=self.attitude.gyro_bias_flu_rad_s, health=health)
