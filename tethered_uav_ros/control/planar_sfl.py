@@ -216,7 +216,8 @@ class PlanarSflController:
         dt = _check_update('PlanarSflController', self._engaged, dt, reference)
         saved = (self._last_v2, self._last_thrust)
         try:
-            return self._law(state, reference, dt)
+            with np.errstate(over='ignore', invalid='ignore'):
+                return self._law(state, reference, dt)
         except _NUMERIC_FAILURES:
             self._last_v2, self._last_thrust = None, saved[1]
             return _numeric_hold(self.limits, saved[1])
@@ -370,7 +371,8 @@ class PlanarDflController:
         dt = _check_update('PlanarDflController', self._engaged, dt, reference)
         saved = (self._thrust, self._thrust_rate)
         try:
-            return self._law(state, reference, dt)
+            with np.errstate(over='ignore', invalid='ignore'):
+                return self._law(state, reference, dt)
         except _NUMERIC_FAILURES:
             self._thrust, self._thrust_rate, self._last_ubar = saved[0], 0.0, None
             return _numeric_hold(self.limits, saved[0])

@@ -52,7 +52,8 @@ from tethered_uav_ros.core.model import TetherState
 from tethered_uav_ros.core.params import SystemParams
 from tethered_uav_ros.core.platform import PlatformState
 from tethered_uav_ros.estimation.base import (
-    Estimate, EstimatorHealth, GimbalSample, ImuSample, LinkLengthSample, SensorTimes)
+    Estimate, EstimatorFailure, EstimatorHealth, GimbalSample, ImuSample, LinkLengthSample,
+    SensorTimes)
 from tethered_uav_ros.estimation.hgo import (
     MAX_PERIOD_OVER_EPS, ChainHighGainObserver, check_hurwitz)
 
@@ -153,6 +154,10 @@ class PlanarObserver:
         self._prediction_only = True
         self._times = dict.fromkeys(('imu_s', 'link_length_s', 'gimbal_s', 'inputs_s',
                                      'platform_s'))
+        #: IMU samples rejected for a missing or non-finite field.
+        self.rejected_samples = 0
+        #: Restarts after an observer's state stopped being finite.
+        self.restarts = 0
 
     # --- inputs ------------------------------------------------------------------------
 
@@ -236,11 +241,24 @@ class PlanarObserver:
     # --- measurements ------------------------------------------------------------------
 
     def update_imu(self, meas: ImuSample) -> None:
-        """One step of the active observers, the prediction errors and the selection."""
-        t_s = float(meas.t_s)
-        accel = np.asarray(meas.specific_force_flu, dtype=float)
+        """One step of the active observers, the prediction errors and the selection.
+
+        A sample with a missing or non-finite field is rejected and counted in
+        :attr:`rejected_samples`; an observer whose state is not finite afterwards (an
+        absurd sample) restarts from the next sample, counted in :attr:`restarts`.
+        """
+        try:
+            t_s = float(meas.t_s)
+            accel = np.asarray(meas.specific_force_flu, dtype=float).reshape(3)
+            gyro_y = float(np.asarray(meas.gyro_flu, dtype=float).reshape(3)[1])
+        except (TypeError, ValueError, AttributeError):
+            self.rejected_samples += 1
+            return
         a_x, a_z = float(accel[0]), float(accel[2])
-        self._u3 = float(np.asarray(meas.gyro_flu, dtype=float)[1])
+        if not all(math.isfinite(v) for v in (t_s, a_x, a_z, gyro_y)):
+            self.rejected_samples += 1
+            return
+        self._u3 = gyro_y
         vertical = self._u1 / self._mass - a_z
         magnitude = math.hypot(a_x, vertical)
         self._prediction_only = magnitude * self._mass < self.config.min_link_force_n
@@ -269,6 +287,14 @@ class PlanarObserver:
                                             else previous + weight * (error - previous))
         self._t_imu = t_s
         self._times['imu_s'] = t_s
+        if not all(math.isfinite(v) for sign in self.active
+                   for v in (*self.observers[sign].z[0].tolist(), self._eta[sign],
+                             self.prediction_errors[sign])):
+            # A finite but absurd sample overflowed an observer: restart both from the next.
+            self._t_imu = None
+            self.prediction_errors = {s: math.inf for s in SIGNS}
+            self.restarts += 1
+            return
         self._select(t_s)
 
     def _start(self, t_s: float, a_x: float, vertical: float, magnitude: float) -> None:
@@ -305,11 +331,22 @@ class PlanarObserver:
     # --- output ------------------------------------------------------------------------
 
     def estimate(self, t_s: float) -> Estimate:
-        """The selected observer's estimate predicted to ``t_s``; ``f_L = m eta``."""
+        """The selected observer's estimate predicted to ``t_s``; ``f_L = m eta``.
+
+        Raises:
+            EstimatorFailure: the state is not finite (a poisoned state).
+        """
         sign = self.selected
         z = self.observers[sign].predict(t_s)[0] if self._t_imu is not None else np.zeros(3)
         eta = self._eta[sign]
-        phi, phi_dot, theta = self.recover(z, eta)
+        try:
+            phi, phi_dot, theta = self.recover(z, eta)
+        except (ArithmeticError, ValueError) as exc:
+            raise EstimatorFailure('state_not_finite', f'planar recovery (4.101): {exc}') \
+                from exc
+        if not all(math.isfinite(v) for v in (t_s, phi, phi_dot, theta, eta, self._u3)):
+            raise EstimatorFailure('state_not_finite', 'the planar observer\'s state is not '
+                                   'finite')
         state = TetherState(q=(self.length_m, phi, 0.0), q_dot=(0.0, phi_dot, 0.0),
                             rotation_wr=rot_y(theta), omega_r=(0.0, self._u3, 0.0))
         errors = self.prediction_errors
