@@ -72,3 +72,25 @@ else
 fi
 
 log "ready: $PY"
+
+# The generated C code of the real-time kernels (tethered_uav_ros/core/codegen.py): compiled
+# into the user's cache once per change of the sources that define the kernels, so a first
+# flight does not wait for the compiler. Optional: without a C compiler the kernels run
+# interpreted (the controller and the estimator report which backend they use), so a
+# failure here is reported and the setup goes on.
+CODEGEN_STAMP="$VENV/.codegen.sha256"
+codegen_hash="$( (echo "$req_hash ${TETHERED_UAV_ROS_CODEGEN_CACHE:-} ${TETHERED_UAV_ROS_CC:-}"
+                  cat "$ROOT"/tethered_uav_ros/core/{codegen,symbolic,trajectories}.py \
+                      "$ROOT"/tethered_uav_ros/control/{extended_model,dfl}.py \
+                      "$ROOT"/tethered_uav_ros/estimation/hgo.py) | sha256sum | cut -d' ' -f1)"
+if [[ "${TETHERED_UAV_ROS_CODEGEN:-auto}" != off \
+      && ! ( -f "$CODEGEN_STAMP" && "$(cat "$CODEGEN_STAMP")" == "$codegen_hash" ) ]]; then
+    log "building the generated C code of the controllers and observers (once per change)"
+    if "$PY" -m tethered_uav_ros.core.codegen >"$VENV/codegen.log" 2>&1; then
+        echo "$codegen_hash" >"$CODEGEN_STAMP"
+        log "$(tail -n 1 "$VENV/codegen.log")"
+    else
+        log "warning: building the generated code failed (see $VENV/codegen.log); the" \
+            "kernels will be built at first use or run interpreted"
+    fi
+fi

@@ -114,6 +114,32 @@ class Command:
                 raise ValueError(f'Command.{name}=({low}, {high}): must have min <= max')
             object.__setattr__(self, name, (low, high))
 
+    @classmethod
+    def _from_checked(cls, thrust_n: float, thrust_rate_n_s: float, body_rates_flu: np.ndarray,
+                      torque_flu_nm: np.ndarray, winch_force_n: float | None,
+                      winch_force_rate_n_s: float | None, status: str,
+                      singularity_margin: float, thrust_accel_n_s2: float,
+                      winch_force_accel_n_s2: float | None, thrust_bounds_n: tuple,
+                      winch_force_bounds_n: tuple) -> 'Command':
+        """A command from values its builder has checked (a controller's hot path).
+
+        The caller guarantees what :meth:`__post_init__` would check: finite floats, float
+        arrays of shape (3,), a status of :data:`COMMAND_STATUSES`, ordered float bounds, the
+        winch fields all set or all ``None``. Nothing is checked here.
+        """
+        command = object.__new__(cls)
+        for name, value in (('thrust_n', thrust_n), ('thrust_rate_n_s', thrust_rate_n_s),
+                            ('body_rates_flu', body_rates_flu), ('torque_flu_nm', torque_flu_nm),
+                            ('winch_force_n', winch_force_n),
+                            ('winch_force_rate_n_s', winch_force_rate_n_s), ('status', status),
+                            ('singularity_margin', singularity_margin),
+                            ('thrust_accel_n_s2', thrust_accel_n_s2),
+                            ('winch_force_accel_n_s2', winch_force_accel_n_s2),
+                            ('thrust_bounds_n', thrust_bounds_n),
+                            ('winch_force_bounds_n', winch_force_bounds_n)):
+            object.__setattr__(command, name, value)
+        return command
+
     def thrust_at(self, elapsed_s: float) -> float:
         """``f_R`` [N] ``elapsed_s`` after the period start.
 

@@ -30,13 +30,15 @@ from tethered_uav_ros.core.frames import (E3, link_direction, rotation_from_thru
 from tethered_uav_ros.core.model import TetherState
 from tethered_uav_ros.core.params import SystemParams
 from tethered_uav_ros.core.platform import PLATFORM_VECTOR_SIZE, PlatformState
-from tethered_uav_ros.core.symbolic import MODEL_CONSTANT_SIZE, STATE_SIZE, ModelConstants
+from tethered_uav_ros.core.symbolic import (MODEL_CONSTANT_SIZE, STATE_SIZE, ModelConstants,
+                                            pack_platform_vector)
 
 if TYPE_CHECKING:
     from tethered_uav_ros.core.flatness import FlatOutputs
 
 _Q_INDEX = {'link_length': 0, 'elevation': 1, 'azimuth': 2}
-_NO_WINCH = {'winch_force_n': None, 'winch_force_rate_n_s': None}
+_UNBOUNDED = (-math.inf, math.inf)
+_JET_FIELDS = {'link_force': 'force', 'thrust_angle': 'thrust_angle', 'yaw': 'yaw'}
 
 
 @dataclass(frozen=True)
@@ -582,7 +584,7 @@ class DflController:
         packed_state[15:] = (*state.omega_r.tolist(), *self._compensator)
         if platform is not self._platform:
             # PlatformState is immutable: its vector is packed once per new state.
-            x['platform'][:] = platform.as_vector()
+            pack_platform_vector(platform, x['platform'])
             self._platform = platform
         x['dt'][0] = dt
         values = self._kernel().tolist()
@@ -600,19 +602,18 @@ class DflController:
         comp = self._compensator
         saturated = (values[index['thrust_saturated']] or values[index['rotation_saturated']]
                      or values[index['winch_saturated']])
-        winch = _NO_WINCH
-        if self._active:
-            winch = dict(winch_force_n=comp[2], winch_force_rate_n_s=values[index['winch_rate']],
-                         winch_force_accel_n_s2=values[index['winch_accel']],
-                         winch_force_bounds_n=self._winch_bounds)
         rates, torque = index['body_rates'], index['torque']
-        command = Command(thrust_n=comp[0], thrust_rate_n_s=values[index['thrust_rate']],
-                          body_rates_flu=np.array(values[rates:rates + 3]),
-                          torque_flu_nm=np.array(values[torque:torque + 3]),
-                          status='saturated' if saturated else 'tracking',
-                          singularity_margin=margin,
-                          thrust_accel_n_s2=values[index['thrust_accel']],
-                          thrust_bounds_n=self._thrust_bounds, **winch)
+        # Every value is finite (the kernel's flag), the limits validated: no re-checking.
+        if self._active:
+            winch = (comp[2], values[index['winch_rate']], values[index['winch_accel']],
+                     self._winch_bounds)
+        else:
+            winch = (None, None, None, _UNBOUNDED)
+        command = Command._from_checked(
+            comp[0], values[index['thrust_rate']], np.array(values[rates:rates + 3]),
+            np.array(values[torque:torque + 3]), winch[0], winch[1],
+            'saturated' if saturated else 'tracking', margin, values[index['thrust_accel']],
+            winch[2], self._thrust_bounds, winch[3])
         compensator = self._out['compensator']
         self._compensator = values[compensator.start:compensator.stop]
         return command
@@ -628,9 +629,7 @@ class DflController:
         if name in _Q_INDEX:
             jet = np.asarray(reference.q, dtype=float)[:, _Q_INDEX[name]]
         else:
-            jet = np.asarray({'link_force': reference.force,
-                              'thrust_angle': reference.thrust_angle,
-                              'yaw': reference.yaw}[name], dtype=float).reshape(-1)
+            jet = np.asarray(getattr(reference, _JET_FIELDS[name]), dtype=float).reshape(-1)
         if jet.size < degree + 1:
             raise ValueError(f'reference {name}: needs derivatives up to order {degree}, '
                              f'got {jet.size - 1}')

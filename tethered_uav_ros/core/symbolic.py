@@ -104,6 +104,16 @@ def unpack_platform(platform):
     return pieces
 
 
+def pack_platform_vector(platform, out: np.ndarray) -> None:
+    """Write ``platform.as_vector()`` (:data:`PLATFORM_VECTOR_LAYOUT`) into ``out``.
+
+    The numeric counterpart of :func:`unpack_platform` for the inputs of generated kernels:
+    one concatenation into the kernel's buffer, no temporary vector.
+    """
+    np.concatenate([platform.rotation_wc.T.reshape(-1) if size == 9 else getattr(platform, name)
+                    for name, size in PLATFORM_VECTOR_LAYOUT], out=out)
+
+
 def platform_vector_derivative(platform):
     """Time derivative of the platform vector (the known input chain ``X_C``).
 

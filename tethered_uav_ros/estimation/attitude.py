@@ -53,6 +53,9 @@ def exp9(x: float, y: float, z: float) -> tuple:
     """
     squared = x * x + y * y + z * z
     angle = math.sqrt(squared)
+    if not angle < math.inf:
+        # An overflowing rotation vector has no rotation; NaN tells the caller.
+        return (math.nan,) * 9
     if angle < 1e-8:
         s, c = 1.0, 0.5
     else:
@@ -310,17 +313,18 @@ class ComplementaryAttitudeFilter:
             self.last_correction_rad = math.nan
             self._t_s, self._gyro = t_s, gyro
             return True
-        rate = tuple(0.5 * (a + b) for a, b in zip(gyro, self._gyro))
-        correction = (0.0, 0.0, 0.0)
-        rotation, bias = self._rotation, self._bias
+        (g0, g1, g2), (p0, p1, p2) = gyro, self._gyro
+        r0, r1, r2 = 0.5 * (g0 + p0), 0.5 * (g1 + p1), 0.5 * (g2 + p2)
+        c0 = c1 = c2 = 0.0
+        rotation, (b0, b1, b2) = self._rotation, self._bias
         last_correction = self.last_correction_rad
         if measured is not None:
             # The measurement belongs to t_s: compare it with the attitude propagated to t_s,
             # not with the previous sample's (that one-sample lag cost ~1e-3 rad while
             # rotating).
-            predicted = matmul9(rotation, exp9(*(dt * (r - b) for r, b in zip(rate, bias))))
+            predicted = matmul9(rotation, exp9(dt * (r0 - b0), dt * (r1 - b1), dt * (r2 - b2)))
             error = transpose_matmul9(predicted, measured)
-            correction = (0.5 * (error[7] - error[5]), 0.5 * (error[2] - error[6]),
+            c0, c1, c2 = (0.5 * (error[7] - error[5]), 0.5 * (error[2] - error[6]),
                           0.5 * (error[3] - error[1]))
             last_correction = math.acos(max(-1.0, min(1.0, 0.5 * (
                 error[0] + error[4] + error[8] - 1.0))))
@@ -330,14 +334,17 @@ class ComplementaryAttitudeFilter:
         h = dt / steps
         kp, ki, bound = config.kp_1_s, config.ki_1_s2, config.max_gyro_bias_rad_s
         for _ in range(steps):
-            rotation = matmul9(rotation, exp9(*(h * (r - b + kp * c)
-                                                for r, b, c in zip(rate, bias, correction))))
-            bias = tuple(min(bound, max(-bound, b - h * ki * c))
-                         for b, c in zip(bias, correction))
+            rotation = matmul9(rotation, exp9(h * (r0 - b0 + kp * c0), h * (r1 - b1 + kp * c1),
+                                              h * (r2 - b2 + kp * c2)))
+            b0 = min(bound, max(-bound, b0 - h * ki * c0))
+            b1 = min(bound, max(-bound, b1 - h * ki * c1))
+            b2 = min(bound, max(-bound, b2 - h * ki * c2))
+        bias = (b0, b1, b2)
         # One Newton step of the polar decomposition removes the rounding drift cheaply.
-        gram = transpose_matmul9(rotation, rotation)
-        rotation = matmul9(rotation, tuple((1.5 if i % 4 == 0 else 0.0) - 0.5 * g
-                                           for i, g in enumerate(gram)))
+        m0, m1, m2, m3, m4, m5, m6, m7, m8 = transpose_matmul9(rotation, rotation)
+        rotation = matmul9(rotation, (1.5 - 0.5 * m0, -0.5 * m1, -0.5 * m2,
+                                      -0.5 * m3, 1.5 - 0.5 * m4, -0.5 * m5,
+                                      -0.5 * m6, -0.5 * m7, 1.5 - 0.5 * m8))
         if not (_finite(rotation) and _finite(bias)):
             return False
         self._rotation, self._bias = rotation, bias

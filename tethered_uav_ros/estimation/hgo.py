@@ -41,11 +41,13 @@ import numpy as np
 from scipy.linalg import expm
 
 from tethered_uav_ros.core.codegen import CodegenSettings, Kernel, VectorLayout
+from tethered_uav_ros.core.frames import is_rotation
 from tethered_uav_ros.core.model import MIN_COS_AZIMUTH, MIN_LINK_LENGTH_M, TetherState
 from tethered_uav_ros.core.params import SystemParams
 from tethered_uav_ros.core.platform import PLATFORM_VECTOR_SIZE, PlatformState
 from tethered_uav_ros.core.symbolic import (MODEL_CONSTANT_SIZE, ModelConstants, hat,
-                                            link_dynamics, model_constant_vector)
+                                            link_dynamics, model_constant_vector,
+                                            pack_platform_vector)
 from tethered_uav_ros.estimation.attitude import (
     AttitudeFilterConfig, ComplementaryAttitudeFilter, angle_between9, matvec9, triad9)
 from tethered_uav_ros.estimation.base import (
@@ -85,6 +87,11 @@ def _taylor(z: list, forcing: list, dt: float) -> list:
     dt^(k+1)/(k+1)! f_{i+k}``.
     """
     order = len(z)
+    if order == 2:
+        # The general observer's chains, written out (they run several times per sample).
+        half = 0.5 * dt * dt
+        return [z[0] + dt * z[1] + dt * forcing[0] + half * forcing[1],
+                z[1] + dt * forcing[1]]
     powers = [1.0]
     for k in range(1, order + 1):
         powers.append(powers[-1] * dt / k)
@@ -103,6 +110,9 @@ def _wrap(angle: float) -> float:
 
 #: Resolution of the sample periods the discretisations are cached for [s].
 DT_QUANTUM_S = 1e-4
+#: A channel gap longer than this many ``eps`` restarts the channel (``ChainHighGainObserver.
+#: step``): the error of the exact discretisation has decayed by ``~100 exp(-100) < 1e-40``.
+FORGET_AFTER_EPS = 100.0
 
 
 class ChainHighGainObserver:
@@ -142,6 +152,8 @@ class ChainHighGainObserver:
                         zip(self.lower.tolist(), self.upper.tolist())]
         self.z = np.zeros((n_channels, order))
         self.t_s = np.full(n_channels, math.nan)
+        #: Incremented by every change of a channel's state (a key for cached predictions).
+        self.version = 0
         self._y_prev: list = [None] * n_channels
         self._forcing = [[0.0] * order for _ in range(n_channels)]
         self._cache: dict = {}
@@ -179,16 +191,17 @@ class ChainHighGainObserver:
         self.t_s[channel] = float(t_s)
         self._y_prev[channel] = measurement
         self._forcing[channel] = [0.0] * self.order
+        self.version += 1
 
-    def _coefficients(self, dt: float) -> tuple:
-        """``(phi, g0, g0 H, g1 H / dt)`` as nested float lists (module docstring)."""
+    def _coefficients(self, dt: float) -> list:
+        """``[Phi, G0 (r*r each, row-major), G0 H, G1 H / dt (r each)]`` as one float list."""
         # Exact for any dt, without a matrix exponential per sample (which took half a core
         # in the node: real stamps jitter, so the periods differ at every sample):
         # exp(M dt) = exp(M k h) exp(M d) with h = DT_QUANTUM_S, k = round(dt / h) and
         # |d| <= h / 2. exp(M k h) is the k-th power of the one-quantum exponential (computed
         # once per gain, cached per k); exp(M d) is its third-order Taylor series: with
-        # |M| ~ alpha_2 / eps^2 <= 1e4 1/s^2 the neglected term is below 1e-8. Only the first
-        # r rows are needed: they are cached per k as the rows of exp(M k h) M^j / j!, j <= 3.
+        # |M| ~ alpha_2 / eps^2 <= 1e4 1/s^2 the neglected term is below 1e-8. Every wanted
+        # entry is then a cubic in d, whose coefficients are cached per k.
         r = self.order
         if self._quantum_exponential is None:
             f = np.diag(np.ones(r - 1), 1)
@@ -202,28 +215,30 @@ class ChainHighGainObserver:
             self._powers = [np.eye(3 * r), block, block @ block / 2.0,
                             block @ block @ block / 6.0]
         key = max(1, round(dt / DT_QUANTUM_S))
-        rows = self._cache.get(key)
-        if rows is None:
+        cubic = self._cache.get(key)
+        if cubic is None:
             top = np.linalg.matrix_power(self._quantum_exponential, key)[:r]
-            rows = [(top @ power).reshape(-1).tolist() for power in self._powers]
+            cubic = []
+            for power in self._powers:
+                e = top @ power
+                g0, g1 = e[:, r:2 * r], e[:, 2 * r:]
+                cubic.append(np.concatenate((e[:, :r].reshape(-1), g0.reshape(-1),
+                                             g0 @ self.gain, g1 @ self.gain)).tolist())
             if len(self._cache) > 1024:
                 self._cache.clear()
-            self._cache[key] = rows
+            self._cache[key] = cubic
         d = dt - key * DT_QUANTUM_S
-        e = [a0 + d * (a1 + d * (a2 + d * a3)) for a0, a1, a2, a3 in zip(*rows)]
-        width = 3 * r
-        phi = [e[i * width:i * width + r] for i in range(r)]
-        g0 = [e[i * width + r:i * width + 2 * r] for i in range(r)]
-        g1 = [e[i * width + 2 * r:(i + 1) * width] for i in range(r)]
-        gain = self._gain_list
-        g0h = [sum(a * b for a, b in zip(row, gain)) for row in g0]
-        g1h = [sum(a * b for a, b in zip(row, gain)) / dt for row in g1]
-        return phi, g0, g0h, g1h
+        values = [a0 + d * (a1 + d * (a2 + d * a3)) for a0, a1, a2, a3 in zip(*cubic)]
+        for i in range(2 * r * r + r, 2 * r * r + 2 * r):
+            values[i] /= dt
+        return values
 
     def _matrices(self, dt: float) -> tuple:
         """``(Phi, G0, G0 H, G1 H / dt)`` of the module docstring as numpy arrays."""
-        phi, g0, g0h, g1h = self._coefficients(dt)
-        return np.array(phi), np.array(g0), np.array(g0h), np.array(g1h)
+        r = self.order
+        values = np.array(self._coefficients(dt))
+        return (values[:r * r].reshape(r, r), values[r * r:2 * r * r].reshape(r, r),
+                values[2 * r * r:2 * r * r + r], values[2 * r * r + r:])
 
     def _saturate(self, channel: int, z: list) -> list:
         z = [min(max(value, low), high) for value, (low, high) in zip(z, self._bounds[channel])]
@@ -250,11 +265,19 @@ class ChainHighGainObserver:
         With a ``measurement`` the corrected update (4.85) is used, without one the
         prediction (4.106). Returns the innovation ``w - C zhat`` of the predicted estimate
         (``None`` without a measurement, or if ``t_s`` is not after the channel's time, in
-        which case nothing changes).
+        which case nothing changes). Returns ``nan`` (and changes nothing) when the result
+        would not be finite. After a gap longer than :data:`FORGET_AFTER_EPS` ``eps`` the
+        channel restarts from the measurement at zero rate (what the exact discretisation
+        tends to; computing it would overflow for a large stamp jump), also returning
+        ``nan``.
         """
         dt = float(t_s) - float(self.t_s[channel])
         if not dt > _TIME_TOLERANCE_S:
             return None
+        if dt > FORGET_AFTER_EPS * self.eps_s and measurement is not None:
+            self.initialize(channel, t_s, [float(measurement)] + [0.0] * (self.order - 1),
+                            measurement)
+            return math.nan
         forcing = [float(f) for f in forcing]
         z = self.z[channel].tolist()
         innovation = None
@@ -270,15 +293,30 @@ class ChainHighGainObserver:
                 y0 = y1 if y0 is None else y1 - _wrap(measurement - y0)
             elif y0 is None:
                 y0 = y1
-            phi, g0, g0h, g1h = self._coefficients(dt)
+            c = self._coefficients(dt)
             slope = y1 - y0
-            z_new = [sum(a * b for a, b in zip(phi[i], z))
-                     + sum(a * b for a, b in zip(g0[i], forcing))
-                     + g0h[i] * y0 + g1h[i] * slope for i in range(self.order)]
+            r = self.order
+            if r == 2:
+                # Phi z + G0 u + G0 H y0 + G1 H (y1 - y0) of the module docstring, written out.
+                z0, z1, f0, f1 = z[0], z[1], forcing[0], forcing[1]
+                z_new = [c[0] * z0 + c[1] * z1 + c[4] * f0 + c[5] * f1 + c[8] * y0
+                         + c[10] * slope,
+                         c[2] * z0 + c[3] * z1 + c[6] * f0 + c[7] * f1 + c[9] * y0
+                         + c[11] * slope]
+            else:
+                g0, g0h, g1h = r * r, 2 * r * r, 2 * r * r + r
+                z_new = [sum(c[i * r + j] * z[j] + c[g0 + i * r + j] * forcing[j]
+                             for j in range(r)) + c[g0h + i] * y0 + c[g1h + i] * slope
+                         for i in range(r)]
+        z_new = self._saturate(channel, z_new)
+        if not all(map(math.isfinite, z_new)) or (innovation is not None
+                                                  and not math.isfinite(innovation)):
+            return math.nan
         self._y_prev[channel] = None if measurement is None else float(measurement)
-        self.z[channel] = self._saturate(channel, z_new)
+        self.z[channel] = z_new
         self.t_s[channel] = float(t_s)
         self._forcing[channel] = forcing
+        self.version += 1
         return innovation
 
 
@@ -398,6 +436,7 @@ OBSERVER_MODEL_INPUTS = VectorLayout((
     ('q', 3), ('q_dot', 3), ('rotation', 9), ('rate', 3), ('dt', 1), ('thrust', 1),
     ('winch', 1), ('platform', PLATFORM_VECTOR_SIZE), ('model', MODEL_CONSTANT_SIZE)))
 OBSERVER_MODEL_OUTPUTS = VectorLayout((('q_ddot', 3), ('link_force', 1), ('rotation', 9)))
+_STATE_INPUTS = OBSERVER_MODEL_INPUTS.slices()['winch'].stop
 
 
 @functools.lru_cache(maxsize=None)
@@ -431,8 +470,10 @@ def prebuild_kernels(settings: CodegenSettings | None = None) -> list:
 
 def _vector3(value) -> tuple:
     """Three floats of a sample field, or ``ValueError`` / ``TypeError``."""
-    x, y, z = np.asarray(value, dtype=float).reshape(3).tolist()
-    return x, y, z
+    if not (isinstance(value, np.ndarray) and value.shape == (3,)):
+        value = np.asarray(value, dtype=float).reshape(3)
+    x, y, z = value.tolist()
+    return float(x), float(y), float(z)
 
 
 _SAMPLE_ERRORS = (TypeError, ValueError, AttributeError)
@@ -507,6 +548,8 @@ class GeneralObserver:
         #: result would not have been finite.
         self.restarts = 0
         self._innovation = np.full(3, math.inf)
+        #: ``(t_s, hgo.version, z)`` of the last IMU sample's channel prediction.
+        self._sample_prediction: Optional[tuple] = None
 
     @property
     def backend(self) -> str:
@@ -552,7 +595,7 @@ class GeneralObserver:
     def set_platform(self, platform_state: PlatformState, t_s: float | None = None) -> None:
         """The platform motion ``X_C`` used by the model and by ``d_W = R_C d``."""
         self._platform = platform_state
-        self._x['platform'][:] = platform_state.as_vector()
+        pack_platform_vector(platform_state, self._x['platform'])
         self._rotation_wc = tuple(platform_state.rotation_wc.reshape(-1).tolist())
         if t_s is not None:
             self._times['platform_s'] = float(t_s)
@@ -629,8 +672,10 @@ class GeneralObserver:
         if math.sqrt(force[0] ** 2 + force[1] ** 2 + force[2] ** 2) \
                 < self.config.min_link_force_n:
             return None
-        phi = self.hgo.predict_channel(1, t_s)[0]
-        delta = self.hgo.predict_channel(2, t_s)[0]
+        # The estimate published for this sample predicts the same channels to the same time.
+        z = self._predicted(t_s)
+        self._sample_prediction = (t_s, self.hgo.version, z)
+        phi, delta = z[1][0], z[2][0]
         cos_delta = math.cos(delta)
         d_w = matvec9(self._rotation_wc, (cos_delta * math.cos(phi), -math.sin(delta),
                                           cos_delta * math.sin(phi)))
@@ -682,11 +727,12 @@ class GeneralObserver:
         if not hgo.initialized(channel):
             hgo.initialize(channel, t_s, (y, 0.0), y)
             return True
-        if not hgo.finite(channel):
+        t_start = float(hgo.t_s[channel])
+        if t_start == math.inf:
+            # A poisoned time would make every later sample look old.
             hgo.initialize(channel, t_s, (y, 0.0), y)
             self.restarts += 1
             return True
-        t_start = float(hgo.t_s[channel])
         if not t_s > t_start:
             return False
         cache = {} if cache is None else cache
@@ -696,8 +742,9 @@ class GeneralObserver:
         innovation = hgo.step(channel, t_s, (0.0, sigma[channel]), y)
         if innovation is None:
             return False
-        if not (hgo.finite(channel) and math.isfinite(innovation)):
-            # The model at an absurd platform or attitude state: restart from the sample.
+        if not math.isfinite(innovation):
+            # A poisoned state, the model at an absurd platform or attitude state, or a long
+            # gap: restart from the sample.
             hgo.initialize(channel, t_s, (y, 0.0), y)
             self.restarts += 1
             return True
@@ -724,14 +771,13 @@ class GeneralObserver:
         ``z`` holds each channel's ``[y, y']``; ``q'' = 0``, ``f_L = 0`` at a singularity of
         (4.10).
         """
-        x, attitude = self._x, self.attitude
-        x['q'][:] = (z[0][0], z[1][0], z[2][0])
-        x['q_dot'][:] = (z[0][1], z[1][1], z[2][1])
-        x['rotation'][:] = attitude.rotation_row_major
-        x['rate'][:] = attitude.omega_tuple
+        attitude = self.attitude
         t_attitude = attitude.t_s
-        x['dt'][0] = t_s - t_attitude if t_attitude is not None and t_s > t_attitude else 0.0
-        x['thrust'][0], x['winch'][0] = self._inputs_at(t_s)
+        dt = t_s - t_attitude if t_attitude is not None and t_s > t_attitude else 0.0
+        # q, q', R_R, omega, dt, f_R, taubar_W are the first entries of the layout: one copy.
+        self._kernel.input[:_STATE_INPUTS] = (
+            z[0][0], z[1][0], z[2][0], z[0][1], z[1][1], z[2][1], *attitude.rotation_row_major,
+            *attitude.omega_tuple, dt, *self._inputs_at(t_s))
         values = self._kernel().tolist()
         out = self._out
         rotation = values[out['rotation']]
@@ -777,7 +823,11 @@ class GeneralObserver:
             EstimatorFailure: no finite estimate exists (class docstring).
         """
         t_s = float(t_s)
-        z = self._predicted(t_s)
+        memo = self._sample_prediction
+        if memo is not None and memo[0] == t_s and memo[1] == self.hgo.version:
+            z = memo[2]
+        else:
+            z = self._predicted(t_s)
         _, link_force, rotation = self._model(t_s, z)
         omega = self.attitude.omega_tuple
         numbers = (t_s, link_force, *z[0], *z[1], *z[2], *rotation, *omega)
@@ -793,13 +843,18 @@ class GeneralObserver:
                      and self._attitude_residual < cfg.converged_attitude_rad
                      and bool(np.all(self._innovation[1:] < cfg.converged_innovation))
                      and (self._fixed or self._innovation[0] < cfg.converged_innovation))
-        try:
-            state = TetherState(q=(z[0][0], z[1][0], z[2][0]),
-                                q_dot=(z[0][1], z[1][1], z[2][1]),
-                                rotation_wr=np.array(rotation).reshape(3, 3),
-                                omega_r=np.array(omega))
-        except ValueError as exc:
-            raise EstimatorFailure('state_invalid', str(exc)) from exc
+        rotation_wr = np.array(rotation).reshape(3, 3)
+        if not is_rotation(rotation_wr):
+            raise EstimatorFailure('state_invalid', f'the attitude {rotation_wr.tolist()} is '
+                                   'not a rotation')
+        # Checked as TetherState's constructor would (finite numbers, a rotation within
+        # is_rotation's tolerance): built without its per-field numpy checks, which cost more
+        # than the rest of the estimate.
+        state = object.__new__(TetherState)
+        for name, value in (('q', np.array((z[0][0], z[1][0], z[2][0]))),
+                            ('q_dot', np.array((z[0][1], z[1][1], z[2][1]))),
+                            ('rotation_wr', rotation_wr), ('omega_r', np.array(omega))):
+            object.__setattr__(state, name, value)
         health = EstimatorHealth(converged=converged, prediction_only=self._prediction_only,
                                  eta_sign=self._sign,
                                  sign_confirmed=self.params.link.link_type != 'bar',
