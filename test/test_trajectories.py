@@ -433,3 +433,30 @@ def test_constructors_reject_invalid_input(build, match):
 def test_evaluation_rejects_invalid_arguments(call, match):
     with pytest.raises(ValueError, match=match):
         call(RestToRest(("yaw",), 0.0, 1.0, [0.0], [1.0]))
+
+
+@pytest.mark.parametrize("name", ["waypoint_spline", "setpoint_schedule", "stacked",
+                                  "selected"])
+def test_one_time_jets_equal_the_vectorised_ones_bit_for_bit(name):
+    # evaluate() runs the generated Horner kernel, evaluate_many() numpy's: the same IEEE
+    # operations in the same order, so the same numbers.
+    trajectory, breaks = CASES[name]
+    lo, hi = _window(trajectory, breaks)
+    ts = np.concatenate([np.random.default_rng(8).uniform(lo, hi, 200), breaks])
+    many = trajectory.evaluate_many(ts)
+    np.testing.assert_array_equal(np.array([trajectory.evaluate(float(t)) for t in ts]), many)
+
+
+def test_spline_pieces_equal_the_b_spline():
+    """The spline is evaluated as polynomial pieces (Taylor coefficients at the waypoints);
+    scipy's B-spline of the same interpolation problem agrees to rounding: 1e-12 of each
+    row's scale (measured 1.3e-13)."""
+    times = np.array([0.0, 1.0, 2.5, 3.0, 5.0])
+    values = np.array([[2.0, 0.0], [2.5, 0.2], [2.2, -0.3], [3.0, -0.1], [2.8, 0.0]])
+    spline = WaypointSpline(("link_length", "azimuth"), times, values)
+    rest = [(k, np.zeros(2)) for k in range(1, MAX_ORDER + 1)]
+    reference = make_interp_spline(times, values, k=9, bc_type=(rest, rest))
+    ts = np.random.default_rng(9).uniform(0.0, 5.0, 500)
+    expected = np.stack([reference(ts, nu=k) for k in range(MAX_ORDER + 1)], axis=1)
+    scales = _row_scales(spline, list(times))
+    _assert_within(spline.evaluate_many(ts) - expected, 1e-12 * scales)

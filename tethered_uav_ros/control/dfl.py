@@ -373,8 +373,23 @@ class DflController:
     called again: it holds the last good thrust and winch force (their rates and
     accelerations zero) and levels the vehicle at its current yaw, with body rates
     ``omega_cmd = k_att e_R`` (``e_R`` of (4.39) towards the level attitude, clamped) and
-    torque ``J k_rate (omega_cmd - omega_R) + omega_R x J omega_R`` (clamped). Every
-    returned number is finite.
+    torque ``J k_rate (omega_cmd - omega_R) + omega_R x J omega_R`` (clamped; a component
+    that overflows, e.g. from body rates of 1e200 rad/s, is 0). Every returned number is
+    finite and no state makes :meth:`update` raise. ``cond(E)`` is the ratio of the extreme
+    singular values (one-sided Jacobi, :func:`singular_values`); :attr:`condition_number`
+    keeps the last one.
+
+    Evaluation: the whole step above is one generated function (:func:`dfl_law`) run by a
+    :class:`~tethered_uav_ros.core.codegen.Kernel` on preallocated buffers; :attr:`backend`
+    is ``'compiled'`` (C code built once into the cache) or ``'interpreted'`` (CasADi's
+    virtual machine, when no compiler is available, ``codegen`` disables it, or the build
+    fails), :attr:`backend_reason` says why. The numbers a user may tune are inputs of that
+    function, not constants of the code: assigning :attr:`gains`, :attr:`limits` or
+    :attr:`virtual_input_offset` (a term added to ``v`` of (4.56), zero by default) takes
+    effect at the next step without new code; the model parameters are inputs too (one
+    library per output set and rotation model serves every vehicle). :meth:`update` takes
+    the reference as :class:`~tethered_uav_ros.core.flatness.FlatOutputs`,
+    :meth:`update_from_trajectory` reads the jets of a trajectory object directly.
     """
 
     def __init__(self, params: SystemParams, output: str = 'a', gains: PoleGains | None = None,

@@ -614,9 +614,9 @@ class GeneralObserver:
         if not all(map(math.isfinite, (t_s, *accel, *gyro, *mag))):
             self.rejected_samples['imu'] += 1
             return
-        attitude = self.attitude
-        if not attitude.finite():
+        if not self.attitude.finite():
             self._restart_attitude(accel, mag)
+        attitude = self.attitude
         gap = attitude.t_s is not None and t_s - attitude.t_s > self.config.attitude.max_gap_s
         measured = None
         if gap:
