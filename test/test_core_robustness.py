@@ -132,7 +132,7 @@ def test_poisoned_observer_reports_a_defined_failure_and_recovers():
     params, observer = _observer()
     t = _hover(params, observer, 0.004, 20)
     observer.estimate(t)
-    observer.hgo.z[1, 0] = math.nan
+    observer.hgo._z[1][0] = math.nan
     with pytest.raises(EstimatorFailure) as failure:
         observer.estimate(t)
     assert failure.value.cause == 'state_not_finite' and isinstance(failure.value, ValueError)
@@ -192,7 +192,7 @@ def test_planar_observer_rejects_non_finite_samples():
                                         gyro_flu=np.zeros(3), mag_flu_tesla=FIELD_W))
     assert observer.rejected_samples == 1
     assert np.isfinite(observer.estimate(0.08).state.q).all()
-    observer.observers[observer.selected].z[0, 1] = math.nan
+    observer.observers[observer.selected]._z[0][1] = math.nan
     with pytest.raises(EstimatorFailure):
         observer.estimate(0.08)
 

@@ -121,7 +121,7 @@ class ChainHighGainObserver:
     Channels are updated separately at their own sample times (asynchronous sensors); each
     keeps its time, its last measurement (for the first-order hold) and its last forcing
     ``u = B sigma + lambda`` (for :meth:`predict`). The per-sample arithmetic runs on floats
-    (the chains are 2 or 3 long); :attr:`z` is the ``(n, r)`` array of the estimates.
+    (the chains are 2 or 3 long); :attr:`z` and :attr:`t_s` are array copies of the state.
 
     Args:
         order: ``r`` >= 1.
@@ -150,8 +150,8 @@ class ChainHighGainObserver:
             raise ValueError('ChainHighGainObserver: every lower bound must be < its upper')
         self._bounds = [list(zip(low, high)) for low, high in
                         zip(self.lower.tolist(), self.upper.tolist())]
-        self.z = np.zeros((n_channels, order))
-        self.t_s = np.full(n_channels, math.nan)
+        self._z = [[0.0] * order for _ in range(n_channels)]
+        self._t = [math.nan] * n_channels
         #: Incremented by every change of a channel's state (a key for cached predictions).
         self.version = 0
         self._y_prev: list = [None] * n_channels
@@ -174,21 +174,34 @@ class ChainHighGainObserver:
             self._cache.clear()
             self._quantum_exponential = None
 
+    @property
+    def z(self) -> np.ndarray:
+        """The ``(n, r)`` estimates (a copy)."""
+        return np.array(self._z)
+
+    @property
+    def t_s(self) -> np.ndarray:
+        """Each channel's time [s] (``nan`` before :meth:`initialize`; a copy)."""
+        return np.array(self._t)
+
+    def time(self, channel: int) -> float:
+        """``channel``'s time [s] (``nan`` before :meth:`initialize`)."""
+        return self._t[channel]
+
     def initialized(self, channel: int) -> bool:
         """Whether ``channel`` has a state (by :meth:`initialize`)."""
-        return not math.isnan(self.t_s[channel])
+        return not math.isnan(self._t[channel])
 
     def finite(self, channel: int) -> bool:
         """Whether ``channel``'s state, time and last forcing are finite numbers."""
-        return (math.isfinite(self.t_s[channel])
-                and all(map(math.isfinite, self.z[channel].tolist()))
+        return (math.isfinite(self._t[channel]) and all(map(math.isfinite, self._z[channel]))
                 and all(map(math.isfinite, self._forcing[channel])))
 
     def initialize(self, channel: int, t_s: float, values: Sequence[float],
                    measurement: Optional[float] = None) -> None:
         """Set ``channel``'s state at ``t_s``; ``measurement`` starts the first-order hold."""
-        self.z[channel] = self._saturate(channel, [float(v) for v in values])
-        self.t_s[channel] = float(t_s)
+        self._z[channel] = self._saturate(channel, [float(v) for v in values])
+        self._t[channel] = float(t_s)
         self._y_prev[channel] = measurement
         self._forcing[channel] = [0.0] * self.order
         self.version += 1
@@ -241,17 +254,22 @@ class ChainHighGainObserver:
                 values[2 * r * r:2 * r * r + r], values[2 * r * r + r:])
 
     def _saturate(self, channel: int, z: list) -> list:
-        z = [min(max(value, low), high) for value, (low, high) in zip(z, self._bounds[channel])]
+        bounds = self._bounds[channel]
+        if self.order == 2:
+            (low0, high0), (low1, high1) = bounds
+            z = [min(max(z[0], low0), high0), min(max(z[1], low1), high1)]
+        else:
+            z = [min(max(value, low), high) for value, (low, high) in zip(z, bounds)]
         if self.angular[channel]:
             z[0] = _wrap(z[0])
         return z
 
     def predict_channel(self, channel: int, t_s: float) -> list:
         """``channel``'s estimate at ``t_s`` (floats) by the exact open-loop step."""
-        z = self.z[channel].tolist()
-        dt = t_s - float(self.t_s[channel])
+        z = self._z[channel]
+        dt = t_s - self._t[channel]
         if not dt > 0.0:
-            return z
+            return list(z)
         return self._saturate(channel, _taylor(z, self._forcing[channel], dt))
 
     def predict(self, t_s: float) -> np.ndarray:
@@ -271,7 +289,7 @@ class ChainHighGainObserver:
         tends to; computing it would overflow for a large stamp jump), also returning
         ``nan``.
         """
-        dt = float(t_s) - float(self.t_s[channel])
+        dt = float(t_s) - self._t[channel]
         if not dt > _TIME_TOLERANCE_S:
             return None
         if dt > FORGET_AFTER_EPS * self.eps_s and measurement is not None:
@@ -279,7 +297,7 @@ class ChainHighGainObserver:
                             measurement)
             return math.nan
         forcing = [float(f) for f in forcing]
-        z = self.z[channel].tolist()
+        z = self._z[channel]
         innovation = None
         if measurement is None:
             z_new = _taylor(z, forcing, dt)
@@ -313,8 +331,8 @@ class ChainHighGainObserver:
                                                   and not math.isfinite(innovation)):
             return math.nan
         self._y_prev[channel] = None if measurement is None else float(measurement)
-        self.z[channel] = z_new
-        self.t_s[channel] = float(t_s)
+        self._z[channel] = z_new
+        self._t[channel] = float(t_s)
         self._forcing[channel] = forcing
         self.version += 1
         return innovation
@@ -547,7 +565,7 @@ class GeneralObserver:
         #: Restarts of a poisoned channel or attitude, and steps not applied because their
         #: result would not have been finite.
         self.restarts = 0
-        self._innovation = np.full(3, math.inf)
+        self._innovation = [math.inf] * 3
         #: ``(t_s, hgo.version, z)`` of the last IMU sample's channel prediction.
         self._sample_prediction: Optional[tuple] = None
 
@@ -727,7 +745,7 @@ class GeneralObserver:
         if not hgo.initialized(channel):
             hgo.initialize(channel, t_s, (y, 0.0), y)
             return True
-        t_start = float(hgo.t_s[channel])
+        t_start = hgo.time(channel)
         if t_start == math.inf:
             # A poisoned time would make every later sample look old.
             hgo.initialize(channel, t_s, (y, 0.0), y)
@@ -841,7 +859,7 @@ class GeneralObserver:
         converged = (all(self.hgo.initialized(ch) for ch in measured)
                      and not self._prediction_only
                      and self._attitude_residual < cfg.converged_attitude_rad
-                     and bool(np.all(self._innovation[1:] < cfg.converged_innovation))
+                     and all(v < cfg.converged_innovation for v in self._innovation[1:])
                      and (self._fixed or self._innovation[0] < cfg.converged_innovation))
         rotation_wr = np.array(rotation).reshape(3, 3)
         if not is_rotation(rotation_wr):
