@@ -253,13 +253,21 @@ def test_failing_compiler_and_broken_library_fall_back(tmp_path):
     kernel = Kernel(_jet_function(2), CodegenSettings(compiler=failing,
                                                       cache_dir=str(tmp_path / 'a')))
     assert kernel.backend == 'interpreted' and 'exited 1' in kernel.backend_reason
-    # A truncated library in the cache (e.g. a full disk): loading fails, interpreted.
+    # A truncated library in the cache (e.g. a full disk) is rebuilt once.
     directory = tmp_path / 'b'
     directory.mkdir()
     function = _jet_function(3)
     key = codegen.cache_key(codegen.generated_source(function), codegen.DEFAULT_FLAGS)
-    (directory / f'{function.name()}-{key[:16]}.so').write_bytes(b'\x7fELF truncated')
+    library = directory / f'{function.name()}-{key[:16]}.so'
+    library.write_bytes(b'\x7fELF truncated')
     kernel = Kernel(function, CodegenSettings(cache_dir=str(directory)))
+    assert kernel.backend == 'compiled' and library.stat().st_size > 1000
+    # A "compiler" that writes garbage: the library never loads, interpreted with the reason.
+    fake = tmp_path / 'fake-cc'
+    fake.write_text('#!/bin/sh\nwhile [ "$1" != -o ]; do shift; done\necho junk > "$2"\n')
+    fake.chmod(0o755)
+    kernel = Kernel(_jet_function(5), CodegenSettings(compiler=str(fake),
+                                                      cache_dir=str(tmp_path / 'c')))
     assert kernel.backend == 'interpreted' and 'loading' in kernel.backend_reason
 
 

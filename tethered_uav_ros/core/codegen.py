@@ -10,8 +10,9 @@ same order, without fused multiply-add; tested to 1e-12):
   system C compiler into a shared library, loaded with ``casadi.external``; about 1 us of
   call overhead plus the arithmetic.
 - ``'interpreted'``: the same function in CasADi's virtual machine. It is used when code
-  generation is off, no compiler is found, the compilation or the loading fails, or the
-  loaded library disagrees with the interpreted function at a self-test point;
+  generation is off, no compiler is found, the compilation fails, the library does not
+  load (a cached one that does not is rebuilt once first), or the loaded library disagrees
+  with the interpreted function at a self-test point;
   :attr:`Kernel.backend_reason` says which, so a node can report it.
 
 Cache: the libraries live in ``$TETHERED_UAV_ROS_CODEGEN_CACHE``, else
@@ -241,6 +242,34 @@ _LOADED: dict = {}
 _LOCK = threading.Lock()
 
 
+def _compiled_backend(function: ca.Function, settings: CodegenSettings) -> tuple:
+    """``(function, backend, reason)`` of the compiled library, or the interpreted fallback.
+
+    A cached library that cannot be loaded (e.g. truncated by a full disk) is removed and
+    built again, once.
+    """
+    source = generated_source(function)
+    rebuilt = False
+    while True:
+        try:
+            library = compile_library(source, function.name(), settings)
+        except CompileError as exc:
+            return function, 'interpreted', str(exc)
+        try:
+            compiled = ca.external(function.name(), str(library))
+        except RuntimeError as exc:
+            if not rebuilt:
+                library.unlink(missing_ok=True)
+                rebuilt = True
+                continue
+            return function, 'interpreted', (f'loading the compiled library {library} '
+                                             f'failed: {str(exc).strip().splitlines()[-1]}')
+        problem = _self_test(function, compiled)
+        if problem:
+            return function, 'interpreted', problem
+        return compiled, 'compiled', f'generated C code in {library}'
+
+
 def _backend(function: ca.Function, settings: CodegenSettings) -> tuple:
     """``(evaluated function, backend, reason)``, cached per function and settings."""
     key = (id(function), settings)
@@ -251,18 +280,7 @@ def _backend(function: ca.Function, settings: CodegenSettings) -> tuple:
             result = (function, 'interpreted', f'code generation disabled ({ENV_MODE}=off or '
                       'CodegenSettings.enabled=False)')
         else:
-            try:
-                library = compile_library(generated_source(function), function.name(),
-                                          settings)
-                compiled = ca.external(function.name(), str(library))
-                problem = _self_test(function, compiled)
-                result = ((function, 'interpreted', problem) if problem else
-                          (compiled, 'compiled', f'generated C code in {library}'))
-            except CompileError as exc:
-                result = (function, 'interpreted', str(exc))
-            except RuntimeError as exc:
-                result = (function, 'interpreted', f'loading the compiled library failed: '
-                          f'{str(exc).strip().splitlines()[-1]}')
+            result = _compiled_backend(function, settings)
         # The function itself is kept in the entry so that its id is not reused.
         _LOADED[key] = (function,) + result
         return result
