@@ -32,6 +32,7 @@ from __future__ import annotations
 import functools
 import math
 import threading
+import weakref
 from abc import ABC, abstractmethod
 from bisect import bisect_right
 from dataclasses import dataclass, field
@@ -320,6 +321,24 @@ class _JetEvaluator:
         return self._jets[:order + 1].copy()
 
 
+_EVALUATORS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+_EVALUATORS_LOCK = threading.Lock()
+
+
+def _evaluator_of(trajectory) -> _JetEvaluator:
+    """The jet evaluator of one trajectory object, made at its first one-time evaluation.
+
+    Kept outside the (frozen) trajectory, so copying or pickling a trajectory is unaffected.
+    """
+    evaluator = _EVALUATORS.get(trajectory)
+    if evaluator is None:
+        with _EVALUATORS_LOCK:
+            evaluator = _EVALUATORS.get(trajectory)
+            if evaluator is None:
+                evaluator = _EVALUATORS[trajectory] = _JetEvaluator(trajectory.n_channels)
+    return evaluator
+
+
 def _held_table(value: float) -> np.ndarray:
     """The table of the constant ``value`` (with ``u = 0`` and unit divisors)."""
     table = np.zeros((_TERMS, MAX_ORDER + 1))
@@ -601,7 +620,6 @@ class WaypointSpline(_TrajectoryBase):
     values: np.ndarray
     _tables: np.ndarray = field(init=False, repr=False)
     _times_list: list = field(init=False, repr=False)
-    _evaluator: list = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         names = _check_names("names", self.names)
@@ -644,7 +662,6 @@ class WaypointSpline(_TrajectoryBase):
         tables.setflags(write=False)
         object.__setattr__(self, "_tables", tables)
         object.__setattr__(self, "_times_list", times.tolist())
-        object.__setattr__(self, "_evaluator", [])
 
     @property
     def t_start(self) -> float:
@@ -678,9 +695,7 @@ class WaypointSpline(_TrajectoryBase):
             out = np.zeros((order + 1, self.n_channels))
             out[0] = self.values[0] if t <= times[0] else self.values[-1]
             return out
-        if not self._evaluator:
-            self._evaluator.append(_JetEvaluator(self.n_channels))
-        evaluator = self._evaluator[0]
+        evaluator = _evaluator_of(self)
         piece = bisect_right(self._times_list, t) - 1
         with evaluator.lock:
             if not evaluator.loaded(0, piece):
@@ -880,7 +895,6 @@ class SetpointSchedule(_TrajectoryBase):
     initial: np.ndarray
     transitions: tuple[Transition, ...] = ()
     _plans: tuple[_ChannelPlan, ...] = field(init=False, repr=False)
-    _evaluator: list = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         names = _check_names("names", self.names)
@@ -898,7 +912,6 @@ class SetpointSchedule(_TrajectoryBase):
                                  f"previous transition time {transitions[index - 1].time!r}")
         object.__setattr__(self, "transitions", transitions)
         object.__setattr__(self, "_plans", tuple(self._plan(c) for c in range(n)))
-        object.__setattr__(self, "_evaluator", [])
 
     @staticmethod
     def _as_transition(index: int, item: Transition | tuple) -> Transition:
@@ -970,9 +983,7 @@ class SetpointSchedule(_TrajectoryBase):
         return np.stack([plan.jets(ts, order) for plan in self._plans], axis=2)
 
     def _jet(self, t: float, order: int) -> np.ndarray:
-        if not self._evaluator:
-            self._evaluator.append(_JetEvaluator(self.n_channels))
-        evaluator = self._evaluator[0]
+        evaluator = _evaluator_of(self)
         local = []
         with evaluator.lock:
             for channel, plan in enumerate(self._plans):
