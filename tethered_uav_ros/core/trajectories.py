@@ -832,6 +832,7 @@ class _ChannelPlan:
     tables: np.ndarray = field(init=False, repr=False)
     divisors: np.ndarray = field(init=False, repr=False)
     bounds: tuple = field(init=False, repr=False)
+    durations_list: list = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         tables = np.array([_derivative_table(c) for c in self.coeffs]).reshape(
@@ -840,10 +841,11 @@ class _ChannelPlan:
             -1, MAX_ORDER + 1)
         object.__setattr__(self, "tables", tables)
         object.__setattr__(self, "divisors", divisors)
-        # (starts, ends, goals) as floats for the one-time path.
+        # (starts, ends, goals) and the durations as floats for the one-time path.
         object.__setattr__(self, "bounds", (self.starts.tolist(),
                                             (self.starts + self.durations).tolist(),
                                             self.goals.tolist()))
+        object.__setattr__(self, "durations_list", self.durations.tolist())
 
     def jets(self, ts: np.ndarray, order: int) -> np.ndarray:
         """Jets of this channel at ``ts``, shape ``(len(ts), order + 1)``."""
@@ -863,19 +865,27 @@ class _ChannelPlan:
                                   self.divisors[segment])[:, :order + 1]
         return out
 
-    def piece_at(self, t: float) -> tuple:
+    def piece_at(self, t: float) -> tuple[int, float]:
         """``(key, tau)`` of the piece ruling at ``t``.
 
-        A segment index and its normalised time, or the held value (``('held', value)``)
-        and 0.
+        ``key >= 0``: that segment, at the normalised time ``tau``; ``key = -1``: the initial
+        value held; ``key = -2 - i``: segment ``i``'s goal held (``tau = 0`` for both).
         """
-        starts, ends, goals = self.bounds
+        starts, ends, _ = self.bounds
         index = bisect_right(starts, t) - 1
         if index < 0:
-            return ('held', self.initial), 0.0
+            return -1, 0.0
         if t < ends[index]:
-            return index, (t - starts[index]) / float(self.durations[index])
-        return ('held', goals[index]), 0.0
+            return index, (t - starts[index]) / self.durations_list[index]
+        return -2 - index, 0.0
+
+    def load(self, evaluator: _JetEvaluator, channel: int, key: int) -> None:
+        """Load the piece ``key`` of :meth:`piece_at` into ``evaluator``'s ``channel``."""
+        if key >= 0:
+            evaluator.set_piece(channel, key, self.tables[key], self.divisors[key])
+        else:
+            value = self.initial if key == -1 else self.bounds[2][-2 - key]
+            evaluator.set_piece(channel, key, _held_table(value), _UNIT_DIVISORS)
 
 
 @dataclass(frozen=True, eq=False)
@@ -989,10 +999,7 @@ class SetpointSchedule(_TrajectoryBase):
             for channel, plan in enumerate(self._plans):
                 key, tau = plan.piece_at(t)
                 if not evaluator.loaded(channel, key):
-                    if isinstance(key, tuple):
-                        evaluator.set_piece(channel, key, _held_table(key[1]), _UNIT_DIVISORS)
-                    else:
-                        evaluator.set_piece(channel, key, plan.tables[key], plan.divisors[key])
+                    plan.load(evaluator, channel, key)
                 local.append(tau)
             return evaluator.jets(local, order)
 

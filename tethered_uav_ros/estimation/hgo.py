@@ -304,7 +304,15 @@ class ChainHighGainObserver:
         else:
             y1 = float(measurement)
             y0 = self._y_prev[channel]
-            innovation = y1 - self.predict_channel(channel, t_s)[0]
+            if self.order == 2:
+                # The first entry of predict_channel(channel, t_s), without the rest.
+                last = self._forcing[channel]
+                low, high = self._bounds[channel][0]
+                predicted = min(max(z[0] + dt * z[1] + dt * last[0]
+                                    + 0.5 * dt * dt * last[1], low), high)
+                innovation = y1 - (_wrap(predicted) if self.angular[channel] else predicted)
+            else:
+                innovation = y1 - self.predict_channel(channel, t_s)[0]
             if self.angular[channel]:
                 innovation = _wrap(innovation)
                 y1 = z[0] + _wrap(y1 - z[0])
