@@ -160,6 +160,7 @@ class ChainHighGainObserver:
         self._quantum_exponential: np.ndarray | None = None
         self._block: np.ndarray | None = None
         self._powers: list | None = None
+        self._last_period, self._last_coefficients = math.nan, []
         self.eps_s = math.nan
         self.set_eps(eps_s)
 
@@ -173,6 +174,7 @@ class ChainHighGainObserver:
             self._gain_list = self.gain.tolist()
             self._cache.clear()
             self._quantum_exponential = None
+            self._last_period = math.nan
 
     @property
     def z(self) -> np.ndarray:
@@ -215,6 +217,9 @@ class ChainHighGainObserver:
         # once per gain, cached per k); exp(M d) is its third-order Taylor series: with
         # |M| ~ alpha_2 / eps^2 <= 1e4 1/s^2 the neglected term is below 1e-8. Every wanted
         # entry is then a cubic in d, whose coefficients are cached per k.
+        if dt == self._last_period:
+            # Channels sampled together (the gimbal's two) share the period.
+            return self._last_coefficients
         r = self.order
         if self._quantum_exponential is None:
             f = np.diag(np.ones(r - 1), 1)
@@ -244,6 +249,7 @@ class ChainHighGainObserver:
         values = [a0 + d * (a1 + d * (a2 + d * a3)) for a0, a1, a2, a3 in zip(*cubic)]
         for i in range(2 * r * r + r, 2 * r * r + 2 * r):
             values[i] /= dt
+        self._last_period, self._last_coefficients = dt, values
         return values
 
     def _matrices(self, dt: float) -> tuple:
