@@ -14,10 +14,14 @@ O(dt^2)), so "below 1e-6 after the transient" has two decades of margin while th
 (5e-2 decaying at 4/s) is still 1e-4 at 2 s, i.e. the check can fail. The decay rate is
 fitted on log|e| over 2..4 s where the error is above 1e-7 and 30x the output's own late floor;
 the next pole (-5 or -6) still contributes a few percent there, inside the 10 % band.
+
+The controllers run on the generated, compiled law whenever this machine has a C compiler
+(``EXPECTED_BACKEND``; the bounds above hold on that path), else on the interpreted one.
 """
 
 from __future__ import annotations
 
+import shutil
 from types import SimpleNamespace
 
 import casadi as ca
@@ -38,6 +42,8 @@ from tethered_uav_ros.sim.plant import CartesianPlant, PlantConfig
 from tethered_uav_ros.sim.platform_motion import ShipPlatform
 
 DT_S = 1e-3
+EXPECTED_BACKEND = ('compiled' if any(shutil.which(cc) for cc in ('cc', 'gcc', 'clang'))
+                    else 'interpreted')
 SLOWEST_POLE = 4.0
 FLOOR_CHECK = 1e-6
 Q_NAMES = ('link_length', 'elevation', 'azimuth')
@@ -224,6 +230,7 @@ def run(output: str, params: SystemParams, trajectory: Sinusoid, horizon_s: floa
 
 
 def assert_exact_tracking(result: dict, settle_s: float = 4.0) -> None:
+    assert result['controller'].backend == EXPECTED_BACKEND, result['controller'].backend_reason
     t, error = result['t'], np.abs(result['error'])
     late = t >= settle_s
     worst = error[late].max(axis=0)

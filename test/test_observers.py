@@ -3,10 +3,12 @@
 The plant (sim.plant, rigid link) is independent of the model (4.10) the observers use. The
 vehicle is kept on a moving reference by a hand-written hierarchical PD on the true state
 (``q''* = q''_d + 4 (q'_d - q') + 4 (q_d - q)``, thrust vector from the W model, attitude
-PD), i.e. open loop with respect to the observer. All runs are seeded.
+PD), i.e. open loop with respect to the observer. All runs are seeded. The general
+observer's model runs as compiled generated code whenever this machine has a C compiler.
 """
 
 import math
+import shutil
 
 import numpy as np
 import pytest
@@ -27,6 +29,8 @@ from tethered_uav_ros.sim.sensors import (
     SensorSuite, WinchEncoderModel)
 
 DT_SIM_S = 0.002
+EXPECTED_BACKEND = ('compiled' if any(shutil.which(cc) for cc in ('cc', 'gcc', 'clang'))
+                    else 'interpreted')
 # Reference q_d(t) = centre + amplitude sin(rate t): the elevation is never constant.
 REF_CENTRE = np.array([2.0, 0.6, 0.0])
 REF_AMPLITUDE = np.array([0.2, 0.15, 0.2])
@@ -93,6 +97,7 @@ def run_general(config_name, force=lambda t: 5.0, duration_s=4.0, observer_confi
     suite = SensorSuite(models, np.random.default_rng(seed))
     observer = GeneralObserver(params, observer_config or GeneralObserverConfig())
     assert isinstance(observer, StateEstimator)
+    assert observer.backend == EXPECTED_BACKEND, observer.backend_reason
     axis = np.array([1.0, 1.0, 0.3]) / np.linalg.norm([1.0, 1.0, 0.3])
     observer.initialize(0.0, TetherState(
         q=q0, q_dot=q0_dot + rate_error, omega_r=np.zeros(3),
