@@ -128,16 +128,14 @@ class Command:
         winch fields all set or all ``None``. Nothing is checked here.
         """
         command = object.__new__(cls)
-        for name, value in (('thrust_n', thrust_n), ('thrust_rate_n_s', thrust_rate_n_s),
-                            ('body_rates_flu', body_rates_flu), ('torque_flu_nm', torque_flu_nm),
-                            ('winch_force_n', winch_force_n),
-                            ('winch_force_rate_n_s', winch_force_rate_n_s), ('status', status),
-                            ('singularity_margin', singularity_margin),
-                            ('thrust_accel_n_s2', thrust_accel_n_s2),
-                            ('winch_force_accel_n_s2', winch_force_accel_n_s2),
-                            ('thrust_bounds_n', thrust_bounds_n),
-                            ('winch_force_bounds_n', winch_force_bounds_n)):
-            object.__setattr__(command, name, value)
+        # The instance dictionary directly: the frozen dataclass refuses attribute setting.
+        command.__dict__.update(
+            thrust_n=thrust_n, thrust_rate_n_s=thrust_rate_n_s, body_rates_flu=body_rates_flu,
+            torque_flu_nm=torque_flu_nm, winch_force_n=winch_force_n,
+            winch_force_rate_n_s=winch_force_rate_n_s, status=status,
+            singularity_margin=singularity_margin, thrust_accel_n_s2=thrust_accel_n_s2,
+            winch_force_accel_n_s2=winch_force_accel_n_s2, thrust_bounds_n=thrust_bounds_n,
+            winch_force_bounds_n=winch_force_bounds_n)
         return command
 
     def thrust_at(self, elapsed_s: float) -> float:

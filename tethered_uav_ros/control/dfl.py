@@ -418,18 +418,21 @@ class DflController:
         self.limits = limits if limits is not None else DflLimits.from_params(params)
         self.virtual_input_offset = np.zeros(len(self.output_names))
         self._reference_plan, start = [], 0
-        q_positions, q_rows, q_columns = [], [], []
         for name, degree in zip(self.output_names, self._degrees):
             self._reference_plan.append((name, degree, slice(start, start + degree + 1)))
-            if name in _Q_INDEX:
-                q_positions.extend(range(start, start + degree + 1))
-                q_rows.extend(range(degree + 1))
-                q_columns.extend([_Q_INDEX[name]] * (degree + 1))
             start += degree + 1
-        # FlatOutputs.q (5, 3) goes in with one gather; the other jets one by one.
-        self._q_plan = (np.array(q_positions), np.array(q_rows), np.array(q_columns))
+        # The q outputs of every output set come first, consecutive columns of FlatOutputs.q
+        # with all 5 rows: one strided copy fills them.
+        q_names = [name for name in self.output_names if name in _Q_INDEX]
+        first = _Q_INDEX[q_names[0]]
+        self._q_columns = slice(first, first + len(q_names))
+        self._q_view = self._x['reference'][:5 * len(q_names)].reshape(len(q_names), 5)
         self._jet_plan = [(name, degree, piece) for name, degree, piece in self._reference_plan
                           if name not in _Q_INDEX]
+        # dt, the previous ubar and its flag are consecutive inputs: one copy per step.
+        self._x_tail = self._kernel.input[law.inputs.slices()['dt'].start:]
+        self._previous_ubar = [0.0] * len(self.output_names)
+        self._has_previous = 0.0
         self._trajectory_plans: dict = {}
         self._platform: PlatformState | None = None
         self._compensator = [0.0] * self.model.compensator_size
@@ -532,7 +535,7 @@ class DflController:
         self._compensator = compensator
         self._engaged = True
         self._hold = False
-        self._x['has_previous'][0] = 0.0
+        self._has_previous = 0.0
 
     def update(self, t: float, state: TetherState, platform: PlatformState,
                reference: FlatOutputs, dt: float) -> Command:
@@ -541,14 +544,13 @@ class DflController:
         if self._hold:
             return self._hold_command(state)
         packed = self._x['reference']
-        positions, rows, columns = self._q_plan
         q = np.asarray(reference.q, dtype=float)
         if q.ndim != 2 or q.shape[0] < 5:
             # Names the first channel that lacks a derivative (the generic check below).
             for name, degree, _ in self._reference_plan:
                 if name in _Q_INDEX:
                     self._reference_jet(reference, name, degree)
-        packed[positions] = q[rows, columns]
+        self._q_view[...] = q[:5, self._q_columns].T
         for name, degree, piece in self._jet_plan:
             packed[piece] = self._reference_jet(reference, name, degree)[:degree + 1]
         return self._step(state, platform, dt)
@@ -601,7 +603,7 @@ class DflController:
             # PlatformState is immutable: its vector is packed once per new state.
             pack_platform_vector(platform, x['platform'])
             self._platform = platform
-        x['dt'][0] = dt
+        self._x_tail[:] = (dt, *self._previous_ubar, self._has_previous)
         values = self._kernel().tolist()
         index = self._index
         margin = values[index['margin']]
@@ -612,8 +614,8 @@ class DflController:
         self._margin = margin
         self.condition_number = values[index['condition_number']]
         ubar = self._out['ubar']
-        x['previous_ubar'][:] = values[ubar.start:ubar.stop]
-        x['has_previous'][0] = 1.0
+        self._previous_ubar = values[ubar.start:ubar.stop]
+        self._has_previous = 1.0
         comp = self._compensator
         saturated = (values[index['thrust_saturated']] or values[index['rotation_saturated']]
                      or values[index['winch_saturated']])

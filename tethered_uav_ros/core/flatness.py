@@ -582,22 +582,24 @@ def _jets_to_flat(jets: np.ndarray, names: Sequence[str],
     if jets.shape[0] < 5:
         raise ValueError(f'trajectory jet has {jets.shape[0]} rows: the flatness maps need '
                          'derivatives up to the 4th (5 rows)')
-    q_columns, optional = _flat_plan(tuple(names), fixed_length)
-    q = np.zeros((5, 3))
-    if fixed_length is not None:
-        q[0, 0] = fixed_length
-    for column, source in q_columns:
-        q[:, column] = jets[:5, source]
+    q_columns, consecutive, optional = _flat_plan(tuple(names), fixed_length)
+    if consecutive is not None:
+        q = jets[:5, consecutive].copy()
+    else:
+        q = np.zeros((5, 3))
+        if fixed_length is not None:
+            q[0, 0] = fixed_length
+        for column, source in q_columns:
+            q[:, column] = jets[:5, source]
     fields = {key: None if column is None else jets[:3, column] for key, column in optional}
     if not np.isfinite(jets[:5]).all():
         # FlatOutputs names the non-finite field (a channel it ignores may be the bad one).
         return FlatOutputs(q=q, **fields)
     # Finite and of the right shapes by construction: FlatOutputs' own checks are skipped
-    # (they cost more than the trajectory's evaluation at every control step).
+    # (they cost more than the trajectory's evaluation at every control step); the instance
+    # dictionary is filled directly because the dataclass is frozen.
     flat = object.__new__(FlatOutputs)
-    object.__setattr__(flat, 'q', q)
-    for key, jet in fields.items():
-        object.__setattr__(flat, key, jet)
+    flat.__dict__.update(q=q, **fields)
     return flat
 
 
@@ -616,9 +618,13 @@ def _flat_plan(names: tuple, fixed_length: float | None) -> tuple:
         raise ValueError(f'trajectory names {tuple(names)}: need \'elevation\'')
     q_columns = tuple((column, index[name]) for column, name in enumerate(_CHANNELS)
                       if name in index)
+    sources = [source for _, source in q_columns]
+    # (l, phi, delta) as consecutive trajectory columns (the usual order): one slice.
+    consecutive = (slice(sources[0], sources[0] + 3) if len(sources) == 3
+                   and sources == list(range(sources[0], sources[0] + 3)) else None)
     optional = tuple((key, index.get(name)) for key, name in (
         ('force', 'link_force'), ('thrust_angle', 'thrust_angle'), ('yaw', 'yaw')))
-    return q_columns, optional
+    return q_columns, consecutive, optional
 
 
 def flat_outputs_from_trajectory(traj, t: float,

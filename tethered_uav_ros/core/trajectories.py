@@ -359,6 +359,13 @@ def prebuild_kernels(settings: CodegenSettings | None = None) -> list:
 # ---------------------------------------------------------------------------------------------
 
 
+def _jet_of(trajectory, t: float, order: int) -> np.ndarray:
+    """A part's jet at a ``t`` and ``order`` its owner validated (no second validation)."""
+    if isinstance(trajectory, _TrajectoryBase):
+        return trajectory._jet(t, order)
+    return np.asarray(trajectory.evaluate(t, order))
+
+
 class _TrajectoryBase(ABC):
     """Shared input checking; subclasses implement :meth:`_jets` on validated times."""
 
@@ -414,10 +421,9 @@ class Constant(_TrajectoryBase):
         return out
 
     def _jet(self, t: float, order: int) -> np.ndarray:
-        return self._jets(_ONE_TIME, order)[0]
-
-
-_ONE_TIME = np.zeros(1)
+        out = np.zeros((order + 1, self.n_channels))
+        out[0] = self.values
+        return out
 
 
 @dataclass(frozen=True, eq=False)
@@ -744,7 +750,7 @@ class Stacked(_TrajectoryBase):
         return np.concatenate([part.evaluate_many(ts, order) for part in self.parts], axis=2)
 
     def _jet(self, t: float, order: int) -> np.ndarray:
-        return np.concatenate([part.evaluate(t, order) for part in self.parts], axis=1)
+        return np.concatenate([_jet_of(part, t, order) for part in self.parts], axis=1)
 
 
 @dataclass(frozen=True, eq=False)
@@ -780,7 +786,7 @@ class Selected(_TrajectoryBase):
         return self.source.evaluate_many(ts, order)[:, :, self._columns]
 
     def _jet(self, t: float, order: int) -> np.ndarray:
-        return self.source.evaluate(t, order)[:, self._columns]
+        return _jet_of(self.source, t, order)[:, self._columns]
 
 
 def select(trajectory: Trajectory, names: Iterable[str]) -> Selected:
