@@ -38,7 +38,7 @@ from typing import Optional
 
 import numpy as np
 
-from tethered_uav_ros.core.frames import E3, orthonormalize
+from tethered_uav_ros.core.frames import orthonormalize
 
 #: Largest ``max_gap_s / max_period_s``: the bound on the sub-steps of one update.
 MAX_SUBSTEPS = 1000
@@ -110,12 +110,6 @@ def so3_exp(rotation_vector: np.ndarray) -> np.ndarray:
 def rotation_angle(rotation: np.ndarray) -> float:
     """Angle [rad] of a rotation matrix, in ``[0, pi]``."""
     return float(math.acos(max(-1.0, min(1.0, 0.5 * (np.trace(rotation) - 1.0)))))
-
-
-def link_force_vector_flu(specific_force_flu: np.ndarray, thrust_n: float,
-                          mass_kg: float) -> np.ndarray:
-    """``f_R e3 - m w5`` [N] = ``f_L R_R^T d_W`` by (4.80) in FLU."""
-    return thrust_n * E3 - mass_kg * np.asarray(specific_force_flu, dtype=float)
 
 
 def triad9(primary_body, primary_world, secondary_body, secondary_world,
@@ -277,10 +271,6 @@ class ComplementaryAttitudeFilter:
         if not np.all(np.isfinite(matrix)):
             raise ValueError(f'rotation_wr={matrix.tolist()}: must be finite')
         self._rotation = tuple(orthonormalize(matrix).reshape(-1).tolist())
-
-    def clear_bias(self) -> None:
-        """Restart the bias estimate from the configured initial value."""
-        self._bias = tuple(self.config.initial_gyro_bias_flu_rad_s)
 
     def update(self, t_s: float, gyro_flu,
                measured_rotation_wr=None) -> bool:

@@ -194,11 +194,6 @@ class ChainHighGainObserver:
         """Whether ``channel`` has a state (by :meth:`initialize`)."""
         return not math.isnan(self._t[channel])
 
-    def finite(self, channel: int) -> bool:
-        """Whether ``channel``'s state, time and last forcing are finite numbers."""
-        return (math.isfinite(self._t[channel]) and all(map(math.isfinite, self._z[channel]))
-                and all(map(math.isfinite, self._forcing[channel])))
-
     def initialize(self, channel: int, t_s: float, values: Sequence[float],
                    measurement: Optional[float] = None) -> None:
         """Set ``channel``'s state at ``t_s``; ``measurement`` starts the first-order hold."""
@@ -699,7 +694,7 @@ class GeneralObserver:
     def _measured_attitude(self, t_s: float, accel: tuple, mag: tuple) -> Optional[tuple]:
         m = self._mass
         thrust = self._inputs_at(t_s)[0]
-        # f_R e3 - m w5 (4.80), link_force_vector_flu on floats.
+        # f_R e3 - m w5 = f_L R_R^T d_W (4.80) in FLU.
         force = (0.0 - m * accel[0], 0.0 - m * accel[1], thrust - m * accel[2])
         if math.sqrt(force[0] ** 2 + force[1] ** 2 + force[2] ** 2) \
                 < self.config.min_link_force_n:
