@@ -72,18 +72,28 @@ def _value(rng: np.random.Generator) -> float:
     return float(rng.choice(EXTREMES)) if rng.random() < 0.3 else float(rng.normal(0.0, 30.0))
 
 
+_LAST_NOW = [0.0]
+
+
 def _stamp(rng: np.random.Generator, msg) -> None:
-    """A stamp: now (most), zero, far ahead, far behind, or random."""
+    """A stamp: now (most), a little behind the previous one, zero, far ahead, far behind, or
+    random.
+
+    "Now" stamps strictly increase whatever the speed of the loop (two calls can read the
+    same clock value), so how many samples pass the order check depends on the seed alone,
+    not on the load of the machine; the step back of 5 ms exercises the order check.
+    """
     choice = rng.random()
-    now = time.time()
-    if choice < 0.6:
-        t = now + float(rng.normal(0.0, 0.01))
+    if choice < 0.55:
+        t = _LAST_NOW[0] = max(time.time(), _LAST_NOW[0] + 1e-6)
+    elif choice < 0.6:
+        t = _LAST_NOW[0] - 0.005
     elif choice < 0.7:
         t = 0.0
     elif choice < 0.8:
-        t = now + 3600.0
+        t = time.time() + 3600.0
     elif choice < 0.9:
-        t = now - 3600.0
+        t = time.time() - 3600.0
     else:
         t = float(rng.uniform(0.0, 2 ** 31 - 1))
     msg.header.stamp.sec = int(t)
