@@ -50,6 +50,8 @@ declare -gA TL_TOPIC_TYPES=(
     [sim/truth/tether_state]=sensor_msgs/msg/JointState
     [sim/truth/vehicle_odom]=nav_msgs/msg/Odometry
     [sim/truth/wrench]=geometry_msgs/msg/WrenchStamped
+    [sim/truth/markers]=visualization_msgs/msg/MarkerArray
+    [tether/markers]=visualization_msgs/msg/MarkerArray
     [/diagnostics]=diagnostic_msgs/msg/DiagnosticArray
 )
 #: Topics whose publishers are latched: recorded transient-local so a late recorder gets them.

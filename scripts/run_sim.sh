@@ -76,11 +76,13 @@ export MPLBACKEND="${MPLBACKEND:-Agg}"
 mkdir -p "$RUN_DIR"
 
 # What the analysis needs (ground truth, estimates, references, commands) and what a user
-# looks at first; the raw MAVLink IMU duplicates imu/data and is left out to save CPU.
+# looks at first (the 3D markers of the truth and the estimate, for rviz or Foxglove on the
+# bag); the raw MAVLink IMU duplicates imu/data and is left out to save CPU.
 TOPICS=(tether/state vehicle/odom sim/truth/tether_state sim/truth/vehicle_odom
         sim/truth/wrench controller/reference controller/error controller/compensator
         cmd/body_rate_thrust cmd/wrench winch/command winch/joint_state gimbal/joint_state
-        imu/data platform/odom mavlink/armed mavlink/mode /diagnostics)
+        imu/data platform/odom mavlink/armed mavlink/mode /diagnostics
+        sim/truth/markers tether/markers)
 
 PORT_PARAMS=()
 if [[ $PORTS == free ]]; then

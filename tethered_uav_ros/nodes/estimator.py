@@ -13,7 +13,9 @@ Subscribes ``imu/data``, ``imu/mag``, ``winch/joint_state``, ``gimbal/joint_stat
 ``platform/odom``, ``platform/accel`` (sensor-data QoS) and ``controller/compensator`` (the
 applied thrust, its rate and the winch force). Publishes ``tether/state`` and
 ``vehicle/odom`` (sensor-data QoS) at ``publish_rate_hz``, stamped with the time of the
-newest accepted sample (the estimate is predicted to it, never beyond), in the world frame of
+newest accepted sample (the estimate is predicted to it, never beyond), and
+``tether/markers`` (``visualization_msgs/MarkerArray``, ``markers.rate_hz``, from the same
+estimates: :mod:`tethered_uav_ros.nodes.markers`), in the world frame of
 the platform's odometry (``p_R = p_C + l R_C d`` lives where ``p_C`` does; ``odom``, REP-105's
 continuous frame, before the first one), or in ``world_frame_id`` when that is set, and then
 ``platform/odom`` in any other frame is rejected.
@@ -70,10 +72,13 @@ from tethered_uav_ros.estimation.planar import PlanarObserver, PlanarObserverCon
 from tethered_uav_ros.nodes.common import (ERROR, OK, SENSOR, STALE, WARN, DiagnosticsPublisher,
                                            MalformedMessage, ParameterError, RateMeter,
                                            Staleness, declare_system_parameters,
-                                           declare_validated, run_node, stamp_to_seconds)
+                                           declare_validated, run_node, seconds_to_stamp,
+                                           stamp_to_seconds)
 from tethered_uav_ros.nodes.conversions import (
     compensator_from_msg, gimbal_from_msg, imu_from_msg,
     link_length_from_msg, platform_state_from_msgs, tether_joint_state, vehicle_odometry)
+from tethered_uav_ros.nodes.markers import MarkerPublisher
+from tethered_uav_ros.viz.scene import flight_state_from_estimate
 
 MODES = ('general', 'planar')
 INPUTS = ('imu', 'mag', 'winch', 'gimbal', 'platform', 'platform_accel', 'inputs')
@@ -168,6 +173,8 @@ class EstimatorNode(Node):
 
         self._tether_pub = self.create_publisher(JointState, 'tether/state', SENSOR)
         self._odom_pub = self.create_publisher(Odometry, 'vehicle/odom', SENSOR)
+        self._markers = MarkerPublisher(self, 'tether/markers', self.params.link, 'estimate',
+                                        thrust_topic='controller/compensator')
         # Shallow queues on purpose (SENSOR, depth 5 = 50 ms of a 100 Hz stream): a node that
         # falls behind drops old samples instead of working through a backlog, which would
         # delay every estimate and pair IMU samples with inputs (f_R) from other times; with
@@ -455,6 +462,10 @@ class EstimatorNode(Node):
         self._tether_pub.publish(tether_joint_state(stamp, estimate.state, estimate.link_force_n))
         self._odom_pub.publish(vehicle_odometry(stamp, estimate.state, platform,
                                                 self.world_frame_id, self.base_frame_id))
+        self._markers.offer(seconds_to_stamp(stamp), self.world_frame_id,
+                            lambda markers: flight_state_from_estimate(
+                                stamp, estimate.state, platform, estimate.link_force_n,
+                                markers.thrust_n, markers.reference))
         self._published += 1
         self._published_stamp_s = stamp
         self._withheld_reason = ''

@@ -15,6 +15,9 @@ autopilot on UDP, ODrive ASCII winch and gimbal encoder board on TCP), plus thes
   ``[f_L, 0, 0]`` with the true link force [N]);
 - ``sim/truth/vehicle_odom`` (world ENU pose, body FLU twist, child frame ``base_link``);
 - ``sim/truth/wrench`` (applied thrust in ``force.z`` [N], body torque FLU [N m]);
+- ``sim/truth/markers`` (``visualization_msgs/MarkerArray``, ``markers.rate_hz``): the true
+  geometry for rviz and Foxglove (:mod:`tethered_uav_ros.nodes.markers`,
+  ``docs/visualization.md``), from the same truth and stamp as the topics above;
 - ``/diagnostics``: real-time factor, overruns, link force, the autopilot's armed state,
   mode and failsafe, the device emulators' state.
 """
@@ -36,6 +39,7 @@ from tethered_uav_ros.core.frames import quaternion_xyzw_from_rotation
 from tethered_uav_ros.nodes.common import (ERROR, OK, SENSOR, WARN, DiagnosticsPublisher,
                                            ParameterError, declare_system_parameters,
                                            declare_validated, run_node, tolerate_shutdown)
+from tethered_uav_ros.nodes.markers import MarkerPublisher
 from tethered_uav_ros.protocols import mavlink_px4 as px4
 from tethered_uav_ros.protocols.mavlink_px4 import px4_mode_name
 from tethered_uav_ros.protocols.gimbal_board import MAX_COUNTS, GimbalCalibration
@@ -46,6 +50,7 @@ from tethered_uav_ros.sim.hil import (AUTOPILOT_CLOCKS, DEFAULT_GIMBAL_PORT,
 from tethered_uav_ros.sim.plant import LINK_MODELS
 from tethered_uav_ros.sim.platform_motion import HEADING_MODES
 from tethered_uav_ros.sim.px4_emulator import OffboardLossAction
+from tethered_uav_ros.viz.scene import flight_state_from_truth
 
 TETHER_JOINTS = ('link_length', 'elevation', 'azimuth')
 #: Below this measured real-time factor the diagnostics warn (10 % slack for scheduling).
@@ -60,9 +65,9 @@ def _finite_vector3(value: Any) -> bool:
 class SimNode(Node):
     """The hardware-in-the-loop simulator: plant + platform behind emulated PX4, winch, gimbal.
 
-    Publishes platform/odom, platform/accel, sim/truth/{tether_state,vehicle_odom,wrench} and
-    /diagnostics; serves MAVLink on UDP (PX4 SITL ports) and the winch and gimbal protocols
-    on TCP 127.0.0.1.
+    Publishes platform/odom, platform/accel, sim/truth/{tether_state,vehicle_odom,wrench,
+    markers} and /diagnostics; serves MAVLink on UDP (PX4 SITL ports) and the winch and gimbal
+    protocols on TCP 127.0.0.1.
     """
 
     NODE_NAME = 'sim'
@@ -98,6 +103,7 @@ class SimNode(Node):
         self._tether_pub = self.create_publisher(JointState, 'sim/truth/tether_state', SENSOR)
         self._vehicle_pub = self.create_publisher(Odometry, 'sim/truth/vehicle_odom', SENSOR)
         self._wrench_pub = self.create_publisher(WrenchStamped, 'sim/truth/wrench', SENSOR)
+        self._markers = MarkerPublisher(self, 'sim/truth/markers', self.params.link, 'truth')
         self.create_timer(1.0 / self.publish_rate_hz, self._publish)
         self._diagnostics = DiagnosticsPublisher(self, self.get_name(), hardware_id='hil_sim',
                                                  period_s=diagnostics_period_s)
@@ -295,6 +301,8 @@ class SimNode(Node):
         self._tether_pub.publish(self._tether_state(truth, stamp))
         self._vehicle_pub.publish(self._vehicle_odom(truth, stamp))
         self._wrench_pub.publish(self._wrench(truth, stamp))
+        self._markers.offer(stamp, self.world_frame,
+                            lambda markers: flight_state_from_truth(truth, markers.reference))
 
     @staticmethod
     def _set_pose(msg: Odometry, position: np.ndarray, rotation: np.ndarray) -> None:

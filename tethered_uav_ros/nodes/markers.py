@@ -1,0 +1,255 @@
+"""3D markers of the truth (``sim``) and of the estimate (``estimator``) for rviz and Foxglove.
+
+A thin adapter: :class:`MarkerPublisher` gives a node a ``visualization_msgs/MarkerArray``
+topic at ``markers.rate_hz``, built from a :class:`~tethered_uav_ros.viz.scene.FlightState`
+by :func:`~tethered_uav_ros.viz.scene.build_scene` and converted here by
+:func:`scene_markers`. The node offers a state at its own publish point
+(:meth:`MarkerPublisher.offer`, with a function that builds it, called only when a marker set
+is due), so the markers carry the stamp and frame of the data they show and no TF tree is
+needed. The publisher subscribes to ``controller/reference`` for the reference point and,
+when asked (the estimator, which does not know the thrust), to ``controller/compensator`` for
+the thrust.
+
+Every marker set is complete (fixed ``ns``/``id``, action ADD, which replaces the previous
+marker of that ``ns``/``id``), in the data's world frame, with a lifetime of
+``max(1 s, 3 periods)`` so that the markers of a stopped node vanish;
+``docs/visualization.md`` lists each marker.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Callable, Mapping
+
+import numpy as np
+from builtin_interfaces.msg import Duration, Time
+from geometry_msgs.msg import Point
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from std_msgs.msg import ColorRGBA
+from visualization_msgs.msg import Marker, MarkerArray
+
+from tethered_uav_ros.core.frames import quaternion_xyzw_from_rotation
+from tethered_uav_ros.core.params import LinkParams
+from tethered_uav_ros.nodes.common import SENSOR, declare_validated, stamp_to_seconds
+from tethered_uav_ros.viz.scene import (ANCHOR_COLOUR, AXIS_COLOURS, DECK_COLOUR,
+                                        REFERENCE_COLOUR, THRUST_COLOUR, VEHICLE_COLOURS,
+                                        FlightState,
+                                        RateGate, Scene, VizSettings, build_scene)
+
+#: Reliable (rviz subscribes reliably by default and would not match a best-effort
+#: publisher), volatile, a few sets deep.
+MARKERS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5,
+                         reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.VOLATILE)
+#: Outputs of ``controller/reference`` that place the reference point.
+REFERENCE_NAMES = ('link_length', 'elevation', 'azimuth')
+#: A reference or thrust older than this (receive time) is not drawn [s]: the controller
+#: publishes at 30-50 Hz while engaged and stops when disengaged.
+INPUT_TIMEOUT_S = 1.0
+#: Shortest marker lifetime [s].
+MIN_LIFETIME_S = 1.0
+#: Marker namespaces, in the order of ``docs/visualization.md``.
+NAMESPACES = ('deck', 'anchor', 'link', 'vehicle', 'body_axes', 'thrust', 'reference',
+              'link_force')
+_LINE_WIDTH_M = 0.02
+_ANCHOR_DIAMETER_M = 0.08
+_REFERENCE_DIAMETER_M = 0.1
+_DISC_THICKNESS_M = 0.03
+_TEXT_HEIGHT_M = 0.12
+
+
+def _point(values: np.ndarray) -> Point:
+    x, y, z = (float(v) for v in values)
+    return Point(x=x, y=y, z=z)
+
+
+def _colour(rgba: tuple[float, float, float, float]) -> ColorRGBA:
+    r, g, b, a = (float(v) for v in rgba)
+    return ColorRGBA(r=r, g=g, b=b, a=a)
+
+
+def _duration(seconds: float) -> Duration:
+    sec = int(math.floor(seconds))
+    return Duration(sec=sec, nanosec=int(round((seconds - sec) * 1e9)))
+
+
+def _set_pose(marker: Marker, position: np.ndarray, rotation: np.ndarray | None) -> None:
+    marker.pose.position = _point(position)
+    if rotation is None:
+        marker.pose.orientation.w = 1.0
+        return
+    x, y, z, w = (float(v) for v in quaternion_xyzw_from_rotation(rotation))
+    marker.pose.orientation.x, marker.pose.orientation.y = x, y
+    marker.pose.orientation.z, marker.pose.orientation.w = z, w
+
+
+def scene_markers(scene: Scene, stamp: Time, frame_id: str, lifetime_s: float,
+                  settings: VizSettings = VizSettings(), who: str = '') -> MarkerArray:
+    """The :class:`MarkerArray` of ``scene`` (``docs/visualization.md`` lists the markers).
+
+    ``who`` (``truth``, ``estimate``) starts the text and shifts it so that both texts can be
+    read when both topics are shown.
+    """
+    lifetime = _duration(lifetime_s)
+    markers: list[Marker] = []
+
+    def marker(ns: str, kind: int, index: int = 0) -> Marker:
+        m = Marker()
+        m.header.stamp, m.header.frame_id = stamp, frame_id
+        m.ns, m.id, m.type, m.action = ns, index, kind, Marker.ADD
+        m.lifetime = lifetime
+        m.pose.orientation.w = 1.0
+        markers.append(m)
+        return m
+
+    deck = marker('deck', Marker.CUBE)
+    # The top face holds the anchor: the box's centre is half a thickness below, along z_C.
+    _set_pose(deck, scene.anchor_w - 0.5 * settings.deck_thickness_m * scene.deck_normal_w,
+              scene.rotation_wc)
+    deck.scale.x = deck.scale.y = settings.deck_size_m
+    deck.scale.z = settings.deck_thickness_m
+    deck.color = _colour(DECK_COLOUR)
+
+    anchor = marker('anchor', Marker.SPHERE)
+    _set_pose(anchor, scene.anchor_w, None)
+    anchor.scale.x = anchor.scale.y = anchor.scale.z = _ANCHOR_DIAMETER_M
+    anchor.color = _colour(ANCHOR_COLOUR)
+
+    link = marker('link', Marker.LINE_STRIP)
+    link.points = [_point(scene.anchor_w), _point(scene.vehicle_w)]
+    link.scale.x = _LINE_WIDTH_M
+    link.color = _colour(scene.colour)
+
+    body = marker('vehicle', Marker.CYLINDER)
+    _set_pose(body, scene.vehicle_w, scene.rotation_wr)
+    body.scale.x = body.scale.y = settings.vehicle_diameter_m
+    body.scale.z = _DISC_THICKNESS_M
+    body.color = _colour(VEHICLE_COLOURS.get(who, VEHICLE_COLOURS['truth']))
+
+    for index, (tip, rgba) in enumerate(zip(scene.axis_tips_w, AXIS_COLOURS)):
+        axis = marker('body_axes', Marker.ARROW, index)
+        axis.points = [_point(scene.vehicle_w), _point(tip)]
+        axis.scale.x, axis.scale.y, axis.scale.z = 0.015, 0.03, 0.05
+        axis.color = _colour(rgba)
+
+    thrust = marker('thrust', Marker.ARROW)
+    if scene.thrust_tip_w is None:
+        thrust.action = Marker.DELETE
+    else:
+        thrust.points = [_point(scene.vehicle_w), _point(scene.thrust_tip_w)]
+        thrust.scale.x, thrust.scale.y, thrust.scale.z = 0.025, 0.05, 0.07
+        thrust.color = _colour(THRUST_COLOUR)
+
+    reference = marker('reference', Marker.SPHERE)
+    if scene.reference_w is None:
+        reference.action = Marker.DELETE
+    else:
+        _set_pose(reference, scene.reference_w, None)
+        reference.scale.x = reference.scale.y = reference.scale.z = _REFERENCE_DIAMETER_M
+        reference.color = _colour(REFERENCE_COLOUR)
+
+    text = marker('link_force', Marker.TEXT_VIEW_FACING)
+    lift = 0.25 if who != 'estimate' else 0.1
+    _set_pose(text, 0.5 * (scene.anchor_w + scene.vehicle_w) + np.array([0.0, 0.0, lift]),
+              None)
+    text.scale.z = _TEXT_HEIGHT_M
+    text.color = _colour(scene.colour)
+    text.text = f'{who} {scene.label}'.strip()
+    return MarkerArray(markers=markers)
+
+
+def reference_from_msg(msg: JointState) -> dict[str, float]:
+    """The finite positions of :data:`REFERENCE_NAMES` in ``controller/reference``."""
+    if len(msg.position) != len(msg.name):
+        return {}
+    return {name: float(value) for name, value in zip(msg.name, msg.position)
+            if name in REFERENCE_NAMES and math.isfinite(value)}
+
+
+class MarkerPublisher:
+    """A node's marker topic (module docstring); declares the ``markers.*`` parameters.
+
+    Args:
+        node: the owning node (parameters, publisher, subscriptions).
+        topic: the marker topic (``sim/truth/markers``, ``tether/markers``).
+        link: the link parameters (colour thresholds).
+        who: ``truth`` or ``estimate`` (text prefix, vehicle colour).
+        thrust_topic: ``controller/compensator`` to draw its thrust (None: the state has it).
+    """
+
+    def __init__(self, node: Node, topic: str, link: LinkParams, who: str,
+                 thrust_topic: str | None = None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.rate_hz = declare_validated(node, 'markers.rate_hz', 10.0, f'rate of {topic} '
+                                         '(0 = off)', 'Hz', min=0.0, max=50.0, read_only=True)
+        deck = declare_validated(node, 'markers.deck_size_m', VizSettings.deck_size_m,
+                                 'side of the platform square drawn through the anchor', 'm',
+                                 min=0.05, max=100.0, read_only=True)
+        margin = declare_validated(node, 'markers.near_minimum_margin_n',
+                                   VizSettings.near_minimum_margin_n, 'the link turns amber '
+                                   'within this margin of its force bound nearest to zero', 'N',
+                                   min=1e-3, max=1e3, read_only=True)
+        self.settings = VizSettings(deck_size_m=deck, near_minimum_margin_n=margin)
+        self.link = link
+        self.who = who
+        self.topic = topic
+        self.published = 0
+        self._gate = RateGate(self.rate_hz)
+        self.lifetime_s = (max(MIN_LIFETIME_S, 3.0 / self.rate_hz) if self.rate_hz > 0.0
+                           else MIN_LIFETIME_S)
+        self._clock = clock
+        self._reference: Mapping[str, float] = {}
+        self._reference_at = -math.inf
+        self._thrust_n: float | None = None
+        self._thrust_at = -math.inf
+        self._pub = None
+        if self.rate_hz > 0.0:
+            self._pub = node.create_publisher(MarkerArray, topic, MARKERS_QOS)
+            node.create_subscription(JointState, 'controller/reference', self._on_reference,
+                                     SENSOR)
+            if thrust_topic is not None:
+                node.create_subscription(JointState, thrust_topic, self._on_thrust, SENSOR)
+
+    def _on_reference(self, msg: JointState) -> None:
+        reference = reference_from_msg(msg)
+        if 'elevation' in reference:
+            self._reference = reference
+            self._reference_at = self._clock()
+
+    def _on_thrust(self, msg: JointState) -> None:
+        if len(msg.position) == len(msg.name) and 'thrust' in msg.name:
+            value = float(msg.position[list(msg.name).index('thrust')])
+            if math.isfinite(value):
+                self._thrust_n, self._thrust_at = value, self._clock()
+
+    @property
+    def reference(self) -> Mapping[str, float] | None:
+        """The newest reference outputs, or None when none arrived within the timeout."""
+        if self._clock() - self._reference_at > INPUT_TIMEOUT_S:
+            return None
+        return self._reference
+
+    @property
+    def thrust_n(self) -> float | None:
+        """The newest ``controller/compensator`` thrust [N], or None (none or too old)."""
+        if self._clock() - self._thrust_at > INPUT_TIMEOUT_S:
+            return None
+        return self._thrust_n
+
+    def offer(self, stamp: Time, frame_id: str,
+              make_state: Callable[['MarkerPublisher'], FlightState]) -> bool:
+        """Publish the markers of ``make_state(self)`` if a set is due at ``stamp``.
+
+        ``make_state`` receives this publisher (for :attr:`reference` and :attr:`thrust_n`)
+        and is called only when due. Returns whether a set was published.
+        """
+        if self._pub is None or not self._gate.due(stamp_to_seconds(stamp)):
+            return False
+        scene = build_scene(make_state(self), self.link, self.settings)
+        self._pub.publish(scene_markers(scene, stamp, frame_id, self.lifetime_s,
+                                        self.settings, self.who))
+        self.published += 1
+        return True
