@@ -27,6 +27,10 @@
   <exec_depend>casadi-pip</exec_depend>
   <exec_depend>python3-rosbags-pip</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
+  <!-- The bag analysis' 3D replay: ffmpeg writes the MP4 (in the venv the imageio-ffmpeg
+       wheel brings its own), Pillow the GIF fallback. -->
+  <exec_depend>ffmpeg</exec_depend>
+  <exec_depend>python3-pil</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
 
   <test_depend>python3-pytest</test_depend>

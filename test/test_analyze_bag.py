@@ -180,7 +180,9 @@ def full_report(tmp_path_factory):
     config.write_text('/**:\n  ros__parameters:\n    link:\n      force_min: 1.0\n'
                       '      force_max: 30.0\n')
     out = root / 'report'
-    assert analyze_bag.main([str(bag), '--out', str(out), '--config', str(config)]) == 0
+    # The replay is test_replay.py's; --no-replay keeps this module about the numbers.
+    assert analyze_bag.main([str(bag), '--out', str(out), '--config', str(config),
+                             '--no-replay']) == 0
     return counts, out, json.loads((out / 'summary.json').read_text())
 
 
@@ -264,6 +266,9 @@ def test_report_files_and_plots_are_written(full_report):
     markdown = (out / 'summary.md').read_text()
     assert '| link_length |' in markdown and 'Command latency' in markdown
     assert summary['notes'] == []
+    # --no-replay: no video, no key frames, no replay section.
+    assert 'replay' not in summary and '3D replay' not in markdown
+    assert not list(out.glob('replay*')) and not list(out.glob('keyframe_*'))
 
 
 def test_a_bag_with_a_subset_of_topics_skips_and_says_so(tmp_path, capsys):

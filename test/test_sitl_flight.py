@@ -13,6 +13,7 @@ of the way of a stack running beside the suite.
 """
 
 import json
+import math
 import os
 from pathlib import Path
 import subprocess
@@ -75,6 +76,9 @@ def expected_rates_hz(config_name: str) -> dict[str, float]:
         'winch/joint_state': winch.get('feedback_rate_hz', 50.0),
         'gimbal/joint_state': sim['gimbal']['rate_hz'],
         'imu/data': bridge['highres_imu_rate_hz'],
+        # The markers' default rate (markers.rate_hz), on the sim's and estimator's stamps.
+        'sim/truth/markers': sim.get('markers', {}).get('rate_hz', 10.0),
+        'tether/markers': est.get('markers', {}).get('rate_hz', 10.0),
     }
 
 
@@ -152,3 +156,64 @@ def test_sitl_bag_holds_every_expected_topic_at_its_rate(flights, config_name):
     for latched in ('mavlink/armed', 'mavlink/mode'):
         assert rates[namespace + latched]['count'] >= 2, (latched, rates[namespace + latched])
     assert os.path.isfile(run_dir / 'bag' / 'metadata.yaml')
+
+
+@pytest.mark.parametrize('config_name', ['cable'])
+def test_sitl_report_holds_the_3d_replay_and_its_key_frames(flights, config_name):
+    proc, run_dir, summary = flights(config_name)
+    assert summary is not None, _explain(proc, run_dir)
+    replay = summary['replay']
+    report = run_dir / 'report'
+    # The pinned imageio-ffmpeg makes it an MP4; a fallback would be named in the notes.
+    assert replay['format'] == 'mp4', summary['notes']
+    assert (report / 'replay.mp4').stat().st_size > 100_000
+    # At 10 fps over the whole bag (start-up, the flight, the stop): at least the flight.
+    assert replay['frames'] >= FLIGHT_S * 10
+    names = [key['name'] for key in replay['key_frames']]
+    assert names == ['release', 'peak_load', 'end'], replay['key_frames']
+    markdown = (report / 'summary.md').read_text()
+    assert '[replay.mp4](replay.mp4)' in markdown
+    for key in replay['key_frames']:
+        assert (report / key['file']).stat().st_size > 50_000, key
+        assert f"]({key['file']})" in markdown
+
+
+def _bag_messages(bag: Path, topics: set[str]) -> dict[str, list]:
+    from rosbags.rosbag2 import Reader
+    from rosbags.typesys import Stores, get_typestore
+
+    typestore = get_typestore(Stores.ROS2_JAZZY)
+    found: dict[str, list] = {topic: [] for topic in topics}
+    with Reader(bag) as reader:
+        connections = [c for c in reader.connections if c.topic in topics]
+        for connection, _, raw in reader.messages(connections=connections):
+            found[connection.topic].append(typestore.deserialize_cdr(raw, connection.msgtype))
+    return found
+
+
+@pytest.mark.parametrize('config_name', ['cable'])
+def test_sitl_bag_markers_hold_the_link_length_of_the_same_instant(flights, config_name):
+    proc, run_dir, summary = flights(config_name)
+    assert summary is not None, _explain(proc, run_dir)
+    pairs = (('/tether/sim/truth/markers', '/tether/sim/truth/tether_state'),
+             ('/tether/tether/markers', '/tether/tether/state'))
+    found = _bag_messages(run_dir / 'bag', {topic for pair in pairs for topic in pair})
+    for markers_topic, state_topic in pairs:
+        lengths = {}
+        for msg in found[state_topic]:
+            stamp = (msg.header.stamp.sec, msg.header.stamp.nanosec)
+            lengths[stamp] = msg.position[list(msg.name).index('link_length')]
+        matched = 0
+        for array in found[markers_topic]:
+            link = next(m for m in array.markers if m.ns == 'link')
+            stamp = (link.header.stamp.sec, link.header.stamp.nanosec)
+            if stamp not in lengths:
+                continue  # that state sample was not recorded (best effort, 2 busy cores)
+            a, b = link.points
+            length = math.dist((a.x, a.y, a.z), (b.x, b.y, b.z))
+            # The drawn link is |p_R - O_C| of the data the state was published with: the
+            # link length l within 1e-6 m (they differ by rounding only).
+            assert length == pytest.approx(lengths[stamp], abs=1e-6), (markers_topic, stamp)
+            matched += 1
+        # Markers at 10 Hz over the 20 s flight alone give 200; most must find their state.
+        assert matched > 0.5 * FLIGHT_S * 10, (markers_topic, matched)

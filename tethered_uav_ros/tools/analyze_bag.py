@@ -27,7 +27,13 @@ sample times inside the common time span. Latencies and rates use the bag (recei
 Writes ``summary.json``, ``summary.md`` and PNG plots (Matplotlib, Agg back end) into
 ``--out`` (default ``BAG_DIR/report``) and prints a short summary. ``--config`` (a params
 file of ``config/``) adds the link force bounds ``link.force_min`` / ``link.force_max`` of its
-``/**`` block to the link force plot.
+``/**`` block to the link force plot, and its link type and bounds colour the replay's link.
+
+The 3D replay (:mod:`tethered_uav_ros.viz.replay`, ``docs/visualization.md``; ``--no-replay``
+skips it): ``replay.mp4`` (else a GIF or a PNG strip) of truth and estimate side by side and
+key-frame PNGs (take-off or release, peak link load, touchdown or the end of the flight),
+linked first in ``summary.md``. ``--progress`` (default ``auto``: a bar on a terminal) shows
+the reading and the rendering (``tools/progress.py``).
 """
 
 from __future__ import annotations
@@ -42,6 +48,9 @@ from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
+
+from tethered_uav_ros.core.params import LinkParams
+from tethered_uav_ros.tools.progress import STYLES, Progress
 
 #: Tether outputs of ``tether/state`` / ``controller/reference`` (names of the brief).
 OUTPUT_NAMES = ('link_length', 'elevation', 'azimuth')
@@ -120,31 +129,50 @@ def _extract(msgtype: str, msg: Any) -> dict[str, Any]:
         row['position'] = np.array([p.x, p.y, p.z], dtype=float)
     elif msgtype == 'std_msgs/msg/Bool':
         row['data'] = float(msg.data)
+    elif msgtype == 'std_msgs/msg/String':
+        row['text'] = str(msg.data)
+    elif msgtype == 'geometry_msgs/msg/WrenchStamped':
+        f, tau = msg.wrench.force, msg.wrench.torque
+        row['force'] = np.array([f.x, f.y, f.z], dtype=float)
+        row['torque'] = np.array([tau.x, tau.y, tau.z], dtype=float)
     return row
 
 
-def read_bag(bag_dir: Path) -> dict[str, TopicData]:
-    """Every topic of the bag, keyed by its stored (resolved) name."""
+#: Message types whose fields the analysis reads; others are only counted (rates), which
+#: keeps large bags fast (the IMU, the diagnostics and the markers are not deserialized).
+DESERIALIZED_TYPES = ('sensor_msgs/msg/JointState', 'nav_msgs/msg/Odometry',
+                      'geometry_msgs/msg/TwistStamped', 'geometry_msgs/msg/WrenchStamped',
+                      'std_msgs/msg/Bool', 'std_msgs/msg/String')
+
+
+def read_bag(bag_dir: Path, progress_style: str = 'auto') -> dict[str, TopicData]:
+    """Every topic of the bag, keyed by its stored (resolved) name.
+
+    ``progress_style``: :class:`~tethered_uav_ros.tools.progress.Progress` style of the
+    message count while reading.
+    """
     from rosbags.rosbag2 import Reader
     from rosbags.typesys import Stores, get_typestore
 
     typestore = get_typestore(Stores.ROS2_JAZZY)
     topics: dict[str, TopicData] = {}
-    with Reader(bag_dir) as reader:
+    with Reader(bag_dir) as reader, Progress(reader.message_count, 'analyze_bag: reading',
+                                             unit='messages', style=progress_style) as progress:
         for connection in reader.connections:
             topics.setdefault(connection.topic, TopicData(connection.topic, connection.msgtype))
-        for connection, bag_ns, raw in reader.messages():
+        for count, (connection, bag_ns, raw) in enumerate(reader.messages(), start=1):
             data = topics[connection.topic]
             data.bag_ns.append(int(bag_ns))
-            if connection.msgtype in ('sensor_msgs/msg/JointState', 'nav_msgs/msg/Odometry',
-                                      'geometry_msgs/msg/TwistStamped', 'std_msgs/msg/Bool'):
+            if connection.msgtype in DESERIALIZED_TYPES:
                 msg = typestore.deserialize_cdr(raw, connection.msgtype)
                 data.stamp_ns.append(_stamp_ns(msg))
                 data.rows.append(_extract(connection.msgtype, msg))
             else:
-                # Only counted (rates); not deserialized, which keeps large bags fast.
                 data.stamp_ns.append(0)
                 data.rows.append({})
+            if count % 1000 == 0:
+                progress.update(count)
+        progress.update(reader.message_count)
     return topics
 
 
@@ -536,11 +564,31 @@ def _fmt(value: Any) -> str:
     return str(value)
 
 
+def replay_markdown(replay: Mapping[str, Any]) -> list[str]:
+    """The report's replay section: the video's link and the key frames (PNG, inline)."""
+    lines = ['## 3D replay', '']
+    if replay.get('video'):
+        kind = {'mp4': 'MP4 video', 'gif': 'animated GIF',
+                'strip': 'PNG strip (no video writer)'}[replay['format']]
+        speed = f", x{replay['speed']:.2g} speed" if replay['speed'] > 1.0 + 1e-9 else ''
+        lines += [f"[{replay['video']}]({replay['video']}) ({kind}: truth and estimate side by "
+                  f"side, {replay['frames']} frames at {replay['fps']:g} fps{speed}; rendered "
+                  f"in {replay['render_s']:.1f} s).", '']
+    for key in replay.get('key_frames', []):
+        lines += [f"**{key['title']}** (t = {key['t_s']:.2f} s, from the "
+                  f"{key['source']}):", '', f"![{key['title']}]({key['file']})", '']
+    if not replay.get('video') and not replay.get('key_frames'):
+        lines += ['No replay (see Skipped).', '']
+    return lines
+
+
 def summary_markdown(summary: Mapping[str, Any], plots: Sequence[str]) -> str:
     """The human-readable report."""
     lines = ['# Bag analysis', '',
              f"{summary['bag']['messages']} messages on {summary['bag']['topics']} topics over "
              f"{summary['bag']['duration_s']:.2f} s.", '']
+    if 'replay' in summary:
+        lines += replay_markdown(summary['replay'])
     for section, title in (('tracking', 'Tracking (actual - reference)'),
                            ('estimation', 'Estimation (estimate - truth)')):
         if section not in summary:
@@ -592,13 +640,56 @@ def _json_ready(value: Any) -> Any:
     return value
 
 
-def run(bag_dir: Path, out_dir: Path, config: Path | None = None) -> dict[str, Any]:
-    """Analyse ``bag_dir``, write the report into ``out_dir`` and return the summary."""
-    topics = read_bag(bag_dir)
+def link_params(config_path: Path | None) -> LinkParams | None:
+    """The link (type and force bounds) of a params file's ``/**`` block, or None."""
+    if config_path is None:
+        return None
+    import yaml
+
+    with open(config_path) as stream:
+        document = yaml.safe_load(stream) or {}
+    link = document.get('/**', {}).get('ros__parameters', {}).get('link', {})
+    defaults = LinkParams()
+    return LinkParams(link_type=link.get('type', defaults.link_type),
+                      force_min_n=float(link.get('force_min', defaults.force_min_n)),
+                      force_max_n=float(link.get('force_max', defaults.force_max_n)))
+
+
+def _replay(topics: Mapping[str, TopicData], out_dir: Path, config: Path | None,
+            options: Any, progress_style: str, title: str, result: Analysis) -> None:
+    from tethered_uav_ros.viz.replay import render_replay
+
+    link = link_params(config)
+    replay = render_replay(topics, out_dir, link or LinkParams(), options, title=title,
+                           progress_style=progress_style)
+    result.notes.extend(replay.notes)
+    if link is None and replay.key_frames:
+        default = LinkParams()
+        result.notes.append(f'replay: no --config, link colours for a {default.link_type} '
+                            f'with force_min {default.force_min_n:g} N')
+    result.summary['replay'] = replay.summary()
+
+
+def run(bag_dir: Path, out_dir: Path, config: Path | None = None, replay: Any = None,
+        progress_style: str = 'auto') -> dict[str, Any]:
+    """Analyse ``bag_dir``, write the report into ``out_dir`` and return the summary.
+
+    ``replay``: :class:`~tethered_uav_ros.viz.replay.ReplayOptions` of the 3D replay (None:
+    the defaults, replay on); ``progress_style``: that of every progress display.
+    """
+    from tethered_uav_ros.viz.replay import ReplayOptions
+
+    replay = ReplayOptions() if replay is None else replay
+    topics = read_bag(bag_dir, progress_style)
     result = analyze(topics)
     out_dir.mkdir(parents=True, exist_ok=True)
     plots = write_plots(result, topics, out_dir, force_bounds(config))
     result.summary['plots'] = plots
+    if replay.enabled:
+        # The run folder names a bag recorded by run_sim.sh (its bag folder is 'bag').
+        name = bag_dir.resolve()
+        title = f'{name.parent.name}/{name.name}' if name.name == 'bag' else name.name
+        _replay(topics, out_dir, config, replay, progress_style, title, result)
     (out_dir / 'summary.json').write_text(json.dumps(_json_ready(result.summary), indent=2))
     (out_dir / 'summary.md').write_text(summary_markdown(result.summary, plots))
     return result.summary
@@ -637,7 +728,28 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument('--out', type=Path, default=None,
                         help='report folder (default: BAG_DIR/report)')
     parser.add_argument('--config', type=Path, default=None,
-                        help='params file whose link.force_min/max bound the link force plot')
+                        help='params file whose link.force_min/max bound the link force plot '
+                        '(and whose link type and bounds colour the replay\'s link)')
+    from tethered_uav_ros.viz.replay import VIDEO_FORMATS, ReplayOptions
+
+    defaults = ReplayOptions()
+    parser.add_argument('--no-replay', action='store_true',
+                        help='skip the 3D replay (video and key frames)')
+    parser.add_argument('--replay-format', choices=VIDEO_FORMATS, default=defaults.video_format,
+                        help='video format (auto: MP4, else GIF, else a PNG strip)')
+    parser.add_argument('--replay-fps', type=float, default=defaults.fps,
+                        help=f'replay frames per second of bag time (default {defaults.fps:g})')
+    parser.add_argument('--replay-max-frames', type=int, default=defaults.max_frames,
+                        help='at most this many frames; a longer bag plays faster (default '
+                        f'{defaults.max_frames})')
+    parser.add_argument('--phase-topic', default=defaults.phase_topic,
+                        help='std_msgs/String phase topic for the corner and the key frames '
+                        f'(default {defaults.phase_topic})')
+    parser.add_argument('--contact-topic', default=defaults.contact_topic,
+                        help='std_msgs/Bool contact topic, true in contact (take-off and '
+                        f'touchdown key frames; default {defaults.contact_topic})')
+    parser.add_argument('--progress', choices=STYLES, default='auto',
+                        help='progress display (auto: a bar on a terminal, else none)')
     args = parser.parse_args(argv)
     os.environ.setdefault('MPLBACKEND', 'Agg')
     if not (args.bag_dir / 'metadata.yaml').is_file():
@@ -645,7 +757,14 @@ def main(argv: Sequence[str] | None = None) -> int:
               file=sys.stderr)
         return 2
     out_dir = args.out or args.bag_dir / 'report'
-    summary = run(args.bag_dir, out_dir, args.config)
+    try:
+        replay = ReplayOptions(enabled=not args.no_replay, video_format=args.replay_format,
+                               fps=args.replay_fps, max_frames=args.replay_max_frames,
+                               phase_topic=args.phase_topic, contact_topic=args.contact_topic)
+    except ValueError as exc:
+        print(f'analyze_bag: {exc}', file=sys.stderr)
+        return 2
+    summary = run(args.bag_dir, out_dir, args.config, replay, args.progress)
     print(short_summary(summary))
     print(f'report: {out_dir / "summary.md"}')
     return 0
