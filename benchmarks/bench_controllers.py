@@ -17,13 +17,14 @@
 (e) Step time of each controller (median, p99) from the runs above.
 
 Usage: ``python benchmarks/bench_controllers.py [--out results/bench_controllers/]
-[--duration 8]``.
+[--duration 8]``; on a terminal a progress bar counts the runs and the time left.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import time
 from pathlib import Path
 
@@ -40,6 +41,7 @@ from tethered_uav_ros.core.params import ActuatorParams, LinkParams, SystemParam
 from tethered_uav_ros.core.trajectories import Sinusoid
 from tethered_uav_ros.sim.platform_motion import ShipPlatform
 from tethered_uav_ros.tools.closed_loop import ClosedLoopConfig, plot_closed_loop, run_closed_loop
+from tethered_uav_ros.tools.progress import Progress
 
 NAMES = ('link_length', 'elevation', 'azimuth', 'link_force', 'yaw')
 Q_NAMES = NAMES[:3]
@@ -171,10 +173,18 @@ def initial(params: SystemParams):
     return state, nominal
 
 
+#: Closed-loop runs of main(), for the progress display: (a) 2, (b) 1 or 2, (c) 3,
+#: (d) 6 model errors and state noise, each with 3 controllers.
+RUNS_WITHOUT_ROTORPY = 2 + 1 + 3 + 7 * 3
+
+
 def fly(name: str, controller, config: ClosedLoopConfig, out: Path, plant_params=None,
-        rng=None, plot=True):
+        rng=None, plot=True, progress: Progress | None = None):
+    if progress is None:
+        progress = Progress(1, name, style='off')
     params = plant_params or make_params()
     state, nominal = initial(make_params())
+    progress.set_status(name)
     start = time.perf_counter()
     log = run_closed_loop(params, controller, AGGRESSIVE, SHIP, state, config, rng=rng,
                           link_force_estimate=nominal.link_force,
@@ -183,7 +193,8 @@ def fly(name: str, controller, config: ClosedLoopConfig, out: Path, plant_params
     if plot:
         plot_closed_loop(log, str(out / f'{name}.png'), title=name)
     status = 'ok' if log.completed else f'FAILED ({log.failure})'
-    print(f'  {name:<28s} {wall:6.1f} s wall, {status}', flush=True)
+    progress.print(f'  {name:<28s} {wall:6.1f} s wall, {status}')
+    progress.advance()
     return log
 
 
@@ -222,25 +233,28 @@ def main() -> None:
                                args.duration, 0.01)
     print(f'aggressive reference feasible: {report.feasible} '
           f'{[v.bound for v in report.violations]}')
+    progress = Progress(RUNS_WITHOUT_ROTORPY + int(have_rotorpy), 'bench_controllers',
+                        unit='runs')
+    run = functools.partial(fly, progress=progress)
     ideal = ClosedLoopConfig(control_period_s=2e-3, plant_dt_s=1e-3, duration_s=args.duration,
                              settle_time_s=3.0)
     rate_cfg = dataclasses.replace(ideal, actuators='px4_rate_loop')
     logs = {}
 
-    print('(a) HC^a vs DFL^a, ideal actuators, torque level')
-    logs['hc'] = fly('a_hc_a', HierarchicalController(params, 'a'), ideal, out)
-    logs['dfl'] = fly('a_dfl_a', DflController(params, 'a'), ideal, out)
-    print('(b) SE(3) geometric controller, tether unmodelled')
-    logs['se3'] = fly('b_se3', Se3Controller(params), ideal, out)
+    progress.print('(a) HC^a vs DFL^a, ideal actuators, torque level')
+    logs['hc'] = run('a_hc_a', HierarchicalController(params, 'a'), ideal, out)
+    logs['dfl'] = run('a_dfl_a', DflController(params, 'a'), ideal, out)
+    progress.print('(b) SE(3) geometric controller, tether unmodelled')
+    logs['se3'] = run('b_se3', Se3Controller(params), ideal, out)
     if have_rotorpy:
-        logs['rotorpy'] = fly('b_rotorpy_se3control', RotorPySe3Peer(params), ideal, out)
-    print('(c) body rates through a PX4-like rate loop (PID, 20 ms motor lag)')
-    logs['hc_px4'] = fly('c_hc_a_px4', HierarchicalController(params, 'a'), rate_cfg, out)
-    logs['dfl_px4'] = fly('c_dfl_a_torque_model_px4', DflController(params, 'a'), rate_cfg, out)
+        logs['rotorpy'] = run('b_rotorpy_se3control', RotorPySe3Peer(params), ideal, out)
+    progress.print('(c) body rates through a PX4-like rate loop (PID, 20 ms motor lag)')
+    logs['hc_px4'] = run('c_hc_a_px4', HierarchicalController(params, 'a'), rate_cfg, out)
+    logs['dfl_px4'] = run('c_dfl_a_torque_model_px4', DflController(params, 'a'), rate_cfg, out)
     bandwidth = np.array(rate_cfg.rate_loop_gains.kp)
-    logs['dfl_rate_px4'] = fly('c_dfl_a_rate_model_px4', DflController(
+    logs['dfl_rate_px4'] = run('c_dfl_a_rate_model_px4', DflController(
         params, 'a', rotation_model='rate', rate_loop_bandwidth_rad_s=bandwidth), rate_cfg, out)
-    print('(d) robustness (controllers keep the nominal parameters)')
+    progress.print('(d) robustness (controllers keep the nominal parameters)')
     robust = {}
     cases = [('mass +10%', dict(mass_scale=1.1)), ('mass -10%', dict(mass_scale=0.9)),
              ('inertia +20%', dict(inertia_scale=1.2)), ('inertia -20%', dict(inertia_scale=0.8)),
@@ -251,12 +265,13 @@ def main() -> None:
                  ('DFL^a', lambda: DflController(params, 'a')))
     for label, scales in cases:
         for key, factory in factories:
-            robust[(label, key)] = fly(f'd_{key}_{label}', factory(), ideal, out,
+            robust[(label, key)] = run(f'd_{key}_{label}', factory(), ideal, out,
                                        plant_params=make_params(**scales), plot=False)
     noisy = dataclasses.replace(ideal, sensors='noisy')
     for key, factory in factories:
-        robust[('state noise', key)] = fly(f'd_{key}_noise', factory(), noisy, out,
+        robust[('state noise', key)] = run(f'd_{key}_noise', factory(), noisy, out,
                                            rng=np.random.default_rng(7), plot=False)
+    progress.close()
 
     print()
     print('(a) RMS errors after 3 s (aggressive reference, ideal actuators)')

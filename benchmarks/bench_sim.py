@@ -19,7 +19,8 @@ any machine): link up, offboard, arm, spin-up and release, then a hover command 
 
 The TCP device emulators are not started (their threads would only add noise here).
 
-Usage: ``python benchmarks/bench_sim.py [--params config/cable.yaml] [--steps 5000]``.
+Usage: ``python benchmarks/bench_sim.py [--params config/cable.yaml] [--steps 5000]``; on a
+terminal a progress bar shows the stage and the time left.
 """
 
 from __future__ import annotations
@@ -40,6 +41,7 @@ from tethered_uav_ros.protocols.gimbal_board import GimbalCalibration
 from tethered_uav_ros.protocols.mavlink_bridge_core import BridgeConfig, MavlinkBridgeCore
 from tethered_uav_ros.sim.hil import (GimbalSettings, HilConfig, HilSimulator, ImuSettings,
                                       PlatformSpec, WinchSettings)
+from tethered_uav_ros.tools.progress import Progress
 
 #: The bridge's setpoint stream and poll period [s of simulated time] (the controller's 50 Hz).
 BRIDGE_PERIOD_S = 0.02
@@ -248,34 +250,47 @@ def main() -> None:
     parser.add_argument('--steps', type=int, default=5000, help='steps timed per run')
     args = parser.parse_args()
     flight = SimTimeFlight(args.params)
+    # Stages: held steps, take-off, flying steps, reference, phase split, truth(), gimbal.
+    progress = Progress(7, 'bench_sim', unit='stages')
     try:
         # Before arming: the vehicle held on the (moving) platform, a reset at every step.
+        progress.set_status('held steps')
         held = time_calls(flight.sim.step, args.steps)
+        progress.advance(status='take-off')
         flight.take_off()
+        progress.advance(status='flying steps')
         config = flight.config
-        print(f'bench_sim: {args.params}: platform {config.platform.kind}, link model '
-              f'{config.link_model}, dt {config.dt_s} s, autopilot every '
-              f'{config.autopilot_divider} steps; flying since '
-              f'{flight.sim.t_s:.2f} s simulated, {args.steps} steps per run')
+        out = progress.print
+        out(f'bench_sim: {args.params}: platform {config.platform.kind}, link model '
+            f'{config.link_model}, dt {config.dt_s} s, autopilot every '
+            f'{config.autopilot_divider} steps; flying since '
+            f'{flight.sim.t_s:.2f} s simulated, {args.steps} steps per run')
         steps = time_steps(flight, args.steps)
+        progress.advance(status='reference workload')
         reference = time_calls(reference_workload, args.steps)
-        print(summary('step() held (before arming)', held, config.dt_s))
-        print(summary('step()', steps, config.dt_s))
-        print(summary('reference workload', reference))
+        progress.advance(status='phase split')
+        out(summary('step() held (before arming)', held, config.dt_s))
+        out(summary('step()', steps, config.dt_s))
+        out(summary('reference workload', reference))
         ratio = statistics.median(steps) / statistics.median(reference)
-        print(f'  step / reference (median)    {ratio:.2f}')
-        print('per phase (timing wrappers included):')
+        out(f'  step / reference (median)    {ratio:.2f}')
+        out('per phase (timing wrappers included):')
         for label, times in phase_split(flight, args.steps).items():
-            print(summary(label, times))
-        print('other threads, per call (one step between calls, so at a new instant):')
-        print(summary('truth() (50 Hz topics)',
-                      time_calls(flight.sim.truth, 1000, flight.sim.step)))
-        print(summary('gimbal state (100 Hz)',
-                      time_calls(flight.sim._gimbal_state, 1000, flight.sim.step)))
+            out(summary(label, times))
+        progress.advance(status='truth()')
+        out('other threads, per call (one step between calls, so at a new instant):')
+        out(summary('truth() (50 Hz topics)',
+                    time_calls(flight.sim.truth, 1000, flight.sim.step)))
+        progress.advance(status='gimbal state')
+        out(summary('gimbal state (100 Hz)',
+                    time_calls(flight.sim._gimbal_state, 1000, flight.sim.step)))
+        progress.advance()
+        progress.close()
         state = flight.sim.plant.state
         print(f'end: t {flight.sim.t_s:.3f} s, p_R {np.round(state.position_w, 6).tolist()}, '
               f'l {state.link_length_m:.6f} m, fault {flight.sim.fault}')
     finally:
+        progress.close()
         flight.close()
 
 

@@ -15,6 +15,9 @@ REQ_STAMP="$VENV/.requirements.sha256"
 # The editable install depends on setup.py/setup.cfg (entry points, packages), not on
 # requirements.txt, so it has its own stamp.
 PKG_STAMP="$VENV/.package.sha256"
+#: pip's output of the last requirements install (kept: its package count sizes the next
+#: install's progress display, and a failure's cause is in it).
+PIP_LOG="$VENV/pip-install.log"
 
 log() { echo "setup_venv: $*" >&2; }
 
@@ -46,7 +49,24 @@ if [[ -f "$REQ_STAMP" && "$(cat "$REQ_STAMP")" == "$req_hash" ]]; then
     log "requirements unchanged since the last install (stamp $REQ_STAMP)"
 else
     log "installing requirements.txt into $VENV (this takes a few minutes on a new venv)"
-    "$PY" -m pip install --quiet --disable-pip-version-check -r "$REQUIREMENTS"
+    # pip's output goes to a log; on a terminal (or with TETHERED_UAV_PROGRESS=lines) a
+    # progress display counts the packages pip resolves (against the count of the previous
+    # install, when there was one) and names the current one. The display is
+    # tools/progress.py run as a plain script: the package is not installed yet.
+    count_re='^(Collecting|Requirement already satisfied)'
+    total=()
+    if [[ -f "$PIP_LOG" ]]; then
+        previous="$(grep -cE "$count_re" "$PIP_LOG" || true)"
+        [[ "$previous" -gt 0 ]] && total=(--total "$previous")
+    fi
+    if ! "$PY" -m pip install --disable-pip-version-check -r "$REQUIREMENTS" 2>&1 \
+        | "$PY" "$ROOT/tethered_uav_ros/tools/progress.py" --label "setup_venv: pip" \
+            --unit packages --count "$count_re" --log "$PIP_LOG" "${total[@]}" \
+            --item '^(Collecting [^ ]+|Installing collected packages)'; then
+        log "error: pip install -r $REQUIREMENTS failed; the last lines of $PIP_LOG:"
+        tail -n 30 "$PIP_LOG" >&2
+        exit 1
+    fi
     echo "$req_hash" >"$REQ_STAMP"
     # New requirements may have replaced setuptools: redo the editable install too.
     rm -f "$PKG_STAMP"

@@ -10,6 +10,7 @@ node). Waits poll with deadlines; none of them is a timing assertion.
 import json
 import os
 from pathlib import Path
+import re
 import signal
 import subprocess
 import sys
@@ -421,6 +422,8 @@ def test_mission_sequence_against_a_fake_stack(fake_stack, isolated_ros_env, tmp
     assert len(trajectory.points) == 9
     assert list(trajectory.points[0].positions) == pytest.approx([2.5, 0.7, 0.1, 6.0, 0.0])
     assert 'armed=True mode=OFFBOARD' in output and 'elevation=0.02' in output
+    # The in-flight lines count the flight time against the duration (2.5 s, shown rounded).
+    assert re.search(r'flight \d/2 s \(~\d s left\)', output), output
     assert 'success' in output
 
 
@@ -437,12 +440,17 @@ def test_mission_fails_with_a_reason_when_arming_is_refused(fake_stack, isolated
 
 
 def test_mission_times_out_without_a_stack(isolated_ros_env, tmp_path):
+    # Status lines asked for (stderr is not a terminal here): the wait names what is missing.
+    env = dict(isolated_ros_env, TETHERED_UAV_PROGRESS='lines')
     result = subprocess.run([sys.executable, '-m', 'tethered_uav_ros.tools.mission',
                              '--config', str(_mission_config(tmp_path)), '--stack-timeout',
-                             '1'], cwd=REPO_ROOT, env=isolated_ros_env, capture_output=True,
+                             '1'], cwd=REPO_ROOT, env=env, capture_output=True,
                             text=True, timeout=EXIT_TIMEOUT_S)
     assert result.returncode == mission.EXIT_TIMEOUT, result.stdout + result.stderr
     assert 'stack not ready after 1.0 s' in result.stdout
+    last = result.stderr.strip().splitlines()[-1]
+    assert last.startswith('mission: waiting for the stack: '), result.stderr
+    assert 'still waiting for tether/state, mavlink/imu/raw, mavlink/armed' in last
 
 
 def test_mission_parameters_and_trajectory_shape(tmp_path):

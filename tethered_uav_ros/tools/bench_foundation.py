@@ -3,7 +3,8 @@
 Prints median and p99 per case and, as a machine-independent figure, the ratio to a baseline
 measured in the same run: one evaluation of the W-matrix model (4.10) with ``numpy``
 (``core.model.forward_dynamics``). Nothing is asserted; run it with
-``python -m tethered_uav_ros.tools.bench_foundation`` (or the ``bench_foundation`` script).
+``python -m tethered_uav_ros.tools.bench_foundation`` (or the ``bench_foundation`` script);
+on a terminal a progress bar shows the case and the time left (``tools/progress.py``).
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from tethered_uav_ros.core.model import Inputs, forward_dynamics
 from tethered_uav_ros.core.params import config_path, load_system_params
 from tethered_uav_ros.sim.plant import CartesianPlant, PlantConfig
 from tethered_uav_ros.sim.platform_motion import ShipPlatform, StaticPlatform
+from tethered_uav_ros.tools.progress import Progress
 
 SHIP = dict(heave_amplitude_m=0.3, heave_frequency_rad_s=1.1, roll_amplitude_rad=0.08,
             roll_frequency_rad_s=0.9, pitch_amplitude_rad=0.05, pitch_frequency_rad_s=0.7,
@@ -121,10 +123,14 @@ def main(argv: list[str] | None = None) -> None:
 
     print(f'bench_foundation: {args.repeats} timed calls per case after {args.warmup} warm-up')
     rows = []
-    for index, (label, function) in enumerate(cases, start=1):
-        durations = _timed(function, args.repeats, args.warmup) * 1e6
-        rows.append((label, float(np.median(durations)), float(np.percentile(durations, 99))))
-        print(f'  [{index}/{len(cases)}] {label}: median {rows[-1][1]:.1f} us', flush=True)
+    with Progress(len(cases), 'bench_foundation', unit='cases') as progress:
+        for index, (label, function) in enumerate(cases, start=1):
+            progress.set_status(label)
+            durations = _timed(function, args.repeats, args.warmup) * 1e6
+            rows.append((label, float(np.median(durations)),
+                         float(np.percentile(durations, 99))))
+            progress.print(f'  [{index}/{len(cases)}] {label}: median {rows[-1][1]:.1f} us')
+            progress.advance()
     baseline = rows[0][1]
     print()
     print(f'{"case":52s} {"median [us]":>12s} {"p99 [us]":>10s} {"x baseline":>11s}')

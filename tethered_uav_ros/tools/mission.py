@@ -24,11 +24,12 @@ no command itself; the controller does. The sequence:
    in the platform frame ``F_C``, so the motion is relative to the moving platform;
 6. ``controller/engage(false)``, ``mavlink/arm(false)``; also on any failure after step 2.
 
-Progress (time, |tracking error| per output from ``controller/error``, armed, mode) is printed
-every ``progress_period_s``. Parameters: the defaults of :class:`MissionParams`, overridden
-by a ``mission`` block of the config file (``mission:``, ``/**/mission:`` or
-``/<ns>/mission:``, with ``ros__parameters:``; ``setpoint`` is a map name -> value), then by
-the command line.
+While waiting for the stack, a progress bar on a terminal names what is still missing
+(``tools/progress.py``). Progress (flight time and time left, |tracking error| per output from
+``controller/error``, armed, mode) is printed every ``progress_period_s``. Parameters: the
+defaults of :class:`MissionParams`, overridden by a ``mission`` block of the config file
+(``mission:``, ``/**/mission:`` or ``/<ns>/mission:``, with ``ros__parameters:``;
+``setpoint`` is a map name -> value), then by the command line.
 
 Exit status: 0 success; 2 invalid parameters; 3 timeout waiting for the stack or a service;
 4 a service refused (after the retries); 5 aborted in flight (disarmed or left OFFBOARD);
@@ -48,6 +49,8 @@ from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
+
+from tethered_uav_ros.tools.progress import Progress
 
 EXIT_OK = 0
 EXIT_INVALID = 2
@@ -332,6 +335,7 @@ class Mission:
         self.arm_requested = False
         self._start_s = time.monotonic()
         self._next_progress_s = 0.0
+        self._armed_at_s = time.monotonic()
         self._offboard_seen = False
 
     def log(self, text: str) -> None:
@@ -364,15 +368,29 @@ class Mission:
         def ready() -> bool:
             return (all(c.counts[t] > 0 for t in needed)
                     and all(s.service_is_ready() for s in services.values()))
+
+        def waiting_for() -> str:
+            silent = [t for t in needed if c.counts[t] == 0]
+            missing = [n for n, s in services.items() if not s.service_is_ready()]
+            return ', '.join(silent + missing)
+
         self.log(f'waiting for the stack ({", ".join(needed)} and services) in '
                  f'{c.node.get_namespace()}')
-        if not c.spin_for(self.params.stack_timeout_s, ready):
+        # The bar's total is the timeout: "time left" is the longest the wait can still take.
+        progress = Progress(self.params.stack_timeout_s, 'mission: waiting for the stack',
+                            unit='s')
+        start = time.monotonic()
+        with progress:
+            up = c.spin_for(self.params.stack_timeout_s, ready, every=lambda: progress.update(
+                round(time.monotonic() - start, 1), f'waiting for {waiting_for()}'))
+            progress.set_status('up' if up else f'still waiting for {waiting_for()}')
+        if not up:
             silent = [t for t in needed if c.counts[t] == 0]
             missing = [n for n, s in services.items() if not s.service_is_ready()]
             raise MissionError(EXIT_TIMEOUT, f'stack not ready after {self.params.stack_timeout_s}'
                                f' s: no messages on {silent}, no services {missing}')
         c.stop_counting('tether/state', 'mavlink/imu/raw')
-        self.log('stack is up')
+        self.log(f'stack is up after {time.monotonic() - start:.1f} s')
 
     def _joint_state(self, names: Sequence[str], values: Sequence[float]) -> Any:
         from sensor_msgs.msg import JointState
@@ -415,7 +433,10 @@ class Mission:
         self._next_progress_s = now + self.params.progress_period_s
         c = self.client
         errors = ' '.join(f'{n}={abs(v):.3g}' for n, v in c.error.items()) or 'none yet'
-        self.log(f'|error| {errors}; armed={c.armed} mode={c.mode}')
+        flown = now - self._armed_at_s
+        self.log(f'flight {flown:.0f}/{self.params.duration_s:.0f} s '
+                 f'(~{max(self.params.duration_s - flown, 0.0):.0f} s left); |error| {errors}; '
+                 f'armed={c.armed} mode={c.mode}')
 
     def _fly(self, duration_s: float) -> None:
         def check() -> None:
@@ -447,6 +468,7 @@ class Mission:
             if not c.spin_for(p.service_timeout_s, lambda: c.armed is True):
                 raise MissionError(EXIT_ABORTED, 'mavlink/arm succeeded but mavlink/armed did '
                                    f'not report armed within {p.service_timeout_s} s')
+            self._armed_at_s = time.monotonic()
             c.setpoint_pub.publish(self._joint_state(list(p.setpoint), p.setpoint.values()))
             self.log(f'setpoint {dict(p.setpoint)}; holding {p.setpoint_hold_s} s')
             self._fly(p.setpoint_hold_s)
