@@ -11,6 +11,14 @@ scripts::
             progress.print(f'{case}: done')   # a result line above the bar
             progress.advance()
 
+A pool of workers (a campaign) calls :meth:`Progress.advance` from the thread that collects
+the results (every method takes a lock), with a running figure in the status::
+
+    with Progress(len(jobs), 'campaign', unit='runs') as progress:
+        for future in concurrent.futures.as_completed(futures):
+            ok += future.result().success
+            progress.advance(status=f'{ok} succeeded')
+
 The style follows the stream (standard error by default) unless chosen:
 
 - ``bar``: redrawn in place on a terminal (``label [#####.....] 12/40 30 %  0:08 elapsed,
