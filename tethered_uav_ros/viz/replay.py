@@ -730,7 +730,7 @@ class ReplayFigure:
                       else np.array([vehicle, scene.thrust_tip_w - shift]))
             _set_line(artists['reference'], _EMPTY if scene.reference_w is None
                       else (scene.reference_w - shift)[None, :])
-            artists['label'].set_text(f'{scene.label}\nl = {scene.link_length_m:.3f} m')
+            artists['label'].set_text(f'{scene.label}\nlink length {scene.link_length_m:.3f} m')
             artists['label'].set_color(scene.colour[:3])
 
     def rgb(self) -> np.ndarray:
