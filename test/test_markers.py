@@ -368,3 +368,38 @@ def test_sim_markers_show_the_truth_geometry_of_the_same_instant(
     # The quaternion of platform/odom round-trips R_C to ~1e-16: 1e-9 m on a 2.2 m lever.
     np.testing.assert_allclose(_xyz(markers['reference'].pose.position), expected, atol=1e-9)
     assert sim.stop() == 0, sim.output()
+
+
+def test_publisher_gates_the_rate_and_skips_undrawable_states_without_raising(
+        isolated_ros_env):
+    import rclpy
+    from rclpy.node import Node
+
+    from tethered_uav_ros.nodes.markers import MarkerPublisher
+
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = Node('test_marker_publisher', context=context)
+    try:
+        publisher = MarkerPublisher(node, 'test/markers', CABLE, 'truth')
+        state, _ = _state(np.random.default_rng(RNG_SEED))
+
+        def broken(_markers):
+            # What a plant that stopped on a fault gives: non-finite positions.
+            return sc.FlightState(t_s=0.0, anchor_w=[math.nan] * 3, rotation_wc=np.eye(3),
+                                  vehicle_w=np.zeros(3), rotation_wr=np.eye(3),
+                                  link_force_n=1.0)
+
+        assert publisher.offer(Time(sec=100), 'world', broken) is False
+        assert publisher.skipped == 1 and publisher.published == 0
+        # The next slot is 0.1 s later (10 Hz): a stamp 0.05 s on is not due, 0.1 s on is.
+        assert publisher.offer(Time(sec=100, nanosec=50_000_000), 'world',
+                               lambda _m: state) is False
+        assert publisher.offer(Time(sec=100, nanosec=100_000_000), 'world',
+                               lambda _m: state) is True
+        assert publisher.published == 1
+        # No controller running: no reference, no compensator thrust.
+        assert publisher.reference is None and publisher.thrust_n is None
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)

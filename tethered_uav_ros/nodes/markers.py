@@ -197,6 +197,8 @@ class MarkerPublisher:
         self.who = who
         self.topic = topic
         self.published = 0
+        self.skipped = 0
+        self._node = node
         self._gate = RateGate(self.rate_hz)
         self.lifetime_s = (max(MIN_LIFETIME_S, 3.0 / self.rate_hz) if self.rate_hz > 0.0
                            else MIN_LIFETIME_S)
@@ -244,11 +246,21 @@ class MarkerPublisher:
         """Publish the markers of ``make_state(self)`` if a set is due at ``stamp``.
 
         ``make_state`` receives this publisher (for :attr:`reference` and :attr:`thrust_n`)
-        and is called only when due. Returns whether a set was published.
+        and is called only when due. Returns whether a set was published; a state that cannot
+        be drawn (``ValueError``: non-finite positions) is counted in :attr:`skipped` and
+        logged (throttled), never raised.
         """
         if self._pub is None or not self._gate.due(stamp_to_seconds(stamp)):
             return False
-        scene = build_scene(make_state(self), self.link, self.settings)
+        try:
+            scene = build_scene(make_state(self), self.link, self.settings)
+        except ValueError as exc:
+            # Non-finite geometry (a plant that stopped on a fault): nothing to draw, and the
+            # node's own publish step must go on.
+            self.skipped += 1
+            self._node.get_logger().warn(f'{self.topic}: marker set skipped: {exc}',
+                                         throttle_duration_sec=5.0)
+            return False
         self._pub.publish(scene_markers(scene, stamp, frame_id, self.lifetime_s,
                                         self.settings, self.who))
         self.published += 1
