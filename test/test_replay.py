@@ -240,11 +240,14 @@ def test_frames_hold_the_bag_geometry(bags):
 
 
 def _video_frames(exe: str, path: Path) -> int:
-    result = subprocess.run([exe, '-hide_banner', '-i', str(path), '-map', '0:v:0', '-c',
-                             'copy', '-f', 'null', '-'], capture_output=True, text=True,
-                            timeout=120)
+    """The frames ffmpeg decodes back (its machine-readable ``-progress`` report)."""
+    result = subprocess.run([exe, '-hide_banner', '-nostats', '-i', str(path), '-map', '0:v:0',
+                             '-f', 'null', '-', '-progress', 'pipe:1'],
+                            capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
-    return int(result.stderr.strip().split('frame=')[-1].split()[0])
+    counts = [line.split('=', 1)[1] for line in result.stdout.splitlines()
+              if line.startswith('frame=')]
+    return int(counts[-1])
 
 
 def test_analysis_renders_the_replay_and_links_it_from_the_report(bags):
