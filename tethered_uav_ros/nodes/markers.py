@@ -61,14 +61,13 @@ _DISC_THICKNESS_M = 0.03
 _TEXT_HEIGHT_M = 0.12
 
 
-def _point(values: np.ndarray) -> Point:
-    x, y, z = (float(v) for v in values)
-    return Point(x=x, y=y, z=z)
-
-
 def _colour(rgba: tuple[float, float, float, float]) -> ColorRGBA:
     r, g, b, a = (float(v) for v in rgba)
     return ColorRGBA(r=r, g=g, b=b, a=a)
+
+
+def _set_colour(target: ColorRGBA, rgba: tuple[float, float, float, float]) -> None:
+    target.r, target.g, target.b, target.a = (float(v) for v in rgba)
 
 
 def _duration(seconds: float) -> Duration:
@@ -76,89 +75,111 @@ def _duration(seconds: float) -> Duration:
     return Duration(sec=sec, nanosec=int(round((seconds - sec) * 1e9)))
 
 
+def _set_point(target: Point, values: np.ndarray) -> None:
+    target.x, target.y, target.z = (float(v) for v in values)
+
+
 def _set_pose(marker: Marker, position: np.ndarray, rotation: np.ndarray | None) -> None:
-    marker.pose.position = _point(position)
+    _set_point(marker.pose.position, position)
+    orientation = marker.pose.orientation
     if rotation is None:
-        marker.pose.orientation.w = 1.0
+        orientation.x = orientation.y = orientation.z = 0.0
+        orientation.w = 1.0
         return
-    x, y, z, w = (float(v) for v in quaternion_xyzw_from_rotation(rotation))
-    marker.pose.orientation.x, marker.pose.orientation.y = x, y
-    marker.pose.orientation.z, marker.pose.orientation.w = z, w
+    orientation.x, orientation.y, orientation.z, orientation.w = (
+        float(v) for v in quaternion_xyzw_from_rotation(rotation))
+
+
+class MarkerSet:
+    """The markers of one topic, built once and updated in place for every scene.
+
+    A ``Marker`` costs about 0.3 ms to construct in rclpy (nested messages), ten of them more
+    than the rest of a set; the set is filled by assignment instead. ``who`` (``truth``,
+    ``estimate``) starts the text, shifts it so both texts read when both topics are shown,
+    and picks the rotor disc's colour.
+    """
+
+    def __init__(self, lifetime_s: float, settings: VizSettings = VizSettings(),
+                 who: str = '') -> None:
+        self.settings, self.who = settings, who
+        self.array = MarkerArray()
+        self._by_ns: dict[str, Marker] = {}
+        lifetime = _duration(lifetime_s)
+        for ns, kind, index in (('deck', Marker.CUBE, 0), ('anchor', Marker.SPHERE, 0),
+                                ('link', Marker.LINE_STRIP, 0),
+                                ('vehicle', Marker.CYLINDER, 0),
+                                *(('body_axes', Marker.ARROW, k) for k in range(3)),
+                                ('thrust', Marker.ARROW, 0), ('reference', Marker.SPHERE, 0),
+                                ('link_force', Marker.TEXT_VIEW_FACING, 0)):
+            m = Marker(ns=ns, id=index, type=kind, action=Marker.ADD, lifetime=lifetime)
+            m.pose.orientation.w = 1.0
+            self.array.markers.append(m)
+            self._by_ns[ns if ns != 'body_axes' else f'body_axes/{index}'] = m
+        get = self._by_ns
+        get['deck'].scale.x = get['deck'].scale.y = settings.deck_size_m
+        get['deck'].scale.z = settings.deck_thickness_m
+        get['deck'].color = _colour(DECK_COLOUR)
+        get['anchor'].scale.x = get['anchor'].scale.y = get['anchor'].scale.z = (
+            _ANCHOR_DIAMETER_M)
+        get['anchor'].color = _colour(ANCHOR_COLOUR)
+        get['link'].scale.x = _LINE_WIDTH_M
+        get['vehicle'].scale.x = get['vehicle'].scale.y = settings.vehicle_diameter_m
+        get['vehicle'].scale.z = _DISC_THICKNESS_M
+        get['vehicle'].color = _colour(VEHICLE_COLOURS.get(who, VEHICLE_COLOURS['truth']))
+        for k, rgba in enumerate(AXIS_COLOURS):
+            axis = get[f'body_axes/{k}']
+            axis.scale.x, axis.scale.y, axis.scale.z = 0.015, 0.03, 0.05
+            axis.color = _colour(rgba)
+        get['thrust'].scale.x, get['thrust'].scale.y, get['thrust'].scale.z = 0.025, 0.05, 0.07
+        get['thrust'].color = _colour(THRUST_COLOUR)
+        reference = get['reference']
+        reference.scale.x = reference.scale.y = reference.scale.z = _REFERENCE_DIAMETER_M
+        reference.color = _colour(REFERENCE_COLOUR)
+        get['link_force'].scale.z = _TEXT_HEIGHT_M
+        for name in ('link', 'body_axes/0', 'body_axes/1', 'body_axes/2', 'thrust'):
+            get[name].points = [Point(), Point()]
+
+    def fill(self, scene: Scene, stamp: Time, frame_id: str) -> MarkerArray:
+        """The set showing ``scene`` (the same :class:`MarkerArray` object every time)."""
+        get = self._by_ns
+        for m in self.array.markers:
+            m.header.stamp, m.header.frame_id = stamp, frame_id
+        # The top face holds the anchor: the box's centre is half a thickness below, along z_C.
+        _set_pose(get['deck'], scene.anchor_w
+                  - 0.5 * self.settings.deck_thickness_m * scene.deck_normal_w,
+                  scene.rotation_wc)
+        _set_pose(get['anchor'], scene.anchor_w, None)
+        link = get['link']
+        _set_point(link.points[0], scene.anchor_w)
+        _set_point(link.points[1], scene.vehicle_w)
+        _set_colour(link.color, scene.colour)
+        _set_pose(get['vehicle'], scene.vehicle_w, scene.rotation_wr)
+        for k, tip in enumerate(scene.axis_tips_w):
+            axis = get[f'body_axes/{k}']
+            _set_point(axis.points[0], scene.vehicle_w)
+            _set_point(axis.points[1], tip)
+        thrust = get['thrust']
+        thrust.action = Marker.DELETE if scene.thrust_tip_w is None else Marker.ADD
+        if scene.thrust_tip_w is not None:
+            _set_point(thrust.points[0], scene.vehicle_w)
+            _set_point(thrust.points[1], scene.thrust_tip_w)
+        reference = get['reference']
+        reference.action = Marker.DELETE if scene.reference_w is None else Marker.ADD
+        if scene.reference_w is not None:
+            _set_pose(reference, scene.reference_w, None)
+        text = get['link_force']
+        lift = 0.25 if self.who != 'estimate' else 0.1
+        _set_pose(text, 0.5 * (scene.anchor_w + scene.vehicle_w) + np.array([0.0, 0.0, lift]),
+                  None)
+        _set_colour(text.color, scene.colour)
+        text.text = f'{self.who} {scene.label}'.strip()
+        return self.array
 
 
 def scene_markers(scene: Scene, stamp: Time, frame_id: str, lifetime_s: float,
                   settings: VizSettings = VizSettings(), who: str = '') -> MarkerArray:
-    """The :class:`MarkerArray` of ``scene`` (``docs/visualization.md`` lists the markers).
-
-    ``who`` (``truth``, ``estimate``) starts the text and shifts it so that both texts can be
-    read when both topics are shown.
-    """
-    lifetime = _duration(lifetime_s)
-    markers: list[Marker] = []
-
-    def marker(ns: str, kind: int, index: int = 0) -> Marker:
-        m = Marker()
-        m.header.stamp, m.header.frame_id = stamp, frame_id
-        m.ns, m.id, m.type, m.action = ns, index, kind, Marker.ADD
-        m.lifetime = lifetime
-        m.pose.orientation.w = 1.0
-        markers.append(m)
-        return m
-
-    deck = marker('deck', Marker.CUBE)
-    # The top face holds the anchor: the box's centre is half a thickness below, along z_C.
-    _set_pose(deck, scene.anchor_w - 0.5 * settings.deck_thickness_m * scene.deck_normal_w,
-              scene.rotation_wc)
-    deck.scale.x = deck.scale.y = settings.deck_size_m
-    deck.scale.z = settings.deck_thickness_m
-    deck.color = _colour(DECK_COLOUR)
-
-    anchor = marker('anchor', Marker.SPHERE)
-    _set_pose(anchor, scene.anchor_w, None)
-    anchor.scale.x = anchor.scale.y = anchor.scale.z = _ANCHOR_DIAMETER_M
-    anchor.color = _colour(ANCHOR_COLOUR)
-
-    link = marker('link', Marker.LINE_STRIP)
-    link.points = [_point(scene.anchor_w), _point(scene.vehicle_w)]
-    link.scale.x = _LINE_WIDTH_M
-    link.color = _colour(scene.colour)
-
-    body = marker('vehicle', Marker.CYLINDER)
-    _set_pose(body, scene.vehicle_w, scene.rotation_wr)
-    body.scale.x = body.scale.y = settings.vehicle_diameter_m
-    body.scale.z = _DISC_THICKNESS_M
-    body.color = _colour(VEHICLE_COLOURS.get(who, VEHICLE_COLOURS['truth']))
-
-    for index, (tip, rgba) in enumerate(zip(scene.axis_tips_w, AXIS_COLOURS)):
-        axis = marker('body_axes', Marker.ARROW, index)
-        axis.points = [_point(scene.vehicle_w), _point(tip)]
-        axis.scale.x, axis.scale.y, axis.scale.z = 0.015, 0.03, 0.05
-        axis.color = _colour(rgba)
-
-    thrust = marker('thrust', Marker.ARROW)
-    if scene.thrust_tip_w is None:
-        thrust.action = Marker.DELETE
-    else:
-        thrust.points = [_point(scene.vehicle_w), _point(scene.thrust_tip_w)]
-        thrust.scale.x, thrust.scale.y, thrust.scale.z = 0.025, 0.05, 0.07
-        thrust.color = _colour(THRUST_COLOUR)
-
-    reference = marker('reference', Marker.SPHERE)
-    if scene.reference_w is None:
-        reference.action = Marker.DELETE
-    else:
-        _set_pose(reference, scene.reference_w, None)
-        reference.scale.x = reference.scale.y = reference.scale.z = _REFERENCE_DIAMETER_M
-        reference.color = _colour(REFERENCE_COLOUR)
-
-    text = marker('link_force', Marker.TEXT_VIEW_FACING)
-    lift = 0.25 if who != 'estimate' else 0.1
-    _set_pose(text, 0.5 * (scene.anchor_w + scene.vehicle_w) + np.array([0.0, 0.0, lift]),
-              None)
-    text.scale.z = _TEXT_HEIGHT_M
-    text.color = _colour(scene.colour)
-    text.text = f'{who} {scene.label}'.strip()
-    return MarkerArray(markers=markers)
+    """A new :class:`MarkerArray` of ``scene`` (``docs/visualization.md`` lists the markers)."""
+    return MarkerSet(lifetime_s, settings, who).fill(scene, stamp, frame_id)
 
 
 def reference_from_msg(msg: JointState) -> dict[str, float]:
@@ -202,6 +223,7 @@ class MarkerPublisher:
         self._gate = RateGate(self.rate_hz)
         self.lifetime_s = (max(MIN_LIFETIME_S, 3.0 / self.rate_hz) if self.rate_hz > 0.0
                            else MIN_LIFETIME_S)
+        self._set = MarkerSet(self.lifetime_s, self.settings, who)
         self._clock = clock
         self._reference: Mapping[str, float] = {}
         self._reference_at = -math.inf
@@ -261,7 +283,6 @@ class MarkerPublisher:
             self._node.get_logger().warn(f'{self.topic}: marker set skipped: {exc}',
                                          throttle_duration_sec=5.0)
             return False
-        self._pub.publish(scene_markers(scene, stamp, frame_id, self.lifetime_s,
-                                        self.settings, self.who))
+        self._pub.publish(self._set.fill(scene, stamp, frame_id))
         self.published += 1
         return True
