@@ -23,6 +23,7 @@
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>trajectory_msgs</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
+  <exec_depend>visualization_msgs</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-serial</exec_depend>
@@ -30,6 +31,11 @@
   <exec_depend>casadi-pip</exec_depend>
   <exec_depend>python3-rosbags-pip</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
+  <!-- The bag analysis' 3D replay: ffmpeg writes the MP4 (in the venv the imageio-ffmpeg
+       wheel brings its own; rosdep has no key for that wheel, and viz/replay.py runs the
+       ffmpeg on the PATH without it), Pillow the GIF fallback. -->
+  <exec_depend>ffmpeg</exec_depend>
+  <exec_depend>python3-pil</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
 
   <test_depend>python3-pytest</test_depend>

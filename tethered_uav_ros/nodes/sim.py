@@ -15,6 +15,9 @@ autopilot on UDP, ODrive ASCII winch and gimbal encoder board on TCP), plus thes
   ``[f_L, 0, 0]`` with the true link force [N]);
 - ``sim/truth/vehicle_odom`` (world ENU pose, body FLU twist, child frame ``base_link``);
 - ``sim/truth/wrench`` (applied thrust in ``force.z`` [N], body torque FLU [N m]);
+- ``sim/truth/markers`` (``visualization_msgs/MarkerArray``, ``markers.rate_hz``): the true
+  geometry for rviz and Foxglove (:mod:`tethered_uav_ros.nodes.markers`,
+  ``docs/visualization.md``), from the same truth and stamp as the topics above;
 - ``/diagnostics``: real-time factor, overruns, link force, the autopilot's armed state,
   mode and failsafe, the device emulators' state.
 """
@@ -35,6 +38,7 @@ from sensor_msgs.msg import JointState
 from tethered_uav_ros.core.frames import quaternion_xyzw_from_rotation
 from tethered_uav_ros.core.health import DiagnosticsSettings
 from tethered_uav_ros.core.specs import FRAME_NAME, check_fields, param
+from tethered_uav_ros.nodes.markers import MarkerPublisher
 from tethered_uav_ros.protocols import mavlink_px4 as px4
 from tethered_uav_ros.protocols.mavlink_px4 import px4_mode_name
 from tethered_uav_ros.ros.diagnostics import ERROR, OK, WARN, DiagnosticsPublisher, StartupReport
@@ -43,6 +47,7 @@ from tethered_uav_ros.ros.parameters import (config_entries, declare_config,
 from tethered_uav_ros.ros.process import run_node, tolerate_shutdown
 from tethered_uav_ros.ros.qos import SENSOR
 from tethered_uav_ros.sim.hil import HIL_PARAMETER_GROUPS, HilSimulator, HilTruth, hil_config
+from tethered_uav_ros.viz.scene import flight_state_from_truth
 
 TETHER_JOINTS = ('link_length', 'elevation', 'azimuth')
 #: Below this measured real-time factor the diagnostics warn (10 % slack for scheduling).
@@ -77,9 +82,9 @@ SIM_PARAMETERS = (system_entries()
 class SimNode(Node):
     """The hardware-in-the-loop simulator: plant + platform behind emulated PX4, winch, gimbal.
 
-    Publishes platform/odom, platform/accel, sim/truth/{tether_state,vehicle_odom,wrench} and
-    /diagnostics; serves MAVLink on UDP (PX4 SITL ports) and the winch and gimbal protocols
-    on TCP 127.0.0.1.
+    Publishes platform/odom, platform/accel, sim/truth/{tether_state,vehicle_odom,wrench,
+    markers} and /diagnostics; serves MAVLink on UDP (PX4 SITL ports) and the winch and gimbal
+    protocols on TCP 127.0.0.1.
     """
 
     NODE_NAME = 'sim'
@@ -106,6 +111,7 @@ class SimNode(Node):
         self._tether_pub = self.create_publisher(JointState, 'sim/truth/tether_state', SENSOR)
         self._vehicle_pub = self.create_publisher(Odometry, 'sim/truth/vehicle_odom', SENSOR)
         self._wrench_pub = self.create_publisher(WrenchStamped, 'sim/truth/wrench', SENSOR)
+        self._markers = MarkerPublisher(self, 'sim/truth/markers', self.params.link, 'truth')
         self.create_timer(1.0 / self.publish_rate_hz, self._publish)
         self._diagnostics = DiagnosticsPublisher(self, self.get_name(), hardware_id='hil_sim',
                                                  period_s=diagnostics.diagnostics_period_s)
@@ -159,6 +165,8 @@ class SimNode(Node):
         self._tether_pub.publish(self._tether_state(truth, stamp))
         self._vehicle_pub.publish(self._vehicle_odom(truth, stamp))
         self._wrench_pub.publish(self._wrench(truth, stamp))
+        self._markers.offer(stamp, self.world_frame,
+                            lambda markers: flight_state_from_truth(truth, markers.reference))
 
     @staticmethod
     def _set_pose(msg: Odometry, position: np.ndarray, rotation: np.ndarray) -> None:
