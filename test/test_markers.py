@@ -403,3 +403,102 @@ def test_publisher_gates_the_rate_and_skips_undrawable_states_without_raising(
     finally:
         node.destroy_node()
         rclpy.try_shutdown(context=context)
+
+
+def test_marker_parameters_come_from_the_specs_and_are_tuned_live(isolated_ros_env):
+    """``markers.*`` are the fields of ``MarkerSettings`` (what ``--help`` lists), tunable:
+    a valid change is used from the next set on, an invalid one is refused by its rule and
+    the value in force stays; a node started with the markers off gets its topic later."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+
+    from tethered_uav_ros.nodes.markers import MARKER_PARAMETERS, MarkerPublisher
+
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = Node('test_marker_parameters', context=context)
+    off = Node('test_marker_parameters_off', context=context,
+               parameter_overrides=[Parameter('markers.rate_hz', value=0.0)])
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    received: list[MarkerArray] = []
+    node.create_subscription(MarkerArray, 'test/markers', received.append, MARKERS_QOS)
+    try:
+        publisher = MarkerPublisher(node, 'test/markers', CABLE, 'truth')
+        names = {entry.name for entry in MARKER_PARAMETERS}
+        assert set(node._parameters) - {'use_sim_time', 'start_type_description_service'} \
+            == names
+        for name in names:
+            descriptor = node.describe_parameter(name)
+            assert not descriptor.read_only and 'tunable at run time' in descriptor.description
+        # f_L 2.5 N on a cable with force_min 1 N: green at the 1 N margin, amber at 2 N.
+        state, _ = _state(np.random.default_rng(RNG_SEED), force=2.5)
+
+        def publish(stamp: float) -> dict[str, Marker] | None:
+            count = len(received)
+            if not publisher.offer(stamp, 'world', lambda _m: state):
+                return None
+            # The set travels through DDS to this node's own subscription.
+            for _ in range(200):
+                executor.spin_once(timeout_sec=0.05)
+                if len(received) > count:
+                    break
+            assert len(received) > count, 'the published set did not arrive'
+            return _check_well_formed(received[-1], 'world', Time(sec=int(stamp), nanosec=int(
+                round((stamp - int(stamp)) * 1e9))))
+
+        def colour(markers) -> tuple:
+            link = markers['link'].color
+            return pytest.approx((link.r, link.g, link.b)), link
+
+        markers = publish(100.0)
+        assert colour(markers)[0] == sc.STATUS_COLOURS[sc.TENSION][:3]
+        assert markers['deck'].scale.x == pytest.approx(1.5)
+        results = node.set_parameters([Parameter('markers.near_minimum_margin_n', value=2.0),
+                                       Parameter('markers.deck_size_m', value=3.0)])
+        assert all(r.successful for r in results), results
+        markers = publish(100.1)
+        assert colour(markers)[0] == sc.STATUS_COLOURS[sc.NEAR_MINIMUM][:3]
+        assert markers['deck'].scale.x == pytest.approx(3.0)
+        # 2 Hz: sets 0.5 s apart, a lifetime of 3 periods (1.5 s).
+        assert node.set_parameters([Parameter('markers.rate_hz', value=2.0)])[0].successful
+        markers = publish(101.0)
+        assert markers['link'].lifetime.sec == 1 and markers['link'].lifetime.nanosec == 5e8
+        assert publish(101.25) is None
+        assert publish(101.5) is not None
+        # Refused by the spec (0 is inside the descriptor's range [0, 1000], not > 0) and by
+        # rclpy's range: the reason names the rule, the value in force stays.
+        refused = node.set_parameters([Parameter('markers.slack_threshold_n', value=0.0)])[0]
+        assert not refused.successful
+        assert refused.reason.startswith('markers.slack_threshold_n=0.0: ')
+        assert 'must be > 0.0' in refused.reason
+        assert not node.set_parameters([Parameter('markers.rate_hz', value=60.0)])[0].successful
+        assert publisher.settings.slack_threshold_n == 0.05 and publisher.rate_hz == 2.0
+        assert node.get_parameter('markers.slack_threshold_n').value == 0.05
+        # 0 turns the topic off.
+        assert node.set_parameters([Parameter('markers.rate_hz', value=0.0)])[0].successful
+        assert publish(110.0) is None and publish(120.0) is None
+
+        # Started off: no topic; a rate above 0 creates it.
+        late = MarkerPublisher(off, 'test/markers', CABLE, 'truth')
+        assert off.count_publishers('test/markers') == 1  # only `node`'s
+        assert late.offer(100.0, 'world', lambda _m: state) is False
+        assert off.set_parameters([Parameter('markers.rate_hz', value=5.0)])[0].successful
+        assert late.offer(100.0, 'world', lambda _m: state) is True
+        assert late.published == 1
+    finally:
+        executor.shutdown()
+        off.destroy_node()
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+
+
+def test_viz_settings_are_validated_by_their_specs():
+    with pytest.raises(ValueError, match=r'deck_size_m=0\.01: must lie in \[0\.05, 100\.0\]'):
+        sc.VizSettings(deck_size_m=0.01)
+    with pytest.raises(ValueError, match=r'rate_hz=nan: must be a finite number'):
+        sc.MarkerSettings(rate_hz=math.nan)
+    # The markers' settings are the replay's settings plus a rate.
+    assert isinstance(sc.MarkerSettings(), sc.VizSettings)

@@ -315,6 +315,28 @@ def test_a_bag_without_poses_skips_the_replay_with_a_note(tmp_path):
     assert 'no vehicle pose' in result.notes[0]
 
 
+def test_replay_takes_the_sims_marker_settings_from_the_params_file(bags, tmp_path):
+    _, topics = bags
+    config = tmp_path / 'params.yaml'
+    config.write_text('/**:\n  ros__parameters:\n    link: {type: cable, force_min: 1.0}\n'
+                      '/**/sim:\n  ros__parameters:\n'
+                      '    markers: {near_minimum_margin_n: 4.5, deck_size_m: 2.0}\n')
+    settings, note = analyze_bag.viz_settings(config)
+    assert note is None
+    assert (settings.near_minimum_margin_n, settings.deck_size_m) == (4.5, 2.0)
+    # In flight f_L is 5-8 N: green with the default 1 N margin, amber below 1 + 4.5 N.
+    data = rp.load_replay_data(topics['plain'])
+    times = np.array([2.0])
+    assert rp.sample_frames(data, times, CABLE)[0].scenes['truth'].status == 'tension'
+    assert rp.sample_frames(data, times, CABLE, settings)[0].scenes['truth'].status \
+        == 'near_minimum'
+    # An invalid value: the defaults, and a note naming the parameter and its rule.
+    config.write_text('/**/sim:\n  ros__parameters:\n    markers: {deck_size_m: -1.0}\n')
+    settings, note = analyze_bag.viz_settings(config)
+    assert settings == analyze_bag.viz_settings(None)[0]
+    assert 'markers.deck_size_m=-1.0' in note and 'must lie in' in note
+
+
 def test_replay_options_are_validated():
     with pytest.raises(ValueError, match='video_format'):
         rp.ReplayOptions(video_format='avi')

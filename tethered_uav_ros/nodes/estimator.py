@@ -73,7 +73,7 @@ from tethered_uav_ros.nodes.conversions import (
 from tethered_uav_ros.nodes.markers import MarkerPublisher
 from tethered_uav_ros.ros.diagnostics import (ERROR, OK, STALE, WARN, DiagnosticsPublisher,
                                               RateMeter, Staleness)
-from tethered_uav_ros.ros.messages import MalformedMessage, seconds_to_stamp, stamp_to_seconds
+from tethered_uav_ros.ros.messages import MalformedMessage, stamp_to_seconds
 from tethered_uav_ros.ros.parameters import (ParameterError, declare_system_parameters,
                                              declare_validated)
 from tethered_uav_ros.ros.process import run_node
@@ -462,7 +462,7 @@ class EstimatorNode(Node):
         self._tether_pub.publish(tether_joint_state(stamp, estimate.state, estimate.link_force_n))
         self._odom_pub.publish(vehicle_odometry(stamp, estimate.state, platform,
                                                 self.world_frame_id, self.base_frame_id))
-        self._markers.offer(seconds_to_stamp(stamp), self.world_frame_id,
+        self._markers.offer(stamp, self.world_frame_id,
                             lambda markers: flight_state_from_estimate(
                                 stamp, estimate.state, platform, estimate.link_force_n,
                                 markers.thrust_n, markers.reference))

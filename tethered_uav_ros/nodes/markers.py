@@ -14,6 +14,11 @@ Every marker set is complete (fixed ``ns``/``id``, action ADD, which replaces th
 marker of that ``ns``/``id``), in the data's world frame, with a lifetime of
 ``max(1 s, 3 periods)`` so that the markers of a stopped node vanish;
 ``docs/visualization.md`` lists each marker.
+
+Shared message code of the ``sim`` and ``estimator`` nodes (no node of its own); its ROS-free
+core is :mod:`tethered_uav_ros.viz.scene`. Parameters: the fields of
+:class:`~tethered_uav_ros.viz.scene.MarkerSettings` under ``markers.`` (each with its spec,
+all tunable at run time), listed by :data:`MARKER_PARAMETERS`.
 """
 
 from __future__ import annotations
@@ -33,13 +38,13 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from tethered_uav_ros.core.frames import quaternion_xyzw_from_rotation
 from tethered_uav_ros.core.params import LinkParams
-from tethered_uav_ros.ros.messages import stamp_to_seconds
-from tethered_uav_ros.ros.parameters import declare_validated
+from tethered_uav_ros.ros.messages import seconds_to_stamp, stamp_to_seconds
+from tethered_uav_ros.ros.parameters import config_entries, declare_config
 from tethered_uav_ros.ros.qos import SENSOR
 from tethered_uav_ros.viz.scene import (ANCHOR_COLOUR, AXIS_COLOURS, DECK_COLOUR,
                                         REFERENCE_COLOUR, THRUST_COLOUR, VEHICLE_COLOURS,
-                                        FlightState,
-                                        RateGate, Scene, VizSettings, build_scene)
+                                        FlightState, MarkerSettings, RateGate, Scene,
+                                        VizSettings, build_scene)
 
 #: Reliable (rviz subscribes reliably by default and would not match a best-effort
 #: publisher), volatile, a few sets deep.
@@ -192,8 +197,30 @@ def reference_from_msg(msg: JointState) -> dict[str, float]:
             if name in REFERENCE_NAMES and math.isfinite(value)}
 
 
+#: Prefix of the marker parameters (``markers.rate_hz``, ``markers.deck_size_m``, ...).
+PARAMETER_PREFIX = 'markers.'
+#: The marker parameters as ``--help`` lists them; a node that has a marker topic adds them
+#: to its own list (``run_node(..., parameters=...)``).
+MARKER_PARAMETERS = config_entries(MarkerSettings, PARAMETER_PREFIX)
+
+
+def lifetime_s(rate_hz: float) -> float:
+    """Marker lifetime [s] at ``rate_hz``: three periods, at least :data:`MIN_LIFETIME_S`."""
+    return max(MIN_LIFETIME_S, 3.0 / rate_hz) if rate_hz > 0.0 else MIN_LIFETIME_S
+
+
 class MarkerPublisher:
     """A node's marker topic (module docstring); declares the ``markers.*`` parameters.
+
+    The parameters are the fields of :class:`~tethered_uav_ros.viz.scene.MarkerSettings`,
+    declared with :func:`~tethered_uav_ros.ros.parameters.declare_config` under ``markers.``
+    and tunable at run time (``ros2 param set <node> markers.rate_hz 5.0``): a change rebuilds
+    the marker set (sizes, lifetime) and the rate gate, and a first rate above 0 creates the
+    topic. The publisher needs nothing else from its node, so a node with a config dataclass
+    of its own and a node that declares its parameters one by one use it alike: one line to
+    create it (the node's ``--help`` list adds :data:`MARKER_PARAMETERS`), one
+    :meth:`offer` at the node's publish point. Everything runs on the node's executor thread
+    (``offer`` from the node's publish callback, the change from the parameter service).
 
     Args:
         node: the owning node (parameters, publisher, subscriptions).
@@ -206,38 +233,37 @@ class MarkerPublisher:
     def __init__(self, node: Node, topic: str, link: LinkParams, who: str,
                  thrust_topic: str | None = None,
                  clock: Callable[[], float] = time.monotonic) -> None:
-        self.rate_hz = declare_validated(node, 'markers.rate_hz', 10.0, f'rate of {topic} '
-                                         '(0 = off)', 'Hz', min=0.0, max=50.0, read_only=True)
-        deck = declare_validated(node, 'markers.deck_size_m', VizSettings.deck_size_m,
-                                 'side of the platform square drawn through the anchor', 'm',
-                                 min=0.05, max=100.0, read_only=True)
-        margin = declare_validated(node, 'markers.near_minimum_margin_n',
-                                   VizSettings.near_minimum_margin_n, 'the link turns amber '
-                                   'within this margin of its force bound nearest to zero', 'N',
-                                   min=1e-3, max=1e3, read_only=True)
-        self.settings = VizSettings(deck_size_m=deck, near_minimum_margin_n=margin)
         self.link = link
         self.who = who
         self.topic = topic
         self.published = 0
         self.skipped = 0
         self._node = node
-        self._gate = RateGate(self.rate_hz)
-        self.lifetime_s = (max(MIN_LIFETIME_S, 3.0 / self.rate_hz) if self.rate_hz > 0.0
-                           else MIN_LIFETIME_S)
-        self._set = MarkerSet(self.lifetime_s, self.settings, who)
+        self._thrust_topic = thrust_topic
         self._clock = clock
         self._reference: Mapping[str, float] = {}
         self._reference_at = -math.inf
         self._thrust_n: float | None = None
         self._thrust_at = -math.inf
         self._pub = None
-        if self.rate_hz > 0.0:
-            self._pub = node.create_publisher(MarkerArray, topic, MARKERS_QOS)
+        self._apply(declare_config(node, MarkerSettings, prefix=PARAMETER_PREFIX,
+                                   apply=self._apply))
+
+    def _apply(self, settings: MarkerSettings) -> None:
+        """Use ``settings`` from the next set on (at start and after a valid change)."""
+        self.settings = settings
+        self.rate_hz = settings.rate_hz
+        self.lifetime_s = lifetime_s(settings.rate_hz)
+        self._gate = RateGate(settings.rate_hz)
+        self._set = MarkerSet(self.lifetime_s, settings, self.who)
+        if settings.rate_hz > 0.0 and self._pub is None:
+            node = self._node
+            self._pub = node.create_publisher(MarkerArray, self.topic, MARKERS_QOS)
             node.create_subscription(JointState, 'controller/reference', self._on_reference,
                                      SENSOR)
-            if thrust_topic is not None:
-                node.create_subscription(JointState, thrust_topic, self._on_thrust, SENSOR)
+            if self._thrust_topic is not None:
+                node.create_subscription(JointState, self._thrust_topic, self._on_thrust,
+                                         SENSOR)
 
     def _on_reference(self, msg: JointState) -> None:
         reference = reference_from_msg(msg)
@@ -265,18 +291,25 @@ class MarkerPublisher:
             return None
         return self._thrust_n
 
-    def offer(self, stamp: Time, frame_id: str,
+    def offer(self, stamp: Time | float, frame_id: str,
               make_state: Callable[['MarkerPublisher'], FlightState]) -> bool:
         """Publish the markers of ``make_state(self)`` if a set is due at ``stamp``.
 
-        ``make_state`` receives this publisher (for :attr:`reference` and :attr:`thrust_n`)
-        and is called only when due. Returns whether a set was published; a state that cannot
-        be drawn (``ValueError``: non-finite positions) is counted in :attr:`skipped` and
-        logged (throttled), never raised.
+        ``stamp`` is the stamp of the data (a ``builtin_interfaces/Time`` or float seconds,
+        as the node holds it). ``make_state`` receives this publisher (for :attr:`reference`
+        and :attr:`thrust_n`) and is called only when due. Returns whether a set was
+        published; a state that cannot be drawn (``ValueError``: non-finite positions or
+        stamp) is counted in :attr:`skipped` and logged (throttled), never raised.
         """
-        if self._pub is None or not self._gate.due(stamp_to_seconds(stamp)):
+        if self._pub is None:
             return False
         try:
+            if isinstance(stamp, Time):
+                t_s = stamp_to_seconds(stamp)
+            else:
+                t_s, stamp = float(stamp), seconds_to_stamp(float(stamp))
+            if not self._gate.due(t_s):
+                return False
             scene = build_scene(make_state(self), self.link, self.settings)
         except ValueError as exc:
             # Non-finite geometry (a plant that stopped on a fault): nothing to draw, and the

@@ -38,7 +38,7 @@ from sensor_msgs.msg import JointState
 from tethered_uav_ros.core.frames import quaternion_xyzw_from_rotation
 from tethered_uav_ros.core.health import DiagnosticsSettings
 from tethered_uav_ros.core.specs import FRAME_NAME, check_fields, param
-from tethered_uav_ros.nodes.markers import MarkerPublisher
+from tethered_uav_ros.nodes.markers import MARKER_PARAMETERS, MarkerPublisher
 from tethered_uav_ros.protocols import mavlink_px4 as px4
 from tethered_uav_ros.protocols.mavlink_px4 import px4_mode_name
 from tethered_uav_ros.ros.diagnostics import ERROR, OK, WARN, DiagnosticsPublisher, StartupReport
@@ -76,7 +76,8 @@ SIM_PARAMETERS = (system_entries()
                   + [entry for cls, prefix in HIL_PARAMETER_GROUPS
                      for entry in config_entries(cls, prefix, skip=('platform', 'imu', 'winch',
                                                                     'gimbal'))]
-                  + config_entries(SimNodeSettings) + config_entries(DiagnosticsSettings))
+                  + config_entries(SimNodeSettings) + config_entries(DiagnosticsSettings)
+                  + MARKER_PARAMETERS)
 
 
 class SimNode(Node):

@@ -27,7 +27,9 @@ sample times inside the common time span. Latencies and rates use the bag (recei
 Writes ``summary.json``, ``summary.md`` and PNG plots (Matplotlib, Agg back end) into
 ``--out`` (default ``BAG_DIR/report``) and prints a short summary. ``--config`` (a params
 file of ``config/``) adds the link force bounds ``link.force_min`` / ``link.force_max`` of its
-``/**`` block to the link force plot, and its link type and bounds colour the replay's link.
+``/**`` block to the link force plot, its link type and bounds colour the replay's link, and
+the ``markers.*`` of its ``sim`` block size the replay's scene and set its colour thresholds
+as they do for ``sim/truth/markers``.
 
 The 3D replay (:mod:`tethered_uav_ros.viz.replay`, ``docs/visualization.md``; ``--no-replay``
 skips it): ``replay.mp4`` (else a GIF or a PNG strip) of truth and estimate side by side and
@@ -655,13 +657,37 @@ def link_params(config_path: Path | None) -> LinkParams | None:
                       force_max_n=float(link.get('force_max', defaults.force_max_n)))
 
 
+def viz_settings(config_path: Path | None) -> tuple[Any, str | None]:
+    """The replay's sizes and colour thresholds: the ``markers.*`` of the ``sim`` block.
+
+    Returns the :class:`~tethered_uav_ros.viz.scene.VizSettings` that draw the truth markers
+    of that params file (the defaults without one) and a note when its values are invalid
+    (then the defaults are used).
+    """
+    from tethered_uav_ros.core.errors import InvalidParameterError
+    from tethered_uav_ros.core.params import load_parameter_file
+    from tethered_uav_ros.core.specs import build
+    from tethered_uav_ros.viz.scene import VizSettings
+
+    if config_path is None:
+        return VizSettings(), None
+    try:
+        return build(VizSettings, load_parameter_file(config_path, 'sim'), 'markers.'), None
+    except InvalidParameterError as exc:
+        return VizSettings(), (f'replay: {config_path} has markers.{exc.name}={exc.value!r} '
+                               f'({exc.rule}); the default sizes and thresholds are used')
+
+
 def _replay(topics: Mapping[str, TopicData], out_dir: Path, config: Path | None,
             options: Any, progress_style: str, title: str, result: Analysis) -> None:
     from tethered_uav_ros.viz.replay import render_replay
 
     link = link_params(config)
+    settings, note = viz_settings(config)
+    if note is not None:
+        result.notes.append(note)
     replay = render_replay(topics, out_dir, link or LinkParams(), options, title=title,
-                           progress_style=progress_style)
+                           progress_style=progress_style, settings=settings)
     result.notes.extend(replay.notes)
     if link is None and replay.key_frames:
         default = LinkParams()

@@ -31,6 +31,7 @@ import numpy as np
 from tethered_uav_ros.core.frames import link_direction
 from tethered_uav_ros.core.model import vehicle_position_w
 from tethered_uav_ros.core.params import LinkParams
+from tethered_uav_ros.core.specs import check_fields, param
 
 if TYPE_CHECKING:
     from tethered_uav_ros.core.model import TetherState
@@ -67,41 +68,49 @@ ANCHOR_COLOUR = (0.20, 0.20, 0.20, 1.0)
 VEHICLE_COLOURS = {'truth': (0.25, 0.25, 0.28, 0.55), 'estimate': (0.45, 0.65, 0.95, 0.55)}
 
 
-def _positive(owner: str, name: str, value: float) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) \
-            or not math.isfinite(value) or value <= 0.0:
-        raise ValueError(f'{owner}.{name}={value!r}: must be a finite number > 0')
+@dataclass(frozen=True)
+class VizSettings:
+    """Sizes [m], scales and the thresholds of the link-force colours (markers and replay).
+
+    Each field carries its spec (``core/specs.py``): the markers declare them as the
+    ``markers.*`` parameters of their node (:class:`MarkerSettings`), the replay reads them
+    from the ``sim`` block of the bag's params file, and the same specs validate an instance
+    built without ROS.
+    """
+
+    deck_size_m: float = param(1.5, description='side of the platform square drawn through '
+                               'the anchor', unit='m', min=0.05, max=100.0, tunable=True)
+    deck_thickness_m: float = param(0.02, description='thickness of the deck (its top face '
+                                    'holds the anchor)', unit='m', above=0.0, max=1.0,
+                                    tunable=True)
+    body_axis_length_m: float = param(0.3, description='length of each body-axis arrow',
+                                      unit='m', above=0.0, max=10.0, tunable=True)
+    vehicle_diameter_m: float = param(0.45, description='diameter of the rotor disc drawn at '
+                                      'p_R (a 450 mm frame)', unit='m', above=0.0, max=10.0,
+                                      tunable=True)
+    thrust_scale_m_per_n: float = param(
+        0.04, description='thrust arrow length per newton (0.04: the 14.7 N hover of 1.5 kg '
+        'is 0.59 m, twice the body axes, which it would hide otherwise)', unit='m/N',
+        above=0.0, max=1.0, tunable=True)
+    near_minimum_margin_n: float = param(
+        1.0, description='the link turns amber within this margin of its force bound nearest '
+        'to zero (force_min of a cable, force_max of a strut; |f_L| below it for a bar)',
+        unit='N', min=1e-3, max=1e3, tunable=True)
+    slack_threshold_n: float = param(0.05, description='|f_L| at or below this is slack for a '
+                                     'cable or strut (drawn red)', unit='N', above=0.0,
+                                     max=1e3, tunable=True)
+
+    def __post_init__(self) -> None:
+        check_fields(self)
 
 
 @dataclass(frozen=True)
-class VizSettings:
-    """Sizes [m], scales and the thresholds of the link-force colours.
+class MarkerSettings(VizSettings):
+    """The ``markers.*`` parameters of a node's marker topic: the drawing and its rate."""
 
-    Attributes:
-        deck_size_m: side of the platform square.
-        deck_thickness_m: thickness of the deck marker (its top face holds the anchor).
-        body_axis_length_m: length of each body-axis arrow.
-        vehicle_diameter_m: diameter of the rotor disc drawn at ``p_R`` (a 450 mm frame).
-        thrust_scale_m_per_n: arrow length per newton of thrust (0.04: hover of 1.5 kg,
-            14.7 N, is 0.59 m, twice the body axes, which it would hide otherwise).
-        near_minimum_margin_n: amber within this margin of the bound of ``f_L`` nearest to
-            zero (``force_min`` of a cable, ``force_max`` of a strut) [N].
-        slack_threshold_n: ``|f_L|`` at or below this is slack for a cable or strut [N].
-    """
-
-    deck_size_m: float = 1.5
-    deck_thickness_m: float = 0.02
-    body_axis_length_m: float = 0.3
-    vehicle_diameter_m: float = 0.45
-    thrust_scale_m_per_n: float = 0.04
-    near_minimum_margin_n: float = 1.0
-    slack_threshold_n: float = 0.05
-
-    def __post_init__(self) -> None:
-        for name in ('deck_size_m', 'deck_thickness_m', 'body_axis_length_m',
-                     'vehicle_diameter_m', 'thrust_scale_m_per_n', 'near_minimum_margin_n',
-                     'slack_threshold_n'):
-            _positive('VizSettings', name, getattr(self, name))
+    rate_hz: float = param(10.0, description='rate of the marker topic, on the stamps of the '
+                           "node's own output stream (0 = off)", unit='Hz', min=0.0, max=50.0,
+                           tunable=True)
 
 
 def classify_link_force(force_n: float, link: LinkParams, settings: VizSettings = VizSettings(),
