@@ -20,12 +20,20 @@ PYTHON_KEYS = {
     'numpy': 'python3-numpy', 'scipy': 'python3-scipy', 'serial': 'python3-serial',
     'pymavlink': 'python3-pymavlink-pip', 'casadi': 'casadi-pip',
     'rosbags': 'python3-rosbags-pip', 'matplotlib': 'python3-matplotlib',
+    # matplotlib's 3D axes (the replay): part of the matplotlib distribution.
+    'mpl_toolkits': 'python3-matplotlib',
     'yaml': 'python3-yaml',
+    # The replay's GIF fallback (Pillow, also a matplotlib dependency).
+    'PIL': 'python3-pil',
+    # rosdep has no key for the imageio-ffmpeg wheel (neither a system package nor a -pip
+    # key); viz/replay.py imports it only to find its ffmpeg executable and otherwise runs
+    # the ffmpeg on the PATH, which the base key 'ffmpeg' installs on a ROS machine.
+    'imageio_ffmpeg': 'ffmpeg',
 }
 #: ROS 2 packages imported by the package (their name is their rosdep key).
 ROS_PACKAGES = {'rclpy', 'rcl_interfaces', 'builtin_interfaces', 'ament_index_python',
                 'std_msgs', 'std_srvs', 'sensor_msgs', 'geometry_msgs', 'nav_msgs',
-                'trajectory_msgs', 'diagnostic_msgs'}
+                'trajectory_msgs', 'diagnostic_msgs', 'visualization_msgs'}
 
 
 def package_imports() -> dict[str, set[str]]:
