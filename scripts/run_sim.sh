@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The simulated tethered flight, the project's main job.
 #
-# usage: scripts/run_sim.sh [CONFIG] [--duration S] [--run-dir DIR]
+# usage: scripts/run_sim.sh [CONFIG] [--duration S] [--run-dir DIR] [--ports free]
+#                           [--replay-fps F]
 #        scripts/run_sim.sh [CONFIG] --in-process [SCENARIO ARGS...]
 #
 #   CONFIG         config/<CONFIG>.yaml (default: cable).
@@ -11,6 +12,8 @@
 #                  to DIR/ports.yaml) instead of the config's fixed SITL ports, so several
 #                  flights can run side by side on one machine (each in its own ROS_DOMAIN_ID).
 #   --sitl         accepted for compatibility: the software-in-the-loop flight is the default.
+#   --replay-fps F frames per second of bag time of the report's 3D replay (default: that of
+#                  tools/analyze_bag.py, 10); the CI flights use fewer to save rendering time.
 #
 # The software-in-the-loop flight (the main job): the simulator node emulates the PX4
 # autopilot (MAVLink over UDP), the winch motor controller (ODrive ASCII over TCP) and the
@@ -20,7 +23,7 @@
 # profile and a figure-eight relative to the moving platform (tools/mission.py), then
 # disarms. Everything is recorded; the bag is analysed at the end (tools/analyze_bag.py:
 # tracking and link-force RMS against ground truth, estimator errors, command latency,
-# message rates, PNG plots and summary.md in DIR/report/).
+# message rates, PNG plots, the 3D replay with its key frames and summary.md in DIR/report/).
 #
 #   --in-process   the same mission planned and flown in one process without ROS
 #                  (tools/scenario.py): flatness feasibility, the feed-forward open loop and
@@ -62,6 +65,7 @@ fi
 DURATION_S=30
 RUN_DIR=""
 PORTS=config
+ANALYSIS_ARGS=()
 while [[ $# -gt 0 ]]; do
     case "$1" in
         --duration) DURATION_S=$2; shift 2 ;;
@@ -71,6 +75,12 @@ while [[ $# -gt 0 ]]; do
                 || { echo "run_sim.sh: --ports takes 'free' or 'config'" >&2; exit 2; }
             PORTS=$2; shift 2 ;;
         --sitl) shift ;;
+        --replay-fps)
+            # Checked now, not after the flight: analyze_bag.py takes (0, 60].
+            [[ "${2:-}" =~ ^[0-9]+([.][0-9]+)?$ ]] \
+                && awk -v f="$2" 'BEGIN { exit !(f > 0 && f <= 60) }' \
+                || { echo "run_sim.sh: --replay-fps takes a number in (0, 60]" >&2; exit 2; }
+            ANALYSIS_ARGS+=(--replay-fps "$2"); shift 2 ;;
         *) echo "run_sim.sh: unknown argument '$1' (see --help)" >&2; exit 2 ;;
     esac
 done
@@ -190,7 +200,7 @@ echo "run_sim.sh: stack stopped; $(tail -n 1 "$RUN_DIR/launch.log")"
 analysis_rc=0
 "$PYTHON" -m tethered_uav_ros.tools.analyze_bag "$RUN_DIR/bag" --out "$RUN_DIR/report" \
     --config "$(ls "$ROOT/config/$CONFIG.yaml" 2> /dev/null || echo "$CONFIG")" \
-    || analysis_rc=$?
+    "${ANALYSIS_ARGS[@]}" || analysis_rc=$?
 echo "run_sim.sh: report in $RUN_DIR/report/summary.md (logs in $RUN_DIR/logs)"
 if [[ -n "$INTERRUPTED" ]]; then
     echo "run_sim.sh: interrupted by SIG$INTERRUPTED (mission exit $mission_rc)" >&2

@@ -28,6 +28,12 @@ from conftest import ros_subprocess_env
 REPO_ROOT = Path(__file__).resolve().parents[1]
 RUN_SIM = REPO_ROOT / 'scripts' / 'run_sim.sh'
 FLIGHT_S = 20.0
+# The report's 3D replay at 2 frames per second of bag time instead of run_sim.sh's 10: it is
+# still rendered and checked (MP4, key frames, links) after every flight, and
+# test/test_replay.py checks the rendering itself. Analysis of a 27 s bag of this flight on
+# the 2-core machine (load 4-6, three runs each): 16-24 s at 10 fps (279 frames), 6-7 s at
+# 2 fps (56 frames), 3 s without the replay (`analyze_bag BAG --replay-fps F` / --no-replay).
+CI_REPLAY_FPS = 2.0
 # Start-up (~8 s), the flight, the stop and the analysis take ~45 s on the 2-core machine;
 # the bound only turns a hang into a failure.
 RUN_TIMEOUT_S = 240.0
@@ -94,7 +100,7 @@ def flights(tmp_path_factory, ros_domain_id):
             run_dir = tmp_path_factory.mktemp(f'sitl_{config_name}')
             proc = subprocess.run(
                 ['bash', str(RUN_SIM), config_name, '--duration', str(FLIGHT_S), '--run-dir',
-                 str(run_dir), '--ports', 'free'],
+                 str(run_dir), '--ports', 'free', '--replay-fps', str(CI_REPLAY_FPS)],
                 cwd=REPO_ROOT, env=ros_subprocess_env(ros_domain_id), capture_output=True,
                 text=True, timeout=RUN_TIMEOUT_S)
             summary_path = run_dir / 'report' / 'summary.json'
@@ -183,7 +189,8 @@ def test_sigint_to_run_sim_pid_stops_mission_and_stack_and_analyses_the_bag(
     with open(out, 'w') as sink:
         proc = subprocess.Popen(
             ['bash', str(RUN_SIM), 'cable', '--duration', '120', '--run-dir', str(run_dir),
-             '--ports', 'free'], cwd=REPO_ROOT, env=ros_subprocess_env(ros_domain_id),
+             '--ports', 'free', '--replay-fps', str(CI_REPLAY_FPS)],
+            cwd=REPO_ROOT, env=ros_subprocess_env(ros_domain_id),
             stdout=sink, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
             preexec_fn=_ignoring_int_and_term)
     pids = {}
@@ -222,8 +229,10 @@ def test_sitl_report_holds_the_3d_replay_and_its_key_frames(flights, config_name
     # The pinned imageio-ffmpeg makes it an MP4; a fallback would be named in the notes.
     assert replay['format'] == 'mp4', summary['notes']
     assert (report / 'replay.mp4').stat().st_size > 100_000
-    # At 10 fps over the whole bag (start-up, the flight, the stop): at least the flight.
-    assert replay['frames'] >= FLIGHT_S * 10
+    # At the requested rate over the whole bag (start-up, the flight, the stop): at least
+    # the flight.
+    assert replay['fps'] == CI_REPLAY_FPS
+    assert replay['frames'] >= FLIGHT_S * CI_REPLAY_FPS
     names = [key['name'] for key in replay['key_frames']]
     assert names == ['release', 'peak_load', 'end'], replay['key_frames']
     markdown = (report / 'summary.md').read_text()
