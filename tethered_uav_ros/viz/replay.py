@@ -626,23 +626,28 @@ class ReplayFigure:
             ax.set_ylim(box.centre_xy[1] - box.half_m, box.centre_xy[1] + box.half_m)
             ax.set_zlim(*box.z_range)
             deck = Poly3DCollection([np.zeros((4, 3))], facecolor=DECK_COLOUR[:3],
-                                    alpha=DECK_COLOUR[3], edgecolor='0.35')
+                                    alpha=DECK_COLOUR[3], edgecolor='0.35', axlim_clip=True)
             disc = Poly3DCollection([np.zeros((3, 3))], facecolor=VEHICLE_COLOURS[side][:3],
-                                    alpha=VEHICLE_COLOURS[side][3], edgecolor='0.25')
+                                    alpha=VEHICLE_COLOURS[side][3], edgecolor='0.25',
+                                    axlim_clip=True)
             ax.add_collection3d(deck)
             ax.add_collection3d(disc)
+            # Clipped to the view (points outside it hidden): only frames after the flight
+            # (a free fall after the disarm) leave it.
+            clip = {'axlim_clip': True}
             artists = {
                 'deck': deck,
-                'anchor_trail': ax.plot([], [], [], color='0.55', lw=1.0, ls=':')[0],
-                'trail': ax.plot([], [], [], color='0.45', lw=1.0)[0],
-                'link': ax.plot([], [], [], lw=3.0)[0],
-                'anchor': ax.plot([], [], [], 'o', color=ANCHOR_COLOUR[:3], ms=6)[0],
+                'anchor_trail': ax.plot([], [], [], color='0.55', lw=1.0, ls=':', **clip)[0],
+                'trail': ax.plot([], [], [], color='0.45', lw=1.0, **clip)[0],
+                'link': ax.plot([], [], [], lw=3.0, **clip)[0],
+                'anchor': ax.plot([], [], [], 'o', color=ANCHOR_COLOUR[:3], ms=6, **clip)[0],
                 'disc': disc,
                 'thrust': ax.plot([], [], [], color=THRUST_COLOUR[:3], lw=6.0, alpha=0.45,
-                                  solid_capstyle='butt')[0],
-                'axes': [ax.plot([], [], [], color=c[:3], lw=2.0)[0] for c in AXIS_COLOURS],
+                                  solid_capstyle='butt', **clip)[0],
+                'axes': [ax.plot([], [], [], color=c[:3], lw=2.0, **clip)[0]
+                         for c in AXIS_COLOURS],
                 'reference': ax.plot([], [], [], 'x', color=REFERENCE_COLOUR[:3], ms=10,
-                                     mew=2.5)[0],
+                                     mew=2.5, **clip)[0],
                 # Outer corners (left panel left, right panel right): the map sits between.
                 'label': ax.text2D(0.03 if index == 1 else 0.97, 0.97, '',
                                    transform=ax.transAxes, fontsize=14, weight='bold',
@@ -1001,7 +1006,11 @@ def render_replay(topics: Mapping[str, TopicData], out_dir: Path, link: LinkPara
     sides = [side for side in SIDES if side in data.sides]
     track = (data.platform_position.values if data.platform_position is not None
              else np.zeros((1, 3)))
-    figure = ReplayFigure(sides, view_box(frames + key_frames), track, title, settings)
+    # The view spans the flight up to the last key frame (touchdown or disarm): after a
+    # disarm the simulated vehicle falls freely, and metres of fall would shrink the flight
+    # to a corner of every panel. Later frames are clipped to the view.
+    flown = [frame for frame in frames if not keys or frame.t_s <= keys[-1].t_s]
+    figure = ReplayFigure(sides, view_box(flown + key_frames), track, title, settings)
     try:
         for index, (key, frame) in enumerate(zip(keys, key_frames), start=1):
             name = f'keyframe_{index}_{key.name}.png'
