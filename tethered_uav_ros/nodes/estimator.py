@@ -70,6 +70,7 @@ from tethered_uav_ros.estimation.planar import PlanarObserver, PlanarObserverCon
 from tethered_uav_ros.nodes.conversions import (
     compensator_from_msg, gimbal_from_msg, imu_from_msg,
     link_length_from_msg, platform_state_from_msgs, tether_joint_state, vehicle_odometry)
+from tethered_uav_ros.nodes.markers import MarkerPublisher
 from tethered_uav_ros.ros.diagnostics import (ERROR, OK, STALE, WARN, DiagnosticsPublisher,
                                               RateMeter, Staleness)
 from tethered_uav_ros.ros.messages import MalformedMessage, stamp_to_seconds
@@ -77,6 +78,7 @@ from tethered_uav_ros.ros.parameters import (ParameterError, declare_system_para
                                              declare_validated)
 from tethered_uav_ros.ros.process import run_node
 from tethered_uav_ros.ros.qos import SENSOR
+from tethered_uav_ros.viz.scene import flight_state_from_estimate
 
 MODES = ('general', 'planar')
 INPUTS = ('imu', 'mag', 'winch', 'gimbal', 'platform', 'platform_accel', 'inputs')
@@ -171,6 +173,8 @@ class EstimatorNode(Node):
 
         self._tether_pub = self.create_publisher(JointState, 'tether/state', SENSOR)
         self._odom_pub = self.create_publisher(Odometry, 'vehicle/odom', SENSOR)
+        self._markers = MarkerPublisher(self, 'tether/markers', self.params.link, 'estimate',
+                                        thrust_topic='controller/compensator')
         # Shallow queues on purpose (SENSOR, depth 5 = 50 ms of a 100 Hz stream): a node that
         # falls behind drops old samples instead of working through a backlog, which would
         # delay every estimate and pair IMU samples with inputs (f_R) from other times; with
@@ -458,6 +462,10 @@ class EstimatorNode(Node):
         self._tether_pub.publish(tether_joint_state(stamp, estimate.state, estimate.link_force_n))
         self._odom_pub.publish(vehicle_odometry(stamp, estimate.state, platform,
                                                 self.world_frame_id, self.base_frame_id))
+        self._markers.offer(stamp, self.world_frame_id,
+                            lambda markers: flight_state_from_estimate(
+                                stamp, estimate.state, platform, estimate.link_force_n,
+                                markers.thrust_n, markers.reference))
         self._published += 1
         self._published_stamp_s = stamp
         self._withheld_reason = ''
