@@ -9,8 +9,8 @@
     tension drive). Reported: position RMS ratio against DFL^a and the tension error.
 (c) Body-rate output through a PX4-like rate loop (rate PID, motor lag): HC^a, DFL^a with
     its torque model (rate = the rate its angular acceleration reaches in one period) and
-    DFL^a with the first-order rate-loop model (THEORY_NOTES section 4), against torque-level
-    output.
+    DFL^a with the first-order rate-loop model (docs/conventions_and_model.md, section 4),
+    against torque-level output.
 (d) Robustness of HC^a, HC^a with integral action (``ki_q = 9``) and DFL^a: plant mass
     +-10 %, inertia +-20 %, winch inertia +-20 % (controllers keep the nominal values), and
     noise on the measured state.

@@ -24,8 +24,8 @@ TL_EXIT_UNCLEAN_STOP=1
 TL_EXIT_USAGE=2
 TL_EXIT_NODE_DIED=3
 
-# Relative topic name -> message type, for the recorder (ARCHITECTURE_BRIEF "Shared topics"
-# and the lead's interface list). A name outside the table is given as TOPIC:pkg/msg/Type.
+# Relative topic name -> message type, for the recorder (every topic of docs/interfaces.md).
+# A name outside the table is given as TOPIC:pkg/msg/Type.
 declare -gA TL_TOPIC_TYPES=(
     [winch/joint_state]=sensor_msgs/msg/JointState
     [winch/command]=sensor_msgs/msg/JointState

@@ -112,7 +112,10 @@ def flat_at(trajectory: Sinusoid, t: float) -> FlatOutputs:
 
 
 def thrust_angle(state: TetherState, platform: PlatformState) -> float:
-    """``theta_A`` of (4.26), THEORY_NOTES section 3, evaluated independently in numpy."""
+    """``theta_A`` of (4.26), evaluated independently in numpy.
+
+    docs/conventions_and_model.md, section 3.
+    """
     d_w = platform.rotation_wc @ link_direction(state.q[1], state.q[2])
     d_h = np.array([d_w[0], d_w[1], 0.0])
     axis = state.rotation_wr[:, 2]

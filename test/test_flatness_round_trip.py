@@ -1,4 +1,6 @@
-"""Flatness round trip through the independent plant (THEORY_NOTES section 7).
+"""Flatness round trip through the independent plant.
+
+The criterion of docs/conventions_and_model.md, section 7.
 
 For each flat output and link type, the nominal inputs of the flatness map, fed open loop to
 the Cartesian plant (rigid link, RK4 at 1 kHz, inputs evaluated at every RK4 stage), must
@@ -49,7 +51,7 @@ def sinusoids(names, offsets, amplitudes):
 
 
 def thrust_angle(rotation_wr, direction_w):
-    """theta_A of (4.24)-(4.26) in FLU (THEORY_NOTES section 3)."""
+    """theta_A of (4.24)-(4.26) in FLU (docs/conventions_and_model.md, section 3)."""
     z_l = np.array([0.0, 0.0, 1.0])
     y_l = np.cross(z_l, direction_w)
     y_l /= np.linalg.norm(y_l)

@@ -106,7 +106,7 @@ def _wait_for(condition, timeout_s: float = START_TIMEOUT_S) -> bool:
 
 def ignoring_int_and_term() -> None:
     """``preexec_fn``: start the child with SIGINT and SIGTERM ignored, as a background job of
-    a script, ``nohup`` or a service manager would (ROS_CONVENTIONS: signals ignored at
+    a script, ``nohup`` or a service manager would (docs/launching.md: signals ignored at
     entry stay ignored, and bash cannot trap them)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)

@@ -1,4 +1,6 @@
-"""The W-matrix model (4.10) and the world-Cartesian rigid-link plant agree (THEORY_NOTES 7).
+"""The W-matrix model (4.10) and the world-Cartesian rigid-link plant agree.
+
+docs/conventions_and_model.md, section 7.
 
 On seeded random states with a moving and rotating platform and every actuator mode, three
 formulations must give the same ``q''`` and ``f_L``:
@@ -26,8 +28,8 @@ from tethered_uav_ros.sim.plant import CartesianPlant, PlantConfig
 from tethered_uav_ros.sim.platform_motion import world_kinematics_from_state
 
 SAMPLES = 1000
-# Relative error bound of THEORY_NOTES section 7. The three formulations do O(100) floating
-# point operations on O(1..100) quantities; cond(W) stays below ~1e2 for l >= 0.5 and
+# Relative error bound of docs/conventions_and_model.md, section 7. Three formulations do O(100)
+# floating point operations on O(1..100) quantities; cond(W) stays below ~1e2 for l >= 0.5 and
 # |delta| <= 1.3 (cos(delta) >= 0.27), so agreement to ~1e-13 is expected and 1e-9 is the
 # acceptance bound. The error is normalised by max(|reference|, 1) in the quantity's unit
 # (m/s^2, rad/s^2, N): below that magnitude an absolute 1e-9 is the meaningful bound (e.g.

@@ -12,14 +12,15 @@ compensator ``c``:
 
 ``w`` is the rotational input: ``tau_R`` with the rigid-body model (4.3),
 ``J_R omega_R' = -omega_R x J_R omega_R + tau_R``, or the rate command ``omega_cmd`` with the
-rate-loop model ``omega_R' = K_w (omega_cmd - omega_R)`` (THEORY_NOTES "Rate-level vehicles").
+rate-loop model ``omega_R' = K_w (omega_cmd - omega_R)`` (docs/conventions_and_model.md,
+section 4).
 Either enters ``omega_R'`` affinely, so the construction below is the same.
 
 The platform vector ``X_C`` (:data:`~tethered_uav_ros.core.platform.PLATFORM_VECTOR_LAYOUT`,
 derivatives of ``v_C`` and ``omega_C`` up to the third) is a known input chain whose rate is
 :func:`~tethered_uav_ros.core.symbolic.platform_vector_derivative`. With the vector field
 ``F(s, X_C, ubar) = f0(s, X_C) + G(s) ubar``, the output derivatives are Lie derivatives
-(THEORY_NOTES section 4)::
+(docs/conventions_and_model.md, section 4)::
 
     y^(k+1) = (d y^(k) / d s) f0 + (d y^(k) / d X_C) X_C'      (k < r - 1)
     b = y^(r)|ubar=0,   E = (d y^(r-1) / d s) G                  (4.53), (4.67), (4.75)

@@ -1,8 +1,8 @@
 """Hierarchical controllers HC^a, HC^b and HC^c (Sect. 4.5), FLU body, ENU world.
 
-Outer loop (translation and link actuator), THEORY_NOTES section 4 with the errata of its
-section 6 (the chapter prints ``q'`` twice in (4.34), ``j''*`` in (4.35) and the thrust with
-the body z axis down in (4.36))::
+Outer loop (translation and link actuator), docs/conventions_and_model.md, section 4, with
+the errata of its section 6 (the chapter prints ``q'`` twice in (4.34), ``j''*`` in (4.35)
+and the thrust with the body z axis down in (4.36))::
 
     q''*      = q''_d + K_D (q'_d - q') + K_P (q_d - q) [+ K_I int (q_d - q)]  (4.34)
     taubar_W  = Jbar_W l''* - f_L_d                                            (4.35)

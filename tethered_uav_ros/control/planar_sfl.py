@@ -15,10 +15,11 @@ relative degree 2 and the decoupling matrix is ``diag(a2 cos(phi + theta), a3)``
     v       = y_d'' + K_D (y_d' - y') + K_P (y_d - y)
     f_R     = (v1 - a1 cos phi) / (a2 cos(phi + theta)),   tau_y = v2 / a3
 
-Singularity (erratum of Table 4.4, THEORY_NOTES section 6): the matrix loses rank where
-``cos(phi + theta) = 0``, i.e. where the thrust is parallel to the link and cannot move
-``phi``; it is regular at ``theta_A = 0`` (there it is ``diag(a2 cos phi, a3)``, singular
-only for a vertical link). Checked numerically against the 3D model in the tests.
+Singularity (erratum of Table 4.4, docs/conventions_and_model.md, section 6): the matrix
+loses rank where ``cos(phi + theta) = 0``, i.e. where the thrust is parallel to the link
+and cannot move ``phi``; it is regular at ``theta_A = 0`` (there it is
+``diag(a2 cos phi, a3)``, singular only for a vertical link). Checked numerically against
+the 3D model in the tests.
 
 Sampled-data realisation (the command is held over the period ``T``): the thrust carries
 its rate along the closed-loop flow, ``f_R' = df_R/dt`` with ``phi'' = v1`` and

@@ -4,9 +4,10 @@ Given a flat-output sample (``q = (l, phi, delta)`` up to its 4th derivative, ``
 ``theta_A`` / ``psi`` up to the 2nd) and the platform motion ``X_C``, a :class:`FlatnessMap`
 returns the nominal state ``x = (q, q', R_R, omega_R)``, the inputs ``u = (f_R, tau_R,
 taubar_W)`` and the compensator states ``(f_R', f_R'', taubar_W', taubar_W'')`` of the dynamic
-feedback linearization (THEORY_NOTES section 4). FLU body, ENU world (THEORY_NOTES section 1).
+feedback linearization (docs/conventions_and_model.md, section 4). FLU body, ENU world
+(docs/conventions_and_model.md, section 1).
 
-The chain (THEORY_NOTES section 3), built once in CasADi ``SX``:
+The chain (docs/conventions_and_model.md, section 3), built once in CasADi ``SX``:
 
 1. ``p_R = p_C + l R_C d`` and its derivatives up to the 4th, each one the directional
    derivative (``casadi.jtimes``) of the previous along the known jet: ``q^(k)' = q^(k+1)``,
@@ -641,7 +642,7 @@ def flat_outputs_from_trajectory(traj, t: float,
                          fixed_length)
 
 
-# --- feasibility (4.4.3.1, THEORY_NOTES section 3) -----------------------------------------
+# --- feasibility (4.4.3.1, docs/conventions_and_model.md, section 3) -----------------------
 
 
 @dataclass(frozen=True)

@@ -1,6 +1,6 @@
 """Every frame and attitude conversion of the project (REP-103 conventions).
 
-Frames (THEORY_NOTES section 1):
+Frames (docs/conventions_and_model.md, section 1):
 
 - ``F_W`` world ENU (``z`` up); PX4's world frame is NED.
 - ``F_R`` vehicle body FLU (thrust along ``+z_R``); PX4's body frame is FRD.
@@ -99,8 +99,8 @@ def yaw_from_rotation(rotation: np.ndarray) -> float:
 def rotation_from_thrust_axis_and_yaw(z_axis: np.ndarray, yaw_rad: float) -> np.ndarray:
     """The rotation with third column ``z_axis`` (unit) whose ZYX yaw is ``yaw_rad``.
 
-    Used by the flatness map and (4.38). The ZYX yaw (THEORY_NOTES section 1) is the heading of
-    the body ``x`` axis, so ``x_R`` lies in the vertical plane through
+    Used by the flatness map and (4.38). The ZYX yaw (docs/conventions_and_model.md,
+    section 1) is the heading of the body ``x`` axis, so ``x_R`` lies in the vertical plane through
     ``x_c = [cos psi, sin psi, 0]``: ``x_R = y_c x z / |y_c x z|`` with
     ``y_c = [-sin psi, cos psi, 0]``, ``y_R = z x x_R``. (Mellinger-Kumar's ``y = z x x_c``
     fixes the ZXY yaw instead, which differs from the ZYX yaw once the vehicle rolls and

@@ -3,7 +3,7 @@
 State ``x = (q, q', R_R, omega_R)`` with ``q = (l, phi, delta)``, input
 ``u = (f_R, tau_R, taubar_W)``, platform motion ``X_C^2`` (:class:`PlatformState`).
 
-Translation (4.5) in FLU (thrust along ``+z_R``, THEORY_NOTES section 2)::
+Translation (4.5) in FLU (thrust along ``+z_R``, docs/conventions_and_model.md, section 2)::
 
     m p_R'' = f_R R_R e3 - f_L R_C d - m g e3
 

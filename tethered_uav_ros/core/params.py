@@ -3,7 +3,7 @@
 Symbols of the chapter (Sect. 4.3): vehicle mass ``m_R`` and inertia ``J_R`` (in ``F_R``,
 FLU), link-actuator (winch or telescopic actuator) inertia ``J_W`` and radius ``r_W`` with
 ``Jbar_W = J_W / r_W^2`` and ``taubar_W = tau_W / r_W`` (4.6), link internal force ``f_L``
-(positive = tension, THEORY_NOTES section 1).
+(positive = tension, docs/conventions_and_model.md, section 1).
 
 The same dotted names are used by the YAML files in ``config/`` (under ``/**:
 ros__parameters:``) and by the ROS nodes' parameters, so one validation serves both.

@@ -1,8 +1,8 @@
 """The model (4.10)-(4.15) in CasADi ``SX``: one definition for symbolic and fast numeric use.
 
 The controllers build their extended models and Lie derivatives from the expressions here
-(THEORY_NOTES section 4); :class:`SymbolicModel` also compiles them into ``casadi.Function``
-objects for numeric evaluation.
+(docs/conventions_and_model.md, section 4); :class:`SymbolicModel` also compiles them into
+``casadi.Function`` objects for numeric evaluation.
 
 The model's constants (mass, gravity, winch inertia, passive force, inertia matrix) enter
 either as numbers (a :class:`~tethered_uav_ros.core.params.SystemParams`) or as symbols

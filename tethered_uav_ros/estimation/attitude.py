@@ -1,7 +1,8 @@
 """Attitude from the accelerometer, the magnetometer and the measured link direction.
 
-Measured attitude (Sect. 4.7), in FLU (THEORY_NOTES section 5): substituting (4.5) into the
-accelerometer model (4.78) gives (4.80) as ``f_L R_R^T d_W = f_R e3 - m w5``, hence
+Measured attitude (Sect. 4.7), in FLU (docs/conventions_and_model.md, section 5):
+substituting (4.5) into the accelerometer model (4.78) gives (4.80) as
+``f_L R_R^T d_W = f_R e3 - m w5``, hence
 ``|f_L| = |f_R e3 - m w5|`` and ``s1_R = (f_R e3 - m w5)/|.| = sign(f_L) R_R^T d_W``: the
 chapter's ``w8 = f_L`` only holds in tension. With the body vector ``sign(f_L) s1_R`` of the
 known world link direction ``d_W = R_C d(phi, delta)`` and the magnetometer ``w7 = R_R^T h_W``

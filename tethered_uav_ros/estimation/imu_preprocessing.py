@@ -3,7 +3,7 @@
 ROS-free (numpy only); ``tethered_uav_ros.nodes.imu_ingest`` adapts messages to it.
 
 The accelerometer measures the specific force ``w5 = R_R^T (p_R'' + g e3)`` in the body frame
-(THEORY_NOTES, the observers' measurement model), so at rest it reads ``+g`` along ``z`` of
+(docs/conventions_and_model.md, section 5), so at rest it reads ``+g`` along ``z`` of
 FLU (REP-145) and ``-g`` along ``z`` of PX4's FRD. The gyroscope measures the body rates plus
 a slowly varying bias; the bias is estimated once at start while the vehicle is stationary
 (the mean gyro over the calibration window) and subtracted from every later sample.

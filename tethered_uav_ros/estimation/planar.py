@@ -1,4 +1,6 @@
-"""The planar IMU-only observer (Sect. 4.8) in FLU, with the errata of THEORY_NOTES section 5.
+"""The planar IMU-only observer (Sect. 4.8) in FLU.
+
+The errata it follows are those of docs/conventions_and_model.md, sections 5 and 6.
 
 Reduced model (4.87): fixed length ``l``, static platform, motion in the ``x-z`` plane of
 ``F_C`` with ``R_R = R_y(theta)``; ``x = (phi, phi', theta, theta')``, ``u1 = f_R``,

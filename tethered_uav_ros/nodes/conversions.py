@@ -1,6 +1,6 @@
 """Message <-> core conversions shared by the nodes (the only place that knows both sides).
 
-Frames and conventions (REP-103 / REP-105, THEORY_NOTES section 1):
+Frames and conventions (REP-103 / REP-105, docs/conventions_and_model.md, section 1):
 
 - ``platform/odom`` (``nav_msgs/Odometry``): ``pose`` = ``p_C`` [m] and ``R_C`` (``F_C`` ->
   world ENU) in ``header.frame_id`` (the world frame); ``twist`` in ``child_frame_id``

@@ -1,6 +1,6 @@
 """Node ``recorder``: writes chosen topics to a rosbag2 bag (MCAP, metadata version 9).
 
-Stands in for ``ros2 bag record``, which is not installable here (ROS_CONVENTIONS "Bags").
+Stands in for ``ros2 bag record``, which is not installable here (docs/launching.md).
 Messages are taken serialized (``raw=True``) and written unchanged with ``rosbags``, stamped
 with the node clock's receive time [ns]; ``ros2 bag`` and ``rosbags`` readers open the result.
 
@@ -43,7 +43,7 @@ from tethered_uav_ros.ros.process import run_node
 from tethered_uav_ros.ros.qos import COMMAND, LATCHED, SENSOR_BUFFERED
 from tethered_uav_ros.tools.recording import RecorderConfig, RecordingPlan, message_class
 
-#: Jazzy bag metadata version (ROS_CONVENTIONS "Bags").
+#: Jazzy bag metadata version (docs/launching.md, "ROS 2 on this machine").
 BAG_VERSION = 9
 #: ``sensor`` subscribes with a deep queue: a recorder that is briefly late loses nothing.
 PROFILES: dict[str, QoSProfile] = {'sensor': SENSOR_BUFFERED, 'command': COMMAND,

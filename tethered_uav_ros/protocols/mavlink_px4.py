@@ -1,6 +1,6 @@
 """MAVLink protocol facts for PX4 offboard control with thrust + body rates (no ROS).
 
-Everything here follows ``/work/shared/docs/PX4_OFFBOARD.md`` and the MAVLink ``common.xml``
+Everything here follows ``docs/mavlink.md`` ("What PX4 requires") and the MAVLink ``common.xml``
 definitions shipped with pymavlink (``pymavlink.dialects.v20.common``); the tests check the
 numeric constants against that module. Frame conversions (FLU <-> FRD, ENU <-> NED) go
 through :mod:`tethered_uav_ros.core.frames` only.

@@ -6,7 +6,7 @@ unilateral spring. State: ``p_R``, ``p_R'`` (``F_W``), ``R_R``, ``omega_R`` (FLU
 winch (link actuator) coordinate ``l``, ``l'``.
 
 Dynamics, with ``r = p_R - p_C``, ``rho = |r|``, ``d_W = r / rho`` (tension ``f_L > 0`` pulls
-the vehicle towards ``O_C``, THEORY_NOTES section 1)::
+the vehicle towards ``O_C``, docs/conventions_and_model.md, section 1)::
 
     m p_R''     = f_R R_R e3 - m g e3 - f_L d_W                      (4.5)
     J omega_R'  = tau_R - omega_R x J omega_R,  R_R' = R_R [omega_R]x  (4.2)-(4.3)

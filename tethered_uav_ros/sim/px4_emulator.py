@@ -2,7 +2,8 @@
 
 :class:`Px4Emulator` plays the part of PX4 SITL's offboard link (instance ``N`` listens on
 ``127.0.0.1:14580+N`` and sends to ``127.0.0.1:14540+N``; like PX4 it then replies to the
-address the last packet came from). It follows the rules of ``PX4_OFFBOARD.md``:
+address the last packet came from). It follows the PX4 rules of ``docs/mavlink.md``
+("What PX4 requires"):
 
 - HEARTBEAT at 1 Hz: MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4, ``base_mode`` with the
   custom-mode and armed flags, ``custom_mode = main << 16 | sub << 24``;

@@ -1,6 +1,7 @@
 """Sensor models of the simulator: IMU (accelerometer, gyroscope, magnetometer) and encoders.
 
-Measurement model of the observers (Sect. 4.7, THEORY_NOTES section 5), in FLU:
+Measurement model of the observers (Sect. 4.7, docs/conventions_and_model.md, section 5),
+in FLU:
 
 - specific force ``w5 = R_R^T (p_R'' + g e3)``: at rest the accelerometer reads ``+g`` along
   ``z_R`` (REP-145);

@@ -10,7 +10,7 @@ project's topics the bag holds (a missing topic skips its metrics and says so):
   [m], ``elevation``, ``azimuth`` [rad]) and for the link force ``f_L`` [N], with the reference
   from ``controller/reference`` and the actual from ``sim/truth/tether_state`` when present,
   else from ``tether/state`` (the estimate); the link force is the ``effort`` of
-  ``link_length`` (ARCHITECTURE_BRIEF "Shared topics");
+  ``link_length`` (docs/interfaces.md);
 - estimation: ``tether/state - sim/truth/tether_state`` (position, velocity, ``f_L``) and the
   attitude error angle ``2 acos |<q_est, q_true>|`` [rad] of ``vehicle/odom`` against
   ``sim/truth/vehicle_odom``;

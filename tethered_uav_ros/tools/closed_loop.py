@@ -226,7 +226,7 @@ class ClosedLoopLog:
 
 
 def thrust_angle_rad(state: TetherState, rotation_wc: np.ndarray) -> float:
-    """``theta_A`` of (4.26) with ``z_L = e3`` (THEORY_NOTES section 3) [rad].
+    """``theta_A`` of (4.26) with ``z_L = e3`` [rad] (docs/conventions_and_model.md, section 3).
 
     ``x_L`` is the horizontal projection of ``d_W``; returns ``nan`` for a vertical link.
     """
@@ -417,7 +417,7 @@ def _feed_estimator(estimator, suite: SensorSuite, plant: CartesianPlant, source
     t_s = plant.t_s
     applied = source(t_s) if callable(source) else source
     # f_R' of the command's polynomial (exact for ideal actuators, the commanded rate
-    # otherwise); the planar observer needs it (THEORY_NOTES section 5).
+    # otherwise); the planar observer needs it (docs/conventions_and_model.md, section 5).
     thrust_rate = command.thrust_rate_n_s + command.thrust_accel_n_s2 * (t_s - t_period)
     estimator.set_platform(platform_motion.state(t_s), t_s)
     estimator.set_inputs(t_s, applied.thrust_n, thrust_rate, applied.winch_force_n)

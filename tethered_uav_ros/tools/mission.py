@@ -12,7 +12,7 @@ no command itself; the controller does. The sequence:
    (``stack_timeout_s``);
 2. ``controller/engage(true)``: the controller initialises from the current estimate and
    streams ``cmd/body_rate_thrust``; wait ``engage_settle_s`` (> 1 s: PX4 only accepts
-   OFFBOARD after the setpoint stream has run for a while, PX4_OFFBOARD.md) and check that
+   OFFBOARD after the setpoint stream has run for a while, docs/mavlink.md) and check that
    commands arrive;
 3. ``mavlink/set_offboard``, then ``mavlink/arm`` (each at most ``attempts`` times);
 4. publish ``reference/setpoint`` (the controller plans a smooth transition) and hold it for
@@ -77,7 +77,7 @@ class MissionParams:
     retry_delay_s: float = 1.0
     setpoint_hold_s: float = 10.0
     progress_period_s: float = 2.0
-    #: Desired flat outputs by name (ARCHITECTURE_BRIEF ``reference/setpoint``).
+    #: Desired flat outputs by name (``reference/setpoint``, docs/interfaces.md).
     setpoint: Mapping[str, float] = field(default_factory=lambda: {
         'link_length': 2.0, 'elevation': 0.8, 'azimuth': 0.0, 'link_force': 5.0, 'yaw': 0.0})
     tension_amplitude_n: float = 2.0
