@@ -318,8 +318,10 @@ def test_record_option_writes_recorder_params_for_the_namespace(
 class FakeStack:
     """An in-process rclpy node in /tether with the stack's topics and services."""
 
-    def __init__(self, refuse_arm: bool = False) -> None:
+    def __init__(self, refuse_arm: bool = False, landed: bool = False,
+                 stall_after_s: float | None = None) -> None:
         import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
         from rclpy.context import Context
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.node import Node
@@ -340,6 +342,13 @@ class FakeStack:
         self.calls: list[str] = []
         self.engaged = False
         self.refuse_arm = refuse_arm
+        # Landed: on the deck beside the anchor (height 0), the controller commanding no
+        # thrust; else in the air at 2 m, 0.8 rad of elevation (1.43 m above the anchor).
+        self.q = [0.3, 0.0, 0.0] if landed else [2.0, 0.8, 0.0]
+        self.thrust_n = 0.0 if landed else 16.0
+        self.stall_after_s = stall_after_s
+        self.armed_at: float | None = None
+        self.ticks = 0
         self.setpoints: list[JointState] = []
         self.trajectories: list[JointTrajectory] = []
         self._joint_state = joint_state
@@ -349,7 +358,10 @@ class FakeStack:
         self.error_pub = self.node.create_publisher(JointState, 'controller/error', SENSOR)
         self.armed_pub = self.node.create_publisher(Bool, 'mavlink/armed', LATCHED)
         self.mode_pub = self.node.create_publisher(String, 'mavlink/mode', LATCHED)
+        self.diag_pub = self.node.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self.Bool, self.String, self.Imu, self.TwistStamped = Bool, String, Imu, TwistStamped
+        self.DiagnosticArray, self.DiagnosticStatus = DiagnosticArray, DiagnosticStatus
+        self.KeyValue = KeyValue
         self.armed_pub.publish(Bool(data=False))
         self.mode_pub.publish(String(data='POSCTL'))
         self.node.create_service(SetBool, 'controller/engage', self._engage)
@@ -360,6 +372,22 @@ class FakeStack:
         self.node.create_subscription(JointTrajectory, 'reference/trajectory',
                                       self.trajectories.append, LATCHED)
         self.node.create_timer(0.02, self._tick)
+        self.node.create_timer(0.25, self._diagnostics)
+
+    def _diagnostics(self):
+        """The counters the mission judges liveness by; frozen after ``stall_after_s``."""
+        stalled = (self.stall_after_s is not None and self.armed_at is not None
+                   and time.monotonic() - self.armed_at > self.stall_after_s)
+        count = str(self.ticks if not stalled else 0)
+
+        def status(name, **values):
+            return self.DiagnosticStatus(name=name, values=[
+                self.KeyValue(key=k, value=str(v)) for k, v in values.items()])
+        self.diag_pub.publish(self.DiagnosticArray(status=[
+            status('mavlink_bridge: command', commands_received=count, setpoints_sent=count,
+                   command_state='fresh'),
+            status('mavlink_bridge: link', rx_messages=count),
+            status('estimator: estimate', published=count)]))
 
     def _engage(self, request, response):
         self.calls.append(f'engage({request.data})')
@@ -379,23 +407,30 @@ class FakeStack:
             response.success, response.message = False, 'COMMAND_ACK denied'
             return response
         self.armed_pub.publish(self.Bool(data=request.data))
+        if request.data:
+            self.armed_at = time.monotonic()
         response.success, response.message = True, 'ack'
         return response
 
     def _tick(self):
+        self.ticks += 1
         now = self.node.get_clock().now().to_msg()
         self.state_pub.publish(self._joint_state(now, ['link_length', 'elevation', 'azimuth'],
-                                                 [2.0, 0.8, 0.0], [0.0, 0.0, 0.0]))
+                                                 self.q, [0.0, 0.0, 0.0]))
         self.imu_pub.publish(self.Imu())
         if self.engaged:
-            self.cmd_pub.publish(self.TwistStamped())
+            command = self.TwistStamped()
+            command.twist.linear.z = self.thrust_n
+            self.cmd_pub.publish(command)
             self.error_pub.publish(self._joint_state(now, ['link_length', 'elevation'],
                                                      [0.01, -0.02]))
 
-    def spin_while(self, process: subprocess.Popen, timeout_s: float) -> None:
+    def spin_while(self, process: subprocess.Popen, timeout_s: float, every=None) -> None:
         deadline = time.monotonic() + timeout_s
         while process.poll() is None and time.monotonic() < deadline:
             self.executor.spin_once(timeout_sec=POLL_S)
+            if every is not None:
+                every(process)
         # Deliver what the process published last (the latched references).
         for _ in range(10):
             self.executor.spin_once(timeout_sec=0.01)
@@ -439,12 +474,14 @@ def _mission_config(tmp_path: Path) -> Path:
     return config
 
 
-def _run_mission(stack: FakeStack, env: dict, tmp_path: Path, *args: str):
+def _run_mission(stack: FakeStack, env: dict, tmp_path: Path, *args: str, every=None,
+                 preexec_fn=None):
     command = [sys.executable, '-m', 'tethered_uav_ros.tools.mission', *args]
     with open(tmp_path / 'mission.out', 'w') as out:
         process = subprocess.Popen(command, cwd=REPO_ROOT, env=env, stdout=out,
-                                   stderr=subprocess.STDOUT)
-        stack.spin_while(process, EXIT_TIMEOUT_S)
+                                   stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                   preexec_fn=preexec_fn)
+        stack.spin_while(process, EXIT_TIMEOUT_S, every)
     if process.poll() is None:
         process.kill()
         process.wait()
@@ -453,15 +490,19 @@ def _run_mission(stack: FakeStack, env: dict, tmp_path: Path, *args: str):
 
 
 def test_mission_sequence_against_a_fake_stack(fake_stack, isolated_ros_env, tmp_path):
+    """In the air at the end (1.43 m above the anchor): the mission holds and never disarms."""
     stack = fake_stack()
+    result = tmp_path / 'result.json'
     status, output = _run_mission(stack, isolated_ros_env, tmp_path, '--config',
-                                  str(_mission_config(tmp_path)), '--duration', '2.5')
+                                  str(_mission_config(tmp_path)), '--duration', '2.5',
+                                  '--result', str(result))
     assert status == 0, output
-    assert stack.calls == ['engage(True)', 'set_offboard', 'arm(True)', 'engage(False)',
-                           'arm(False)'], output
-    assert [list(s.name) for s in stack.setpoints] == [
+    assert stack.calls == ['engage(True)', 'set_offboard', 'arm(True)'], output
+    assert [list(s.name) for s in stack.setpoints] == 2 * [
         ['link_length', 'elevation', 'azimuth', 'link_force', 'yaw']]
     assert list(stack.setpoints[0].position) == [2.5, 0.7, 0.1, 6.0, 0.0]
+    # The hold: where the reference is at the end, the trajectory's last point (the setpoint).
+    assert list(stack.setpoints[1].position) == pytest.approx([2.5, 0.7, 0.1, 6.0, 0.0])
     (trajectory,) = stack.trajectories
     # (2.5 s - 0.5 s hold) / 0.25 s + 1 waypoints, starting at the setpoint.
     assert len(trajectory.points) == 9
@@ -469,7 +510,22 @@ def test_mission_sequence_against_a_fake_stack(fake_stack, isolated_ros_env, tmp
     assert 'armed=True mode=OFFBOARD' in output and 'elevation=0.02' in output
     # The in-flight lines count the flight time against the duration (2.5 s, shown rounded).
     assert re.search(r'flight \d/2 s \(~\d s left\)', output), output
+    assert 'ENDED AIRBORNE, NOT DISARMED (height 1.43 m > 0.15 m' in output, output
     assert 'success' in output
+    assert json.loads(result.read_text()) == {
+        'status': 0, 'reason': 'success', 'vehicle': mission.LEFT_HOLDING,
+        'offboard_reentries': 0}
+
+
+def test_mission_disarms_only_once_landed(fake_stack, isolated_ros_env, tmp_path):
+    """On the deck with no thrust for landed.confirm_s: disarm, then disengage."""
+    stack = fake_stack(landed=True)
+    status, output = _run_mission(stack, isolated_ros_env, tmp_path, '--config',
+                                  str(_mission_config(tmp_path)), '--duration', '2.5')
+    assert status == 0, output
+    assert stack.calls == ['engage(True)', 'set_offboard', 'arm(True)', 'arm(False)',
+                           'engage(False)'], output
+    assert 'landed (condition held' in output, output
 
 
 def test_mission_fails_with_a_reason_when_arming_is_refused(fake_stack, isolated_ros_env,
@@ -479,9 +535,75 @@ def test_mission_fails_with_a_reason_when_arming_is_refused(fake_stack, isolated
                                   str(_mission_config(tmp_path)), '--duration', '2.5')
     assert status == mission.EXIT_REFUSED, output
     assert "mavlink/arm(true) failed after 2 attempts: refused: 'COMMAND_ACK denied'" in output
-    # Still stopped: disengaged, and a disarm sent.
+    # Never armed: disengaged, and no disarm sent (the mission disarms a landed vehicle only).
     assert stack.calls == ['engage(True)', 'set_offboard', 'arm(True)', 'arm(True)',
-                           'engage(False)', 'arm(False)']
+                           'engage(False)']
+
+
+def test_mission_fails_when_the_stack_stops_commanding(fake_stack, isolated_ros_env,
+                                                       tmp_path):
+    """Latched armed=True and mode=OFFBOARD stay, but the counters of /diagnostics stop: the
+    flight fails (EXIT_STALLED) naming what stopped, and the vehicle is not disarmed."""
+    stack = fake_stack(stall_after_s=1.0)
+    status, output = _run_mission(stack, isolated_ros_env, tmp_path, '--config',
+                                  str(_mission_config(tmp_path)), '--duration', '20')
+    assert status == mission.EXIT_STALLED, output
+    assert 'the flight stalled: no controller command reached the bridge for' in output
+    assert 'arm(False)' not in stack.calls and 'ENDED AIRBORNE' in output, output
+
+
+def test_mission_fails_naming_a_node_that_died(fake_stack, isolated_ros_env, tmp_path):
+    """A node of the pids file dies in flight: exit EXIT_NODE_DIED naming it, no disarm."""
+    stack = fake_stack()
+    node = subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(120)',
+                             'tethered_uav_ros.nodes.controller'])
+    pids = tmp_path / 'pids'
+    pids.write_text(f'controller {node.pid}\n')
+
+    def kill_in_flight(_process):
+        if stack.armed_at is not None and node.poll() is None \
+                and time.monotonic() - stack.armed_at > 0.5:
+            node.kill()
+            node.wait()
+    try:
+        status, output = _run_mission(stack, isolated_ros_env, tmp_path, '--config',
+                                      str(_mission_config(tmp_path)), '--duration', '20',
+                                      '--pids', str(pids), every=kill_in_flight)
+    finally:
+        if node.poll() is None:
+            node.kill()
+            node.wait()
+    assert status == mission.EXIT_NODE_DIED, output
+    assert f'node controller (pid {node.pid}) of the stack died' in output
+    assert 'arm(False)' not in stack.calls, output
+    # The controller is dead: the hold is the autopilot's failsafe, said so.
+    assert "the controller is dead: the autopilot's offboard-loss failsafe holds" in output
+
+
+def _ignoring_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+
+
+@pytest.mark.parametrize('signum', [signal.SIGINT, signal.SIGTERM])
+def test_mission_stops_on_a_signal_its_parent_ignored(fake_stack, isolated_ros_env, tmp_path,
+                                                      signum):
+    """Started with SIGINT and SIGTERM ignored and no stdin: the signal still ends it (130)
+    through the safe ending (a hold, no disarm in the air)."""
+    stack = fake_stack()
+    sent = []
+
+    def interrupt_in_flight(process):
+        if not sent and stack.armed_at is not None and time.monotonic() - stack.armed_at > 0.5:
+            process.send_signal(signum)
+            sent.append(time.monotonic())
+    status, output = _run_mission(stack, isolated_ros_env, tmp_path, '--config',
+                                  str(_mission_config(tmp_path)), '--duration', '30',
+                                  every=interrupt_in_flight, preexec_fn=_ignoring_sigint)
+    assert sent, output
+    assert status == mission.EXIT_INTERRUPTED, output
+    assert 'interrupted: the safe ending runs' in output and 'ENDED AIRBORNE' in output
+    assert 'arm(False)' not in stack.calls, output
 
 
 def test_mission_times_out_without_a_stack(isolated_ros_env, tmp_path):

@@ -22,18 +22,41 @@ no command itself; the controller does. The sequence:
    amplitude ``tension_amplitude_n`` on ``link_force``) and a figure-eight of the elevation
    (twice the frequency) and azimuth around the setpoint. Elevation and azimuth are angles
    in the platform frame ``F_C``, so the motion is relative to the moving platform;
-6. ``controller/engage(false)``, ``mavlink/arm(false)``; also on any failure after step 2.
+6. the safe ending (also after a failure, on Ctrl-C / SIGTERM, after a node died): never a
+   motor cut in the air. Armed, the vehicle goes to a hold: at the end of the mission the
+   controller holds the setpoint (or flies the ``landing_setpoint``, a controlled descent,
+   and waits ``landing_timeout_s`` for the landed condition); after a failure or an
+   interrupt the setpoint becomes where the reference is now, so the controller holds there;
+   a dead controller leaves the hold to the autopilot's offboard-loss failsafe. The mission
+   disarms only when the landed condition holds (``tools/flight_safety.py``: height above the
+   anchor, speed relative to the platform and commanded thrust low, contact evidence not
+   against it, all for ``landed.confirm_s``), then disengages. Not landed, it leaves the
+   vehicle armed and engaged in the hold and says so (``ENDED AIRBORNE``). Disarmed (or
+   never armed), it disengages.
+
+In flight it judges live evidence, not latched state: every node of the launcher's ``pids``
+file alive (``--pids``), and the counters of the nodes' ``/diagnostics`` growing (commands
+reaching the bridge, setpoints sent, estimates published, autopilot messages) within
+``liveness_timeout_s``. When the autopilot's failsafe leaves OFFBOARD, the mission waits for a
+fresh setpoint stream, a healthy estimate (``estimator/health`` nominal, or the estimator's
+diagnostics when that topic is absent) and a tracking controller held for ``reentry.settle_s``
+and then requests OFFBOARD again (``reentry.attempts`` within ``reentry.timeout_s``; else it
+aborts into the hold). It publishes its phase on ``mission/phase`` (latched ``String``).
 
 While waiting for the stack, a progress bar on a terminal names what is still missing
 (``tools/progress.py``). Progress (flight time and time left, |tracking error| per output from
 ``controller/error``, armed, mode) is printed every ``progress_period_s``. Parameters: the
 defaults of :class:`MissionParams`, overridden by a ``mission`` block of the config file
 (``mission:``, ``/**/mission:`` or ``/<ns>/mission:``, with ``ros__parameters:``;
-``setpoint`` is a map name -> value), then by the command line.
+``setpoint`` and ``landing_setpoint`` are maps name -> value, ``landed`` and ``reentry`` maps
+of :class:`~tethered_uav_ros.tools.flight_safety.LandedConfig` and ``ReentryConfig``), then
+by the command line. ``--result FILE`` writes the outcome as JSON (status, reason, how the
+vehicle was left) for ``scripts/run_sim.sh``.
 
 Exit status: 0 success; 2 invalid parameters; 3 timeout waiting for the stack or a service;
-4 a service refused (after the retries); 5 aborted in flight (disarmed or left OFFBOARD);
-130 interrupted (Ctrl-C; the stop sequence still runs).
+4 a service refused (after the retries); 5 aborted in flight (disarmed by someone else, or
+OFFBOARD lost and not regained); 6 a node of the stack died (named); 7 the flight stalled (no
+live evidence, named); 130 interrupted (SIGINT or SIGTERM; the safe ending still runs).
 """
 
 from __future__ import annotations
@@ -50,6 +73,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
+from tethered_uav_ros.tools.flight_safety import LandedConfig, ReentryConfig
 from tethered_uav_ros.tools.progress import Progress
 
 EXIT_OK = 0
@@ -57,6 +81,8 @@ EXIT_INVALID = 2
 EXIT_TIMEOUT = 3
 EXIT_REFUSED = 4
 EXIT_ABORTED = 5
+EXIT_NODE_DIED = 6
+EXIT_STALLED = 7
 EXIT_INTERRUPTED = 130
 
 #: Same default domain as scripts/lib_launch.sh, so a stack started there is found.
@@ -85,16 +111,30 @@ class MissionParams:
     azimuth_amplitude_rad: float = 0.3
     period_s: float = 10.0
     waypoint_dt_s: float = 0.5
+    #: Counters of /diagnostics that stop growing for this long fail the flight [s].
+    liveness_timeout_s: float = 3.0
+    #: A node of the pids file may be gone this long before the flight fails [s] (0:
+    #: fail-stop; a launcher that restarts nodes needs its restart delay plus the start-up).
+    node_grace_s: float = 0.0
+    #: Where the controlled descent of the ending goes (empty: hold the setpoint).
+    landing_setpoint: Mapping[str, float] = field(default_factory=dict)
+    #: How long the ending waits for the landed condition after a descent [s].
+    landing_timeout_s: float = 20.0
+    #: Contact evidence (std_msgs/Bool, true in contact) for the landed condition.
+    contact_topic: str = 'sim/truth/contact'
+    landed: LandedConfig = field(default_factory=LandedConfig)
+    reentry: ReentryConfig = field(default_factory=ReentryConfig)
 
     def __post_init__(self) -> None:
         positive = ('duration_s', 'stack_timeout_s', 'service_timeout_s', 'retry_delay_s',
-                    'progress_period_s', 'period_s', 'waypoint_dt_s')
+                    'progress_period_s', 'period_s', 'waypoint_dt_s', 'liveness_timeout_s',
+                    'landing_timeout_s')
         for name in positive:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f'{name}={value!r}: must be a finite number > 0')
         for name in ('setpoint_hold_s', 'tension_amplitude_n', 'elevation_amplitude_rad',
-                     'azimuth_amplitude_rad'):
+                     'azimuth_amplitude_rad', 'node_grace_s'):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
                 raise ValueError(f'{name}={value!r}: must be a finite number >= 0')
@@ -117,6 +157,15 @@ class MissionParams:
         for name in ('link_length', 'elevation', 'azimuth'):
             if name not in self.setpoint:
                 raise ValueError(f'setpoint={dict(self.setpoint)!r}: must include {name}')
+        for name, value in self.landing_setpoint.items():
+            if name not in self.setpoint or not (isinstance(value, (int, float))
+                                                 and math.isfinite(value)):
+                raise ValueError(f'landing_setpoint={dict(self.landing_setpoint)!r}: {name} '
+                                 f'must be an output of setpoint ({sorted(self.setpoint)}) '
+                                 'with a finite value')
+        if not isinstance(self.landed, LandedConfig) or not isinstance(self.reentry,
+                                                                       ReentryConfig):
+            raise ValueError('landed / reentry: must be LandedConfig / ReentryConfig')
         if self.tension_amplitude_n > 0 and TENSION_NAME not in self.setpoint:
             raise ValueError(f'tension_amplitude_n={self.tension_amplitude_n!r}: needs '
                              f'{TENSION_NAME} in setpoint (else set it to 0)')
@@ -168,6 +217,14 @@ def load_params(config_path: Path | None, namespace: str = 'tether',
     if 'attempts' in values and isinstance(values['attempts'], float) \
             and values['attempts'].is_integer():
         values['attempts'] = int(values['attempts'])
+    for name, cls in (('landed', LandedConfig), ('reentry', ReentryConfig)):
+        if name in values:
+            block = values[name]
+            known_fields = {f.name for f in fields(cls)}
+            if not isinstance(block, Mapping) or set(block) - known_fields:
+                raise ValueError(f'mission parameter {name}={block!r}: must map some of '
+                                 f'{sorted(known_fields)} to values')
+            values[name] = cls(**block)
     params = MissionParams(**values)
     link = document.get('/**', {}).get('ros__parameters', {}).get('link', {}) \
         if isinstance(document.get('/**'), Mapping) else {}
@@ -180,6 +237,34 @@ def load_params(config_path: Path | None, namespace: str = 'tether',
                              f"must lie in link.force_min..force_max = [{link['force_min']}, "
                              f"{link['force_max']}] N")
     return params
+
+
+def vehicle_weight(config_path: Path | None) -> tuple[float, float]:
+    """``(vehicle.mass [kg], gravity [m/s^2])`` of the config's ``/**`` block.
+
+    Defaults: the cable config's 1.5 kg and standard gravity (used by the landed condition).
+    """
+    import yaml
+
+    shared: Mapping[str, Any] = {}
+    if config_path is not None:
+        with open(config_path) as stream:
+            document = yaml.safe_load(stream) or {}
+        block = document.get('/**') if isinstance(document, Mapping) else None
+        if isinstance(block, Mapping):
+            shared = block.get('ros__parameters') or {}
+    vehicle = shared.get('vehicle') or {}
+    return float(vehicle.get('mass', 1.5)), float(shared.get('gravity', 9.80665))
+
+
+def position_at(names: Sequence[str], times_s: np.ndarray, positions: np.ndarray,
+                t_s: float) -> dict[str, float]:
+    """The trajectory's outputs at ``t_s`` after its start: where the reference is now.
+
+    Linear between waypoints, held after the last; the hold of the safe ending goes there.
+    """
+    return {name: float(np.interp(t_s, times_s, positions[:, i]))
+            for i, name in enumerate(names)}
 
 
 def trajectory_waypoints(params: MissionParams) -> tuple[list[str], np.ndarray, np.ndarray]:
@@ -221,6 +306,31 @@ class MissionError(Exception):
         self.exit_code = exit_code
 
 
+class Interrupts:
+    """SIGINT / SIGTERM: raise :class:`KeyboardInterrupt` in flight, only count in the ending.
+
+    Installed at entry whatever the parent's dispositions were (a parent that ignores SIGINT,
+    a background job of a script, ``nohup``), so the mission can always be stopped; a second
+    signal during the safe ending must not break it off half-way (it cuts a descent short
+    into the hold instead).
+    """
+
+    def __init__(self) -> None:
+        self.count = 0
+        self.last = ''
+        self.raising = True
+
+    def install(self) -> None:
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(signum, self._handle)
+
+    def _handle(self, signum: int, _frame: Any) -> None:
+        self.count += 1
+        self.last = signal.Signals(signum).name
+        if self.raising:
+            raise KeyboardInterrupt
+
+
 class MissionClient:
     """The rclpy side: subscriptions, publishers, service clients and a spin-with-deadline."""
 
@@ -228,13 +338,15 @@ class MissionClient:
         import rclpy
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.node import Node
+        from diagnostic_msgs.msg import DiagnosticArray
         from geometry_msgs.msg import TwistStamped
         from sensor_msgs.msg import Imu, JointState
         from std_msgs.msg import Bool, String
         from std_srvs.srv import SetBool, Trigger
         from trajectory_msgs.msg import JointTrajectory
 
-        from tethered_uav_ros.ros.qos import LATCHED, SENSOR
+        from tethered_uav_ros.ros.qos import DIAGNOSTICS_QOS, LATCHED, SENSOR
+        from tethered_uav_ros.tools.flight_safety import DiagnosticsView
 
         self._rclpy = rclpy
         self.log = log
@@ -248,6 +360,12 @@ class MissionClient:
         self.error: dict[str, float] = {}
         self.error_sq_sum: dict[str, float] = {}
         self.error_count = 0
+        self.diagnostics = DiagnosticsView()
+        #: The latest estimator/health quality (None: that topic has not published).
+        self.health_quality: str | None = None
+        self._evidence: list[Any] = []
+        self._SENSOR, self._JointState, self._TwistStamped = SENSOR, JointState, TwistStamped
+        self._Bool, self._String = Bool, String
 
         def count(topic: str) -> Callable[[Any], None]:
             def on_message(_msg: Any) -> None:
@@ -258,7 +376,8 @@ class MissionClient:
         # topics need transient local to get the value published before we joined.
         # The counted streams (50-100 Hz) only show that the stack is up and commanding;
         # :meth:`stop_counting` drops them then, since every message costs this client an
-        # executor callback on the CPU the flight stack shares.
+        # executor callback on the CPU the flight stack shares. Liveness in flight comes from
+        # /diagnostics (about one message per node and second).
         self._counted = {
             topic: self.node.create_subscription(msg_type, topic, count(topic), SENSOR)
             for topic, msg_type in (('tether/state', JointState), ('mavlink/imu/raw', Imu),
@@ -266,12 +385,17 @@ class MissionClient:
         self.node.create_subscription(Bool, 'mavlink/armed', self._on_armed, LATCHED)
         self.node.create_subscription(String, 'mavlink/mode', self._on_mode, LATCHED)
         self.node.create_subscription(JointState, 'controller/error', self._on_error, SENSOR)
+        self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diagnostics,
+                                      DIAGNOSTICS_QOS)
+        self.node.create_subscription(DiagnosticArray, 'estimator/health', self._on_health,
+                                      LATCHED)
         # Latched: reaches volatile and transient-local subscribers, and a controller that
         # (re)subscribes late still gets the current reference.
         self.setpoint_pub = self.node.create_publisher(JointState, 'reference/setpoint',
                                                        LATCHED)
         self.trajectory_pub = self.node.create_publisher(JointTrajectory,
                                                          'reference/trajectory', LATCHED)
+        self.phase_pub = self.node.create_publisher(String, 'mission/phase', LATCHED)
         self.engage_client = self.node.create_client(SetBool, 'controller/engage')
         self.offboard_client = self.node.create_client(Trigger, 'mavlink/set_offboard')
         self.arm_client = self.node.create_client(SetBool, 'mavlink/arm')
@@ -289,6 +413,53 @@ class MissionClient:
         for name, value in self.error.items():
             self.error_sq_sum[name] = self.error_sq_sum.get(name, 0.0) + value * value
         self.error_count += 1
+
+    def _on_diagnostics(self, msg: Any) -> None:
+        now = time.monotonic()
+        for status in msg.status:
+            level = status.level[0] if isinstance(status.level, bytes) else int(status.level)
+            self.diagnostics.observe(now, status.name, level, status.message,
+                                     {kv.key: kv.value for kv in status.values})
+
+    def _on_health(self, msg: Any) -> None:
+        for status in msg.status:
+            for kv in status.values:
+                if kv.key == 'quality':
+                    self.health_quality = kv.value
+
+    def publish_phase(self, phase: str) -> None:
+        self.phase_pub.publish(self._String(data=phase))
+
+    def watch_landing(self, detector: Any, contact_topic: str) -> None:
+        """Feed ``detector`` from the estimate, the commands and the contact topic.
+
+        Only for the ending: ``tether/state`` and ``cmd/body_rate_thrust`` run at 50-100 Hz,
+        and every message costs this client CPU that the flight stack shares.
+        """
+        from tethered_uav_ros.ros.messages import MalformedMessage, joint_values
+
+        names = ('link_length', 'elevation', 'azimuth')
+
+        def on_state(msg: Any) -> None:
+            try:
+                values = joint_values(msg, names, required=('position', 'velocity'))
+            except MalformedMessage:
+                return
+            detector.observe_estimate(time.monotonic(), [values[n].position for n in names],
+                                      [values[n].velocity for n in names])
+
+        def on_command(msg: Any) -> None:
+            detector.observe_thrust(time.monotonic(), float(msg.twist.linear.z))
+
+        def on_contact(msg: Any) -> None:
+            detector.observe_contact(time.monotonic(), bool(msg.data))
+
+        self._evidence = [
+            self.node.create_subscription(self._JointState, 'tether/state', on_state,
+                                          self._SENSOR),
+            self.node.create_subscription(self._TwistStamped, 'cmd/body_rate_thrust',
+                                          on_command, self._SENSOR),
+            self.node.create_subscription(self._Bool, contact_topic, on_contact, self._SENSOR)]
 
     def spin_for(self, duration_s: float, until: Callable[[], bool] | None = None,
                  every: Callable[[], None] | None = None) -> bool:
@@ -325,21 +496,47 @@ class MissionClient:
         self.node.destroy_node()
 
 
+#: How the ending left the vehicle (``--result``'s ``vehicle``).
+LEFT_NOT_FLOWN = 'not flown'
+LEFT_LANDED = 'landed and disarmed'
+LEFT_HOLDING = 'airborne, armed, holding'
+LEFT_DISARMED = 'disarmed'
+
+
 class Mission:
     """The mission sequence of the module docstring on a :class:`MissionClient`."""
 
-    def __init__(self, params: MissionParams, client: MissionClient) -> None:
+    def __init__(self, params: MissionParams, client: MissionClient,
+                 weight: tuple[float, float] = (1.5, 9.80665), pid_file: Path | None = None,
+                 interrupts: Interrupts | None = None) -> None:
+        from tethered_uav_ros.tools.flight_safety import (
+            Liveness, NodeWatch, ReentryGate)
+
         self.params = params
         self.client = client
+        self.weight = weight
+        self.interrupts = interrupts or Interrupts()
         self.engaged = False
         self.arm_requested = False
+        self.flying = False
+        self.vehicle = LEFT_NOT_FLOWN
+        self.reengagements = 0
+        self.offboard_requests = 0
         self._start_s = time.monotonic()
         self._next_progress_s = 0.0
         self._armed_at_s = time.monotonic()
         self._offboard_seen = False
+        self._trajectory_start_s: float | None = None
+        self._trajectory_shape: tuple[list[str], np.ndarray, np.ndarray] | None = None
+        self.nodes = None if pid_file is None else NodeWatch(pid_file, params.node_grace_s)
+        self.liveness = Liveness(client.diagnostics, params.liveness_timeout_s)
+        self.reentry = ReentryGate(params.reentry)
 
     def log(self, text: str) -> None:
         self.client.log(f'mission [{time.monotonic() - self._start_s:6.1f} s] {text}')
+
+    def phase(self, name: str) -> None:
+        self.client.publish_phase(name)
 
     def _call_with_retries(self, what: str, client: Any, request: Any) -> None:
         p = self.params
@@ -380,9 +577,13 @@ class Mission:
         progress = Progress(self.params.stack_timeout_s, 'mission: waiting for the stack',
                             unit='s')
         start = time.monotonic()
+
+        def every() -> None:
+            self._check_nodes()
+            progress.update(round(time.monotonic() - start, 1), f'waiting for {waiting_for()}')
+
         with progress:
-            up = c.spin_for(self.params.stack_timeout_s, ready, every=lambda: progress.update(
-                round(time.monotonic() - start, 1), f'waiting for {waiting_for()}'))
+            up = c.spin_for(self.params.stack_timeout_s, ready, every=every)
             progress.set_status('up' if up else f'still waiting for {waiting_for()}')
         if not up:
             silent = [t for t in needed if c.counts[t] == 0]
@@ -406,6 +607,7 @@ class Mission:
         from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
         names, times, positions = trajectory_waypoints(self.params)
+        self._trajectory_shape = (names, times, positions)
         msg = JointTrajectory()
         msg.header.stamp = self.client.node.get_clock().now().to_msg()
         msg.joint_names = names
@@ -417,14 +619,58 @@ class Mission:
             msg.points.append(point)
         return msg
 
+    # --- live judgement -----------------------------------------------------------------------
+
+    def _check_nodes(self) -> None:
+        if self.nodes is None:
+            return
+        dead = self.nodes.dead(time.monotonic())
+        if dead:
+            names = ', '.join(f'{name} (pid {pid})' for name, pid in dead)
+            raise MissionError(EXIT_NODE_DIED, f'node {names} of the stack died')
+
     def _check_in_flight(self) -> None:
         c = self.client
+        now = time.monotonic()
+        self._check_nodes()
+        stale = self.liveness.stale(now)
+        if stale:
+            from tethered_uav_ros.tools.flight_safety import describe_stale
+            raise MissionError(EXIT_STALLED, f'the flight stalled: {describe_stale(stale)}')
         if c.armed is False:
             raise MissionError(EXIT_ABORTED, 'the vehicle disarmed during the mission')
         if c.mode == 'OFFBOARD':
             self._offboard_seen = True
+            if self.reentry.lost_s is not None:
+                self.log(f'back in OFFBOARD after {now - self.reentry.lost_s:.1f} s')
+                self.phase('flying')
+            self.reentry.recovered()
         elif self._offboard_seen and c.mode is not None:
-            raise MissionError(EXIT_ABORTED, f'the autopilot left OFFBOARD (mode {c.mode})')
+            self._recover_offboard(now)
+
+    def _recover_offboard(self, now: float) -> None:
+        """After the failsafe left OFFBOARD: re-enter it once stream and estimate are healthy."""
+        from tethered_uav_ros.tools.flight_safety import estimate_healthy, stream_fresh
+
+        c, gate = self.client, self.reentry
+        if gate.lost_s is None:
+            gate.lost(now)
+            self.phase('offboard_lost')
+            self.log(f'the autopilot left OFFBOARD (mode {c.mode}, its failsafe holds); '
+                     'OFFBOARD again after a fresh stream and a healthy estimate')
+        if gate.expired(now):
+            raise MissionError(EXIT_ABORTED, f'the autopilot left OFFBOARD (mode {c.mode}) and '
+                               f'it was not regained within {gate.config.timeout_s} s with '
+                               f'{gate.requests} request(s): {gate.reason}')
+        max_age = gate.config.status_max_age_s
+        if not gate.ready(now, stream_fresh(c.diagnostics, now, max_age),
+                          estimate_healthy(c.diagnostics, c.health_quality, now, max_age)):
+            return
+        gate.requested(now)
+        self.offboard_requests += 1
+        response = c.call(c.offboard_client, c.Trigger.Request(), self.params.service_timeout_s)
+        self.log(f'mavlink/set_offboard (re-entry {gate.requests}/{gate.config.attempts}): '
+                 f'{_outcome(response)}')
 
     def _progress(self) -> None:
         now = time.monotonic()
@@ -434,9 +680,10 @@ class Mission:
         c = self.client
         errors = ' '.join(f'{n}={abs(v):.3g}' for n, v in c.error.items()) or 'none yet'
         flown = now - self._armed_at_s
+        extra = f' (OFFBOARD lost: {self.reentry.reason})' if self.reentry.lost_s else ''
         self.log(f'flight {flown:.0f}/{self.params.duration_s:.0f} s '
                  f'(~{max(self.params.duration_s - flown, 0.0):.0f} s left); |error| {errors}; '
-                 f'armed={c.armed} mode={c.mode}')
+                 f'armed={c.armed} mode={c.mode}{extra}')
 
     def _fly(self, duration_s: float) -> None:
         def check() -> None:
@@ -445,55 +692,134 @@ class Mission:
         self.client.spin_for(duration_s, every=check)
 
     def run(self) -> None:
-        """Run the sequence; raises :class:`MissionError` (the stop sequence runs anyway)."""
+        """Run the sequence; raises :class:`MissionError` (the safe ending runs anyway)."""
         p, c = self.params, self.client
+        self.phase('waiting')
         self.wait_for_stack()
-        try:
-            self.engaged = True
-            self._call_with_retries('controller/engage(true)', c.engage_client,
-                                    c.SetBool.Request(data=True))
-            before = c.counts['cmd/body_rate_thrust']
-            c.spin_for(p.engage_settle_s)
-            if c.counts['cmd/body_rate_thrust'] == before:
-                raise MissionError(EXIT_ABORTED, 'engaged, but no cmd/body_rate_thrust arrived '
-                                   f'within {p.engage_settle_s} s')
-            c.stop_counting('cmd/body_rate_thrust')
-            self._call_with_retries('mavlink/set_offboard', c.offboard_client,
-                                    c.Trigger.Request())
-            self.arm_requested = True
-            self._call_with_retries('mavlink/arm(true)', c.arm_client,
-                                    c.SetBool.Request(data=True))
-            # The in-flight check treats armed=False as a disarm, so first see the arm itself
-            # on mavlink/armed (published from the HEARTBEAT, possibly after the ACK).
-            if not c.spin_for(p.service_timeout_s, lambda: c.armed is True):
-                raise MissionError(EXIT_ABORTED, 'mavlink/arm succeeded but mavlink/armed did '
-                                   f'not report armed within {p.service_timeout_s} s')
-            self._armed_at_s = time.monotonic()
-            c.setpoint_pub.publish(self._joint_state(list(p.setpoint), p.setpoint.values()))
-            self.log(f'setpoint {dict(p.setpoint)}; holding {p.setpoint_hold_s} s')
-            self._fly(p.setpoint_hold_s)
-            trajectory = self._trajectory()
-            c.trajectory_pub.publish(trajectory)
-            self.log(f'trajectory: {len(trajectory.points)} waypoints over '
-                     f'{p.trajectory_duration_s:.1f} s')
-            self._fly(p.trajectory_duration_s)
-            rms = {n: math.sqrt(s / c.error_count) for n, s in c.error_sq_sum.items()}
-            self.log('done; RMS tracking error over the mission: '
-                     + (' '.join(f'{n}={v:.3g}' for n, v in rms.items()) or 'no controller/error'))
-        finally:
-            self.stop()
+        self.engaged = True
+        self.phase('engaging')
+        self._call_with_retries('controller/engage(true)', c.engage_client,
+                                c.SetBool.Request(data=True))
+        before = c.counts['cmd/body_rate_thrust']
+        c.spin_for(p.engage_settle_s, every=self._check_nodes)
+        if c.counts['cmd/body_rate_thrust'] == before:
+            raise MissionError(EXIT_ABORTED, 'engaged, but no cmd/body_rate_thrust arrived '
+                               f'within {p.engage_settle_s} s')
+        c.stop_counting('cmd/body_rate_thrust')
+        self._call_with_retries('mavlink/set_offboard', c.offboard_client, c.Trigger.Request())
+        self.arm_requested = True
+        self.phase('arming')
+        self._call_with_retries('mavlink/arm(true)', c.arm_client, c.SetBool.Request(data=True))
+        # The in-flight check treats armed=False as a disarm, so first see the arm itself
+        # on mavlink/armed (published from the HEARTBEAT, possibly after the ACK).
+        if not c.spin_for(p.service_timeout_s, lambda: c.armed is True):
+            raise MissionError(EXIT_ABORTED, 'mavlink/arm succeeded but mavlink/armed did '
+                               f'not report armed within {p.service_timeout_s} s')
+        self.flying = True
+        self._armed_at_s = time.monotonic()
+        self.liveness.start(self._armed_at_s)
+        c.setpoint_pub.publish(self._joint_state(list(p.setpoint), p.setpoint.values()))
+        self.phase('setpoint')
+        self.log(f'setpoint {dict(p.setpoint)}; holding {p.setpoint_hold_s} s')
+        self._fly(p.setpoint_hold_s)
+        trajectory = self._trajectory()
+        c.trajectory_pub.publish(trajectory)
+        self._trajectory_start_s = time.monotonic()
+        self.phase('trajectory')
+        self.log(f'trajectory: {len(trajectory.points)} waypoints over '
+                 f'{p.trajectory_duration_s:.1f} s')
+        self._fly(p.trajectory_duration_s)
+        rms = {n: math.sqrt(s / c.error_count) for n, s in c.error_sq_sum.items()}
+        self.log('done; RMS tracking error over the mission: '
+                 + (' '.join(f'{n}={v:.3g}' for n, v in rms.items()) or 'no controller/error'))
 
-    def stop(self) -> None:
-        """Disengage, then disarm (whatever was started); failures are reported, not raised."""
-        c, timeout = self.client, self.params.service_timeout_s
-        if self.engaged:
-            self.engaged = False
-            response = c.call(c.engage_client, c.SetBool.Request(data=False), timeout)
-            self.log(f'controller/engage(false): {_outcome(response)}')
-        if self.arm_requested:
-            self.arm_requested = False
-            response = c.call(c.arm_client, c.SetBool.Request(data=False), timeout)
-            self.log(f'mavlink/arm(false): {_outcome(response)}')
+    # --- the safe ending ----------------------------------------------------------------------
+
+    def _hold_here(self) -> dict[str, float]:
+        """Where the reference is now: the setpoint, or the trajectory at this instant."""
+        p = self.params
+        if self._trajectory_start_s is None or self._trajectory_shape is None:
+            return dict(p.setpoint)
+        names, times, positions = self._trajectory_shape
+        return position_at(names, times, positions, time.monotonic() - self._trajectory_start_s)
+
+    def _controller_alive(self) -> bool:
+        return self.nodes is None or 'controller' not in dict(
+            self.nodes.dead(time.monotonic()))
+
+    def end(self, completed: bool) -> None:
+        """The safe ending of the module docstring; failures are reported, never raised.
+
+        ``completed``: the mission flew to its end (else: a failure or an interrupt, which
+        must be over within ~2 s: the hold is commanded and the landed condition assessed
+        for at most ``landed.confirm_s + 0.5`` s).
+        """
+        from tethered_uav_ros.tools.flight_safety import LandedDetector
+
+        self.interrupts.raising = False
+        signals_before = self.interrupts.count
+        c, p = self.client, self.params
+        try:
+            if not self.flying and c.armed is not True:
+                if self.engaged:
+                    self.engaged = False
+                    response = c.call(c.engage_client, c.SetBool.Request(data=False),
+                                      p.service_timeout_s)
+                    self.log(f'not flying (armed={c.armed}): controller/engage(false): '
+                             f'{_outcome(response)}')
+                self.vehicle = LEFT_NOT_FLOWN if not self.flying else LEFT_DISARMED
+                return
+            if c.armed is False:
+                self.vehicle = LEFT_DISARMED
+                self.phase('disarmed')
+                self.log('the vehicle is disarmed (not by the mission); nothing to stop')
+                return
+            detector = LandedDetector(p.landed, *self.weight)
+            c.watch_landing(detector, p.contact_topic)
+            controller = self._controller_alive()
+            descending = completed and bool(p.landing_setpoint) and controller
+            if descending:
+                target = dict(self._hold_here(), **p.landing_setpoint)
+                self.phase('descending')
+                self.log(f'controlled descent to {target}; waiting up to '
+                         f'{p.landing_timeout_s} s for the landed condition')
+                wait_s = p.landing_timeout_s
+            else:
+                target = self._hold_here()
+                # Long enough for the landed condition to be confirmed, short enough for an
+                # interrupted mission to end within 2 s.
+                wait_s = p.landed.confirm_s + 0.5
+            if controller:
+                c.setpoint_pub.publish(self._joint_state(list(target), target.values()))
+            landed = c.spin_for(wait_s, lambda: detector.landed(time.monotonic()) or (
+                not descending and detector.evidence_against)
+                or self.interrupts.count > signals_before)
+            landed = landed and detector.landed(time.monotonic())
+            if landed:
+                self.phase('landed')
+                response = c.call(c.arm_client, c.SetBool.Request(data=False),
+                                  p.service_timeout_s)
+                self.log(f'{detector.reason}: mavlink/arm(false): {_outcome(response)}')
+                if response is not None and response.success:
+                    self.vehicle = LEFT_LANDED
+                    self.engaged = False
+                    response = c.call(c.engage_client, c.SetBool.Request(data=False),
+                                      p.service_timeout_s)
+                    self.log(f'controller/engage(false): {_outcome(response)}')
+                    self.phase('disarmed')
+                    return
+            self.vehicle = LEFT_HOLDING
+            self.phase('holding')
+            where = (f'the controller holds {target}' if controller else
+                     'the controller is dead: the autopilot\'s offboard-loss failsafe holds')
+            height = detector.height_m()
+            self.log(f'ENDED AIRBORNE, NOT DISARMED ({detector.reason}; height above the anchor '
+                     f'{height:.2f} m): {where}; armed={c.armed} mode={c.mode}. Land the vehicle '
+                     'with the ground station or the RC; never disarm it in the air')
+        except Exception as exc:  # noqa: BLE001 - the ending reports, it never raises
+            self.log(f'the safe ending failed: {exc!r}; nothing was disarmed')
+        finally:
+            self.interrupts.raising = True
 
 
 def _outcome(response: Any) -> str:
@@ -502,16 +828,29 @@ def _outcome(response: Any) -> str:
     return f"{'ok' if response.success else 'refused'} ({response.message})"
 
 
-def _raise_keyboard_interrupt(_signum: int, _frame: Any) -> None:
-    raise KeyboardInterrupt
+def write_result(path: Path | None, status: int, reason: str, vehicle: str,
+                 offboard_requests: int) -> None:
+    """The outcome as JSON for ``scripts/run_sim.sh`` (written atomically)."""
+    if path is None:
+        return
+    import json
+
+    tmp = Path(f'{path}.tmp')
+    tmp.write_text(json.dumps({'status': status, 'reason': reason, 'vehicle': vehicle,
+                               'offboard_reentries': offboard_requests}) + '\n')
+    tmp.replace(path)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Command-line entry point; returns the exit status (see the module docstring)."""
+    # First of all: SIGINT and SIGTERM as this tool expects them, whatever the parent set
+    # (Python leaves a SIGINT that was ignored at start ignored).
+    interrupts = Interrupts()
+    interrupts.install()
     parser = argparse.ArgumentParser(
         prog='mission', description=__doc__.split('\n\n')[0],
         epilog='Exit status: 0 success, 2 invalid parameters, 3 timeout, 4 refused, '
-        '5 aborted in flight, 130 interrupted.')
+        '5 aborted in flight, 6 a node died, 7 the flight stalled, 130 interrupted.')
     parser.add_argument('--config', default='cable',
                         help='config/<NAME>.yaml or a params file (default: cable)')
     parser.add_argument('--duration', type=float, default=None, dest='duration_s',
@@ -521,13 +860,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument('--setpoint-hold', type=float, default=None, dest='setpoint_hold_s',
                         help='seconds to hold the setpoint before the trajectory')
     parser.add_argument('--ns', default='tether', help='namespace of the stack (default tether)')
+    parser.add_argument('--pids', type=Path, default=None,
+                        help="the launcher's pids file: every node in it must stay alive")
+    parser.add_argument('--result', type=Path, default=None,
+                        help='write the outcome (status, reason, vehicle) as JSON here')
     args, ros_args = parser.parse_known_args(argv)
     try:
-        params = load_params(resolve_config(args.config), args.ns.strip('/'), {
+        config_path = resolve_config(args.config)
+        params = load_params(config_path, args.ns.strip('/'), {
             'duration_s': args.duration_s, 'stack_timeout_s': args.stack_timeout_s,
             'setpoint_hold_s': args.setpoint_hold_s})
+        weight = vehicle_weight(config_path)
     except (ValueError, TypeError, OSError) as exc:
         print(f'mission: invalid parameters: {exc}', file=sys.stderr)
+        write_result(args.result, EXIT_INVALID, f'invalid parameters: {exc}', LEFT_NOT_FLOWN, 0)
         return EXIT_INVALID
 
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
@@ -536,25 +882,38 @@ def main(argv: Sequence[str] | None = None) -> int:
     from rclpy.executors import ExternalShutdownException
     from rclpy.signals import SignalHandlerOptions
 
-    # rclpy's own handler would shut the context down on Ctrl-C, and the stop sequence
-    # (disengage, disarm) could no longer call a service. Without it SIGINT raises
-    # KeyboardInterrupt, which unwinds through Mission.run's stop; SIGTERM does the same.
-    signal.signal(signal.SIGTERM, _raise_keyboard_interrupt)
+    # rclpy's own handler would shut the context down on Ctrl-C, and the safe ending could
+    # no longer publish or call a service; ours raises KeyboardInterrupt instead.
     rclpy.init(args=['mission', *ros_args], signal_handler_options=SignalHandlerOptions.NO)
-    client = MissionClient('/' + args.ns.strip('/'), log=lambda s: print(s, flush=True))
-    mission = Mission(params, client)
-    status = EXIT_OK
+    status, reason, completed = EXIT_OK, 'success', False
+    client = mission = None
     try:
+        client = MissionClient('/' + args.ns.strip('/'), log=lambda s: print(s, flush=True))
+        mission = Mission(params, client, weight, args.pids, interrupts)
         mission.run()
-        mission.log('success')
+        completed = True
     except MissionError as exc:
-        mission.log(f'FAILED: {exc}')
-        status = exc.exit_code
+        status, reason = exc.exit_code, str(exc)
+        if mission is not None:
+            mission.log(f'FAILED: {exc}')
     except (KeyboardInterrupt, ExternalShutdownException):
-        mission.log('interrupted')
-        status = EXIT_INTERRUPTED
+        status, reason = EXIT_INTERRUPTED, f'interrupted ({interrupts.last or "SIGINT"})'
+        if mission is not None:
+            mission.log('interrupted: the safe ending runs')
     finally:
-        client.close()
+        vehicle = LEFT_NOT_FLOWN
+        if mission is not None:
+            mission.end(completed)
+            vehicle = mission.vehicle
+            if status == EXIT_OK:
+                mission.log('success' if vehicle != LEFT_HOLDING else
+                            'success (the vehicle is left holding in the air, see above)')
+            offboard = mission.offboard_requests
+        else:
+            offboard = 0
+        write_result(args.result, status, reason, vehicle, offboard)
+        if client is not None:
+            client.close()
         rclpy.try_shutdown()
     return status
 
