@@ -291,6 +291,30 @@ def test_a_bag_with_a_subset_of_topics_skips_and_says_so(tmp_path, capsys):
     assert 'skipped: tracking' in capsys.readouterr().out
 
 
+def test_a_failed_flight_is_marked_failed_first(tmp_path, capsys):
+    """run_sim.sh passes the reason of a failed flight: the partial bag is still analysed,
+    and the report says FLIGHT FAILED before any figure."""
+    bag = tmp_path / 'partial'
+    with Writer(bag, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        conn = writer.add_connection('/tether/tether/state', 'sensor_msgs/msg/JointState',
+                                     typestore=TS)
+        for i in range(50):
+            stamp = T0_NS + i * 10_000_000
+            msg = _joint_state(stamp, NAMES, (2.0, 0.8, 0.0), (0.0, 0.0, 0.0))
+            writer.write(conn, stamp, TS.serialize_cdr(msg, msg.__msgtype__))
+    reason = 'node controller (pid 4242) of the stack died'
+    assert analyze_bag.main([str(bag), '--no-replay', '--failure', reason]) == 0
+    summary = json.loads((bag / 'report' / 'summary.json').read_text())
+    assert summary['failure'] == reason
+    markdown = (bag / 'report' / 'summary.md').read_text().splitlines()
+    assert markdown[2].startswith(f'**FLIGHT FAILED: {reason}**'), markdown[:4]
+    assert capsys.readouterr().out.startswith(f'FLIGHT FAILED: {reason}\n')
+    # Without --failure nothing says failed.
+    assert analyze_bag.main([str(bag), '--no-replay']) == 0
+    assert 'failure' not in json.loads((bag / 'report' / 'summary.json').read_text())
+    assert 'FAILED' not in (bag / 'report' / 'summary.md').read_text()
+
+
 def test_not_a_bag_exits_2(tmp_path):
     assert analyze_bag.main([str(tmp_path)]) == 2
 

@@ -585,10 +585,13 @@ def replay_markdown(replay: Mapping[str, Any]) -> list[str]:
 
 
 def summary_markdown(summary: Mapping[str, Any], plots: Sequence[str]) -> str:
-    """The human-readable report."""
-    lines = ['# Bag analysis', '',
-             f"{summary['bag']['messages']} messages on {summary['bag']['topics']} topics over "
-             f"{summary['bag']['duration_s']:.2f} s.", '']
+    """The human-readable report (a failed flight says so first)."""
+    lines = ['# Bag analysis', '']
+    if summary.get('failure'):
+        lines += [f"**FLIGHT FAILED: {summary['failure']}** (the figures below are of the "
+                  'partial bag)', '']
+    lines += [f"{summary['bag']['messages']} messages on {summary['bag']['topics']} topics over "
+              f"{summary['bag']['duration_s']:.2f} s.", '']
     if 'replay' in summary:
         lines += replay_markdown(summary['replay'])
     for section, title in (('tracking', 'Tracking (actual - reference)'),
@@ -697,17 +700,20 @@ def _replay(topics: Mapping[str, TopicData], out_dir: Path, config: Path | None,
 
 
 def run(bag_dir: Path, out_dir: Path, config: Path | None = None, replay: Any = None,
-        progress_style: str = 'auto') -> dict[str, Any]:
+        progress_style: str = 'auto', failure: str = '') -> dict[str, Any]:
     """Analyse ``bag_dir``, write the report into ``out_dir`` and return the summary.
 
     ``replay``: :class:`~tethered_uav_ros.viz.replay.ReplayOptions` of the 3D replay (None:
-    the defaults, replay on); ``progress_style``: that of every progress display.
+    the defaults, replay on); ``progress_style``: that of every progress display;
+    ``failure``: why the flight failed (``summary['failure']``, first in ``summary.md``).
     """
     from tethered_uav_ros.viz.replay import ReplayOptions
 
     replay = ReplayOptions() if replay is None else replay
     topics = read_bag(bag_dir, progress_style)
     result = analyze(topics)
+    if failure:
+        result.summary['failure'] = failure
     out_dir.mkdir(parents=True, exist_ok=True)
     plots = write_plots(result, topics, out_dir, force_bounds(config))
     result.summary['plots'] = plots
@@ -723,8 +729,9 @@ def run(bag_dir: Path, out_dir: Path, config: Path | None = None, replay: Any = 
 
 def short_summary(summary: Mapping[str, Any]) -> str:
     """A few lines for the terminal."""
-    lines = [f"bag: {summary['bag']['messages']} messages, {summary['bag']['topics']} topics, "
-             f"{summary['bag']['duration_s']:.1f} s"]
+    lines = [f"FLIGHT FAILED: {summary['failure']}"] if summary.get('failure') else []
+    lines += [f"bag: {summary['bag']['messages']} messages, {summary['bag']['topics']} topics, "
+              f"{summary['bag']['duration_s']:.1f} s"]
     for section in ('tracking', 'estimation'):
         for key, stats in summary.get(section, {}).items():
             if isinstance(stats, dict):
@@ -776,6 +783,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                         f'touchdown key frames; default {defaults.contact_topic})')
     parser.add_argument('--progress', choices=STYLES, default='auto',
                         help='progress display (auto: a bar on a terminal, else none)')
+    parser.add_argument('--failure', default='',
+                        help='the flight failed for this reason: said first in the report')
     args = parser.parse_args(argv)
     os.environ.setdefault('MPLBACKEND', 'Agg')
     if not (args.bag_dir / 'metadata.yaml').is_file():
@@ -790,7 +799,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ValueError as exc:
         print(f'analyze_bag: {exc}', file=sys.stderr)
         return 2
-    summary = run(args.bag_dir, out_dir, args.config, replay, args.progress)
+    summary = run(args.bag_dir, out_dir, args.config, replay, args.progress, args.failure)
     print(short_summary(summary))
     print(f'report: {out_dir / "summary.md"}')
     return 0
