@@ -3,7 +3,7 @@
 #
 # usage: scripts/launch_stack.sh CONFIG [--ns NAME] [--nodes "a b c"] [--run-dir DIR]
 #            [--params FILE] [--timeout S] [--no-setup] [--module-prefix PREFIX]
-#            [--record [TOPIC...]]
+#            [--restart N] [--restart-delay S] [--record [TOPIC...]]
 #
 #   CONFIG           config/<CONFIG>.yaml or a path to a params file (every node gets it).
 #   --ns NAME        namespace of every node (default: tether).
@@ -16,6 +16,9 @@
 #                    (default: 10).
 #   --no-setup       do not run scripts/setup_venv.sh (the venv must exist).
 #   --module-prefix  node N runs as `python -m PREFIX.N` (default: tethered_uav_ros.nodes).
+#   --restart N      restart a node that exits on its own up to N times (default 0: fail-stop,
+#                    as in SITL; on a vehicle e.g. 3); exit 2 (invalid parameters) is final.
+#   --restart-delay S  seconds (integer) before a restart (default 1).
 #   --record [T...]  record topics T (default: every project topic) to RUN_DIR/bag; adds the
 #                    recorder node if the node set lacks it. Must be the last option.
 #
@@ -26,7 +29,8 @@
 #
 # Ctrl-C / SIGTERM stops the stack (SIGINT to each node, escalating after --timeout). Exit
 # status: 0 every node exited 0 after the stop; 1 some node did not (named); 2 usage error;
-# 3 a node exited on its own first (named, with its log tail; the others are stopped).
+# 3 a node exited on its own first (named, with its log tail; the others are stopped), or
+# after its N restarts.
 set -euo pipefail
 
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -70,6 +74,8 @@ while [[ $# -gt 0 ]]; do
         --timeout) need_value "$@"; STOP_TIMEOUT_S=$2; shift 2 ;;
         --no-setup) SKIP_SETUP=1; shift ;;
         --module-prefix) need_value "$@"; MODULE_PREFIX=$2; shift 2 ;;
+        --restart) need_value "$@"; TL_MAX_RESTARTS=$2; shift 2 ;;
+        --restart-delay) need_value "$@"; TL_RESTART_DELAY_S=$2; shift 2 ;;
         --record) RECORD=1; shift; RECORD_TOPICS=("$@"); break ;;
         -h | --help) usage; exit 0 ;;
         *) tl_die "$TL_EXIT_USAGE" "unknown argument '$1' (see --help)" ;;
@@ -78,6 +84,10 @@ done
 
 [[ "$STOP_TIMEOUT_S" =~ ^[1-9][0-9]*$ ]] \
     || tl_die "$TL_EXIT_USAGE" "--timeout $STOP_TIMEOUT_S: must be a whole number of seconds >= 1"
+[[ "$TL_MAX_RESTARTS" =~ ^[0-9]+$ ]] && ((TL_MAX_RESTARTS <= 100)) \
+    || tl_die "$TL_EXIT_USAGE" "--restart $TL_MAX_RESTARTS: must be a whole number in 0..100"
+[[ "$TL_RESTART_DELAY_S" =~ ^[0-9]+$ ]] \
+    || tl_die "$TL_EXIT_USAGE" "--restart-delay $TL_RESTART_DELAY_S: must be a whole number of seconds"
 [[ "$NAMESPACE" =~ ^[A-Za-z][A-Za-z0-9_/]*$ ]] \
     || tl_die "$TL_EXIT_USAGE" "--ns $NAMESPACE: must be a ROS namespace (letters, digits, _, /)"
 [[ -z "$EXTRA_PARAMS" || -f "$EXTRA_PARAMS" ]] \
@@ -104,6 +114,7 @@ RUN_DIR="$(realpath "$RUN_DIR")"
 tl_setup_venv "$ROOT" "$SKIP_SETUP"
 tl_ros_env
 tl_log "config=$CONFIG_FILE ns=/$NAMESPACE nodes='${NODE_LIST[*]}' run_dir=$RUN_DIR" \
+    "restarts=$TL_MAX_RESTARTS" \
     "ROS_DOMAIN_ID=$ROS_DOMAIN_ID ROS_AUTOMATIC_DISCOVERY_RANGE=$ROS_AUTOMATIC_DISCOVERY_RANGE"
 
 tl_supervisor_init "$RUN_DIR/pids" "$RUN_DIR/status"

@@ -191,6 +191,13 @@ tl_write_recorder_params() {
 TL_NAMES=()
 TL_PIDS=()
 declare -gA TL_STATUS=()
+#: Per node: its command (for a restart), its log, its current PID, its restarts so far.
+declare -gA TL_COMMAND=() TL_LOG=() TL_CURRENT=() TL_RESTARTED=()
+#: Restarts allowed per node after it exits on its own (0: fail-stop), and the delay [s].
+TL_MAX_RESTARTS=${TL_MAX_RESTARTS:-0}
+TL_RESTART_DELAY_S=${TL_RESTART_DELAY_S:-1}
+#: Exit status after which a restart cannot help: invalid parameters (ros/process.py).
+TL_EXIT_INVALID_PARAMETER=2
 TL_RUNNING=()
 TL_STOP_SIGNAL=""
 TL_PID_FILE=""
@@ -216,12 +223,30 @@ tl_start() {
     # env resets SIGINT and SIGTERM to their defaults (tl_restore_signals already did for this
     # shell; this keeps a node safe from what it would otherwise inherit). env execs, so $! is
     # the node's own PID.
-    env --default-signal=INT,TERM "$@" >"$log" 2>&1 </dev/null &
+    if [[ "${TL_LOG_APPEND:-0}" == 1 ]]; then
+        env --default-signal=INT,TERM "$@" >>"$log" 2>&1 </dev/null &
+    else
+        env --default-signal=INT,TERM "$@" >"$log" 2>&1 </dev/null &
+    fi
     local pid=$!
     TL_NAMES+=("$name")
     TL_PIDS+=("$pid")
+    TL_COMMAND[$name]="$(printf '%q ' "$@")"
+    TL_LOG[$name]=$log
+    TL_CURRENT[$name]=$pid
     echo "$name $pid" >>"$TL_PID_FILE"
     tl_log "started $name (pid $pid, log $log)"
+}
+
+# tl_restart NAME: start NAME's command again (its log goes on; the pids file gets the new
+# PID on a line of its own, and the last line of a name is the current one).
+tl_restart() {
+    local name=$1 command
+    TL_RESTARTED[$name]=$((${TL_RESTARTED[$name]:-0} + 1))
+    eval "command=(${TL_COMMAND[$name]})"
+    echo "--- ${TL_PROG:-lib_launch}: restart ${TL_RESTARTED[$name]}/$TL_MAX_RESTARTS" \
+        >>"${TL_LOG[$name]}"
+    TL_LOG_APPEND=1 tl_start "$name" "${TL_LOG[$name]}" "${command[@]}"
 }
 
 tl_name_of() {
@@ -306,7 +331,7 @@ tl_log_tail() {
 #   0 every node exited 0 after a requested stop; 1 some node did not (named);
 #   3 a node exited on its own first (named, with its status and log tail).
 tl_supervise() {
-    local timeout=$1 log_dir=$2 who status first_pid="" first_status=""
+    local timeout=$1 log_dir=$2 who status first_pid="" first_status="" name
     while [[ -z "$TL_STOP_SIGNAL" ]]; do
         tl_reap
         ((${#TL_RUNNING[@]} > 0)) || break
@@ -316,6 +341,19 @@ tl_supervise() {
         wait -n -p who "${TL_RUNNING[@]}" || status=$?
         if [[ -n "${who:-}" && -z "$TL_STOP_SIGNAL" ]]; then
             tl_collect "$who" "$status"
+            name="$(tl_name_of "$who")"
+            # On a vehicle (--restart N): a crashed node is restarted a bounded number of
+            # times; invalid parameters cannot be cured by a restart.
+            if ((${TL_RESTARTED[$name]:-0} < TL_MAX_RESTARTS)) \
+                && [[ $status != "$TL_EXIT_INVALID_PARAMETER" ]]; then
+                tl_log "node $name (pid $who) exited on its own with status $status;" \
+                    "restarting it in $TL_RESTART_DELAY_S s" \
+                    "($((${TL_RESTARTED[$name]:-0} + 1))/$TL_MAX_RESTARTS)"
+                tl_log_tail "$name" "$log_dir/$name.log"
+                sleep "$TL_RESTART_DELAY_S"
+                [[ -n "$TL_STOP_SIGNAL" ]] || tl_restart "$name"
+                continue
+            fi
             first_pid=$who
             first_status=$status
             break
@@ -325,27 +363,35 @@ tl_supervise() {
     done
 
     if [[ -n "$first_pid" ]]; then
-        local name
         name="$(tl_name_of "$first_pid")"
-        tl_log "node $name (pid $first_pid) exited on its own with status $first_status;" \
+        local restarts=""
+        ((TL_MAX_RESTARTS == 0)) || restarts=" after ${TL_RESTARTED[$name]:-0} restart(s)"
+        tl_log "node $name (pid $first_pid) exited on its own with status $first_status$restarts;" \
             "stopping the others"
         tl_log_tail "$name" "$log_dir/$name.log"
         tl_stop_all "$timeout"
-        tl_log "FAILED: node $name died first (status $first_status)"
+        tl_log "FAILED: node $name died first (status $first_status$restarts)"
         return "$TL_EXIT_NODE_DIED"
     fi
 
-    tl_log "SIG${TL_STOP_SIGNAL:-INT} received: stopping ${#TL_PIDS[@]} nodes"
+    tl_log "SIG${TL_STOP_SIGNAL:-INT} received: stopping ${#TL_CURRENT[@]} nodes"
     tl_stop_all "$timeout"
     local pid bad=()
-    for pid in "${TL_PIDS[@]}"; do
+    # The current process of each node decides (a restarted node's crash was reported).
+    for name in "${!TL_CURRENT[@]}"; do
+        pid=${TL_CURRENT[$name]}
         [[ "${TL_STATUS[$pid]:-unknown}" == 0 ]] \
-            || bad+=("$(tl_name_of "$pid") (status ${TL_STATUS[$pid]:-unknown})")
+            || bad+=("$name (status ${TL_STATUS[$pid]:-unknown})")
     done
     if ((${#bad[@]} > 0)); then
         tl_log "FAILED: nodes that did not exit cleanly after the stop: ${bad[*]}"
         return "$TL_EXIT_UNCLEAN_STOP"
     fi
+    local restarted=""
+    for name in "${!TL_RESTARTED[@]}"; do
+        restarted+=" $name x${TL_RESTARTED[$name]}"
+    done
+    [[ -z "$restarted" ]] || tl_log "restarted during the run:$restarted"
     tl_log "all nodes exited cleanly"
     return "$TL_EXIT_OK"
 }

@@ -70,6 +70,21 @@ STAND_INS = {
         print('crasher: the last words', flush=True)
         sys.exit(7)
     ''',
+    # Crashes at its first start only (a marker file remembers), then runs until SIGINT.
+    'crash_once': '''
+        import os, sys, time
+        marker = os.path.join(os.environ['STAND_IN_DIR'], 'crash_once.crashed')
+        if not os.path.exists(marker):
+            open(marker, 'w').close()
+            print('crash_once: crashing', flush=True)
+            os._exit(9)
+        open(os.path.join(os.environ['STAND_IN_DIR'], 'crash_once.json'), 'w').close()
+        try:
+            while True:
+                time.sleep(0.02)
+        except KeyboardInterrupt:
+            pass
+    ''',
 }
 
 
@@ -270,10 +285,63 @@ def test_a_node_that_dies_stops_the_others_and_is_named_with_its_log_tail(
     assert not any(_alive(p) for p in _pids(run_dir).values())
 
 
+def test_restart_n_restarts_a_crashed_node_a_bounded_number_of_times(
+        isolated_ros_env, stand_ins, tmp_path, cleanup_pids):
+    """On a vehicle (--restart 2): a node that keeps crashing is restarted twice, then the
+    stack stops as without restarts, naming it and its restarts."""
+    env = _launch_env(isolated_ros_env, stand_ins)
+    run_dir = tmp_path / 'run'
+    launcher = Launcher(['cable', '--no-setup', '--module-prefix', 'standins', '--nodes',
+                         'well crasher', '--run-dir', str(run_dir), '--timeout', '5',
+                         '--restart', '2', '--restart-delay', '0'], env, tmp_path)
+    assert launcher.wait() == 3, launcher.stderr()
+    lines = (run_dir / 'pids').read_text().split()
+    cleanup_pids.extend(int(pid) for pid in lines[1::2])
+    stderr = launcher.stderr()
+    assert 'restarting it in 0 s (1/2)' in stderr and 'restarting it in 0 s (2/2)' in stderr
+    assert 'FAILED: node crasher died first (status 7 after 2 restart(s))' in stderr
+    # One line per start of crasher (the last one is the current PID), each crash in the log.
+    assert lines[0::2] == ['well', 'crasher', 'crasher', 'crasher'], lines
+    assert (run_dir / 'logs' / 'crasher.log').read_text().count('the last words') == 3
+    assert not any(_alive(int(p)) for p in lines[1::2])
+
+
+def test_a_restarted_node_that_recovers_lets_the_stack_stop_cleanly(
+        isolated_ros_env, stand_ins, tmp_path, cleanup_pids):
+    env = _launch_env(isolated_ros_env, stand_ins)
+    _, out = stand_ins
+    run_dir = tmp_path / 'run'
+    launcher = Launcher(['cable', '--no-setup', '--module-prefix', 'standins', '--nodes',
+                         'well crash_once', '--run-dir', str(run_dir), '--timeout', '5',
+                         '--restart', '1', '--restart-delay', '0'], env, tmp_path)
+    try:
+        assert _wait_for(lambda: (out / 'crash_once.json').exists()
+                         and (out / 'well.json').exists()), launcher.stderr()
+    finally:
+        launcher.process.send_signal(signal.SIGINT)
+    assert launcher.wait() == 0, launcher.stderr()
+    lines = (run_dir / 'pids').read_text().split()
+    cleanup_pids.extend(int(pid) for pid in lines[1::2])
+    assert 'restarted during the run: crash_once x1' in launcher.stderr()
+
+
+def test_without_restart_the_default_stays_fail_stop(isolated_ros_env, stand_ins, tmp_path,
+                                                     cleanup_pids):
+    env = _launch_env(isolated_ros_env, stand_ins)
+    run_dir = tmp_path / 'run'
+    launcher = Launcher(['cable', '--no-setup', '--module-prefix', 'standins', '--nodes',
+                         'well crash_once', '--run-dir', str(run_dir), '--timeout', '5'],
+                        env, tmp_path)
+    assert launcher.wait() == 3, launcher.stderr()
+    cleanup_pids.extend(_pids(run_dir).values())
+    assert 'FAILED: node crash_once died first (status 9)' in launcher.stderr()
+
+
 def test_usage_errors_exit_2(isolated_ros_env, tmp_path):
     for args, message in ((['no_such_config', '--no-setup'], "config 'no_such_config'"),
                           (['cable', '--no-setup', '--timeout', 'x'], '--timeout x'),
-                          (['cable', '--no-setup', '--bogus'], "unknown argument '--bogus'")):
+                          (['cable', '--no-setup', '--bogus'], "unknown argument '--bogus'"),
+                          (['cable', '--no-setup', '--restart', '-1'], '--restart -1')):
         result = subprocess.run(['bash', str(LAUNCH), *args], env=isolated_ros_env,
                                 capture_output=True, text=True, timeout=EXIT_TIMEOUT_S)
         assert result.returncode == 2 and message in result.stderr, (args, result.stderr)
