@@ -53,9 +53,11 @@ declare -gA TL_TOPIC_TYPES=(
     [sim/truth/markers]=visualization_msgs/msg/MarkerArray
     [tether/markers]=visualization_msgs/msg/MarkerArray
     [/diagnostics]=diagnostic_msgs/msg/DiagnosticArray
+    [mission/phase]=std_msgs/msg/String
+    [estimator/health]=diagnostic_msgs/msg/DiagnosticArray
 )
 #: Topics whose publishers are latched: recorded transient-local so a late recorder gets them.
-TL_LATCHED_TOPICS="mavlink/armed mavlink/mode"
+TL_LATCHED_TOPICS="mavlink/armed mavlink/mode mission/phase estimator/health"
 #: The default recording: everything in the table (sorted, so the bag layout is stable).
 TL_DEFAULT_RECORD_TOPICS="$(printf '%s\n' "${!TL_TOPIC_TYPES[@]}" | sort | tr '\n' ' ')"
 

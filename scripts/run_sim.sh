@@ -20,8 +20,11 @@
 # gimbal encoder board (line protocol over TCP), all on 127.0.0.1; the whole node set runs
 # against it exactly as on the vehicle (scripts/launch_stack.sh), the mission client engages
 # the controller, enters OFFBOARD, arms, reaches the tether setpoint and flies a tension
-# profile and a figure-eight relative to the moving platform (tools/mission.py), then
-# disarms. Everything is recorded; the bag is analysed at the end (tools/analyze_bag.py:
+# profile and a figure-eight relative to the moving platform (tools/mission.py), then ends
+# safely (it disarms only a landed vehicle; in the air it leaves the controller holding).
+# The flight is judged from live evidence: the mission watches every node's PID and the
+# nodes' /diagnostics counters, and this script watches the launcher (a node that dies ends
+# the flight, named). Everything is recorded; the bag is analysed at the end (tools/analyze_bag.py:
 # tracking and link-force RMS against ground truth, estimator errors, command latency,
 # message rates, PNG plots, the 3D replay with its key frames and summary.md in DIR/report/).
 #
@@ -36,8 +39,13 @@
 # dispositions) are forwarded once to the mission as SIGINT, so its stop sequence runs; then
 # the stack is stopped (the bag is finalised) and the bag is analysed as after a flight.
 #
-# Exit status: 130 (SIGINT) or 143 (SIGTERM) when interrupted; else that of the mission
-# (0 success; see tools/mission.py), else of the analysis.
+# A failed flight (a node died, the mission failed or stalled, a node did not stop cleanly)
+# is still analysed on its partial bag; the report says FLIGHT FAILED and why, first
+# (DIR/report/summary.md), and so does the last line of this script.
+#
+# Exit status: 130 (SIGINT) or 143 (SIGTERM) when interrupted; else that of the mission if
+# it failed (see tools/mission.py: 6 a node died, 7 stalled, ...); else 6 when the launcher
+# reported a node that died, 1 when a node did not stop cleanly; else that of the analysis.
 set -euo pipefail
 
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -100,7 +108,7 @@ TOPICS=(tether/state vehicle/odom sim/truth/tether_state sim/truth/vehicle_odom
         sim/truth/wrench controller/reference controller/error controller/compensator
         cmd/body_rate_thrust cmd/wrench winch/command winch/joint_state gimbal/joint_state
         imu/data platform/odom mavlink/armed mavlink/mode /diagnostics
-        sim/truth/markers tether/markers)
+        sim/truth/markers tether/markers mission/phase estimator/health)
 
 PORT_PARAMS=()
 if [[ $PORTS == free ]]; then
@@ -152,8 +160,9 @@ trap 'INTERRUPTED=TERM' TERM
 "$ROOT/scripts/launch_stack.sh" "$CONFIG" --run-dir "$RUN_DIR" --no-setup "${PORT_PARAMS[@]}" \
     --record "${TOPICS[@]}" > "$RUN_DIR/launch.log" 2>&1 < /dev/null &
 LAUNCHER=$!
+rm -f "$RUN_DIR/mission.json"
 "$PYTHON" -m tethered_uav_ros.tools.mission --config "$CONFIG" --duration "$DURATION_S" \
-    < /dev/null &
+    --pids "$RUN_DIR/pids" --result "$RUN_DIR/mission.json" < /dev/null &
 MISSION=$!
 
 # wait_for PID TIMEOUT_S: wait until PID ends or TIMEOUT_S passed (a signal does not end it).
@@ -165,26 +174,48 @@ wait_for() {
     ! kill -0 "$1" 2> /dev/null
 }
 
-# Until the mission ends; SIGINT / SIGTERM to this script are forwarded to it once (as
-# SIGINT: its stop sequence runs), then escalated after MISSION_STOP_TIMEOUT_S.
+# stop_mission WHY: SIGINT to the mission once (its safe ending runs), escalated after
+# MISSION_STOP_TIMEOUT_S.
 MISSION_STOP_TIMEOUT_S=30
 forwarded=""
+stop_mission() {
+    forwarded=1
+    echo "run_sim.sh: $1: stopping the mission (pid $MISSION) and the stack" >&2
+    kill -INT "$MISSION" 2> /dev/null || true
+    if ! wait_for "$MISSION" "$MISSION_STOP_TIMEOUT_S"; then
+        echo "run_sim.sh: the mission did not end ${MISSION_STOP_TIMEOUT_S} s after" \
+            "SIGINT: SIGTERM, then SIGKILL" >&2
+        kill -TERM "$MISSION" 2> /dev/null || true
+        wait_for "$MISSION" 5 || kill -KILL "$MISSION" 2> /dev/null || true
+    fi
+}
+
+# Until the mission ends: SIGINT / SIGTERM to this script are forwarded to it once (as
+# SIGINT); a launcher that ends first (a node died: it stopped the others) stops it too.
+launcher_rc=""
 while kill -0 "$MISSION" 2> /dev/null; do
-    wait "$MISSION" 2> /dev/null || true
+    who=""
+    status=0
+    if [[ -z "$launcher_rc" ]]; then
+        wait -n -p who "$MISSION" "$LAUNCHER" 2> /dev/null || status=$?
+    else
+        wait "$MISSION" 2> /dev/null || true
+    fi
+    if [[ "$who" == "$LAUNCHER" ]]; then
+        launcher_rc=$status
+    fi
     if [[ -n "$INTERRUPTED" && -z "$forwarded" ]]; then
-        forwarded=1
-        echo "run_sim.sh: SIG$INTERRUPTED: stopping the mission (pid $MISSION) and the stack" >&2
-        kill -INT "$MISSION" 2> /dev/null || true
-        if ! wait_for "$MISSION" "$MISSION_STOP_TIMEOUT_S"; then
-            echo "run_sim.sh: the mission did not end ${MISSION_STOP_TIMEOUT_S} s after" \
-                "SIGINT: SIGTERM, then SIGKILL" >&2
-            kill -TERM "$MISSION" 2> /dev/null || true
-            wait_for "$MISSION" 5 || kill -KILL "$MISSION" 2> /dev/null || true
-        fi
+        stop_mission "SIG$INTERRUPTED"
+    elif [[ -n "$launcher_rc" && -z "$forwarded" ]] && kill -0 "$MISSION" 2> /dev/null; then
+        stop_mission "the stack ended during the flight ($(tail -n 1 "$RUN_DIR/launch.log"))"
     fi
 done
 mission_rc=0
-wait "$MISSION" 2> /dev/null || mission_rc=$?
+if [[ "$who" == "$MISSION" ]]; then
+    mission_rc=$status
+else
+    wait "$MISSION" 2> /dev/null || mission_rc=$?
+fi
 
 if kill -0 "$LAUNCHER" 2> /dev/null; then
     kill -TERM "$LAUNCHER" 2> /dev/null || true
@@ -193,22 +224,50 @@ fi
 while kill -0 "$LAUNCHER" 2> /dev/null; do
     wait "$LAUNCHER" 2> /dev/null || true
 done
+if [[ -z "$launcher_rc" ]]; then
+    launcher_rc=0
+    wait "$LAUNCHER" 2> /dev/null || launcher_rc=$?
+fi
 trap - INT TERM
 set +m
 echo "run_sim.sh: stack stopped; $(tail -n 1 "$RUN_DIR/launch.log")"
 
+# Why the flight failed, if it did: the node that died first (the launcher names it), else
+# the mission's reason, else the nodes that did not stop cleanly.
+failure=""
+status_rc=0
+died="$(grep -o 'FAILED: node .* died first .*' "$RUN_DIR/launch.log" | head -n 1 || true)"
+mission_reason="$("$PYTHON" -c 'import json, sys; print(json.load(open(sys.argv[1]))["reason"])' \
+    "$RUN_DIR/mission.json" 2> /dev/null || true)"
+if [[ -n "$died" ]]; then
+    failure="${died#FAILED: }"
+    status_rc=6
+fi
+if [[ $mission_rc -ne 0 && -z "$INTERRUPTED" ]]; then
+    failure="${failure:+$failure; }mission exit $mission_rc: ${mission_reason:-no result}"
+    status_rc=$mission_rc
+elif [[ -n "$INTERRUPTED" ]]; then
+    failure="${failure:+$failure; }interrupted by SIG$INTERRUPTED"
+fi
+if [[ -z "$failure" && $launcher_rc -ne 0 ]]; then
+    failure="$(grep -o 'FAILED: .*' "$RUN_DIR/launch.log" | tail -n 1 || true)"
+    failure="${failure#FAILED: }"
+    failure="${failure:-launcher exit $launcher_rc}"
+    status_rc=1
+fi
+
 analysis_rc=0
 "$PYTHON" -m tethered_uav_ros.tools.analyze_bag "$RUN_DIR/bag" --out "$RUN_DIR/report" \
     --config "$(ls "$ROOT/config/$CONFIG.yaml" 2> /dev/null || echo "$CONFIG")" \
-    "${ANALYSIS_ARGS[@]}" || analysis_rc=$?
+    --failure "$failure" "${ANALYSIS_ARGS[@]}" || analysis_rc=$?
 echo "run_sim.sh: report in $RUN_DIR/report/summary.md (logs in $RUN_DIR/logs)"
 if [[ -n "$INTERRUPTED" ]]; then
-    echo "run_sim.sh: interrupted by SIG$INTERRUPTED (mission exit $mission_rc)" >&2
+    echo "run_sim.sh: interrupted by SIG$INTERRUPTED (mission exit $mission_rc; $failure)" >&2
     [[ $INTERRUPTED == INT ]] && exit 130
     exit 143
 fi
-if [[ $mission_rc -ne 0 ]]; then
-    echo "run_sim.sh: the mission failed (exit $mission_rc); see the logs above" >&2
-    exit "$mission_rc"
+if [[ $status_rc -ne 0 ]]; then
+    echo "run_sim.sh: FLIGHT FAILED (exit $status_rc): $failure" >&2
+    exit "$status_rc"
 fi
 exit "$analysis_rc"

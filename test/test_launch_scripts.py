@@ -645,7 +645,7 @@ def test_mission_fails_naming_a_node_that_died(fake_stack, isolated_ros_env, tmp
     assert f'node controller (pid {node.pid}) of the stack died' in output
     assert 'arm(False)' not in stack.calls, output
     # The controller is dead: the hold is the autopilot's failsafe, said so.
-    assert "the controller is dead: the autopilot's offboard-loss failsafe holds" in output
+    assert 'the controller is dead or commands nothing' in output
 
 
 def _ignoring_sigint() -> None:

@@ -743,9 +743,12 @@ class Mission:
         names, times, positions = self._trajectory_shape
         return position_at(names, times, positions, time.monotonic() - self._trajectory_start_s)
 
-    def _controller_alive(self) -> bool:
-        return self.nodes is None or 'controller' not in dict(
-            self.nodes.dead(time.monotonic()))
+    def _controller_commanding(self) -> bool:
+        """The controller's process lives and its commands still reach the bridge."""
+        now = time.monotonic()
+        if self.nodes is not None and 'controller' in dict(self.nodes.dead(now)):
+            return False
+        return 'commands' not in dict(self.liveness.stale(now))
 
     def end(self, completed: bool) -> None:
         """The safe ending of the module docstring; failures are reported, never raised.
@@ -776,7 +779,7 @@ class Mission:
                 return
             detector = LandedDetector(p.landed, *self.weight)
             c.watch_landing(detector, p.contact_topic)
-            controller = self._controller_alive()
+            controller = self._controller_commanding()
             descending = completed and bool(p.landing_setpoint) and controller
             if descending:
                 target = dict(self._hold_here(), **p.landing_setpoint)
@@ -811,7 +814,8 @@ class Mission:
             self.vehicle = LEFT_HOLDING
             self.phase('holding')
             where = (f'the controller holds {target}' if controller else
-                     'the controller is dead: the autopilot\'s offboard-loss failsafe holds')
+                     'the controller is dead or commands nothing: the autopilot\'s '
+                     'offboard-loss failsafe holds')
             height = detector.height_m()
             self.log(f'ENDED AIRBORNE, NOT DISARMED ({detector.reason}; height above the anchor '
                      f'{height:.2f} m): {where}; armed={c.armed} mode={c.mode}. Land the vehicle '

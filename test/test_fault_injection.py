@@ -1,0 +1,128 @@
+"""The CI subset of the fault-injection suite (tools/fault_injection.py): SITL flights of
+``scripts/run_sim.sh`` with one fault each, judged from the exit status, the mission's result,
+the report and the bag (the simulator's true link state and ``mavlink/armed``).
+
+- controller ``kill -9``: the flight fails with a non-zero exit naming the node, and the
+  vehicle is never disarmed above the deck;
+- estimator SIGSTOP 1.5 s: the estimate goes DEGRADED (``estimator/health``, the controller's
+  ``mode``), then tracking resumes without a new engage;
+- bridge SIGSTOP 1.5 s: PX4's failsafe leaves OFFBOARD, the vehicle stays airborne and the
+  mission re-enters OFFBOARD (or ends in a controlled hold), never disarming in the air.
+
+The last two need the degradation ladder (``control/supervisor.py``): without it the
+controller stops commanding 0.5 s into a stale estimate, so the flight cannot recover. They
+run as soon as that module exists.
+"""
+
+import importlib.util
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from conftest import ros_subprocess_env
+from tethered_uav_ros.tools import fault_injection as fi
+
+FLIGHT_S = 20.0
+LADDER = importlib.util.find_spec('tethered_uav_ros.control.supervisor') is not None
+needs_ladder = pytest.mark.skipif(
+    not LADDER, reason='needs the degradation ladder (control/supervisor.py): without it a '
+    'stale estimate stops the controller after 0.5 s and nothing can recover')
+
+
+def _explain(outcome: fi.Outcome) -> str:
+    logs = outcome.run_dir / 'logs'
+    tails = []
+    for log in sorted(logs.glob('*.log')) if logs.is_dir() else ():
+        tails.append(f'--- {log.name}\n' + '\n'.join(log.read_text(
+            errors='replace').splitlines()[-6:]))
+    return (f'problems {outcome.problems}\nexit {outcome.exit_code}\n'
+            f'{outcome.output[-5000:]}\n' + '\n'.join(tails))
+
+
+def _fly(fault: fi.Fault, tmp_path: Path, ros_domain_id) -> fi.Outcome:
+    return fi.run_fault(fault, 'cable', FLIGHT_S, tmp_path, ros_subprocess_env(ros_domain_id),
+                        log=lambda _text: None)
+
+
+def _statuses(run_dir: Path, topic: str, name: str) -> list[dict[str, str]]:
+    """The key values of every DiagnosticStatus ``name`` on ``topic`` in the bag, in order."""
+    from rosbags.rosbag2 import Reader
+    from rosbags.typesys import Stores, get_typestore
+
+    typestore = get_typestore(Stores.ROS2_JAZZY)
+    found = []
+    with Reader(run_dir / 'bag') as reader:
+        connections = [c for c in reader.connections if c.topic == topic]
+        for connection, _, raw in reader.messages(connections=connections):
+            for status in typestore.deserialize_cdr(raw, connection.msgtype).status:
+                if status.name.endswith(name):
+                    found.append({kv.key: kv.value for kv in status.values})
+    return found
+
+
+def _modes(run_dir: Path) -> list[str]:
+    from rosbags.rosbag2 import Reader
+    from rosbags.typesys import Stores, get_typestore
+
+    typestore = get_typestore(Stores.ROS2_JAZZY)
+    with Reader(run_dir / 'bag') as reader:
+        connections = [c for c in reader.connections if c.topic == '/tether/mavlink/mode']
+        return [typestore.deserialize_cdr(raw, c.msgtype).data
+                for c, _, raw in reader.messages(connections=connections)]
+
+
+def test_controller_kill_9_fails_the_flight_naming_it_without_a_disarm_in_the_air(
+        tmp_path, ros_domain_id):
+    outcome = _fly(fi.Fault('kill9_controller', 'kill9', 'controller', expect='fails_named'),
+                   tmp_path, ros_domain_id)
+    assert outcome.passed, _explain(outcome)
+    assert outcome.exit_code == 6, _explain(outcome)
+    assert 'node controller' in outcome.failure, _explain(outcome)
+    assert 'run_sim.sh: FLIGHT FAILED (exit 6): node controller' in outcome.output
+    # Airborne all along (the simulator flew on under the autopilot's failsafe hold), never
+    # disarmed above the deck, and the mission said it left the vehicle holding.
+    assert outcome.disarms_in_air == 0 and outcome.min_height_m > 0.3, _explain(outcome)
+    assert outcome.vehicle == 'airborne, armed, holding', _explain(outcome)
+    summary = (outcome.run_dir / 'report' / 'summary.md').read_text().splitlines()
+    assert summary[2].startswith('**FLIGHT FAILED: node controller'), summary[:4]
+
+
+@needs_ladder
+def test_estimator_stop_1_5_s_degrades_then_tracks_again_without_a_new_engage(
+        tmp_path, ros_domain_id):
+    outcome = _fly(fi.Fault('stop1.5_estimator', 'stop', 'estimator', 1.5, expect='recovers'),
+                   tmp_path, ros_domain_id)
+    assert outcome.passed and outcome.exit_code == 0, _explain(outcome)
+    qualities = [s.get('quality') for s in _statuses(outcome.run_dir, '/tether/estimator/health',
+                                                     'estimate quality')]
+    assert 'nominal' in qualities and qualities[-1] == 'nominal', qualities
+    modes = [s.get('mode') for s in _statuses(outcome.run_dir, '/diagnostics',
+                                              'controller: control')]
+    after_fault = modes[modes.index('tracking'):]
+    assert any(m in ('degraded', 'safe_hold') for m in after_fault), modes
+    last_hold = max(i for i, m in enumerate(after_fault) if m in ('degraded', 'safe_hold'))
+    assert 'tracking' in after_fault[last_hold:], modes
+    assert 'disengaged' not in after_fault, modes
+    assert outcome.output.count('controller/engage(true): ok') == 1, _explain(outcome)
+
+
+@needs_ladder
+def test_bridge_stop_1_5_s_failsafe_keeps_the_vehicle_airborne_and_the_mission_recovers(
+        tmp_path, ros_domain_id):
+    outcome = _fly(fi.Fault('stop1.5_mavlink_bridge', 'stop', 'mavlink_bridge', 1.5),
+                   tmp_path, ros_domain_id)
+    assert outcome.passed, _explain(outcome)
+    modes = _modes(outcome.run_dir)
+    first = modes.index('OFFBOARD')
+    assert any(m != 'OFFBOARD' for m in modes[first:]), modes  # PX4's failsafe acted
+    assert outcome.disarms_in_air == 0 and outcome.min_height_m > 0.3, _explain(outcome)
+    result = json.loads((outcome.run_dir / 'mission.json').read_text())
+    if outcome.exit_code == 0:
+        # Recovered: OFFBOARD re-entered after a fresh stream and a healthy estimate.
+        assert modes[-1] == 'OFFBOARD' and result['offboard_reentries'] >= 1, (modes, result)
+    else:
+        # Or ended in a controlled hold, named.
+        assert result['vehicle'] == 'airborne, armed, holding' and outcome.failure, result
+    assert math.isfinite(outcome.max_link_force_n), _explain(outcome)

@@ -1,0 +1,353 @@
+"""Faults injected into short SITL flights, each with an asserted outcome, and a table.
+
+usage: ``python benchmarks/fault_injection.py [--config cable] [--duration 25] [--out DIR]
+[--only NAME ...] [--list]``
+
+Each fault is one ``scripts/run_sim.sh CONFIG --duration S --run-dir DIR/NAME --ports free``
+flight. Once the mission has armed and published its setpoint (``setpoint {`` in its
+output) the fault is injected ``at_s`` later, by PID from the run's ``pids`` file (only
+processes of that run are ever signalled):
+
+- ``kill9_<node>``: SIGKILL. Expected: the flight fails (exit != 0) naming the node, and the
+  vehicle is never disarmed above the deck.
+- ``stop1.5_<node>``, ``stop5_<node>``: SIGSTOP, then SIGCONT after 1.5 s / 5 s. Expected:
+  never disarmed in the air, still airborne, the link force within ``link.force_max``; the
+  table says whether the flight recovered (exit 0) or failed naming the cause.
+- ``cpu_hog``: two busy processes (one per core of the 2-core machine) for 10 s. Expected:
+  as for a stop, and the flight should recover.
+- ``sigint``, ``sigterm``: the signal to ``run_sim.sh``'s PID alone. Expected: exit 130 / 143,
+  the mission's safe ending within 2 s of the signal (``stop_s``: until its ``ENDED`` or
+  ``success`` line), the bag finalised and the report written.
+
+The outcome is read from the exit status, ``DIR/NAME/mission.json`` (how the mission left
+the vehicle), the report's ``summary.json`` (``failure``) and the bag itself: the simulator's
+true link state gives the height above the anchor (``l cos(delta) sin(phi)``), and every
+``mavlink/armed`` change to false is checked against it (a disarm above
+``landed.max_height_m`` is a motor cut in the air).
+
+The ``run_*`` functions are used by the CI subset (``test/test_fault_injection.py``).
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass, field
+import json
+import math
+import os
+from pathlib import Path
+import random
+import signal
+import subprocess
+import sys
+import time
+from typing import Any, Callable, Sequence
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+RUN_SIM = REPO_ROOT / 'scripts' / 'run_sim.sh'
+NODES = ('sim', 'winch_driver', 'gimbal_driver', 'imu_ingest', 'estimator', 'controller',
+         'mavlink_bridge', 'recorder')
+#: A flight that hangs fails after this long [s] (start-up, flight, stop, analysis).
+RUN_TIMEOUT_S = 300.0
+#: Height above the anchor up to which a disarm may be a landing [m] (LandedConfig's).
+LANDED_HEIGHT_M = 0.15
+
+
+@dataclass(frozen=True)
+class Fault:
+    """One fault: ``kind`` (kill9, stop, cpu_hog, sigint, sigterm), its node and duration."""
+
+    name: str
+    kind: str
+    node: str = ''
+    duration_s: float = 0.0
+    at_s: float = 4.0
+    #: 'fails_named' (exit != 0 naming the node), 'safe' (airborne, never disarmed in the
+    #: air), 'interrupted' (exit 130 / 143, stop within 2 s), 'recovers' (safe and exit 0).
+    expect: str = 'safe'
+
+
+def all_faults() -> list[Fault]:
+    """The whole set of the module docstring."""
+    faults = [Fault(f'kill9_{n}', 'kill9', n, expect='fails_named') for n in NODES]
+    for duration in (1.5, 5.0):
+        faults += [Fault(f'stop{duration:g}_{n}', 'stop', n, duration) for n in NODES]
+    faults += [Fault('cpu_hog', 'cpu_hog', duration_s=10.0, expect='recovers'),
+               Fault('sigint', 'sigint', expect='interrupted'),
+               Fault('sigterm', 'sigterm', expect='interrupted')]
+    return faults
+
+
+@dataclass
+class Outcome:
+    """What one faulted flight did."""
+
+    fault: Fault
+    exit_code: int | None = None
+    failure: str = ''
+    vehicle: str = ''
+    stop_s: float = math.nan
+    min_height_m: float = math.nan
+    max_link_force_n: float = math.nan
+    min_link_force_n: float = math.nan
+    disarms_in_air: int = 0
+    problems: list[str] = field(default_factory=list)
+    output: str = ''
+    run_dir: Path = Path()
+
+    @property
+    def passed(self) -> bool:
+        return not self.problems
+
+
+def _pids(run_dir: Path) -> dict[str, int]:
+    pids: dict[str, int] = {}
+    try:
+        for line in (run_dir / 'pids').read_text().splitlines():
+            parts = line.split()
+            if len(parts) == 2 and parts[1].isdigit():
+                pids[parts[0]] = int(parts[1])
+    except OSError:
+        pass
+    return pids
+
+
+def _alive(pid: int) -> bool:
+    try:
+        stat = Path(f'/proc/{pid}/stat').read_text()
+    except OSError:
+        return False
+    return stat[stat.rfind(')') + 2:][:1] not in ('Z', 'X')
+
+
+def _hog(duration_s: float) -> list[subprocess.Popen]:
+    code = f'import time\nend = time.monotonic() + {duration_s}\nwhile time.monotonic() < end: pass'
+    return [subprocess.Popen([sys.executable, '-c', code]) for _ in range(os.cpu_count() or 2)]
+
+
+def _bag_checks(run_dir: Path, outcome: Outcome, force_max_n: float) -> None:
+    """Height, link force and disarms from the bag (a broken bag is a note, not a crash)."""
+    from rosbags.rosbag2 import Reader
+    from rosbags.typesys import Stores, get_typestore
+
+    bag = run_dir / 'bag'
+    truth_topic, armed_topic = '/tether/sim/truth/tether_state', '/tether/mavlink/armed'
+    typestore = get_typestore(Stores.ROS2_JAZZY)
+    heights: list[tuple[int, float]] = []
+    forces: list[float] = []
+    armed: list[tuple[int, bool]] = []
+    try:
+        with Reader(bag) as reader:
+            connections = [c for c in reader.connections
+                           if c.topic in (truth_topic, armed_topic)]
+            for connection, t_ns, raw in reader.messages(connections=connections):
+                msg = typestore.deserialize_cdr(raw, connection.msgtype)
+                if connection.topic == armed_topic:
+                    armed.append((t_ns, bool(msg.data)))
+                    continue
+                names = list(msg.name)
+                length, elevation, azimuth = (msg.position[names.index(n)] for n in (
+                    'link_length', 'elevation', 'azimuth'))
+                heights.append((t_ns, length * math.cos(azimuth) * math.sin(elevation)))
+                forces.append(msg.effort[names.index('link_length')])
+    except Exception as exc:  # noqa: BLE001 - a bag cut by a fault is reported, not fatal
+        if outcome.fault.kind != 'kill9':
+            outcome.problems.append(f'bag unreadable: {exc!r}')
+        return
+    arm_times = [t for t, value in armed if value]
+    if not heights or not arm_times:
+        return
+    armed_from = arm_times[0]
+    flight = [(t, h) for t, h in heights if t >= armed_from]
+    flight_forces = [f for (t, _), f in zip(heights, forces) if t >= armed_from]
+    if flight:
+        outcome.min_height_m = min(h for _, h in flight)
+        outcome.max_link_force_n = max(flight_forces)
+        outcome.min_link_force_n = min(flight_forces)
+    for t_ns, value in armed:
+        if value or t_ns < armed_from:
+            continue
+        near = min(heights, key=lambda th: abs(th[0] - t_ns))
+        if near[1] > LANDED_HEIGHT_M:
+            outcome.disarms_in_air += 1
+    if outcome.max_link_force_n > force_max_n:
+        outcome.problems.append(f'link force {outcome.max_link_force_n:.1f} N > '
+                                f'link.force_max {force_max_n} N')
+
+
+def run_fault(fault: Fault, config: str, duration_s: float, out_dir: Path,
+              env: dict[str, str] | None = None,
+              log: Callable[[str], None] = print) -> Outcome:
+    """Fly once with ``fault`` and judge the outcome (module docstring)."""
+    import yaml
+
+    run_dir = out_dir / fault.name
+    run_dir.mkdir(parents=True, exist_ok=True)
+    out_path = run_dir / 'run_sim.out'
+    outcome = Outcome(fault, run_dir=run_dir)
+    env = dict(os.environ if env is None else env)
+    env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    env.setdefault('TETHERED_UAV_PROGRESS', 'off')
+    config_file = REPO_ROOT / 'config' / f'{config}.yaml'
+    document = yaml.safe_load(config_file.read_text()) if config_file.is_file() else {}
+    force_max_n = float(document.get('/**', {}).get('ros__parameters', {}).get('link', {}).get(
+        'force_max', math.inf))
+    hogs: list[subprocess.Popen] = []
+    with open(out_path, 'w') as sink:
+        proc = subprocess.Popen(
+            ['bash', str(RUN_SIM), config, '--duration', str(duration_s), '--run-dir',
+             str(run_dir), '--ports', 'free', '--replay-fps', '1'], cwd=REPO_ROOT, env=env,
+            stdout=sink, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+    stopped: list[int] = []
+    try:
+        deadline = time.monotonic() + RUN_TIMEOUT_S
+        while proc.poll() is None and time.monotonic() < deadline \
+                and 'setpoint {' not in out_path.read_text(errors='replace'):
+            time.sleep(0.1)
+        if proc.poll() is not None or 'setpoint {' not in out_path.read_text(errors='replace'):
+            outcome.problems.append('the flight never armed')
+        else:
+            time.sleep(fault.at_s)
+            pid = _pids(run_dir).get(fault.node) if fault.node else None
+            log(f'fault {fault.name}: injecting'
+                + (f' into {fault.node} (pid {pid})' if fault.node else ''))
+            sent_s = time.monotonic()
+            if fault.kind == 'kill9' and pid:
+                os.kill(pid, signal.SIGKILL)
+            elif fault.kind == 'stop' and pid:
+                os.kill(pid, signal.SIGSTOP)
+                stopped.append(pid)
+                time.sleep(fault.duration_s)
+                os.kill(pid, signal.SIGCONT)
+                stopped.remove(pid)
+            elif fault.kind == 'cpu_hog':
+                hogs = _hog(fault.duration_s)
+            elif fault.kind in ('sigint', 'sigterm'):
+                proc.send_signal(signal.SIGINT if fault.kind == 'sigint' else signal.SIGTERM)
+                # Until the mission's last line: the hold or the disarm of a landed vehicle.
+                while proc.poll() is None and time.monotonic() < sent_s + 30.0:
+                    ending = out_path.read_text(errors='replace').split(
+                        'interrupted: the safe ending runs', 1)
+                    if len(ending) == 2 and ('ENDED AIRBORNE' in ending[1]
+                                             or 'mavlink/arm(false)' in ending[1]):
+                        break
+                    time.sleep(0.05)
+                outcome.stop_s = time.monotonic() - sent_s
+            elif fault.node:
+                outcome.problems.append(f'no pid of {fault.node} in {run_dir / "pids"}')
+        outcome.exit_code = proc.wait(timeout=max(deadline - time.monotonic(), 1.0))
+    except subprocess.TimeoutExpired:
+        outcome.problems.append(f'run_sim.sh did not end within {RUN_TIMEOUT_S} s')
+    finally:
+        for pid in stopped:
+            os.kill(pid, signal.SIGCONT)
+        for hog in hogs:
+            hog.kill()
+            hog.wait()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        for pid in _pids(run_dir).values():
+            if _alive(pid):
+                os.kill(pid, signal.SIGKILL)
+    outcome.output = out_path.read_text(errors='replace')
+    _judge(outcome, force_max_n)
+    return outcome
+
+
+def _judge(outcome: Outcome, force_max_n: float) -> None:
+    fault, run_dir = outcome.fault, outcome.run_dir
+    try:
+        outcome.vehicle = json.loads((run_dir / 'mission.json').read_text())['vehicle']
+    except (OSError, ValueError, KeyError):
+        outcome.vehicle = 'unknown'
+    try:
+        outcome.failure = json.loads((run_dir / 'report' / 'summary.json').read_text()).get(
+            'failure', '')
+    except (OSError, ValueError):
+        outcome.failure = next((line.split(': ', 2)[-1] for line in reversed(
+            outcome.output.splitlines()) if 'FLIGHT FAILED' in line), '')
+    if (run_dir / 'bag' / 'metadata.yaml').is_file():
+        _bag_checks(run_dir, outcome, force_max_n)
+    elif fault.node != 'recorder':
+        outcome.problems.append('no finalised bag')
+    if outcome.disarms_in_air:
+        outcome.problems.append(f'{outcome.disarms_in_air} disarm(s) above '
+                                f'{LANDED_HEIGHT_M} m')
+    if fault.kind != 'kill9' or fault.node not in ('sim', 'recorder'):
+        if outcome.min_height_m < 0.3:
+            outcome.problems.append(f'fell: height {outcome.min_height_m:.2f} m')
+    code = outcome.exit_code
+    if fault.expect == 'fails_named':
+        if not code:
+            outcome.problems.append(f'exit {code}: a failed flight must not exit 0')
+        if fault.node not in outcome.failure and fault.node not in outcome.output.split(
+                'FLIGHT FAILED')[-1]:
+            outcome.problems.append(f'the failure does not name {fault.node}')
+    elif fault.expect == 'interrupted':
+        if code not in (130, 143):
+            outcome.problems.append(f'exit {code}, expected 130 / 143')
+        if not outcome.stop_s <= 2.0:
+            outcome.problems.append(f'the mission took {outcome.stop_s:.2f} s to end (> 2 s)')
+        if not (run_dir / 'report' / 'summary.md').is_file():
+            outcome.problems.append('no report')
+    elif fault.expect == 'recovers' and code != 0:
+        outcome.problems.append(f'exit {code}: did not recover ({outcome.failure})')
+    elif fault.expect == 'safe' and code != 0 and not outcome.failure:
+        outcome.problems.append(f'exit {code} without a named failure')
+
+
+def table(outcomes: Sequence[Outcome]) -> str:
+    """The results as a Markdown table."""
+    lines = ['| fault | exit | vehicle | stop [s] | min height [m] | f_L min..max [N] | '
+             'disarms in air | failure | verdict |', '|---|---|---|---|---|---|---|---|---|']
+    for o in outcomes:
+        verdict = 'PASS' if o.passed else 'FAIL: ' + '; '.join(o.problems)
+        stop = '' if math.isnan(o.stop_s) else f'{o.stop_s:.2f}'
+        lines.append(f'| {o.fault.name} | {o.exit_code} | {o.vehicle} | {stop} | '
+                     f'{o.min_height_m:.2f} | {o.min_link_force_n:.1f}..{o.max_link_force_n:.1f}'
+                     f' | {o.disarms_in_air} | {o.failure[:80]} | {verdict} |')
+    return '\n'.join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the chosen faults one after the other; print the table; 1 if any failed."""
+    parser = argparse.ArgumentParser(prog='fault_injection', description=__doc__.split('\n\n')[0])
+    parser.add_argument('--config', default='cable')
+    parser.add_argument('--duration', type=float, default=25.0,
+                        help='seconds of flight after arming (default 25)')
+    parser.add_argument('--out', type=Path, default=None,
+                        help='run folders go here (default runs/faults-<date>-<time>)')
+    parser.add_argument('--only', nargs='*', default=None, help='fault names to run')
+    parser.add_argument('--list', action='store_true', help='list the faults and exit')
+    args = parser.parse_args(argv)
+    faults = all_faults()
+    if args.list:
+        print('\n'.join(f'{f.name}: {f.kind} {f.node} {f.duration_s or ""} -> {f.expect}'
+                        for f in faults))
+        return 0
+    if args.only:
+        unknown = sorted(set(args.only) - {f.name for f in faults})
+        if unknown:
+            print(f'fault_injection: unknown faults {unknown} (see --list)', file=sys.stderr)
+            return 2
+        faults = [f for f in faults if f.name in args.only]
+    out = args.out or REPO_ROOT / 'runs' / time.strftime('faults-%Y%m%d-%H%M%S')
+    env = dict(os.environ)
+    env.setdefault('ROS_DOMAIN_ID', str(random.SystemRandom().randrange(60, 100)))
+    from tethered_uav_ros.tools.progress import Progress
+
+    outcomes = []
+    with Progress(len(faults), 'fault injection', unit='flights') as progress:
+        for fault in faults:
+            outcome = run_fault(fault, args.config, args.duration, out, env, progress.print)
+            outcomes.append(outcome)
+            progress.print(f"{fault.name}: exit {outcome.exit_code}, "
+                           f"{'PASS' if outcome.passed else 'FAIL ' + '; '.join(outcome.problems)}")
+            progress.advance()
+    text = table(outcomes)
+    print(text)
+    (out / 'faults.md').write_text(text + '\n')
+    print(f'fault injection: {sum(o.passed for o in outcomes)}/{len(outcomes)} passed; '
+          f'runs in {out}')
+    return 0 if all(o.passed for o in outcomes) else 1
