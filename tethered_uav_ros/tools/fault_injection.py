@@ -41,7 +41,7 @@ import signal
 import subprocess
 import sys
 import time
-from typing import Any, Callable, Sequence
+from typing import Callable, Sequence
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 RUN_SIM = REPO_ROOT / 'scripts' / 'run_sim.sh'
@@ -121,7 +121,8 @@ def _alive(pid: int) -> bool:
 
 
 def _hog(duration_s: float) -> list[subprocess.Popen]:
-    code = f'import time\nend = time.monotonic() + {duration_s}\nwhile time.monotonic() < end: pass'
+    code = ('import time\n'
+            f'end = time.monotonic() + {duration_s}\nwhile time.monotonic() < end: pass')
     return [subprocess.Popen([sys.executable, '-c', code]) for _ in range(os.cpu_count() or 2)]
 
 
@@ -342,8 +343,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         for fault in faults:
             outcome = run_fault(fault, args.config, args.duration, out, env, progress.print)
             outcomes.append(outcome)
-            progress.print(f"{fault.name}: exit {outcome.exit_code}, "
-                           f"{'PASS' if outcome.passed else 'FAIL ' + '; '.join(outcome.problems)}")
+            verdict = 'PASS' if outcome.passed else 'FAIL ' + '; '.join(outcome.problems)
+            progress.print(f'{fault.name}: exit {outcome.exit_code}, {verdict}')
             progress.advance()
     text = table(outcomes)
     print(text)
