@@ -34,7 +34,9 @@ def sample(pid: int) -> tuple[float, float] | None:
     except OSError:
         return None
     rss_kb = next((int(line.split()[1]) for line in status.splitlines()
-                   if line.startswith('VmRSS:')), 0)
+                   if line.startswith('VmRSS:')), None)
+    if rss_kb is None:  # a zombie has no memory left to measure
+        return None
     fields = stat[stat.rfind(')') + 2:].split()
     return rss_kb / 1024.0, (int(fields[11]) + int(fields[12])) / PAGE_TICKS
 
