@@ -201,7 +201,7 @@ while kill -0 "$MISSION" 2> /dev/null; do
     else
         wait "$MISSION" 2> /dev/null || true
     fi
-    if [[ "$who" == "$LAUNCHER" ]]; then
+    if [[ "${who:-}" == "$LAUNCHER" ]]; then
         launcher_rc=$status
     fi
     if [[ -n "$INTERRUPTED" && -z "$forwarded" ]]; then
@@ -211,7 +211,7 @@ while kill -0 "$MISSION" 2> /dev/null; do
     fi
 done
 mission_rc=0
-if [[ "$who" == "$MISSION" ]]; then
+if [[ "${who:-}" == "$MISSION" ]]; then
     mission_rc=$status
 else
     wait "$MISSION" 2> /dev/null || mission_rc=$?
