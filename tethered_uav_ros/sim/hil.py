@@ -62,7 +62,7 @@ from typing import Callable
 import numpy as np
 
 from tethered_uav_ros.core.errors import SingularityError
-from tethered_uav_ros.core.frames import hat, rot_z
+from tethered_uav_ros.core.frames import hat, rot_y, rot_z
 from tethered_uav_ros.core.model import Inputs
 from tethered_uav_ros.core.params import SystemParams
 from tethered_uav_ros.core.platform import PlatformState
@@ -70,6 +70,7 @@ from tethered_uav_ros.protocols import mavlink_px4 as px4
 from tethered_uav_ros.protocols.gimbal_board import GimbalBoardCalibration, GimbalCalibration
 from tethered_uav_ros.protocols.odrive_ascii import WinchGeometry
 from tethered_uav_ros.sim.actuators import RotorActuators, WinchActuator, trusted_inputs
+from tethered_uav_ros.sim.contact import ContactParams, ContactState, resting_pose
 from tethered_uav_ros.sim.device_emulators import GimbalBoardEmulator, ODriveAsciiEmulator
 from tethered_uav_ros.sim.plant import (LINK_MODELS, CartesianPlant, PlantConfig, PlantState,
                                         trusted_plant_state)
@@ -135,6 +136,11 @@ class PlatformSpec:
         heave_*, roll_*, pitch_*: ship oscillations, amplitudes [m, rad], frequencies
             [rad/s] (phases zero).
         forward_speed_m_s, yaw_rate_rad_s: the ship's speed along its heading and turn rate.
+        slope_rad: the static platform's surface tilted by this angle about ``y_C``
+            (``R_C = R_z(yaw) R_y(slope)``: ``x_C`` points downhill), |slope| < 80 deg [rad].
+        heave_phase_rad, roll_phase_rad, pitch_phase_rad: the ship's oscillation phases [rad].
+        mount_yaw_rad: the ship's ``F_C`` turned about the deck normal relative to the hull
+            [rad] (:class:`~tethered_uav_ros.sim.platform_motion.ShipPlatform`).
     """
 
     kind: str = 'static'
@@ -152,6 +158,11 @@ class PlatformSpec:
     pitch_frequency_rad_s: float = 0.0
     forward_speed_m_s: float = 0.0
     yaw_rate_rad_s: float = 0.0
+    slope_rad: float = 0.0
+    heave_phase_rad: float = 0.0
+    roll_phase_rad: float = 0.0
+    pitch_phase_rad: float = 0.0
+    mount_yaw_rad: float = 0.0
 
     def __post_init__(self) -> None:
         owner = 'PlatformSpec'
@@ -165,8 +176,12 @@ class PlatformSpec:
         for name in ('yaw_rad', 'circle_radius_m', 'circle_rate_rad_s', 'heave_amplitude_m',
                      'heave_frequency_rad_s', 'roll_amplitude_rad', 'roll_frequency_rad_s',
                      'pitch_amplitude_rad', 'pitch_frequency_rad_s', 'forward_speed_m_s',
-                     'yaw_rate_rad_s'):
+                     'yaw_rate_rad_s', 'slope_rad', 'heave_phase_rad', 'roll_phase_rad',
+                     'pitch_phase_rad', 'mount_yaw_rad'):
             _finite(owner, name, getattr(self, name))
+        if abs(self.slope_rad) >= math.radians(80.0):
+            raise ValueError(f'{owner}.slope_rad={self.slope_rad!r}: must be < 80 deg '
+                             '(1.396 rad) in magnitude')
         if self.circle_radius_m <= 0.0:
             raise ValueError(f'{owner}.circle_radius_m={self.circle_radius_m!r}: must be > 0 m')
         if abs(self.pitch_amplitude_rad) >= 0.5 * math.pi:
@@ -177,7 +192,7 @@ class PlatformSpec:
         """The :class:`PlatformMotion` of this spec."""
         rotation = rot_z(self.yaw_rad)
         if self.kind == 'static':
-            return StaticPlatform(self.position_w, rotation)
+            return StaticPlatform(self.position_w, rotation @ rot_y(self.slope_rad))
         if self.kind == 'constant_velocity':
             return ConstantVelocityPlatform(self.position_w, self.velocity_w, rotation)
         if self.kind == 'circle':
@@ -191,7 +206,9 @@ class PlatformSpec:
             pitch_amplitude_rad=self.pitch_amplitude_rad,
             pitch_frequency_rad_s=self.pitch_frequency_rad_s,
             forward_speed_m_s=self.forward_speed_m_s, yaw0_rad=self.yaw_rad,
-            yaw_rate_rad_s=self.yaw_rate_rad_s)
+            yaw_rate_rad_s=self.yaw_rate_rad_s, heave_phase_rad=self.heave_phase_rad,
+            roll_phase_rad=self.roll_phase_rad, pitch_phase_rad=self.pitch_phase_rad,
+            mount_yaw_rad=self.mount_yaw_rad)
 
 
 @dataclass(frozen=True)
@@ -332,6 +349,14 @@ class HilConfig:
             every step). Each wake-up of a Python thread costs about as much CPU as a plant
             step; 2 halves that cost for at most ``(steps_per_wake - 1) dt`` of timing jitter.
         seed: seeds the IMU and gimbal noise (independent streams).
+        contact: the landing gear on the platform's surface
+            (:class:`~tethered_uav_ros.sim.contact.ContactParams`); ``None``: no contact (the
+            plant has no ground, the vehicle can only be held or fly).
+        start_on_platform: the vehicle starts standing still on the platform's surface
+            (needs ``contact``) instead of being held in the air at ``q0``: the plant is
+            integrated from the start, the feet at ``initial_link_length_m (cos delta0,
+            -sin delta0)`` in the surface's plane (``F_C``), the body aligned with the surface
+            at ``initial_yaw_rad`` relative to ``x_C``, the link unstretched.
     """
 
     dt_s: float = 1e-3
@@ -360,9 +385,14 @@ class HilConfig:
     max_lag_s: float = 0.1
     steps_per_wake: int = 1
     seed: int = 0
+    contact: ContactParams | None = None
+    start_on_platform: bool = False
 
     def __post_init__(self) -> None:
         owner = 'HilConfig'
+        if self.start_on_platform and self.contact is None:
+            raise ValueError(f'{owner}.start_on_platform=True: needs contact (the landing '
+                             'gear) to stand on the platform')
         for name in ('dt_s', 'rotor_time_constant_s', 'thrust_model_fac', 'com_of_loss_t_s',
                      'initial_link_length_m', 'initial_elevation_rad', 'initial_azimuth_rad',
                      'initial_yaw_rad', 'real_time_factor', 'max_lag_s'):
@@ -430,6 +460,8 @@ class HilTruth:
         released: the vehicle was released (armed once).
         armed, main_mode, sub_mode, failsafe: the autopilot emulator's state.
         fault: why the simulation stopped (a singularity or a non-finite state), or None.
+        contact: the true contact of the landing gear
+            (:class:`~tethered_uav_ros.sim.contact.ContactState`), or None without contact.
     """
 
     t_s: float
@@ -448,6 +480,7 @@ class HilTruth:
     sub_mode: int
     failsafe: bool
     fault: str | None
+    contact: ContactState | None = None
 
 
 @dataclass
@@ -526,9 +559,12 @@ class HilSimulator:
         self._t0_s, self._steps, self._t_s = 0.0, 0, 0.0
         self._held_length_m = float(length0)
         self._held_rotation = rot_z(config.initial_yaw_rad)
+        initial = self._held_state(0.0)
+        if config.start_on_platform:
+            initial = self._standing_state(0.0)
         self.plant = CartesianPlant(params, self.platform,
                                     PlantConfig(dt_s=config.dt_s, link_model=config.link_model),
-                                    self._held_state(0.0))
+                                    initial, config.contact)
         self.geometry = config.winch.geometry(actuator.radius_m)
         imu_seed, gimbal_seed = np.random.SeedSequence(config.seed).spawn(2)
         self._imu_rng = np.random.default_rng(imu_seed)
@@ -541,7 +577,8 @@ class HilSimulator:
         self._winch = WinchActuator(config.winch.time_constant_s, actuator)
         self._motor_torque_nm = 0.0
         self._applied = Inputs(0.0, np.zeros(3), 0.0)
-        self.released = False
+        # Standing on the platform the vehicle is never held: the plant runs from the start.
+        self.released = config.start_on_platform
         self.fault: str | None = None
         self.stats = RealtimeStats()
         # While held on a static platform the plant state is constant: no per-step reset.
@@ -671,6 +708,21 @@ class HilSimulator:
             rotation @ (velocity_c + transport), self._held_rotation, np.zeros(3),
             self._held_length_m, 0.0)
 
+    def _standing_state(self, t_s: float) -> PlantState:
+        """The vehicle standing still on the surface (``HilConfig.start_on_platform``)."""
+        config = self.config
+        r = config.initial_link_length_m
+        xy = (r * math.cos(config.initial_azimuth_rad), -r * math.sin(config.initial_azimuth_rad))
+        platform = self.platform.state(t_s)
+        position, velocity, rotation, omega = resting_pose(
+            self.params, config.contact, platform, xy, config.initial_yaw_rad)
+        length = float(np.linalg.norm(position - platform.position_w))
+        if self.params.actuator.mode == 'fixed':
+            length = self.params.actuator.fixed_length_m
+        return PlantState(t_s=float(t_s), position_w=position, velocity_w=velocity,
+                          rotation_wr=rotation, omega_r=omega, link_length_m=length,
+                          link_rate_m_s=0.0)
+
     def _held_platform(self, t_s: float) -> tuple[np.ndarray, ...]:
         """``(p_C, R_C, v_C, omega_C, v_C', omega_C')`` at ``t_s``, from ``platform.state``.
 
@@ -796,6 +848,16 @@ class HilSimulator:
         """The plant inputs of the last step: rotor thrust, body torque FLU, ``taubar_W``."""
         return self._applied
 
+    def contact_truth(self) -> ContactState | None:
+        """The true contact of the landing gear now, or None without a contact model.
+
+        Per foot: penetration, normal and friction force, slip velocity, contact and sliding
+        flags; in total: force (``F_W``), torque (``F_R``), normal force and the phase
+        (airborne, touching, resting, sliding).
+        """
+        with self._lock:
+            return self.plant.contact_state()
+
     def truth(self) -> HilTruth:
         """Ground truth now (see :class:`HilTruth`)."""
         with self._lock:
@@ -810,4 +872,4 @@ class HilSimulator:
                 winch_force_n=applied.winch_force_n, motor_torque_nm=self._motor_torque_nm,
                 released=self.released, armed=emulator.armed, main_mode=emulator.main_mode,
                 sub_mode=emulator.sub_mode, failsafe=emulator.failsafe_active,
-                fault=self.fault)
+                fault=self.fault, contact=self.plant.contact_state())

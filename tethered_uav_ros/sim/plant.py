@@ -28,6 +28,13 @@ unilateral behaviour (a cable going slack, a strut that cannot pull) is the comp
 Compliant link: stretch ``s = rho - l``, ``s' = d_W.u - l'``, ``f = k s + c s'``; a cable
 pulls only while stretched (``f_L = max(0, f)`` if ``s > 0``, else exactly 0), a strut pushes
 only while compressed (``f_L = min(0, f)`` if ``s < 0``, else exactly 0), a bar does both.
+
+Contact (optional, :mod:`tethered_uav_ros.sim.contact`): the landing gear's force ``F_c`` and
+torque ``tau_c`` on the platform's surface join the thrust and the body torque,
+``m p_R'' = f_R R_R e3 - m g e3 - f_L d_W + F_c`` and ``J omega_R' = tau_R + tau_c - ...``
+(for the rigid link ``F_c / m`` is part of ``a_free``). Without a contact model, or with the
+vehicle out of the feet's reach of the surface, ``F_c = tau_c = 0`` exactly and the plant is
+the one above.
 """
 
 from __future__ import annotations
@@ -43,6 +50,8 @@ from tethered_uav_ros.core.frames import is_rotation
 from tethered_uav_ros.core.model import MIN_LINK_LENGTH_M, Inputs, TetherState, finite_array
 from tethered_uav_ros.core.params import SystemParams
 from tethered_uav_ros.core.platform import PlatformState
+from tethered_uav_ros.sim.contact import (ContactModel, ContactParams, ContactState,
+                                          surface_kinematics_from_state)
 from tethered_uav_ros.sim.platform_motion import PlatformMotion
 
 LINK_MODELS = ('rigid', 'compliant')
@@ -165,10 +174,13 @@ class CartesianPlant:
     next ``_PREFETCH_STEPS`` steps in one call, with the same values.
     ``step`` raises :class:`SingularityError` when the vehicle reaches ``O_C``
     (``|p_R - p_C| -> 0``) and ``FloatingPointError`` if the state ever becomes non-finite.
+    ``contact`` (:class:`~tethered_uav_ros.sim.contact.ContactParams`) adds the landing gear
+    on the platform's surface; the platform then also gives ``R_C`` and ``omega_C`` at each
+    stage (``surface_kinematics``, batched like the world kinematics).
     """
 
     def __init__(self, params: SystemParams, platform: PlatformMotion, config: PlantConfig,
-                 initial: PlantState) -> None:
+                 initial: PlantState, contact: ContactParams | None = None) -> None:
         self.params = params
         self.platform = platform
         self.config = config
@@ -188,6 +200,11 @@ class CartesianPlant:
         self._platform_cache: dict = {}
         self._stage_cache: dict = {}
         self._last_inputs: InputSource | None = None
+        self.contact = None if contact is None else ContactModel(contact)
+        if self.contact is None:
+            self._kinematics_many = getattr(platform, 'world_kinematics_many', None)
+        else:
+            self._kinematics_many = getattr(platform, 'surface_kinematics_many', None)
         self.reset(initial)
 
     # --- state -------------------------------------------------------------------------
@@ -202,6 +219,9 @@ class CartesianPlant:
         self._steps = 0
         self._t = state.t_s
         self._state_cache: PlantState | None = state
+        if self.contact is not None:
+            self.contact.reset()
+            self.contact.end_step(self._platform_kinematics(self._t), self._x.tolist())
 
     @staticmethod
     def _pack(state: PlantState) -> np.ndarray:
@@ -235,7 +255,10 @@ class CartesianPlant:
     # --- dynamics ----------------------------------------------------------------------
 
     def _platform_kinematics(self, t_s: float) -> list:
-        """``(p_C, p_C', p_C'')`` at ``t_s`` as 9 floats (cached by time)."""
+        """``(p_C, p_C', p_C'')`` at ``t_s`` as 9 floats (cached by time).
+
+        With a contact model, the 21 floats of the surface kinematics (the same 9 first).
+        """
         cached = self._stage_cache.get(t_s)
         if cached is not None:
             return cached
@@ -243,7 +266,12 @@ class CartesianPlant:
         if cached is None:
             if len(self._platform_cache) > 8:
                 self._platform_cache.clear()
-            cached = np.concatenate(self.platform.world_kinematics(t_s)).tolist()
+            if self.contact is None:
+                cached = np.concatenate(self.platform.world_kinematics(t_s)).tolist()
+            else:
+                surface = getattr(self.platform, 'surface_kinematics', None)
+                cached = (list(surface(t_s)) if surface is not None else
+                          surface_kinematics_from_state(self.platform.state(t_s)))
             self._platform_cache[t_s] = cached
         return cached
 
@@ -258,7 +286,7 @@ class CartesianPlant:
         cached = self._stage_cache.get(t_s)
         if cached is not None:
             return cached
-        many = getattr(self.platform, 'world_kinematics_many', None)
+        many = self._kinematics_many
         if many is None:
             return self._platform_kinematics(t_s)
         h, times = self.config.dt_s, []
@@ -278,7 +306,7 @@ class CartesianPlant:
 
         Scalar Python on purpose: for 3-vectors it is several times faster than numpy.
         """
-        pcx, pcy, pcz, vcx, vcy, vcz, acx, acy, acz = platform
+        pcx, pcy, pcz, vcx, vcy, vcz, acx, acy, acz = platform[:9]
         px, py, pz, vx, vy, vz, r00, r01, r02, r10, r11, r12, r20, r21, r22, \
             wx, wy, wz, length, length_dot = x
         thrust, tx, ty, tz, winch = u
@@ -292,6 +320,12 @@ class CartesianPlant:
         # a_free: the vehicle's acceleration without the link, thrust along +z_R (FLU).
         fm = thrust / m
         afx, afy, afz = fm * r02, fm * r12, fm * r22 - self._gravity
+        if self.contact is not None:
+            wrench = self.contact.wrench(platform, x)
+            if wrench is not None:
+                (cx, cy, cz), (qx, qy, qz) = wrench
+                afx, afy, afz = afx + cx / m, afy + cy / m, afz + cz / m
+                tx, ty, tz = tx + qx, ty + qy, tz + qz
         mode = self._mode
         if mode == 'passive':
             winch = self._passive_force
@@ -385,6 +419,8 @@ class CartesianPlant:
         if not np.isfinite(x).all():
             raise FloatingPointError(f'CartesianPlant.step: state became non-finite at '
                                      f't={t_next} s: {x.tolist()}')
+        if self.contact is not None:
+            self.contact.end_step(stage(t_next), x.tolist())
         self._x = x
         self._steps += 1
         self._t = t_next
@@ -426,6 +462,13 @@ class CartesianPlant:
         return TetherState(q=q, q_dot=q_dot, rotation_wr=state.rotation_wr,
                            omega_r=state.omega_r)
 
+    def contact_state(self) -> ContactState | None:
+        """The true contact of the landing gear now (``None`` without a contact model)."""
+        if self.contact is None:
+            return None
+        return self.contact.state(self._t, self._platform_kinematics(self._t),
+                                  self._x.tolist())
+
     def constraint_error_m(self) -> float:
         """``|p_R - p_C| - l`` [m]: the rigid link's drift, the compliant link's stretch."""
         position_c = self._platform_kinematics(self._t)[0:3]
@@ -433,8 +476,8 @@ class CartesianPlant:
 
     @classmethod
     def from_tether_state(cls, params: SystemParams, platform: PlatformMotion,
-                          config: PlantConfig, t_s: float,
-                          tether_state: TetherState) -> 'CartesianPlant':
+                          config: PlantConfig, t_s: float, tether_state: TetherState,
+                          contact: ContactParams | None = None) -> 'CartesianPlant':
         """Build a plant whose state at ``t_s`` has the model coordinates ``tether_state``.
 
         Inverse of :meth:`tether_state`: ``p_R = p_C + l R_C d`` and
@@ -442,7 +485,8 @@ class CartesianPlant:
         (so a compliant link starts unstretched).
         """
         return cls(params, platform, config,
-                   plant_state_from_tether_state(platform.state(t_s), t_s, tether_state))
+                   plant_state_from_tether_state(platform.state(t_s), t_s, tether_state),
+                   contact)
 
 
 def plant_state_from_tether_state(platform: PlatformState, t_s: float,

@@ -93,6 +93,11 @@ class StaticPlatform:
         """``(p_C, 0, 0)``."""
         return self.position_w, self._zero, self._zero
 
+    def surface_kinematics(self, t_s: float) -> list[float]:
+        """``(p_C, 0, 0, R_C row-major, 0)``: the contact's surface (21 floats)."""
+        return (self.position_w.tolist() + [0.0] * 6 + self.rotation_wc.reshape(-1).tolist()
+                + [0.0] * 3)
+
 
 class ConstantVelocityPlatform:
     """A platform translating at constant world velocity without rotating.
@@ -117,6 +122,11 @@ class ConstantVelocityPlatform:
     def world_kinematics(self, t_s: float) -> WorldKinematics:
         """``(p_C0 + v_W t, v_W, 0)``."""
         return self.position0_w + self.velocity_w * t_s, self.velocity_w, self._zero
+
+    def surface_kinematics(self, t_s: float) -> list[float]:
+        """``(p_C, v_W, 0, R_C row-major, 0)``: the contact's surface (21 floats)."""
+        return ((self.position0_w + self.velocity_w * t_s).tolist() + self.velocity_w.tolist()
+                + [0.0] * 3 + self.rotation_wc.reshape(-1).tolist() + [0.0] * 3)
 
 
 def _vee(m):
@@ -155,6 +165,13 @@ class _SymbolicMotion:
             type(self).__name__ + '_pose_rates', [t],
             [ca.densify(ca.vertcat(position_w, ca.reshape(rotation_wc, 9, 1), velocity_c[0],
                                    omega_c[0], velocity_c[1], omega_c[1]))])
+        # The contact's surface: p_C, p_C', p_C'', R_C row-major and omega_W = vee(R_C' R_C^T)
+        # (sim/contact.py, SURFACE_KINEMATICS_SIZE).
+        self._surface = ca.Function(
+            type(self).__name__ + '_surface', [t],
+            [ca.densify(ca.vertcat(position_w, velocity_w, acceleration_w,
+                                   ca.reshape(rotation_wc.T, 9, 1),
+                                   _vee(rotation_dot @ rotation_wc.T)))])
         # Mapped over many times in one call (built on first use per batch size): a CasADi
         # call costs ~15 us of Python overhead whatever it computes, 9 values ~0.1 us.
         self._batches: dict[tuple[str, int], ca.Function] = {}
@@ -190,6 +207,17 @@ class _SymbolicMotion:
         the cost per time: the plant evaluates the stage times of many future steps at once.
         """
         return self._many(self._kinematics, times_s)
+
+    def surface_kinematics(self, t_s: float) -> list[float]:
+        """``(p_C, p_C', p_C'', R_C row-major, omega_W)`` [m, m/s, m/s^2, -, rad/s] in ``F_W``.
+
+        The 21 floats of :data:`~tethered_uav_ros.sim.contact.SURFACE_KINEMATICS_SIZE`.
+        """
+        return list(self._surface.call([float(t_s)])[0].nonzeros())
+
+    def surface_kinematics_many(self, times_s: Sequence[float]) -> list[list[float]]:
+        """:meth:`surface_kinematics` at each of ``times_s`` [s], in one call."""
+        return self._many(self._surface, times_s)
 
     def pose_rates_many(self, times_s: Sequence[float]) -> list[list[float]]:
         """Return ``(p_C, R_C, v_C, omega_C, v_C', omega_C')`` at each of ``times_s`` [s].
@@ -272,7 +300,10 @@ class ShipPlatform(_SymbolicMotion):
     ``roll = A_r sin(w_r t + phase_r)``. Position: the deck point advances at
     ``forward_speed`` along the heading ``[cos(yaw), sin(yaw), 0]`` (integrated in closed
     form, a circle when turning) and heaves ``z = z0 + A_h sin(w_h t + phase_h)``.
-    Amplitudes in m / rad, frequencies in rad/s.
+    Amplitudes in m / rad, frequencies in rad/s. ``mount_yaw_rad`` turns ``F_C`` about the
+    deck normal relative to the hull (``R_C = R_z(yaw) R_y(pitch) R_x(roll) R_z(mount)``): a
+    winch and gimbal mounted with ``x_C`` athwartships (``mount = pi/2``) put the roll in
+    the link's vertical plane for a link along ``x_C``.
     """
 
     def __init__(self, position0_w=(0.0, 0.0, 0.0), *, heave_amplitude_m: float = 0.0,
@@ -281,7 +312,7 @@ class ShipPlatform(_SymbolicMotion):
                  roll_phase_rad: float = 0.0, pitch_amplitude_rad: float = 0.0,
                  pitch_frequency_rad_s: float = 0.0, pitch_phase_rad: float = 0.0,
                  forward_speed_m_s: float = 0.0, yaw0_rad: float = 0.0,
-                 yaw_rate_rad_s: float = 0.0) -> None:
+                 yaw_rate_rad_s: float = 0.0, mount_yaw_rad: float = 0.0) -> None:
         self.position0_w = _vector3('ShipPlatform.position0_w', position0_w)
         values = {name: _finite(f'ShipPlatform.{name}', value) for name, value in (
             ('heave_amplitude_m', heave_amplitude_m),
@@ -291,7 +322,8 @@ class ShipPlatform(_SymbolicMotion):
             ('pitch_amplitude_rad', pitch_amplitude_rad),
             ('pitch_frequency_rad_s', pitch_frequency_rad_s),
             ('pitch_phase_rad', pitch_phase_rad), ('forward_speed_m_s', forward_speed_m_s),
-            ('yaw0_rad', yaw0_rad), ('yaw_rate_rad_s', yaw_rate_rad_s))}
+            ('yaw0_rad', yaw0_rad), ('yaw_rate_rad_s', yaw_rate_rad_s),
+            ('mount_yaw_rad', mount_yaw_rad))}
         # |pitch| must stay below pi/2 or the ZYX parametrisation (and the deck) flips over.
         if abs(values['pitch_amplitude_rad']) >= 0.5 * math.pi:
             raise ValueError(f'ShipPlatform.pitch_amplitude_rad={pitch_amplitude_rad!r}: '
@@ -314,4 +346,7 @@ class ShipPlatform(_SymbolicMotion):
             track = (speed / rate) * ca.vertcat(ca.sin(yaw) - math.sin(self.yaw0_rad),
                                                 math.cos(self.yaw0_rad) - ca.cos(yaw))
         position = ca.DM(self.position0_w) + ca.vertcat(track, heave)
-        self._compile(t, position, _rz(yaw) @ _ry(pitch) @ _rx(roll))
+        rotation = _rz(yaw) @ _ry(pitch) @ _rx(roll)
+        if self.mount_yaw_rad != 0.0:
+            rotation = rotation @ _rz(self.mount_yaw_rad + 0.0 * t)
+        self._compile(t, position, rotation)
