@@ -201,6 +201,9 @@ class CartesianPlant:
         self._stage_cache: dict = {}
         self._last_inputs: InputSource | None = None
         self.contact = None if contact is None else ContactModel(contact)
+        #: An external force on the vehicle [N] in ``F_W`` (wind, gusts), held until changed;
+        #: ``None``: none (:meth:`set_external_force`).
+        self._external: tuple | None = None
         if self.contact is None:
             self._kinematics_many = getattr(platform, 'world_kinematics_many', None)
         else:
@@ -320,6 +323,9 @@ class CartesianPlant:
         # a_free: the vehicle's acceleration without the link, thrust along +z_R (FLU).
         fm = thrust / m
         afx, afy, afz = fm * r02, fm * r12, fm * r22 - self._gravity
+        if self._external is not None:
+            ex, ey, ez = self._external
+            afx, afy, afz = afx + ex / m, afy + ey / m, afz + ez / m
         if self.contact is not None:
             wrench = self.contact.wrench(platform, x)
             if wrench is not None:
@@ -461,6 +467,17 @@ class CartesianPlant:
             q[0], q_dot[0] = state.link_length_m, state.link_rate_m_s
         return TetherState(q=q, q_dot=q_dot, rotation_wr=state.rotation_wr,
                            omega_r=state.omega_r)
+
+    def set_external_force(self, force_w) -> None:
+        """Apply ``force_w`` [N] in ``F_W`` at the centre of mass from now on (``None``: off)."""
+        if force_w is None:
+            self._external = None
+            return
+        values = tuple(float(v) for v in force_w)
+        if len(values) != 3 or not all(math.isfinite(v) for v in values):
+            raise ValueError(f'CartesianPlant.set_external_force: force_w={force_w!r} must be '
+                             '3 finite values [N]')
+        self._external = values
 
     def contact_state(self) -> ContactState | None:
         """The true contact of the landing gear now (``None`` without a contact model)."""
