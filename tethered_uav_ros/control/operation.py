@@ -23,8 +23,12 @@ TENSION_UP     direct     the winch ramps from its force at entry to the hold te
                           needed, the middle of the holding window), thrust idle.
 THRUST_RAMP    direct     thrust ramps towards 1.15 x the surface-aligned hover thrust while
                           the normal force ``N^`` is estimated (:class:`ContactForceEstimator`:
-                          IMU, thrust and link force, never ground truth); the tension held.
-                          Lift-off when ``N^`` stays below ``lift_off_normal_n``.
+                          IMU, thrust and link force, never ground truth); the winch holds the
+                          balancing tension (:meth:`OperationManager.balance_tension`: the
+                          surface-aligned hover's ``f_L``, which cancels the weight's
+                          component along the surface, so the feet need no friction as the
+                          normal force vanishes). Lift-off when ``N^`` stays below
+                          ``lift_off_normal_n``.
 CLIMB          y^b        from the lift-off pose, the thrust axis first kept on the surface
                           normal (``theta_A`` = the surface's angle in ``P_L``): the feet leave
                           the surface along its normal, with no sideways force to slide or
@@ -44,8 +48,9 @@ DESCENT        y^b        along the surface normal at the constant rate ``descen
                           ``stall_fraction`` of the commanded one) while the reference still
                           descends (a timed descent is wrong by the hover error of a mass or
                           thrust-model error, issue facts).
-RAMP_DOWN      direct     thrust ramps to idle while the winch holds ``f_hold``; body rates =
-                          the deck's rotation (the rate loop does not fight the feet).
+RAMP_DOWN      direct     thrust ramps to idle while the winch holds the balancing tension;
+                          body rates = the deck's rotation (the rate loop does not fight the
+                          feet).
 LANDED         direct     ``N^`` carries the weight's normal share and the encoders are still
                           for ``landed_time``: ``may_disarm``.
 =============  =========  =================================================================
@@ -140,6 +145,8 @@ class OperationConfig:
         durations_s: candidate phase durations, the shortest feasible is used [s].
         feasibility_dt_s: sampling of the feasibility reports [s].
         max_window_wait_s: longest wait for the touchdown window [s].
+        min_history_s: platform history the deck-motion predictor needs before it times a
+            take-off or a touchdown on a moving deck [s].
         min_aligned_slope_rad: below this slope the tilted touchdown is used.
     """
 
@@ -169,6 +176,7 @@ class OperationConfig:
     durations_s: tuple = (3.0, 4.0, 5.0, 6.0, 8.0, 10.0, 12.0)
     feasibility_dt_s: float = 0.05
     max_window_wait_s: float = 14.0
+    min_history_s: float = 8.0
     min_aligned_slope_rad: float = math.radians(8.0)
 
     def __post_init__(self) -> None:
@@ -186,7 +194,7 @@ class OperationConfig:
                     'clearance_m', 'descent_rate_m_s', 'descent_ramp_time_s',
                     'descent_timeout_s', 'ramp_down_time_s', 'landed_time_s',
                     'landed_rate_rad_s', 'landed_length_rate_m_s', 'feasibility_dt_s',
-                    'max_window_wait_s', 'min_aligned_slope_rad')
+                    'max_window_wait_s', 'min_history_s', 'min_aligned_slope_rad')
         for name in positive:
             value = getattr(self, name)
             _check(owner, name, value, isinstance(value, (int, float))
@@ -278,6 +286,11 @@ class DeckMotionPredictor:
     def __init__(self, history_s: float = 20.0) -> None:
         self.history_s = float(history_s)
         self._samples: list = []
+
+    @property
+    def history_span_s(self) -> float:
+        """Time covered by the recorded samples [s]."""
+        return self._samples[-1][0] - self._samples[0][0] if self._samples else 0.0
 
     def add(self, t_s: float, platform: PlatformState) -> None:
         """Record the platform state at ``t_s`` [s]."""
@@ -499,10 +512,14 @@ class OperationManager:
             flat-ground rule; a deck: its mean tilt, usually 0).
         platform_motion: ``t -> PlatformState`` used by the feasibility reports (the known
             or predicted platform motion); ``None``: the current state held.
+        moving_deck: the surface rolls and pitches: the thrust is aligned with it at the
+            touchdown and lift-off instants that the deck-motion predictor chooses, whatever
+            the mean slope.
     """
 
     def __init__(self, params: SystemParams, config: OperationConfig, slope_rad: float,
-                 platform_motion: Callable[[float], PlatformState] | None = None) -> None:
+                 platform_motion: Callable[[float], PlatformState] | None = None,
+                 moving_deck: bool = False) -> None:
         self.params, self.config = params, config
         self.slope_rad = float(slope_rad)
         self.platform_motion = platform_motion
@@ -512,7 +529,7 @@ class OperationManager:
         self.f_min_n = params.link.force_min_n + config.tension_margin_n
         self.hold_tension_n = (config.hold_tension_n if config.hold_tension_n is not None
                                else max(m * g * math.sin(abs(self.slope_rad)), self.f_min_n))
-        self.aligned = abs(self.slope_rad) >= config.min_aligned_slope_rad
+        self.aligned = moving_deck or abs(self.slope_rad) >= config.min_aligned_slope_rad
         self.normal = ContactForceEstimator(m)
         self.predictor = DeckMotionPredictor()
         self.phase = Phase.GROUNDED
@@ -526,7 +543,7 @@ class OperationManager:
         self._since: float | None = None
         self._ramp_start = (0.0, 0.0)
         self._hover_thrust_n = m * g
-        self._descent_start_s = 0.0
+        self._descent_start_s: float | None = 0.0
         self._descent_h0 = 0.0
         self.touchdown_s: float | None = None
         self.lift_off_s: float | None = None
@@ -798,8 +815,9 @@ class OperationManager:
         phase = self.phase
         if phase == Phase.GROUNDED:
             if self._take_off_requested and self._take_off_at is None:
-                # a moving deck: at least 3 s of platform history for the predictor
-                if self._static(platform) or len(self.predictor._samples) > 1:
+                # a moving deck: the predictor needs a history of the motion first
+                if (self._static(platform)
+                        or self.predictor.history_span_s >= cfg.min_history_s):
                     self._take_off_at = self._take_off_start(t, platform)
             if self._take_off_at is not None and t >= self._take_off_at:
                 self._ramp_start = (idle, inputs.winch_force_n)
@@ -812,8 +830,9 @@ class OperationManager:
             if share >= 1.0:
                 self._enter(Phase.THRUST_RAMP, t)
                 self._hover_thrust_n = self._ground_hover_thrust(inputs)
+            target = -self.balance_tension(inputs)
             return self._command(inputs, direct=self._direct(
-                inputs, idle, winch0 + share * (-self.hold_tension_n - winch0)))
+                inputs, idle, winch0 + share * (target - winch0)))
         if phase == Phase.THRUST_RAMP:
             share = min(1.0, elapsed / cfg.thrust_ramp_time_s)
             thrust = idle + share * (cfg.lift_off_thrust_factor * self._hover_thrust_n - idle)
@@ -829,7 +848,7 @@ class OperationManager:
                 return self._abort(inputs, f'no lift-off: N^ = {n_hat:.2f} N at '
                                    f'{thrust:.2f} N of thrust')
             return self._command(inputs, direct=self._direct(inputs, thrust,
-                                                             -self.hold_tension_n))
+                                                             -self.balance_tension(inputs)))
         if phase == Phase.CLIMB:
             plan = self._plan
             if t >= plan.t_start_s + plan.duration_s:
@@ -852,11 +871,15 @@ class OperationManager:
             if t >= plan.t_start_s + plan.duration_s:
                 self._enter(Phase.WAIT_WINDOW, t)
                 self._hold = self._hold_reference()
-                self._descent_start_s = self._window_start(t, platform)
+                self._descent_start_s = None
                 return self.update(inputs)
             return self._command(inputs, 'b', plan.reference(t))
         if phase == Phase.WAIT_WINDOW:
-            if t >= self._descent_start_s:
+            if self._descent_start_s is None and (
+                    self._static(platform)
+                    or self.predictor.history_span_s >= cfg.min_history_s):
+                self._descent_start_s = self._window_start(t, platform)
+            if self._descent_start_s is not None and t >= self._descent_start_s:
                 self._descent_h0 = cfg.standing_height_m + cfg.clearance_m
                 self._descent_start_s = t
                 self._touchdown_predicted_s = t + self._nominal_descent_s()
@@ -889,7 +912,7 @@ class OperationManager:
             share = min(1.0, elapsed / cfg.ramp_down_time_s)
             thrust0, winch0 = self._ramp_start
             thrust = thrust0 + share * (idle - thrust0)
-            winch = winch0 + min(1.0, 4.0 * share) * (-self.hold_tension_n - winch0)
+            winch = winch0 + min(1.0, 4.0 * share) * (-self.balance_tension(inputs) - winch0)
             if share >= 1.0:
                 self._enter(Phase.LANDED, t)
             return self._command(inputs, direct=self._direct(inputs, thrust, winch))
@@ -911,6 +934,26 @@ class OperationManager:
         if self._abort_reference is not None:
             return self._command(inputs, 'b', self._abort_reference)
         return self._command(inputs, direct=self._direct(inputs, idle, -self.hold_tension_n))
+
+    def balance_tension(self, inputs: OperationInputs) -> float:
+        """The link force of the surface-aligned hover at the current pose [N].
+
+        The tension that balances the weight's component along the surface when the thrust is
+        on the surface normal (``y^b`` flatness map at the estimated ``q`` with ``theta_A`` the
+        surface's); clamped to ``[f_min + margin, 0.9 max winch force]``. On a static slope
+        about ``m g sin a``; on a deck it follows the roll in ``P_L``. Flat ground: the minimum.
+        """
+        if not self.aligned:
+            return self.f_min_n
+        q = np.vstack((inputs.estimate.q, np.zeros((4, 3))))
+        try:
+            point = self.map_b.evaluate(FlatOutputs(
+                q=q, thrust_angle=surface_angle_jet(inputs.platform, q),
+                yaw=np.array([self.config.yaw_rad, 0.0, 0.0])), inputs.platform)
+        except SingularityError:
+            return self.f_min_n
+        return float(min(max(point.link_force, self.f_min_n),
+                         0.9 * self.params.actuator.max_force_n))
 
     def _ground_hover_thrust(self, inputs: OperationInputs) -> float:
         """The surface-aligned hover thrust at the rest pose (flatness map ``y^b``)."""

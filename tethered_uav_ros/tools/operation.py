@@ -229,6 +229,10 @@ def _params(scenario: OperationScenario) -> tuple[SystemParams, SystemParams]:
     return model, replace(model, vehicle=vehicle)
 
 
+def _mount_yaw(scenario: OperationScenario) -> float:
+    return 0.5 * math.pi if scenario.surface == 'deck' else 0.0
+
+
 def _flight_schedule(config: OperationConfig, t0: float, duration: float) -> SetpointSchedule:
     """The short tethered flight: a tension step and a sideways move, back to the point."""
     names = ('link_length', 'elevation', 'azimuth', 'link_force', 'yaw')
@@ -251,7 +255,11 @@ def operation_config(scenario: OperationScenario) -> OperationConfig:
         # 1 m downhill of the anchor; the flight point 40 deg above the slope (10 deg below
         # the anchor's horizontal at 50 deg).
         return OperationConfig(touchdown_xy_c_m=(1.0, 0.0), flight_q=(1.8, 0.7, 0.0))
-    return OperationConfig(touchdown_xy_c_m=(1.0, 0.0), flight_q=(2.0, 0.9, 0.0))
+    # The deck: a smaller tension margin (0.5 N) widens the roll window in which the
+    # surface-aligned thrust keeps the cable above its minimum (docs/operation.md). The
+    # vehicle stands with its x axis along x_C: its world yaw is the mount's (pi/2).
+    return OperationConfig(touchdown_xy_c_m=(1.0, 0.0), flight_q=(2.0, 0.9, 0.0),
+                           tension_margin_n=0.5, yaw_rad=0.5 * math.pi)
 
 
 class _Sensors:
@@ -362,7 +370,8 @@ def run_operation(scenario: OperationScenario, max_time_s: float = 90.0,
     contact = ContactParams(friction_coefficient=scenario.friction)
     rng_sensors, rng_gusts, rng_init = (np.random.default_rng(s) for s in
                                         np.random.SeedSequence(scenario.seed).spawn(3))
-    manager = OperationManager(model, config, scenario.nominal_slope_rad)
+    manager = OperationManager(model, config, scenario.nominal_slope_rad,
+                               moving_deck=scenario.surface == 'deck')
     platform0 = platform_motion.state(0.0)
     stiffness = truth_params.link.stiffness_n_m
     if scenario.land_only:
@@ -379,7 +388,8 @@ def run_operation(scenario: OperationScenario, max_time_s: float = 90.0,
         winch0 = nominal.inputs.winch_force_n
     else:
         position, velocity, rotation, omega = resting_pose(
-            truth_params, contact, platform0, config.touchdown_xy_c_m, config.yaw_rad)
+            truth_params, contact, platform0, config.touchdown_xy_c_m,
+            config.yaw_rad - _mount_yaw(scenario))
         # Parked: the winch holds the hold tension (friction alone cannot hold the vehicle
         # on a slope steeper than atan(mu)), the cable stretched by it.
         winch0 = -manager.hold_tension_n
