@@ -27,8 +27,14 @@ THRUST_RAMP    direct     thrust ramps towards 1.15 x the surface-aligned hover 
                           balancing tension (:meth:`OperationManager.balance_tension`: the
                           surface-aligned hover's ``f_L``, which cancels the weight's
                           component along the surface, so the feet need no friction as the
-                          normal force vanishes). Lift-off when ``N^`` stays below
-                          ``lift_off_normal_n``.
+                          normal force vanishes). Lift-off when the encoders show the
+                          centre of mass ``lift_off_rise_m`` above its resting height (on the
+                          ground ``N^`` is model-based: the accelerometer reads the deck's
+                          motion whatever the thrust, so a thrust or mass error biases it);
+                          the thrust command at that instant over the model's hover thrust is
+                          the **thrust gain** the host applies to the tracking law's thrust
+                          from then on (it absorbs mass and thrust-model errors: the DFL has
+                          no integral action, issue 15).
 CLIMB          y^b        from the lift-off pose, the thrust axis first kept on the surface
                           normal (``theta_A`` = the surface's angle in ``P_L``): the feet leave
                           the surface along its normal, with no sideways force to slide or
@@ -46,7 +52,8 @@ DESCENT        y^b        along the surface normal at the constant rate ``descen
                           contact is detected from the estimator: ``N^`` above
                           ``contact_normal_n``, or the estimated normal rate stalled (above
                           ``stall_fraction`` of the commanded one) while the reference still
-                          descends (a timed descent is wrong by the hover error of a mass or
+                          descends, or the encoders' height within ``contact_height_m`` of
+                          the standing height (a timed descent is wrong by the hover error of a mass or
                           thrust-model error, issue facts).
 RAMP_DOWN      direct     thrust ramps to idle while the winch holds the balancing tension;
                           body rates = the deck's rotation (the rate loop does not fight the
@@ -129,12 +136,17 @@ class OperationConfig:
         tension_margin_n: margin above ``link.force_min`` kept by the plans [N].
         tension_up_time_s, thrust_ramp_time_s: ground ramps [s].
         lift_off_thrust_factor: the thrust ramp's end, in units of the hover thrust.
-        lift_off_normal_n: lift-off when the normal-force estimate stays below this [N].
+        lift_off_normal_n: the normal-force estimate below which the thrust ramp slows to a
+            tenth of its rate near lift-off (a finer thrust-gain measurement) [N].
+        lift_off_rise_m: lift-off when the encoders' height above the surface exceeds the
+            resting height by this [m].
         contact_normal_n: contact when the normal-force estimate exceeds this [N].
         detection_time_s: how long a threshold must hold to count [s].
         stall_fraction: contact when the estimated rate towards the surface falls below
             this fraction of the descent rate for ``stall_time_s``.
         stall_time_s: see ``stall_fraction`` [s].
+        contact_height_m: contact when the encoders put the centre of mass this close to
+            its standing height [m].
         clearance_m: height of the pre-touchdown pose above the touchdown pose [m].
         descent_rate_m_s: constant normal descent rate [m/s].
         descent_ramp_time_s: C4 ramp from rest to the descent rate [s].
@@ -161,10 +173,12 @@ class OperationConfig:
     thrust_ramp_time_s: float = 3.0
     lift_off_thrust_factor: float = 1.15
     lift_off_normal_n: float = 1.0
+    lift_off_rise_m: float = 0.005
     contact_normal_n: float = 2.5
     detection_time_s: float = 0.05
     stall_fraction: float = 0.4
     stall_time_s: float = 0.15
+    contact_height_m: float = 0.01
     clearance_m: float = 0.15
     descent_rate_m_s: float = 0.12
     descent_ramp_time_s: float = 0.8
@@ -189,8 +203,9 @@ class OperationConfig:
             object.__setattr__(self, name, value)
         positive = ('standing_height_m', 'flight_link_force_n', 'tension_margin_n',
                     'tension_up_time_s', 'thrust_ramp_time_s', 'lift_off_thrust_factor',
-                    'lift_off_normal_n', 'contact_normal_n', 'detection_time_s',
-                    'stall_fraction', 'stall_time_s',
+                    'lift_off_normal_n', 'lift_off_rise_m', 'contact_normal_n',
+                    'detection_time_s',
+                    'stall_fraction', 'stall_time_s', 'contact_height_m',
                     'clearance_m', 'descent_rate_m_s', 'descent_ramp_time_s',
                     'descent_timeout_s', 'ramp_down_time_s', 'landed_time_s',
                     'landed_rate_rad_s', 'landed_length_rate_m_s', 'feasibility_dt_s',
@@ -451,6 +466,9 @@ class OperationCommand:
         reference: the flat-output sample for the tracking law, or ``None``.
         direct: the direct command, or ``None``.
         engage: the tracking law must be (re)engaged now (new output, or first period).
+        thrust_gain: the host multiplies the tracking law's thrust by this before it goes
+            to the rotors (the lift-off's measured thrust over the model's hover thrust);
+            the estimators keep the law's own value (the plant then looks nominal to them).
         may_disarm: landed: the host may disarm.
         normal_force_n: the normal-force estimate ``N^`` [N].
         failure: why the phase machine stopped in ``ABORT_HOLD`` ('' otherwise).
@@ -464,6 +482,7 @@ class OperationCommand:
     may_disarm: bool
     normal_force_n: float
     failure: str = ''
+    thrust_gain: float = 1.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -480,6 +499,9 @@ class OperationInputs:
         link_length_rate_m_s: the winch encoder's rate [m/s] (for the winch-side link
             force ``f_L = Jbar_W l'' - taubar_W`` and the "still" test).
         encoder_rates: ``(l', phi', delta')`` from the encoders [m/s, rad/s, rad/s].
+        encoder_q: ``(l, phi, delta)`` as the encoders read them (``None``: use the
+            estimate's): their height above the surface ``l cos(delta) sin(phi)`` is
+            geometric, free of the model's errors.
     """
 
     t_s: float
@@ -489,6 +511,7 @@ class OperationInputs:
     thrust_n: float
     winch_force_n: float
     encoder_rates: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    encoder_q: np.ndarray | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -555,6 +578,11 @@ class OperationManager:
         self._take_off_at: float | None = None
         self._touchdown_predicted_s = 0.0
         self._stall_since: float | None = None
+        self.thrust_gain = 1.0
+        self._rest_height: float | None = None
+        self._ramp_thrust = 0.0
+        self._last_t: float | None = None
+        self._period_s = 0.0
 
     # --- requests ------------------------------------------------------------------------
 
@@ -792,7 +820,7 @@ class OperationManager:
         engage = output is not None and output != self._engaged_output
         self._engaged_output = output
         return OperationCommand(self.phase, output, reference, direct, engage, may_disarm,
-                                self.normal.value, self.failure)
+                                self.normal.value, self.failure, self.thrust_gain)
 
     def _link_force(self, inputs: OperationInputs) -> float:
         # Winch side: Jbar_W l'' - taubar_W with l'' ~ 0 while the cable is taut at rest or
@@ -804,7 +832,12 @@ class OperationManager:
         t, cfg = inputs.t_s, self.config
         m, g = self.params.vehicle.mass_kg, self.params.gravity_m_s2
         platform = inputs.platform
-        self.predictor.add(t, platform)
+        if self._last_t is None or t > self._last_t:
+            self._period_s = 0.0 if self._last_t is None else t - self._last_t
+            self._last_t = t
+            self.predictor.add(t, platform)
+        else:
+            self._period_s = 0.0
         normal_w = platform.rotation_wc @ E3
         d_w = platform.rotation_wc @ link_direction(inputs.estimate.q[1], inputs.estimate.q[2])
         self.normal.update(t, inputs.estimate.rotation_wr, inputs.specific_force_flu,
@@ -834,17 +867,27 @@ class OperationManager:
             return self._command(inputs, direct=self._direct(
                 inputs, idle, winch0 + share * (target - winch0)))
         if phase == Phase.THRUST_RAMP:
-            share = min(1.0, elapsed / cfg.thrust_ramp_time_s)
-            thrust = idle + share * (cfg.lift_off_thrust_factor * self._hover_thrust_n - idle)
-            if self._held(n_hat < cfg.lift_off_normal_n, t):
+            encoder_q = inputs.estimate.q if inputs.encoder_q is None else inputs.encoder_q
+            height = float(point_c_from_q(encoder_q)[2])
+            if self._rest_height is None:
+                self._rest_height = height
+                self._ramp_thrust = idle
+            target = cfg.lift_off_thrust_factor * self._hover_thrust_n
+            rate = (target - idle) / cfg.thrust_ramp_time_s
+            if n_hat < cfg.lift_off_normal_n:
+                rate *= 0.1
+            self._ramp_thrust = min(target, self._ramp_thrust + rate * self._period_s)
+            thrust = self._ramp_thrust
+            if self._held(height > self._rest_height + cfg.lift_off_rise_m, t):
                 self.lift_off_s = t
+                self.thrust_gain = thrust / self._hover_thrust_n
                 try:
                     self._plan = self._plan_climb(t, inputs.estimate.q, platform)
                 except ValueError as error:
                     return self._abort(inputs, str(error))
                 self._enter(Phase.CLIMB, t)
                 return self.update(inputs)
-            if share >= 1.0 and elapsed > cfg.thrust_ramp_time_s + 2.0:
+            if thrust >= target and elapsed > 3.0 * cfg.thrust_ramp_time_s:
                 return self._abort(inputs, f'no lift-off: N^ = {n_hat:.2f} N at '
                                    f'{thrust:.2f} N of thrust')
             return self._command(inputs, direct=self._direct(inputs, thrust,
@@ -887,7 +930,9 @@ class OperationManager:
                 return self.update(inputs)
             return self._command(inputs, 'b', self._hold(t))
         if phase == Phase.DESCENT:
-            pressed = n_hat > cfg.contact_normal_n
+            encoder_q = inputs.estimate.q if inputs.encoder_q is None else inputs.encoder_q
+            low = point_c_from_q(encoder_q)[2] < cfg.standing_height_m + cfg.contact_height_m
+            pressed = n_hat > cfg.contact_normal_n or low
             if elapsed > cfg.descent_ramp_time_s:
                 rate = float(link_jacobian(inputs.estimate.q)[2] @ inputs.estimate.q_dot)
                 stalled = -rate < cfg.stall_fraction * cfg.descent_rate_m_s
@@ -900,7 +945,8 @@ class OperationManager:
                                       - cfg.detection_time_s)
             if self._held(pressed, t):
                 self.touchdown_s = t
-                self._ramp_start = (inputs.thrust_n, inputs.winch_force_n)
+                # the ramp starts from what the rotors were given (the law's thrust x gain)
+                self._ramp_start = (inputs.thrust_n * self.thrust_gain, inputs.winch_force_n)
                 self._enter(Phase.RAMP_DOWN, t)
                 return self.update(inputs)
             nominal = cfg.clearance_m / cfg.descent_rate_m_s + cfg.descent_ramp_time_s

@@ -435,7 +435,8 @@ def run_operation(scenario: OperationScenario, max_time_s: float = 90.0,
         inputs = OperationInputs(t_s=t, estimate=estimate, platform=platform,
                                  specific_force_flu=sensors.specific_force,
                                  thrust_n=thrust_cmd, winch_force_n=winch_cmd,
-                                 encoder_rates=sensors.rates.copy())
+                                 encoder_rates=sensors.rates.copy(),
+                                 encoder_q=None if sensors.q is None else sensors.q.copy())
         before = manager.phase
         command = manager.update(inputs)
         phase = manager.phase
@@ -469,9 +470,9 @@ def run_operation(scenario: OperationScenario, max_time_s: float = 90.0,
             thrust_cmd, thrust_rate = dfl.thrust_n, dfl.thrust_rate_n_s
             winch_cmd = dfl.winch_force_n
 
-            def source(s, profile=profile):
+            def source(s, profile=profile, gain=command.thrust_gain):
                 applied = profile(s)
-                return Inputs(applied.thrust_n * thrust_scale, applied.torque_flu_nm,
+                return Inputs(applied.thrust_n * gain * thrust_scale, applied.torque_flu_nm,
                               applied.winch_force_n)
         else:
             direct = command.direct
