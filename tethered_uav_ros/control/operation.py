@@ -53,8 +53,8 @@ DESCENT        y^b        along the surface normal at the constant rate ``descen
                           ``contact_normal_n``, or the estimated normal rate stalled (above
                           ``stall_fraction`` of the commanded one) while the reference still
                           descends, or the encoders' height within ``contact_height_m`` of
-                          the standing height (a timed descent is wrong by the hover error of a mass or
-                          thrust-model error, issue facts).
+                          the standing height (a timed descent is wrong by the hover error
+                          of a mass or thrust-model error, issue facts).
 RAMP_DOWN      direct     thrust ramps to idle while the winch holds the balancing tension;
                           body rates = the deck's rotation (the rate loop does not fight the
                           feet).

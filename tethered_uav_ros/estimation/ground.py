@@ -33,7 +33,7 @@ from tethered_uav_ros.estimation.hgo import DEFAULT_MAGNETIC_FIELD_ENU_T
 
 
 def deck_point_acceleration_w(platform: PlatformState, point_c: np.ndarray) -> np.ndarray:
-    """``a_P`` [m/s^2] in ``F_W`` of the deck point ``point_c`` [m] (``F_C``), (4.7) at ``q' = 0``."""
+    """``a_P`` [m/s^2] in ``F_W`` of the deck point ``point_c`` [m] in ``F_C`` ((4.7), q' = 0)."""
     omega = hat(platform.angular_velocity_c)
     return platform.acceleration_w + platform.rotation_wc @ (
         hat(platform.angular_velocity_c_dot) @ point_c + omega @ (omega @ point_c))

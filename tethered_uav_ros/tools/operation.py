@@ -42,11 +42,10 @@ from tethered_uav_ros.control.operation import (GROUND_PHASES, ContactForceEstim
                                                 OperationInputs, OperationManager, Phase)
 from tethered_uav_ros.core.errors import SingularityError
 from tethered_uav_ros.core.flatness import FlatOutputs
-from tethered_uav_ros.core.frames import (E3, link_direction, rot_y,
-                                          rotation_from_thrust_axis_and_yaw, vee)
+from tethered_uav_ros.core.frames import E3, rot_y, rotation_from_thrust_axis_and_yaw, vee
 from tethered_uav_ros.core.model import Inputs, TetherState
-from tethered_uav_ros.core.params import (LinkParams, SystemParams, VehicleParams,
-                                          config_path, load_system_params)
+from tethered_uav_ros.core.params import (LinkParams, SystemParams, config_path,
+                                          load_system_params)
 from tethered_uav_ros.core.platform import PlatformState
 from tethered_uav_ros.core.trajectories import SetpointSchedule
 from tethered_uav_ros.estimation.attitude import so3_exp
@@ -359,8 +358,6 @@ def _sensor_suite(scenario: OperationScenario, rng: np.random.Generator) -> Sens
     return SensorSuite((imu, WinchEncoderModel(), GimbalEncoderModel()), rng)
 
 
-
-
 def run_operation(scenario: OperationScenario, max_time_s: float = 90.0,
                   progress: Callable[[float], None] | None = None) -> OperationResult:
     """The tethered operation of the module docstring (take-off, flight, landing)."""
@@ -596,7 +593,8 @@ def run_free_flying_landing(scenario: OperationScenario, max_time_s: float = 60.
                            PlantConfig(dt_s=PLANT_DT_S, link_model='compliant'), initial, contact)
     controller = Se3PositionController(model.vehicle.mass_kg, model.gravity_m_s2)
     estimator = ContactForceEstimator(model.vehicle.mass_kg)
-    suite = SensorSuite((ImuModel() if scenario.noise else ImuModel(**NOISE_FREE_IMU),), rng_sensors)
+    imu = ImuModel() if scenario.noise else ImuModel(**NOISE_FREE_IMU)
+    suite = SensorSuite((imu,), rng_sensors)
     gusts = _Gusts(scenario, rng_gusts)
     inertia = model.vehicle.inertia
     thrust_scale = 1.0 + scenario.thrust_error
@@ -733,9 +731,12 @@ def main(argv: list[str] | None = None) -> None:
                                  noise=not args.no_noise, land_only=args.land_only,
                                  seed=args.seed)
     started = time.perf_counter()
+
+    def progress(t_s: float) -> None:
+        print(f'  t = {t_s:.0f} s', flush=True)
+
     result = (run_free_flying_landing(scenario) if args.free_flying
-              else run_operation(scenario, progress=lambda t: print(f'  t = {t:.0f} s',
-                                                                     flush=True)))
+              else run_operation(scenario, progress=progress))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     name = f'{args.surface}{"-free" if args.free_flying else ""}'
