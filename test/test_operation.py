@@ -90,8 +90,8 @@ def test_the_surface_angle_of_a_static_slope_is_the_slope():
 def test_operation_config_rejects_bad_values():
     with pytest.raises(ValueError, match='descent_rate_m_s'):
         OperationConfig(descent_rate_m_s=0.0)
-    with pytest.raises(ValueError, match='contact_normal_n'):
-        OperationConfig(contact_normal_n=0.5, lift_off_normal_n=1.0)
+    with pytest.raises(ValueError, match='durations_s'):
+        OperationConfig(durations_s=(4.0, 3.0))
 
 
 # --- whole operations, noise on, observers in the loop -----------------------------------------

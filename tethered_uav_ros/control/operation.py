@@ -27,7 +27,11 @@ THRUST_RAMP    direct     thrust ramps towards 1.15 x the surface-aligned hover 
                           balancing tension (:meth:`OperationManager.balance_tension`: the
                           surface-aligned hover's ``f_L``, which cancels the weight's
                           component along the surface, so the feet need no friction as the
-                          normal force vanishes). Lift-off when the encoders show the
+                          normal force vanishes), plus a stiff hold of the winch encoder's
+                          length (``winch_hold_stiffness``): an imbalance the model does not
+                          know (a mass error changes the along-slope weight) is taken by the
+                          cable, not by friction that vanishes with the normal force.
+                          Lift-off when the encoders show the
                           centre of mass ``lift_off_rise_m`` above its resting height (on the
                           ground ``N^`` is model-based: the accelerometer reads the deck's
                           motion whatever the thrust, so a thrust or mass error biases it);
@@ -35,20 +39,30 @@ THRUST_RAMP    direct     thrust ramps towards 1.15 x the surface-aligned hover 
                           the **thrust gain** the host applies to the tracking law's thrust
                           from then on (it absorbs mass and thrust-model errors: the DFL has
                           no integral action, issue 15).
-CLIMB          y^b        from the lift-off pose, the thrust axis first kept on the surface
-                          normal (``theta_A`` = the surface's angle in ``P_L``): the feet leave
-                          the surface along its normal, with no sideways force to slide or
-                          tip; ``theta_A`` and ``q`` then move to the flight point (C4,
-                          duration = the shortest candidate the flatness report accepts).
+CLIMB          y^b / y^a  from the lift-off pose to the flight point (C4, duration = the
+                          shortest candidate the flatness report accepts). Static slope: y^b,
+                          the thrust axis first kept on the surface normal (``theta_A`` = the
+                          surface's angle in ``P_L``) so the feet leave the surface along its
+                          normal with no sideways force to slide or tip. Moving deck: y^a, the
+                          tension blended from the lift-off's balancing tension to the
+                          flight's (the deck moves away under the feet anyway, and a
+                          regulated tension keeps the cable taut whatever the deck does and
+                          whatever mass error remains).
 FLIGHT         y^a        the tethered flight: ``(l, phi, delta, f_L, psi)``, the link force
                           regulated (the observers of Table 4.6 need tension).
-APPROACH       y^b        to the pre-touchdown pose ``clearance`` above the touchdown point,
-                          ``theta_A`` blended into the surface's angle (it follows the deck's
-                          roll and pitch as they move); duration from the flatness report.
-WAIT_WINDOW    y^b        hold that pose until the predicted touchdown instant falls where the
+APPROACH       y^b / y^a  to the pre-touchdown pose ``clearance`` above the touchdown point;
+                          duration from the flatness report. Static slope: y^b, ``theta_A``
+                          blended into the surface's angle (aligned before the descent).
+                          Moving deck: y^a, the tension blended to ``f_min + 1 N`` (the
+                          deck's angle swings through values that would need compression;
+                          y^b, which does not regulate the tension, let a 5 % mass error
+                          slacken the cable in the tests).
+WAIT_WINDOW    y^b / y^a  hold that pose until the predicted touchdown instant falls where the
                           deck's tilt out of ``P_L`` (which ``theta_A`` cannot follow: the link
                           cannot push sideways) is smallest (:class:`DeckMotionPredictor`).
-DESCENT        y^b        along the surface normal at the constant rate ``descent_rate`` until
+DESCENT        y^b        along the surface normal at the constant rate ``descent_rate``, with
+                          ``theta_A`` blended from the held angle into the surface's by the
+                          predicted touchdown instant (it follows the deck as it moves), until
                           contact is detected from the estimator: ``N^`` above
                           ``contact_normal_n``, or the estimated normal rate stalled (above
                           ``stall_fraction`` of the commanded one) while the reference still
@@ -61,6 +75,14 @@ RAMP_DOWN      direct     thrust ramps to idle while the winch holds the balanci
 LANDED         direct     ``N^`` carries the weight's normal share and the encoders are still
                           for ``landed_time``: ``may_disarm``.
 =============  =========  =================================================================
+
+Integral action on the references: the DFL has none (issue 15), and a mass or thrust-model
+error the lift-off's thrust gain does not absorb (the link force's share, the gain's
+measurement error) leaves a steady position error of about ``a_2 / a_0`` (0.2 s^2 for the
+default poles) per m/s^2 of unmodelled acceleration. In the tracking phases the manager adds
+``k_i int (q_ref - q^) dt`` (``reference_integral_gain``, clamped to
+``reference_integral_limit``) to the ``q`` it hands the tracking law, a slow outer loop that
+removes the offset.
 
 Flat ground (slope below ``min_aligned_slope``): with the link nearly in the surface a
 thrust axis on the normal gives ``f_L ~ m g sin(theta_A) = 0``, so ``theta_A`` aligned and
@@ -136,8 +158,6 @@ class OperationConfig:
         tension_margin_n: margin above ``link.force_min`` kept by the plans [N].
         tension_up_time_s, thrust_ramp_time_s: ground ramps [s].
         lift_off_thrust_factor: the thrust ramp's end, in units of the hover thrust.
-        lift_off_normal_n: the normal-force estimate below which the thrust ramp slows to a
-            tenth of its rate near lift-off (a finer thrust-gain measurement) [N].
         lift_off_rise_m: lift-off when the encoders' height above the surface exceeds the
             resting height by this [m].
         contact_normal_n: contact when the normal-force estimate exceeds this [N].
@@ -154,6 +174,10 @@ class OperationConfig:
         ramp_down_time_s: thrust ramp to idle after touchdown [s].
         landed_time_s: the landed condition must hold this long before ``may_disarm`` [s].
         landed_rate_rad_s, landed_length_rate_m_s: encoder rate bounds of "still".
+        reference_integral_gain: ``k_i`` of the integral on the ``q`` references [1/s].
+        reference_integral_limit: bound of each component of that correction [m, rad].
+        winch_hold_stiffness_n_m, winch_hold_damping_n_s_m: the winch's length hold on
+            the surface (THRUST_RAMP; RAMP_DOWN on a static surface) [N/m], [N s/m].
         durations_s: candidate phase durations, the shortest feasible is used [s].
         feasibility_dt_s: sampling of the feasibility reports [s].
         max_window_wait_s: longest wait for the touchdown window [s].
@@ -172,8 +196,7 @@ class OperationConfig:
     tension_up_time_s: float = 1.0
     thrust_ramp_time_s: float = 3.0
     lift_off_thrust_factor: float = 1.15
-    lift_off_normal_n: float = 1.0
-    lift_off_rise_m: float = 0.005
+    lift_off_rise_m: float = 0.003
     contact_normal_n: float = 2.5
     detection_time_s: float = 0.05
     stall_fraction: float = 0.4
@@ -187,6 +210,10 @@ class OperationConfig:
     landed_time_s: float = 1.0
     landed_rate_rad_s: float = 0.02
     landed_length_rate_m_s: float = 0.01
+    reference_integral_gain: float = 0.6
+    reference_integral_limit: float = 0.15
+    winch_hold_stiffness_n_m: float = 300.0
+    winch_hold_damping_n_s_m: float = 30.0
     durations_s: tuple = (3.0, 4.0, 5.0, 6.0, 8.0, 10.0, 12.0)
     feasibility_dt_s: float = 0.05
     max_window_wait_s: float = 14.0
@@ -203,9 +230,11 @@ class OperationConfig:
             object.__setattr__(self, name, value)
         positive = ('standing_height_m', 'flight_link_force_n', 'tension_margin_n',
                     'tension_up_time_s', 'thrust_ramp_time_s', 'lift_off_thrust_factor',
-                    'lift_off_normal_n', 'lift_off_rise_m', 'contact_normal_n',
+                    'lift_off_rise_m', 'contact_normal_n',
                     'detection_time_s',
                     'stall_fraction', 'stall_time_s', 'contact_height_m',
+                    'winch_hold_stiffness_n_m', 'winch_hold_damping_n_s_m',
+                    'reference_integral_gain', 'reference_integral_limit',
                     'clearance_m', 'descent_rate_m_s', 'descent_ramp_time_s',
                     'descent_timeout_s', 'ramp_down_time_s', 'landed_time_s',
                     'landed_rate_rad_s', 'landed_length_rate_m_s', 'feasibility_dt_s',
@@ -226,8 +255,6 @@ class OperationConfig:
         object.__setattr__(self, 'durations_s', durations)
         _check(owner, 'lift_off_thrust_factor', self.lift_off_thrust_factor,
                self.lift_off_thrust_factor >= 1.0, 'must be >= 1')
-        _check(owner, 'contact_normal_n', self.contact_normal_n,
-               self.contact_normal_n > self.lift_off_normal_n, 'must be > lift_off_normal_n')
 
 
 # --- estimates ---------------------------------------------------------------------------------
@@ -573,6 +600,7 @@ class OperationManager:
         self.phase_log: list = []
         self.reports: dict = {}
         self._hold: Callable | None = None
+        self._hold_output = 'b'
         self._hold_theta = np.zeros(3)
         self._abort_reference: FlatOutputs | None = None
         self._take_off_at: float | None = None
@@ -583,6 +611,8 @@ class OperationManager:
         self._ramp_thrust = 0.0
         self._last_t: float | None = None
         self._period_s = 0.0
+        self._hold_length: float | None = None
+        self._integral = np.zeros(3)
 
     # --- requests ------------------------------------------------------------------------
 
@@ -649,19 +679,21 @@ class OperationManager:
     # --- planning ---------------------------------------------------------------------------
 
     def _choose(self, name: str, make: Callable[[float], Callable[[float], FlatOutputs]],
-                t0: float, now: PlatformState) -> PlannedPhase:
-        """The shortest candidate duration whose ``y^b`` reference passes the flatness report."""
+                t0: float, now: PlatformState, output: str = 'b') -> PlannedPhase:
+        """The shortest candidate duration whose reference passes the flatness report."""
         last = None
+        flatness = self.map_b if output == 'b' else self.map_a
         for duration in self.config.durations_s:
             reference = make(duration)
-            report = check_feasibility(self.map_b, reference,
+            report = check_feasibility(flatness, reference,
                                        lambda t: self._platform_at(t, now), t0,
                                        t0 + duration, self.config.feasibility_dt_s)
             last = report
             low = report.min_margins.get('thrust_parallel_to_link', 1.0)
-            if report.feasible and low > 1e-3 and self._tension_ok(reference, t0, duration, now):
+            if report.feasible and low > 1e-3 and (
+                    output == 'a' or self._tension_ok(reference, t0, duration, now)):
                 self.reports[name] = (duration, report)
-                return PlannedPhase('b', t0, duration, reference, report)
+                return PlannedPhase(output, t0, duration, reference, report)
         self.reports[name] = (None, last)
         raise ValueError(f'{name}: no candidate duration in {self.config.durations_s} s is '
                          f'feasible; last report: {last.violations if last else None}')
@@ -676,9 +708,21 @@ class OperationManager:
 
     def _plan_climb(self, t0: float, start_q: np.ndarray, platform: PlatformState) -> PlannedPhase:
         goal = np.array(self.config.flight_q)
+        yaw = np.array([self.config.yaw_rad, 0.0, 0.0])
+        if not self._static(platform):
+            start_force = np.array([self.balance_tension_at(start_q, platform), 0.0, 0.0])
+            flight_force = np.array([self.config.flight_link_force_n, 0.0, 0.0])
+
+            def make_a(duration: float):
+                def reference(t: float) -> FlatOutputs:
+                    tau = min(max((t - t0) / duration, 0.0), 1.0)
+                    return FlatOutputs(q=_rest_to_rest_jet(start_q, goal, tau, duration),
+                                       force=_blend(start_force, flight_force, tau, duration),
+                                       yaw=yaw)
+                return reference
+            return self._choose('climb', make_a, t0, platform, output='a')
         flight_b = yb_from_ya(self.map_a, self._flight_flat_a(),
                               self._platform_at(t0, platform)).thrust_angle
-        yaw = np.array([self.config.yaw_rad, 0.0, 0.0])
 
         def make(duration: float):
             def reference(t: float) -> FlatOutputs:
@@ -702,6 +746,18 @@ class OperationManager:
         start_theta = yb_from_ya(self.map_a, start_flat, platform).thrust_angle
         yaw = np.array([self.config.yaw_rad, 0.0, 0.0])
         self._hold_theta = self._hold_theta_for(np.vstack((goal, np.zeros((4, 3)))), platform)
+        if not self._static(platform):
+            start_force = np.array([self.config.flight_link_force_n, 0.0, 0.0])
+            hold_force = np.array([self.f_min_n + 1.0, 0.0, 0.0])
+
+            def make_a(duration: float):
+                def reference(t: float) -> FlatOutputs:
+                    tau = min(max((t - t0) / duration, 0.0), 1.0)
+                    return FlatOutputs(q=_rest_to_rest_jet(start_q, goal, tau, duration),
+                                       force=_blend(start_force, hold_force, tau, duration),
+                                       yaw=yaw)
+                return reference
+            return self._choose('approach', make_a, t0, platform, output='a')
 
         def make(duration: float):
             def reference(t: float) -> FlatOutputs:
@@ -713,12 +769,16 @@ class OperationManager:
             return reference
         return self._choose('approach', make, t0, platform)
 
-    def _hold_reference(self) -> Callable[[float], FlatOutputs]:
-        """The pre-touchdown pose held: ``q`` fixed in ``F_C``, the held thrust angle."""
+    def _hold_reference(self, output: str) -> Callable[[float], FlatOutputs]:
+        """The pre-touchdown pose held: ``q`` fixed in ``F_C``; the held thrust angle
+        (``y^b``) or the tension ``f_min + 1 N`` (``y^a``)."""
         h0 = self.config.standing_height_m + self.config.clearance_m
         q_jet = q_jet_from_point_jet(np.vstack((self.touchdown_point_c(h0), np.zeros((4, 3)))))
-        flat = FlatOutputs(q=q_jet, thrust_angle=self._hold_theta,
-                           yaw=np.array([self.config.yaw_rad, 0.0, 0.0]))
+        yaw = np.array([self.config.yaw_rad, 0.0, 0.0])
+        if output == 'a':
+            flat = FlatOutputs(q=q_jet, force=np.array([self.f_min_n + 1.0, 0.0, 0.0]), yaw=yaw)
+        else:
+            flat = FlatOutputs(q=q_jet, thrust_angle=self._hold_theta, yaw=yaw)
         return lambda t: flat
 
     def _nominal_descent_s(self) -> float:
@@ -789,14 +849,20 @@ class OperationManager:
         cfg = self.config
         lift_off = cfg.tension_up_time_s + cfg.thrust_ramp_time_s / cfg.lift_off_thrust_factor
         waits = np.arange(0.0, cfg.max_window_wait_s, 0.05)
-        theta, _ = self._predicted_angles(waits + lift_off, platform,
-                                          self.touchdown_point_c(cfg.standing_height_m))
-        return t_s + float(waits[int(np.argmax(theta))])
+        theta, out = self._predicted_angles(waits + lift_off, platform,
+                                            self.touchdown_point_c(cfg.standing_height_m))
+        # As for the touchdown: the cable above its minimum with the thrust on the normal,
+        # and the least tilt out of P_L (the cable cannot hold a sideways slide).
+        usable = theta >= self._theta_min_now(platform) + math.radians(2.0)
+        if not np.any(usable):
+            return t_s + float(waits[int(np.argmax(theta))])
+        return t_s + float(waits[int(np.argmin(np.where(usable, np.abs(out), np.inf)))])
 
     # --- the machine --------------------------------------------------------------------------
 
     def _enter(self, phase: Phase, t_s: float) -> None:
         self.phase = phase
+        self._hold_length = None
         self._phase_start = t_s
         self._since = None
         self.phase_log.append((float(t_s), phase.value))
@@ -818,6 +884,18 @@ class OperationManager:
     def _command(self, inputs: OperationInputs, output=None, reference=None, direct=None,
                  may_disarm=False) -> OperationCommand:
         engage = output is not None and output != self._engaged_output
+        if reference is not None:
+            cfg = self.config
+            error = reference.q[0] - inputs.estimate.q
+            self._integral = np.clip(self._integral + cfg.reference_integral_gain * error
+                                     * self._period_s, -cfg.reference_integral_limit,
+                                     cfg.reference_integral_limit)
+            q = reference.q.copy()
+            q[0] += self._integral
+            reference = FlatOutputs(q=q, force=reference.force,
+                                    thrust_angle=reference.thrust_angle, yaw=reference.yaw)
+        else:
+            self._integral = np.zeros(3)
         self._engaged_output = output
         return OperationCommand(self.phase, output, reference, direct, engage, may_disarm,
                                 self.normal.value, self.failure, self.thrust_gain)
@@ -874,13 +952,14 @@ class OperationManager:
                 self._ramp_thrust = idle
             target = cfg.lift_off_thrust_factor * self._hover_thrust_n
             rate = (target - idle) / cfg.thrust_ramp_time_s
-            if n_hat < cfg.lift_off_normal_n:
-                rate *= 0.1
             self._ramp_thrust = min(target, self._ramp_thrust + rate * self._period_s)
             thrust = self._ramp_thrust
             if self._held(height > self._rest_height + cfg.lift_off_rise_m, t):
                 self.lift_off_s = t
-                self.thrust_gain = thrust / self._hover_thrust_n
+                # The thrust that just balanced the weight: the command minus what the
+                # measured acceleration off the deck says was in excess (m a_n).
+                excess = m * self._normal_acceleration(inputs, normal_w)
+                self.thrust_gain = (thrust - excess) / self._hover_thrust_n
                 try:
                     self._plan = self._plan_climb(t, inputs.estimate.q, platform)
                 except ValueError as error:
@@ -890,14 +969,14 @@ class OperationManager:
             if thrust >= target and elapsed > 3.0 * cfg.thrust_ramp_time_s:
                 return self._abort(inputs, f'no lift-off: N^ = {n_hat:.2f} N at '
                                    f'{thrust:.2f} N of thrust')
-            return self._command(inputs, direct=self._direct(inputs, thrust,
-                                                             -self.balance_tension(inputs)))
+            return self._command(inputs, direct=self._direct(
+                inputs, thrust, self._held_winch(inputs, self.balance_tension(inputs))))
         if phase == Phase.CLIMB:
             plan = self._plan
             if t >= plan.t_start_s + plan.duration_s:
                 self._enter(Phase.FLIGHT, t)
                 return self.update(inputs)
-            return self._command(inputs, 'b', plan.reference(t))
+            return self._command(inputs, plan.output, plan.reference(t))
         if phase == Phase.FLIGHT:
             if self._landing_requested:
                 try:
@@ -912,11 +991,12 @@ class OperationManager:
         if phase == Phase.APPROACH:
             plan = self._plan
             if t >= plan.t_start_s + plan.duration_s:
+                self._hold_output = plan.output
                 self._enter(Phase.WAIT_WINDOW, t)
-                self._hold = self._hold_reference()
+                self._hold = self._hold_reference(plan.output)
                 self._descent_start_s = None
                 return self.update(inputs)
-            return self._command(inputs, 'b', plan.reference(t))
+            return self._command(inputs, plan.output, plan.reference(t))
         if phase == Phase.WAIT_WINDOW:
             if self._descent_start_s is None and (
                     self._static(platform)
@@ -928,7 +1008,7 @@ class OperationManager:
                 self._touchdown_predicted_s = t + self._nominal_descent_s()
                 self._enter(Phase.DESCENT, t)
                 return self.update(inputs)
-            return self._command(inputs, 'b', self._hold(t))
+            return self._command(inputs, self._hold_output, self._hold(t))
         if phase == Phase.DESCENT:
             encoder_q = inputs.estimate.q if inputs.encoder_q is None else inputs.encoder_q
             low = point_c_from_q(encoder_q)[2] < cfg.standing_height_m + cfg.contact_height_m
@@ -958,7 +1038,9 @@ class OperationManager:
             share = min(1.0, elapsed / cfg.ramp_down_time_s)
             thrust0, winch0 = self._ramp_start
             thrust = thrust0 + share * (idle - thrust0)
-            winch = winch0 + min(1.0, 4.0 * share) * (-self.balance_tension(inputs) - winch0)
+            held = (self._held_winch(inputs, self.balance_tension(inputs))
+                    if self._static(platform) else -self.balance_tension(inputs))
+            winch = winch0 + min(1.0, 4.0 * share) * (held - winch0)
             if share >= 1.0:
                 self._enter(Phase.LANDED, t)
             return self._command(inputs, direct=self._direct(inputs, thrust, winch))
@@ -989,17 +1071,46 @@ class OperationManager:
         surface's); clamped to ``[f_min + margin, 0.9 max winch force]``. On a static slope
         about ``m g sin a``; on a deck it follows the roll in ``P_L``. Flat ground: the minimum.
         """
+        return self.balance_tension_at(inputs.estimate.q, inputs.platform)
+
+    def balance_tension_at(self, q_now: np.ndarray, platform: PlatformState) -> float:
+        """:meth:`balance_tension` at the link coordinates ``q_now``."""
         if not self.aligned:
             return self.f_min_n
-        q = np.vstack((inputs.estimate.q, np.zeros((4, 3))))
+        q = np.vstack((q_now, np.zeros((4, 3))))
         try:
             point = self.map_b.evaluate(FlatOutputs(
-                q=q, thrust_angle=surface_angle_jet(inputs.platform, q),
-                yaw=np.array([self.config.yaw_rad, 0.0, 0.0])), inputs.platform)
+                q=q, thrust_angle=surface_angle_jet(platform, q),
+                yaw=np.array([self.config.yaw_rad, 0.0, 0.0])), platform)
         except SingularityError:
             return self.f_min_n
         return float(min(max(point.link_force, self.f_min_n),
                          0.9 * self.params.actuator.max_force_n))
+
+    def _held_winch(self, inputs: OperationInputs, tension_n: float) -> float:
+        """``taubar_W`` holding ``tension_n`` plus the length hold around the phase's start."""
+        cfg = self.config
+        length = float((inputs.estimate.q if inputs.encoder_q is None
+                        else inputs.encoder_q)[0])
+        if self._hold_length is None:
+            self._hold_length = length
+        return (-tension_n - cfg.winch_hold_stiffness_n_m * (length - self._hold_length)
+                - cfg.winch_hold_damping_n_s_m * float(inputs.encoder_rates[0]))
+
+    def _normal_acceleration(self, inputs: OperationInputs, normal_w: np.ndarray) -> float:
+        """The vehicle's acceleration along ``z_C`` relative to the deck point [m/s^2].
+
+        The accelerometer's specific force in ``F_W`` minus the deck point's (4.7) at the
+        encoders' ``q``, along the normal.
+        """
+        platform = inputs.platform
+        q = inputs.estimate.q if inputs.encoder_q is None else inputs.encoder_q
+        point = point_c_from_q(q)
+        omega = hat(platform.angular_velocity_c)
+        deck_w = platform.acceleration_w + platform.rotation_wc @ (
+            hat(platform.angular_velocity_c_dot) @ point + omega @ (omega @ point))
+        specific_w = inputs.estimate.rotation_wr @ np.asarray(inputs.specific_force_flu)
+        return float(normal_w @ (specific_w - deck_w - self.params.gravity_m_s2 * E3))
 
     def _ground_hover_thrust(self, inputs: OperationInputs) -> float:
         """The surface-aligned hover thrust at the rest pose (flatness map ``y^b``)."""

@@ -51,6 +51,7 @@ from tethered_uav_ros.core.trajectories import SetpointSchedule
 from tethered_uav_ros.estimation.attitude import so3_exp
 from tethered_uav_ros.estimation.ground import GroundEstimator
 from tethered_uav_ros.estimation.hgo import GeneralObserver, GeneralObserverConfig
+from tethered_uav_ros.sim.actuators import trusted_inputs
 from tethered_uav_ros.sim.contact import ContactParams, ContactPhase, resting_pose
 from tethered_uav_ros.sim.plant import (CartesianPlant, PlantConfig, PlantState,
                                         plant_state_from_tether_state)
@@ -463,14 +464,13 @@ def run_operation(scenario: OperationScenario, max_time_s: float = 90.0,
                 controller.engage(t, estimate, platform, link_force_estimate=-winch_cmd,
                                   thrust_n=thrust_cmd)
             dfl = controller.update(t, estimate, platform, command.reference, CONTROL_PERIOD_S)
-            profile = dfl.inputs_profile(t)
             thrust_cmd, thrust_rate = dfl.thrust_n, dfl.thrust_rate_n_s
             winch_cmd = dfl.winch_force_n
 
-            def source(s, profile=profile, gain=command.thrust_gain):
-                applied = profile(s)
-                return Inputs(applied.thrust_n * gain * thrust_scale, applied.torque_flu_nm,
-                              applied.winch_force_n)
+            def source(s, dfl=dfl, gain=command.thrust_gain * thrust_scale):
+                elapsed = s - t
+                return trusted_inputs(dfl.thrust_at(elapsed) * gain, dfl.torque_flu_nm,
+                                      dfl.winch_force_at(elapsed))
         else:
             direct = command.direct
             thrust_cmd, thrust_rate, winch_cmd = direct.thrust_n, 0.0, direct.winch_force_n
@@ -492,23 +492,21 @@ def run_operation(scenario: OperationScenario, max_time_s: float = 90.0,
                 if airborne_estimator:
                     observer.set_inputs(t_now, observer_inputs[0], thrust_rate, winch_cmd)
                 for meas in suite.poll(t_now, plant, source):
+                    # Only the estimator in use is fed (the other is initialised from it at
+                    # the hand-over).
+                    active = observer if airborne_estimator else ground
                     if isinstance(meas, ImuMeasurement):
                         sensors.specific_force = meas.specific_force_flu
-                        ground.update_imu(meas)
-                        if airborne_estimator:
-                            observer.update_imu(meas)
+                        active.update_imu(meas)
                     elif isinstance(meas, GimbalMeasurement):
                         sensors.gimbal(meas)
-                        ground.update_gimbal(meas)
-                        if airborne_estimator:
-                            observer.update_gimbal(meas)
+                        active.update_gimbal(meas)
                     else:
                         sensors.length(meas)
-                        ground.update_link_length(meas)
-                        if airborne_estimator:
-                            observer.update_link_length(meas)
-        except (SingularityError, FloatingPointError) as exc:
-            failure = f'plant: {type(exc).__name__}: {exc}'
+                        active.update_link_length(meas)
+        except (SingularityError, FloatingPointError, ValueError) as exc:
+            # A crash the integrator cannot follow (the state left its valid set).
+            failure = f'plant: {type(exc).__name__}: {str(exc)[:120]}'
             break
         if command.may_disarm or phase == Phase.ABORT_HOLD:
             rows.append(_truth_row(plant, platform_motion.state(plant.t_s), command,
@@ -653,7 +651,7 @@ def run_free_flying_landing(scenario: OperationScenario, max_time_s: float = 60.
                 plant.step(held)
                 for meas in suite.poll(plant.t_s, plant, held):
                     specific_force = meas.specific_force_flu
-        except (SingularityError, FloatingPointError) as exc:
+        except (SingularityError, FloatingPointError, ValueError) as exc:
             return OperationResult(scenario, False, _columns(rows), _metrics(
                 rows, hover_time, None, False, f'plant: {exc}', None, False), ())
         if landed:
