@@ -161,8 +161,10 @@ def test_the_free_flying_vehicle_cannot_land_on_the_50_degree_slope():
 
 def test_a_short_seeded_campaign_reports_both_vehicles(tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_info:
+        # On the 50 deg slope: the runs of the deck wait for its motion's history and
+        # windows (~1 min each); the deck's campaign is the script's (docs/operation.md).
         landing_campaign.main(['--runs', '2', '--workers', '2', '--target', '0',
-                               '--out', str(tmp_path)])
+                               '--surface', 'slope', '--out', str(tmp_path)])
     assert exit_info.value.code == 0
     out = capsys.readouterr().out
     assert 'tethered, y^b' in out and 'free-flying, SE(3)' in out
