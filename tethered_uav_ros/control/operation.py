@@ -770,8 +770,10 @@ class OperationManager:
         return self._choose('approach', make, t0, platform)
 
     def _hold_reference(self, output: str) -> Callable[[float], FlatOutputs]:
-        """The pre-touchdown pose held: ``q`` fixed in ``F_C``; the held thrust angle
-        (``y^b``) or the tension ``f_min + 1 N`` (``y^a``)."""
+        """The pre-touchdown pose held (``q`` fixed in ``F_C``).
+
+        With the held thrust angle (``y^b``) or the tension ``f_min + 1 N`` (``y^a``).
+        """
         h0 = self.config.standing_height_m + self.config.clearance_m
         q_jet = q_jet_from_point_jet(np.vstack((self.touchdown_point_c(h0), np.zeros((4, 3)))))
         yaw = np.array([self.config.yaw_rad, 0.0, 0.0])

@@ -34,7 +34,8 @@ torque ``tau_c`` on the platform's surface join the thrust and the body torque,
 ``m p_R'' = f_R R_R e3 - m g e3 - f_L d_W + F_c`` and ``J omega_R' = tau_R + tau_c - ...``
 (for the rigid link ``F_c / m`` is part of ``a_free``). Without a contact model, or with the
 vehicle out of the feet's reach of the surface, ``F_c = tau_c = 0`` exactly and the plant is
-the one above.
+the one above. An optional external force (wind, gusts; :meth:`CartesianPlant.
+set_external_force`) joins ``a_free`` the same way.
 """
 
 from __future__ import annotations
