@@ -204,5 +204,5 @@ def test_the_simulator_core_starts_on_the_deck_and_reports_the_true_contact():
 
 
 def test_start_on_platform_needs_a_landing_gear():
-    with pytest.raises(ValueError, match='start_on_platform'):
+    with pytest.raises(ValueError, match='initial.on_platform'):
         HilConfig(start_on_platform=True)

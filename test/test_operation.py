@@ -88,9 +88,9 @@ def test_the_surface_angle_of_a_static_slope_is_the_slope():
 
 
 def test_operation_config_rejects_bad_values():
-    with pytest.raises(ValueError, match='descent_rate_m_s'):
+    with pytest.raises(ValueError, match='operation.descent_rate'):
         OperationConfig(descent_rate_m_s=0.0)
-    with pytest.raises(ValueError, match='durations_s'):
+    with pytest.raises(ValueError, match='operation.durations'):
         OperationConfig(durations_s=(4.0, 3.0))
 
 

@@ -32,14 +32,18 @@ COMMAND_STATUSES = ('tracking', 'saturated', 'singularity_hold')
 
 def _finite_float(name: str, value: float) -> float:
     value = float(value)
-    if not np.isfinite(value):
+    if not math.isfinite(value):
         raise ValueError(f'Command.{name}={value}: must be finite')
     return value
 
 
 def _finite_vec3(name: str, value) -> np.ndarray:
-    array = np.asarray(value, dtype=float).reshape(-1)
-    if array.shape != (3,) or not np.all(np.isfinite(array)):
+    # Plain-float checks: a command is built at every control step, and numpy's reductions
+    # on 3 values cost more than the control law's arithmetic.
+    array = np.asarray(value, dtype=float)
+    if array.shape != (3,):
+        array = array.reshape(-1)
+    if array.shape != (3,) or not all(map(math.isfinite, array.tolist())):
         raise ValueError(f'Command.{name}={array.tolist()}: must be 3 finite values')
     return array
 
@@ -101,7 +105,7 @@ class Command:
             raise ValueError(f'Command.status={self.status!r}: must be one of '
                              f'{COMMAND_STATUSES}')
         margin = float(self.singularity_margin)
-        if np.isnan(margin):
+        if math.isnan(margin):
             raise ValueError('Command.singularity_margin=nan: must not be NaN')
         object.__setattr__(self, 'singularity_margin', margin)
         for name in ('thrust_bounds_n', 'winch_force_bounds_n'):
@@ -109,6 +113,30 @@ class Command:
             if not low <= high:
                 raise ValueError(f'Command.{name}=({low}, {high}): must have min <= max')
             object.__setattr__(self, name, (low, high))
+
+    @classmethod
+    def _from_checked(cls, thrust_n: float, thrust_rate_n_s: float, body_rates_flu: np.ndarray,
+                      torque_flu_nm: np.ndarray, winch_force_n: float | None,
+                      winch_force_rate_n_s: float | None, status: str,
+                      singularity_margin: float, thrust_accel_n_s2: float,
+                      winch_force_accel_n_s2: float | None, thrust_bounds_n: tuple,
+                      winch_force_bounds_n: tuple) -> 'Command':
+        """A command from values its builder has checked (a controller's hot path).
+
+        The caller guarantees what :meth:`__post_init__` would check: finite floats, float
+        arrays of shape (3,), a status of :data:`COMMAND_STATUSES`, ordered float bounds, the
+        winch fields all set or all ``None``. Nothing is checked here.
+        """
+        command = object.__new__(cls)
+        # The instance dictionary directly: the frozen dataclass refuses attribute setting.
+        command.__dict__.update(
+            thrust_n=thrust_n, thrust_rate_n_s=thrust_rate_n_s, body_rates_flu=body_rates_flu,
+            torque_flu_nm=torque_flu_nm, winch_force_n=winch_force_n,
+            winch_force_rate_n_s=winch_force_rate_n_s, status=status,
+            singularity_margin=singularity_margin, thrust_accel_n_s2=thrust_accel_n_s2,
+            winch_force_accel_n_s2=winch_force_accel_n_s2, thrust_bounds_n=thrust_bounds_n,
+            winch_force_bounds_n=winch_force_bounds_n)
+        return command
 
     def thrust_at(self, elapsed_s: float) -> float:
         """``f_R`` [N] ``elapsed_s`` after the period start.

@@ -112,6 +112,7 @@ from tethered_uav_ros.core.frames import E3, hat, link_direction
 from tethered_uav_ros.core.model import TetherState, link_jacobian
 from tethered_uav_ros.core.params import SystemParams
 from tethered_uav_ros.core.platform import PlatformState
+from tethered_uav_ros.core.specs import Rule, check_fields, param, vector
 from tethered_uav_ros.core.trajectories import smoothstep_c4
 
 
@@ -136,9 +137,10 @@ GROUND_PHASES = (Phase.GROUNDED, Phase.TENSION_UP, Phase.THRUST_RAMP, Phase.RAMP
                  Phase.LANDED)
 
 
-def _check(owner: str, name: str, value, ok: bool, rule: str) -> None:
-    if not ok:
-        raise ValueError(f'{owner}.{name}={value!r}: {rule}')
+#: Candidate durations: at least one, each finite and > 0, increasing.
+_INCREASING_POSITIVE = Rule('must be increasing finite values > 0', lambda values: (
+    len(values) > 0 and all(math.isfinite(v) and v > 0.0 for v in values)
+    and list(values) == sorted(values)))
 
 
 @dataclass(frozen=True)
@@ -153,7 +155,7 @@ class OperationConfig:
         yaw_rad: the vehicle's ZYX yaw during take-off and landing [rad].
         flight_q: ``(l [m], phi [rad], delta [rad])`` of the flight point.
         flight_link_force_n: ``f_L`` at the flight point [N] (``y^a``).
-        hold_tension_n: winch tension while on the surface [N]; ``None``: ``m g sin(slope)``
+        hold_tension_n: winch tension while on the surface [N]; ``0``: ``m g sin(slope)``
             (no friction needed on a static slope) but at least ``f_min + margin``.
         tension_margin_n: margin above ``link.force_min`` kept by the plans [N].
         tension_up_time_s, thrust_ramp_time_s: ground ramps [s].
@@ -186,75 +188,103 @@ class OperationConfig:
         min_aligned_slope_rad: below this slope the tilted touchdown is used.
     """
 
-    touchdown_xy_c_m: tuple = (1.0, 0.0)
-    standing_height_m: float = 0.08
-    yaw_rad: float = 0.0
-    flight_q: tuple = (2.0, 0.9, 0.0)
-    flight_link_force_n: float = 4.0
-    hold_tension_n: float | None = None
-    tension_margin_n: float = 1.0
-    tension_up_time_s: float = 1.0
-    thrust_ramp_time_s: float = 3.0
-    lift_off_thrust_factor: float = 1.15
-    lift_off_rise_m: float = 0.003
-    contact_normal_n: float = 2.5
-    detection_time_s: float = 0.05
-    stall_fraction: float = 0.4
-    stall_time_s: float = 0.15
-    contact_height_m: float = 0.01
-    clearance_m: float = 0.15
-    descent_rate_m_s: float = 0.12
-    descent_ramp_time_s: float = 0.8
-    descent_timeout_s: float = 3.0
-    ramp_down_time_s: float = 1.5
-    landed_time_s: float = 1.0
-    landed_rate_rad_s: float = 0.02
-    landed_length_rate_m_s: float = 0.01
-    reference_integral_gain: float = 0.6
-    reference_integral_limit: float = 0.15
-    winch_hold_stiffness_n_m: float = 300.0
-    winch_hold_damping_n_s_m: float = 30.0
-    durations_s: tuple = (3.0, 4.0, 5.0, 6.0, 8.0, 10.0, 12.0)
-    feasibility_dt_s: float = 0.05
-    max_window_wait_s: float = 14.0
-    min_history_s: float = 8.0
-    min_aligned_slope_rad: float = math.radians(8.0)
+    touchdown_xy_c_m: tuple = param((1.0, 0.0), description='touchdown and take-off point of '
+                                    'the centre of mass in the surface plane (x, y in F_C)',
+                                    unit='m', rules=(vector(2),), name='touchdown_xy')
+    standing_height_m: float = param(0.08, description='centre of mass above the surface, '
+                                     'feet touching, body aligned', unit='m', above=0.0,
+                                     max=2.0, name='standing_height')
+    yaw_rad: float = param(0.0, description='ZYX yaw during take-off and landing', unit='rad',
+                           min=-math.pi, max=math.pi, name='yaw')
+    flight_q: tuple = param((2.0, 0.9, 0.0), description='flight point (l, phi, delta)',
+                            unit='m, rad, rad', rules=(vector(3),))
+    flight_link_force_n: float = param(4.0, description='link force f_L at the flight point '
+                                       '(y^a)', unit='N', above=0.0, max=1e3,
+                                       name='flight_link_force')
+    hold_tension_n: float = param(0.0, description='winch tension while on the surface',
+                                  unit='N', min=0.0, max=1e3,
+                                  note='0: m g sin(slope), at least f_min + margin',
+                                  name='hold_tension')
+    tension_margin_n: float = param(1.0, description='margin above link.force_min kept by the '
+                                    'plans', unit='N', above=0.0, max=100.0,
+                                    name='tension_margin')
+    tension_up_time_s: float = param(1.0, description='winch ramp to the balancing tension',
+                                     unit='s', above=0.0, max=60.0, name='tension_up_time')
+    thrust_ramp_time_s: float = param(3.0, description='thrust ramp on the feet', unit='s',
+                                      above=0.0, max=60.0, name='thrust_ramp_time')
+    lift_off_thrust_factor: float = param(1.15, description='end of the thrust ramp in units '
+                                          'of the hover thrust', unit='1', min=1.0, max=3.0)
+    lift_off_rise_m: float = param(0.003, description='lift-off when the encoders put the '
+                                   'centre of mass this far above its resting height', unit='m',
+                                   above=0.0, max=0.5, name='lift_off_rise')
+    contact_normal_n: float = param(2.5, description='contact when the normal-force estimate '
+                                    'exceeds this', unit='N', above=0.0, max=1e3,
+                                    name='contact_normal')
+    detection_time_s: float = param(0.05, description='how long a detection threshold must '
+                                    'hold', unit='s', above=0.0, max=10.0,
+                                    name='detection_time')
+    stall_fraction: float = param(0.4, description='contact when the estimated rate towards '
+                                  'the surface falls below this fraction of the descent rate',
+                                  unit='1', above=0.0, max=1.0)
+    stall_time_s: float = param(0.15, description='how long the stall must last', unit='s',
+                                above=0.0, max=10.0, name='stall_time')
+    contact_height_m: float = param(0.01, description='contact when the encoders put the '
+                                    'centre of mass this close to its standing height',
+                                    unit='m', above=0.0, max=0.5, name='contact_height')
+    clearance_m: float = param(0.15, description='height of the pre-touchdown pose above the '
+                               'touchdown pose', unit='m', above=0.0, max=5.0, name='clearance')
+    descent_rate_m_s: float = param(0.12, description='constant descent rate along the '
+                                    'surface normal', unit='m/s', above=0.0, max=1.0,
+                                    name='descent_rate')
+    descent_ramp_time_s: float = param(0.8, description='C4 ramp from rest to the descent '
+                                       'rate', unit='s', above=0.0, max=10.0,
+                                       name='descent_ramp_time')
+    descent_timeout_s: float = param(3.0, description='time beyond the nominal descent '
+                                     'before aborting', unit='s', above=0.0, max=60.0,
+                                     name='descent_timeout')
+    ramp_down_time_s: float = param(1.5, description='thrust ramp to idle after touchdown',
+                                    unit='s', above=0.0, max=60.0, name='ramp_down_time')
+    landed_time_s: float = param(1.0, description='the landed condition must hold this long '
+                                 'before the disarm is allowed', unit='s', above=0.0, max=60.0,
+                                 name='landed_time')
+    landed_rate_rad_s: float = param(0.02, description='encoder angle rate bound of still',
+                                     unit='rad/s', above=0.0, max=10.0, name='landed_rate')
+    landed_length_rate_m_s: float = param(0.01, description='encoder length rate bound of '
+                                          'still', unit='m/s', above=0.0, max=10.0,
+                                          name='landed_length_rate')
+    reference_integral_gain: float = param(0.6, description='k_i of the integral on the q '
+                                           'references', unit='1/s', above=0.0, max=100.0)
+    reference_integral_limit: float = param(0.15, description='bound of each component of the '
+                                            'integral correction', unit='m, rad', above=0.0,
+                                            max=10.0)
+    winch_hold_stiffness_n_m: float = param(300.0, description="winch's length hold on the "
+                                            'surface: stiffness', unit='N/m', above=0.0,
+                                            max=1e5, name='winch_hold_stiffness')
+    winch_hold_damping_n_s_m: float = param(30.0, description="winch's length hold on the "
+                                            'surface: damping', unit='N s/m', above=0.0,
+                                            max=1e4, name='winch_hold_damping')
+    durations_s: tuple = param((3.0, 4.0, 5.0, 6.0, 8.0, 10.0, 12.0),
+                               description='candidate phase durations, the shortest feasible '
+                               'is used', unit='s', rules=(_INCREASING_POSITIVE,),
+                               name='durations')
+    feasibility_dt_s: float = param(0.05, description='sampling of the feasibility reports',
+                                    unit='s', above=0.0, max=1.0, name='feasibility_dt')
+    max_window_wait_s: float = param(14.0, description='longest wait for the touchdown '
+                                     'window', unit='s', above=0.0, max=600.0,
+                                     name='max_window_wait')
+    min_history_s: float = param(8.0, description='platform history the deck-motion '
+                                 'predictor needs before it times a take-off or touchdown',
+                                 unit='s', above=0.0, max=600.0, name='min_history')
+    min_aligned_slope_rad: float = param(math.radians(8.0), description='below this slope '
+                                         'the flat-ground landing is used', unit='rad',
+                                         above=0.0, max=1.0, name='min_aligned_slope')
 
     def __post_init__(self) -> None:
-        owner = 'OperationConfig'
-        for name in ('touchdown_xy_c_m', 'flight_q'):
-            value = tuple(float(v) for v in getattr(self, name))
-            _check(owner, name, value, all(math.isfinite(v) for v in value)
-                   and len(value) == (2 if name == 'touchdown_xy_c_m' else 3),
-                   'must be finite (2 values for the point, 3 for q)')
-            object.__setattr__(self, name, value)
-        positive = ('standing_height_m', 'flight_link_force_n', 'tension_margin_n',
-                    'tension_up_time_s', 'thrust_ramp_time_s', 'lift_off_thrust_factor',
-                    'lift_off_rise_m', 'contact_normal_n',
-                    'detection_time_s',
-                    'stall_fraction', 'stall_time_s', 'contact_height_m',
-                    'winch_hold_stiffness_n_m', 'winch_hold_damping_n_s_m',
-                    'reference_integral_gain', 'reference_integral_limit',
-                    'clearance_m', 'descent_rate_m_s', 'descent_ramp_time_s',
-                    'descent_timeout_s', 'ramp_down_time_s', 'landed_time_s',
-                    'landed_rate_rad_s', 'landed_length_rate_m_s', 'feasibility_dt_s',
-                    'max_window_wait_s', 'min_history_s', 'min_aligned_slope_rad')
-        for name in positive:
-            value = getattr(self, name)
-            _check(owner, name, value, isinstance(value, (int, float))
-                   and math.isfinite(value) and value > 0.0, 'must be finite and > 0')
-        _check(owner, 'yaw_rad', self.yaw_rad, math.isfinite(self.yaw_rad), 'must be finite')
-        if self.hold_tension_n is not None:
-            _check(owner, 'hold_tension_n', self.hold_tension_n,
-                   math.isfinite(self.hold_tension_n) and self.hold_tension_n > 0.0,
-                   'must be finite and > 0 N, or None')
-        durations = tuple(float(v) for v in self.durations_s)
-        _check(owner, 'durations_s', durations, bool(durations)
-               and all(math.isfinite(v) and v > 0.0 for v in durations)
-               and list(durations) == sorted(durations), 'must be increasing values > 0 s')
-        object.__setattr__(self, 'durations_s', durations)
-        _check(owner, 'lift_off_thrust_factor', self.lift_off_thrust_factor,
-               self.lift_off_thrust_factor >= 1.0, 'must be >= 1')
+        for name in ('touchdown_xy_c_m', 'flight_q', 'durations_s'):
+            object.__setattr__(self, name, tuple(getattr(self, name)))
+        check_fields(self, 'operation.')
+        for name in ('touchdown_xy_c_m', 'flight_q', 'durations_s'):
+            object.__setattr__(self, name, tuple(float(v) for v in getattr(self, name)))
 
 
 # --- estimates ---------------------------------------------------------------------------------
@@ -577,7 +607,7 @@ class OperationManager:
         self.map_b = FlatnessMap(params, 'b')
         m, g = params.vehicle.mass_kg, params.gravity_m_s2
         self.f_min_n = params.link.force_min_n + config.tension_margin_n
-        self.hold_tension_n = (config.hold_tension_n if config.hold_tension_n is not None
+        self.hold_tension_n = (config.hold_tension_n if config.hold_tension_n > 0.0
                                else max(m * g * math.sin(abs(self.slope_rad)), self.f_min_n))
         self.aligned = moving_deck or abs(self.slope_rad) >= config.min_aligned_slope_rad
         self.normal = ContactForceEstimator(m)

@@ -45,6 +45,7 @@ import numpy as np
 
 from tethered_uav_ros.core.params import SystemParams
 from tethered_uav_ros.core.platform import PlatformState
+from tethered_uav_ros.core.specs import Rule, check_fields, param
 
 #: Feet of a 450 mm quadrotor's landing gear [m] in ``F_R`` (FLU): 0.3 m apart, 8 cm below
 #: the centre of mass, so it tips over on its own only beyond atan(0.15 / 0.08) = 62 deg.
@@ -58,13 +59,17 @@ SURFACE_KINEMATICS_SIZE = 21
 SLIDING_SPEED_M_S = 1e-3
 
 
-def _finite_positive(owner: str, name: str, value: float, allow_zero: bool = False) -> float:
-    value = float(value)
-    ok = math.isfinite(value) and (value >= 0.0 if allow_zero else value > 0.0)
-    if not ok:
-        raise ValueError(f'{owner}.{name}={value!r}: must be finite and '
-                         f'{">= 0" if allow_zero else "> 0"}')
-    return value
+def _feet_ok(value) -> bool:
+    """At least 3 feet of 3 finite values each, every one below the centre of mass."""
+    values = [float(v) for v in value]
+    return (len(values) >= 9 and len(values) % 3 == 0
+            and all(math.isfinite(v) for v in values)
+            and all(z < 0.0 for z in values[2::3]))
+
+
+#: The rule of :attr:`ContactParams.feet_flu_m`.
+FEET_RULE = Rule('must be 3 n finite values (x, y, z per foot, n >= 3), each foot below the '
+                 'centre of mass (z < 0 in FLU)', _feet_ok)
 
 
 @dataclass(frozen=True)
@@ -72,8 +77,10 @@ class ContactParams:
     """The landing gear and the contact law (module docstring), validated on creation.
 
     Attributes:
-        feet_flu_m: the feet ``b_i`` [m] in ``F_R`` (FLU), at least 3, each below the centre
-            of mass (``z < 0``: the gear the vehicle stands on).
+        feet_flu_m: the feet ``b_i`` [m] in ``F_R`` (FLU), flat ``(x0, y0, z0, x1, ...)``
+            (a ROS double array; nested ``((x, y, z), ...)`` is accepted and flattened), at
+            least 3, each below the centre of mass (``z < 0``: the gear the vehicle stands
+            on).
         normal_stiffness_n_m: ``k_n`` per foot [N/m].
         normal_damping_n_s_m: ``c_n`` per foot [N s/m].
         tangential_stiffness_n_m: ``k_t`` per foot [N/m] of the stick-point spring.
@@ -81,39 +88,47 @@ class ContactParams:
         friction_coefficient: Coulomb ``mu`` (static = kinetic), >= 0.
     """
 
-    feet_flu_m: tuple = DEFAULT_FEET_FLU_M
-    normal_stiffness_n_m: float = 2.0e4
-    normal_damping_n_s_m: float = 60.0
-    tangential_stiffness_n_m: float = 2.0e4
-    tangential_damping_n_s_m: float = 60.0
-    friction_coefficient: float = 0.6
+    feet_flu_m: tuple = param(tuple(v for foot in DEFAULT_FEET_FLU_M for v in foot),
+                              description='landing gear feet b_i in F_R (FLU), x y z per foot',
+                              unit='m', rules=(FEET_RULE,), name='feet')
+    normal_stiffness_n_m: float = param(2.0e4, description='normal stiffness k_n per foot',
+                                        unit='N/m', above=0.0, max=1e8,
+                                        name='normal_stiffness')
+    normal_damping_n_s_m: float = param(60.0, description='normal damping c_n per foot',
+                                        unit='N s/m', min=0.0, max=1e6, name='normal_damping')
+    tangential_stiffness_n_m: float = param(2.0e4, description='stick-point spring k_t per '
+                                            'foot', unit='N/m', above=0.0, max=1e8,
+                                            name='tangential_stiffness')
+    tangential_damping_n_s_m: float = param(60.0, description='tangential damping c_t per '
+                                            'foot', unit='N s/m', min=0.0, max=1e6,
+                                            name='tangential_damping')
+    friction_coefficient: float = param(0.6, description='Coulomb friction coefficient mu '
+                                        '(static = kinetic)', unit='1', min=0.0, max=10.0,
+                                        name='friction')
 
     def __post_init__(self) -> None:
-        owner = 'ContactParams'
-        feet = np.asarray(self.feet_flu_m, dtype=float)
-        if feet.ndim != 2 or feet.shape[1] != 3 or feet.shape[0] < 3:
-            raise ValueError(f'{owner}.feet_flu_m={self.feet_flu_m!r}: must be at least 3 '
-                             'points (x, y, z) [m] in F_R')
-        if not np.all(np.isfinite(feet)) or not np.all(feet[:, 2] < 0.0):
-            raise ValueError(f'{owner}.feet_flu_m={self.feet_flu_m!r}: must be finite, each '
-                             'below the centre of mass (z < 0 in FLU)')
-        object.__setattr__(self, 'feet_flu_m', tuple(tuple(foot) for foot in feet.tolist()))
-        for name in ('normal_stiffness_n_m', 'tangential_stiffness_n_m'):
-            object.__setattr__(self, name, _finite_positive(owner, name, getattr(self, name)))
-        for name in ('normal_damping_n_s_m', 'tangential_damping_n_s_m',
-                     'friction_coefficient'):
-            object.__setattr__(self, name, _finite_positive(owner, name, getattr(self, name),
-                                                            allow_zero=True))
+        feet = self.feet_flu_m
+        if feet and all(isinstance(foot, (tuple, list, np.ndarray)) for foot in feet):
+            feet = tuple(v for foot in feet for v in foot)
+        object.__setattr__(self, 'feet_flu_m', tuple(feet))
+        check_fields(self, 'contact.')
+        object.__setattr__(self, 'feet_flu_m', tuple(float(v) for v in self.feet_flu_m))
 
     @property
     def feet(self) -> np.ndarray:
         """The feet as an ``(n, 3)`` array [m] in ``F_R``."""
-        return np.array(self.feet_flu_m)
+        return np.array(self.feet_flu_m).reshape(-1, 3)
+
+    @property
+    def feet_points(self) -> tuple:
+        """The feet as ``((x, y, z), ...)`` [m] in ``F_R``."""
+        flat = self.feet_flu_m
+        return tuple(tuple(flat[i:i + 3]) for i in range(0, len(flat), 3))
 
     @property
     def standing_height_m(self) -> float:
         """Height of the centre of mass above a surface the feet touch, level stance [m]."""
-        return -max(foot[2] for foot in self.feet_flu_m)
+        return -max(self.feet_flu_m[2::3])
 
 
 class ContactPhase(str, Enum):
@@ -157,7 +172,7 @@ class ContactState:
     Attributes:
         t_s: time [s].
         phase: :class:`ContactPhase`.
-        feet: one :class:`FootContact` per foot, in :attr:`ContactParams.feet_flu_m` order.
+        feet: one :class:`FootContact` per foot, in :attr:`ContactParams.feet_points` order.
         force_w: total contact force on the vehicle [N] in ``F_W``.
         torque_flu_nm: total contact torque about the centre of mass [N m] in ``F_R``.
         normal_force_n: sum of the feet's normal forces [N].
@@ -193,7 +208,7 @@ class ContactModel:
 
     def __init__(self, params: ContactParams) -> None:
         self.params = params
-        self._feet = [tuple(foot) for foot in params.feet_flu_m]
+        self._feet = list(params.feet_points)
         self._kn, self._cn = params.normal_stiffness_n_m, params.normal_damping_n_s_m
         self._kt, self._ct = params.tangential_stiffness_n_m, params.tangential_damping_n_s_m
         self._mu = params.friction_coefficient
@@ -390,7 +405,7 @@ def resting_pose(params: SystemParams, contact: ContactParams, platform: Platfor
                          f'{yaw_c_rad!r}: must be finite')
     rotation_c = platform.rotation_wc
     normal_share = (params.vehicle.mass_kg * params.gravity_m_s2 * max(rotation_c[2, 2], 0.0)
-                    / len(contact.feet_flu_m))
+                    / len(contact.feet_points))
     sink = normal_share / contact.normal_stiffness_n_m
     c, s = math.cos(yaw_c_rad), math.sin(yaw_c_rad)
     rotation_r = rotation_c @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])

@@ -47,6 +47,7 @@ from tethered_uav_ros.core.model import Inputs, TetherState
 from tethered_uav_ros.core.params import (LinkParams, SystemParams, config_path,
                                           load_system_params)
 from tethered_uav_ros.core.platform import PlatformState
+from tethered_uav_ros.core.specs import NON_EMPTY, check_fields, param, vector
 from tethered_uav_ros.core.trajectories import SetpointSchedule
 from tethered_uav_ros.estimation.attitude import so3_exp
 from tethered_uav_ros.estimation.ground import GroundEstimator
@@ -97,40 +98,54 @@ class OperationScenario:
         config: the system configuration (``config/`` name).
     """
 
-    surface: str = 'slope'
-    slope_deg: float = 50.0
-    roll_amplitude_deg: float = 10.0
-    pitch_amplitude_deg: float = 5.0
-    heave_amplitude_m: float = 0.3
-    roll_frequency_rad_s: float = 0.6
-    pitch_frequency_rad_s: float = 0.5
-    heave_frequency_rad_s: float = 0.8
-    roll_phase_rad: float = 0.0
-    pitch_phase_rad: float = 0.0
-    heave_phase_rad: float = 0.0
-    mass_error: float = 0.0
-    thrust_error: float = 0.0
-    noise: bool = True
-    wind_n: tuple = (0.0, 0.0, 0.0)
-    gust_std_n: float = 0.0
-    gust_time_constant_s: float = 1.0
-    friction: float = 0.6
-    land_only: bool = False
-    flight_time_s: float = 4.0
-    seed: int = 0
-    config: str = 'cable'
+    surface: str = param('slope', description='slope (static, tilted) or deck (ship)',
+                         unit='choice', choices=SURFACES)
+    slope_deg: float = param(50.0, description='slope angle about y_C', unit='deg', min=0.0,
+                             below=80.0)
+    roll_amplitude_deg: float = param(10.0, description='deck roll amplitude', unit='deg',
+                                      min=0.0, max=45.0)
+    pitch_amplitude_deg: float = param(5.0, description='deck pitch amplitude', unit='deg',
+                                       min=0.0, max=45.0)
+    heave_amplitude_m: float = param(0.3, description='deck heave amplitude', unit='m',
+                                     min=0.0, max=5.0)
+    roll_frequency_rad_s: float = param(0.6, description='deck roll frequency', unit='rad/s',
+                                        min=0.0, max=20.0)
+    pitch_frequency_rad_s: float = param(0.5, description='deck pitch frequency',
+                                         unit='rad/s', min=0.0, max=20.0)
+    heave_frequency_rad_s: float = param(0.8, description='deck heave frequency',
+                                         unit='rad/s', min=0.0, max=20.0)
+    roll_phase_rad: float = param(0.0, description='deck roll phase at t = 0', unit='rad',
+                                  min=-10.0, max=10.0)
+    pitch_phase_rad: float = param(0.0, description='deck pitch phase at t = 0', unit='rad',
+                                   min=-10.0, max=10.0)
+    heave_phase_rad: float = param(0.0, description='deck heave phase at t = 0', unit='rad',
+                                   min=-10.0, max=10.0)
+    mass_error: float = param(0.0, description="plant mass relative to the model's, minus 1",
+                              unit='1', above=-0.5, below=0.5)
+    thrust_error: float = param(0.0, description="plant thrust relative to the model's, minus "
+                                '1', unit='1', above=-0.5, below=0.5)
+    noise: bool = param(True, description='sensor noise on', unit='bool')
+    wind_n: tuple = param((0.0, 0.0, 0.0), description='mean wind force in F_W', unit='N',
+                          rules=(vector(3),))
+    gust_std_n: float = param(0.0, description='Gauss-Markov gust standard deviation per '
+                              'horizontal axis', unit='N', min=0.0, max=100.0)
+    gust_time_constant_s: float = param(1.0, description='gust correlation time', unit='s',
+                                        above=0.0, max=100.0)
+    friction: float = param(0.6, description='Coulomb mu of the feet on the surface',
+                            unit='1', min=0.0, max=10.0)
+    land_only: bool = param(False, description='start in the air at the flight point',
+                            unit='bool')
+    flight_time_s: float = param(4.0, description='time in FLIGHT before the landing',
+                                 unit='s', min=0.0, max=600.0)
+    seed: int = param(0, description='seed of the sensors and the gusts', unit='1', min=0,
+                      max=2 ** 63 - 1)
+    config: str = param('cable', description='system configuration (config/ name)',
+                        unit='name', rules=(NON_EMPTY,))
 
     def __post_init__(self) -> None:
-        if self.surface not in SURFACES:
-            raise ValueError(f'OperationScenario.surface={self.surface!r}: must be one of '
-                             f'{SURFACES}')
-        for name in ('mass_error', 'thrust_error'):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and abs(value) < 0.5):
-                raise ValueError(f'OperationScenario.{name}={value!r}: must be in (-0.5, 0.5)')
-        if not 0.0 <= self.slope_deg < 80.0:
-            raise ValueError(f'OperationScenario.slope_deg={self.slope_deg!r}: must be in '
-                             '[0, 80) deg')
+        object.__setattr__(self, 'wind_n', tuple(self.wind_n))
+        check_fields(self)
+        object.__setattr__(self, 'wind_n', tuple(float(v) for v in self.wind_n))
 
     def platform(self):
         """The platform motion of the surface."""
