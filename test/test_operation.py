@@ -149,6 +149,26 @@ def test_take_off_and_landing_on_the_rolling_deck_meet_the_targets():
     assert not metrics.tipped_over
 
 
+def test_take_off_and_landing_on_flat_ground_at_the_reduced_tension():
+    # Flat ground: the last phase at flat_tension (0.4 N, below link.force_min = 1 N), so
+    # the thrust needs only asin(0.4 / (m g)) = 1.6 deg of tilt. Measured (seed 3): touchdown
+    # 0.11 m/s, tilt 0.56 deg, slide 0.4 cm, link force >= 0.25 N, take-off slide 9 mm.
+    result = _operation('slope', 0.0)
+    metrics = result.metrics
+    assert metrics.success, metrics.failure
+    assert metrics.touchdown_normal_speed_m_s <= 0.3
+    # The slopes' targets hold for the tilt and the slides ...
+    assert metrics.touchdown_tilt_deg <= 2.0
+    assert metrics.slide_m <= 0.02
+    assert metrics.take_off_slide_m <= 0.02
+    # ... and the cable stays taut (> 0.1 N, a quarter of flat_tension: the noise of the
+    # tension regulation), though below link.force_min near the surface (the trade-off).
+    assert metrics.min_link_force_n > 0.1
+    # The hold above the touchdown point ends on the settled state, after the tension ramp.
+    phases = dict((name, t) for t, name in result.phases)
+    assert phases['descent'] - phases['wait_window'] >= OperationConfig().flat_tension_time_s
+
+
 def test_the_free_flying_vehicle_cannot_land_on_the_50_degree_slope():
     # Hovering level, it touches down at the slope's angle and slides away (the comparison
     # the theory claims; measured: 49.8 deg, slides 10 m and tips over).

@@ -86,19 +86,32 @@ removes the offset.
 
 Flat ground (slope below ``min_aligned_slope``): with the link nearly in the surface a
 thrust axis on the normal gives ``f_L ~ m g sin(theta_A) = 0``, so ``theta_A`` aligned and
-``f_L >= f_min`` cannot hold together. This module resolves it by a **tilted touchdown**:
-the approach and descent keep the link force at ``f_min + margin`` (the ``y^b`` reference
-takes the thrust angle that gives it, from the flatness map) and the vehicle touches down
-tilted by about ``asin((f_min + margin) / (m g))`` towards the anchor, first on its two
-anchor-side feet; the tension never drops below its minimum, the observers keep their
-attitude correction. The measured tilt and tension are in ``docs/operation.md``.
+``f_L >= f_min`` cannot hold together. This module resolves it by a **last phase at reduced
+tension**: the tension is lowered to ``flat_tension`` (0.4 N, below ``link.force_min``: the
+thrust tilt it needs is ``asin(f / (m g))`` = 1.6 deg) only near the surface, the winch still
+holding the cable taut:
+
+- take-off: the winch holds ``flat_tension`` (a force, no length hold: there is no along-surface
+  weight to hold) while the thrust ramps; the climb (``y^a``) raises the tension from it to the
+  flight's;
+- landing: the approach (``y^a``) ends at the pose ``clearance`` above the touchdown point at
+  ``f_min + 1 N``; WAIT_WINDOW lowers the tension to ``flat_tension`` in
+  ``flat_tension_time`` and waits until the estimate is settled at that pose
+  (``settled_error``, ``settled_speed``: the phase ends on the measured state, not on a
+  timer); the descent (``y^a``) keeps ``flat_tension``; after touchdown the winch holds it as
+  the thrust ramps down.
+
+The plans near the surface are checked against ``flat_tension`` instead of
+``link.force_min``. The alternative, a tilted touchdown at ``f_min`` (4 to 8 deg of tilt on
+the anchor-side feet), was tried and rejected (``docs/operation.md``). The measured tilt and
+tension are in ``docs/operation.md``.
 """
 
 from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import Enum
 from typing import Callable, Sequence
 
@@ -278,6 +291,21 @@ class OperationConfig:
     min_aligned_slope_rad: float = param(math.radians(8.0), description='below this slope '
                                          'the flat-ground landing is used', unit='rad',
                                          above=0.0, max=1.0, name='min_aligned_slope')
+    flat_tension_n: float = param(0.4, description='flat ground: the reduced link force at '
+                                  'touchdown, on the feet and at lift-off', unit='N',
+                                  above=0.0, max=100.0,
+                                  note='the thrust tilt it needs is asin(f / (m g))',
+                                  name='flat_tension')
+    flat_tension_time_s: float = param(2.0, description='flat ground: the hold above the '
+                                       'touchdown point lowers the tension to flat_tension in '
+                                       'this time, then waits until settled', unit='s',
+                                       above=0.0, max=60.0, name='flat_tension_time')
+    settled_error_m: float = param(0.015, description='flat ground: the descent starts when '
+                                   'the estimated centre of mass is this close to the held '
+                                   'pose', unit='m', above=0.0, max=1.0, name='settled_error')
+    settled_speed_m_s: float = param(0.03, description='flat ground: ... and moves slower '
+                                     'than this', unit='m/s', above=0.0, max=1.0,
+                                     name='settled_speed')
 
     def __post_init__(self) -> None:
         for name in ('touchdown_xy_c_m', 'flight_q', 'durations_s'):
@@ -610,6 +638,14 @@ class OperationManager:
         self.hold_tension_n = (config.hold_tension_n if config.hold_tension_n > 0.0
                                else max(m * g * math.sin(abs(self.slope_rad)), self.f_min_n))
         self.aligned = moving_deck or abs(self.slope_rad) >= config.min_aligned_slope_rad
+        # Flat ground: the plans near the surface run at the reduced tension flat_tension, so
+        # their feasibility reports bound f_L by it instead of link.force_min (the trade-off
+        # of the module docstring); elsewhere the blends keep f_L above f_min.
+        self._plan_maps = {'a': self.map_a, 'b': self.map_b}
+        if not self.aligned and config.flat_tension_n < params.link.force_min_n:
+            relaxed = replace(params, link=replace(params.link,
+                                                   force_min_n=config.flat_tension_n))
+            self._plan_maps = {'a': FlatnessMap(relaxed, 'a'), 'b': FlatnessMap(relaxed, 'b')}
         self.normal = ContactForceEstimator(m)
         self.predictor = DeckMotionPredictor()
         self.phase = Phase.GROUNDED
@@ -686,10 +722,13 @@ class OperationManager:
         return yb_from_ya(self.map_a, flat, platform).thrust_angle
 
     def _surface_theta(self, q_jet: np.ndarray, platform: PlatformState) -> np.ndarray:
-        """The thrust-angle jet at touchdown: on the surface normal, or the tilted touchdown's."""
+        """The thrust-angle jet at touchdown: on the surface normal, or flat ground's.
+
+        Flat ground: the angle of a hover at the reduced tension ``flat_tension``.
+        """
         if self.aligned:
             return surface_angle_jet(platform, q_jet)
-        return self._min_tension_theta(q_jet, platform)
+        return self._min_tension_theta(q_jet, platform, self.config.flat_tension_n)
 
     def _hold_theta_for(self, q_jet: np.ndarray, platform: PlatformState) -> np.ndarray:
         """The held thrust angle above the surface (constant).
@@ -712,7 +751,7 @@ class OperationManager:
                 t0: float, now: PlatformState, output: str = 'b') -> PlannedPhase:
         """The shortest candidate duration whose reference passes the flatness report."""
         last = None
-        flatness = self.map_b if output == 'b' else self.map_a
+        flatness = self._plan_maps[output]
         for duration in self.config.durations_s:
             reference = make(duration)
             report = check_feasibility(flatness, reference,
@@ -739,7 +778,7 @@ class OperationManager:
     def _plan_climb(self, t0: float, start_q: np.ndarray, platform: PlatformState) -> PlannedPhase:
         goal = np.array(self.config.flight_q)
         yaw = np.array([self.config.yaw_rad, 0.0, 0.0])
-        if not self._static(platform):
+        if not self._static(platform) or not self.aligned:
             start_force = np.array([self.balance_tension_at(start_q, platform), 0.0, 0.0])
             flight_force = np.array([self.config.flight_link_force_n, 0.0, 0.0])
 
@@ -776,7 +815,7 @@ class OperationManager:
         start_theta = yb_from_ya(self.map_a, start_flat, platform).thrust_angle
         yaw = np.array([self.config.yaw_rad, 0.0, 0.0])
         self._hold_theta = self._hold_theta_for(np.vstack((goal, np.zeros((4, 3)))), platform)
-        if not self._static(platform):
+        if not self._static(platform) or not self.aligned:
             start_force = np.array([self.config.flight_link_force_n, 0.0, 0.0])
             hold_force = np.array([self.f_min_n + 1.0, 0.0, 0.0])
 
@@ -807,6 +846,17 @@ class OperationManager:
         h0 = self.config.standing_height_m + self.config.clearance_m
         q_jet = q_jet_from_point_jet(np.vstack((self.touchdown_point_c(h0), np.zeros((4, 3)))))
         yaw = np.array([self.config.yaw_rad, 0.0, 0.0])
+        if not self.aligned:
+            # Flat ground (y^a): the tension lowered to flat_tension above the touchdown
+            # point, so the descent starts settled at the touchdown's tension and thrust tilt.
+            t0, duration = self._phase_start, self.config.flat_tension_time_s
+            start = np.array([self.f_min_n + 1.0, 0.0, 0.0])
+            end = np.array([self.config.flat_tension_n, 0.0, 0.0])
+
+            def lowering(t: float) -> FlatOutputs:
+                tau = min(max((t - t0) / duration, 0.0), 1.0)
+                return FlatOutputs(q=q_jet, force=_blend(start, end, tau, duration), yaw=yaw)
+            return lowering
         if output == 'a':
             flat = FlatOutputs(q=q_jet, force=np.array([self.f_min_n + 1.0, 0.0, 0.0]), yaw=yaw)
         else:
@@ -833,11 +883,28 @@ class OperationManager:
         if tau > 0.0:
             jet[1:5, 2] = -cfg.descent_rate_m_s * profile / ramp ** np.arange(4.0)
         q_jet = q_jet_from_point_jet(jet)
+        if not self.aligned:
+            # Flat ground (y^a): at the hold's reduced tension flat_tension; the thrust tilt
+            # follows, asin(f / (m g)).
+            return FlatOutputs(q=q_jet, force=np.array([cfg.flat_tension_n, 0.0, 0.0]),
+                               yaw=np.array([cfg.yaw_rad, 0.0, 0.0]))
         duration = self._touchdown_predicted_s - self._descent_start_s
         blend_tau = min(max((t_s - self._descent_start_s) / duration, 0.0), 1.0)
         theta = _blend(self._hold_theta, self._surface_theta(q_jet, platform), blend_tau,
                        duration)
         return FlatOutputs(q=q_jet, thrust_angle=theta, yaw=np.array([cfg.yaw_rad, 0.0, 0.0]))
+
+    def _settled(self, inputs: OperationInputs) -> bool:
+        """Flat ground: the hold's tension lowered and the vehicle still at the held pose."""
+        cfg = self.config
+        if inputs.t_s - self._phase_start < cfg.flat_tension_time_s:
+            self._since = None
+            return False
+        q = inputs.estimate.q
+        held = self.touchdown_point_c(cfg.standing_height_m + cfg.clearance_m)
+        speed = float(np.linalg.norm(link_jacobian(q) @ inputs.estimate.q_dot))
+        return self._held(float(np.linalg.norm(point_c_from_q(q) - held)) < cfg.settled_error_m
+                          and speed < cfg.settled_speed_m_s, inputs.t_s)
 
     def _predicted_angles(self, horizon_s: np.ndarray, platform: PlatformState,
                           point_c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -1001,8 +1068,11 @@ class OperationManager:
             if thrust >= target and elapsed > 3.0 * cfg.thrust_ramp_time_s:
                 return self._abort(inputs, f'no lift-off: N^ = {n_hat:.2f} N at '
                                    f'{thrust:.2f} N of thrust')
-            return self._command(inputs, direct=self._direct(
-                inputs, thrust, self._held_winch(inputs, self.balance_tension(inputs))))
+            # Flat ground: no along-surface weight to hold, the tension alone (a length hold
+            # would slacken the cable as the vehicle creeps towards the anchor).
+            winch = (self._held_winch(inputs, self.balance_tension(inputs)) if self.aligned
+                     else -self.balance_tension(inputs))
+            return self._command(inputs, direct=self._direct(inputs, thrust, winch))
         if phase == Phase.CLIMB:
             plan = self._plan
             if t >= plan.t_start_s + plan.duration_s:
@@ -1030,7 +1100,10 @@ class OperationManager:
                 return self.update(inputs)
             return self._command(inputs, plan.output, plan.reference(t))
         if phase == Phase.WAIT_WINDOW:
-            if self._descent_start_s is None and (
+            if not self.aligned:
+                if self._settled(inputs) or elapsed > cfg.max_window_wait_s:
+                    self._descent_start_s = t
+            elif self._descent_start_s is None and (
                     self._static(platform)
                     or self.predictor.history_span_s >= cfg.min_history_s):
                 self._descent_start_s = self._window_start(t, platform)
@@ -1065,13 +1138,15 @@ class OperationManager:
             if elapsed > nominal + cfg.descent_timeout_s:
                 return self._abort(inputs, f'no contact detected after {elapsed:.1f} s of '
                                    f'descent (N^ = {n_hat:.2f} N)')
-            return self._command(inputs, 'b', self.descent_reference(t, platform))
+            return self._command(inputs, 'b' if self.aligned else 'a',
+                                 self.descent_reference(t, platform))
         if phase == Phase.RAMP_DOWN:
             share = min(1.0, elapsed / cfg.ramp_down_time_s)
             thrust0, winch0 = self._ramp_start
             thrust = thrust0 + share * (idle - thrust0)
             held = (self._held_winch(inputs, self.balance_tension(inputs))
-                    if self._static(platform) else -self.balance_tension(inputs))
+                    if self._static(platform) and self.aligned
+                    else -self.balance_tension(inputs))
             winch = winch0 + min(1.0, 4.0 * share) * (held - winch0)
             if share >= 1.0:
                 self._enter(Phase.LANDED, t)
@@ -1101,14 +1176,15 @@ class OperationManager:
         The tension that balances the weight's component along the surface when the thrust is
         on the surface normal (``y^b`` flatness map at the estimated ``q`` with ``theta_A`` the
         surface's); clamped to ``[f_min + margin, 0.9 max winch force]``. On a static slope
-        about ``m g sin a``; on a deck it follows the roll in ``P_L``. Flat ground: the minimum.
+        about ``m g sin a``; on a deck it follows the roll in ``P_L``. Flat ground:
+        ``flat_tension``.
         """
         return self.balance_tension_at(inputs.estimate.q, inputs.platform)
 
     def balance_tension_at(self, q_now: np.ndarray, platform: PlatformState) -> float:
         """:meth:`balance_tension` at the link coordinates ``q_now``."""
         if not self.aligned:
-            return self.f_min_n
+            return self.config.flat_tension_n
         q = np.vstack((q_now, np.zeros((4, 3))))
         try:
             point = self.map_b.evaluate(FlatOutputs(
