@@ -13,8 +13,8 @@ import time
 
 import pytest
 from geometry_msgs.msg import TwistStamped
-from sensor_msgs.msg import Imu
-from std_msgs.msg import String
+from sensor_msgs.msg import Imu, JointState
+from std_msgs.msg import Bool, String
 from std_srvs.srv import SetBool, Trigger
 
 from ros_testing import NodeProcess, RosProbe
@@ -157,6 +157,43 @@ def test_sim_and_bridge_arm_enter_offboard_and_fail_safe_on_stale_commands(
     assert probe.spin_until(lambda: probe.diagnostic('sim: autopilot', 'failsafe') == 'True')
     assert sim.stop(timeout_s=EXIT_TIMEOUT_S) == 0, sim.output()
     assert bridge.stop(timeout_s=EXIT_TIMEOUT_S) == 0, bridge.output()
+
+
+def test_sim_starts_standing_on_the_slope_and_publishes_the_contact(
+        isolated_ros_env, tmp_path, probe, processes):
+    # contact.enabled, initial.on_platform and a 20 deg slope: the vehicle stands on its
+    # feet from the start (the plant integrated, not held), sim/truth/contact is true and
+    # the diagnostics report the resting contact carrying the weight's normal share.
+    params = params_file(free_udp_port(), free_udp_port(), extra_sim="""    contact:
+      enabled: true
+      friction: 0.6
+    initial:
+      on_platform: true
+      link_length: 1.0
+    platform:
+      slope: 0.349""")
+    contacts: list[bool] = []
+    tether: list[JointState] = []
+    probe.node.create_subscription(Bool, 'sim/truth/contact',
+                                   lambda m: contacts.append(m.data), SENSOR)
+    probe.node.create_subscription(JointState, 'sim/truth/tether_state', tether.append, SENSOR)
+    processes.append(NodeProcess('sim', isolated_ros_env, tmp_path, params_text=params))
+    sim = processes[0]
+    assert probe.spin_until(lambda: len(contacts) >= 20 and len(tether) >= 20), sim.output()
+    assert all(contacts[-20:]), contacts[-20:]
+    assert probe.spin_until(lambda: probe.diagnostic('sim: simulator', 'contact_phase')
+                            == 'resting'), probe.diagnostics.get('sim: simulator')
+    assert probe.diagnostic('sim: simulator', 'released') == 'True'
+    # m g cos(20 deg) = 13.83 N on the feet; 5 % for the winch's parked tension along the
+    # surface (it adds no normal force) and the contact's damping transients.
+    normal = float(probe.diagnostic('sim: simulator', 'contact_normal_force_n'))
+    assert normal == pytest.approx(1.5 * 9.80665 * 0.9397, rel=0.05)
+    # At rest on the surface: the link length stays at the initial 1 m (the feet at
+    # (1, 0) in F_C; the CoM 8 cm above the surface adds 3 mm), the rates near zero.
+    assert tether[-1].position[0] == pytest.approx(1.0, abs=0.01)
+    assert abs(tether[-1].velocity[0]) < 0.01
+    assert 'stands on the platform' in sim.all_output()
+    assert sim.stop(timeout_s=EXIT_TIMEOUT_S) == 0, sim.output()
 
 
 def test_broken_params_exit_2_naming_the_parameter(isolated_ros_env, tmp_path, processes):

@@ -15,6 +15,8 @@ autopilot on UDP, ODrive ASCII winch and gimbal encoder board on TCP), plus thes
   ``[f_L, 0, 0]`` with the true link force [N]);
 - ``sim/truth/vehicle_odom`` (world ENU pose, body FLU twist, child frame ``base_link``);
 - ``sim/truth/wrench`` (applied thrust in ``force.z`` [N], body torque FLU [N m]);
+- ``sim/truth/contact`` (``std_msgs/Bool``, only with ``contact.enabled``): a foot of the
+  landing gear touches the platform's surface (true contact, ``docs/operation.md``);
 - ``/diagnostics``: real-time factor, overruns, link force, the autopilot's armed state,
   mode and failsafe, the device emulators' state.
 """
@@ -31,6 +33,7 @@ from geometry_msgs.msg import AccelStamped, WrenchStamped
 from nav_msgs.msg import Odometry
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
+from std_msgs.msg import Bool
 
 from tethered_uav_ros.core.frames import quaternion_xyzw_from_rotation
 from tethered_uav_ros.core.health import DiagnosticsSettings
@@ -42,6 +45,7 @@ from tethered_uav_ros.ros.parameters import (config_entries, declare_config,
                                              declare_system_parameters, system_entries)
 from tethered_uav_ros.ros.process import run_node, tolerate_shutdown
 from tethered_uav_ros.ros.qos import SENSOR
+from tethered_uav_ros.sim.contact import ContactPhase
 from tethered_uav_ros.sim.hil import HIL_PARAMETER_GROUPS, HilSimulator, HilTruth, hil_config
 
 TETHER_JOINTS = ('link_length', 'elevation', 'azimuth')
@@ -77,7 +81,8 @@ SIM_PARAMETERS = (system_entries()
 class SimNode(Node):
     """The hardware-in-the-loop simulator: plant + platform behind emulated PX4, winch, gimbal.
 
-    Publishes platform/odom, platform/accel, sim/truth/{tether_state,vehicle_odom,wrench} and
+    Publishes platform/odom, platform/accel, sim/truth/{tether_state,vehicle_odom,wrench},
+    sim/truth/contact (with contact.enabled) and
     /diagnostics; serves MAVLink on UDP (PX4 SITL ports) and the winch and gimbal protocols
     on TCP 127.0.0.1.
     """
@@ -106,6 +111,8 @@ class SimNode(Node):
         self._tether_pub = self.create_publisher(JointState, 'sim/truth/tether_state', SENSOR)
         self._vehicle_pub = self.create_publisher(Odometry, 'sim/truth/vehicle_odom', SENSOR)
         self._wrench_pub = self.create_publisher(WrenchStamped, 'sim/truth/wrench', SENSOR)
+        self._contact_pub = (self.create_publisher(Bool, 'sim/truth/contact', SENSOR)
+                             if config.contact is not None else None)
         self.create_timer(1.0 / self.publish_rate_hz, self._publish)
         self._diagnostics = DiagnosticsPublisher(self, self.get_name(), hardware_id='hil_sim',
                                                  period_s=diagnostics.diagnostics_period_s)
@@ -122,7 +129,9 @@ class SimNode(Node):
             f'{self.params.actuator.mode}, platform {config.platform.kind}; PX4 MAVLink on udp '
             f'127.0.0.1:{emulator.bind_port} (sends to {emulator.send_port}), winch ODrive on '
             f'{self.sim.winch_emulator.url}, gimbal board on {self.sim.gimbal_emulator.url}; '
-            'the vehicle is held at the initial state until armed', ['arming'],
+            + ('the vehicle stands on the platform (contact on)' if config.start_on_platform
+               else 'the vehicle is held at the initial state until armed'
+               + (' (contact on)' if config.contact is not None else '')), ['arming'],
             self._diagnostics)
 
     # --- simulation thread --------------------------------------------------------------------
@@ -159,6 +168,8 @@ class SimNode(Node):
         self._tether_pub.publish(self._tether_state(truth, stamp))
         self._vehicle_pub.publish(self._vehicle_odom(truth, stamp))
         self._wrench_pub.publish(self._wrench(truth, stamp))
+        if self._contact_pub is not None and truth.contact is not None:
+            self._contact_pub.publish(Bool(data=truth.contact.phase != ContactPhase.AIRBORNE))
 
     @staticmethod
     def _set_pose(msg: Odometry, position: np.ndarray, rotation: np.ndarray) -> None:
@@ -232,7 +243,15 @@ class SimNode(Node):
             'released': truth.released, 'link_force_n': truth.link_force_n,
             'link_length_m': float(truth.q[0]), 'winch_length_m': truth.plant.link_length_m,
             'thrust_n': truth.thrust_n, 'winch_force_n': truth.winch_force_n,
-            'link_model': self.sim.config.link_model}
+            'link_model': self.sim.config.link_model,
+            **self._contact_values(truth)}
+
+    @staticmethod
+    def _contact_values(truth: HilTruth) -> dict:
+        if truth.contact is None:
+            return {}
+        return {'contact_phase': truth.contact.phase.value,
+                'contact_normal_force_n': truth.contact.normal_force_n}
 
     def _autopilot_status(self) -> tuple[int, str, Mapping[str, Any]]:
         emulator = self.sim.emulator
