@@ -29,6 +29,7 @@ PYTHON_KEYS = {
     # key); viz/replay.py imports it only to find its ffmpeg executable and otherwise runs
     # the ffmpeg on the PATH, which the base key 'ffmpeg' installs on a ROS machine.
     'imageio_ffmpeg': 'ffmpeg',
+    'dask': 'python3-dask',
 }
 #: ROS 2 packages imported by the package (their name is their rosdep key).
 ROS_PACKAGES = {'rclpy', 'rcl_interfaces', 'builtin_interfaces', 'ament_index_python',

@@ -18,6 +18,8 @@ autopilot on UDP, ODrive ASCII winch and gimbal encoder board on TCP), plus thes
 - ``sim/truth/markers`` (``visualization_msgs/MarkerArray``, ``markers.rate_hz``): the true
   geometry for rviz and Foxglove (:mod:`tethered_uav_ros.nodes.markers`,
   ``docs/visualization.md``), from the same truth and stamp as the topics above;
+- ``sim/truth/contact`` (``std_msgs/Bool``, only with ``contact.enabled``): a foot of the
+  landing gear touches the platform's surface (true contact, ``docs/operation.md``);
 - ``/diagnostics``: real-time factor, overruns, link force, the autopilot's armed state,
   mode and failsafe, the device emulators' state.
 """
@@ -34,6 +36,7 @@ from geometry_msgs.msg import AccelStamped, WrenchStamped
 from nav_msgs.msg import Odometry
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
+from std_msgs.msg import Bool
 
 from tethered_uav_ros.core.frames import quaternion_xyzw_from_rotation
 from tethered_uav_ros.core.health import DiagnosticsSettings
@@ -46,6 +49,7 @@ from tethered_uav_ros.ros.parameters import (config_entries, declare_config,
                                              declare_system_parameters, system_entries)
 from tethered_uav_ros.ros.process import run_node, tolerate_shutdown
 from tethered_uav_ros.ros.qos import SENSOR
+from tethered_uav_ros.sim.contact import ContactPhase
 from tethered_uav_ros.sim.hil import HIL_PARAMETER_GROUPS, HilSimulator, HilTruth, hil_config
 from tethered_uav_ros.viz.scene import flight_state_from_truth
 
@@ -84,8 +88,8 @@ class SimNode(Node):
     """The hardware-in-the-loop simulator: plant + platform behind emulated PX4, winch, gimbal.
 
     Publishes platform/odom, platform/accel, sim/truth/{tether_state,vehicle_odom,wrench,
-    markers} and /diagnostics; serves MAVLink on UDP (PX4 SITL ports) and the winch and gimbal
-    protocols on TCP 127.0.0.1.
+    markers}, sim/truth/contact (with contact.enabled) and /diagnostics; serves MAVLink on
+    UDP (PX4 SITL ports) and the winch and gimbal protocols on TCP 127.0.0.1.
     """
 
     NODE_NAME = 'sim'
@@ -113,6 +117,8 @@ class SimNode(Node):
         self._vehicle_pub = self.create_publisher(Odometry, 'sim/truth/vehicle_odom', SENSOR)
         self._wrench_pub = self.create_publisher(WrenchStamped, 'sim/truth/wrench', SENSOR)
         self._markers = MarkerPublisher(self, 'sim/truth/markers', self.params.link, 'truth')
+        self._contact_pub = (self.create_publisher(Bool, 'sim/truth/contact', SENSOR)
+                             if config.contact is not None else None)
         self.create_timer(1.0 / self.publish_rate_hz, self._publish)
         self._diagnostics = DiagnosticsPublisher(self, self.get_name(), hardware_id='hil_sim',
                                                  period_s=diagnostics.diagnostics_period_s)
@@ -129,7 +135,9 @@ class SimNode(Node):
             f'{self.params.actuator.mode}, platform {config.platform.kind}; PX4 MAVLink on udp '
             f'127.0.0.1:{emulator.bind_port} (sends to {emulator.send_port}), winch ODrive on '
             f'{self.sim.winch_emulator.url}, gimbal board on {self.sim.gimbal_emulator.url}; '
-            'the vehicle is held at the initial state until armed', ['arming'],
+            + ('the vehicle stands on the platform (contact on)' if config.start_on_platform
+               else 'the vehicle is held at the initial state until armed'
+               + (' (contact on)' if config.contact is not None else '')), ['arming'],
             self._diagnostics)
 
     # --- simulation thread --------------------------------------------------------------------
@@ -168,6 +176,8 @@ class SimNode(Node):
         self._wrench_pub.publish(self._wrench(truth, stamp))
         self._markers.offer(stamp, self.world_frame,
                             lambda markers: flight_state_from_truth(truth, markers.reference))
+        if self._contact_pub is not None and truth.contact is not None:
+            self._contact_pub.publish(Bool(data=truth.contact.phase != ContactPhase.AIRBORNE))
 
     @staticmethod
     def _set_pose(msg: Odometry, position: np.ndarray, rotation: np.ndarray) -> None:
@@ -241,7 +251,15 @@ class SimNode(Node):
             'released': truth.released, 'link_force_n': truth.link_force_n,
             'link_length_m': float(truth.q[0]), 'winch_length_m': truth.plant.link_length_m,
             'thrust_n': truth.thrust_n, 'winch_force_n': truth.winch_force_n,
-            'link_model': self.sim.config.link_model}
+            'link_model': self.sim.config.link_model,
+            **self._contact_values(truth)}
+
+    @staticmethod
+    def _contact_values(truth: HilTruth) -> dict:
+        if truth.contact is None:
+            return {}
+        return {'contact_phase': truth.contact.phase.value,
+                'contact_normal_force_n': truth.contact.normal_force_n}
 
     def _autopilot_status(self) -> tuple[int, str, Mapping[str, Any]]:
         emulator = self.sim.emulator

@@ -62,7 +62,7 @@ from typing import Callable
 import numpy as np
 
 from tethered_uav_ros.core.errors import SingularityError
-from tethered_uav_ros.core.frames import hat, rot_z
+from tethered_uav_ros.core.frames import hat, rot_y, rot_z
 from tethered_uav_ros.core.model import Inputs
 from tethered_uav_ros.core.params import SystemParams
 from tethered_uav_ros.core.specs import check_fields, param, require, vector
@@ -72,6 +72,7 @@ from tethered_uav_ros.protocols import mavlink_px4 as px4
 from tethered_uav_ros.protocols.gimbal_board import GimbalBoardCalibration, GimbalCalibration
 from tethered_uav_ros.protocols.odrive_ascii import WinchGeometry
 from tethered_uav_ros.sim.actuators import RotorActuators, WinchActuator, trusted_inputs
+from tethered_uav_ros.sim.contact import ContactParams, ContactState, resting_pose
 from tethered_uav_ros.sim.device_emulators import GimbalBoardEmulator, ODriveAsciiEmulator
 from tethered_uav_ros.sim.plant import (LINK_MODELS, CartesianPlant, PlantConfig, PlantState,
                                         trusted_plant_state)
@@ -114,6 +115,11 @@ class PlatformSpec:
         heave_*, roll_*, pitch_*: ship oscillations, amplitudes [m, rad], frequencies
             [rad/s] (phases zero).
         forward_speed_m_s, yaw_rate_rad_s: the ship's speed along its heading and turn rate.
+        slope_rad: the static platform's surface tilted by this angle about ``y_C``
+            (``R_C = R_z(yaw) R_y(slope)``: ``x_C`` points downhill), |slope| < 80 deg [rad].
+        heave_phase_rad, roll_phase_rad, pitch_phase_rad: the ship's oscillation phases [rad].
+        mount_yaw_rad: the ship's ``F_C`` turned about the deck normal relative to the hull
+            [rad] (:class:`~tethered_uav_ros.sim.platform_motion.ShipPlatform`).
     """
 
     kind: str = param('static', description='platform motion', unit='choice',
@@ -150,6 +156,18 @@ class PlatformSpec:
                                      unit='m/s', min=-50.0, max=50.0, name='forward_speed')
     yaw_rate_rad_s: float = param(0.0, description='ship turn rate', unit='rad/s', min=-5.0,
                                   max=5.0, name='yaw_rate')
+    slope_rad: float = param(0.0, description='static platform: surface tilted about y_C '
+                             '(x_C points downhill)', unit='rad', min=-1.396, max=1.396,
+                             note='80 deg', name='slope')
+    heave_phase_rad: float = param(0.0, description='ship heave phase', unit='rad', min=-10.0,
+                                   max=10.0, name='heave_phase')
+    roll_phase_rad: float = param(0.0, description='ship roll phase', unit='rad', min=-10.0,
+                                  max=10.0, name='roll_phase')
+    pitch_phase_rad: float = param(0.0, description='ship pitch phase', unit='rad', min=-10.0,
+                                   max=10.0, name='pitch_phase')
+    mount_yaw_rad: float = param(0.0, description='ship: F_C turned about the deck normal '
+                                 'relative to the hull', unit='rad', min=-math.pi, max=math.pi,
+                                 name='mount_yaw')
 
     def __post_init__(self) -> None:
         check_fields(self, 'platform.')
@@ -160,7 +178,7 @@ class PlatformSpec:
         """The :class:`PlatformMotion` of this spec."""
         rotation = rot_z(self.yaw_rad)
         if self.kind == 'static':
-            return StaticPlatform(self.position_w, rotation)
+            return StaticPlatform(self.position_w, rotation @ rot_y(self.slope_rad))
         if self.kind == 'constant_velocity':
             return ConstantVelocityPlatform(self.position_w, self.velocity_w, rotation)
         if self.kind == 'circle':
@@ -174,7 +192,9 @@ class PlatformSpec:
             pitch_amplitude_rad=self.pitch_amplitude_rad,
             pitch_frequency_rad_s=self.pitch_frequency_rad_s,
             forward_speed_m_s=self.forward_speed_m_s, yaw0_rad=self.yaw_rad,
-            yaw_rate_rad_s=self.yaw_rate_rad_s)
+            yaw_rate_rad_s=self.yaw_rate_rad_s, heave_phase_rad=self.heave_phase_rad,
+            roll_phase_rad=self.roll_phase_rad, pitch_phase_rad=self.pitch_phase_rad,
+            mount_yaw_rad=self.mount_yaw_rad)
 
 
 @dataclass(frozen=True)
@@ -328,6 +348,14 @@ class HilConfig:
             every step). Each wake-up of a Python thread costs about as much CPU as a plant
             step; 2 halves that cost for at most ``(steps_per_wake - 1) dt`` of timing jitter.
         seed: seeds the IMU and gimbal noise (independent streams).
+        contact: the landing gear on the platform's surface
+            (:class:`~tethered_uav_ros.sim.contact.ContactParams`); ``None``: no contact (the
+            plant has no ground, the vehicle can only be held or fly).
+        start_on_platform: the vehicle starts standing still on the platform's surface
+            (needs ``contact``) instead of being held in the air at ``q0``: the plant is
+            integrated from the start, the feet at ``initial_link_length_m (cos delta0,
+            -sin delta0)`` in the surface's plane (``F_C``), the body aligned with the surface
+            at ``initial_yaw_rad`` relative to ``x_C``, the link unstretched.
     """
 
     dt_s: float = param(1e-3, description='plant integration step', unit='s', min=1e-4,
@@ -394,13 +422,34 @@ class HilConfig:
                                 min=1, max=50)
     seed: int = param(0, description='seed of the IMU and encoder noise', unit='1', min=0,
                       max=2 ** 31 - 1)
+    contact: ContactParams | None = None
+    start_on_platform: bool = param(False, description='start standing still on the platform '
+                                    'surface instead of held in the air (needs '
+                                    'contact.enabled)', unit='bool', name='initial.on_platform')
 
     def __post_init__(self) -> None:
         check_fields(self)
+        require(not self.start_on_platform or self.contact is not None, 'initial.on_platform',
+                self.start_on_platform, 'needs contact.enabled (the landing gear to stand on)')
         require(math.isfinite(self.max_lag_s) and self.max_lag_s > 0.0, 'max_lag_s',
                 self.max_lag_s, 'must be finite and > 0')
         object.__setattr__(self, 'torque_limit_nm',
                            tuple(float(v) for v in self.torque_limit_nm))
+
+
+@dataclass(frozen=True)
+class ContactSettings:
+    """Whether the simulator has the landing gear's contact (``contact.enabled``).
+
+    The law's parameters are :class:`~tethered_uav_ros.sim.contact.ContactParams`
+    (``contact.*``), declared whether or not it is enabled.
+    """
+
+    enabled: bool = param(False, description='contact of the landing gear with the platform '
+                          'surface (sim/contact.py; off: no ground, as before)', unit='bool')
+
+    def __post_init__(self) -> None:
+        check_fields(self, 'contact.')
 
 
 #: The parameter groups of :class:`HilConfig` as the ``sim`` node declares them:
@@ -408,7 +457,8 @@ class HilConfig:
 HIL_PARAMETER_GROUPS = ((HilConfig, ''), (PlatformSpec, 'platform.'), (ImuSettings, 'imu.'),
                         (WinchSettings, 'winch.'), (GimbalSettings, 'gimbal.'),
                         (EncoderAxisConfig, 'gimbal.elevation.'),
-                        (EncoderAxisConfig, 'gimbal.azimuth.'))
+                        (EncoderAxisConfig, 'gimbal.azimuth.'),
+                        (ContactSettings, 'contact.'), (ContactParams, 'contact.'))
 
 Reader = Callable[[type, str, dict], object]
 """``read(cls, prefix, given)``: one group of parameters as an instance of ``cls``."""
@@ -423,10 +473,13 @@ def hil_config(read: Reader) -> HilConfig:
     """
     axes = {axis: read(EncoderAxisConfig, f'gimbal.{axis}.', {}).calibration()
             for axis in ('elevation', 'azimuth')}
+    contact = read(ContactParams, 'contact.', {})
+    if not read(ContactSettings, 'contact.', {}).enabled:
+        contact = None
     return read(HilConfig, '', {
         'platform': read(PlatformSpec, 'platform.', {}), 'imu': read(ImuSettings, 'imu.', {}),
         'winch': read(WinchSettings, 'winch.', {}),
-        'gimbal': read(GimbalSettings, 'gimbal.', axes)})
+        'gimbal': read(GimbalSettings, 'gimbal.', axes), 'contact': contact})
 
 
 @dataclass(frozen=True, eq=False)
@@ -448,6 +501,8 @@ class HilTruth:
         released: the vehicle was released (armed once).
         armed, main_mode, sub_mode, failsafe: the autopilot emulator's state.
         fault: why the simulation stopped (a singularity or a non-finite state), or None.
+        contact: the true contact of the landing gear
+            (:class:`~tethered_uav_ros.sim.contact.ContactState`), or None without contact.
     """
 
     t_s: float
@@ -466,6 +521,7 @@ class HilTruth:
     sub_mode: int
     failsafe: bool
     fault: str | None
+    contact: ContactState | None = None
 
 
 @dataclass
@@ -543,9 +599,12 @@ class HilSimulator:
         self._t0_s, self._steps, self._t_s = 0.0, 0, 0.0
         self._held_length_m = float(length0)
         self._held_rotation = rot_z(config.initial_yaw_rad)
+        initial = self._held_state(0.0)
+        if config.start_on_platform:
+            initial = self._standing_state(0.0)
         self.plant = CartesianPlant(params, self.platform,
                                     PlantConfig(dt_s=config.dt_s, link_model=config.link_model),
-                                    self._held_state(0.0))
+                                    initial, config.contact)
         self.geometry = config.winch.geometry(actuator.radius_m)
         imu_seed, gimbal_seed = np.random.SeedSequence(config.seed).spawn(2)
         self._imu_rng = np.random.default_rng(imu_seed)
@@ -558,7 +617,8 @@ class HilSimulator:
         self._winch = WinchActuator(config.winch.time_constant_s, actuator)
         self._motor_torque_nm = 0.0
         self._applied = Inputs(0.0, np.zeros(3), 0.0)
-        self.released = False
+        # Standing on the platform the vehicle is never held: the plant runs from the start.
+        self.released = config.start_on_platform
         self.fault: str | None = None
         self.stats = RealtimeStats()
         # While held on a static platform the plant state is constant: no per-step reset.
@@ -689,6 +749,21 @@ class HilSimulator:
             rotation @ (velocity_c + transport), self._held_rotation, np.zeros(3),
             self._held_length_m, 0.0)
 
+    def _standing_state(self, t_s: float) -> PlantState:
+        """The vehicle standing still on the surface (``HilConfig.start_on_platform``)."""
+        config = self.config
+        r = config.initial_link_length_m
+        xy = (r * math.cos(config.initial_azimuth_rad), -r * math.sin(config.initial_azimuth_rad))
+        platform = self.platform.state(t_s)
+        position, velocity, rotation, omega = resting_pose(
+            self.params, config.contact, platform, xy, config.initial_yaw_rad)
+        length = float(np.linalg.norm(position - platform.position_w))
+        if self.params.actuator.mode == 'fixed':
+            length = self.params.actuator.fixed_length_m
+        return PlantState(t_s=float(t_s), position_w=position, velocity_w=velocity,
+                          rotation_wr=rotation, omega_r=omega, link_length_m=length,
+                          link_rate_m_s=0.0)
+
     def _held_platform(self, t_s: float) -> tuple[np.ndarray, ...]:
         """``(p_C, R_C, v_C, omega_C, v_C', omega_C')`` at ``t_s``, from ``platform.state``.
 
@@ -814,6 +889,16 @@ class HilSimulator:
         """The plant inputs of the last step: rotor thrust, body torque FLU, ``taubar_W``."""
         return self._applied
 
+    def contact_truth(self) -> ContactState | None:
+        """The true contact of the landing gear now, or None without a contact model.
+
+        Per foot: penetration, normal and friction force, slip velocity, contact and sliding
+        flags; in total: force (``F_W``), torque (``F_R``), normal force and the phase
+        (airborne, touching, resting, sliding).
+        """
+        with self._lock:
+            return self.plant.contact_state()
+
     def truth(self) -> HilTruth:
         """Ground truth now (see :class:`HilTruth`)."""
         with self._lock:
@@ -828,4 +913,4 @@ class HilSimulator:
                 winch_force_n=applied.winch_force_n, motor_torque_nm=self._motor_torque_nm,
                 released=self.released, armed=emulator.armed, main_mode=emulator.main_mode,
                 sub_mode=emulator.sub_mode, failsafe=emulator.failsafe_active,
-                fault=self.fault)
+                fault=self.fault, contact=self.plant.contact_state())
