@@ -215,10 +215,19 @@ class PoleGains:
     The error ``e = y_d - y`` then obeys ``e^(r) + a_{r-1} e^(r-1) + ... + a_0 e = 0`` with
     ``prod (s - p_i) = s^r + sum a_k s^k``; :meth:`coefficients` returns ``(a_0..a_{r-1})``,
     the chapter's ``k_i`` in reverse order.
+
+    ``integral_poles`` (optional) adds integral action on a channel: one more real pole
+    ``p_I < 0`` per integrated channel. With ``v = y_d^(r) + sum_k c_{k+1} e^(k) + c_0 int e``
+    the error obeys ``e^(r+1) + c_r e^(r) + ... + c_1 e' + c_0 e = 0`` with
+    ``prod (s - p_i) (s - p_I) = s^(r+1) + sum c_k s^k``; :meth:`integral_coefficients`
+    returns ``(c_0, ..., c_r)``. The chain without the integral keeps :meth:`coefficients`
+    (the law a bumpless engage starts from).
     """
 
     poles: Mapping[str, tuple]
+    integral_poles: Mapping[str, float] = field(default_factory=dict)
     _coefficients: dict = field(init=False, repr=False)
+    _integral_coefficients: dict = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         checked, coefficients = {}, {}
@@ -239,15 +248,37 @@ class PoleGains:
                                  'come in conjugate pairs')
             checked[name] = tuple(complex(v) if v.imag else float(v.real) for v in values)
             coefficients[name] = characteristic_coefficients(values)
+        integral_checked, integral = {}, {}
+        for name, pole in dict(self.integral_poles).items():
+            if name not in checked:
+                raise ValueError(f'PoleGains.integral_poles[{name!r}]: the channel has no '
+                                 f'poles (channels {tuple(checked)})')
+            if isinstance(pole, bool) or not isinstance(pole, (int, float)) \
+                    or not math.isfinite(pole) or pole >= 0.0:
+                raise ValueError(f'PoleGains.integral_poles[{name!r}]={pole!r}: must be one '
+                                 'finite real pole < 0')
+            integral_checked[name] = float(pole)
+            integral[name] = characteristic_coefficients(checked[name] + (float(pole),))
         object.__setattr__(self, 'poles', checked)
+        object.__setattr__(self, 'integral_poles', integral_checked)
         object.__setattr__(self, '_coefficients', coefficients)
+        object.__setattr__(self, '_integral_coefficients', integral)
 
     @classmethod
     def uniform(cls, names, fourth_order=(-4.0, -5.0, -6.0, -7.0),
-                second_order=(-4.0, -6.0)) -> 'PoleGains':
-        """The same poles for every relative-degree-4 and every relative-degree-2 output."""
+                second_order=(-4.0, -6.0), integral_pole: float | None = None) -> 'PoleGains':
+        """The same poles for every relative-degree-4 and every relative-degree-2 output.
+
+        ``integral_pole``: the same integral pole on every channel (``None``: no integral).
+        """
+        names = tuple(names)
         return cls({name: fourth_order if RELATIVE_DEGREES[name] == 4 else second_order
-                    for name in names})
+                    for name in names},
+                   {} if integral_pole is None else dict.fromkeys(names, integral_pole))
+
+    def with_integral(self, integral_poles: Mapping[str, float]) -> 'PoleGains':
+        """The same poles with ``integral_poles`` (replacing any given before)."""
+        return PoleGains(self.poles, integral_poles)
 
     def coefficients(self, name: str) -> np.ndarray:
         """``(a_0, ..., a_{r-1})`` of ``name``'s characteristic polynomial."""
@@ -255,6 +286,14 @@ class PoleGains:
             raise KeyError(f'PoleGains has no poles for output {name!r}')
         return self._coefficients[name]
 
+    def integral_coefficients(self, name: str) -> np.ndarray | None:
+        """``(c_0, ..., c_r)`` with the integral pole (class docstring), ``None`` without."""
+        if name not in self._coefficients:
+            raise KeyError(f'PoleGains has no poles for output {name!r}')
+        return self._integral_coefficients.get(name)
+
     def slowest_decay_rate(self, name: str) -> float:
         """``min |Re p|`` [1/s]: the asymptotic decay rate of ``name``'s error."""
-        return float(min(-np.real(p) for p in self.poles[name]))
+        poles = self.poles[name] + ((self.integral_poles[name],)
+                                    if name in self.integral_poles else ())
+        return float(min(-np.real(p) for p in poles))

@@ -30,13 +30,18 @@ from tethered_uav_ros.core.frames import (E3, link_direction, rotation_from_thru
 from tethered_uav_ros.core.model import TetherState
 from tethered_uav_ros.core.params import SystemParams
 from tethered_uav_ros.core.platform import PLATFORM_VECTOR_SIZE, PlatformState
-from tethered_uav_ros.core.symbolic import (MODEL_CONSTANT_SIZE, STATE_SIZE, ModelConstants,
+from tethered_uav_ros.core.symbolic import (EXTERNAL_FORCE_SLICE, MODEL_CONSTANT_SIZE,
+                                            STATE_SIZE, THRUST_SCALE_INDEX, ModelConstants,
                                             pack_platform_vector)
 
 if TYPE_CHECKING:
     from tethered_uav_ros.core.flatness import FlatOutputs
 
 _Q_INDEX = {'link_length': 0, 'elevation': 1, 'azimuth': 2}
+#: Bounds of a fed-forward thrust scale (produced / modelled thrust).
+MIN_THRUST_SCALE, MAX_THRUST_SCALE = 0.5, 2.0
+#: Largest thrust lag [s] the command may lead (:attr:`DflController.thrust_lag_s`).
+MAX_THRUST_LAG_S = 0.2
 _UNBOUNDED = (-math.inf, math.inf)
 _JET_FIELDS = {'link_force': 'force', 'thrust_angle': 'thrust_angle', 'yaw': 'yaw'}
 
@@ -60,6 +65,11 @@ class DflLimits:
         max_condition_number: guard on ``cond(E)`` (nominally 1e3..1e4 in SI units).
         hold_attitude_gain_1_s: levelling rate per rad of attitude error in the hold [1/s].
         hold_rate_gain_1_s: rate-tracking gain of the hold's torque [1/s].
+        max_integral_q: bound of the integral of the ``l``, ``phi``, ``delta`` errors
+            [m s, rad s] (integral action, :class:`~tethered_uav_ros.control.base.PoleGains`).
+        max_integral_force_n_s: bound of the integral of the ``f_L`` error [N s].
+        max_integral_angle_rad_s: bound of the integral of the ``theta_A`` and yaw errors
+            [rad s].
     """
 
     thrust_min_n: float = 0.0
@@ -77,6 +87,9 @@ class DflLimits:
     max_condition_number: float = 1.0e7
     hold_attitude_gain_1_s: float = 2.0
     hold_rate_gain_1_s: float = 20.0
+    max_integral_q: float = 1.0
+    max_integral_force_n_s: float = 10.0
+    max_integral_angle_rad_s: float = 1.0
 
     def __post_init__(self) -> None:
         for item in fields(self):
@@ -102,6 +115,14 @@ class DflLimits:
                   'winch_force_max_n': params.actuator.max_force_n}
         values.update(overrides)
         return cls(**values)
+
+    def integral_bound(self, output_name: str) -> float:
+        """The bound of the integral of ``output_name``'s error (its unit times s)."""
+        if output_name == 'link_force':
+            return self.max_integral_force_n_s
+        if output_name in ('thrust_angle', 'yaw'):
+            return self.max_integral_angle_rad_s
+        return self.max_integral_q
 
     def guard(self, margin_name: str) -> float:
         """The threshold of an :data:`~.extended_model.MARGIN_NAMES` entry."""
@@ -247,10 +268,12 @@ def dfl_law(output: str, rotation_model: str) -> DflLaw:
     margin_names = MARGIN_NAMES[output]
     inputs = VectorLayout((
         ('state', STATE_SIZE + nc), ('platform', PLATFORM_VECTOR_SIZE),
-        ('model', MODEL_CONSTANT_SIZE), ('rate_loop_bandwidth', 3),
+        ('model', MODEL_CONSTANT_SIZE), ('rate_loop_bandwidth', 3), ('rate_loop_inverse', 1),
         ('reference', sum(r + 1 for r in degrees)), ('gains', sum(degrees)),
+        ('base_gains', sum(degrees)), ('integral_gains', n), ('integral_limit', n),
         ('virtual_input_offset', n), ('limits', len(_LIMIT_NAMES)),
-        ('guards', len(margin_names)), ('dt', 1), ('previous_ubar', n), ('has_previous', 1)))
+        ('guards', len(margin_names)), ('integral', n), ('integral_reset', 1),
+        ('dt', 1), ('previous_ubar', n), ('has_previous', 1)))
     x = ca.SX.sym('x', inputs.size)
     part = inputs.split(x)
     s, theta, k_w = part['state'], part['model'], part['rate_loop_bandwidth']
@@ -267,14 +290,27 @@ def dfl_law(output: str, rotation_model: str) -> DflLaw:
     condition = ca.if_else(smallest > 0.0, largest / smallest, np.inf)
     margin = ca.fmin(margin, limits['max_condition_number'] / condition)
 
-    v, reference, gains = [], part['reference'], part['gains']
+    v, reference, gains, base_gains = [], part['reference'], part['gains'], part['base_gains']
+    integral_gains, integral_limit = part['integral_gains'], part['integral_limit']
+    integral_used, output_errors = [], []
     ref_at = gain_at = 0
     for i, (name, degree) in enumerate(zip(names, degrees)):
         jet = reference[ref_at:ref_at + degree + 1]
         error = jet[0:degree] - packed[layout.xi[i]]
         if name == 'yaw':
             error = ca.vertcat(_wrap_angle(error[0]), error[1:])
-        v.append(jet[degree] + ca.dot(gains[gain_at:gain_at + degree], error))
+        feedback = ca.dot(gains[gain_at:gain_at + degree], error)
+        # Bumpless engage: the integrator starts where the first v equals that of the law
+        # without integral action (the base gains); clamped like the integrator itself.
+        c0 = integral_gains[i]
+        start = ca.if_else(c0 > 0.0, (ca.dot(base_gains[gain_at:gain_at + degree], error)
+                                      - feedback) / c0, 0.0)
+        used = ca.if_else(part['integral_reset'] > 0.5, start, part['integral'][i])
+        used = ca.fmin(ca.fmax(used, -integral_limit[i]), integral_limit[i])
+        integral_used.append(used)
+        # The error at mid-period (trapezoidal integration over the period).
+        output_errors.append(error[0] + 0.5 * part['dt'] * error[1])
+        v.append(jet[degree] + feedback + c0 * used)
         ref_at, gain_at = ref_at + degree + 1, gain_at + degree
     ubar = ca.solve(e_matrix, ca.vertcat(*v) + part['virtual_input_offset'] - b)
     applied = ca.if_else(part['has_previous'] > 0.5, 1.5 * ubar - 0.5 * part['previous_ubar'],
@@ -288,8 +324,12 @@ def dfl_law(output: str, rotation_model: str) -> DflLaw:
         torque = ca.fmin(ca.fmax(w, -limits['torque_max_nm']), limits['torque_max_nm'])
         torque_clamped = ca.logic_or(ca.logic_or(torque[0] != w[0], torque[1] != w[1]),
                                      torque[2] != w[2])
+        # The rate the angular acceleration reaches: by the period's end, or, through a
+        # first-order rate loop of bandwidth K_w, omega + K_w^-1 omega'* (its inverse).
+        horizon = ca.if_else(part['rate_loop_inverse'] > 0.5, 1.0 / k_w, dt * ca.DM.ones(3))
         rates, rate_clamped = _clamp_norm(
-            omega + ca.solve(inertia, torque - gyroscopic) * dt, limits['body_rate_max_rad_s'])
+            omega + ca.solve(inertia, torque - gyroscopic) * horizon,
+            limits['body_rate_max_rad_s'])
         rotation_saturated = ca.logic_or(torque_clamped, rate_clamped)
     else:
         rates, rotation_saturated = _clamp_norm(w, limits['body_rate_max_rad_s'])
@@ -305,13 +345,20 @@ def dfl_law(output: str, rotation_model: str) -> DflLaw:
             _clamped_polynomial(comp[2], comp[3], applied[4], dt, -bound, bound)
         winch = [winch_rate, winch_accel, winch_saturated]
         compensator += [winch_end, winch_end_rate]
+    # Anti-windup: the integrators stop while any bound (thrust, winch force, torque or rate)
+    # acts, and stay within their limits.
+    any_saturated = ca.logic_or(ca.logic_or(thrust_saturated, rotation_saturated), winch[2])
+    integral_end = [ca.if_else(any_saturated, used, ca.fmin(ca.fmax(
+        used + error * dt, -limit), limit)) for used, error, limit in
+        zip(integral_used, output_errors, ca.vertsplit(integral_limit))]
     results = ca.vertcat(ubar, thrust_rate, thrust_accel, thrust_saturated, rates, torque,
-                         rotation_saturated, *winch, *compensator)
+                         rotation_saturated, *winch, *compensator, *integral_end)
     outputs = VectorLayout((
         ('model_finite', 1), ('finite', 1), ('margin', 1), ('condition_number', 1),
         ('packed', layout.size), ('ubar', n), ('thrust_rate', 1), ('thrust_accel', 1),
         ('thrust_saturated', 1), ('body_rates', 3), ('torque', 3), ('rotation_saturated', 1),
-        ('winch_rate', 1), ('winch_accel', 1), ('winch_saturated', 1), ('compensator', nc)))
+        ('winch_rate', 1), ('winch_accel', 1), ('winch_saturated', 1), ('compensator', nc),
+        ('integral', n)))
     y = ca.vertcat(_all_finite(packed), _all_finite(ca.vertcat(packed, margin, results)),
                    margin, condition, packed, results)
     function = ca.Function(f'dfl_law_{output}_{rotation_model}', [x],
@@ -414,9 +461,17 @@ class DflController:
         self._x_rotation = state[6:15].reshape(3, 3, order='F')
         self._x['model'][:] = self.model.model_constants
         self._x['rate_loop_bandwidth'][:] = self.model.bandwidth_vector
+        if rotation_model == 'torque' and rate_loop_bandwidth_rad_s is not None:
+            # Rates through a first-order rate loop: the inverse of that loop (dfl_law).
+            self._x['rate_loop_bandwidth'][:] = ExtendedModel(
+                params, output, 'rate', rate_loop_bandwidth_rad_s).bandwidth_vector
+            self._x['rate_loop_inverse'][:] = 1.0
+        self._integral = [0.0] * len(self.output_names)
+        self._integral_reset = 1.0
         self.gains = gains if gains is not None else PoleGains.uniform(self.output_names)
         self.limits = limits if limits is not None else DflLimits.from_params(params)
         self.virtual_input_offset = np.zeros(len(self.output_names))
+        self._thrust_lag_s = 0.0
         self._reference_plan, start = [], 0
         for name, degree in zip(self.output_names, self._degrees):
             self._reference_plan.append((name, degree, slice(start, start + degree + 1)))
@@ -429,8 +484,9 @@ class DflController:
         self._q_view = self._x['reference'][:5 * len(q_names)].reshape(len(q_names), 5)
         self._jet_plan = [(name, degree, piece) for name, degree, piece in self._reference_plan
                           if name not in _Q_INDEX]
-        # dt, the previous ubar and its flag are consecutive inputs: one copy per step.
-        self._x_tail = self._kernel.input[law.inputs.slices()['dt'].start:]
+        # The integrator, its reset flag, dt, the previous ubar and its flag are consecutive
+        # inputs: one copy per step.
+        self._x_tail = self._kernel.input[law.inputs.slices()['integral'].start:]
         self._previous_ubar = [0.0] * len(self.output_names)
         self._has_previous = 0.0
         self._trajectory_plans: dict = {}
@@ -464,8 +520,12 @@ class DflController:
         missing = [name for name in self.output_names if name not in gains.poles]
         if missing:
             raise ValueError(f'gains={gains.poles!r}: no poles for outputs {missing}')
-        self._x['gains'][:] = np.concatenate([gains.coefficients(name)
-                                              for name in self.output_names])
+        base = [gains.coefficients(name) for name in self.output_names]
+        integral = [gains.integral_coefficients(name) for name in self.output_names]
+        self._x['base_gains'][:] = np.concatenate(base)
+        self._x['gains'][:] = np.concatenate([a if c is None else c[1:]
+                                              for a, c in zip(base, integral)])
+        self._x['integral_gains'][:] = [0.0 if c is None else c[0] for c in integral]
         self._gains = gains
 
     @property
@@ -479,6 +539,8 @@ class DflController:
             raise ValueError(f'limits={limits!r}: must be a DflLimits')
         self._x['limits'][:] = [getattr(limits, name) for name in _LIMIT_NAMES]
         self._x['guards'][:] = [limits.guard(name) for name in self.model.margin_names]
+        self._x['integral_limit'][:] = [limits.integral_bound(name)
+                                        for name in self.output_names]
         self._thrust_bounds = (limits.thrust_min_n, limits.thrust_max_n)
         self._winch_bounds = (-limits.winch_force_max_n, limits.winch_force_max_n)
         self._limits = limits
@@ -496,6 +558,60 @@ class DflController:
                              f'{len(self.output_names)} finite values (one per output '
                              f'{self.output_names})')
         self._x['virtual_input_offset'][:] = values
+
+    @property
+    def integral(self) -> np.ndarray:
+        """The integrals of the output errors, one per output (zero without integral action).
+
+        Bumpless engage: the first step after :meth:`engage` sets them so that its ``v``
+        equals that of the law without integral action (``PoleGains.coefficients``).
+        """
+        return np.array(self._integral)
+
+    def set_disturbance_estimate(self, external_force_w_n=(0.0, 0.0, 0.0),
+                                 thrust_scale: float = 1.0) -> None:
+        """Feed forward an estimated disturbance from the next step on (robust DFL).
+
+        ``external_force_w_n``: the force on the vehicle [N] in ``F_W`` besides thrust,
+        gravity and the link; ``thrust_scale``: produced / modelled thrust. Both enter the
+        model of the generated law (:data:`~tethered_uav_ros.core.symbolic.
+        MODEL_CONSTANT_LAYOUT`), so ``b``, ``E`` and the output derivatives are those of
+        the disturbed model: a constant disturbance estimated exactly is cancelled exactly.
+        """
+        force = np.asarray(external_force_w_n, dtype=float).reshape(-1)
+        scale = float(thrust_scale)
+        if force.shape != (3,) or not np.all(np.isfinite(force)):
+            raise ValueError(f'external_force_w_n={external_force_w_n!r}: must be 3 finite '
+                             'values [N] (F_W)')
+        if not (math.isfinite(scale) and MIN_THRUST_SCALE <= scale <= MAX_THRUST_SCALE):
+            raise ValueError(f'thrust_scale={thrust_scale!r}: must be in '
+                             f'[{MIN_THRUST_SCALE}, {MAX_THRUST_SCALE}]')
+        model = self._x['model']
+        model[EXTERNAL_FORCE_SLICE] = force
+        model[THRUST_SCALE_INDEX] = scale
+
+    @property
+    def disturbance_estimate(self) -> tuple[np.ndarray, float]:
+        """``(external_force_w_n, thrust_scale)`` fed forward now."""
+        model = self._x['model']
+        return model[EXTERNAL_FORCE_SLICE].copy(), float(model[THRUST_SCALE_INDEX])
+
+    @property
+    def thrust_lag_s(self) -> float:
+        """Time constant [s] of the rotors' first-order thrust lag the command leads.
+
+        With ``T > 0`` the commanded thrust is ``f_R + T f_R'`` (rate ``f_R' + T f_R''``):
+        through ``T f' + f = f_cmd`` the rotors then produce the compensator's ``f_R``
+        exactly (the compensator's polynomial is the lag's output). 0: no lead.
+        """
+        return self._thrust_lag_s
+
+    @thrust_lag_s.setter
+    def thrust_lag_s(self, value: float) -> None:
+        value = float(value)
+        if not (math.isfinite(value) and 0.0 <= value <= MAX_THRUST_LAG_S):
+            raise ValueError(f'thrust_lag_s={value!r}: must be in [0, {MAX_THRUST_LAG_S}] s')
+        self._thrust_lag_s = value
 
     @property
     def compensator(self) -> np.ndarray:
@@ -518,9 +634,11 @@ class DflController:
         mass, gravity = self.params.vehicle.mass_kg, self.params.gravity_m_s2
         if thrust_n is None:
             d_w = platform.rotation_wc @ link_direction(state.q[1], state.q[2])
+            external, scale = self.disturbance_estimate
             with np.errstate(over='ignore', invalid='ignore'):
-                force = mass * (gravity * E3 + platform.acceleration_w) + f_l * d_w
-                thrust = float(state.rotation_wr[:, 2] @ force)
+                force = (mass * (gravity * E3 + platform.acceleration_w) + f_l * d_w
+                         - external)
+                thrust = float(state.rotation_wr[:, 2] @ force) / scale
             if not math.isfinite(thrust):
                 # An overflowing platform state: the hover thrust is the defined fallback.
                 thrust = mass * gravity
@@ -536,6 +654,8 @@ class DflController:
         self._engaged = True
         self._hold = False
         self._has_previous = 0.0
+        self._integral = [0.0] * len(self.output_names)
+        self._integral_reset = 1.0
 
     def update(self, t: float, state: TetherState, platform: PlatformState,
                reference: FlatOutputs, dt: float) -> Command:
@@ -603,7 +723,8 @@ class DflController:
             # PlatformState is immutable: its vector is packed once per new state.
             pack_platform_vector(platform, x['platform'])
             self._platform = platform
-        self._x_tail[:] = (dt, *self._previous_ubar, self._has_previous)
+        self._x_tail[:] = (*self._integral, self._integral_reset, dt, *self._previous_ubar,
+                           self._has_previous)
         values = self._kernel().tolist()
         index = self._index
         margin = values[index['margin']]
@@ -626,13 +747,19 @@ class DflController:
                      self._winch_bounds)
         else:
             winch = (None, None, None, _UNBOUNDED)
+        thrust, thrust_rate = comp[0], values[index['thrust_rate']]
+        thrust_accel, lag = values[index['thrust_accel']], self._thrust_lag_s
+        if lag:
+            thrust, thrust_rate = thrust + lag * thrust_rate, thrust_rate + lag * thrust_accel
         command = Command._from_checked(
-            comp[0], values[index['thrust_rate']], np.array(values[rates:rates + 3]),
+            thrust, thrust_rate, np.array(values[rates:rates + 3]),
             np.array(values[torque:torque + 3]), winch[0], winch[1],
-            'saturated' if saturated else 'tracking', margin, values[index['thrust_accel']],
+            'saturated' if saturated else 'tracking', margin, thrust_accel,
             winch[2], self._thrust_bounds, winch[3])
-        compensator = self._out['compensator']
+        compensator, integral = self._out['compensator'], self._out['integral']
         self._compensator = values[compensator.start:compensator.stop]
+        self._integral = values[integral.start:integral.stop]
+        self._integral_reset = 0.0
         return command
 
     def _clamp_rates(self, rates: np.ndarray) -> tuple[np.ndarray, bool]:

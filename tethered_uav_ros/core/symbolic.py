@@ -4,15 +4,21 @@ The controllers build their extended models and Lie derivatives from the express
 (THEORY_NOTES section 4); :class:`SymbolicModel` also compiles them into ``casadi.Function``
 objects for numeric evaluation.
 
-The model's constants (mass, gravity, winch inertia, passive force, inertia matrix) enter
-either as numbers (a :class:`~tethered_uav_ros.core.params.SystemParams`) or as symbols
+The model's constants (mass, gravity, winch inertia, passive force, inertia matrix, and the
+disturbance terms: an external force on the vehicle and a thrust scale) enter either as
+numbers (a :class:`~tethered_uav_ros.core.params.SystemParams`) or as symbols
 (:meth:`ModelConstants.symbolic`): generated C code keeps them as inputs
 (:data:`MODEL_CONSTANT_LAYOUT`, filled by :func:`model_constant_vector`), so one compiled
 library serves every vehicle and a changed parameter never needs a new one.
 
 Solving (4.10) in closed form: the columns of ``J_q`` are ``d``, ``l cos(delta) u_phi`` and
 ``l u_delta`` with ``(d, u_phi, u_delta)`` orthonormal, so projecting the first three rows on
-that basis and adding the fourth gives (with ``a = -m abar_x - m g R_C^T e3 + f_R R_C^T R_R e3``)::
+that basis and adding the fourth gives, with::
+
+    a       = -m abar_x - m g R_C^T e3 + k_T f_R R_C^T R_R e3 + R_C^T F_ext
+
+(``k_T`` the thrust scale and ``F_ext`` an external force on the vehicle in ``F_W``, 1 and 0
+in (4.10); the disturbance terms of the robust DFL, ``docs/robust_control.md``)::
 
     l''     = (d.a + taubar_W) / (m + Jbar_W)
     f_L     = d.a - m l''
@@ -36,9 +42,12 @@ from tethered_uav_ros.core.platform import PLATFORM_VECTOR_LAYOUT, PLATFORM_VECT
 STATE_SIZE = 18   # q(3), q'(3), vec(R_R) column-major (9), omega_R (3)
 INPUT_SIZE = 5    # f_R, tau_R (3), taubar_W
 #: The model constants as a vector: ``m`` [kg], ``g`` [m/s^2], ``Jbar_W`` [kg], the passive
-#: force ``taubar_W'`` [N] and ``J_R`` [kg m^2] column-major (FLU).
+#: force ``taubar_W'`` [N], ``J_R`` [kg m^2] column-major (FLU), then the disturbance terms:
+#: the external force on the vehicle ``F_ext`` [N] in ``F_W`` and the thrust scale ``k_T``
+#: (produced thrust / modelled thrust) [-]; nominally zero and one.
 MODEL_CONSTANT_LAYOUT = (('mass_kg', 1), ('gravity_m_s2', 1), ('jbar_kg', 1),
-                         ('passive_force_n', 1), ('inertia_kg_m2', 9))
+                         ('passive_force_n', 1), ('inertia_kg_m2', 9),
+                         ('external_force_w_n', 3), ('thrust_scale', 1))
 MODEL_CONSTANT_SIZE = sum(size for _, size in MODEL_CONSTANT_LAYOUT)
 
 
@@ -47,7 +56,8 @@ class ModelConstants:
     """The constants of (4.10)-(4.15) the expressions use: numbers or CasADi symbols.
 
     ``mode`` is the link actuator (``active``, ``passive``, ``fixed``): it selects the
-    structure of the equations, so it is never a symbol.
+    structure of the equations, so it is never a symbol. ``external_force_w`` (a 3-vector
+    [N], ``F_W``) and ``thrust_scale`` are the disturbance terms of the module docstring.
     """
 
     mass_kg: object
@@ -56,6 +66,8 @@ class ModelConstants:
     passive_force_n: object
     inertia: object
     mode: str
+    external_force_w: object = None
+    thrust_scale: object = 1.0
 
     @classmethod
     def of(cls, params: SystemParams) -> 'ModelConstants':
@@ -68,7 +80,7 @@ class ModelConstants:
     def from_vector(cls, vector, mode: str) -> 'ModelConstants':
         """The constants in a CasADi vector laid out as :data:`MODEL_CONSTANT_LAYOUT`."""
         return cls(vector[0], vector[1], vector[2], vector[3],
-                   ca.reshape(vector[4:MODEL_CONSTANT_SIZE], 3, 3), mode)
+                   ca.reshape(vector[4:13], 3, 3), mode, vector[13:16], vector[16])
 
     @classmethod
     def symbolic(cls, mode: str) -> tuple['ModelConstants', ca.SX]:
@@ -77,11 +89,22 @@ class ModelConstants:
         return cls.from_vector(theta, mode), theta
 
 
-def model_constant_vector(params: SystemParams) -> np.ndarray:
-    """The values of :meth:`ModelConstants.symbolic`'s vector for ``params``."""
+def model_constant_vector(params: SystemParams, external_force_w_n=(0.0, 0.0, 0.0),
+                          thrust_scale: float = 1.0) -> np.ndarray:
+    """The values of :meth:`ModelConstants.symbolic`'s vector for ``params``.
+
+    The disturbance terms default to none (``F_ext = 0``, ``k_T = 1``).
+    """
     return np.concatenate(([params.vehicle.mass_kg, params.gravity_m_s2,
                             params.actuator.jbar_kg, params.actuator.passive_force_n],
-                           params.vehicle.inertia.reshape(-1, order='F')))
+                           params.vehicle.inertia.reshape(-1, order='F'),
+                           np.asarray(external_force_w_n, dtype=float).reshape(3),
+                           [float(thrust_scale)]))
+
+
+#: Slices of the disturbance terms in :data:`MODEL_CONSTANT_LAYOUT`.
+EXTERNAL_FORCE_SLICE = slice(13, 16)
+THRUST_SCALE_INDEX = 16
 
 
 def _constants(params) -> ModelConstants:
@@ -173,7 +196,9 @@ def link_dynamics(q, q_dot, rotation_wr, thrust, winch_force, platform,
     e3 = ca.DM([0, 0, 1])
     a = (-m * acceleration_bias(q, q_dot, platform)
          - m * constants.gravity_m_s2 * p['rotation_wc'].T @ e3
-         + thrust * p['rotation_wc'].T @ rotation_wr @ e3)
+         + constants.thrust_scale * thrust * p['rotation_wc'].T @ rotation_wr @ e3)
+    if constants.external_force_w is not None:
+        a = a + p['rotation_wc'].T @ constants.external_force_w
     d, u_phi, u_delta = link_basis(q)
     d_a = ca.dot(d, a)
     phi_ddot = ca.dot(u_phi, a) / (m * q[0] * ca.cos(q[2]))

@@ -25,6 +25,10 @@ dynamics (``r.d_W = rho``) gives one scalar equation in ``f_L``::
 link is bilateral (an ideal bar): it is the reference the model (4.10) is checked against;
 unilateral behaviour (a cable going slack, a strut that cannot pull) is the compliant model's.
 
+An optional external force on the vehicle (wind, gusts; :meth:`CartesianPlant.
+set_external_force`) joins ``a_free`` (``a_free += F_ext / m``), so it enters the link force
+like the thrust does.
+
 Compliant link: stretch ``s = rho - l``, ``s' = d_W.u - l'``, ``f = k s + c s'``; a cable
 pulls only while stretched (``f_L = max(0, f)`` if ``s > 0``, else exactly 0), a strut pushes
 only while compressed (``f_L = min(0, f)`` if ``s < 0``, else exactly 0), a bar does both.
@@ -188,6 +192,9 @@ class CartesianPlant:
         self._platform_cache: dict = {}
         self._stage_cache: dict = {}
         self._last_inputs: InputSource | None = None
+        #: An external force on the vehicle [N] in ``F_W`` (wind, gusts), held until changed;
+        #: ``None``: none (:meth:`set_external_force`).
+        self._external: tuple | None = None
         self.reset(initial)
 
     # --- state -------------------------------------------------------------------------
@@ -292,6 +299,9 @@ class CartesianPlant:
         # a_free: the vehicle's acceleration without the link, thrust along +z_R (FLU).
         fm = thrust / m
         afx, afy, afz = fm * r02, fm * r12, fm * r22 - self._gravity
+        if self._external is not None:
+            ex, ey, ez = self._external
+            afx, afy, afz = afx + ex / m, afy + ey / m, afz + ez / m
         mode = self._mode
         if mode == 'passive':
             winch = self._passive_force
@@ -425,6 +435,17 @@ class CartesianPlant:
             q[0], q_dot[0] = state.link_length_m, state.link_rate_m_s
         return TetherState(q=q, q_dot=q_dot, rotation_wr=state.rotation_wr,
                            omega_r=state.omega_r)
+
+    def set_external_force(self, force_w) -> None:
+        """Apply ``force_w`` [N] in ``F_W`` at the centre of mass from now on (``None``: off)."""
+        if force_w is None:
+            self._external = None
+            return
+        values = tuple(float(v) for v in force_w)
+        if len(values) != 3 or not all(math.isfinite(v) for v in values):
+            raise ValueError(f'CartesianPlant.set_external_force: force_w={force_w!r} must be '
+                             '3 finite values [N]')
+        self._external = values
 
     def constraint_error_m(self) -> float:
         """``|p_R - p_C| - l`` [m]: the rigid link's drift, the compliant link's stretch."""

@@ -317,7 +317,8 @@ def run_closed_loop(params: SystemParams, controller, reference, platform_motion
                     progress: Callable[[float, float], None] | None = None, *,
                     estimator=None, link_force_estimate: float | None = None,
                     initial_thrust_n: float | None = None,
-                    sensor_models: Sequence | None = None) -> ClosedLoopLog:
+                    sensor_models: Sequence | None = None,
+                    plant_disturbance=None) -> ClosedLoopLog:
     """Fly ``controller`` on the Cartesian plant of ``params`` (module docstring).
 
     Args:
@@ -342,6 +343,9 @@ def run_closed_loop(params: SystemParams, controller, reference, platform_motion
             :mod:`tethered_uav_ros.sim.sensors`, e.g. a noise-free ``ImuModel``); ``None``:
             the default ``ImuModel``, ``WinchEncoderModel`` and ``GimbalEncoderModel``.
         link_force_estimate, initial_thrust_n: passed to ``controller.engage``.
+        plant_disturbance: ``None`` or a :class:`~tethered_uav_ros.sim.disturbances.
+            PlantDisturbance` (wind, gusts, thrust-model error) acting on the plant only; the
+            estimator gets the unscaled inputs.
 
     A :class:`SingularityError` or ``FloatingPointError`` of the plant ends the run early
     (``completed = False``, ``failure`` names it); the log holds what was flown.
@@ -393,14 +397,17 @@ def run_closed_loop(params: SystemParams, controller, reference, platform_motion
         try:
             for j in range(substeps):
                 t_step = t + j * plant.config.dt_s
-                source = actuation.inputs(command, t, t_step, plant)
+                source = plant_source = actuation.inputs(command, t, t_step, plant)
+                if plant_disturbance is not None:
+                    plant.set_external_force(plant_disturbance.force_w(t_step))
+                    plant_source = plant_disturbance.scaled(source)
                 if j == 0:
-                    applied = source(t) if callable(source) else source
+                    applied = plant_source(t) if callable(plant_source) else plant_source
                     link_force = plant.link_force(applied)
-                plant.step(source)
+                plant.step(plant_source)
                 if suite is not None:
                     _feed_estimator(estimator, suite, plant, source, platform_motion,
-                                    command, t)
+                                    command, t, plant_source)
         except (SingularityError, FloatingPointError) as error:
             failure = f'{type(error).__name__} at t={t:.4f} s: {error}'
         if failure:
@@ -413,7 +420,8 @@ def run_closed_loop(params: SystemParams, controller, reference, platform_motion
 
 
 def _feed_estimator(estimator, suite: SensorSuite, plant: CartesianPlant, source,
-                    platform_motion: PlatformMotion, command: Command, t_period: float) -> None:
+                    platform_motion: PlatformMotion, command: Command, t_period: float,
+                    plant_source) -> None:
     t_s = plant.t_s
     applied = source(t_s) if callable(source) else source
     # f_R' of the command's polynomial (exact for ideal actuators, the commanded rate
@@ -421,7 +429,7 @@ def _feed_estimator(estimator, suite: SensorSuite, plant: CartesianPlant, source
     thrust_rate = command.thrust_rate_n_s + command.thrust_accel_n_s2 * (t_s - t_period)
     estimator.set_platform(platform_motion.state(t_s), t_s)
     estimator.set_inputs(t_s, applied.thrust_n, thrust_rate, applied.winch_force_n)
-    for measurement in suite.poll(t_s, plant, source):
+    for measurement in suite.poll(t_s, plant, plant_source):
         if isinstance(measurement, ImuMeasurement):
             estimator.update_imu(measurement)
         elif isinstance(measurement, GimbalMeasurement):

@@ -1,0 +1,148 @@
+"""Tests of the robust DFL's parts: integral action, disturbance feed-forward, plant disturbances.
+
+Closed loops fly the Cartesian plant (RK4, 1 kHz, ``tools/closed_loop.py``, ideal actuators)
+on a platform moving at constant velocity, from the flatness map's state with offsets of
+0.03 m / rad. Tolerances: the ideal DFL's floor is about 1e-8 (``test_dfl.py``); the
+integral action is started so that it does not excite its own pole (``PoleGains``), so the
+ideal transient is that of the law without it and "below 1e-6 after 4 s" keeps two decades
+of margin while the error at 2 s is still above 1e-5 (the check can fail).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tethered_uav_ros.control.base import PoleGains
+from tethered_uav_ros.control.dfl import DflController
+from tethered_uav_ros.core.flatness import FlatnessMap, flat_outputs_from_trajectory
+from tethered_uav_ros.core.model import TetherState
+from tethered_uav_ros.core.params import ActuatorParams, LinkParams, SystemParams, VehicleParams
+from tethered_uav_ros.core.trajectories import Sinusoid
+from tethered_uav_ros.sim.disturbances import GustModel, PlantDisturbance
+from tethered_uav_ros.sim.platform_motion import ConstantVelocityPlatform
+from tethered_uav_ros.tools.closed_loop import ClosedLoopConfig, run_closed_loop
+
+PLATFORM = ConstantVelocityPlatform([0.0, 0.0, 0.0], [0.5, 0.2, 0.0])
+NAMES = {'a': ('link_length', 'elevation', 'azimuth', 'link_force', 'yaw'),
+         'b': ('link_length', 'elevation', 'azimuth', 'thrust_angle', 'yaw'),
+         'c': ('link_length', 'elevation', 'azimuth', 'yaw'),
+         'fixed': ('link_length', 'elevation', 'azimuth', 'link_force', 'yaw')}
+OFFSET = {'link_length': 2.0, 'elevation': 0.7, 'azimuth': 0.1, 'link_force': 3.0,
+          'thrust_angle': 0.25, 'yaw': 0.1}
+AMPLITUDE = {'link_length': 0.2, 'elevation': 0.15, 'azimuth': 0.1, 'link_force': 1.0,
+             'thrust_angle': 0.1, 'yaw': 0.2}
+FREQUENCY_HZ = {'link_length': 0.1, 'elevation': 0.12, 'azimuth': 0.08, 'link_force': 0.15,
+                'thrust_angle': 0.1, 'yaw': 0.07}
+MODE = {'a': 'active', 'b': 'active', 'c': 'passive', 'fixed': 'fixed'}
+
+
+def make_params(output: str = 'a', mass_scale: float = 1.0) -> SystemParams:
+    vehicle = VehicleParams(mass_kg=1.5 * mass_scale,
+                            inertia_kg_m2=((0.02, 0, 0), (0, 0.02, 0), (0, 0, 0.035)),
+                            thrust_min_n=0.5, thrust_max_n=35.0)
+    return SystemParams(vehicle=vehicle, link=LinkParams('bar', force_min_n=-30.0),
+                        actuator=ActuatorParams(mode=MODE[output], fixed_length_m=2.0,
+                                                passive_torque_nm=-0.06))
+
+
+def make_reference(output: str) -> Sinusoid:
+    names = NAMES[output]
+    amplitude = [0.0 if (output == 'fixed' and n == 'link_length') else AMPLITUDE[n]
+                 for n in names]
+    return Sinusoid(names=names, offset=[OFFSET[n] for n in names], amplitude=amplitude,
+                    frequency_hz=[FREQUENCY_HZ[n] for n in names],
+                    phase_rad=np.zeros(len(names)))
+
+
+def fly(controller, output: str = 'a', plant_params: SystemParams | None = None,
+        disturbance: PlantDisturbance | None = None, duration_s: float = 4.5):
+    """Fly ``controller`` (the nominal model's) on the plant of ``plant_params``."""
+    params = make_params(output)
+    reference = make_reference(output)
+    nominal = FlatnessMap(params, output).evaluate(flat_outputs_from_trajectory(reference, 0.0),
+                                                   PLATFORM.state(0.0))
+    offset = np.array([0.0 if output == 'fixed' else 0.03, 0.03, -0.03])
+    state = TetherState(q=nominal.state.q + offset, q_dot=nominal.state.q_dot,
+                        rotation_wr=nominal.state.rotation_wr, omega_r=nominal.state.omega_r)
+    config = ClosedLoopConfig(control_period_s=1e-3, plant_dt_s=1e-3, duration_s=duration_s,
+                              settle_time_s=duration_s - 0.5)
+    return run_closed_loop(plant_params or params, controller, reference, PLATFORM, state,
+                           config, link_force_estimate=nominal.link_force,
+                           initial_thrust_n=nominal.inputs.thrust_n,
+                           plant_disturbance=disturbance)
+
+
+def late_error(log, since_s: float) -> dict:
+    late = log.t >= since_s
+    return {name: float(np.max(np.abs(log.error_of(name)[late]))) for name in log.output_names}
+
+
+def test_integral_coefficients_are_those_of_the_augmented_polynomial():
+    gains = PoleGains({'link_force': (-4.0, -6.0)}, {'link_force': -2.0})
+    # (s + 4)(s + 6)(s + 2) = s^3 + 12 s^2 + 44 s + 48.
+    np.testing.assert_allclose(gains.integral_coefficients('link_force'), [48.0, 44.0, 12.0])
+    np.testing.assert_allclose(gains.coefficients('link_force'), [24.0, 10.0])
+    assert gains.slowest_decay_rate('link_force') == pytest.approx(2.0)
+    assert PoleGains(gains.poles).integral_coefficients('link_force') is None
+    for bad in (0.0, 1.0, float('nan'), True, (-1.0, -2.0)):
+        with pytest.raises(ValueError, match='integral_poles'):
+            PoleGains({'link_force': (-4.0, -6.0)}, {'link_force': bad})
+    with pytest.raises(ValueError, match='no poles'):
+        PoleGains({'link_force': (-4.0, -6.0)}, {'yaw': -2.0})
+
+
+@pytest.mark.parametrize('output', ['a', 'b', 'c', 'fixed'])
+def test_integral_action_leaves_ideal_tracking_exact(output):
+    params = make_params(output)
+    plain = DflController(params, output)
+    robust = DflController(params, output,
+                           gains=PoleGains.uniform(plain.output_names, integral_pole=-2.0))
+    log_plain = fly(plain, output)
+    log = fly(robust, output)
+    # Bumpless: the first command is that of the law without integral action.
+    assert log.thrust_n[0] == pytest.approx(log_plain.thrust_n[0], rel=1e-12, abs=1e-12)
+    np.testing.assert_allclose(log.body_rates_flu[0], log_plain.body_rates_flu[0], atol=1e-12)
+    worst = late_error(log, 4.0)
+    assert all(value < 1e-6 for value in worst.values()), worst
+    # The transient is still there at 2 s (the check above can fail) ...
+    assert max(late_error(log, 2.0).values()) > 1e-5
+    # ... and it is the plain law's: the integral's pole (-2) is not excited.
+    early = log.t <= 3.0
+    for name in log.output_names:
+        plain_error = log_plain.error_of(name)[early]
+        difference = np.max(np.abs(log.error_of(name)[early] - plain_error))
+        # 1e-8: the floor of the sampled-data loop (module docstring).
+        assert difference < 1e-3 * np.max(np.abs(plain_error)) + 1e-8, (name, difference)
+
+
+def test_exact_disturbance_feed_forward_cancels_force_and_thrust_scale():
+    disturbance = PlantDisturbance(wind_force_w_n=(2.0, -1.0, 0.5), thrust_scale=0.9)
+    informed = DflController(make_params())
+    informed.set_disturbance_estimate((2.0, -1.0, 0.5), 0.9)
+    worst = late_error(fly(informed, disturbance=disturbance), 4.0)
+    assert all(value < 1e-6 for value in worst.values()), worst
+    blind = late_error(fly(DflController(make_params()), disturbance=disturbance), 4.0)
+    assert max(blind.values()) > 1e-2, blind
+    with pytest.raises(ValueError, match='thrust_scale'):
+        informed.set_disturbance_estimate((0.0, 0.0, 0.0), 0.1)
+    with pytest.raises(ValueError, match='external_force_w_n'):
+        informed.set_disturbance_estimate((0.0, float('nan'), 0.0))
+
+
+def test_gusts_are_seeded_bounded_and_have_their_rms():
+    gusts = GustModel(rms_n=(0.5, 0.5, 0.25), band_hz=(0.1, 2.0), components=8, seed=3)
+    t = np.arange(0.0, 600.0, 0.01)
+    force = np.array([gusts.force_w(v) for v in t])
+    # 8 sinusoids over 600 s (>= 60 periods of the slowest): the sample RMS is within 10 %.
+    np.testing.assert_allclose(np.sqrt(np.mean(force ** 2, axis=0)), [0.5, 0.5, 0.25],
+                               rtol=0.1)
+    assert np.all(np.abs(force) <= np.array([0.5, 0.5, 0.25]) * np.sqrt(2.0 * 8))
+    again = GustModel(rms_n=(0.5, 0.5, 0.25), band_hz=(0.1, 2.0), components=8, seed=3)
+    np.testing.assert_array_equal(again.force_w(12.3), gusts.force_w(12.3))
+    for kwargs, match in (({'rms_n': -1.0}, 'rms_n'), ({'band_hz': (2.0, 1.0)}, 'band_hz'),
+                          ({'components': 0}, 'components')):
+        with pytest.raises(ValueError, match=match):
+            GustModel(**kwargs)
+    with pytest.raises(ValueError, match='thrust_scale'):
+        PlantDisturbance(thrust_scale=0.0)

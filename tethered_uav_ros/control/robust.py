@@ -1,0 +1,161 @@
+"""The robust DFL: integral action, disturbance feed-forward and the actuators' lags.
+
+An exact cancellation (4.54) turns every model error into a tracking error. The robust
+variant of :class:`~tethered_uav_ros.control.dfl.DflController` adds, all inside the one
+generated law or as inputs of it:
+
+- integral action on the linearised output errors (one extra pole per integrated channel,
+  :class:`~tethered_uav_ros.control.base.PoleGains` ``integral_poles``), with anti-windup on
+  every bound of the law and a bumpless engage;
+- the feed-forward of an estimated external force and thrust scale
+  (:meth:`DflController.set_disturbance_estimate`), from a
+  :class:`~tethered_uav_ros.estimation.disturbance.DisturbanceObserver` the controller runs
+  on the state it is given (``disturbance_source = 'controller'``) or from the estimator
+  (``'external'``: the caller sets it, e.g. from the general observer's
+  ``disturbance_estimate``);
+- the rotors' thrust lag (the command leads it, :attr:`DflController.thrust_lag_s`) and,
+  with the rate model, the rate loop identified from the autopilot
+  (``rate_loop_bandwidth_rad_s``, ``tools/identify_rate_loop.py``).
+
+:class:`RobustDflConfig` holds the switches and poles (specs of ``core/specs.py``);
+:func:`robust_gains` turns them into the :class:`PoleGains` of the law.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from tethered_uav_ros.control.base import Command, PoleGains
+from tethered_uav_ros.control.dfl import MAX_THRUST_LAG_S, DflController, DflLimits
+from tethered_uav_ros.control.extended_model import RELATIVE_DEGREES
+from tethered_uav_ros.core.model import TetherState
+from tethered_uav_ros.core.params import SystemParams
+from tethered_uav_ros.core.platform import PlatformState
+from tethered_uav_ros.core.specs import check_fields, param
+from tethered_uav_ros.estimation.disturbance import (DisturbanceEstimate, DisturbanceObserver,
+                                                     DisturbanceObserverConfig)
+
+DISTURBANCE_SOURCES = ('controller', 'external', 'off')
+
+
+@dataclass(frozen=True)
+class RobustDflConfig:
+    """Switches and poles of the robust DFL (module docstring)."""
+
+    integral_action: bool = param(True, description='integrate the output errors (one extra '
+                                  'pole per channel)', unit='switch')
+    integral_pole_q: float = param(-2.0, description='integral pole of l, phi, delta',
+                                   unit='1/s', min=-50.0, below=0.0)
+    integral_pole_force: float = param(-2.0, description='integral pole of f_L (and '
+                                       'theta_A)', unit='1/s', min=-50.0, below=0.0)
+    integral_pole_yaw: float = param(-2.0, description='integral pole of the yaw',
+                                     unit='1/s', min=-50.0, below=0.0)
+    disturbance_source: str = param('controller', description="where the fed-forward force "
+                                    "and thrust scale come from: 'controller' (its own "
+                                    "extended HGO on the state it gets), 'external' (set by "
+                                    "the caller, e.g. the estimator), 'off'", unit='choice',
+                                    choices=DISTURBANCE_SOURCES)
+    thrust_lag_s: float = param(0.0, description="time constant of the rotors' thrust lag "
+                                'the command leads (0: none)', unit='s', min=0.0,
+                                max=MAX_THRUST_LAG_S)
+
+    def __post_init__(self) -> None:
+        check_fields(self)
+
+    def integral_pole(self, name: str) -> float:
+        """The integral pole of output channel ``name``."""
+        if name == 'yaw':
+            return self.integral_pole_yaw
+        if RELATIVE_DEGREES[name] == 2:
+            return self.integral_pole_force
+        return self.integral_pole_q
+
+
+def robust_gains(gains: PoleGains, config: RobustDflConfig, names) -> PoleGains:
+    """``gains`` with the integral poles of ``config`` on ``names`` (none if switched off)."""
+    if not config.integral_action:
+        return PoleGains(gains.poles)
+    return gains.with_integral({name: config.integral_pole(name) for name in names})
+
+
+class RobustDflController:
+    """:class:`DflController` with the additions of the module docstring; ``Controller``.
+
+    Args:
+        params: the model's parameters (the controller's belief, not the plant's).
+        output, rotation_model, rate_loop_bandwidth_rad_s, limits, codegen: as
+            :class:`DflController`.
+        gains: the poles without integral action (``PoleGains.uniform`` by default); the
+            integral poles come from ``config``.
+        config: :class:`RobustDflConfig`.
+        disturbance: the :class:`DisturbanceObserverConfig` of the controller's own observer
+            (``disturbance_source = 'controller'``).
+
+    Attributes:
+        dfl: the wrapped :class:`DflController`.
+        observer: the :class:`DisturbanceObserver` or ``None``.
+    """
+
+    def __init__(self, params: SystemParams, output: str = 'a', gains: PoleGains | None = None,
+                 rotation_model: str = 'torque', rate_loop_bandwidth_rad_s=None,
+                 limits: DflLimits | None = None, config: RobustDflConfig | None = None,
+                 disturbance: DisturbanceObserverConfig | None = None, *,
+                 codegen=None) -> None:
+        self.config = config if config is not None else RobustDflConfig()
+        self.dfl = DflController(params, output, None, rotation_model,
+                                 rate_loop_bandwidth_rad_s, limits, codegen=codegen)
+        base = gains if gains is not None else PoleGains.uniform(self.dfl.output_names)
+        self.dfl.gains = robust_gains(base, self.config, self.dfl.output_names)
+        self.dfl.thrust_lag_s = self.config.thrust_lag_s
+        self.params = params
+        self.output_names = self.dfl.output_names
+        self.observer = None
+        if self.config.disturbance_source == 'controller':
+            self.observer = DisturbanceObserver(
+                params, disturbance if disturbance is not None else DisturbanceObserverConfig(),
+                codegen=codegen)
+        self.last_disturbance: DisturbanceEstimate | None = None
+
+    @property
+    def backend(self) -> str:
+        """The law's backend (``'compiled'`` or ``'interpreted'``)."""
+        return self.dfl.backend
+
+    @property
+    def holding(self) -> bool:
+        """Whether the law is latched in ``'singularity_hold'``."""
+        return self.dfl.holding
+
+    def set_disturbance_estimate(self, external_force_w_n=(0.0, 0.0, 0.0),
+                                 thrust_scale: float = 1.0) -> None:
+        """Feed forward an estimate from outside (``disturbance_source = 'external'``)."""
+        if self.config.disturbance_source != 'external':
+            raise ValueError(f"RobustDflController.set_disturbance_estimate: the source is "
+                             f"{self.config.disturbance_source!r}; 'external' takes it")
+        self.dfl.set_disturbance_estimate(external_force_w_n, thrust_scale)
+
+    def engage(self, t: float, state: TetherState, platform: PlatformState,
+               link_force_estimate: float | None = None,
+               thrust_n: float | None = None) -> None:
+        """Engage the law (bumpless) and start the observer at ``state``."""
+        if self.observer is not None:
+            self.observer.initialize(t, state.q, state.q_dot)
+            self.dfl.set_disturbance_estimate()
+        self.dfl.engage(t, state, platform, link_force_estimate, thrust_n)
+
+    def update(self, t: float, state: TetherState, platform: PlatformState, reference,
+               dt: float) -> Command:
+        """Observer step on ``state`` with the thrust and winch force acting now, then the law."""
+        if self.observer is not None:
+            compensator = self.dfl.compensator
+            winch = compensator[2] if compensator.size == 4 else 0.0
+            self.observer.update(t, state.q, state.rotation_wr, float(compensator[0]),
+                                 float(winch), platform)
+            estimate = self.observer.estimate(t)
+            self.last_disturbance = estimate
+            if np.all(np.isfinite(estimate.external_force_w_n)):
+                self.dfl.set_disturbance_estimate(estimate.external_force_w_n,
+                                                  estimate.thrust_scale)
+        return self.dfl.update(t, state, platform, reference, dt)

@@ -1,0 +1,338 @@
+"""Disturbance and thrust-scale estimation: the extended high-gain observer of the robust DFL.
+
+The model (4.84) extended by one state per channel (the extended HGO of Freidovich and
+Khalil, 2008): with ``z_i = (y_i, y_i', rho_i)`` for ``y = (l, phi, delta)``::
+
+    z_i' = A z_i + B sigma_i(z, u, R_R, X_C) + e_3 0,   w_i = C z_i        (4.84) + rho_i' = 0
+    zhat_i' = A zhat_i + B sigma_i(zhat, u, R_R, X_C)
+              + H (w_i - C zhat_i),   H = [alpha_1/eps, alpha_2/eps^2, alpha_3/eps^3]^T  (4.85)
+
+where ``A`` is the 3x3 shift (``y'' = sigma + rho``), ``sigma`` the NOMINAL model's ``q''``
+(4.11) at the estimate with the applied thrust and winch force, and ``rho`` the lumped
+residual: whatever makes the measured channels accelerate differently from the model
+(external forces, a thrust or mass error, a winch-inertia error, unmodelled drag). The
+chains are :class:`~tethered_uav_ros.estimation.hgo.ChainHighGainObserver` of order 3
+(exact discretisation, saturation against peaking), so the error eigenvalues are the roots
+of ``s^3 + alpha_1 s^2 + alpha_2 s + alpha_3`` divided by ``eps``.
+
+From the residual to a force. ``q''`` depends on a force ``F`` on the vehicle through
+``a`` of (4.9) (``core/symbolic.py``): ``l'' = d.a / (m + Jbar_W)``, ``phi'' = u_phi.a /
+(m l cos delta)``, ``delta'' = u_delta.a / (m l)`` with ``(d, u_phi, u_delta)`` orthonormal,
+so the force that explains ``rho`` is, in closed form::
+
+    F_rho = R_C [ (m + Jbar_W) rho_l d + m l cos(delta) rho_phi u_phi + m l rho_delta u_delta ]
+
+(fixed length: no ``d`` term, ``rho_l = 0``). The model's link force with that force is
+``f_L = f_L0 + Jbar_W rho_l`` (``f_L = d.a - m l''``).
+
+Force and thrust scale. A thrust-scale error ``k_T`` (produced / modelled thrust) acts as
+the force ``(k_T - 1) f_R z_R``, so ``F_rho = F_ext + (k_T - 1) f_R R_R e3``: linear in
+``theta = (F_ext, k_T - 1)`` with the regressor ``[I_3, f_R R_R e3]``. A Kalman filter with
+random-walk parameters (``force_walk``, ``thrust_scale_walk``) separates them; the prior on
+``k_T - 1`` (``thrust_scale_prior``) decides the split while the regressor does not vary.
+
+What cannot be separated (IMU and encoders see one acceleration per axis):
+
+- a force along the thrust axis from a thrust-scale error, while ``f_R R_R e3`` is constant
+  (hover): the split then follows the prior; thrust and attitude changes separate them;
+- a mass error from forces: ``dm`` acts as ``-dm (p_R'' + g e3) = -(dm/m) (f_R z_R - f_L d)``,
+  a thrust-scale error ``-dm/m`` plus a force ``(dm/m) f_L d`` along the link; at hover it
+  is a vertical force ``-dm g``;
+- a force along the link from a winch-force error (a winch-inertia error ``dJbar l''``,
+  friction): both change ``l''`` and the accelerometer's link force alike, so the link-force
+  estimate carries the winch-side error; with a fixed length the force along the link is not
+  observable at all (it is the link's reaction).
+
+The controller's integral action removes what the feed-forward leaves.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Optional, Sequence
+
+import numpy as np
+
+from tethered_uav_ros.core.codegen import CodegenSettings, Kernel
+from tethered_uav_ros.core.model import MIN_COS_AZIMUTH, MIN_LINK_LENGTH_M
+from tethered_uav_ros.core.params import SystemParams
+from tethered_uav_ros.core.platform import PlatformState
+from tethered_uav_ros.core.specs import check_fields, param, require, vector
+from tethered_uav_ros.core.symbolic import model_constant_vector, pack_platform_vector
+from tethered_uav_ros.estimation.hgo import (OBSERVER_MODEL_INPUTS, OBSERVER_MODEL_OUTPUTS,
+                                             ChainHighGainObserver, check_hurwitz,
+                                             observer_model_function)
+
+#: Largest sample period relative to ``eps`` (as for the general observer's HGO).
+MAX_PERIOD_OVER_EPS = 1.0
+_STATE_INPUTS = OBSERVER_MODEL_INPUTS.slices()['winch'].stop
+
+
+def _hurwitz(value) -> bool:
+    try:
+        check_hurwitz('alphas', value)
+    except ValueError:
+        return False
+    return len(tuple(value)) == 3
+
+
+@dataclass(frozen=True)
+class DisturbanceObserverConfig:
+    """Settings of :class:`DisturbanceObserver` (module docstring)."""
+
+    eps_s: float = param(0.05, description='eps of the extended HGO: the residual estimate '
+                         'settles in about 10 eps', unit='s', above=0.0, max=1.0)
+    alphas: tuple = param((3.0, 3.0, 1.0), description='(alpha_1, alpha_2, alpha_3) of '
+                          's^3 + alpha_1 s^2 + alpha_2 s + alpha_3 (Hurwitz; (3, 3, 1): a '
+                          'triple root at -1/eps)', unit='1',
+                          rules=(vector(3, above=0.0),))
+    max_sample_period_s: float = param(0.02, description='largest measurement period the '
+                                       'gains are used with (<= eps)', unit='s', above=0.0)
+    max_force_n: float = param(20.0, description='saturation of the estimated force on the '
+                               'vehicle, per world axis (against peaking)', unit='N',
+                               above=0.0, max=1000.0)
+    max_link_rate_m_s: float = param(5.0, description="saturation of the l' estimate",
+                                     unit='m/s', above=0.0)
+    max_angle_rate_rad_s: float = param(5.0, description="saturation of the phi', delta' "
+                                        'estimates', unit='rad/s', above=0.0)
+    estimate_thrust_scale: bool = param(True, description='separate a thrust-scale error '
+                                        'from the force (Kalman filter); false: the whole '
+                                        'residual is an external force', unit='switch')
+    thrust_scale_prior: float = param(0.05, description='prior standard deviation of the '
+                                      'thrust-scale error k_T - 1', unit='1', above=0.0,
+                                      max=1.0)
+    thrust_scale_walk: float = param(0.02, description='random walk of k_T', unit='1/sqrt(s)',
+                                     min=0.0, max=10.0)
+    force_walk: float = param(2.0, description='random walk of the external force',
+                              unit='N/sqrt(s)', above=0.0, max=1000.0)
+    force_noise_n: float = param(0.3, description='standard deviation of the residual force '
+                                 'per sample, as the Kalman filter sees it', unit='N',
+                                 above=0.0, max=100.0)
+    max_thrust_scale_error: float = param(0.3, description='bound of |k_T - 1|', unit='1',
+                                          above=0.0, below=0.5)
+
+    def __post_init__(self) -> None:
+        check_fields(self)
+        require(_hurwitz(self.alphas), 'alphas', self.alphas,
+                'must be 3 values > 0 with s^3 + a1 s^2 + a2 s + a3 Hurwitz (a1 a2 > a3)')
+        object.__setattr__(self, 'alphas', tuple(float(a) for a in self.alphas))
+        require(self.max_sample_period_s <= MAX_PERIOD_OVER_EPS * self.eps_s,
+                'max_sample_period_s', self.max_sample_period_s,
+                f'must be <= {MAX_PERIOD_OVER_EPS} * eps_s = {self.eps_s}')
+
+
+@dataclass(frozen=True)
+class DisturbanceEstimate:
+    """What :class:`DisturbanceObserver` estimates at ``t_s``.
+
+    Attributes:
+        t_s: time [s].
+        external_force_w_n: the external force on the vehicle [N] in ``F_W``.
+        thrust_scale: produced / modelled thrust (1 without the separation).
+        residual_force_w_n: the force explaining the whole residual, ``F_rho`` [N].
+        residual: ``rho`` [m/s^2, rad/s^2, rad/s^2] of ``(l, phi, delta)``.
+        link_force_correction_n: ``Jbar_W rho_l`` [N], to add to the model's ``f_L``.
+        converged: every measured channel has run for ``10 eps``.
+    """
+
+    t_s: float
+    external_force_w_n: np.ndarray
+    thrust_scale: float
+    residual_force_w_n: np.ndarray
+    residual: np.ndarray
+    link_force_correction_n: float
+    converged: bool
+
+
+def residual_force_w(q: Sequence[float], residual: Sequence[float], params: SystemParams,
+                     rotation_wc: np.ndarray) -> np.ndarray:
+    """``F_rho`` [N] in ``F_W`` (module docstring) at ``q = (l, phi, delta)``."""
+    length, phi, delta = (float(v) for v in q)
+    mass = params.vehicle.mass_kg
+    cos_phi, sin_phi = math.cos(phi), math.sin(phi)
+    cos_delta, sin_delta = math.cos(delta), math.sin(delta)
+    d = np.array([cos_delta * cos_phi, -sin_delta, cos_delta * sin_phi])
+    u_phi = np.array([-sin_phi, 0.0, cos_phi])
+    u_delta = np.array([-sin_delta * cos_phi, -cos_delta, -sin_delta * sin_phi])
+    force_c = (mass * length * cos_delta * residual[1] * u_phi
+               + mass * length * residual[2] * u_delta)
+    if params.actuator.mode != 'fixed':
+        force_c = force_c + (mass + params.actuator.jbar_kg) * residual[0] * d
+    return np.asarray(rotation_wc, dtype=float) @ force_c
+
+
+class DisturbanceObserver:
+    """The extended HGO and the force / thrust-scale separation of the module docstring.
+
+    Two ways to feed it:
+
+    - :meth:`update` with all measured channels at once (a controller running it on the
+      state it is given, at its own rate): the model ``sigma`` over the interval is
+      evaluated at the estimate at its start with the inputs, attitude and platform given
+      by the previous call (held over the interval, as the chains assume);
+    - :meth:`step_channel` per encoder sample with a ``sigma`` the caller computed (the
+      general observer, whose estimate and model it shares), then :meth:`separate`.
+
+    Fixed-length links have no ``l`` channel (index 0 is ignored).
+    """
+
+    def __init__(self, params: SystemParams, config: DisturbanceObserverConfig, *,
+                 codegen: CodegenSettings | None = None) -> None:
+        self.params, self.config = params, config
+        cfg = config
+        self._fixed = params.actuator.mode == 'fixed'
+        mass, length_min = params.vehicle.mass_kg, params.link.length_min_m
+        inf = math.inf
+        # The residual's bound from the force bound: the largest acceleration it can cause.
+        accel_bound = cfg.max_force_n / mass
+        angle_bound = cfg.max_force_n / (mass * max(length_min, MIN_LINK_LENGTH_M)
+                                         * MIN_COS_AZIMUTH)
+        lower = np.array([[length_min, -cfg.max_link_rate_m_s, -accel_bound],
+                          [-inf, -cfg.max_angle_rate_rad_s, -angle_bound],
+                          [-0.5 * math.pi + 0.05, -cfg.max_angle_rate_rad_s, -angle_bound]])
+        upper = np.array([[params.link.length_max_m, cfg.max_link_rate_m_s, accel_bound],
+                          [inf, cfg.max_angle_rate_rad_s, angle_bound],
+                          [0.5 * math.pi - 0.05, cfg.max_angle_rate_rad_s, angle_bound]])
+        self.chains = ChainHighGainObserver(3, 3, cfg.alphas, cfg.eps_s, (False, True, False),
+                                            lower, upper)
+        self._channels = (1, 2) if self._fixed else (0, 1, 2)
+        self._kernel = Kernel(observer_model_function(params.actuator.mode), codegen)
+        self._x = OBSERVER_MODEL_INPUTS.split(self._kernel.input)
+        self._x['model'][:] = model_constant_vector(params)
+        self._out = OBSERVER_MODEL_OUTPUTS.slices()
+        self._held: Optional[tuple] = None
+        self._t_start = [math.nan] * 3
+        self._theta = np.zeros(4)
+        self._covariance = np.diag([100.0, 100.0, 100.0, cfg.thrust_scale_prior ** 2])
+        self._t_separation: Optional[float] = None
+        self._residual_force = np.zeros(3)
+        self._rotation_wc = np.eye(3)
+
+    @property
+    def backend(self) -> str:
+        """Backend of the model kernel: ``'compiled'`` or ``'interpreted'``."""
+        return self._kernel.backend
+
+    def initialize(self, t_s: float, q: Sequence[float], q_dot: Sequence[float]) -> None:
+        """Start the chains at ``(q, q')`` with zero residual and the separation's prior."""
+        for ch in self._channels:
+            self.chains.initialize(ch, t_s, (float(q[ch]), float(q_dot[ch]), 0.0), float(q[ch]))
+            self._t_start[ch] = float(t_s)
+        self._theta = np.zeros(4)
+        self._covariance = np.diag([100.0, 100.0, 100.0, self.config.thrust_scale_prior ** 2])
+        self._t_separation = None
+        self._held = None
+
+    def step_channel(self, channel: int, t_s: float, measurement: float, sigma: float) -> bool:
+        """One corrected step of ``channel`` to ``t_s`` with ``q''_model = sigma`` held.
+
+        A channel without a state starts at the measurement (zero rate and residual).
+        Returns whether the channel's state changed.
+        """
+        chains = self.chains
+        if not chains.initialized(channel):
+            chains.initialize(channel, t_s, (float(measurement), 0.0, 0.0), float(measurement))
+            self._t_start[channel] = float(t_s)
+            return True
+        innovation = chains.step(channel, t_s, (0.0, float(sigma), 0.0), measurement)
+        if innovation is not None and not math.isfinite(innovation):
+            chains.initialize(channel, t_s, (float(measurement), 0.0, 0.0), float(measurement))
+            self._t_start[channel] = float(t_s)
+        return innovation is not None
+
+    def predicted(self, t_s: float) -> list:
+        """Each channel's ``[y, y', rho]`` at ``t_s`` (zeros for a channel without state)."""
+        chains = self.chains
+        return [chains.predict_channel(ch, t_s) if chains.initialized(ch) else [0.0, 0.0, 0.0]
+                for ch in range(3)]
+
+    def _sigma(self, t_s: float) -> list:
+        """The nominal model's ``q''`` at the estimate at ``t_s`` with the held inputs."""
+        rotation_row_major, thrust_n, winch_n = self._held
+        z = self.predicted(t_s)
+        if self._fixed:
+            z[0] = [self.params.actuator.fixed_length_m, 0.0, 0.0]
+        if abs(z[0][0]) < MIN_LINK_LENGTH_M or abs(math.cos(z[2][0])) < MIN_COS_AZIMUTH:
+            return [0.0, 0.0, 0.0]
+        self._kernel.input[:_STATE_INPUTS] = (
+            z[0][0], z[1][0], z[2][0], z[0][1], z[1][1], z[2][1], *rotation_row_major,
+            0.0, 0.0, 0.0, 0.0, thrust_n, winch_n)
+        values = self._kernel().tolist()
+        q_ddot = values[self._out['q_ddot']]
+        return q_ddot if all(map(math.isfinite, q_ddot)) else [0.0, 0.0, 0.0]
+
+    def update(self, t_s: float, q: Sequence[float], rotation_wr: np.ndarray, thrust_n: float,
+               winch_force_n: float, platform: PlatformState) -> None:
+        """All channels at ``t_s``; the inputs and attitude given act from now on.
+
+        ``thrust_n`` is the modelled thrust (the controller's compensator), not a measured
+        one: a thrust error is what the separation estimates.
+        """
+        t_s = float(t_s)
+        rotation_wr = np.asarray(rotation_wr, dtype=float)
+        if self._held is not None:
+            starts = {self.chains.time(ch) for ch in self._channels
+                      if self.chains.initialized(ch)}
+            sigma = self._sigma(min(starts)) if starts else [0.0, 0.0, 0.0]
+            for ch in self._channels:
+                self.step_channel(ch, t_s, float(q[ch]), sigma[ch])
+        else:
+            for ch in self._channels:
+                if not self.chains.initialized(ch):
+                    self.step_channel(ch, t_s, float(q[ch]), 0.0)
+        pack_platform_vector(platform, self._x['platform'])
+        self._held = (tuple(rotation_wr.reshape(-1).tolist()), float(thrust_n),
+                      float(winch_force_n))
+        self.separate(t_s, rotation_wr, thrust_n, platform)
+
+    def separate(self, t_s: float, rotation_wr: np.ndarray, thrust_n: float,
+                 platform: PlatformState) -> None:
+        """One Kalman step of the force / thrust-scale split at ``t_s`` (module docstring)."""
+        cfg = self.config
+        z = self.predicted(t_s)
+        q = [self.params.actuator.fixed_length_m if self._fixed else z[0][0], z[1][0],
+             z[2][0]]
+        residual = [0.0 if self._fixed else z[0][2], z[1][2], z[2][2]]
+        self._rotation_wc = platform.rotation_wc
+        force = residual_force_w(q, residual, self.params, platform.rotation_wc)
+        bound = cfg.max_force_n
+        self._residual_force = np.clip(force, -bound, bound)
+        if not cfg.estimate_thrust_scale or self._fixed:
+            self._theta = np.concatenate((self._residual_force, [0.0]))
+            return
+        dt = 0.0 if self._t_separation is None else max(0.0, t_s - self._t_separation)
+        self._t_separation = t_s
+        walk = np.array([cfg.force_walk] * 3 + [cfg.thrust_scale_walk]) ** 2
+        covariance = self._covariance + np.diag(walk * dt)
+        regressor = np.hstack((np.eye(3), (float(thrust_n) * np.asarray(rotation_wr)[:, 2])
+                               .reshape(3, 1)))
+        innovation = self._residual_force - regressor @ self._theta
+        gain = covariance @ regressor.T @ np.linalg.inv(
+            regressor @ covariance @ regressor.T + cfg.force_noise_n ** 2 * np.eye(3))
+        theta = self._theta + gain @ innovation
+        theta[3] = min(max(theta[3], -cfg.max_thrust_scale_error), cfg.max_thrust_scale_error)
+        theta[:3] = np.clip(theta[:3], -bound, bound)
+        if np.all(np.isfinite(theta)):
+            self._theta = theta
+            covariance = (np.eye(4) - gain @ regressor) @ covariance
+            self._covariance = 0.5 * (covariance + covariance.T)
+
+    def residual(self, t_s: float) -> list:
+        """``rho`` of ``(l, phi, delta)`` predicted to ``t_s`` (zeros without a state)."""
+        z = self.predicted(t_s)
+        return [0.0 if self._fixed else z[0][2], z[1][2], z[2][2]]
+
+    def estimate(self, t_s: float) -> DisturbanceEstimate:
+        """The estimate at ``t_s`` (the separation's last step, the chains predicted)."""
+        residual = self.residual(t_s)
+        settled = all(self.chains.initialized(ch)
+                      and t_s - self._t_start[ch] >= 10.0 * self.config.eps_s
+                      for ch in self._channels)
+        return DisturbanceEstimate(
+            t_s=float(t_s), external_force_w_n=self._theta[:3].copy(),
+            thrust_scale=1.0 + float(self._theta[3]),
+            residual_force_w_n=self._residual_force.copy(), residual=np.array(residual),
+            link_force_correction_n=0.0 if self._fixed else
+            self.params.actuator.jbar_kg * residual[0],
+            converged=settled)
