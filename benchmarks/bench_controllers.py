@@ -11,13 +11,17 @@
     its torque model (rate = the rate its angular acceleration reaches in one period) and
     DFL^a with the first-order rate-loop model (THEORY_NOTES section 4), against torque-level
     output.
-(d) Robustness of HC^a, HC^a with integral action (``ki_q = 9``) and DFL^a: plant mass
-    +-10 %, inertia +-20 %, winch inertia +-20 % (controllers keep the nominal values), and
-    noise on the measured state.
+(d) Robustness table (``docs/robust_control.md``): mass +-10 %, inertia +-20 %, winch
+    inertia +-20 %, thrust-model error +-10 %, a constant 2 N wind, gusts, sensor noise, the
+    PX4-like rate loop with 20 and 30 ms motor lag, and all of them at once; each for HC^a,
+    HC^a + I (``ki_q = 9``) and the robust DFL^a, with the robust DFL's ratio to the better
+    HC variant (controllers keep the nominal values). The rate loop the robust DFL uses is
+    identified from a simulated doublet manoeuvre (``tools/identify_rate_loop.py``).
 (e) Step time of each controller (median, p99) from the runs above.
+(f) Steady error under a constant disturbance (2 N wind, mass +10 %, constant reference).
 
 Usage: ``python benchmarks/bench_controllers.py [--out results/bench_controllers/]
-[--duration 8]``.
+[--duration 8] [--sections abcdef]``.
 """
 
 from __future__ import annotations
@@ -32,14 +36,18 @@ import numpy as np
 from tethered_uav_ros.control.base import Command
 from tethered_uav_ros.control.dfl import DflController
 from tethered_uav_ros.control.hierarchical import HierarchicalController, HierarchicalGains
+from tethered_uav_ros.control.robust import RobustDflConfig, RobustDflController
 from tethered_uav_ros.core.flatness import (FlatnessMap, check_feasibility,
                                             flat_outputs_from_trajectory)
 from tethered_uav_ros.core.frames import E3, quaternion_xyzw_from_rotation, rot_z, vee
 from tethered_uav_ros.core.model import TetherState, vehicle_position_w, vehicle_velocity_w
 from tethered_uav_ros.core.params import ActuatorParams, LinkParams, SystemParams, VehicleParams
 from tethered_uav_ros.core.trajectories import Sinusoid
-from tethered_uav_ros.sim.platform_motion import ShipPlatform
+from tethered_uav_ros.sim.disturbances import GustModel, PlantDisturbance
+from tethered_uav_ros.sim.platform_motion import ConstantVelocityPlatform, ShipPlatform
 from tethered_uav_ros.tools.closed_loop import ClosedLoopConfig, plot_closed_loop, run_closed_loop
+from tethered_uav_ros.tools.identify_rate_loop import (fit_rate_loop, identification_manoeuvre,
+                                                       record_simulated_response)
 
 NAMES = ('link_length', 'elevation', 'azimuth', 'link_force', 'yaw')
 Q_NAMES = NAMES[:3]
@@ -172,13 +180,14 @@ def initial(params: SystemParams):
 
 
 def fly(name: str, controller, config: ClosedLoopConfig, out: Path, plant_params=None,
-        rng=None, plot=True):
+        rng=None, plot=True, disturbance=None):
     params = plant_params or make_params()
     state, nominal = initial(make_params())
     start = time.perf_counter()
     log = run_closed_loop(params, controller, AGGRESSIVE, SHIP, state, config, rng=rng,
                           link_force_estimate=nominal.link_force,
-                          initial_thrust_n=nominal.inputs.thrust_n)
+                          initial_thrust_n=nominal.inputs.thrust_n,
+                          plant_disturbance=disturbance)
     wall = time.perf_counter() - start
     if plot:
         plot_closed_loop(log, str(out / f'{name}.png'), title=name)
@@ -202,11 +211,134 @@ def q_rms(log) -> float:
     return max(log.metrics.rms_error[n] for n in Q_NAMES)
 
 
+ROBUST_HELP = """(d) Robustness table: each row one plant condition the controllers do not
+know, flown by HC^a, HC^a + I (``ki_q = 9``) and the robust DFL^a (``control/robust.py``:
+integral action, its own disturbance observer, at rate level the identified rate loop and
+the motor lag); max q RMS and f_L RMS [N] after 3 s, and the robust DFL's ratio to the
+better HC variant."""
+
+
+def robust_rows(rate_fit, motor_lag_s: float) -> list:
+    """``(label, plant params, disturbance, config changes, rate level)`` per row."""
+    gusts = GustModel(rms_n=(0.5, 0.5, 0.25), band_hz=(0.1, 2.0), components=8, seed=11)
+    wind = (1.6, 1.2, 0.0)   # 2 N, horizontal
+    rows = [('ideal', {}, None, {}, False),
+            ('mass +10%', dict(mass_scale=1.1), None, {}, False),
+            ('mass -10%', dict(mass_scale=0.9), None, {}, False),
+            ('inertia +20%', dict(inertia_scale=1.2), None, {}, False),
+            ('inertia -20%', dict(inertia_scale=0.8), None, {}, False),
+            ('winch J +20%', dict(winch_scale=1.2), None, {}, False),
+            ('winch J -20%', dict(winch_scale=0.8), None, {}, False),
+            ('thrust +10%', {}, PlantDisturbance(thrust_scale=1.1), {}, False),
+            ('thrust -10%', {}, PlantDisturbance(thrust_scale=0.9), {}, False),
+            ('wind 2 N', {}, PlantDisturbance(wind_force_w_n=wind), {}, False),
+            ('gusts 0.5 N RMS', {}, PlantDisturbance(gusts=gusts), {}, False),
+            ('sensor noise', {}, None, dict(sensors='noisy'), False)]
+    for lag in (0.02, 0.03):
+        rows.append((f'PX4 rate loop, {1e3 * lag:.0f} ms lag', {}, None,
+                     dict(actuators='px4_rate_loop', motor_time_constant_s=lag), True))
+    rows.append(('all at once', dict(mass_scale=1.1, inertia_scale=1.2, winch_scale=1.2),
+                 PlantDisturbance(wind_force_w_n=wind, gusts=gusts, thrust_scale=0.9),
+                 dict(sensors='noisy', actuators='px4_rate_loop',
+                      motor_time_constant_s=motor_lag_s), True))
+    return rows
+
+
+def robust_dfl(params, rate_level: bool, rate_fit, motor_lag_s: float):
+    """The robust DFL^a of the table: torque model, or at rate level the fitted loop."""
+    if not rate_level:
+        return RobustDflController(params, 'a')
+    return RobustDflController(params, 'a', rotation_model='rate',
+                               rate_loop_bandwidth_rad_s=np.array(rate_fit.bandwidth_rad_s),
+                               config=RobustDflConfig(thrust_lag_s=motor_lag_s))
+
+
+def identify_px4_like_loop(config: ClosedLoopConfig, motor_lag_s: float):
+    """Fit the simulator's PX4-like loop from a doublet manoeuvre (tools/identify_rate_loop)."""
+    t = np.arange(0.0, 4.8, config.plant_dt_s)
+    command = identification_manoeuvre(t)
+    measured = record_simulated_response(t, command, config.rate_loop_gains,
+                                         make_params().vehicle.inertia, motor_lag_s,
+                                         noise_rad_s=0.005, rng=np.random.default_rng(5))
+    return fit_rate_loop(t, command, measured)
+
+
+def run_robust_table(ideal: ClosedLoopConfig, out: Path) -> dict:
+    print(ROBUST_HELP.splitlines()[0])
+    motor_lag = 0.025
+    fits = {lag: identify_px4_like_loop(ideal, lag) for lag in (0.02, 0.025, 0.03)}
+    for lag, fit in fits.items():
+        print(f'  identified loop, {1e3 * lag:.0f} ms motor lag: K_w '
+              f'{[round(v, 1) for v in fit.bandwidth_rad_s]} rad/s, T_d '
+              f'{[round(1e3 * v) for v in fit.dead_time_s]} ms, fit error '
+              f'{[round(100 * v, 1) for v in fit.relative_error]} % of the rate RMS')
+    params = make_params()
+    results = {}
+    for label, scales, disturbance, changes, rate_level in robust_rows(fits, motor_lag):
+        config = dataclasses.replace(ideal, **changes)
+        lag = changes.get('motor_time_constant_s', motor_lag)
+        factories = (('HC^a', lambda: HierarchicalController(params, 'a')),
+                     ('HC^a+I', lambda: HierarchicalController(
+                         params, 'a', gains=HierarchicalGains(ki_q=9.0))),
+                     ('robust DFL^a', lambda: robust_dfl(params, rate_level, fits[lag], lag)))
+        for key, factory in factories:
+            rng = np.random.default_rng(7) if config.sensors == 'noisy' else None
+            results[(label, key)] = fly(f'd_{key}_{label}', factory(), config, out,
+                                        plant_params=make_params(**scales), rng=rng,
+                                        plot=False, disturbance=disturbance)
+    return results
+
+
+def print_robust_table(results: dict) -> None:
+    print(ROBUST_HELP)
+    print('| case | HC^a q | HC^a+I q | robust DFL^a q | ratio q | HC^a f_L | HC^a+I f_L | '
+          'robust DFL^a f_L | ratio f_L |')
+    print('|---|---|---|---|---|---|---|---|---|')
+    labels = list(dict.fromkeys(label for label, _ in results))
+    for label in labels:
+        logs = [results[(label, key)] for key in ('HC^a', 'HC^a+I', 'robust DFL^a')]
+        qs = [q_rms(log) if log.completed else float('inf') for log in logs]
+        forces = [log.metrics.rms_error['link_force'] if log.completed else float('inf')
+                  for log in logs]
+        print(f'| {label} | {qs[0]:.2e} | {qs[1]:.2e} | {qs[2]:.2e} | '
+              f'{qs[2] / min(qs[:2]):.3f} | {forces[0]:.2e} | {forces[1]:.2e} | '
+              f'{forces[2]:.2e} | {forces[2] / min(forces[:2]):.3f} |')
+
+
+def steady_error_check(duration_s: float = 12.0) -> None:
+    """(f) Constant reference, 2 N wind and +10 % mass: max error after 10 s."""
+    params, plant = make_params(), make_params(mass_scale=1.1)
+    names = NAMES
+    hover = Sinusoid(names=names, offset=[2.5, 0.7, 0.0, 5.0, 0.0], amplitude=[0.0] * 5,
+                     frequency_hz=[0.1] * 5, phase_rad=[0.0] * 5)
+    platform = ConstantVelocityPlatform([0.0, 0.0, 0.0], [1.0, 0.0, 0.0])
+    nominal = FlatnessMap(params, 'a').evaluate(flat_outputs_from_trajectory(hover, 0.0),
+                                                platform.state(0.0))
+    config = ClosedLoopConfig(control_period_s=2e-3, plant_dt_s=1e-3, duration_s=duration_s,
+                              settle_time_s=10.0)
+    print('(f) constant reference, platform at 1 m/s, 2 N wind, mass +10 %: '
+          'max |error| after 10 s')
+    for key, controller in (('HC^a+I', HierarchicalController(
+            params, 'a', gains=HierarchicalGains(ki_q=9.0))),
+            ('DFL^a', DflController(params, 'a')),
+            ('robust DFL^a', RobustDflController(params, 'a'))):
+        log = run_closed_loop(plant, controller, hover, platform, nominal.state, config,
+                              link_force_estimate=nominal.link_force,
+                              initial_thrust_n=nominal.inputs.thrust_n,
+                              plant_disturbance=PlantDisturbance(wind_force_w_n=(1.6, 1.2, 0.0)))
+        late = log.t >= 10.0
+        worst = {name: float(np.max(np.abs(log.error_of(name)[late]))) for name in names[:4]}
+        print(f'  {key:<13s} ' + '  '.join(f'{name} {value:.1e}' for name, value in
+                                           worst.items()), flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--out', default='results/bench_controllers/')
     parser.add_argument('--duration', type=float, default=8.0, help='simulated s per run')
+    parser.add_argument('--sections', default='abcdef', help='which sections to run')
     args = parser.parse_args()
+    sections = set(args.sections)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     try:
@@ -227,83 +359,73 @@ def main() -> None:
     rate_cfg = dataclasses.replace(ideal, actuators='px4_rate_loop')
     logs = {}
 
-    print('(a) HC^a vs DFL^a, ideal actuators, torque level')
-    logs['hc'] = fly('a_hc_a', HierarchicalController(params, 'a'), ideal, out)
-    logs['dfl'] = fly('a_dfl_a', DflController(params, 'a'), ideal, out)
-    print('(b) SE(3) geometric controller, tether unmodelled')
-    logs['se3'] = fly('b_se3', Se3Controller(params), ideal, out)
-    if have_rotorpy:
-        logs['rotorpy'] = fly('b_rotorpy_se3control', RotorPySe3Peer(params), ideal, out)
-    print('(c) body rates through a PX4-like rate loop (PID, 20 ms motor lag)')
-    logs['hc_px4'] = fly('c_hc_a_px4', HierarchicalController(params, 'a'), rate_cfg, out)
-    logs['dfl_px4'] = fly('c_dfl_a_torque_model_px4', DflController(params, 'a'), rate_cfg, out)
-    bandwidth = np.array(rate_cfg.rate_loop_gains.kp)
-    logs['dfl_rate_px4'] = fly('c_dfl_a_rate_model_px4', DflController(
-        params, 'a', rotation_model='rate', rate_loop_bandwidth_rad_s=bandwidth), rate_cfg, out)
-    print('(d) robustness (controllers keep the nominal parameters)')
-    robust = {}
-    cases = [('mass +10%', dict(mass_scale=1.1)), ('mass -10%', dict(mass_scale=0.9)),
-             ('inertia +20%', dict(inertia_scale=1.2)), ('inertia -20%', dict(inertia_scale=0.8)),
-             ('winch J +20%', dict(winch_scale=1.2)), ('winch J -20%', dict(winch_scale=0.8))]
-    factories = (('HC^a', lambda: HierarchicalController(params, 'a')),
-                 ('HC^a+I', lambda: HierarchicalController(
-                     params, 'a', gains=HierarchicalGains(ki_q=9.0))),
-                 ('DFL^a', lambda: DflController(params, 'a')))
-    for label, scales in cases:
-        for key, factory in factories:
-            robust[(label, key)] = fly(f'd_{key}_{label}', factory(), ideal, out,
-                                       plant_params=make_params(**scales), plot=False)
-    noisy = dataclasses.replace(ideal, sensors='noisy')
-    for key, factory in factories:
-        robust[('state noise', key)] = fly(f'd_{key}_noise', factory(), noisy, out,
-                                           rng=np.random.default_rng(7), plot=False)
+    if sections & set('abce'):
+        print('(a) HC^a vs DFL^a, ideal actuators, torque level')
+        logs['hc'] = fly('a_hc_a', HierarchicalController(params, 'a'), ideal, out)
+        logs['dfl'] = fly('a_dfl_a', DflController(params, 'a'), ideal, out)
+        print('(b) SE(3) geometric controller, tether unmodelled')
+        logs['se3'] = fly('b_se3', Se3Controller(params), ideal, out)
+        if have_rotorpy:
+            logs['rotorpy'] = fly('b_rotorpy_se3control', RotorPySe3Peer(params), ideal, out)
+        print('(c) body rates through a PX4-like rate loop (PID, 20 ms motor lag)')
+        logs['hc_px4'] = fly('c_hc_a_px4', HierarchicalController(params, 'a'), rate_cfg, out)
+        logs['dfl_px4'] = fly('c_dfl_a_torque_model_px4', DflController(params, 'a'), rate_cfg,
+                              out)
+        bandwidth = np.array(rate_cfg.rate_loop_gains.kp)
+        logs['dfl_rate_px4'] = fly('c_dfl_a_rate_model_px4', DflController(
+            params, 'a', rotation_model='rate', rate_loop_bandwidth_rad_s=bandwidth), rate_cfg,
+            out)
+        fit = identify_px4_like_loop(ideal, rate_cfg.motor_time_constant_s)
+        identified = np.array(fit.bandwidth_rad_s)
+        logs['dfl_torque_inv_px4'] = fly('c_dfl_a_torque_model_loop_inverse_px4', DflController(
+            params, 'a', rate_loop_bandwidth_rad_s=identified), rate_cfg, out)
+        logs['dfl_rate_id_px4'] = fly('c_dfl_a_rate_model_identified_px4', DflController(
+            params, 'a', rotation_model='rate', rate_loop_bandwidth_rad_s=identified), rate_cfg,
+            out)
+    robust = run_robust_table(ideal, out) if 'd' in sections else {}
 
     print()
-    print('(a) RMS errors after 3 s (aggressive reference, ideal actuators)')
-    print(f'  {"output":<12s} {"HC^a":>10s} {"DFL^a":>10s}')
-    for name in NAMES:
-        print(f'  {name:<12s} {logs["hc"].metrics.rms_error[name]:10.2e} '
-              f'{logs["dfl"].metrics.rms_error[name]:10.2e}')
-    print('(b) SE(3) peers (tether unmodelled) vs DFL^a')
-    dfl_pos = position_rms_m(logs['dfl'])
-    print(f'  DFL^a position RMS {dfl_pos:.3e} m, tension RMS error '
-          f'{logs["dfl"].metrics.rms_error["link_force"]:.3e} N')
-    for key, label in (('rotorpy', 'RotorPy SE3Control'), ('se3', 'in-file SE(3)')):
-        if key in logs:
-            peer_pos = position_rms_m(logs[key])
-            print(f'  {label:<19s} position RMS {peer_pos:.3e} m (x{peer_pos / dfl_pos:.3g} '
-                  f'DFL^a), tension RMS error {logs[key].metrics.rms_error["link_force"]:.3e} N')
-    print('(c) rate-level output (PX4-like loop) vs torque level: max q RMS, f_L RMS')
-    for key, base, label in (('hc_px4', 'hc', 'HC^a'), ('dfl_px4', 'dfl', 'DFL^a torque model'),
-                             ('dfl_rate_px4', 'dfl', 'DFL^a rate model')):
-        print(f'  {label:<20s} q {q_rms(logs[key]):.2e} (torque level {q_rms(logs[base]):.2e},'
-              f' x{q_rms(logs[key]) / q_rms(logs[base]):.3g}), f_L '
-              f'{logs[key].metrics.rms_error["link_force"]:.2e} N')
-    print('(d) robustness: max q RMS / f_L RMS [N] / yaw RMS [rad]')
-    for (label, key), log in robust.items():
-        print(f'  {label:<14s} {key:<7s}q {q_rms(log):.2e}  f_L '
-              f'{log.metrics.rms_error["link_force"]:.2e}  yaw {log.metrics.rms_error["yaw"]:.2e}'
-              f'  min f_L {log.metrics.link_force_min_n:5.2f} N')
-    print('(e) controller step time [us] (median / p99)')
-    for key, label in (('hc', 'HC^a'), ('dfl', 'DFL^a'), ('se3', 'in-file SE(3)'),
-                       ('rotorpy', 'RotorPy SE3Control'), ('dfl_rate_px4', 'DFL^a rate model')):
-        if key not in logs:
-            continue
-        metrics = logs[key].metrics
-        print(f'  {label:<18s} {1e6 * metrics.step_time_median_s:7.0f} / '
-              f'{1e6 * metrics.step_time_p99_s:7.0f}')
-    print()
-    print('summary (max q RMS after 3 s):')
-    summary = [('HC^a ideal', logs['hc']), ('DFL^a ideal', logs['dfl']),
-               ('SE(3) ideal', logs['se3']), *([('RotorPy SE3 ideal', logs['rotorpy'])]
-                                               if 'rotorpy' in logs else []),
-               ('HC^a px4', logs['hc_px4']),
-               ('DFL^a(torque) px4', logs['dfl_px4']), ('DFL^a(rate) px4', logs['dfl_rate_px4'])]
-    print(f'  {"run":<20s} {"q RMS":>9s} {"f_L RMS":>9s} {"sat":>5s} {"med us":>7s}')
-    for label, log in summary:
-        m = log.metrics
-        print(f'  {label:<20s} {q_rms(log):9.2e} {m.rms_error["link_force"]:9.2e} '
-              f'{m.thrust_saturation_fraction:5.2f} {1e6 * m.step_time_median_s:7.0f}')
+    if logs:
+        print('(a) RMS errors after 3 s (aggressive reference, ideal actuators)')
+        print(f'  {"output":<12s} {"HC^a":>10s} {"DFL^a":>10s}')
+        for name in NAMES:
+            print(f'  {name:<12s} {logs["hc"].metrics.rms_error[name]:10.2e} '
+                  f'{logs["dfl"].metrics.rms_error[name]:10.2e}')
+        print('(b) SE(3) peers (tether unmodelled) vs DFL^a')
+        dfl_pos = position_rms_m(logs['dfl'])
+        print(f'  DFL^a position RMS {dfl_pos:.3e} m, tension RMS error '
+              f'{logs["dfl"].metrics.rms_error["link_force"]:.3e} N')
+        for key, label in (('rotorpy', 'RotorPy SE3Control'), ('se3', 'in-file SE(3)')):
+            if key in logs:
+                peer_pos = position_rms_m(logs[key])
+                print(f'  {label:<19s} position RMS {peer_pos:.3e} m (x{peer_pos / dfl_pos:.3g}'
+                      f' DFL^a), tension RMS error '
+                      f'{logs[key].metrics.rms_error["link_force"]:.3e} N')
+        print('(c) rate-level output (PX4-like loop) vs torque level: max q RMS, f_L RMS')
+        for key, label in (('hc_px4', 'HC^a'), ('dfl_px4', 'DFL^a torque model, 1 period'),
+                           ('dfl_torque_inv_px4', 'DFL^a torque model, loop inverse (id.)'),
+                           ('dfl_rate_px4', 'DFL^a rate model, K_w = kp'),
+                           ('dfl_rate_id_px4', 'DFL^a rate model, K_w identified')):
+            base = 'hc' if key == 'hc_px4' else 'dfl'
+            print(f'  {label:<40s} q {q_rms(logs[key]):.2e} (torque level '
+                  f'{q_rms(logs[base]):.2e}, x{q_rms(logs[key]) / q_rms(logs[base]):.3g}), f_L '
+                  f'{logs[key].metrics.rms_error["link_force"]:.2e} N')
+    if robust:
+        print_robust_table(robust)
+    if logs:
+        print('(e) controller step time [us] (median / p99)')
+        timed = [(logs[key], label) for key, label in (
+            ('hc', 'HC^a'), ('dfl', 'DFL^a'), ('se3', 'in-file SE(3)'),
+            ('rotorpy', 'RotorPy SE3Control'), ('dfl_rate_px4', 'DFL^a rate model'))
+            if key in logs]
+        if robust:
+            timed.append((robust[('ideal', 'robust DFL^a')], 'robust DFL^a'))
+        for log, label in timed:
+            metrics = log.metrics
+            print(f'  {label:<18s} {1e6 * metrics.step_time_median_s:7.0f} / '
+                  f'{1e6 * metrics.step_time_p99_s:7.0f}')
+    if 'f' in sections:
+        steady_error_check()
     print(f'PNG files in {out.resolve()}')
 
 

@@ -15,6 +15,8 @@ import pytest
 
 from tethered_uav_ros.control.base import PoleGains
 from tethered_uav_ros.control.dfl import DflController
+from tethered_uav_ros.control.robust import (RobustDflConfig, RobustDflController,
+                                             make_dfl_controller)
 from tethered_uav_ros.core.flatness import FlatnessMap, flat_outputs_from_trajectory
 from tethered_uav_ros.core.model import TetherState
 from tethered_uav_ros.core.params import ActuatorParams, LinkParams, SystemParams, VehicleParams
@@ -146,3 +148,55 @@ def test_gusts_are_seeded_bounded_and_have_their_rms():
             GustModel(**kwargs)
     with pytest.raises(ValueError, match='thrust_scale'):
         PlantDisturbance(thrust_scale=0.0)
+
+
+def hover_case():
+    """A constant reference on the constant-velocity platform, from its exact state."""
+    names = NAMES['a']
+    reference = Sinusoid(names=names, offset=[OFFSET[n] for n in names],
+                         amplitude=[0.0] * 5, frequency_hz=[0.1] * 5, phase_rad=[0.0] * 5)
+    params = make_params()
+    nominal = FlatnessMap(params, 'a').evaluate(flat_outputs_from_trajectory(reference, 0.0),
+                                                PLATFORM.state(0.0))
+    return params, reference, nominal
+
+
+@pytest.mark.parametrize('switched_on', [True, False])
+def test_constant_force_and_mass_error_converge_only_with_integral_and_estimate(switched_on):
+    """2 N horizontal wind and +10 % mass: below 1e-4 after 10 s, or a steady error without.
+
+    Switched off (no integral, no estimate) the steady error is 5e-2 m / 1.6e-1 rad / 0.46 N
+    (measured); with both the errors fall to ~1e-9, so 1e-4 has a wide margin either way.
+    """
+    params, reference, nominal = hover_case()
+    config = RobustDflConfig(enabled=True) if switched_on else RobustDflConfig(
+        enabled=True, integral_action=False, disturbance_source='off')
+    controller = make_dfl_controller(params, 'a', rotation_model='torque', config=config)
+    assert isinstance(controller, RobustDflController)
+    config_run = ClosedLoopConfig(control_period_s=2e-3, plant_dt_s=1e-3, duration_s=12.0,
+                                  settle_time_s=10.0)
+    log = run_closed_loop(make_params(mass_scale=1.1), controller, reference, PLATFORM,
+                          nominal.state, config_run, link_force_estimate=nominal.link_force,
+                          initial_thrust_n=nominal.inputs.thrust_n,
+                          plant_disturbance=PlantDisturbance(wind_force_w_n=(1.6, 1.2, 0.0)))
+    assert log.completed, log.failure
+    worst = late_error(log, 10.0)
+    if switched_on:
+        converged = ('link_length', 'elevation', 'azimuth', 'link_force')
+        assert all(worst[n] < 1e-4 for n in converged), worst
+        estimate = controller.last_disturbance
+        # Horizontal wind is separable from the mass error (vertical at hover): within 2 %.
+        np.testing.assert_allclose(estimate.external_force_w_n[:2], [1.6, 1.2], rtol=0.02)
+    else:
+        assert max(worst[n] for n in ('link_length', 'elevation', 'link_force')) > 1e-2, worst
+
+
+def test_plain_dfl_when_disabled():
+    params = make_params()
+    plain = make_dfl_controller(params, 'a', rate_loop_bandwidth_rad_s=[20.0, 20.0, 10.0])
+    assert type(plain) is DflController
+    robust = make_dfl_controller(params, 'a', rotation_model='torque',
+                                 config=RobustDflConfig(enabled=True))
+    assert robust.dfl.gains.integral_poles == dict.fromkeys(robust.output_names, -2.0)
+    with pytest.raises(ValueError, match='external'):
+        robust.set_disturbance_estimate((1.0, 0.0, 0.0))

@@ -18,11 +18,14 @@ generated law or as inputs of it:
   (``rate_loop_bandwidth_rad_s``, ``tools/identify_rate_loop.py``).
 
 :class:`RobustDflConfig` holds the switches and poles (specs of ``core/specs.py``);
-:func:`robust_gains` turns them into the :class:`PoleGains` of the law.
+:func:`robust_gains` turns them into the :class:`PoleGains` of the law;
+:func:`make_dfl_controller` is what a node calls (a plain :class:`DflController` while
+``enabled`` is false). ``docs/robust_control.md`` has the equations and measured figures.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -44,6 +47,9 @@ DISTURBANCE_SOURCES = ('controller', 'external', 'off')
 class RobustDflConfig:
     """Switches and poles of the robust DFL (module docstring)."""
 
+    enabled: bool = param(False, description='fly the robust DFL (integral action, '
+                          'disturbance feed-forward, rotor-lag lead); false: the plain DFL',
+                          unit='switch')
     integral_action: bool = param(True, description='integrate the output errors (one extra '
                                   'pole per channel)', unit='switch')
     integral_pole_q: float = param(-2.0, description='integral pole of l, phi, delta',
@@ -78,6 +84,26 @@ def robust_gains(gains: PoleGains, config: RobustDflConfig, names) -> PoleGains:
     if not config.integral_action:
         return PoleGains(gains.poles)
     return gains.with_integral({name: config.integral_pole(name) for name in names})
+
+
+def make_dfl_controller(params: SystemParams, output: str, gains: PoleGains | None = None,
+                        rotation_model: str = 'rate', rate_loop_bandwidth_rad_s=None,
+                        limits: DflLimits | None = None,
+                        config: RobustDflConfig | None = None,
+                        disturbance: DisturbanceObserverConfig | None = None, *,
+                        codegen=None):
+    """The DFL a node flies: the robust one if ``config.enabled``, else the plain one.
+
+    :class:`RobustDflController` or :class:`DflController` with the same arguments
+    (``gains``: the poles without integral action).
+    """
+    config = config if config is not None else RobustDflConfig()
+    if not config.enabled:
+        return DflController(params, output, gains, rotation_model, rate_loop_bandwidth_rad_s,
+                             limits, codegen=codegen)
+    return RobustDflController(params, output, gains, rotation_model,
+                               rate_loop_bandwidth_rad_s, limits, config, disturbance,
+                               codegen=codegen)
 
 
 class RobustDflController:
@@ -120,13 +146,23 @@ class RobustDflController:
 
     @property
     def backend(self) -> str:
-        """The law's backend (``'compiled'`` or ``'interpreted'``)."""
+        """Which code runs the law: ``'compiled'`` or ``'interpreted'``."""
         return self.dfl.backend
 
     @property
     def holding(self) -> bool:
         """Whether the law is latched in ``'singularity_hold'``."""
         return self.dfl.holding
+
+    @property
+    def compensator(self) -> np.ndarray:
+        """The wrapped law's ``(f_R, f_R', ...)`` (:attr:`DflController.compensator`)."""
+        return self.dfl.compensator
+
+    @property
+    def integral(self) -> np.ndarray:
+        """The integrals of the output errors (:attr:`DflController.integral`)."""
+        return self.dfl.integral
 
     def set_disturbance_estimate(self, external_force_w_n=(0.0, 0.0, 0.0),
                                  thrust_scale: float = 1.0) -> None:
@@ -148,14 +184,28 @@ class RobustDflController:
     def update(self, t: float, state: TetherState, platform: PlatformState, reference,
                dt: float) -> Command:
         """Observer step on ``state`` with the thrust and winch force acting now, then the law."""
-        if self.observer is not None:
-            compensator = self.dfl.compensator
-            winch = compensator[2] if compensator.size == 4 else 0.0
-            self.observer.update(t, state.q, state.rotation_wr, float(compensator[0]),
-                                 float(winch), platform)
-            estimate = self.observer.estimate(t)
-            self.last_disturbance = estimate
-            if np.all(np.isfinite(estimate.external_force_w_n)):
-                self.dfl.set_disturbance_estimate(estimate.external_force_w_n,
-                                                  estimate.thrust_scale)
+        self._observe(t, state, platform)
         return self.dfl.update(t, state, platform, reference, dt)
+
+    def update_from_trajectory(self, t: float, state: TetherState, platform: PlatformState,
+                               trajectory, dt: float) -> Command:
+        """:meth:`update` with the jets of ``trajectory``.
+
+        As :meth:`DflController.update_from_trajectory`.
+        """
+        self._observe(t, state, platform)
+        return self.dfl.update_from_trajectory(t, state, platform, trajectory, dt)
+
+    def _observe(self, t: float, state: TetherState, platform: PlatformState) -> None:
+        if self.observer is None:
+            return
+        compensator = self.dfl.compensator
+        winch = compensator[2] if compensator.size == 4 else 0.0
+        self.observer.update(t, state.q, state.rotation_wr, float(compensator[0]),
+                             float(winch), platform)
+        estimate = self.observer.estimate(t)
+        self.last_disturbance = estimate
+        if np.all(np.isfinite(estimate.external_force_w_n)) \
+                and math.isfinite(estimate.thrust_scale):
+            self.dfl.set_disturbance_estimate(estimate.external_force_w_n,
+                                              estimate.thrust_scale)

@@ -81,7 +81,7 @@ def _hurwitz(value) -> bool:
 class DisturbanceObserverConfig:
     """Settings of :class:`DisturbanceObserver` (module docstring)."""
 
-    eps_s: float = param(0.05, description='eps of the extended HGO: the residual estimate '
+    eps_s: float = param(0.02, description='eps of the extended HGO: the residual estimate '
                          'settles in about 10 eps', unit='s', above=0.0, max=1.0)
     alphas: tuple = param((3.0, 3.0, 1.0), description='(alpha_1, alpha_2, alpha_3) of '
                           's^3 + alpha_1 s^2 + alpha_2 s + alpha_3 (Hurwitz; (3, 3, 1): a '
@@ -271,10 +271,20 @@ class DisturbanceObserver:
         """
         t_s = float(t_s)
         rotation_wr = np.asarray(rotation_wr, dtype=float)
+        held = (tuple(rotation_wr.reshape(-1).tolist()), float(thrust_n), float(winch_force_n))
         if self._held is not None:
             starts = {self.chains.time(ch) for ch in self._channels
                       if self.chains.initialized(ch)}
-            sigma = self._sigma(min(starts)) if starts else [0.0, 0.0, 0.0]
+            sigma = [0.0, 0.0, 0.0]
+            if starts:
+                # The model's q'' over the interval by the trapezoidal rule: at its start with
+                # the inputs held then, at its end (the prediction) with the inputs given now;
+                # the start value alone leaves a residual of q''' dt / 2.
+                sigma_start = self._sigma(min(starts))
+                pack_platform_vector(platform, self._x['platform'])
+                self._held = held
+                sigma_end = self._sigma(t_s)
+                sigma = [0.5 * (a + b) for a, b in zip(sigma_start, sigma_end)]
             for ch in self._channels:
                 self.step_channel(ch, t_s, float(q[ch]), sigma[ch])
         else:
@@ -282,8 +292,7 @@ class DisturbanceObserver:
                 if not self.chains.initialized(ch):
                     self.step_channel(ch, t_s, float(q[ch]), 0.0)
         pack_platform_vector(platform, self._x['platform'])
-        self._held = (tuple(rotation_wr.reshape(-1).tolist()), float(thrust_n),
-                      float(winch_force_n))
+        self._held = held
         self.separate(t_s, rotation_wr, thrust_n, platform)
 
     def separate(self, t_s: float, rotation_wr: np.ndarray, thrust_n: float,
