@@ -68,3 +68,62 @@ def test_unexcited_axis_and_bad_samples_are_rejected():
         fit_rate_loop(t[::-1], command, command + 1.0)
     with pytest.raises(ValueError, match='equal length'):
         fit_rate_loop(t, command[:-1], command)
+
+
+def _write_bag(path, t, command, measured) -> None:
+    """``cmd/body_rate_thrust`` at 100 Hz and ``imu/data`` at 1 kHz, stamped, MCAP."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    types = store.types
+    t0_ns = 1_700_000_000 * 1_000_000_000
+
+    def header(t_s: float):
+        ns = t0_ns + int(round(t_s * 1e9))
+        return types['std_msgs/msg/Header'](stamp=types['builtin_interfaces/msg/Time'](
+            sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000), frame_id='')
+
+    def vector(values):
+        return types['geometry_msgs/msg/Vector3'](x=float(values[0]), y=float(values[1]),
+                                                  z=float(values[2]))
+
+    zero = vector((0.0, 0.0, 0.0))
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        cmd = writer.add_connection('/tether/cmd/body_rate_thrust',
+                                    'geometry_msgs/msg/TwistStamped', typestore=store)
+        imu = writer.add_connection('/tether/imu/data', 'sensor_msgs/msg/Imu', typestore=store)
+        quaternion = types['geometry_msgs/msg/Quaternion'](x=0.0, y=0.0, z=0.0, w=1.0)
+        covariance = np.zeros(9)
+        for i, t_s in enumerate(t):
+            stamp_ns = t0_ns + int(round(t_s * 1e9))
+            if i % 10 == 0:
+                msg = types['geometry_msgs/msg/TwistStamped'](
+                    header=header(t_s), twist=types['geometry_msgs/msg/Twist'](
+                        linear=vector((0.0, 0.0, 15.0)), angular=vector(command[i])))
+                writer.write(cmd, stamp_ns, store.serialize_cdr(msg, msg.__msgtype__))
+            msg = types['sensor_msgs/msg/Imu'](
+                header=header(t_s), orientation=quaternion, orientation_covariance=covariance,
+                angular_velocity=vector(measured[i]), angular_velocity_covariance=covariance,
+                linear_acceleration=zero, linear_acceleration_covariance=covariance)
+            writer.write(imu, stamp_ns + 200_000, store.serialize_cdr(msg, msg.__msgtype__))
+
+
+def test_fit_from_a_recorded_bag(tmp_path):
+    """The command tool on a bag: the same fit as from the arrays (the command at 100 Hz,
+    held, as the controller publishes it; the manoeuvre's steps fall on its samples)."""
+    from tethered_uav_ros.tools.identify_rate_loop import main, rates_from_bag
+
+    t = np.arange(0.0, 4.8, 1e-3)
+    command = identification_manoeuvre(t)
+    measured = record_simulated_response(t, command, GAINS, INERTIA, 0.025,
+                                         noise_rad_s=0.005, rng=np.random.default_rng(3))
+    bag = tmp_path / 'bag'
+    _write_bag(bag, t, command, measured)
+    t_bag, command_bag, measured_bag = rates_from_bag(bag)
+    np.testing.assert_allclose(t_bag, t - t[0], atol=1e-9)
+    np.testing.assert_allclose(command_bag, command, atol=1e-12)
+    np.testing.assert_allclose(measured_bag, measured, atol=1e-12)
+    assert main([str(bag), '--out', str(tmp_path / 'out')]) == 0
+    assert (tmp_path / 'out' / 'rate_loop_fit.png').stat().st_size > 1000
+    assert main([str(tmp_path / 'missing')]) == 2

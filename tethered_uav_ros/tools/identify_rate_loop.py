@@ -193,8 +193,9 @@ def rates_from_bag(bag_dir: Path, command_topic: str = 'cmd/body_rate_thrust',
                   if matches(c.topic, command_topic) or matches(c.topic, rates_topic)]
         for connection, bag_ns, raw in reader.messages(connections=wanted):
             msg = typestore.deserialize_cdr(raw, connection.msgtype)
-            stamp = msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
-            t = stamp if stamp > 0.0 else bag_ns * 1e-9
+            # Integer nanoseconds: a float of 1.7e9 s keeps only ~0.2 us.
+            stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+            t = stamp if stamp > 0 else int(bag_ns)
             if matches(connection.topic, command_topic):
                 w = msg.twist.angular
                 commands.append((t, w.x, w.y, w.z))
@@ -207,12 +208,17 @@ def rates_from_bag(bag_dir: Path, command_topic: str = 'cmd/body_rate_thrust',
     if len(commands) < 2 or len(rates) < 10:
         raise ValueError(f'{bag_dir}: need commands on {command_topic!r} and rates on '
                          f'{rates_topic!r} (found {len(commands)} and {len(rates)} messages)')
-    commands = np.array(sorted(commands))
-    rates = np.array(sorted(rates))
-    rates = rates[(rates[:, 0] >= commands[0, 0]) & (np.diff(rates[:, 0], prepend=-1.0) > 0)]
+    commands.sort(key=lambda row: row[0])
+    rates.sort(key=lambda row: row[0])
+    command_ns = np.array([row[0] for row in commands], dtype=np.int64)
+    rate_ns = np.array([row[0] for row in rates], dtype=np.int64)
+    keep = (rate_ns >= command_ns[0]) & (np.diff(rate_ns, prepend=rate_ns[0] - 1) > 0)
+    rate_ns = rate_ns[keep]
+    rate_values = np.array([row[1:] for row in rates], dtype=float)[keep]
     # The command is a zero-order hold: the last command at or before each rate sample.
-    index = np.searchsorted(commands[:, 0], rates[:, 0], side='right') - 1
-    return rates[:, 0] - rates[0, 0], commands[index, 1:], rates[:, 1:]
+    index = np.searchsorted(command_ns, rate_ns, side='right') - 1
+    command_values = np.array([row[1:] for row in commands], dtype=float)[index]
+    return (rate_ns - rate_ns[0]) * 1e-9, command_values, rate_values
 
 
 def plot_fit(t_s, command, measured, fit: RateLoopFit, path_png: str) -> None:
