@@ -25,6 +25,10 @@ dynamics (``r.d_W = rho``) gives one scalar equation in ``f_L``::
 link is bilateral (an ideal bar): it is the reference the model (4.10) is checked against;
 unilateral behaviour (a cable going slack, a strut that cannot pull) is the compliant model's.
 
+An optional external force on the vehicle (wind, gusts; :meth:`CartesianPlant.
+set_external_force`) joins ``a_free`` (``a_free += F_ext / m``), so it enters the link force
+like the thrust does.
+
 Compliant link: stretch ``s = rho - l``, ``s' = d_W.u - l'``, ``f = k s + c s'``; a cable
 pulls only while stretched (``f_L = max(0, f)`` if ``s > 0``, else exactly 0), a strut pushes
 only while compressed (``f_L = min(0, f)`` if ``s < 0``, else exactly 0), a bar does both.
