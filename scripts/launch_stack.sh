@@ -94,6 +94,8 @@ done
     || tl_die "$TL_EXIT_USAGE" "--params $EXTRA_PARAMS: no such file"
 
 CONFIG_FILE="$(tl_resolve_config "$ROOT" "$CONFIG_ARG")"
+# Every params file is stacked on the shared values (docs/interfaces.md, "Parameter files").
+BASE_CONFIG_FILE="$ROOT/config/base.yaml"
 [[ -n "$NODES" ]] || NODES="$(tl_default_nodes "$CONFIG_FILE")"
 read -r -a NODE_LIST <<<"$NODES"
 ((${#NODE_LIST[@]} > 0)) || tl_die "$TL_EXIT_USAGE" "--nodes '$NODES': no node to start"
@@ -121,7 +123,8 @@ tl_supervisor_init "$RUN_DIR/pids" "$RUN_DIR/status"
 for node in "${NODE_LIST[@]}"; do
     [[ "$node" =~ ^[A-Za-z_][A-Za-z0-9_]*$ ]] \
         || tl_die "$TL_EXIT_USAGE" "node '$node': must be a Python module name"
-    command=("$TL_PYTHON" -m "$MODULE_PREFIX.$node" --ros-args --params-file "$CONFIG_FILE")
+    command=("$TL_PYTHON" -m "$MODULE_PREFIX.$node" --ros-args --params-file "$BASE_CONFIG_FILE"
+             --params-file "$CONFIG_FILE")
     [[ -z "$EXTRA_PARAMS" ]] || command+=(--params-file "$EXTRA_PARAMS")
     if [[ "$node" == recorder ]]; then
         # Without --record the recorder still needs a bag path and topics: record everything.

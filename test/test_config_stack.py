@@ -14,7 +14,7 @@ import yaml
 
 from ros_testing import (STARTUP_TIMEOUT_S, DiagnosticsProbe, NodeProcess, port_overrides,
                          wait_until)
-from tethered_uav_ros.core.params import config_path
+from tethered_uav_ros.core.params import config_path, load_params_document, params_file_args
 
 CONFIGS = ('cable', 'bar', 'strut', 'passive_leash', 'fixed_cable', 'planar_imu_only')
 NODES = ('sim', 'mavlink_bridge', 'winch_driver', 'gimbal_driver', 'imu_ingest', 'estimator',
@@ -35,7 +35,7 @@ def test_config_starts_every_node(config, isolated_ros_env, tmp_path, probe):
 
     def ros_args(node):
         overrides = [arg for value in ports.get(node, []) for arg in ('-p', value)]
-        return ['--params-file', str(config_path(config)), '-r', f'__ns:={namespace}',
+        return [*params_file_args(config), '-r', f'__ns:={namespace}',
                 *overrides]
 
     started = [NodeProcess(node, isolated_ros_env, tmp_path, ros_args(node)) for node in NODES]
@@ -75,7 +75,7 @@ def set_dotted(tree: dict, dotted: str, value) -> None:
 def exit_output_of(node: str, block: str, name: str, value, env, tmp_path) -> str:
     """config/cable.yaml with ``name: value`` set in ``block``: the node must exit 2 at start;
     returns its output (the FATAL line)."""
-    document = yaml.safe_load(config_path('cable').read_text())
+    document = load_params_document(config_path('cable'))
     set_dotted(document.setdefault(block, {}).setdefault('ros__parameters', {}), name, value)
     edited = tmp_path / 'edited_cable.yaml'
     edited.write_text(yaml.safe_dump(document))
@@ -117,7 +117,7 @@ def test_command_line_value_wins_over_the_params_file_node_block(order, isolated
                                                                  tmp_path):
     """config/cable.yaml sets expected_rate_hz in the /**/gimbal_driver block; rcl let that
     win over -p whatever the order (the invalid -5.0 ran with the file's 100.0)."""
-    config = ['--params-file', str(config_path('cable'))]
+    config = [*params_file_args('cable')]
     override = ['-p', 'expected_rate_hz:=-5.0']
     args = override + config if order == 'before' else config + override
     output = _exit_2_output('gimbal_driver', args, isolated_ros_env, tmp_path)
@@ -127,7 +127,7 @@ def test_command_line_value_wins_over_the_params_file_node_block(order, isolated
 def test_a_valid_command_line_value_is_used_and_the_replacement_logged(isolated_ros_env,
                                                                        tmp_path):
     process = NodeProcess('gimbal_driver', isolated_ros_env, tmp_path,
-                          ['--params-file', str(config_path('cable')), '-p',
+                          [*params_file_args('cable'), '-p',
                            'expected_rate_hz:=50.0', '-p', 'port_url:=socket://127.0.0.1:9'])
     try:
         assert wait_until(lambda: 'waiting for' in process.output()
@@ -142,7 +142,7 @@ def test_a_valid_command_line_value_is_used_and_the_replacement_logged(isolated_
 
 
 def test_a_command_line_type_mismatch_exits_2_naming_the_rule(isolated_ros_env, tmp_path):
-    output = _exit_2_output('controller', ['--params-file', str(config_path('cable')), '-p',
+    output = _exit_2_output('controller', [*params_file_args('cable'), '-p',
                                            'rate_hz:=fast'], isolated_ros_env, tmp_path)
     assert "rate_hz='fast': must be a double" in output, output
 

@@ -26,7 +26,7 @@ from geometry_msgs.msg import TwistStamped
 from sensor_msgs.msg import Imu, JointState, MagneticField
 
 from fakes import MemoryLink
-from tethered_uav_ros.core.params import config_path
+from tethered_uav_ros.core.params import params_file_args
 from tethered_uav_ros.protocols import mavlink_px4 as px4
 from tethered_uav_ros.protocols.gimbal_board import GimbalFrame, encode_gimbal_line
 
@@ -49,7 +49,7 @@ def in_process(factory, params_text: str, tmp_path, *extra: str):
     import rclpy
     params = tmp_path / 'fuzz.yaml'
     params.write_text(params_text)
-    args = ['--ros-args', '--params-file', str(config_path('cable')), '--params-file',
+    args = ['--ros-args', *params_file_args('cable'), '--params-file',
             str(params), *extra]
     rclpy.init(args=args)
     node = None

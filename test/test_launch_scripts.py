@@ -205,8 +205,9 @@ def test_sigint_is_forwarded_and_nodes_get_args_logs_and_pid_file(
         assert 'stand-in up' in log and 'stand-in got SIGINT' in log
         seen = json.loads((out / f'{name}.json').read_text())
         config = str(REPO_ROOT / 'config' / 'cable.yaml')
-        assert seen['argv'] == ['--ros-args', '--params-file', config, '--params-file',
-                                str(extra), '-r', '__ns:=/flightA']
+        base = str(REPO_ROOT / 'config' / 'base.yaml')
+        assert seen['argv'] == ['--ros-args', '--params-file', base, '--params-file', config,
+                                '--params-file', str(extra), '-r', '__ns:=/flightA']
         # Python's own SIGINT handler: the node did not inherit SIGINT ignored.
         assert 'default_int_handler' in seen['sigint']
         # The environment's domain is passed on; the range defaults to LOCALHOST.

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from tethered_uav_ros.core.params import config_path
+from tethered_uav_ros.core.params import params_file_args
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
@@ -55,7 +55,7 @@ def test_help_lists_what_the_node_declares(module, isolated_ros_env, tmp_path):
     from tethered_uav_ros.ros.parameters import use_command_line
     class_name, entries_name, ports = NODES[module]
     node_module = importlib.import_module(f'tethered_uav_ros.nodes.{module}')
-    args = ['--ros-args', '--params-file', str(config_path('cable')), *_port_args(ports)]
+    args = ['--ros-args', *params_file_args('cable'), *_port_args(ports)]
     if module == 'recorder':
         args += ['-p', f'bag_path:={tmp_path / "bag"}', '-p', 'topics:=[a]', '-p',
                  'types:=[std_msgs/msg/String]']

@@ -19,6 +19,7 @@ from geometry_msgs.msg import AccelStamped, TwistStamped
 from nav_msgs.msg import Odometry
 import numpy as np
 import pytest
+import yaml
 from sensor_msgs.msg import Imu, JointState, MagneticField
 from std_msgs.msg import Bool
 from std_srvs.srv import SetBool
@@ -28,7 +29,7 @@ from tethered_uav_ros.core.frames import (E3, link_direction, rot_z,
                                           rotation_from_quaternion_xyzw,
                                           rotation_from_thrust_axis_and_yaw)
 from tethered_uav_ros.core.model import TetherState, vehicle_position_w
-from tethered_uav_ros.core.params import config_path
+from tethered_uav_ros.core.params import config_path, load_params_document
 from tethered_uav_ros.core.platform import PlatformState
 from tethered_uav_ros.estimation.hgo import DEFAULT_MAGNETIC_FIELD_ENU_T
 from tethered_uav_ros.ros.diagnostics import ERROR
@@ -90,7 +91,7 @@ controller:
 
 
 def params_text(block: str) -> str:
-    return config_path('cable').read_text() + block
+    return yaml.safe_dump(load_params_document(config_path('cable'))) + block
 
 
 class Probe(RosProbe):

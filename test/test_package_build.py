@@ -332,7 +332,10 @@ def installed_stack(workspace: ColconWorkspace, ros_domain_id: int,
     """
     lib_dir = workspace.prefix / 'lib' / PACKAGE
     params_file = workspace.prefix / 'share' / PACKAGE / 'config' / PARAMS_FILE
-    missing = [str(p) for p in [params_file, *(lib_dir / s.name for s in NODE_SCRIPTS)]
+    # Every params file is stacked on the shared values of base.yaml, installed beside it.
+    base_file = params_file.with_name('base.yaml')
+    missing = [str(p) for p in [base_file, params_file,
+                                *(lib_dir / s.name for s in NODE_SCRIPTS)]
                if not p.is_file()]
     assert not missing, f'not installed: {missing}; see test_colcon_build_succeeds'
     log_dir = tmp_path_factory.mktemp('installed_nodes')
@@ -347,7 +350,8 @@ def installed_stack(workspace: ColconWorkspace, ros_domain_id: int,
     try:
         for script in NODE_SCRIPTS:
             command = [str(lib_dir / script.name), '--ros-args', '--params-file',
-                       str(params_file), '-r', f'__ns:={NAMESPACE}',
+                       str(base_file), '--params-file', str(params_file),
+                       '-r', f'__ns:={NAMESPACE}',
                        *_node_overrides(script.name, ports, bag_path)]
             processes[script.name] = CommandProcess(
                 script.name, _in_install_tree_shell(command), env, log_dir, workspace.root)

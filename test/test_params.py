@@ -9,7 +9,7 @@ import yaml
 from tethered_uav_ros.core.errors import InvalidParameterError
 from tethered_uav_ros.core.params import (
     ActuatorParams, LinkParams, SystemParams, VehicleParams, config_dir, config_path,
-    load_parameter_file, load_system_params, system_params_from_dict)
+    load_parameter_file, load_params_document, load_system_params, system_params_from_dict)
 
 CONFIGS = ('cable', 'bar', 'strut', 'passive_leash', 'fixed_cable', 'planar_imu_only')
 
@@ -100,7 +100,7 @@ def test_dict_loader_rejects_typos_and_wrong_types(tmp_path):
         system_params_from_dict({k: v for k, v in values.items()
                                  if k != 'vehicle.inertia_diag'})
     # A broken file: the error names the parameter, the value and the rule.
-    document = yaml.safe_load(config_path('cable').read_text())
+    document = load_params_document(config_path('cable'))
     document['/**']['ros__parameters']['link']['force_min'] = -2.0
     broken = tmp_path / 'broken.yaml'
     broken.write_text(yaml.safe_dump(document))
@@ -115,5 +115,10 @@ def test_node_block_overlays_shared_block(tmp_path):
     path.write_text(yaml.safe_dump({
         '/**': {'ros__parameters': {'vehicle': {'mass': 1.0}, 'rate': 1.0}},
         'controller': {'ros__parameters': {'rate': 2.0}}}))
-    assert load_parameter_file(path, 'controller') == {'vehicle.mass': 1.0, 'rate': 2.0}
-    assert load_parameter_file(path) == {'vehicle.mass': 1.0, 'rate': 1.0}
+    # Every params file is read over config/base.yaml: its own values win, the rest are the
+    # shared ones.
+    base = load_parameter_file(config_dir() / 'base.yaml', 'controller')
+    assert load_parameter_file(path, 'controller') == {**base, 'vehicle.mass': 1.0,
+                                                       'rate': 2.0}
+    assert load_parameter_file(path) == {**load_parameter_file(config_dir() / 'base.yaml'),
+                                         'vehicle.mass': 1.0, 'rate': 1.0}

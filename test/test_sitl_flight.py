@@ -21,9 +21,9 @@ import subprocess
 import time
 
 import pytest
-import yaml
 
 from conftest import ros_subprocess_env
+from tethered_uav_ros.core.params import load_params_document
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 RUN_SIM = REPO_ROOT / 'scripts' / 'run_sim.sh'
@@ -68,7 +68,7 @@ def _node_block(config: dict, node: str) -> dict:
 
 def expected_rates_hz(config_name: str) -> dict[str, float]:
     """Topic -> rate [Hz] the config asks for (node defaults where the file is silent)."""
-    config = yaml.safe_load((REPO_ROOT / 'config' / f'{config_name}.yaml').read_text())
+    config = load_params_document(REPO_ROOT / 'config' / f'{config_name}.yaml')
     sim, est = _node_block(config, 'sim'), _node_block(config, 'estimator')
     ctrl, bridge = _node_block(config, 'controller'), _node_block(config, 'mavlink_bridge')
     winch = _node_block(config, 'winch_driver')

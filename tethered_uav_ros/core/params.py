@@ -295,10 +295,64 @@ def flatten_parameters(tree: dict, prefix: str = '') -> dict:
     return flat
 
 
+#: The params file under every other one (``config/base.yaml``): the values all setups share.
+BASE_CONFIG = 'base'
+
+
+def params_files(path: str | Path) -> tuple[Path, ...]:
+    """The files a params file stands for: ``config/base.yaml``, then the file itself.
+
+    Every params file is read over the shared values of ``config/base.yaml`` (per parameter,
+    the later file wins, as rcl merges several ``--params-file`` arguments); the base file
+    alone stands for itself. The launchers pass the same two files to every node.
+    """
+    path = Path(path)
+    base = config_dir() / f'{BASE_CONFIG}.yaml'
+    if path.resolve() == base.resolve():
+        return (path,)
+    return (base, path)
+
+
+def params_file_args(name: str | Path) -> list[str]:
+    """``--params-file`` arguments of a configuration (a name in ``config/`` or a path)."""
+    args: list[str] = []
+    for path in params_files(config_path(str(name))):
+        args += ['--params-file', str(path)]
+    return args
+
+
+def _merge(into: dict, update: dict) -> dict:
+    for key, value in update.items():
+        if isinstance(value, dict) and isinstance(into.get(key), dict):
+            _merge(into[key], value)
+        else:
+            into[key] = value
+    return into
+
+
+def load_params_document(path: str | Path) -> dict:
+    """The params file stacked on ``config/base.yaml`` (:func:`params_files`) as one mapping.
+
+    Raises:
+        InvalidParameterError: a file that is not a mapping of node blocks.
+    """
+    document: dict = {}
+    for part in params_files(path):
+        with open(part, encoding='utf-8') as stream:
+            loaded = yaml.safe_load(stream) or {}
+        if not isinstance(loaded, dict):
+            raise InvalidParameterError('params file', str(part),
+                                        'must map node names to ros__parameters blocks')
+        _merge(document, loaded)
+    return document
+
+
 def load_parameter_file(path: str | Path, node_name: str | None = None) -> dict:
-    """Dotted parameters of a ROS 2 params file: the ``/**`` block overlaid by ``node_name``'s."""
-    with open(path, encoding='utf-8') as stream:
-        document = yaml.safe_load(stream) or {}
+    """Dotted parameters of a params file stacked on ``config/base.yaml``.
+
+    The ``/**`` block overlaid by ``node_name``'s, each read over the base file's.
+    """
+    document = load_params_document(path)
     flat: dict = {}
     for key in ('/**', node_name, f'/**/{node_name}' if node_name else None):
         if key and key in document:

@@ -472,10 +472,9 @@ def force_bounds(config_path: Path | None) -> tuple[float, float] | None:
     """``(link.force_min, link.force_max)`` [N] from a params file's ``/**`` block."""
     if config_path is None:
         return None
-    import yaml
+    from tethered_uav_ros.core.params import load_params_document
 
-    with open(config_path) as stream:
-        document = yaml.safe_load(stream) or {}
+    document = load_params_document(config_path)
     link = document.get('/**', {}).get('ros__parameters', {}).get('link', {})
     if 'force_min' not in link or 'force_max' not in link:
         return None
@@ -649,10 +648,9 @@ def link_params(config_path: Path | None) -> LinkParams | None:
     """The link (type and force bounds) of a params file's ``/**`` block, or None."""
     if config_path is None:
         return None
-    import yaml
+    from tethered_uav_ros.core.params import load_params_document
 
-    with open(config_path) as stream:
-        document = yaml.safe_load(stream) or {}
+    document = load_params_document(config_path)
     link = document.get('/**', {}).get('ros__parameters', {}).get('link', {})
     defaults = LinkParams()
     return LinkParams(link_type=link.get('type', defaults.link_type),

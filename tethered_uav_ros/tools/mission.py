@@ -202,12 +202,11 @@ def load_params(config_path: Path | None, namespace: str = 'tether',
     Also checks the tension profile against ``link.force_min`` / ``link.force_max`` of the
     config's ``/**`` block when both are given.
     """
-    import yaml
+    from tethered_uav_ros.core.params import load_params_document
 
     document: Mapping[str, Any] = {}
     if config_path is not None:
-        with open(config_path) as stream:
-            document = yaml.safe_load(stream) or {}
+        document = load_params_document(config_path)
     values = _mission_block(document, namespace)
     values.update({k: v for k, v in (overrides or {}).items() if v is not None})
     known = {f.name for f in fields(MissionParams)}
@@ -244,12 +243,11 @@ def vehicle_weight(config_path: Path | None) -> tuple[float, float]:
 
     Defaults: the cable config's 1.5 kg and standard gravity (used by the landed condition).
     """
-    import yaml
+    from tethered_uav_ros.core.params import load_params_document
 
     shared: Mapping[str, Any] = {}
     if config_path is not None:
-        with open(config_path) as stream:
-            document = yaml.safe_load(stream) or {}
+        document = load_params_document(config_path)
         block = document.get('/**') if isinstance(document, Mapping) else None
         if isinstance(block, Mapping):
             shared = block.get('ros__parameters') or {}
