@@ -32,6 +32,11 @@ ELEVATION_RATE_ESTIMATE_RAD_S = 0.2
 LINK_FORCE_ESTIMATE_N = 1.0
 ATTITUDE_ERROR_RAD = 0.05
 CMD_LATENCIES_MS = (2, 4, 6, 8, 10)
+#: The bridge's IMU-to-setpoint latencies, one per command, cycling (100 of each).
+IMU_LATENCIES_MS = (1, 2, 3, 4, 10)
+#: CPU seconds per second of the processes: estimator and controller composed (one pid).
+CPU_SHARES = {'estimator': (11, 0.3), 'controller': (11, 0.3), 'mavlink_bridge': (12, 0.1)}
+SETPOINT_RATE_HZ = 100.0
 STATE_RECEIVE_DELAY_MS = 2
 IMU_GAP_S = (3.0, 3.5)
 # Stamps are integer nanoseconds (rounding <= 0.5 ns on ~1.7e9 s); signals are O(1), so a
@@ -89,6 +94,36 @@ def _imu(stamp_ns: int):
         linear_acceleration=v(x=0.0, y=0.0, z=9.8), linear_acceleration_covariance=np.zeros(9))
 
 
+def _latency_rows(rows):
+    t = TS.types
+    dims = [t['std_msgs/msg/MultiArrayDimension'](label='setpoint', size=len(rows),
+                                                  stride=2 * len(rows)),
+            t['std_msgs/msg/MultiArrayDimension'](label='imu_stamp_s,latency_s', size=2,
+                                                  stride=2)]
+    return t['std_msgs/msg/Float64MultiArray'](
+        layout=t['std_msgs/msg/MultiArrayLayout'](dim=dims, data_offset=0),
+        data=np.array([v for row in rows for v in row], dtype=float))
+
+
+def _diagnostics(stamp_ns: int, t_s: float):
+    t = TS.types
+
+    def status(name, values):
+        return t['diagnostic_msgs/msg/DiagnosticStatus'](
+            level=0, name=name, message='', hardware_id='',
+            values=[t['diagnostic_msgs/msg/KeyValue'](key=k, value=str(v))
+                    for k, v in values.items()])
+
+    statuses = [status(f'{node}: process', {'pid': pid, 'cpu_s': share * t_s})
+                for node, (pid, share) in CPU_SHARES.items()]
+    statuses.append(status('mavlink_bridge: command',
+                           {'setpoints_sent': int(round(SETPOINT_RATE_HZ * t_s))}))
+    statuses.append(status('mavlink_bridge: latency', {'matched_exact': 500,
+                                                       'matched_preceding': 0,
+                                                       'repeated': 0, 'unmatched': 0}))
+    return t['diagnostic_msgs/msg/DiagnosticArray'](header=_header(stamp_ns), status=statuses)
+
+
 def _yaw_quat(yaw: float) -> np.ndarray:
     return np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
 
@@ -125,6 +160,11 @@ def write_full_bag(path: Path) -> dict[str, int]:
         odom = connection('vehicle/odom', 'nav_msgs/msg/Odometry')
         cmd = connection('cmd/body_rate_thrust', 'geometry_msgs/msg/TwistStamped')
         imu = connection('mavlink/imu/raw', 'sensor_msgs/msg/Imu')
+        latency = connection('mavlink/latency', 'std_msgs/msg/Float64MultiArray')
+        counts['/diagnostics'] = 0
+        diagnostics = writer.add_connection('/diagnostics',
+                                            'diagnostic_msgs/msg/DiagnosticArray', typestore=TS)
+        latency_rows = []
 
         def write(conn, topic: str, bag_ns: int, msg) -> None:
             writer.write(conn, bag_ns, TS.serialize_cdr(msg, msg.__msgtype__))
@@ -162,6 +202,15 @@ def write_full_bag(path: Path) -> dict[str, int]:
                       _odom(stamp, _roll_after(q_true, ATTITUDE_ERROR_RAD)))
                 latency_ns = CMD_LATENCIES_MS[j % len(CMD_LATENCIES_MS)] * 1_000_000
                 write(cmd, 'cmd/body_rate_thrust', stamp + latency_ns, _twist_stamped(stamp))
+                latency_rows.append((stamp * 1e-9,
+                                     IMU_LATENCIES_MS[j % len(IMU_LATENCIES_MS)] * 1e-3))
+            if i % 100 == 0:
+                writer.write(diagnostics, stamp, TS.serialize_cdr(
+                    _diagnostics(stamp, t_s), 'diagnostic_msgs/msg/DiagnosticArray'))
+                counts['/diagnostics'] += 1
+            if i % 100 == 99:
+                write(latency, 'mavlink/latency', stamp, _latency_rows(latency_rows))
+                latency_rows = []
         for k in range(int(DURATION_S * 200)):
             t_s = k * 0.005
             if IMU_GAP_S[0] <= t_s < IMU_GAP_S[1]:
@@ -236,6 +285,34 @@ def test_command_latency_percentiles(full_report):
     assert end_to_end['min_ms'] == pytest.approx(2.0 - STATE_RECEIVE_DELAY_MS, abs=1e-6)
 
 
+def test_realtime_path_latency_rates_and_cpu_first(full_report):
+    _, out, summary = full_report
+    realtime = summary['realtime']
+    stats = realtime['latency_imu_to_setpoint']
+    # 500 setpoints, 100 at each of 1, 2, 3, 4, 10 ms (all in the flight window).
+    assert stats['n'] == 500 and realtime['latency_imu_to_setpoint_whole_bag']['n'] == 500
+    assert stats['p50_ms'] == pytest.approx(3.0, abs=1e-9)
+    assert stats['p90_ms'] == pytest.approx(10.0, abs=1e-9)
+    assert stats['max_ms'] == pytest.approx(10.0, abs=1e-9)
+    assert realtime['latency_matches'] == {'matched_exact': 500, 'matched_preceding': 0,
+                                           'repeated': 0, 'unmatched': 0}
+    rates = realtime['rates_hz']
+    assert rates['estimate'] == pytest.approx(100.0, rel=1e-9)
+    # Commands arrive 2-10 ms after their stamps, so the first and last of the window span
+    # up to 8 ms more or less than 9.98 s: 1e-3 relative.
+    assert rates['command'] == pytest.approx(50.0, rel=1e-3)
+    assert rates['setpoint'] == pytest.approx(SETPOINT_RATE_HZ, rel=1e-9)
+    assert 'imu' not in rates  # the bag has mavlink/imu/raw, not imu/data
+    # The composed pair counts once (one pid): 30 %, the bridge 10 %.
+    assert realtime['cpu_percent'] == pytest.approx({'controller+estimator': 30.0,
+                                                     'mavlink_bridge': 10.0}, rel=1e-9)
+    assert realtime['cpu_percent_total'] == pytest.approx(40.0, rel=1e-9)
+    markdown = (out / 'summary.md').read_text()
+    # Shown first, before tracking.
+    assert markdown.index('## Real-time path') < markdown.index('## Tracking')
+    assert '| controller+estimator | 30 |' in markdown
+
+
 def test_rates_mean_and_minimum_window(full_report):
     counts, _, summary = full_report
     rates = summary['rates']
@@ -254,7 +331,8 @@ def test_rates_mean_and_minimum_window(full_report):
 def test_report_files_and_plots_are_written(full_report):
     _, out, summary = full_report
     expected = {'outputs_vs_reference.png', 'tracking_errors.png', 'link_force.png',
-                'estimator_errors.png', 'latency.png', 'rates.png'}
+                'estimator_errors.png', 'latency.png', 'rates.png',
+                'imu_to_setpoint_latency.png'}
     assert set(summary['plots']) == expected
     for name in expected | {'summary.md', 'summary.json'}:
         path = out / name

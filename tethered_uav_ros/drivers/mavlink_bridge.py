@@ -202,6 +202,9 @@ class BridgeCallbacks:
         on_timesync: ``(offset local - autopilot [ns], round trip [ns])`` per accepted sample.
         on_event: ``(severity, text)`` for the bridge's own notices (link lost/back, stale
             command, command results); the node logs these loudly.
+        on_setpoint_sent: ``(tag of the command, local send time [s])`` when a new command
+            goes out for the first time (not for its repetitions or the safe command): the
+            moment the latency of the sample it answers ends.
     """
 
     on_imu: Callable[[px4.ImuSampleFrd, float], None] | None = None
@@ -210,6 +213,7 @@ class BridgeCallbacks:
     on_statustext: Callable[[int, str, float], None] | None = None
     on_timesync: Callable[[int, int], None] | None = None
     on_event: Callable[[int, str], None] | None = None
+    on_setpoint_sent: Callable[[Any, float], None] | None = None
 
 
 @dataclass(frozen=True)
@@ -284,6 +288,7 @@ class _Command:
     time_s: float
     setpoint: RatesThrustSetpoint
     sent: bool = False
+    tag: Any = None
 
 
 @dataclass
@@ -386,7 +391,8 @@ class MavlinkBridgeCore:
         self._commands.ack_timeout_s = config.ack_timeout_s
         self._commands.retries = config.command_retries
 
-    def set_command(self, now_s: float, omega_flu_radps: np.ndarray, thrust_n: float) -> bool:
+    def set_command(self, now_s: float, omega_flu_radps: np.ndarray, thrust_n: float,
+                    tag: Any = None) -> bool:
         """Take the controller's latest command (body rates FLU [rad/s], thrust [N]).
 
         The rates are scaled down to ``max_body_rate_rad_s`` (counted in ``rate_clamped``);
@@ -394,7 +400,9 @@ class MavlinkBridgeCore:
         SET_ATTITUDE_TARGET, unless the previous new command went out less than
         ``setpoint_min_interval_s`` ago (then :meth:`tick` sends the newest command when that
         spacing has elapsed); :meth:`tick` repeats it ``1 / setpoint_rate_hz`` after the last
-        send while it is fresh. Returns whether the rates were clamped.
+        send while it is fresh. ``tag`` (e.g. the stamp of the sample the command was computed
+        from) is handed to ``callbacks.on_setpoint_sent`` at its first send. Returns whether
+        the rates were clamped.
 
         :raises ValueError: a non-finite rate, thrust or time (the command is not taken).
         """
@@ -403,7 +411,7 @@ class MavlinkBridgeCore:
         setpoint = RatesThrustSetpoint.bounded(omega_flu_radps, thrust_n,
                                                self.config.max_body_rate_rad_s)
         self._counters.rate_clamped += int(setpoint.rate_clamped)
-        self._command = _Command(time_s=now_s, setpoint=setpoint)
+        self._command = _Command(time_s=now_s, setpoint=setpoint, tag=tag)
         self._stream_setpoint(now_s)
         return setpoint.rate_clamped
 
@@ -694,6 +702,7 @@ class MavlinkBridgeCore:
             self._setpoint_schedule.next_s = now_s + self._setpoint_schedule.period_s
         elif not self._setpoint_schedule.due(now_s):
             return
+        first = not stale and not cmd.sent
         setpoint = self._safe_setpoint() if stale else cmd.setpoint
         msg, thrust_clamped = setpoint.encode(
             self._codec.mav, self.config.thrust_model, self.config.target_system,
@@ -710,6 +719,8 @@ class MavlinkBridgeCore:
             self._counters.safe_setpoints_sent += 1
         else:
             self._counters.setpoints_sent += 1
+        if first and self.callbacks.on_setpoint_sent:
+            self.callbacks.on_setpoint_sent(cmd.tag, now_s)
 
     def _time_boot_ms(self, now_s: float) -> int:
         start = self._start_s if self._start_s is not None else now_s

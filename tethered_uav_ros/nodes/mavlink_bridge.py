@@ -42,6 +42,15 @@ lock (the core is not thread-safe).
   callback resolves the coroutines from the executor thread (a few ms after the ACK); a
   20 Hz timer, running only while a request waits, enforces ``service_timeout_s``. Both are
   in their own callback group (a waiting coroutine holds the services' group).
+- IMU-to-setpoint latency (:class:`~tethered_uav_ros.core.latency.SampleLatency`): each
+  HIGHRES_IMU's receive time is kept with the stamp the bridge gives it; a command's
+  ``header.stamp`` names the IMU sample it was computed from (``imu_ingest`` copies the
+  stamp, the estimate and the command carry it), and when that command first goes out as
+  SET_ATTITUDE_TARGET the latency is send time minus receive time, both on this process'
+  monotonic clock. ``/diagnostics`` (``mavlink_bridge: latency``) reports p50/p90/p99/max
+  of the latest 1000 and the match counts; ``mavlink/latency``
+  (``std_msgs/Float64MultiArray``, reliable) carries every measurement, once per
+  diagnostics period, as rows ``(IMU stamp [s], latency [s])`` for the bag analysis.
 - STATUSTEXT goes to the log with its severity; the bridge's own events too.
 - ``/diagnostics``: link, stale flag, counters, IMU and mag rates, ACK results, TIMESYNC
   offset.
@@ -72,10 +81,11 @@ from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from rclpy.task import Future
 from sensor_msgs.msg import Imu, MagneticField
-from std_msgs.msg import Bool, String
+from std_msgs.msg import Bool, Float64MultiArray, MultiArrayDimension, String
 from std_srvs.srv import SetBool, Trigger
 
 from tethered_uav_ros.core.health import DiagnosticsSettings, StampLimits
+from tethered_uav_ros.core.latency import EXACT, PRECEDING, REPEATED, UNMATCHED, SampleLatency
 from tethered_uav_ros.core.specs import FRAME_NAME, check_fields, param
 from tethered_uav_ros.drivers.mavlink_bridge import (TUNABLE_FIELDS, BridgeCallbacks,
                                                      BridgeConfig, CommandHandle,
@@ -92,6 +102,7 @@ from tethered_uav_ros.ros.process import run_node
 from tethered_uav_ros.ros.qos import COMMAND, LATCHED, SENSOR
 
 COMMAND_TOPIC = 'cmd/body_rate_thrust'
+LATENCY_TOPIC = 'mavlink/latency'
 HEARTBEAT = 'the autopilot HEARTBEAT'
 
 
@@ -191,6 +202,8 @@ class MavlinkBridgeNode(Node):
         self._mag_pub = self.create_publisher(MagneticField, 'mavlink/imu/mag', SENSOR)
         self._armed_pub = self.create_publisher(Bool, 'mavlink/armed', LATCHED)
         self._mode_pub = self.create_publisher(String, 'mavlink/mode', LATCHED)
+        self._latency_pub = self.create_publisher(Float64MultiArray, LATENCY_TOPIC, COMMAND)
+        self.latency = SampleLatency()
         self._imu_rate = RateMeter()
         self._mag_rate = RateMeter()
         self._cmd_rate = RateMeter()
@@ -203,7 +216,8 @@ class MavlinkBridgeNode(Node):
         self._acks: dict[str, str] = {}
         self._pending: list[tuple[CommandHandle, Future, float]] = []
         callbacks = BridgeCallbacks(on_imu=self._on_imu, on_heartbeat=self._on_heartbeat,
-                                    on_statustext=self._on_statustext, on_event=self._on_event)
+                                    on_statustext=self._on_statustext, on_event=self._on_event,
+                                    on_setpoint_sent=self._on_setpoint_sent)
         try:
             self.core = MavlinkBridgeCore(config, callbacks)
         except OSError as exc:
@@ -240,6 +254,8 @@ class MavlinkBridgeNode(Node):
                                                  period_s=diagnostics.diagnostics_period_s)
         self._diagnostics.add('link', self._link_status)
         self._diagnostics.add('command', self._command_status)
+        self._diagnostics.add('latency', self._latency_status)
+        self._diagnostics.add_hook(self._publish_latency)
         self.startup = StartupReport(
             self, f'{config.connection_url}, target {config.target_system}/'
             f'{config.target_component}, thrust model f_max {config.thrust_model.max_thrust_n} N '
@@ -355,7 +371,10 @@ class MavlinkBridgeNode(Node):
             self._cmd_rate.tick(now)
             # Sends SET_ATTITUDE_TARGET now (see the module docstring); the device thread
             # repeats it, and is woken if its next repetition is due before it would wake.
-            clamped = self.core.set_command(now, np.array([w.x, w.y, w.z]), f)
+            # The tag is the stamp of the IMU sample the command answers [ns].
+            clamped = self.core.set_command(
+                now, np.array([w.x, w.y, w.z]), f,
+                tag=msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec)
             self._wake_if_due_earlier(now)
         if clamped:
             self.get_logger().warn(
@@ -388,6 +407,7 @@ class MavlinkBridgeNode(Node):
         """Publish one HIGHRES_IMU (device thread, under the lock, right after the read)."""
         self._imu_rate.tick(receive_s)
         stamp_ns = self._ros_stamp_ns(sample.time_usec, receive_s)
+        self.latency.received(stamp_ns, receive_s)
         imu = Imu()
         imu.header.stamp.sec, imu.header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
         imu.header.frame_id = self.imu_frame_id
@@ -407,6 +427,25 @@ class MavlinkBridgeNode(Node):
         b = sample.mag_frd_tesla
         mag.magnetic_field.x, mag.magnetic_field.y, mag.magnetic_field.z = (float(v) for v in b)
         self._mag_pub.publish(mag)
+
+    def _on_setpoint_sent(self, tag: int | None, send_s: float) -> None:
+        """A new command went out (under the lock): the latency of its IMU sample ends."""
+        if tag is not None:
+            self.latency.sent(tag, send_s)
+
+    def _publish_latency(self) -> None:
+        """Publish the latencies measured since the last call (diagnostics hook)."""
+        with self.device.lock:
+            rows = self.latency.drain()
+        if not rows:
+            return
+        msg = Float64MultiArray()
+        msg.layout.dim = [
+            MultiArrayDimension(label='setpoint', size=len(rows), stride=2 * len(rows)),
+            MultiArrayDimension(label='imu_stamp_s,latency_s', size=2, stride=2)]
+        msg.data = [value for stamp_ns, latency_s in rows
+                    for value in (stamp_ns * 1e-9, latency_s)]
+        self._latency_pub.publish(msg)
 
     def _on_heartbeat(self, state: px4.HeartbeatState, _receive_s: float) -> None:
         self.startup.arrived(HEARTBEAT)
@@ -544,6 +583,23 @@ class MavlinkBridgeNode(Node):
             'safe_setpoints_sent': status.safe_setpoints_sent,
             'thrust_clamped': status.thrust_clamped, 'rate_clamped': status.rate_clamped,
             **self._stamps.gate.counts()}
+
+    def _latency_status(self) -> tuple[int, str, Mapping[str, Any]]:
+        with self.device.lock:
+            stats = self.latency.stats()
+            counts = dict(self.latency.counts)
+            out_of_order = self.latency.out_of_order
+        values: dict[str, Any] = {
+            'n': stats.n, 'p50_ms': stats.p50_s * 1e3, 'p90_ms': stats.p90_s * 1e3,
+            'p99_ms': stats.p99_s * 1e3, 'max_ms': stats.max_s * 1e3,
+            'matched_exact': counts[EXACT], 'matched_preceding': counts[PRECEDING],
+            'repeated': counts[REPEATED], 'unmatched': counts[UNMATCHED],
+            'imu_stamps_out_of_order': out_of_order}
+        if not stats.n:
+            return OK, 'no setpoint matched to an IMU sample yet', values
+        message = (f'IMU -> setpoint p50 {stats.p50_s * 1e3:.2f} ms, p99 '
+                   f'{stats.p99_s * 1e3:.2f} ms (last {stats.n})')
+        return OK, message, values
 
 
 def main(args: list[str] | None = None) -> None:

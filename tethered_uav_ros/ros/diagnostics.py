@@ -10,6 +10,7 @@
 from __future__ import annotations
 
 import math
+import os
 import time
 from typing import Any, Callable, Iterable, Mapping, NamedTuple
 
@@ -40,10 +41,19 @@ def _format_value(value: Any) -> str:
     return str(value)
 
 
+def _process_status() -> tuple[int, str, dict[str, Any]]:
+    pid = os.getpid()
+    return OK, f'pid {pid}', {'pid': pid, 'cpu_s': time.process_time()}
+
+
 class DiagnosticsPublisher:
     """Publishes ``diagnostic_msgs/DiagnosticArray`` on ``/diagnostics`` every ``period_s``.
 
     Each registered provider becomes one ``DiagnosticStatus`` named ``'<name>: <task>'``.
+    Every node also reports ``'<name>: process'``: its process id and the CPU time [s] the
+    process has used so far (``time.process_time``: user + system, all threads), from which
+    the bag analysis computes the CPU share of each process over the flight (nodes composed
+    into one process report the same ``pid``).
     """
 
     def __init__(self, node: Node, name: str, hardware_id: str, period_s: float = 1.0) -> None:
@@ -56,6 +66,7 @@ class DiagnosticsPublisher:
         self._hooks: list[Callable[[], None]] = []
         self._publisher = node.create_publisher(DiagnosticArray, '/diagnostics', DIAGNOSTICS_QOS)
         self._timer = node.create_timer(period_s, self.publish)
+        self.add('process', _process_status)
 
     def add(self, task: str, provider: StatusProvider) -> None:
         """Register ``provider`` (``() -> (level, message, {key: value})``) as ``task``."""

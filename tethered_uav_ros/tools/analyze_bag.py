@@ -6,6 +6,14 @@ Reads a rosbag2 bag (MCAP or SQLite, as written by the ``recorder`` node) with `
 (``Reader`` + the ``Stores.ROS2_JAZZY`` typestore) and computes, for whatever subset of the
 project's topics the bag holds (a missing topic skips its metrics and says so):
 
+- the real-time path, first: the IMU-to-setpoint latency the MAVLink bridge measured
+  (``mavlink/latency``: HIGHRES_IMU received -> the SET_ATTITUDE_TARGET computed from that
+  sample sent, p50 / p90 / p99 / max, in flight and over the whole bag, with the bridge's
+  match counts), the in-flight rates of the IMU (``imu/data``), the estimate
+  (``tether/state``), the command (``cmd/body_rate_thrust``) and the setpoints sent (the
+  bridge's ``setpoints_sent`` on ``/diagnostics``), and the CPU share of every process in
+  flight (the ``<node>: process`` statuses on ``/diagnostics``: CPU seconds per process id,
+  so composed nodes count once);
 - tracking: RMS and max of ``actual - reference`` for each tether output (``link_length``
   [m], ``elevation``, ``azimuth`` [rad]) and for the link force ``f_L`` [N], with the reference
   from ``controller/reference`` and the actual from ``sim/truth/tether_state`` when present,
@@ -58,7 +66,14 @@ TOPICS = {
     'truth_odom': 'sim/truth/vehicle_odom',
     'cmd': 'cmd/body_rate_thrust',
     'armed': 'mavlink/armed',
+    'latency': 'mavlink/latency',
+    'imu': 'imu/data',
+    'diagnostics': '/diagnostics',
 }
+#: Types read in full (the others are only counted).
+DESERIALIZED = ('sensor_msgs/msg/JointState', 'nav_msgs/msg/Odometry',
+                'geometry_msgs/msg/TwistStamped', 'std_msgs/msg/Bool',
+                'std_msgs/msg/Float64MultiArray', 'diagnostic_msgs/msg/DiagnosticArray')
 
 
 # --------------------------------------------------------------------------------------------
@@ -120,6 +135,11 @@ def _extract(msgtype: str, msg: Any) -> dict[str, Any]:
         row['position'] = np.array([p.x, p.y, p.z], dtype=float)
     elif msgtype == 'std_msgs/msg/Bool':
         row['data'] = float(msg.data)
+    elif msgtype == 'std_msgs/msg/Float64MultiArray':
+        row['array'] = np.asarray(msg.data, dtype=float)
+    elif msgtype == 'diagnostic_msgs/msg/DiagnosticArray':
+        row['status'] = {status.name: {kv.key: kv.value for kv in status.values}
+                         for status in msg.status}
     return row
 
 
@@ -136,8 +156,7 @@ def read_bag(bag_dir: Path) -> dict[str, TopicData]:
         for connection, bag_ns, raw in reader.messages():
             data = topics[connection.topic]
             data.bag_ns.append(int(bag_ns))
-            if connection.msgtype in ('sensor_msgs/msg/JointState', 'nav_msgs/msg/Odometry',
-                                      'geometry_msgs/msg/TwistStamped', 'std_msgs/msg/Bool'):
+            if connection.msgtype in DESERIALIZED:
                 msg = typestore.deserialize_cdr(raw, connection.msgtype)
                 data.stamp_ns.append(_stamp_ns(msg))
                 data.rows.append(_extract(connection.msgtype, msg))
@@ -418,6 +437,99 @@ def _rates(topics: Mapping[str, TopicData], result: Analysis) -> None:
         for name, data in sorted(topics.items())}
 
 
+def _diagnostic_values(topics: Mapping[str, TopicData], suffix: str
+                       ) -> dict[str, list[tuple[float, dict[str, str]]]]:
+    """Status name -> ``(stamp [s], key values)`` of every status named ``*suffix``."""
+    diagnostics = find_topic(topics, TOPICS['diagnostics'])
+    found: dict[str, list[tuple[float, dict[str, str]]]] = {}
+    if diagnostics is None:
+        return found
+    for t_s, row in zip(diagnostics.times_s(), diagnostics.rows):
+        for name, values in row.get('status', {}).items():
+            if name.endswith(suffix):
+                found.setdefault(name, []).append((float(t_s), values))
+    return found
+
+
+def _in_window(t_s: float, window: tuple[float, float] | None) -> bool:
+    return window is None or window[0] <= t_s <= window[1]
+
+
+def _counter_rate(samples: Sequence[tuple[float, float]]) -> float:
+    """Rate [1/s] of a counter sampled as ``(time [s], value)`` (NaN with < 2 samples)."""
+    if len(samples) < 2 or samples[-1][0] <= samples[0][0]:
+        return math.nan
+    return (samples[-1][1] - samples[0][1]) / (samples[-1][0] - samples[0][0])
+
+
+def process_cpu(topics: Mapping[str, TopicData], window: tuple[float, float] | None
+                ) -> dict[str, dict[str, Any]]:
+    """CPU share [% of one core] of each process in ``window``, from the process statuses.
+
+    Keyed by the names of the nodes in the process (``a+b+c`` for composed nodes).
+    """
+    by_pid: dict[str, dict[str, Any]] = {}
+    for name, samples in _diagnostic_values(topics, ': process').items():
+        node = name[:-len(': process')]
+        for t_s, values in samples:
+            if 'pid' not in values or 'cpu_s' not in values or not _in_window(t_s, window):
+                continue
+            entry = by_pid.setdefault(values['pid'], {'nodes': set(), 'samples': {}})
+            entry['nodes'].add(node)
+            # Composed nodes report the same process: one sample per report time suffices.
+            entry['samples'][round(t_s, 3)] = float(values['cpu_s'])
+    result = {}
+    for pid, entry in by_pid.items():
+        samples = sorted(entry['samples'].items())
+        percent = 100.0 * _counter_rate(samples)
+        result['+'.join(sorted(entry['nodes']))] = {'pid': int(pid), 'cpu_percent': percent,
+                                                    'samples': len(samples)}
+    return dict(sorted(result.items()))
+
+
+def _realtime(topics: Mapping[str, TopicData], result: Analysis) -> None:
+    """IMU-to-setpoint latency, in-flight rates of the fast path, CPU per process."""
+    window = flight_window(topics)
+    section: dict[str, Any] = {'in_flight': window is not None}
+    latency = find_topic(topics, TOPICS['latency'])
+    if latency is None or not latency.rows:
+        result.skip('IMU-to-setpoint latency', [TOPICS['latency']])
+    else:
+        rows = np.concatenate([row['array'] for row in latency.rows if 'array' in row])
+        stamps_s, lat_s = rows[0::2], rows[1::2]
+        inside = np.ones(stamps_s.size, dtype=bool) if window is None else (
+            (stamps_s >= window[0]) & (stamps_s <= window[1]))
+        section['latency_imu_to_setpoint'] = latency_stats(lat_s[inside])
+        section['latency_imu_to_setpoint_whole_bag'] = latency_stats(lat_s)
+        result.series['realtime'] = {'latency': (stamps_s, lat_s)}
+    bridge = _diagnostic_values(topics, 'mavlink_bridge: latency')
+    if bridge:
+        last = next(iter(bridge.values()))[-1][1]
+        section['latency_matches'] = {key: int(last[key]) for key in (
+            'matched_exact', 'matched_preceding', 'repeated', 'unmatched') if key in last}
+    rates: dict[str, float] = {}
+    lo, hi = (int(window[0] * 1e9), int(window[1] * 1e9)) if window else (0, 2**63 - 1)
+    for label, key in (('imu', 'imu'), ('estimate', 'estimate'), ('command', 'cmd')):
+        data = find_topic(topics, TOPICS[key])
+        if data is not None:
+            rates[label] = rate_stats([ns for ns in data.bag_ns if lo <= ns <= hi]).get(
+                'mean_hz', math.nan)
+    command = _diagnostic_values(topics, 'mavlink_bridge: command')
+    if command:
+        sent = [(t_s, float(v['setpoints_sent'])) for t_s, v in next(iter(command.values()))
+                if 'setpoints_sent' in v and _in_window(t_s, window)]
+        rates['setpoint'] = _counter_rate(sent)
+    section['rates_hz'] = rates
+    cpu = process_cpu(topics, window)
+    if cpu:
+        section['cpu_percent'] = {name: entry['cpu_percent'] for name, entry in cpu.items()}
+        section['cpu_percent_total'] = float(sum(
+            v for v in section['cpu_percent'].values() if math.isfinite(v)))
+    else:
+        result.skip('CPU per process', [f"{TOPICS['diagnostics']} (process statuses)"])
+    result.summary['realtime'] = section
+
+
 def analyze(topics: Mapping[str, TopicData]) -> Analysis:
     """All metrics of the bag's topics (those that cannot be computed are noted)."""
     result = Analysis()
@@ -426,6 +538,7 @@ def analyze(topics: Mapping[str, TopicData]) -> Analysis:
     result.summary['bag'] = {'topics': len(topics),
                              'messages': sum(len(d.bag_ns) for d in topics.values()),
                              'duration_s': (max(ends) - min(starts)) * 1e-9 if starts else 0.0}
+    _realtime(topics, result)
     _tracking(topics, result)
     _estimation(topics, result)
     _latency(topics, result)
@@ -511,6 +624,12 @@ def write_plots(result: Analysis, topics: Mapping[str, TopicData], out_dir: Path
                   for key, (t, e) in estimation.items()]
         _plot_group(out_dir / 'estimator_errors.png', 'estimator errors', panels)
         written.append('estimator_errors.png')
+    if 'realtime' in result.series:
+        t, lat = result.series['realtime']['latency']
+        _plot_group(out_dir / 'imu_to_setpoint_latency.png',
+                    'IMU received -> setpoint sent (MAVLink bridge)',
+                    [('latency [ms]', [('latency', t, lat * 1e3)])])
+        written.append('imu_to_setpoint_latency.png')
     if 'latency' in result.series:
         t, lat = result.series['latency']['receive_minus_stamp']
         _plot_group(out_dir / 'latency.png', 'cmd/body_rate_thrust receive time - stamp',
@@ -536,11 +655,45 @@ def _fmt(value: Any) -> str:
     return str(value)
 
 
+def _latency_cells(stats: Mapping[str, Any]) -> str:
+    keys = ('p50_ms', 'p90_ms', 'p99_ms', 'max_ms')
+    return ' | '.join(_fmt(stats.get(k, math.nan)) for k in keys)
+
+
+def _realtime_markdown(realtime: Mapping[str, Any]) -> list[str]:
+    if not realtime:
+        return []
+    where = 'in flight' if realtime.get('in_flight') else 'whole bag'
+    lines = ['## Real-time path', '']
+    if 'latency_imu_to_setpoint' in realtime:
+        lines += ['IMU-to-setpoint latency (HIGHRES_IMU received by the bridge -> the '
+                  'SET_ATTITUDE_TARGET computed from it sent) [ms]:', '',
+                  '| window | n | p50 | p90 | p99 | max |', '|---|---|---|---|---|---|']
+        for label, key in ((where, 'latency_imu_to_setpoint'),
+                           ('whole bag', 'latency_imu_to_setpoint_whole_bag')):
+            stats = realtime[key]
+            lines.append(f"| {label} | {stats['n']} | {_latency_cells(stats)} |")
+        lines.append('')
+    if 'latency_matches' in realtime:
+        lines += ['Commands matched to their IMU sample by stamp: ' + ', '.join(
+            f'{k} {v}' for k, v in realtime['latency_matches'].items()), '']
+    if realtime.get('rates_hz'):
+        lines += [f'Rates {where} [Hz]: ' + ', '.join(
+            f'{k} {_fmt(v)}' for k, v in realtime['rates_hz'].items()), '']
+    if 'cpu_percent' in realtime:
+        lines += [f'CPU {where} [% of one core]:', '', '| process | CPU |', '|---|---|']
+        lines += [f'| {name} | {_fmt(value)} |' for name, value in
+                  realtime['cpu_percent'].items()]
+        lines += [f"| total | {_fmt(realtime['cpu_percent_total'])} |", '']
+    return lines
+
+
 def summary_markdown(summary: Mapping[str, Any], plots: Sequence[str]) -> str:
     """The human-readable report."""
     lines = ['# Bag analysis', '',
              f"{summary['bag']['messages']} messages on {summary['bag']['topics']} topics over "
              f"{summary['bag']['duration_s']:.2f} s.", '']
+    lines += _realtime_markdown(summary.get('realtime', {}))
     for section, title in (('tracking', 'Tracking (actual - reference)'),
                            ('estimation', 'Estimation (estimate - truth)')):
         if section not in summary:
@@ -608,6 +761,18 @@ def short_summary(summary: Mapping[str, Any]) -> str:
     """A few lines for the terminal."""
     lines = [f"bag: {summary['bag']['messages']} messages, {summary['bag']['topics']} topics, "
              f"{summary['bag']['duration_s']:.1f} s"]
+    realtime = summary.get('realtime', {})
+    stats = realtime.get('latency_imu_to_setpoint', {})
+    if stats.get('n'):
+        lines.append(f"IMU-to-setpoint latency: p50 {_fmt(stats['p50_ms'])} ms, p90 "
+                     f"{_fmt(stats['p90_ms'])} ms, p99 {_fmt(stats['p99_ms'])} ms, max "
+                     f"{_fmt(stats['max_ms'])} ms (n {stats['n']})")
+    if realtime.get('rates_hz'):
+        lines.append('fast-path rates [Hz]: ' + ', '.join(
+            f'{k} {_fmt(v)}' for k, v in realtime['rates_hz'].items()))
+    if 'cpu_percent' in realtime:
+        lines.append(f"CPU [%]: total {_fmt(realtime['cpu_percent_total'])}: " + ', '.join(
+            f'{k} {_fmt(v)}' for k, v in realtime['cpu_percent'].items()))
     for section in ('tracking', 'estimation'):
         for key, stats in summary.get(section, {}).items():
             if isinstance(stats, dict):
