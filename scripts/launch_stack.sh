@@ -3,7 +3,7 @@
 #
 # usage: scripts/launch_stack.sh CONFIG [--ns NAME] [--nodes "a b c"] [--run-dir DIR]
 #            [--params FILE] [--timeout S] [--no-setup] [--module-prefix PREFIX]
-#            [--record [TOPIC...]]
+#            [--compose "a b c" | --compose none] [--record [TOPIC...]]
 #
 #   CONFIG           config/<CONFIG>.yaml or a path to a params file (every node gets it).
 #   --ns NAME        namespace of every node (default: tether).
@@ -16,11 +16,18 @@
 #                    (default: 10).
 #   --no-setup       do not run scripts/setup_venv.sh (the venv must exist).
 #   --module-prefix  node N runs as `python -m PREFIX.N` (default: tethered_uav_ros.nodes).
+#   --compose "a b"  run these nodes of the set in one process named `composed`
+#                    (tethered_uav_ros.ros.composition: EventsExecutor, nodes with guard
+#                    conditions or coroutines on a thread of their own); `none` = every node
+#                    in its own process. Default: `compose` of the config's `/**/launch`
+#                    block, else none.
 #   --record [T...]  record topics T (default: every project topic) to RUN_DIR/bag; adds the
 #                    recorder node if the node set lacks it. Must be the last option.
 #
 # Every node runs as
 #   python -m PREFIX.<node> --ros-args --params-file CONFIG [--params-file FILE] -r __ns:=/NS
+# and the composed ones as
+#   python -m tethered_uav_ros.ros.composition a b c --ros-args (the same arguments)
 # Environment: ROS_DOMAIN_ID (default 42) and ROS_AUTOMATIC_DISCOVERY_RANGE (default LOCALHOST;
 # SUBNET to split the stack over machines, see docs/launching.md) are passed on unchanged.
 #
@@ -56,6 +63,7 @@ SKIP_SETUP=0
 MODULE_PREFIX=tethered_uav_ros.nodes
 RECORD=0
 RECORD_TOPICS=()
+COMPOSE=""
 
 need_value() {
     [[ $# -ge 2 && -n "$2" ]] || tl_die "$TL_EXIT_USAGE" "$1 needs a value (see --help)"
@@ -70,6 +78,7 @@ while [[ $# -gt 0 ]]; do
         --timeout) need_value "$@"; STOP_TIMEOUT_S=$2; shift 2 ;;
         --no-setup) SKIP_SETUP=1; shift ;;
         --module-prefix) need_value "$@"; MODULE_PREFIX=$2; shift 2 ;;
+        --compose) need_value "$@"; COMPOSE=$2; shift 2 ;;
         --record) RECORD=1; shift; RECORD_TOPICS=("$@"); break ;;
         -h | --help) usage; exit 0 ;;
         *) tl_die "$TL_EXIT_USAGE" "unknown argument '$1' (see --help)" ;;
@@ -103,14 +112,35 @@ RUN_DIR="$(realpath "$RUN_DIR")"
 
 tl_setup_venv "$ROOT" "$SKIP_SETUP"
 tl_ros_env
+[[ -n "$COMPOSE" ]] || COMPOSE="$(tl_config_compose "$CONFIG_FILE")"
+[[ "$COMPOSE" != none ]] || COMPOSE=""
+# The composed nodes of this node set (in the set's order); fewer than two: none.
+COMPOSED=()
+for node in "${NODE_LIST[@]}"; do
+    [[ " $COMPOSE " != *" $node "* || "$node" == recorder ]] || COMPOSED+=("$node")
+done
+((${#COMPOSED[@]} >= 2)) || COMPOSED=()
 tl_log "config=$CONFIG_FILE ns=/$NAMESPACE nodes='${NODE_LIST[*]}' run_dir=$RUN_DIR" \
+    "composed='${COMPOSED[*]:-none}'" \
     "ROS_DOMAIN_ID=$ROS_DOMAIN_ID ROS_AUTOMATIC_DISCOVERY_RANGE=$ROS_AUTOMATIC_DISCOVERY_RANGE"
 
 tl_supervisor_init "$RUN_DIR/pids" "$RUN_DIR/status"
 for node in "${NODE_LIST[@]}"; do
     [[ "$node" =~ ^[A-Za-z_][A-Za-z0-9_]*$ ]] \
         || tl_die "$TL_EXIT_USAGE" "node '$node': must be a Python module name"
-    command=("$TL_PYTHON" -m "$MODULE_PREFIX.$node" --ros-args --params-file "$CONFIG_FILE")
+    name=$node
+    if ((${#COMPOSED[@]} > 0)) && [[ " ${COMPOSED[*]} " == *" $node "* ]]; then
+        # The composed process starts where its first node would.
+        [[ "$node" == "${COMPOSED[0]}" ]] || continue
+        name=composed
+        command=("$TL_PYTHON" -m tethered_uav_ros.ros.composition)
+        for member in "${COMPOSED[@]}"; do
+            command+=("$MODULE_PREFIX.$member")
+        done
+        command+=(--ros-args --params-file "$CONFIG_FILE")
+    else
+        command=("$TL_PYTHON" -m "$MODULE_PREFIX.$node" --ros-args --params-file "$CONFIG_FILE")
+    fi
     [[ -z "$EXTRA_PARAMS" ]] || command+=(--params-file "$EXTRA_PARAMS")
     if [[ "$node" == recorder ]]; then
         # Without --record the recorder still needs a bag path and topics: record everything.
@@ -120,7 +150,7 @@ for node in "${NODE_LIST[@]}"; do
         command+=(--params-file "$RUN_DIR/recorder.yaml")
     fi
     command+=(-r "__ns:=/$NAMESPACE")
-    tl_start "$node" "$RUN_DIR/logs/$node.log" "${command[@]}"
+    tl_start "$name" "$RUN_DIR/logs/$name.log" "${command[@]}"
 done
 
 status=0

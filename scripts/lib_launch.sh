@@ -50,6 +50,7 @@ declare -gA TL_TOPIC_TYPES=(
     [sim/truth/tether_state]=sensor_msgs/msg/JointState
     [sim/truth/vehicle_odom]=nav_msgs/msg/Odometry
     [sim/truth/wrench]=geometry_msgs/msg/WrenchStamped
+    [mavlink/latency]=std_msgs/msg/Float64MultiArray
     [/diagnostics]=diagnostic_msgs/msg/DiagnosticArray
 )
 #: Topics whose publishers are latched: recorded transient-local so a late recorder gets them.
@@ -141,6 +142,22 @@ tl_default_nodes() {
         planar_imu_only*) echo "${TL_FULL_NODE_SET/gimbal_driver /}" ;;
         *) echo "$TL_FULL_NODE_SET" ;;
     esac
+}
+
+# tl_config_compose CONFIG_FILE: the `compose` entry of the config's `/**/launch` block (a
+# list or a space-separated string of node names; empty when absent).
+tl_config_compose() {
+    "$TL_PYTHON" - "$1" <<'COMPOSE_PY'
+import sys
+
+import yaml
+
+with open(sys.argv[1], encoding='utf-8') as stream:
+    document = yaml.safe_load(stream) or {}
+block = (document.get('/**/launch') or {}).get('ros__parameters') or {}
+value = block.get('compose', '')
+print(' '.join(value) if isinstance(value, list) else str(value))
+COMPOSE_PY
 }
 
 # tl_write_recorder_params FILE NODE_FQN BAG_PATH TOPIC...: the recorder node's params file.

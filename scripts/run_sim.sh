@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The simulated tethered flight, the project's main job.
 #
-# usage: scripts/run_sim.sh [CONFIG] [--duration S] [--run-dir DIR]
+# usage: scripts/run_sim.sh [CONFIG] [--duration S] [--run-dir DIR] [--ports free]
+#            [--compose "a b c" | none]
 #        scripts/run_sim.sh [CONFIG] --in-process [SCENARIO ARGS...]
 #
 #   CONFIG         config/<CONFIG>.yaml (default: cable).
@@ -10,6 +11,9 @@
 #   --ports free   the simulator and the drivers use free ports picked for this run (written
 #                  to DIR/ports.yaml) instead of the config's fixed SITL ports, so several
 #                  flights can run side by side on one machine (each in its own ROS_DOMAIN_ID).
+#   --compose "a b" | none
+#                  run these nodes in one process (scripts/launch_stack.sh --compose); default:
+#                  the config's `/**/launch` block.
 #   --sitl         accepted for compatibility: the software-in-the-loop flight is the default.
 #
 # The software-in-the-loop flight (the main job): the simulator node emulates the PX4
@@ -62,6 +66,7 @@ fi
 DURATION_S=30
 RUN_DIR=""
 PORTS=config
+COMPOSE_ARGS=()
 while [[ $# -gt 0 ]]; do
     case "$1" in
         --duration) DURATION_S=$2; shift 2 ;;
@@ -70,6 +75,9 @@ while [[ $# -gt 0 ]]; do
             [[ "${2:-}" == free || "${2:-}" == config ]] \
                 || { echo "run_sim.sh: --ports takes 'free' or 'config'" >&2; exit 2; }
             PORTS=$2; shift 2 ;;
+        --compose)
+            [[ -n "${2:-}" ]] || { echo "run_sim.sh: --compose takes node names or 'none'" >&2; exit 2; }
+            COMPOSE_ARGS=(--compose "$2"); shift 2 ;;
         --sitl) shift ;;
         *) echo "run_sim.sh: unknown argument '$1' (see --help)" >&2; exit 2 ;;
     esac
@@ -88,7 +96,7 @@ mkdir -p "$RUN_DIR"
 TOPICS=(tether/state vehicle/odom sim/truth/tether_state sim/truth/vehicle_odom
         sim/truth/wrench controller/reference controller/error controller/compensator
         cmd/body_rate_thrust cmd/wrench winch/command winch/joint_state gimbal/joint_state
-        imu/data platform/odom mavlink/armed mavlink/mode /diagnostics)
+        imu/data platform/odom mavlink/armed mavlink/mode mavlink/latency /diagnostics)
 
 PORT_PARAMS=()
 if [[ $PORTS == free ]]; then
@@ -138,7 +146,7 @@ INTERRUPTED=""
 trap 'INTERRUPTED=INT' INT
 trap 'INTERRUPTED=TERM' TERM
 "$ROOT/scripts/launch_stack.sh" "$CONFIG" --run-dir "$RUN_DIR" --no-setup "${PORT_PARAMS[@]}" \
-    --record "${TOPICS[@]}" > "$RUN_DIR/launch.log" 2>&1 < /dev/null &
+    "${COMPOSE_ARGS[@]}" --record "${TOPICS[@]}" > "$RUN_DIR/launch.log" 2>&1 < /dev/null &
 LAUNCHER=$!
 "$PYTHON" -m tethered_uav_ros.tools.mission --config "$CONFIG" --duration "$DURATION_S" \
     < /dev/null &

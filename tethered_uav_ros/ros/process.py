@@ -97,7 +97,7 @@ def _exit_invalid(name: str, text: str) -> None:
     sys.exit(EXIT_INVALID_PARAMETER)
 
 
-def _shutting_down(wait_s: float) -> bool:
+def shutting_down(wait_s: float) -> bool:
     """Whether the default context shuts down within ``wait_s`` [s]."""
     deadline = time.monotonic() + wait_s
     while rclpy.ok():
@@ -180,7 +180,7 @@ def run_node(node_factory: Callable[[], Node], args: Sequence[str] | None = None
         # (seen with several sensor streams); that is still the requested shutdown, so it
         # ends with exit code 0. The signal handler may not have finished shutting the
         # context down when the error surfaces (seen on a loaded machine), hence the wait.
-        if not _shutting_down(SHUTDOWN_RACE_WAIT_S):
+        if not shutting_down(SHUTDOWN_RACE_WAIT_S):
             raise
     finally:
         node.destroy_node()
