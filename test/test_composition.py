@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 
 from ros_testing import CommandProcess, NodeProcess, REPO_ROOT, RosProbe
-from tethered_uav_ros.ros import composition
+from tethered_uav_ros.ros import composition, process
 
 WAIT_S = 20.0
 START_TIMEOUT_S = 40.0
@@ -77,7 +77,7 @@ def test_events_executor_dispatches_timers_topics_services_and_parameters(contex
         return response
 
     server.create_service(SetBool, 'composition_service', answer)
-    assert not composition.needs_wait_set_executor(server)
+    assert not process.needs_wait_set_executor(server)
     events = EventsExecutor(context=context)
     events.add_node(server)
 
@@ -135,7 +135,7 @@ def test_guard_conditions_and_coroutines_go_to_the_wait_set_thread(context):
 
     probe_node = Node('composition_refused', context=context)
     probe_node.create_guard_condition(lambda: None)
-    assert composition.needs_wait_set_executor(probe_node)
+    assert process.needs_wait_set_executor(probe_node)
     refusing = EventsExecutor(context=context)
     refusing.add_node(probe_node)
     with pytest.raises(RuntimeError, match='Guard conditions not supported'):
@@ -176,7 +176,7 @@ def test_guard_conditions_and_coroutines_go_to_the_wait_set_thread(context):
         ticking.create_timer(0.01, lambda: ticks.append(threading.current_thread().name))
         caller = Node('composition_caller')
         client = caller.create_client(Trigger, 'composition_slow')
-        composed = composition.ComposedProcess([waiting, ticking, caller], spin_timeout_s=0.01)
+        composed = process.ComposedProcess([waiting, ticking, caller], spin_timeout_s=0.01)
         assert composed.on_wait_set == [waiting]
         assert 'composition_waiting' in composed.describe()
         try:

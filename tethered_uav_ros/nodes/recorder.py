@@ -1,8 +1,12 @@
 """Node ``recorder``: writes chosen topics to a rosbag2 bag (MCAP, metadata version 9).
 
 Stands in for ``ros2 bag record``, which is not installable here (ROS_CONVENTIONS "Bags").
-Messages are taken serialized (``raw=True``) and written unchanged with ``rosbags``, stamped
-with the node clock's receive time [ns]; ``ros2 bag`` and ``rosbags`` readers open the result.
+Messages are taken serialized (``raw=True``: no deserialisation) and written unchanged with
+``rosbags``, stamped with the node clock's receive time [ns]; ``ros2 bag`` and ``rosbags``
+readers open the result. The node spins on the EventsExecutor loop (``run_node``'s
+default): the executor's cost per callback, not the writing (~5 us per message with
+``rosbags``), is what a recorder of ~1000 messages/s spends its CPU on
+(``benchmarks/bench_recorder.py``).
 
 Parameters (all read-only; a recording is configured once):
 

@@ -22,7 +22,8 @@ Executors (measured in this build of rclpy, ``docs/launching.md`` "Composed fast
 - A node that has a guard condition or a coroutine callback (the MAVLink bridge: its
   ``mavlink/arm`` and ``mavlink/set_offboard`` services wait for the ACK as coroutines woken by
   a guard condition) is spun by a ``SingleThreadedExecutor`` on a thread of its own in the same
-  process; :func:`needs_wait_set_executor` decides, from the node's entities.
+  process; :func:`~tethered_uav_ros.ros.process.needs_wait_set_executor` decides, from the
+  node's entities (:class:`~tethered_uav_ros.ros.process.ComposedProcess`).
 
 Start-up and ending as :func:`~tethered_uav_ros.ros.process.run_node`: ``--help`` without
 ROS; a bad params file, an invalid or undeclared parameter of any node end the process with
@@ -35,23 +36,20 @@ from __future__ import annotations
 import importlib
 import inspect
 import sys
-import threading
-from typing import Callable, Sequence
+from typing import Sequence
 
 import rclpy
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException
 from rclpy.impl.implementation_singleton import rclpy_implementation
 from rclpy.node import Node
 
 from tethered_uav_ros.ros.parameters import (ParameterError, undeclared_parameters,
                                              use_command_line)
-from tethered_uav_ros.ros.process import (EXIT_INVALID_PARAMETER, SHUTDOWN_RACE_WAIT_S,
+from tethered_uav_ros.ros.process import (DEFAULT_SPIN_TIMEOUT_S, EXIT_INVALID_PARAMETER,
+                                          SHUTDOWN_RACE_WAIT_S, ComposedProcess,
                                           params_file_problem, params_files, shutting_down)
 
-#: ``spin_once`` timeout of the events loop [s]: how often the loop looks at the context
-#: when nothing happens (an idle wake-up costs nothing measurable at 10 Hz).
-DEFAULT_SPIN_TIMEOUT_S = 0.1
 NODES_PACKAGE = 'tethered_uav_ros.nodes'
 PROG = 'composition'
 
@@ -76,21 +74,6 @@ def node_class(name: str) -> type[Node]:
                      f'NODE_NAME = {wanted!r}')
 
 
-def _callbacks(node: Node) -> list[Callable]:
-    entities = list(node.subscriptions) + list(node.services) + list(node.timers)
-    return [getattr(entity, 'callback', None) for entity in entities]
-
-
-def needs_wait_set_executor(node: Node) -> bool:
-    """Whether ``node`` needs a wait-set executor: a guard condition or a coroutine callback.
-
-    The EventsExecutor refuses the first and never awaits the second (module docstring).
-    """
-    if list(node.guards):
-        return True
-    return any(inspect.iscoroutinefunction(cb) for cb in _callbacks(node) if cb is not None)
-
-
 def split_arguments(argv: Sequence[str]) -> tuple[list[str], list[str]]:
     """``argv`` -> (the runner's own arguments, the ROS arguments from ``--ros-args`` on)."""
     argv = list(argv)
@@ -104,64 +87,6 @@ def usage() -> str:
     """The ``--help`` text."""
     return (f'usage: python -m tethered_uav_ros.ros.composition NODE [NODE ...] '
             f'[--spin-timeout S] [--ros-args ...]\n\n{__doc__}')
-
-
-class ComposedProcess:
-    """The nodes of one process and their executors (built by :meth:`build`)."""
-
-    def __init__(self, nodes: Sequence[Node], spin_timeout_s: float = DEFAULT_SPIN_TIMEOUT_S
-                 ) -> None:
-        from rclpy.experimental import EventsExecutor
-        self.nodes = list(nodes)
-        self.spin_timeout_s = spin_timeout_s
-        self.events = EventsExecutor()
-        self.wait_set = SingleThreadedExecutor()
-        self.on_events = [n for n in self.nodes if not needs_wait_set_executor(n)]
-        self.on_wait_set = [n for n in self.nodes if needs_wait_set_executor(n)]
-        for node in self.on_events:
-            self.events.add_node(node)
-        for node in self.on_wait_set:
-            self.wait_set.add_node(node)
-        self._thread: threading.Thread | None = None
-        self._stop = threading.Event()
-
-    def describe(self) -> str:
-        """One line: which node runs on which executor."""
-        text = 'EventsExecutor (spin_once loop): ' + ', '.join(
-            n.get_name() for n in self.on_events)
-        if self.on_wait_set:
-            text += '; SingleThreadedExecutor (own thread: guard conditions / coroutines): '
-            text += ', '.join(n.get_name() for n in self.on_wait_set)
-        return text
-
-    def _spin_wait_set(self) -> None:
-        try:
-            while not self._stop.is_set() and rclpy.ok():
-                self.wait_set.spin_once(timeout_sec=self.spin_timeout_s)
-        except (KeyboardInterrupt, ExternalShutdownException):
-            pass
-
-    def spin_once(self) -> None:
-        """One round of the events loop (the wait-set thread runs by itself)."""
-        if self.on_wait_set and self._thread is None:
-            self._thread = threading.Thread(target=self._spin_wait_set,
-                                            name='wait_set_executor', daemon=True)
-            self._thread.start()
-        self.events.spin_once(timeout_sec=self.spin_timeout_s)
-
-    def spin(self) -> None:
-        """Until the context shuts down (SIGINT / SIGTERM)."""
-        while rclpy.ok():
-            self.spin_once()
-
-    def shutdown(self) -> None:
-        """Stop the wait-set thread and the executors (the nodes stay)."""
-        self._stop.set()
-        if self._thread is not None:
-            self.wait_set.wake()
-            self._thread.join(timeout=2.0)
-        self.wait_set.shutdown()
-        self.events.shutdown()
 
 
 def _fatal(text: str) -> None:

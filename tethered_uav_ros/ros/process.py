@@ -17,7 +17,9 @@
 
 from __future__ import annotations
 
+import inspect
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Callable, Iterable, Sequence
@@ -25,7 +27,7 @@ from typing import Callable, Iterable, Sequence
 import rclpy
 import yaml
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation
 from rclpy.node import Node
 
@@ -37,6 +39,11 @@ EXIT_INVALID_PARAMETER = 2
 
 #: Longest wait [s] for rclpy's shutdown to complete after an error raised during it.
 SHUTDOWN_RACE_WAIT_S = 0.5
+#: ``spin_once`` timeout of the events loop [s]: how often the loop looks at the context
+#: when nothing happens (an idle wake-up costs nothing measurable at 10 Hz).
+DEFAULT_SPIN_TIMEOUT_S = 0.1
+#: The executors :func:`run_node` offers.
+EXECUTORS = ('single', 'events')
 
 
 def _help_requested(argv: Sequence[str]) -> bool:
@@ -126,16 +133,97 @@ def tolerate_shutdown(callback: Callable[[Node], None]) -> Callable[[Node], None
     return wrapper
 
 
+def _callbacks(node: Node) -> list[Callable]:
+    entities = list(node.subscriptions) + list(node.services) + list(node.timers)
+    return [getattr(entity, 'callback', None) for entity in entities]
+
+
+def needs_wait_set_executor(node: Node) -> bool:
+    """Whether ``node`` needs a wait-set executor: a guard condition or a coroutine callback.
+
+    The EventsExecutor refuses the first and never awaits the second (module docstring).
+    """
+    if list(node.guards):
+        return True
+    return any(inspect.iscoroutinefunction(cb) for cb in _callbacks(node) if cb is not None)
+
+
+class ComposedProcess:
+    """The nodes of one process and their executors (built by :meth:`build`)."""
+
+    def __init__(self, nodes: Sequence[Node], spin_timeout_s: float = DEFAULT_SPIN_TIMEOUT_S
+                 ) -> None:
+        from rclpy.experimental import EventsExecutor
+        self.nodes = list(nodes)
+        self.spin_timeout_s = spin_timeout_s
+        self.events = EventsExecutor()
+        self.wait_set = SingleThreadedExecutor()
+        self.on_events = [n for n in self.nodes if not needs_wait_set_executor(n)]
+        self.on_wait_set = [n for n in self.nodes if needs_wait_set_executor(n)]
+        for node in self.on_events:
+            self.events.add_node(node)
+        for node in self.on_wait_set:
+            self.wait_set.add_node(node)
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+
+    def describe(self) -> str:
+        """One line: which node runs on which executor."""
+        text = 'EventsExecutor (spin_once loop): ' + ', '.join(
+            n.get_name() for n in self.on_events)
+        if self.on_wait_set:
+            text += '; SingleThreadedExecutor (own thread: guard conditions / coroutines): '
+            text += ', '.join(n.get_name() for n in self.on_wait_set)
+        return text
+
+    def _spin_wait_set(self) -> None:
+        try:
+            while not self._stop.is_set() and rclpy.ok():
+                self.wait_set.spin_once(timeout_sec=self.spin_timeout_s)
+        except (KeyboardInterrupt, ExternalShutdownException):
+            pass
+
+    def spin_once(self) -> None:
+        """One round of the events loop (the wait-set thread runs by itself)."""
+        if self.on_wait_set and self._thread is None:
+            self._thread = threading.Thread(target=self._spin_wait_set,
+                                            name='wait_set_executor', daemon=True)
+            self._thread.start()
+        self.events.spin_once(timeout_sec=self.spin_timeout_s)
+
+    def spin(self) -> None:
+        """Until the context shuts down (SIGINT / SIGTERM)."""
+        while rclpy.ok():
+            self.spin_once()
+
+    def shutdown(self) -> None:
+        """Stop the wait-set thread and the executors (the nodes stay)."""
+        self._stop.set()
+        if self._thread is not None:
+            self.wait_set.wake()
+            self._thread.join(timeout=2.0)
+        self.wait_set.shutdown()
+        self.events.shutdown()
+
+
 def run_node(node_factory: Callable[[], Node], args: Sequence[str] | None = None, *,
              node_name: str | None = None, description: str | None = None,
-             parameters: Iterable[ParameterEntry] = ()) -> None:
+             parameters: Iterable[ParameterEntry] = (), executor: str = 'events') -> None:
     """Start rclpy, build the node and spin it until SIGINT / SIGTERM (exit code 0).
+
+    ``executor``: ``'events'`` (the default) spins a :class:`ComposedProcess` of the one
+    node: the EventsExecutor loop, about a third of the SingleThreadedExecutor's cost per
+    callback (``docs/launching.md``); a node with a guard condition or a coroutine callback
+    (the MAVLink bridge) gets a SingleThreadedExecutor on a thread instead. ``'single'``
+    spins with ``rclpy.spin`` (a SingleThreadedExecutor).
 
     Building the node validates its parameters; an invalid one (type, range, rule, or the
     core dataclass' ``ValueError``) is reported as a FATAL line
     ``"<node>: invalid parameter <name>=<value>: <rule>. Fix it in the params file ..."`` and the
     process exits with :data:`EXIT_INVALID_PARAMETER`.
     """
+    if executor not in EXECUTORS:
+        raise ValueError(f'executor={executor!r}: must be one of {EXECUTORS}')
     name = node_name or getattr(node_factory, 'NODE_NAME', None) or node_factory.__name__
     argv = list(sys.argv[1:] if args is None else args)
     if _help_requested(argv):
@@ -169,8 +257,12 @@ def run_node(node_factory: Callable[[], Node], args: Sequence[str] | None = None
         node.destroy_node()
         rclpy.try_shutdown()
         sys.exit(EXIT_INVALID_PARAMETER)
+    composed = ComposedProcess([node]) if executor == 'events' else None
     try:
-        rclpy.spin(node)
+        if composed is None:
+            rclpy.spin(node)
+        else:
+            composed.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         # SIGINT / SIGTERM: rclpy's signal handler shut the context down; a normal exit.
         pass
@@ -183,5 +275,7 @@ def run_node(node_factory: Callable[[], Node], args: Sequence[str] | None = None
         if not shutting_down(SHUTDOWN_RACE_WAIT_S):
             raise
     finally:
+        if composed is not None:
+            composed.shutdown()
         node.destroy_node()
         rclpy.try_shutdown()
