@@ -117,7 +117,8 @@ def _diagnostics(stamp_ns: int, t_s: float):
     statuses = [status(f'{node}: process', {'pid': pid, 'cpu_s': share * t_s})
                 for node, (pid, share) in CPU_SHARES.items()]
     statuses.append(status('mavlink_bridge: command',
-                           {'setpoints_sent': int(round(SETPOINT_RATE_HZ * t_s))}))
+                           {'setpoints_sent': int(round(SETPOINT_RATE_HZ * t_s)),
+                            'stale_events': 1 if t_s > 5.0 else 0}))
     statuses.append(status('mavlink_bridge: latency', {'matched_exact': 500,
                                                        'matched_preceding': 0,
                                                        'repeated': 0, 'unmatched': 0}))
@@ -302,6 +303,7 @@ def test_realtime_path_latency_rates_and_cpu_first(full_report):
     # up to 8 ms more or less than 9.98 s: 1e-3 relative.
     assert rates['command'] == pytest.approx(50.0, rel=1e-3)
     assert rates['setpoint'] == pytest.approx(SETPOINT_RATE_HZ, rel=1e-9)
+    assert realtime['stale_command_events'] == 1  # the bridge's count at the end
     assert 'imu' not in rates  # the bag has mavlink/imu/raw, not imu/data
     # The composed pair counts once (one pid): 30 %, the bridge 10 %.
     assert realtime['cpu_percent'] == pytest.approx({'controller+estimator': 30.0,

@@ -50,6 +50,10 @@ STAND_INS = {
             print('stand-in got SIGINT', flush=True)
             open(os.path.join(out, me + '.sigint'), 'w').close()
     ''',
+    # Imports without running anything, and defines no Node class.
+    'plain': '''
+        VALUE = 1
+    ''',
     # Ignores SIGINT and SIGTERM: only SIGKILL ends it.
     'stubborn': '''
         import os, signal, time
@@ -74,7 +78,7 @@ STAND_INS = {
 
 @pytest.fixture
 def stand_ins(tmp_path):
-    """A package ``standins`` of stand-in nodes: well, well2, stubborn, crasher."""
+    """A package ``standins`` of stand-in nodes: well, well2, plain, stubborn, crasher."""
     package = tmp_path / 'pkg' / 'standins'
     package.mkdir(parents=True)
     (package / '__init__.py').write_text('')
@@ -267,6 +271,31 @@ def test_a_node_that_dies_stops_the_others_and_is_named_with_its_log_tail(
     assert 'crasher: the last words' in stderr
     assert (out / 'well.sigint').exists()
     assert not any(_alive(p) for p in _pids(run_dir).values())
+
+
+def test_composed_nodes_run_as_one_process_with_the_composition_command(
+        isolated_ros_env, stand_ins, tmp_path, cleanup_pids):
+    """--compose puts the named nodes of the set into one process ``composed`` (started where
+    the first of them would be) running ``tethered_uav_ros.ros.composition`` on their modules
+    with the shared arguments; the others stay apart. The stand-ins are no Node classes, so
+    the composition exits 2 naming the first: the launcher names the process that died."""
+    env = _launch_env(isolated_ros_env, stand_ins)
+    _, out = stand_ins
+    run_dir = tmp_path / 'run'
+    launcher = Launcher(['cable', '--no-setup', '--module-prefix', 'standins', '--nodes',
+                         'well plain well2', '--compose', 'plain well2', '--run-dir',
+                         str(run_dir), '--timeout', '5'], env, tmp_path)
+    assert launcher.wait() == 3, launcher.stderr()
+    pids = _pids(run_dir)
+    cleanup_pids.extend(pids.values())
+    assert list(pids) == ['well', 'composed'], pids
+    log = (run_dir / 'logs' / 'composed.log').read_text()
+    assert "node 'standins.plain'" in log and 'NODE_NAME' in log, log
+    stderr = launcher.stderr()
+    assert "composed='plain well2'" in stderr
+    assert 'FAILED: node composed died first (status 2)' in stderr
+    assert (out / 'well.sigint').exists()
+    assert not any(_alive(p) for p in pids.values())
 
 
 def test_usage_errors_exit_2(isolated_ros_env, tmp_path):

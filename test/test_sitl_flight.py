@@ -156,6 +156,44 @@ def test_sitl_bag_holds_every_expected_topic_at_its_rate(flights, config_name):
     assert os.path.isfile(run_dir / 'bag' / 'metadata.yaml')
 
 
+@pytest.mark.parametrize('config_name', ['cable', 'bar'])
+def test_sitl_latency_is_measured_from_the_imu_sample_of_each_command(flights, config_name):
+    """The bridge matches the commands to their IMU samples by the stamp that travels through
+    imu/data, the estimate and the command, and the bag analysis reports the figures first."""
+    proc, run_dir, summary = flights(config_name)
+    assert summary is not None, _explain(proc, run_dir)
+    realtime = summary['realtime']
+    stats, matches = realtime['latency_imu_to_setpoint'], realtime['latency_matches']
+    # One measurement per command in flight: as many as the command rate gives, within the
+    # rate tolerance of the other tests (a stamp lost on the way gives none at all).
+    command_hz = expected_rates_hz(config_name)['cmd/body_rate_thrust']
+    assert stats['n'] > MEAN_RATE_FRACTION * command_hz * FLIGHT_S, (stats, matches)
+    measured = matches['matched_exact'] + matches['matched_preceding']
+    # Unmatched: commands whose sample the bridge no longer holds or never had (measured 0-25
+    # of 600-1900 in flights on the loaded machine); a broken chain would leave all unmatched.
+    assert matches['unmatched'] <= 0.1 * measured, matches
+    assert 0.0 < stats['p50_ms'] <= stats['p90_ms'] <= stats['p99_ms'] <= stats['max_ms']
+    # Every process of the stack reported its CPU.
+    assert {'sim', 'mavlink_bridge', 'recorder', 'controller', 'estimator'} <= set(
+        realtime['cpu_percent']), realtime['cpu_percent']
+    markdown = (run_dir / 'report' / 'summary.md').read_text()
+    assert markdown.index('## Real-time path') < markdown.index('## Tracking')
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    'the estimator stamps an estimate with the newest sample, an encoder sample when one is '
+    'newer than the IMU sample that triggered it (about half the estimates in flight): the '
+    'bridge matches such commands to the preceding IMU sample, not by their exact stamp (the '
+    'float-seconds rebuild of the stamps in the estimator and the controller is within the '
+    '0.5 us match tolerance)'))
+def test_sitl_every_command_carries_the_exact_stamp_of_its_imu_sample(flights):
+    proc, run_dir, summary = flights('cable')
+    assert summary is not None, _explain(proc, run_dir)
+    matches = summary['realtime']['latency_matches']
+    assert matches['matched_exact'] > 0 and matches['matched_preceding'] == 0, matches
+    assert matches['unmatched'] == 0, matches
+
+
 def _ignoring_int_and_term() -> None:
     """``preexec_fn``: the child starts with SIGINT and SIGTERM ignored, as a background job
     of a script, a process under ``nohup`` or some service managers start it."""

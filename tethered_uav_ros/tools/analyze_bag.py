@@ -519,6 +519,9 @@ def _realtime(topics: Mapping[str, TopicData], result: Analysis) -> None:
         sent = [(t_s, float(v['setpoints_sent'])) for t_s, v in next(iter(command.values()))
                 if 'setpoints_sent' in v and _in_window(t_s, window)]
         rates['setpoint'] = _counter_rate(sent)
+        last = next(iter(command.values()))[-1][1]
+        if 'stale_events' in last:
+            section['stale_command_events'] = int(last['stale_events'])
     section['rates_hz'] = rates
     cpu = process_cpu(topics, window)
     if cpu:
