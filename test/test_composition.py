@@ -316,9 +316,13 @@ PARITY_BLOCK = """
 PERIOD_MS = 20
 ENGAGE_AT = 10
 STEPS = 50
-#: How long the feeder lets the encoder and platform samples of a step travel before it
-#: publishes the step's IMU sample (which triggers the estimate): far above a DDS hop.
-SETTLE_S = 0.02
+#: How long the feeder lets the encoder and platform samples of a step, and the previous
+#: step's controller/compensator, travel before it publishes the step's IMU sample (which
+#: triggers the estimate). The first compensator switches the observer from prediction only
+#: to attitude corrections, so one that arrives after the next IMU sample changes every later
+#: command: with 20 ms that happened in one replay of three on a machine loaded with other
+#: work (load average ~15); 50 ms, after the probe itself has the compensator.
+SETTLE_S = 0.05
 
 
 class Replay(RosProbe):
@@ -342,6 +346,9 @@ class Replay(RosProbe):
         self.estimates: set[int] = set()
         self.odoms: set[int] = set()
         self.commands: dict[int, tuple[float, float, float, float]] = {}
+        self.compensators: set[int] = set()
+        self.node.create_subscription(JointState, 'controller/compensator',
+                                      lambda m: self.compensators.add(self._ns(m)), SENSOR)
         self.clock_pub = self.node.create_publisher(Clock, '/clock', 10)
         self.node.create_subscription(JointState, 'tether/state',
                                       lambda m: self.estimates.add(self._ns(m)), SENSOR)
@@ -443,7 +450,8 @@ class Replay(RosProbe):
         first = ENGAGE_AT + 1
         for k in range(first, first + STEPS):
             self.publish_step(k)
-            assert self.spin_until(lambda: self.stamp_ns(k) in self.commands), f'no command {k}'
+            assert self.spin_until(lambda: self.stamp_ns(k) in self.commands
+                                   and self.stamp_ns(k) in self.compensators), f'no command {k}'
         # One command per estimate, none added by a timer.
         assert sorted(self.commands) == [self.stamp_ns(k) for k in range(first, first + STEPS)]
         return {k: self.commands[self.stamp_ns(k)] for k in range(first, first + STEPS)}

@@ -131,7 +131,7 @@ def test_bridge_core_latency_equals_the_injected_delay_on_a_simulated_clock():
 RELAY_DELAY_S = 0.100
 #: Allowed excess of the median over the injected hold [s]: two DDS hops between nodes on
 #: one executor thread, a test thread polling every 1-6 ms and the emulator's thread in the
-#: same process. Measured 1-32 ms with the machine's load at 2-6 (other suites running);
+#: same process. Up to 32 ms measured with the machine's load at 6-13 (other work running);
 #: half the hold, so a latency that missed the hold (0) or counted it twice fails.
 TRANSPORT_TOLERANCE_S = 0.050
 
