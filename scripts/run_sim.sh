@@ -2,7 +2,7 @@
 # The simulated tethered flight, the project's main job.
 #
 # usage: scripts/run_sim.sh [CONFIG] [--duration S] [--run-dir DIR] [--ports free]
-#                           [--replay-fps F]
+#                           [--replay-fps F] [--compose "a b c" | none]
 #        scripts/run_sim.sh [CONFIG] --in-process [SCENARIO ARGS...]
 #
 #   CONFIG         config/<CONFIG>.yaml (default: cable).
@@ -11,6 +11,9 @@
 #   --ports free   the simulator and the drivers use free ports picked for this run (written
 #                  to DIR/ports.yaml) instead of the config's fixed SITL ports, so several
 #                  flights can run side by side on one machine (each in its own ROS_DOMAIN_ID).
+#   --compose "a b" | none
+#                  run these nodes in one process (scripts/launch_stack.sh --compose); default:
+#                  the config's `/**/launch` block.
 #   --sitl         accepted for compatibility: the software-in-the-loop flight is the default.
 #   --replay-fps F frames per second of bag time of the report's 3D replay (default: that of
 #                  tools/analyze_bag.py, 10); the CI flights use fewer to save rendering time.
@@ -74,6 +77,7 @@ DURATION_S=30
 RUN_DIR=""
 PORTS=config
 ANALYSIS_ARGS=()
+COMPOSE_ARGS=()
 while [[ $# -gt 0 ]]; do
     case "$1" in
         --duration) DURATION_S=$2; shift 2 ;;
@@ -82,6 +86,9 @@ while [[ $# -gt 0 ]]; do
             [[ "${2:-}" == free || "${2:-}" == config ]] \
                 || { echo "run_sim.sh: --ports takes 'free' or 'config'" >&2; exit 2; }
             PORTS=$2; shift 2 ;;
+        --compose)
+            [[ -n "${2:-}" ]] || { echo "run_sim.sh: --compose takes node names or 'none'" >&2; exit 2; }
+            COMPOSE_ARGS=(--compose "$2"); shift 2 ;;
         --sitl) shift ;;
         --replay-fps)
             # Checked now, not after the flight: analyze_bag.py takes (0, 60].
@@ -107,7 +114,7 @@ mkdir -p "$RUN_DIR"
 TOPICS=(tether/state vehicle/odom sim/truth/tether_state sim/truth/vehicle_odom
         sim/truth/wrench controller/reference controller/error controller/compensator
         cmd/body_rate_thrust cmd/wrench winch/command winch/joint_state gimbal/joint_state
-        imu/data platform/odom mavlink/armed mavlink/mode /diagnostics
+        imu/data platform/odom mavlink/armed mavlink/mode mavlink/latency /diagnostics
         sim/truth/markers tether/markers mission/phase estimator/health)
 
 PORT_PARAMS=()
@@ -158,7 +165,7 @@ INTERRUPTED=""
 trap 'INTERRUPTED=INT' INT
 trap 'INTERRUPTED=TERM' TERM
 "$ROOT/scripts/launch_stack.sh" "$CONFIG" --run-dir "$RUN_DIR" --no-setup "${PORT_PARAMS[@]}" \
-    --record "${TOPICS[@]}" > "$RUN_DIR/launch.log" 2>&1 < /dev/null &
+    "${COMPOSE_ARGS[@]}" --record "${TOPICS[@]}" > "$RUN_DIR/launch.log" 2>&1 < /dev/null &
 LAUNCHER=$!
 rm -f "$RUN_DIR/mission.json"
 "$PYTHON" -m tethered_uav_ros.tools.mission --config "$CONFIG" --duration "$DURATION_S" \
