@@ -23,8 +23,10 @@ import time
 
 import numpy as np
 import pytest
+import yaml
 
 from ros_testing import CommandProcess, NodeProcess, REPO_ROOT, RosProbe
+from tethered_uav_ros.core.params import load_params_document
 from tethered_uav_ros.ros import composition, process
 
 WAIT_S = 20.0
@@ -35,6 +37,11 @@ EXIT_TIMEOUT_S = 15.0
 # --- executors, in process ----------------------------------------------------------------------
 
 @pytest.fixture
+def cable_params_text() -> str:
+    """config/cable.yaml stacked on config/base.yaml, as one params file's text."""
+    return yaml.safe_dump(load_params_document(REPO_ROOT / 'config' / 'cable.yaml'))
+
+
 def context(ros_domain_id):
     import rclpy
     from rclpy.context import Context
@@ -223,7 +230,7 @@ def test_the_fast_path_in_one_process_serves_parameters_services_and_stops_on_si
     import socket
 
     params = tmp_path / 'params.yaml'
-    params.write_text((REPO_ROOT / 'config' / 'cable.yaml').read_text() + f"""
+    params.write_text(cable_params_text() + f"""
 /**/mavlink_bridge:
   ros__parameters:
     connection_url: udpin:127.0.0.1:{free_port(socket.SOCK_DGRAM)}
@@ -268,7 +275,7 @@ def test_the_fast_path_in_one_process_serves_parameters_services_and_stops_on_si
 
 def test_an_invalid_parameter_of_one_composed_node_exits_2_naming_it(isolated_ros_env, tmp_path):
     params = tmp_path / 'params.yaml'
-    params.write_text((REPO_ROOT / 'config' / 'cable.yaml').read_text()
+    params.write_text(cable_params_text()
                       + '\n/**/imu_ingest:\n  ros__parameters:\n    stale_timeout_s: -3.0\n')
     proc = composed_process(['imu_ingest', 'controller'], isolated_ros_env, tmp_path, params)
     assert proc.wait(START_TIMEOUT_S) == 2, proc.output()
@@ -459,7 +466,7 @@ class Replay(RosProbe):
 
 def _replay(start, isolated_ros_env, tmp_path, processes) -> dict:
     params = tmp_path / 'parity.yaml'
-    params.write_text((REPO_ROOT / 'config' / 'cable.yaml').read_text() + PARITY_BLOCK)
+    params.write_text(cable_params_text() + PARITY_BLOCK)
     procs = start(params)
     processes.extend(procs)
     replay = Replay()

@@ -1,8 +1,8 @@
 """Sample-to-command latency without ROS: which sensor sample a command answers, and when.
 
 :class:`SampleLatency` is the bookkeeping of the MAVLink bridge's IMU-to-setpoint latency
-(``docs/mavlink.md``, "Latency"): the bridge records the stamp it gives each HIGHRES_IMU
-together with the time it received the packet (:meth:`SampleLatency.received`); the stamp
+(``docs/mavlink.md``, "IMU-to-setpoint latency"): the bridge records the stamp it gives each
+HIGHRES_IMU together with the time it received the packet (:meth:`SampleLatency.received`); the stamp
 travels through ``imu/data``, the estimate and the command headers; when the command that
 carries it is sent as SET_ATTITUDE_TARGET, :meth:`SampleLatency.sent` finds the sample by
 that stamp and measures send time minus receive time, both on the bridge's own clock.

@@ -700,6 +700,7 @@ def replay_markdown(replay: Mapping[str, Any]) -> list[str]:
                   f"{key['source']}):", '', f"![{key['title']}]({key['file']})", '']
     if not replay.get('video') and not replay.get('key_frames'):
         lines += ['No replay (see Skipped).', '']
+    return lines
 
 
 def _latency_cells(stats: Mapping[str, Any]) -> str:
@@ -743,9 +744,9 @@ def summary_markdown(summary: Mapping[str, Any], plots: Sequence[str]) -> str:
                   'partial bag)', '']
     lines += [f"{summary['bag']['messages']} messages on {summary['bag']['topics']} topics over "
               f"{summary['bag']['duration_s']:.2f} s.", '']
+    lines += _realtime_markdown(summary.get('realtime', {}))
     if 'replay' in summary:
         lines += replay_markdown(summary['replay'])
-    lines += _realtime_markdown(summary.get('realtime', {}))
     for section, title in (('tracking', 'Tracking (actual - reference)'),
                            ('estimation', 'Estimation (estimate - truth)')):
         if section not in summary:
