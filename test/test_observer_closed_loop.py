@@ -18,6 +18,7 @@ from tethered_uav_ros.control.dfl import DflController
 from tethered_uav_ros.control.planar_sfl import PlanarDflController, PlanarSflController
 from tethered_uav_ros.core.flatness import FlatnessMap, flat_outputs_from_trajectory
 from tethered_uav_ros.core.frames import rot_y
+from tethered_uav_ros.core.measurements import GimbalMeasurement, ImuMeasurement
 from tethered_uav_ros.core.model import TetherState
 from tethered_uav_ros.core.params import config_path, load_system_params
 from tethered_uav_ros.estimation.attitude import so3_exp
@@ -25,8 +26,8 @@ from tethered_uav_ros.estimation.hgo import GeneralObserver, GeneralObserverConf
 from tethered_uav_ros.estimation.planar import PlanarObserver, PlanarObserverConfig
 from tethered_uav_ros.sim.plant import CartesianPlant, PlantConfig
 from tethered_uav_ros.sim.platform_motion import ShipPlatform, StaticPlatform
-from tethered_uav_ros.sim.sensors import (GimbalEncoderModel, GimbalMeasurement, ImuModel,
-                                          ImuMeasurement, SensorSuite, WinchEncoderModel)
+from tethered_uav_ros.sim.sensors import (GimbalEncoderModel, ImuModel, SensorSuite,
+                                          WinchEncoderModel)
 from tethered_uav_ros.tools.closed_loop import ClosedLoopConfig, run_closed_loop
 from tethered_uav_ros.tools.scenario import (PLANAR_OBSERVER_EPS_S, SHIP_MOTION,
                                              build_controller, plan_reference)

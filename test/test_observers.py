@@ -13,6 +13,8 @@ import pytest
 
 from tethered_uav_ros.core.frames import (
     E3, link_direction, rot_y, rotation_from_thrust_axis_and_yaw, vee, wrap_angle)
+from tethered_uav_ros.core.measurements import (GimbalMeasurement, ImuMeasurement,
+                                                LinkLengthMeasurement)
 from tethered_uav_ros.core.model import Inputs, TetherState, link_jacobian, link_jacobian_dot
 from tethered_uav_ros.core.params import config_path, load_system_params
 from tethered_uav_ros.estimation.attitude import AttitudeFilterConfig, so3_exp, triad
@@ -23,8 +25,7 @@ from tethered_uav_ros.estimation.planar import PlanarObserver, PlanarObserverCon
 from tethered_uav_ros.sim.plant import CartesianPlant, PlantConfig
 from tethered_uav_ros.sim.platform_motion import StaticPlatform
 from tethered_uav_ros.sim.sensors import (
-    GimbalEncoderModel, GimbalMeasurement, ImuMeasurement, ImuModel, LinkLengthMeasurement,
-    SensorSuite, WinchEncoderModel)
+    GimbalEncoderModel, ImuModel, SensorSuite, WinchEncoderModel)
 
 DT_SIM_S = 0.002
 # Reference q_d(t) = centre + amplitude sin(rate t): the elevation is never constant.
@@ -325,7 +326,6 @@ def test_attitude_outliers_are_gated_after_a_trusted_start():
     from tethered_uav_ros.core.platform import PlatformState
     from tethered_uav_ros.estimation.attitude import rotation_angle
     from tethered_uav_ros.estimation.hgo import GeneralObserver, GeneralObserverConfig
-    from tethered_uav_ros.sim.sensors import ImuMeasurement
 
     params = load_system_params(config_path('cable'))
     g = params.gravity_m_s2
@@ -381,7 +381,6 @@ def test_input_delay_pairs_samples_with_the_thrust_produced_then():
     (|f_L| = 0: prediction only); with 0 the 20 N command gives (4.80) a phantom 5.3 N link
     force along z_R, which the trusted attitude's gate must reject sample after sample."""
     from tethered_uav_ros.core.platform import PlatformState
-    from tethered_uav_ros.sim.sensors import ImuMeasurement
 
     params = load_system_params(config_path('cable'))
     hover_n = params.vehicle.mass_kg * params.gravity_m_s2

@@ -11,8 +11,10 @@ from tethered_uav_ros.core.params import ActuatorParams, LinkParams, SystemParam
     VehicleParams
 from tethered_uav_ros.sim.plant import CartesianPlant, PlantConfig
 from tethered_uav_ros.sim.platform_motion import StaticPlatform
-from tethered_uav_ros.sim.sensors import GimbalEncoderModel, GimbalMeasurement, ImuMeasurement, \
-    ImuModel, LinkLengthMeasurement, SensorSuite, WinchEncoderModel
+from tethered_uav_ros.core.measurements import GimbalMeasurement, ImuMeasurement, \
+    LinkLengthMeasurement
+from tethered_uav_ros.sim.sensors import GimbalEncoderModel, ImuModel, SensorSuite, \
+    WinchEncoderModel
 
 G = 9.80665
 VEHICLE = VehicleParams(mass_kg=1.5, inertia_kg_m2=((0.029, 0.0, 0.0), (0.0, 0.029, 0.0),

@@ -2,10 +2,11 @@
 
 Measurements are timestamped and asynchronous (IMU at 200-250 Hz, encoders at 100 Hz); each
 ``update_*`` call consumes one sample at its own time stamp and :meth:`StateEstimator.estimate`
-predicts to any requested time. The measurement types are structural (``typing.Protocol``):
-the simulator's frozen dataclasses (``sim.sensors.ImuMeasurement``,
-``LinkLengthMeasurement``, ``GimbalMeasurement``) satisfy them, and so does any object with
-the same field names, so the estimators do not depend on the simulator.
+predicts to any requested time. The measurement types are those of
+:mod:`tethered_uav_ros.core.measurements` (:class:`~tethered_uav_ros.core.measurements.
+ImuMeasurement`, :class:`~tethered_uav_ros.core.measurements.LinkLengthMeasurement`,
+:class:`~tethered_uav_ros.core.measurements.GimbalMeasurement`), the ones the simulator's
+sensors produce and the nodes parse.
 
 The estimate is covariance-free (high-gain observers and a complementary filter have none);
 its health says whether the estimate has converged, whether the last correction was skipped
@@ -21,42 +22,10 @@ from typing import Optional, Protocol, runtime_checkable
 
 import numpy as np
 
+from tethered_uav_ros.core.measurements import (GimbalMeasurement, ImuMeasurement,
+                                                LinkLengthMeasurement)
 from tethered_uav_ros.core.model import TetherState
 from tethered_uav_ros.core.platform import PlatformState
-
-
-@runtime_checkable
-class ImuSample(Protocol):
-    """One IMU sample in the body frame FLU.
-
-    Attributes:
-        t_s: sample time [s].
-        specific_force_flu: accelerometer ``w5 = R_R^T (p_R'' + g e3)`` [m/s^2], (4.78).
-        gyro_flu: gyroscope ``w6 = omega_R`` (+ bias) [rad/s].
-        mag_flu_tesla: magnetometer ``w7 = R_R^T h_W`` [T], (4.79).
-    """
-
-    t_s: float
-    specific_force_flu: np.ndarray
-    gyro_flu: np.ndarray
-    mag_flu_tesla: np.ndarray
-
-
-@runtime_checkable
-class LinkLengthSample(Protocol):
-    """One winch encoder sample: ``t_s`` [s], ``length_m`` = ``w2 = l`` [m]."""
-
-    t_s: float
-    length_m: float
-
-
-@runtime_checkable
-class GimbalSample(Protocol):
-    """One gimbal encoder sample: ``t_s`` [s], ``w3 = phi``, ``w4 = delta`` [rad] in ``F_C``."""
-
-    t_s: float
-    elevation_rad: float
-    azimuth_rad: float
 
 
 def _optional_time(owner: str, value: Optional[float]) -> Optional[float]:
@@ -151,13 +120,13 @@ class Estimate:
 class StateEstimator(Protocol):
     """One interface for every observer of Table 4.6 (general HGO, planar IMU-only)."""
 
-    def update_imu(self, meas: ImuSample) -> None:
+    def update_imu(self, meas: ImuMeasurement) -> None:
         """Consume one IMU sample (accelerometer, gyro, magnetometer; FLU)."""
 
-    def update_link_length(self, meas: LinkLengthSample) -> None:
+    def update_link_length(self, meas: LinkLengthMeasurement) -> None:
         """Consume one winch encoder sample."""
 
-    def update_gimbal(self, meas: GimbalSample) -> None:
+    def update_gimbal(self, meas: GimbalMeasurement) -> None:
         """Consume one gimbal encoder sample."""
 
     def set_inputs(self, t_s: float, thrust_n: float, thrust_rate_n_s: float,

@@ -40,14 +40,16 @@ from scipy.linalg import expm
 
 from tethered_uav_ros.core.errors import SingularityError
 from tethered_uav_ros.core.frames import link_direction, wrap_angle
+from tethered_uav_ros.core.measurements import GimbalMeasurement as GimbalSample
+from tethered_uav_ros.core.measurements import ImuMeasurement as ImuSample
+from tethered_uav_ros.core.measurements import LinkLengthMeasurement as LinkLengthSample
 from tethered_uav_ros.core.model import Inputs, TetherState, forward_dynamics
 from tethered_uav_ros.core.params import SystemParams
 from tethered_uav_ros.core.platform import PlatformState
 from tethered_uav_ros.estimation.attitude import (
     AttitudeFilterConfig, ComplementaryAttitudeFilter, link_force_vector_flu, rotation_angle,
     triad)
-from tethered_uav_ros.estimation.base import (
-    Estimate, EstimatorHealth, GimbalSample, ImuSample, LinkLengthSample, SensorTimes)
+from tethered_uav_ros.estimation.base import Estimate, EstimatorHealth, SensorTimes
 
 #: Largest sample period relative to ``eps`` accepted by the configurations (module doc).
 MAX_PERIOD_OVER_EPS = 1.0

@@ -34,7 +34,7 @@ NOT_PROVIDED_COVARIANCE = (-1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 SOURCE_FRAMES = ('frd', 'flu')
 
 
-class ImuSample(NamedTuple):
+class RawImuSample(NamedTuple):
     """One raw IMU sample in the source frame (a plain 3-tuple unpacks the same way)."""
 
     stamp_s: float
@@ -42,7 +42,7 @@ class ImuSample(NamedTuple):
     gyro_rad_s: Sequence[float]
 
 
-class MagSample(NamedTuple):
+class RawMagSample(NamedTuple):
     """One raw magnetometer sample in the source frame [T]."""
 
     stamp_s: float
@@ -292,7 +292,7 @@ class ImuPreprocessor:
         """Number of magnetometer gaps longer than ``1 / min_rate_hz``."""
         return self._mag_gate.gaps
 
-    def process(self, sample: ImuSample | tuple, source_frame: str | None = None
+    def process(self, sample: RawImuSample | tuple, source_frame: str | None = None
                 ) -> ImuResult | Rejected:
         """Validate one ``(stamp_s, accel[3], gyro[3])`` sample and return it in FLU.
 
@@ -327,7 +327,7 @@ class ImuPreprocessor:
             gyro_covariance=self._gyro_cov,
         )
 
-    def process_mag(self, sample: MagSample | tuple, source_frame: str | None = None
+    def process_mag(self, sample: RawMagSample | tuple, source_frame: str | None = None
                     ) -> MagResult | Rejected:
         """Validate one ``(stamp_s, mag_tesla[3])`` sample and return it in FLU."""
         stamp_s, mag = sample

@@ -48,11 +48,12 @@ from typing import Optional
 import numpy as np
 
 from tethered_uav_ros.core.frames import rot_y, wrap_angle
+from tethered_uav_ros.core.measurements import (GimbalMeasurement, ImuMeasurement,
+                                                LinkLengthMeasurement)
 from tethered_uav_ros.core.model import TetherState
 from tethered_uav_ros.core.params import SystemParams
 from tethered_uav_ros.core.platform import PlatformState
-from tethered_uav_ros.estimation.base import (
-    Estimate, EstimatorHealth, GimbalSample, ImuSample, LinkLengthSample, SensorTimes)
+from tethered_uav_ros.estimation.base import Estimate, EstimatorHealth, SensorTimes
 from tethered_uav_ros.estimation.hgo import (
     MAX_PERIOD_OVER_EPS, ChainHighGainObserver, check_hurwitz)
 
@@ -198,11 +199,11 @@ class PlanarObserver:
         if t_s is not None:
             self._times['platform_s'] = float(t_s)
 
-    def update_link_length(self, meas: LinkLengthSample) -> None:
+    def update_link_length(self, meas: LinkLengthMeasurement) -> None:
         """Not used by the IMU-only observer; the time is recorded for the health."""
         self._times['link_length_s'] = float(meas.t_s)
 
-    def update_gimbal(self, meas: GimbalSample) -> None:
+    def update_gimbal(self, meas: GimbalMeasurement) -> None:
         """Not used by the IMU-only observer; the time is recorded for the health."""
         self._times['gimbal_s'] = float(meas.t_s)
 
@@ -235,7 +236,7 @@ class PlanarObserver:
 
     # --- measurements ------------------------------------------------------------------
 
-    def update_imu(self, meas: ImuSample) -> None:
+    def update_imu(self, meas: ImuMeasurement) -> None:
         """One step of the active observers, the prediction errors and the selection."""
         t_s = float(meas.t_s)
         accel = np.asarray(meas.specific_force_flu, dtype=float)

@@ -34,7 +34,6 @@ non-finite values, a quaternion that is not of unit norm) rather than returning 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
@@ -46,6 +45,8 @@ from trajectory_msgs.msg import JointTrajectory
 
 from tethered_uav_ros.core.frames import (quaternion_xyzw_from_rotation,
                                           rotation_from_quaternion_xyzw)
+from tethered_uav_ros.core.measurements import (AppliedInputs, GimbalMeasurement,
+                                                ImuMeasurement, LinkLengthMeasurement)
 from tethered_uav_ros.core.model import TetherState, vehicle_position_w, vehicle_velocity_w
 from tethered_uav_ros.core.platform import PlatformState
 from tethered_uav_ros.nodes.common import (MalformedMessage, joint_state, seconds_to_stamp,
@@ -100,53 +101,17 @@ def _stamp_seconds(what: str, stamp: Time) -> float:
 
 
 # --------------------------------------------------------------------------------------------
-# Measurements (the structural types of estimation.base)
+# Measurements (the types of core.measurements)
 # --------------------------------------------------------------------------------------------
 
-@dataclass(frozen=True, eq=False)
-class ImuData:
-    """One FLU IMU sample: ``t_s`` [s], specific force ``w5`` [m/s^2], gyro [rad/s], mag [T]."""
-
-    t_s: float
-    specific_force_flu: np.ndarray
-    gyro_flu: np.ndarray
-    mag_flu_tesla: np.ndarray
-
-    def __post_init__(self) -> None:
-        if not math.isfinite(self.t_s):
-            raise ValueError(f'ImuData.t_s={self.t_s!r}: must be finite')
-        for name in ('specific_force_flu', 'gyro_flu', 'mag_flu_tesla'):
-            value = np.asarray(getattr(self, name), dtype=float).reshape(-1)
-            if value.shape != (3,) or not np.all(np.isfinite(value)):
-                raise ValueError(f'ImuData.{name}={value.tolist()}: must be 3 finite values')
-            object.__setattr__(self, name, value)
-
-
-@dataclass(frozen=True)
-class LinkLengthData:
-    """One winch encoder sample: ``t_s`` [s], ``length_m`` = ``l`` [m]."""
-
-    t_s: float
-    length_m: float
-
-
-@dataclass(frozen=True)
-class GimbalData:
-    """One gimbal sample: ``t_s`` [s], ``phi``, ``delta`` [rad] in ``F_C``."""
-
-    t_s: float
-    elevation_rad: float
-    azimuth_rad: float
-
-
-def imu_from_msg(msg: Imu, mag_flu_tesla: np.ndarray) -> ImuData:
-    """:class:`ImuData` of an ``imu/data`` message (FLU) and the latest magnetometer [T]."""
+def imu_from_msg(msg: Imu, mag_flu_tesla: np.ndarray) -> ImuMeasurement:
+    """:class:`ImuMeasurement` of an ``imu/data`` message (FLU) and the latest magnetometer [T]."""
     t_s = _stamp_seconds('imu/data', msg.header.stamp)
-    return ImuData(t_s=t_s,
-                   specific_force_flu=_vec3('imu/data linear_acceleration',
-                                            msg.linear_acceleration),
-                   gyro_flu=_vec3('imu/data angular_velocity', msg.angular_velocity),
-                   mag_flu_tesla=np.asarray(mag_flu_tesla, dtype=float))
+    return ImuMeasurement(t_s=t_s,
+                          specific_force_flu=_vec3('imu/data linear_acceleration',
+                                                   msg.linear_acceleration),
+                          gyro_flu=_vec3('imu/data angular_velocity', msg.angular_velocity),
+                          mag_flu_tesla=np.asarray(mag_flu_tesla, dtype=float))
 
 
 def _positions(msg: JointState, names: Sequence[str], what: str,
@@ -167,18 +132,19 @@ def _positions(msg: JointState, names: Sequence[str], what: str,
     return out[0], (out[1] if velocities else None)
 
 
-def link_length_from_msg(msg: JointState) -> LinkLengthData:
-    """``winch/joint_state`` -> :class:`LinkLengthData` (position of ``link_length``)."""
+def link_length_from_msg(msg: JointState) -> LinkLengthMeasurement:
+    """``winch/joint_state`` -> :class:`LinkLengthMeasurement` (position of ``link_length``)."""
     t_s = _stamp_seconds('winch/joint_state', msg.header.stamp)
     position, _ = _positions(msg, (LINK_LENGTH,), 'winch/joint_state')
-    return LinkLengthData(t_s=t_s, length_m=float(position[0]))
+    return LinkLengthMeasurement(t_s=t_s, length_m=float(position[0]))
 
 
-def gimbal_from_msg(msg: JointState) -> GimbalData:
-    """``gimbal/joint_state`` -> :class:`GimbalData` (positions of elevation, azimuth)."""
+def gimbal_from_msg(msg: JointState) -> GimbalMeasurement:
+    """``gimbal/joint_state`` -> :class:`GimbalMeasurement` (positions of elevation, azimuth)."""
     t_s = _stamp_seconds('gimbal/joint_state', msg.header.stamp)
     position, _ = _positions(msg, GIMBAL_NAMES, 'gimbal/joint_state')
-    return GimbalData(t_s=t_s, elevation_rad=float(position[0]), azimuth_rad=float(position[1]))
+    return GimbalMeasurement(t_s=t_s, elevation_rad=float(position[0]),
+                             azimuth_rad=float(position[1]))
 
 
 # --------------------------------------------------------------------------------------------
@@ -278,21 +244,6 @@ def tether_state_from_msgs(tether: JointState,
 # Controller outputs and the compensator
 # --------------------------------------------------------------------------------------------
 
-@dataclass(frozen=True)
-class CompensatorData:
-    """Applied inputs of ``controller/compensator`` at ``t_s`` [s].
-
-    ``f_R`` [N], ``f_R'`` [N/s], ``taubar_W`` [N], ``taubar_W'`` [N/s] (0 for passive or fixed
-    links).
-    """
-
-    t_s: float
-    thrust_n: float
-    thrust_rate_n_s: float
-    winch_force_n: float
-    winch_force_rate_n_s: float
-
-
 def compensator_joint_state(stamp: Time | float, thrust_n: float, thrust_rate_n_s: float,
                             winch_force_n: float, winch_force_rate_n_s: float) -> JointState:
     """``controller/compensator``: ``f_R``, ``taubar_W`` [N] and their rates [N/s]."""
@@ -300,14 +251,14 @@ def compensator_joint_state(stamp: Time | float, thrust_n: float, thrust_rate_n_
                        velocity=(thrust_rate_n_s, winch_force_rate_n_s))
 
 
-def compensator_from_msg(msg: JointState) -> CompensatorData:
+def compensator_from_msg(msg: JointState) -> AppliedInputs:
     """Parse ``controller/compensator`` (positions and velocities of both names)."""
     t_s = _stamp_seconds('controller/compensator', msg.header.stamp)
     position, velocity = _positions(msg, COMPENSATOR_NAMES, 'controller/compensator',
                                     velocities=True)
-    return CompensatorData(t_s=t_s, thrust_n=float(position[0]),
-                           thrust_rate_n_s=float(velocity[0]), winch_force_n=float(position[1]),
-                           winch_force_rate_n_s=float(velocity[1]))
+    return AppliedInputs(t_s=t_s, thrust_n=float(position[0]),
+                         thrust_rate_n_s=float(velocity[0]), winch_force_n=float(position[1]),
+                         winch_force_rate_n_s=float(velocity[1]))
 
 
 def body_rate_thrust(stamp: Time | float, body_rates_flu: np.ndarray, thrust_n: float,

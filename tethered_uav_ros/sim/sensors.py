@@ -13,17 +13,19 @@ Noise: white noise of density ``N`` [unit/sqrt(Hz)] sampled at ``f`` [Hz] has th
 deviation ``N sqrt(f)`` per sample (the convention of ``estimation.imu_preprocessing``); a
 bias random walk of density ``N_b`` [unit/s/sqrt(Hz)] moves by ``N_b sqrt(1/f)`` per sample.
 All randomness comes from the ``numpy.random.Generator`` given to :class:`SensorSuite`, drawn
-in a fixed order, so a seed reproduces every sample.
+in a fixed order, so a seed reproduces every sample. The samples are the measurement types of
+:mod:`tethered_uav_ros.core.measurements`, the ones the nodes parse and the observers take.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-from typing import Protocol, Sequence, Union
+from typing import Protocol, Sequence
 
 import numpy as np
 
+from tethered_uav_ros.core.measurements import (GimbalMeasurement, ImuMeasurement,
+                                                LinkLengthMeasurement, Measurement)
 from tethered_uav_ros.sim.plant import CartesianPlant, InputSource
 
 #: Earth's field in ENU [T], mid-latitude northern hemisphere (north and down components).
@@ -51,43 +53,6 @@ def _positive(owner: str, value: float) -> float:
     if not (math.isfinite(value) and value > 0.0):
         raise ValueError(f'{owner}={value!r}: must be finite and > 0')
     return value
-
-
-@dataclass(frozen=True, eq=False)
-class ImuMeasurement:
-    """One IMU sample (FLU body frame).
-
-    Attributes:
-        t_s: sample time [s].
-        specific_force_flu: ``w5`` [m/s^2].
-        gyro_flu: ``w6`` [rad/s].
-        mag_flu_tesla: ``w7`` [T].
-    """
-
-    t_s: float
-    specific_force_flu: np.ndarray
-    gyro_flu: np.ndarray
-    mag_flu_tesla: np.ndarray
-
-
-@dataclass(frozen=True)
-class LinkLengthMeasurement:
-    """One winch encoder sample: ``t_s`` [s], ``length_m`` = ``l`` [m]."""
-
-    t_s: float
-    length_m: float
-
-
-@dataclass(frozen=True)
-class GimbalMeasurement:
-    """One gimbal encoder sample: ``t_s`` [s], ``phi`` and ``delta`` [rad] in ``F_C``."""
-
-    t_s: float
-    elevation_rad: float
-    azimuth_rad: float
-
-
-Measurement = Union[ImuMeasurement, LinkLengthMeasurement, GimbalMeasurement]
 
 
 class SensorModel(Protocol):
