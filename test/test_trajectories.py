@@ -15,8 +15,8 @@ from numpy.polynomial import polynomial as npoly
 from scipy.interpolate import make_interp_spline
 
 from tethered_uav_ros.core.trajectories import (
-    MAX_ORDER, Constant, FigureEightOnSphere, RestToRest, SetpointSchedule, Sinusoid, Stacked,
-    Trajectory, Transition, WaypointSpline, select, smoothstep_c4)
+    MAX_ORDER, Constant, FigureEightOnSphere, Rebased, RestToRest, SetpointSchedule, Sinusoid,
+    Stacked, Trajectory, Transition, WaypointSpline, select, smoothstep_c4)
 
 SMOOTHSTEP_COEFFS = np.array([0, 0, 0, 0, 0, 126, -420, 540, -315, 70], dtype=float)
 
@@ -35,7 +35,9 @@ def _cases():
                                 [(1.0, [3.0, 0.8], 3.0), (2.5, [2.5, np.nan], 2.0),
                                  (3.0, [np.nan, 0.2], 1.5), (6.0, [2.0, 0.4], 1.0)])
     stacked = Stacked(Constant(("yaw",), [0.1]), select(rest, ["link_length"]), eight)
+    rebased = Rebased(sine, offset=[1.5, -0.4], t0=1.0, duration=2.0)
     return {
+        "rebased": (rebased, [1.0, 3.0]),
         "rest_to_rest": (rest, [1.5, 4.0]),
         "sinusoid": (sine, []),
         "sinusoid_ramped": (ramped, [1.0, 3.0]),
@@ -339,6 +341,36 @@ def test_schedule_random_setpoints_stay_c4():
         _assert_within(_max_jump(schedule, b, 1e-7), 1e-4 * scales, f"jump at t={b}:")
     final = schedule.evaluate(t + 10.0)
     assert np.all(final[1:] == 0.0)
+
+
+def test_rebased_starts_at_the_offset_and_fades_into_its_source():
+    source = CASES["sinusoid"][0]
+    offset = np.array([1.5, -0.4])
+    rebased = Rebased(source, offset=offset, t0=1.0, duration=2.0)
+    start, plain = rebased.evaluate(1.0), source.evaluate(1.0)
+    np.testing.assert_allclose(start[0], plain[0] + offset, atol=1e-12)
+    # The fading term has zero 1st..4th derivatives at both ends: the source's jet.
+    np.testing.assert_allclose(start[1:], plain[1:], atol=1e-12)
+    np.testing.assert_array_equal(rebased.evaluate_many([3.0, 4.0, 10.0]),
+                                  source.evaluate_many([3.0, 4.0, 10.0]))
+    np.testing.assert_allclose(rebased.evaluate(0.0)[0], source.evaluate(0.0)[0] + offset,
+                               atol=1e-12)
+    # Half way the smoothstep is 1/2.
+    np.testing.assert_allclose(rebased.evaluate(2.0)[0], source.evaluate(2.0)[0] + offset / 2,
+                               atol=1e-12)
+    assert rebased.names == source.names
+    # With a rate offset it starts moving at the source's rate plus the offset's, and is still
+    # the source itself after the fade.
+    moving = Rebased(source, offset=offset, t0=1.0, duration=2.0, offset_rate=[0.5, -0.2])
+    jet = moving.evaluate(1.0)
+    np.testing.assert_allclose(jet[:2], plain[:2] + [offset, [0.5, -0.2]], atol=1e-12)
+    np.testing.assert_allclose(jet[2:], plain[2:], atol=1e-12)
+    np.testing.assert_array_equal(moving.evaluate_many([3.0, 4.0]),
+                                  source.evaluate_many([3.0, 4.0]))
+    with pytest.raises(ValueError, match="duration"):
+        Rebased(source, offset=offset, t0=1.0, duration=0.0)
+    with pytest.raises(ValueError, match="offset"):
+        Rebased(source, offset=[1.0], t0=1.0, duration=1.0)
 
 
 def test_stacked_and_select():

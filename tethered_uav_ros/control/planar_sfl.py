@@ -51,6 +51,7 @@ import numpy as np
 from tethered_uav_ros.control.base import Command, check_update
 from tethered_uav_ros.control.dfl import _clamped_polynomial
 from tethered_uav_ros.core.model import TetherState
+from tethered_uav_ros.core.outputs import pitch_rad
 from tethered_uav_ros.core.params import SystemParams
 from tethered_uav_ros.core.platform import PlatformState
 
@@ -140,11 +141,6 @@ def decoupling_matrix(params: SystemParams, phi_rad: float, theta_rad: float) ->
     return np.diag([a2 * math.cos(phi_rad + theta_rad), a3])
 
 
-def pitch_rad(rotation_wr: np.ndarray) -> float:
-    """``theta`` of ``R_R = R_y(theta)`` [rad] (the planar thrust angle)."""
-    return math.atan2(rotation_wr[0, 2], rotation_wr[2, 2])
-
-
 def _engage_thrust(params: SystemParams, limits, thrust_n: float | None) -> float:
     """The thrust a planar controller engages with: ``thrust_n`` (or the weight), clamped."""
     thrust = (params.vehicle.mass_kg * params.gravity_m_s2 if thrust_n is None
@@ -167,8 +163,9 @@ class PlanarSflController:
 
     Needs ``params.actuator.mode == 'fixed'`` (the fixed length of (4.87)) and a diagonal
     ``J_R`` entry ``J_yy``. The state is read as ``phi = q[1]``, ``phi' = q'[1]``,
-    ``theta`` = :func:`pitch_rad` of ``R_R``, ``theta' = omega_y``; the reference as
-    ``phi_d`` = ``reference.q[:, 1]`` and ``theta_d`` = ``reference.thrust_angle``.
+    ``theta`` = :func:`~tethered_uav_ros.core.outputs.pitch_rad` of ``R_R``,
+    ``theta' = omega_y``; the reference as ``phi_d`` = ``reference.q[:, 1]`` and ``theta_d``
+    = ``reference.thrust_angle``.
     """
 
     output_names = ('elevation', 'thrust_angle')

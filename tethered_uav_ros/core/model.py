@@ -207,3 +207,17 @@ def link_coordinates(position_w: np.ndarray, platform: PlatformState) -> np.ndar
         raise SingularityError('link_length_zero', length)
     return np.array([length, np.arctan2(r_c[2], r_c[0]),
                      -np.arcsin(np.clip(r_c[1] / length, -1.0, 1.0))])
+
+
+def quasi_static_thrust_n(state: TetherState, platform: PlatformState, link_force_n: float,
+                          params: SystemParams) -> float:
+    """``z_R . (m (g e3 + p_C'') + f_L d_W)`` [N]: the translation (4.5) at rest on the link.
+
+    The thrust along the current ``z_R`` that balances the weight, the platform's acceleration
+    and the link force ``f_L`` (along ``d_W = R_C d``) with ``q' = q'' = 0``; the
+    compensators of the controllers start from it (docs/controllers.md, Engage).
+    """
+    d_w = platform.rotation_wc @ link_direction(state.q[1], state.q[2])
+    force = (params.vehicle.mass_kg * (params.gravity_m_s2 * E3 + platform.acceleration_w)
+             + float(link_force_n) * d_w)
+    return float(state.rotation_wr[:, 2] @ force)

@@ -776,8 +776,77 @@ class SetpointSchedule(_TrajectoryBase):
         return np.stack([plan.jets(ts, order) for plan in self._plans], axis=2)
 
 
+@dataclass(frozen=True, eq=False)
+class Rebased(_TrajectoryBase):
+    """``source`` plus an offset at ``t0`` that fades out C^4 over ``duration``.
+
+    ``y(t) = y_source(t) + o(t)``: per channel ``o`` is the degree-9 polynomial that starts at
+    ``t0`` with the value ``offset`` and the rate ``offset_rate`` (higher derivatives zero)
+    and comes to rest at 0 at ``t0 + duration`` with zero 1st..4th derivatives (the segment
+    of :class:`SetpointSchedule`; from rest it is ``offset (1 - s(tau))`` with the smoothstep
+    of :func:`smoothstep_c4`). Choose ``offset = y_now - y_source(t0)`` and ``offset_rate =
+    y_now' - y_source'(t0)`` to start from a measured ``y_now`` and rate: the reference then
+    starts where the output is, moving as it moves, and is the source itself from ``t0 +
+    duration`` on. Before ``t0`` the offset is held at its start value (zero derivatives).
+    """
+
+    source: Trajectory
+    offset: np.ndarray
+    t0: float
+    duration: float
+    offset_rate: np.ndarray | None = None
+    _coeffs: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.source, Trajectory):
+            raise ValueError(f"source={self.source!r}: must implement Trajectory")
+        n = len(tuple(self.source.names))
+        offset = _check_vector("offset", self.offset, n)
+        rate = np.zeros(n) if self.offset_rate is None else _check_vector(
+            "offset_rate", self.offset_rate, n)
+        object.__setattr__(self, "offset", offset)
+        object.__setattr__(self, "offset_rate", rate)
+        object.__setattr__(self, "t0", _check_scalar("t0", self.t0))
+        duration = _check_scalar("duration", self.duration)
+        if duration <= 0.0:
+            raise ValueError(f"duration={self.duration!r}: must be > 0 (a zero-length fade "
+                             "would be a jump)")
+        object.__setattr__(self, "duration", duration)
+        coeffs = [_hermite_to_rest(np.array([offset[i], rate[i], 0.0, 0.0, 0.0]), 0.0,
+                                   duration) for i in range(n)]
+        object.__setattr__(self, "_coeffs", np.array(coeffs))
+
+    @property
+    def names(self) -> tuple[str, ...]:  # type: ignore[override]
+        """The source's channels."""
+        return tuple(self.source.names)
+
+    @property
+    def t_start(self) -> float:
+        """Start of the fade or of the source, whichever is earlier [s]."""
+        return min(self.t0, self.source.t_start)
+
+    @property
+    def t_end(self) -> float:
+        """End of the fade or of the source, whichever is later [s]."""
+        return max(self.t0 + self.duration, self.source.t_end)
+
+    def _jets(self, ts: np.ndarray, order: int) -> np.ndarray:
+        out = self.source.evaluate_many(ts, order)
+        tau = (ts - self.t0) / self.duration
+        out[tau < 0.0, 0, :] += self.offset
+        active = (tau >= 0.0) & (tau < 1.0)
+        if np.any(active):
+            durations = np.full(int(active.sum()), self.duration)
+            for i in range(self._coeffs.shape[0]):
+                coeffs = np.broadcast_to(self._coeffs[i], (durations.shape[0],
+                                                           self._coeffs.shape[1]))
+                out[active, :, i] += _polynomial_jets(coeffs, tau[active], durations, order)
+        return out
+
+
 __all__ = [
     "MAX_ORDER", "SPLINE_DEGREE", "Trajectory", "Constant", "RestToRest", "Sinusoid",
     "FigureEightOnSphere", "WaypointSpline", "Stacked", "Selected", "select", "Transition",
-    "SetpointSchedule", "smoothstep_c4",
+    "SetpointSchedule", "Rebased", "smoothstep_c4",
 ]
