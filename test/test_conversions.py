@@ -25,8 +25,9 @@ from tethered_uav_ros.core.platform import PlatformState
 from tethered_uav_ros.nodes.common import (MalformedMessage, ParameterError,
                                            declare_system_parameters, joint_state)
 from tethered_uav_ros.nodes.conversions import (
-    body_rate_thrust, compensator_from_msg, compensator_joint_state,
-    gimbal_from_msg, imu_from_msg, link_length_from_msg, platform_accel, platform_odometry,
+    body_rate_thrust, compensator_from_msg, compensator_joint_state, estimate_health,
+    gimbal_from_msg, health_from_msg, imu_from_msg, link_length_from_msg, platform_accel,
+    platform_odometry,
     platform_state_from_msgs, setpoint_from_msg, tether_joint_state, tether_state_from_msgs,
     vehicle_odometry, waypoints_from_msg, winch_command, wrench)
 
@@ -140,6 +141,25 @@ def test_commands_and_compensator():
     assert (data.thrust_n, data.thrust_rate_n_s, data.winch_force_n,
             data.winch_force_rate_n_s) == (17.5, 0.3, -4.5, 0.02)
     assert data.t_s == pytest.approx(STAMP_S, abs=1e-9)
+
+
+def test_estimate_health_round_trip_and_malformed():
+    msg = estimate_health(STAMP_S, 'degraded', ('imu', 'gimbal'), 'bridging a gap')
+    assert msg.status[0].level == bytes([1]) and msg.status[0].message == 'bridging a gap'
+    stamp_s, quality, degraded_by = health_from_msg(msg)
+    assert stamp_s == pytest.approx(STAMP_S, abs=1e-9)
+    assert (quality, degraded_by) == ('degraded', ('imu', 'gimbal'))
+    assert health_from_msg(estimate_health(STAMP_S, 'nominal', (), 'nominal'))[1:] == (
+        'nominal', ())
+    with pytest.raises(ValueError, match='quality'):
+        estimate_health(STAMP_S, 'fine', (), '')
+    bad = estimate_health(STAMP_S, 'withheld', (), 'stale: imu')
+    bad.status[0].values[0].value = 'fine'
+    with pytest.raises(MalformedMessage, match='quality'):
+        health_from_msg(bad)
+    bad.status = []
+    with pytest.raises(MalformedMessage, match='statuses'):
+        health_from_msg(bad)
 
 
 def test_setpoint_keeps_missing_and_nan_channels():

@@ -21,6 +21,8 @@ Frames and conventions (REP-103 / REP-105, THEORY_NOTES section 1):
   ``twist.angular`` = ``omega_R`` [rad/s].
 - ``controller/compensator`` (``JointState``): names ``thrust``, ``winch_force``; position =
   value [N], velocity = its time derivative [N/s].
+- ``estimator/health`` (``diagnostic_msgs/DiagnosticArray``, latched, published when it
+  changes): the quality of the estimates from ``header.stamp`` on (:func:`estimate_health`).
 - ``cmd/body_rate_thrust`` (``geometry_msgs/TwistStamped``): ``twist.angular`` = FLU body
   rates [rad/s], ``twist.linear.z`` = collective thrust [N] (x, y zero).
 - ``cmd/wrench`` (``geometry_msgs/WrenchStamped``): ``force.z`` = thrust [N], ``torque`` = body
@@ -38,6 +40,7 @@ from typing import Sequence
 
 import numpy as np
 from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import AccelStamped, TwistStamped, WrenchStamped
 from nav_msgs.msg import Odometry
 from sensor_msgs.msg import Imu, JointState
@@ -55,6 +58,9 @@ from tethered_uav_ros.nodes.common import (MalformedMessage, joint_state, second
 TETHER_NAMES = ('link_length', 'elevation', 'azimuth')
 GIMBAL_NAMES = ('elevation', 'azimuth')
 COMPENSATOR_NAMES = ('thrust', 'winch_force')
+#: Name of the one status of ``estimator/health``, and its level per quality.
+HEALTH_NAME = 'estimator: estimate quality'
+HEALTH_LEVELS = {'nominal': 0, 'degraded': 1, 'withheld': 2}
 LINK_LENGTH = 'link_length'
 #: A received quaternion whose norm is further than this from 1 is rejected (a sender that
 #: fills a message by hand with an unnormalised or zero quaternion is a bug, not noise).
@@ -238,6 +244,45 @@ def tether_state_from_msgs(tether: JointState,
     rotation = _rotation('vehicle/odom orientation', vehicle.pose.pose.orientation)
     omega = _vec3('vehicle/odom twist.angular', vehicle.twist.twist.angular)
     return TetherState(q=q, q_dot=q_dot, rotation_wr=rotation, omega_r=omega), link_force
+
+
+# --------------------------------------------------------------------------------------------
+# Estimate quality (estimator -> controller, mission)
+# --------------------------------------------------------------------------------------------
+
+def estimate_health(stamp: Time | float, quality: str, degraded_by: Sequence[str],
+                    reason: str) -> DiagnosticArray:
+    """``estimator/health``: the quality of ``tether/state`` from the estimate at ``stamp`` on.
+
+    One status named :data:`HEALTH_NAME`: level OK (``nominal``), WARN (``degraded``: the
+    observer's prediction bridges the inputs ``degraded_by``) or ERROR (``withheld``: nothing is
+    published); key-values ``quality`` and ``degraded_by`` (comma-separated input names).
+    """
+    if quality not in HEALTH_LEVELS:
+        raise ValueError(f'quality={quality!r}: must be one of {tuple(HEALTH_LEVELS)}')
+    msg = DiagnosticArray()
+    msg.header.stamp = _stamp(stamp)
+    msg.status = [DiagnosticStatus(
+        level=bytes([HEALTH_LEVELS[quality]]), name=HEALTH_NAME, message=reason,
+        hardware_id='estimator',
+        values=[KeyValue(key='quality', value=quality),
+                KeyValue(key='degraded_by', value=','.join(degraded_by))])]
+    return msg
+
+
+def health_from_msg(msg: DiagnosticArray) -> tuple[float, str, tuple[str, ...]]:
+    """``(stamp [s], quality, degraded_by inputs)`` of an ``estimator/health`` message."""
+    statuses = [status for status in msg.status if status.name == HEALTH_NAME]
+    if len(statuses) != 1:
+        raise MalformedMessage(f'estimator/health has {len(statuses)} statuses named '
+                               f'{HEALTH_NAME!r} (needs one)')
+    values = {item.key: item.value for item in statuses[0].values}
+    quality = values.get('quality', '')
+    if quality not in HEALTH_LEVELS:
+        raise MalformedMessage(f'estimator/health quality {quality!r}: must be one of '
+                               f'{tuple(HEALTH_LEVELS)}')
+    degraded_by = tuple(name for name in values.get('degraded_by', '').split(',') if name)
+    return _stamp_seconds('estimator/health', msg.header.stamp), quality, degraded_by
 
 
 # --------------------------------------------------------------------------------------------

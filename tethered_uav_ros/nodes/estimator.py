@@ -1,7 +1,11 @@
 """Node ``estimator``: the observers of Table 4.6 behind the tether-state topics.
 
-A thin adapter: messages are converted by :mod:`tethered_uav_ros.nodes.conversions` and fed,
-time-stamped, to a :class:`~tethered_uav_ros.estimation.base.StateEstimator`:
+A thin adapter on :class:`~tethered_uav_ros.estimation.supervisor.EstimatorSupervisor`, which
+holds the start-up (quasi-static TRIAD initialisation), the input acceptance, the publish
+schedule and the gap ladder (ROS-free, usable in-process). The node declares the parameters,
+converts the messages (:mod:`tethered_uav_ros.nodes.conversions`), passes every sample with its
+receive time (``time.monotonic``), publishes what the supervisor returns and reports on
+``/diagnostics``. Observers:
 
 - ``mode: general``: :class:`~tethered_uav_ros.estimation.hgo.GeneralObserver` (attitude
   complementary filter + high-gain observer of ``q``, IMU + winch + gimbal encoders +
@@ -12,81 +16,53 @@ time-stamped, to a :class:`~tethered_uav_ros.estimation.base.StateEstimator`:
 Subscribes ``imu/data``, ``imu/mag``, ``winch/joint_state``, ``gimbal/joint_state``,
 ``platform/odom``, ``platform/accel`` (sensor-data QoS) and ``controller/compensator`` (the
 applied thrust, its rate and the winch force). Publishes ``tether/state`` and
-``vehicle/odom`` (sensor-data QoS) at ``publish_rate_hz``, stamped with the time of the
-newest accepted sample (the estimate is predicted to it, never beyond), in the world frame of
-the platform's odometry (``p_R = p_C + l R_C d`` lives where ``p_C`` does; ``odom``, REP-105's
-continuous frame, before the first one), or in ``world_frame_id`` when that is set, and then
-``platform/odom`` in any other frame is rejected.
-
-Triggering: the IMU drives the output. The IMU callback that feeds a sample at least
-``(1 - 0.25) / publish_rate_hz`` after the last published stamp publishes at once, with no
-timer wait (IMU at 100 Hz and ``publish_rate_hz: 50``: every other sample). The quarter period
-of slack keeps the rate when the IMU runs at exactly ``publish_rate_hz`` with stamp jitter;
-counting from the last published stamp (not from a fixed grid) keeps it when the IMU stamps
-jitter by several milliseconds (a loaded autopilot link), where a grid restarted by every late
-sample loses estimates. The stamp is the newest accepted sample's, which is that IMU sample's
-unless an encoder sample is newer. A watchdog timer (period ``max(0.1 s, 1 / publish_rate_hz)``)
-covers the IMU's absence: when no IMU sample was accepted for one watchdog period it runs the
-same publish step, so the stale inputs are reported (and nothing is published) once the IMU
-is stale, and until then (an IMU silence between the watchdog period and
-``stale_timeout.imu_s``; none with the defaults, both 0.1 s) the estimate predicted to the
-newest sample (an encoder's) is published at the watchdog's rate. A stamp is never published
-twice (the controller would drop the repeat).
-
-Start-up (general mode): once a magnetometer sample, an IMU sample and every encoder sample
-have arrived, the observer is initialised quasi-statically (Sect. 4.8.3): ``q`` from the
-encoders with zero rates, ``R_R`` from the TRIAD of the accelerometer (taken as gravity) and
-the magnetometer; from then on every sample is fed. IMU samples need a magnetometer sample
-first (the TRIAD (4.81) uses it); the newest one is used with each IMU sample.
-
-Safe behaviour (documented in docs/nodes.md): ``tether/state`` and ``vehicle/odom`` are not
-published while the IMU, a needed encoder or (``platform_required``) the platform odometry is
-older than its stale timeout; ``/diagnostics`` then reports STALE (inputs) and ERROR
-(estimate) naming the stale inputs. Without ``controller/compensator`` (before the controller
-engages, or stale) the observer keeps the last applied inputs, the general observer runs
-prediction-only for the attitude (reported), and the estimate is still published. Malformed
-messages (missing names, non-finite values, zero stamps, non-unit quaternions) are counted per
-topic, logged (throttled) and dropped; out-of-order stamps are counted and dropped.
+``vehicle/odom`` (sensor-data QoS) at ``publish_rate_hz`` on the IMU stamps, stamped with the
+time of the newest accepted sample (predicted beyond it only while an IMU gap is bridged), in
+the world frame of the platform's odometry (``p_R = p_C + l R_C d`` lives where ``p_C`` does;
+``odom``, REP-105's continuous frame, before the first one), or in ``world_frame_id`` when
+that is set, and then ``platform/odom`` in any other frame is rejected; and
+``estimator/health`` (latched) whenever the quality of the estimate changes (nominal;
+degraded: the observer's prediction bridges a gap shorter than ``gap_horizon_s``, or it
+re-converges for ``gap_recovery_s`` after one; withheld).
+A watchdog timer (period ``1 / publish_rate_hz`` within [0.01, 0.1] s) runs the publish step
+without IMU samples. Malformed messages are counted per topic, logged (throttled) and dropped;
+the thresholds and the safe behaviour are in docs/nodes.md.
 """
 
 from __future__ import annotations
 
 import math
+import time
 from typing import Any, Callable, Mapping
 
 import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import AccelStamped
 from nav_msgs.msg import Odometry
 from rclpy.node import Node
 from sensor_msgs.msg import Imu, JointState, MagneticField
 
-from tethered_uav_ros.core.frames import E3
-from tethered_uav_ros.core.model import TetherState
 from tethered_uav_ros.core.platform import PlatformState
-from tethered_uav_ros.estimation.attitude import AttitudeFilterConfig, triad
+from tethered_uav_ros.estimation.attitude import AttitudeFilterConfig
 from tethered_uav_ros.estimation.hgo import (DEFAULT_MAGNETIC_FIELD_ENU_T, MAX_INPUT_DELAY_S,
                                              GeneralObserver, GeneralObserverConfig)
 from tethered_uav_ros.estimation.planar import PlanarObserver, PlanarObserverConfig
-from tethered_uav_ros.nodes.common import (ERROR, OK, SENSOR, STALE, WARN, DiagnosticsPublisher,
-                                           MalformedMessage, ParameterError, RateMeter,
-                                           Staleness, declare_system_parameters,
-                                           declare_validated, run_node, stamp_to_seconds)
+from tethered_uav_ros.estimation.supervisor import (DEFAULT_STALE_TIMEOUTS_S, INPUTS, MODES,
+                                                    EstimateOutput, EstimatorSupervisor,
+                                                    EstimatorSupervisorConfig, Quality)
+from tethered_uav_ros.nodes.common import (ERROR, LATCHED, OK, SENSOR, STALE, WARN,
+                                           DiagnosticsPublisher, MalformedMessage,
+                                           ParameterError, RateMeter,
+                                           declare_system_parameters, declare_validated,
+                                           run_node, stamp_to_seconds)
 from tethered_uav_ros.nodes.conversions import (
-    compensator_from_msg, gimbal_from_msg, imu_from_msg,
+    compensator_from_msg, estimate_health, gimbal_from_msg, imu_from_msg,
     link_length_from_msg, platform_state_from_msgs, tether_joint_state, vehicle_odometry)
 
-MODES = ('general', 'planar')
-INPUTS = ('imu', 'mag', 'winch', 'gimbal', 'platform', 'platform_accel', 'inputs')
-#: Smallest sine of the angle between gravity and the magnetic field (body and world) for the
-#: start-up TRIAD; below it the start attitude is the identity (corrected later by (4.81)).
-_START_MIN_SIN = 0.1
 #: World frame of vehicle/odom before the first platform/odom (REP-105's continuous frame).
 DEFAULT_WORLD_FRAME = 'odom'
-#: Slack of the publish period for IMU stamp jitter [fraction of the period].
-_JITTER_FRACTION = 0.25
-#: Shortest period of the watchdog that publishes (or reports) without IMU samples [s]; it
-#: acts after an IMU silence of one watchdog period, longer than a late batch of samples.
-_WATCHDOG_PERIOD_S = 0.1
+#: Bounds of the watchdog timer's period [s] (1 / publish_rate_hz within them).
+_WATCHDOG_PERIOD_BOUNDS_S = (0.01, 0.1)
 
 
 def _positive_values(count: int) -> Callable[[Any], bool]:
@@ -131,43 +107,38 @@ class EstimatorNode(Node):
             self, 'base_frame_id', 'base_link', 'child frame of vehicle/odom (FLU body)',
             'frame', rule=_valid_frame, rule_text='must be a non-empty frame name',
             read_only=True)
-        self.platform_required = declare_validated(
+        platform_required = declare_validated(
             self, 'platform_required', True, 'general mode: publish only with fresh '
             'platform/odom (false: a platform at rest at the origin until the first one)',
             'bool', read_only=True)
-        timeouts = {'imu': 0.1, 'mag': 1.0, 'winch': 0.1, 'gimbal': 0.1, 'platform': 0.5,
-                    'platform_accel': 0.5, 'inputs': 0.2}
-        self._stale = {name: Staleness(declare_validated(
+        timeouts = {name: declare_validated(
             self, f'stale_timeout.{name}_s', default, f'age after which {name} is stale', 's',
-            min=1e-3, max=60.0, read_only=True)) for name, default in timeouts.items()}
+            min=1e-3, max=60.0, read_only=True)
+            for name, default in DEFAULT_STALE_TIMEOUTS_S.items()}
+        gap_horizon_s = declare_validated(
+            self, 'gap_horizon_s', 0.5, 'longest gap of a needed input (imu, encoders, '
+            'platform) that the observer\'s prediction bridges, published as degraded; after '
+            'it nothing is published', 's', min=0.0, max=10.0, read_only=True)
+        recovery_s = declare_validated(
+            self, 'gap_recovery_s', 0.35, 'after a gap, how long the estimate stays degraded '
+            '(recovering) once every needed input is fresh again: the observer re-converges '
+            '(6.6 eps for 1 % of the rate errors)', 's', min=0.0, max=10.0, read_only=True)
         diagnostics_period_s = declare_validated(
             self, 'diagnostics_period_s', 1.0, 'period of the /diagnostics status', 's',
             min=0.01, max=60.0, read_only=True)
-        self.observer = self._make_observer()
-        self._field_w = np.array(self._magnetic_field_enu_t)
-
+        observer = self._make_observer()
+        self.core = EstimatorSupervisor(self.params, observer, EstimatorSupervisorConfig(
+            mode=self.mode, publish_rate_hz=rate_hz, platform_required=platform_required,
+            stale_timeouts_s=timeouts, gap_horizon_s=gap_horizon_s, recovery_s=recovery_s,
+            start='triad',
+            magnetic_field_enu_t=self._magnetic_field_enu_t))
         self._rates = {name: RateMeter() for name in INPUTS}
-        self._malformed = dict.fromkeys(INPUTS, 0)
-        self._out_of_order = dict.fromkeys(INPUTS, 0)
-        self._last_stamp = dict.fromkeys(INPUTS, -math.inf)
-        self._mag_flu: np.ndarray | None = None
-        self._latest_imu = None
-        self._latest_length = None
-        self._latest_gimbal = None
         self._accel_msg: AccelStamped | None = None
-        self._platform: PlatformState = PlatformState.static()
-        self._initialized = self.mode == 'planar'
-        self._t_estimate = -math.inf
-        self._period_s = 1.0 / rate_hz
-        self._last_due_s = -math.inf
-        self._published_stamp_s = -math.inf
-        self._published = 0
-        self._published_by_watchdog = 0
-        self._withheld_reason = 'no samples yet'
-        self._last_estimate = None
+        self._health_published = None
 
         self._tether_pub = self.create_publisher(JointState, 'tether/state', SENSOR)
         self._odom_pub = self.create_publisher(Odometry, 'vehicle/odom', SENSOR)
+        self._health_pub = self.create_publisher(DiagnosticArray, 'estimator/health', LATCHED)
         # Shallow queues on purpose (SENSOR, depth 5 = 50 ms of a 100 Hz stream): a node that
         # falls behind drops old samples instead of working through a backlog, which would
         # delay every estimate and pair IMU samples with inputs (f_R) from other times; with
@@ -180,8 +151,8 @@ class EstimatorNode(Node):
         self.create_subscription(AccelStamped, 'platform/accel', self._on_platform_accel,
                                  SENSOR)
         self.create_subscription(JointState, 'controller/compensator', self._on_inputs, SENSOR)
-        self._watchdog_s = max(_WATCHDOG_PERIOD_S, self._period_s)
-        self.create_timer(self._watchdog_s, self._watchdog)
+        low, high = _WATCHDOG_PERIOD_BOUNDS_S
+        self.create_timer(min(max(1.0 / rate_hz, low), high), self._watchdog)
         self._diagnostics = DiagnosticsPublisher(self, self.get_name(), hardware_id='estimator',
                                                  period_s=diagnostics_period_s)
         self._diagnostics.add('inputs', self._inputs_status)
@@ -268,232 +239,170 @@ class EstimatorNode(Node):
 
     # --- inputs --------------------------------------------------------------------------
 
-    def _accept(self, name: str, t_s: float) -> bool:
-        """Mark an input's arrival; False (counted) for a stamp older than the last one."""
-        self._rates[name].tick()
-        if t_s < self._last_stamp[name]:
-            self._out_of_order[name] += 1
-            return False
-        self._last_stamp[name] = t_s
-        self._stale[name].mark()
-        return True
-
     def _reject(self, name: str, exc: Exception) -> None:
-        self._rates[name].tick()
-        self._malformed[name] += 1
+        self.core.count_malformed(name)
         self.get_logger().warn(f'malformed {name} message dropped: {exc}',
                                throttle_duration_sec=5.0)
 
     def _on_mag(self, msg: MagneticField) -> None:
+        self._rates['mag'].tick()
         m = msg.magnetic_field
         values = np.array([m.x, m.y, m.z], dtype=float)
         if not np.all(np.isfinite(values)) or not np.any(values):
             self._reject('mag', MalformedMessage(f'imu/mag field {values.tolist()} is not '
                                                  'finite and non-zero'))
             return
-        if self._accept('mag', stamp_to_seconds(msg.header.stamp)):
-            self._mag_flu = values
+        self.core.on_mag(time.monotonic(), stamp_to_seconds(msg.header.stamp), values)
 
     def _on_imu(self, msg: Imu) -> None:
-        if self.mode == 'general' and self._mag_flu is None:
-            self._rates['imu'].tick()
-            self._withheld_reason = 'waiting for the first imu/mag sample'
+        self._rates['imu'].tick()
+        mag = self.core.mag_for_imu()
+        if mag is None:
             return
-        mag = self._mag_flu if self._mag_flu is not None else np.zeros(3)
         try:
             sample = imu_from_msg(msg, mag)
         except (MalformedMessage, ValueError) as exc:
             self._reject('imu', exc)
             return
-        if not self._accept('imu', sample.t_s):
-            return
-        self._latest_imu = sample
-        if self._ready_to_feed():
-            self.observer.update_imu(sample)
-            self._t_estimate = max(self._t_estimate, sample.t_s)
-            if self._publish_due(sample.t_s):
-                self._publish()
+        self._publish(self.core.on_imu(time.monotonic(), sample))
 
     def _on_winch(self, msg: JointState) -> None:
+        self._rates['winch'].tick()
         try:
             sample = link_length_from_msg(msg)
-        except MalformedMessage as exc:
+        except (MalformedMessage, ValueError) as exc:
             self._reject('winch', exc)
             return
-        if not self._accept('winch', sample.t_s):
-            return
-        self._latest_length = sample
-        if self._ready_to_feed():
-            self.observer.update_link_length(sample)
-            self._t_estimate = max(self._t_estimate, sample.t_s)
+        self.core.on_link_length(time.monotonic(), sample)
+        self._report()
 
     def _on_gimbal(self, msg: JointState) -> None:
+        self._rates['gimbal'].tick()
         try:
             sample = gimbal_from_msg(msg)
-        except MalformedMessage as exc:
+        except (MalformedMessage, ValueError) as exc:
             self._reject('gimbal', exc)
             return
-        if not self._accept('gimbal', sample.t_s):
-            return
-        self._latest_gimbal = sample
-        if self._ready_to_feed():
-            self.observer.update_gimbal(sample)
-            self._t_estimate = max(self._t_estimate, sample.t_s)
+        self.core.on_gimbal(time.monotonic(), sample)
+        self._report()
 
     def _on_platform(self, msg: Odometry) -> None:
+        self._rates['platform'].tick()
+        now = time.monotonic()
         try:
             frame = msg.header.frame_id
             if self.required_world_frame and frame not in ('', self.required_world_frame):
                 raise MalformedMessage(f'platform/odom frame_id {frame!r} is not the world '
                                        f'frame {self.required_world_frame!r}')
-            accel = self._accel_msg if self._stale['platform_accel'].level() == OK else None
+            accel = None if self.core.is_stale('platform_accel', now) else self._accel_msg
             platform = platform_state_from_msgs(msg, accel)
         except (MalformedMessage, ValueError) as exc:
             self._reject('platform', exc)
             return
-        t_s = stamp_to_seconds(msg.header.stamp)
-        if not self._accept('platform', t_s):
-            return
-        self._platform = platform
-        if not self.required_world_frame and msg.header.frame_id:
+        if self.core.on_platform(now, stamp_to_seconds(msg.header.stamp), platform) \
+                and not self.required_world_frame and msg.header.frame_id:
             self.world_frame_id = msg.header.frame_id
-        self.observer.set_platform(platform, t_s)
 
     def _on_platform_accel(self, msg: AccelStamped) -> None:
+        self._rates['platform_accel'].tick()
         values = [msg.accel.linear.x, msg.accel.linear.y, msg.accel.linear.z,
                   msg.accel.angular.x, msg.accel.angular.y, msg.accel.angular.z]
         if not all(math.isfinite(v) for v in values):
             self._reject('platform_accel', MalformedMessage(f'platform/accel {values} is not '
                                                             'finite'))
             return
-        if self._accept('platform_accel', stamp_to_seconds(msg.header.stamp)):
+        if self.core.on_platform_accel(time.monotonic(), stamp_to_seconds(msg.header.stamp)):
             self._accel_msg = msg
 
     def _on_inputs(self, msg: JointState) -> None:
+        self._rates['inputs'].tick()
         try:
-            data = compensator_from_msg(msg)
-        except MalformedMessage as exc:
+            inputs = compensator_from_msg(msg)
+        except (MalformedMessage, ValueError) as exc:
             self._reject('inputs', exc)
             return
-        if self._accept('inputs', data.t_s):
-            self.observer.set_inputs(data.t_s, data.thrust_n, data.thrust_rate_n_s,
-                                     data.winch_force_n)
+        self.core.on_inputs(time.monotonic(), inputs)
 
-    # --- start-up and publishing -----------------------------------------------------------
-
-    def _needed_encoders(self) -> tuple[str, ...]:
-        if self.mode == 'planar':
-            return ()
-        return ('gimbal',) if self.params.actuator.mode == 'fixed' else ('winch', 'gimbal')
-
-    def _ready_to_feed(self) -> bool:
-        """Whether samples go to the observer (after the quasi-static initialisation)."""
-        if not self._initialized:
-            self._try_initialize()
-        return self._initialized
-
-    def _try_initialize(self) -> None:
-        latest = {'winch': self._latest_length, 'gimbal': self._latest_gimbal}
-        missing = [name for name in self._needed_encoders() if latest[name] is None]
-        if self._latest_imu is None or missing:
-            self._withheld_reason = 'waiting for the first samples of ' + ', '.join(
-                (['imu'] if self._latest_imu is None else []) + missing)
-            return
-        imu, gimbal = self._latest_imu, self._latest_gimbal
-        length = (self.params.actuator.fixed_length_m if self._latest_length is None
-                  else self._latest_length.length_m)
-        rotation = triad(imu.specific_force_flu, E3, imu.mag_flu_tesla, self._field_w,
-                         _START_MIN_SIN)
-        t_s = max(s.t_s for s in (imu, gimbal, self._latest_length) if s is not None)
-        state = TetherState(q=(length, gimbal.elevation_rad, gimbal.azimuth_rad),
-                            q_dot=np.zeros(3),
-                            rotation_wr=np.eye(3) if rotation is None else rotation,
-                            omega_r=imu.gyro_flu)
-        # At rest the accelerometer reads gravity: a TRIAD attitude good to a few degrees (on
-        # a moving deck, its accelerations), so the observer's outlier gate acts at once.
-        trusted = rotation is not None and self.mode == 'general'
-        if trusted:
-            self.observer.initialize(t_s, state, attitude_trusted=True)
-        else:
-            self.observer.initialize(t_s, state)
-        self._t_estimate = t_s
-        self._initialized = True
-        self.get_logger().info(f'observer initialised at t={t_s:.3f} s: q={state.q.tolist()}')
-
-    def stale_inputs(self) -> list[str]:
-        """Inputs whose age exceeds their timeout and without which nothing is published."""
-        needed = ['imu', *self._needed_encoders()]
-        if self.mode == 'general' and self.platform_required:
-            needed.append('platform')
-        return [name for name in needed if self._stale[name].level() != OK]
-
-    def _publish_due(self, t_s: float) -> bool:
-        """Whether the IMU sample at ``t_s`` [s] is due (module docstring); records it."""
-        if t_s < self._last_due_s + (1.0 - _JITTER_FRACTION) * self._period_s:
-            return False
-        self._last_due_s = t_s
-        return True
+    # --- publishing ------------------------------------------------------------------------
 
     def _watchdog(self) -> None:
-        """The publish step without IMU samples (reports stale inputs, predicts to encoders)."""
-        if self._stale['imu'].age_s() >= self._watchdog_s:
-            if self._publish():
-                self._published_by_watchdog += 1
+        """The publish step without IMU samples (the supervisor decides)."""
+        self._publish(self.core.on_watchdog(time.monotonic()))
 
-    def _publish(self) -> bool:
-        """Publish the estimate at the newest accepted sample; False if withheld or a repeat."""
-        stale = self.stale_inputs()
-        if stale:
-            self._withheld_reason = 'stale: ' + ', '.join(stale)
-            return False
-        if not self._initialized or not self._t_estimate > self._published_stamp_s:
-            return False
-        estimate = self.observer.estimate(self._t_estimate)
-        self._last_estimate = estimate
-        stamp = self._t_estimate
-        platform = self._platform if self.mode == 'general' else PlatformState.static()
-        self._tether_pub.publish(tether_joint_state(stamp, estimate.state, estimate.link_force_n))
-        self._odom_pub.publish(vehicle_odometry(stamp, estimate.state, platform,
+    def _publish(self, output: EstimateOutput | None) -> None:
+        """Publish ``estimator/health`` if it changed, then the estimate (if any)."""
+        self._report()
+        if output is None:
+            return
+        estimate = output.estimate
+        platform = self.core.platform if self.mode == 'general' else PlatformState.static()
+        self._tether_pub.publish(tether_joint_state(estimate.t_s, estimate.state,
+                                                    estimate.link_force_n))
+        self._odom_pub.publish(vehicle_odometry(estimate.t_s, estimate.state, platform,
                                                 self.world_frame_id, self.base_frame_id))
-        self._published += 1
-        self._published_stamp_s = stamp
-        self._withheld_reason = ''
-        return True
+
+    def _report(self) -> None:
+        """Log the supervisor's events; publish a changed quality (before its estimate)."""
+        for text in self.core.events:
+            self.get_logger().info(text)
+        self.core.events.clear()
+        health = self.core.health
+        if health != self._health_published and math.isfinite(health.stamp_s):
+            self._health_published = health
+            self._health_pub.publish(estimate_health(health.stamp_s, health.quality.value,
+                                                     health.degraded_by, health.reason))
+            text = f'estimate {health.quality.value}: {health.reason}'
+            # rclpy binds a severity to each call site: one call per level.
+            if health.quality is Quality.NOMINAL:
+                self.get_logger().info(text)
+            elif health.quality is Quality.DEGRADED:
+                self.get_logger().warn(text)
+            else:
+                self.get_logger().error(text)
 
     # --- diagnostics ---------------------------------------------------------------------
 
     def _inputs_status(self) -> tuple[int, str, Mapping[str, Any]]:
-        stale = self.stale_inputs()
+        now = time.monotonic()
+        core = self.core
         values: dict[str, Any] = {}
         for name in INPUTS:
             values[f'{name}_rate_hz'] = self._rates[name].rate_hz()
-            values[f'{name}_age_s'] = self._stale[name].age_s()
-            values[f'{name}_malformed'] = self._malformed[name]
-            values[f'{name}_out_of_order'] = self._out_of_order[name]
+            values[f'{name}_age_s'] = core.age_s(name, now)
+            values[f'{name}_malformed'] = core.malformed[name]
+            values[f'{name}_out_of_order'] = core.out_of_order[name]
+        stale = core.stale_inputs(now)
         if stale:
             return STALE, 'stale: ' + ', '.join(stale), values
-        optional = [name for name in ('mag', 'inputs') if self._stale[name].level() != OK]
+        optional = [name for name in ('mag', 'inputs') if core.is_stale(name, now)]
         if optional:
             return WARN, 'stale (estimate still published): ' + ', '.join(optional), values
         return OK, 'ok', values
 
     def _estimate_status(self) -> tuple[int, str, Mapping[str, Any]]:
-        values: dict[str, Any] = {'mode': self.mode, 'published': self._published,
-                                  'published_by_watchdog': self._published_by_watchdog,
-                                  'publishing': not self._withheld_reason,
-                                  'initialized': self._initialized}
-        estimate = self._last_estimate
+        core = self.core
+        health = core.health
+        values: dict[str, Any] = {'mode': self.mode, 'published': core.published,
+                                  'published_by_watchdog': core.published_by_watchdog,
+                                  'publishing': not core.withheld_reason,
+                                  'initialized': core.initialized,
+                                  'quality': health.quality.value,
+                                  'degraded_by': ','.join(health.degraded_by)}
+        estimate = core.last_estimate
         if estimate is not None:
-            health = estimate.health
-            values.update({'converged': health.converged,
-                           'prediction_only': health.prediction_only,
-                           'eta_sign': health.eta_sign, 'sign_confirmed': health.sign_confirmed,
+            observer_health = estimate.health
+            values.update({'converged': observer_health.converged,
+                           'prediction_only': observer_health.prediction_only,
+                           'eta_sign': observer_health.eta_sign,
+                           'sign_confirmed': observer_health.sign_confirmed,
                            't_s': estimate.t_s, 'link_force_n': estimate.link_force_n,
                            'link_length_m': estimate.state.q[0],
                            'elevation_rad': estimate.state.q[1],
                            'azimuth_rad': estimate.state.q[2]})
-        if self._withheld_reason:
-            return ERROR, f'not publishing: {self._withheld_reason}', values
+        if core.withheld_reason:
+            return ERROR, f'not publishing: {core.withheld_reason}', values
+        if health.quality is Quality.DEGRADED:
+            return WARN, f'degraded: {health.reason}', values
         if not values.get('converged', False):
             reason = 'prediction only' if values.get('prediction_only') else 'not converged'
             return WARN, reason, values

@@ -1,0 +1,464 @@
+"""The estimator around an observer: start-up, input acceptance, publish schedule, gap ladder.
+
+ROS-free; the ``estimator`` node adapts messages to it and the in-process runner
+(:mod:`tethered_uav_ros.tools.closed_loop`) uses it too. Time is passed in: ``now_s`` is the
+receive clock (monotonic in the node, the simulated time in-process), ``t_s`` the sensors'
+clock of the stamps.
+
+- **Acceptance.** A sample older than the last accepted one of its input is dropped and
+  counted (``out_of_order``); malformed messages are counted by the adapter
+  (:meth:`EstimatorSupervisor.count_malformed`). IMU samples need a magnetometer sample
+  first in general mode (the TRIAD (4.81)); the newest one goes with each IMU sample.
+- **Start-up** (``start='triad'``, general mode): once an IMU sample and every needed encoder
+  sample (winch unless the link is fixed, gimbal) have arrived, the observer is initialised
+  quasi-statically (Sect. 4.8.3): ``q`` from the encoders with zero rates, ``R_R`` from the
+  TRIAD of the accelerometer (taken as gravity) and the magnetometer, marked trusted so the
+  observer's outlier gate acts at once. From then on every sample is fed. ``start='given'``:
+  the caller initialised the observer (the in-process runner's prior); the planar observer
+  needs no start-up.
+- **Schedule.** An IMU sample at least ``(1 - 0.25) / publish_rate_hz`` after the last
+  published stamp is due: the estimate is predicted to the newest accepted sample and
+  published. The watchdog (:meth:`EstimatorSupervisor.on_watchdog`, called by a timer)
+  publishes while no IMU sample was accepted for ``max(0.1 s, 1 / publish_rate_hz)``. A stamp
+  is never published twice.
+- **Gap ladder** (issue of the degraded modes; thresholds in docs/nodes.md). The needed inputs
+  are the IMU, the needed encoders and, in general mode with ``platform_required``, the
+  platform. Each is *fresh* up to its stale timeout. A needed input older than its timeout
+  but not older than ``gap_horizon_s`` is *bridged*: the estimate is still published, the
+  observer's prediction (4.106) carrying it, with the quality DEGRADED and the bridged inputs
+  named; while the IMU is bridged the watchdog predicts the estimate to the receive time
+  mapped onto the sensors' clock (the newest sample's stamp plus the time since it arrived),
+  the only case in which an estimate is stamped later than the newest sample. A needed input
+  older than ``max(timeout, gap_horizon_s)`` (or never received) makes the quality WITHHELD:
+  nothing is published until it is fresh again. After any of this the estimate stays DEGRADED
+  (``recovering``) for ``recovery_s`` once every needed input is fresh again: the observer
+  re-converges from its prediction (the rate errors of the high-gain observer fall to 1 % in
+  6.6 ``eps``, docs/observers.md), and a controller resuming from a hold should not lock onto
+  that transient. The quality is DEGRADED with ``degraded_by`` naming the bridged inputs, or
+  ``('recovering',)``.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass, field
+from typing import Mapping
+
+import numpy as np
+
+from tethered_uav_ros.core.frames import E3
+from tethered_uav_ros.core.measurements import (AppliedInputs, GimbalMeasurement,
+                                                ImuMeasurement, LinkLengthMeasurement)
+from tethered_uav_ros.core.model import TetherState
+from tethered_uav_ros.core.params import SystemParams
+from tethered_uav_ros.core.platform import PlatformState
+from tethered_uav_ros.estimation.attitude import triad
+from tethered_uav_ros.estimation.base import Estimate
+from tethered_uav_ros.estimation.hgo import DEFAULT_MAGNETIC_FIELD_ENU_T
+
+#: Observer modes: the general observer (IMU + encoders) or the planar IMU-only one.
+MODES = ('general', 'planar')
+#: Start-up: the quasi-static TRIAD initialisation, or an observer initialised by the caller.
+STARTS = ('triad', 'given')
+#: The inputs, in the order of the diagnostics.
+INPUTS = ('imu', 'mag', 'winch', 'gimbal', 'platform', 'platform_accel', 'inputs')
+#: Default stale timeouts [s] (the node's ``stale_timeout.<input>_s``).
+DEFAULT_STALE_TIMEOUTS_S = {'imu': 0.1, 'mag': 1.0, 'winch': 0.1, 'gimbal': 0.1,
+                            'platform': 0.5, 'platform_accel': 0.5, 'inputs': 0.2}
+#: Smallest sine of the angle between gravity and the magnetic field (body and world) for the
+#: start-up TRIAD; below it the start attitude is the identity (corrected later by (4.81)).
+START_MIN_SIN = 0.1
+#: Slack of the publish period for IMU stamp jitter [fraction of the period].
+JITTER_FRACTION = 0.25
+#: Shortest IMU silence [s] after which the watchdog publishes (longer than a late batch).
+WATCHDOG_MIN_SILENCE_S = 0.1
+#: ``degraded_by`` of an estimate that re-converges after a gap.
+RECOVERING = 'recovering'
+
+
+class Quality(str, enum.Enum):
+    """The estimate's place on the gap ladder (module docstring)."""
+
+    NOMINAL = 'nominal'
+    DEGRADED = 'degraded'
+    WITHHELD = 'withheld'
+
+
+@dataclass(frozen=True)
+class EstimatorSupervisorConfig:
+    """Settings of :class:`EstimatorSupervisor` (the estimator node's parameters).
+
+    Attributes:
+        mode: ``general`` or ``planar`` (:data:`MODES`).
+        publish_rate_hz: rate of the estimate on the IMU stamps [Hz].
+        platform_required: general mode: publish only with a fresh (or bridged) platform.
+        stale_timeouts_s: age [s] after which each input of :data:`INPUTS` is stale.
+        gap_horizon_s: longest gap [s] of a needed input bridged by prediction (DEGRADED).
+        recovery_s: after a gap, how long the estimate stays DEGRADED (``recovering``) once
+            every needed input is fresh again [s]; 0.35 s is 7 ``eps`` of the default observer.
+        start: ``triad`` or ``given`` (:data:`STARTS`).
+        magnetic_field_enu_t: the world field ``h_W`` [T] of the start-up TRIAD.
+    """
+
+    mode: str = 'general'
+    publish_rate_hz: float = 100.0
+    platform_required: bool = True
+    stale_timeouts_s: Mapping[str, float] = field(
+        default_factory=lambda: dict(DEFAULT_STALE_TIMEOUTS_S))
+    gap_horizon_s: float = 0.5
+    recovery_s: float = 0.35
+    start: str = 'triad'
+    magnetic_field_enu_t: tuple = DEFAULT_MAGNETIC_FIELD_ENU_T
+
+    def __post_init__(self) -> None:
+        owner = 'EstimatorSupervisorConfig'
+        if self.mode not in MODES:
+            raise ValueError(f'{owner}.mode={self.mode!r}: must be one of {MODES}')
+        if self.start not in STARTS:
+            raise ValueError(f'{owner}.start={self.start!r}: must be one of {STARTS}')
+        for name in ('publish_rate_hz',):
+            value = float(getattr(self, name))
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f'{owner}.{name}={value!r}: must be finite and > 0')
+        for name in ('gap_horizon_s', 'recovery_s'):
+            value = float(getattr(self, name))
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ValueError(f'{owner}.{name}={value!r}: must be finite and >= 0')
+        timeouts = dict(DEFAULT_STALE_TIMEOUTS_S)
+        for name, value in dict(self.stale_timeouts_s).items():
+            if name not in timeouts:
+                raise ValueError(f'{owner}.stale_timeouts_s[{name!r}]: unknown input; known: '
+                                 f'{INPUTS}')
+            value = float(value)
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f'{owner}.stale_timeouts_s[{name!r}]={value!r}: must be '
+                                 'finite and > 0')
+            timeouts[name] = value
+        object.__setattr__(self, 'stale_timeouts_s', timeouts)
+        field_w = np.asarray(self.magnetic_field_enu_t, dtype=float)
+        if field_w.shape != (3,) or not np.all(np.isfinite(field_w)) or not np.any(field_w):
+            raise ValueError(f'{owner}.magnetic_field_enu_t={self.magnetic_field_enu_t!r}: '
+                             'must be 3 finite values, not all zero')
+
+
+@dataclass(frozen=True, eq=False)
+class EstimateOutput:
+    """One estimate to publish.
+
+    Attributes:
+        estimate: the observer's :class:`~tethered_uav_ros.estimation.base.Estimate` at its
+            ``t_s`` (the stamp).
+        quality: NOMINAL or DEGRADED.
+        degraded_by: why it is DEGRADED: the needed inputs older than their stale timeout
+            that the prediction bridges, or ``('recovering',)`` (empty when NOMINAL).
+        by_watchdog: published by the watchdog (no IMU sample triggered it).
+    """
+
+    estimate: Estimate
+    quality: Quality
+    degraded_by: tuple[str, ...]
+    by_watchdog: bool
+
+
+@dataclass(frozen=True)
+class Health:
+    """The quality of the published estimate since ``stamp_s`` [s] and why."""
+
+    quality: Quality
+    degraded_by: tuple[str, ...]
+    stamp_s: float
+    reason: str
+
+
+class EstimatorSupervisor:
+    """An observer of Table 4.6 with its start-up, schedule and gap ladder (module doc).
+
+    Args:
+        params: the system parameters (the actuator mode decides the needed encoders).
+        observer: a :class:`~tethered_uav_ros.estimation.base.StateEstimator` (general
+            observers also have ``initialize(t_s, state, attitude_trusted=...)``).
+        config: :class:`EstimatorSupervisorConfig`.
+    """
+
+    def __init__(self, params: SystemParams, observer,
+                 config: EstimatorSupervisorConfig | None = None) -> None:
+        self.params = params
+        self.observer = observer
+        self.config = config if config is not None else EstimatorSupervisorConfig()
+        cfg = self.config
+        self._timeouts = dict(cfg.stale_timeouts_s)
+        self._field_w = np.asarray(cfg.magnetic_field_enu_t, dtype=float)
+        self._period_s = 1.0 / cfg.publish_rate_hz
+        #: The IMU silence [s] after which the watchdog publishes.
+        self.watchdog_silence_s = max(WATCHDOG_MIN_SILENCE_S, self._period_s)
+        self.out_of_order = dict.fromkeys(INPUTS, 0)
+        self.malformed = dict.fromkeys(INPUTS, 0)
+        self._last_stamp = dict.fromkeys(INPUTS, -math.inf)
+        self._arrival = dict.fromkeys(INPUTS, -math.inf)
+        self.mag_flu_tesla: np.ndarray | None = None
+        self._latest: dict = {'imu': None, 'winch': None, 'gimbal': None}
+        self.platform = PlatformState.static()
+        self.initialized = cfg.mode == 'planar' or cfg.start == 'given'
+        self._t_estimate = -math.inf
+        self._t_estimate_at_s = -math.inf
+        self._last_due_s = -math.inf
+        self._published_stamp_s = -math.inf
+        self.published = 0
+        self.published_by_watchdog = 0
+        self.withheld_reason = 'no samples yet'
+        self.last_estimate: Estimate | None = None
+        self.health = Health(Quality.WITHHELD, (), -math.inf, 'no samples yet')
+        #: The last publish step at which a needed input was stale (-inf: none since start).
+        self._unfresh_s = -math.inf
+        self.events: list[str] = []
+
+    # --- inputs ----------------------------------------------------------------------------
+
+    def count_malformed(self, name: str) -> None:
+        """Count a message of input ``name`` that could not be parsed (the adapter's)."""
+        self.malformed[name] += 1
+
+    def _accept(self, name: str, now_s: float, t_s: float) -> bool:
+        """Mark an input's arrival; False (counted) for a stamp older than the last one."""
+        if t_s < self._last_stamp[name]:
+            self.out_of_order[name] += 1
+            return False
+        self._last_stamp[name] = t_s
+        self._arrival[name] = now_s
+        return True
+
+    def _newest(self, now_s: float, t_s: float) -> None:
+        if t_s > self._t_estimate:
+            self._t_estimate, self._t_estimate_at_s = t_s, now_s
+
+    def on_mag(self, now_s: float, t_s: float, mag_flu_tesla: np.ndarray) -> bool:
+        """A magnetometer sample [T] (FLU); False if out of order."""
+        if not self._accept('mag', now_s, t_s):
+            return False
+        self.mag_flu_tesla = np.asarray(mag_flu_tesla, dtype=float)
+        return True
+
+    def mag_for_imu(self) -> np.ndarray | None:
+        """The magnetometer value to combine with a new IMU sample; None while waiting."""
+        if self.mag_flu_tesla is None:
+            if self.config.mode == 'general':
+                self.withheld_reason = 'waiting for the first imu/mag sample'
+                return None
+            return np.zeros(3)
+        return self.mag_flu_tesla
+
+    def on_imu(self, now_s: float, meas: ImuMeasurement) -> EstimateOutput | None:
+        """An IMU sample; returns the estimate when this sample makes one due."""
+        if not self._accept('imu', now_s, meas.t_s):
+            return None
+        self._latest['imu'] = meas
+        if not self._ready_to_feed():
+            return None
+        self.observer.update_imu(meas)
+        self._newest(now_s, meas.t_s)
+        if meas.t_s < self._last_due_s + (1.0 - JITTER_FRACTION) * self._period_s:
+            return None
+        self._last_due_s = meas.t_s
+        return self._publish(now_s, by_watchdog=False)
+
+    def on_link_length(self, now_s: float, meas: LinkLengthMeasurement) -> bool:
+        """A winch encoder sample; False if out of order."""
+        if not self._accept('winch', now_s, meas.t_s):
+            return False
+        self._latest['winch'] = meas
+        if self._ready_to_feed():
+            self.observer.update_link_length(meas)
+            self._newest(now_s, meas.t_s)
+        return True
+
+    def on_gimbal(self, now_s: float, meas: GimbalMeasurement) -> bool:
+        """A gimbal encoder sample; False if out of order."""
+        if not self._accept('gimbal', now_s, meas.t_s):
+            return False
+        self._latest['gimbal'] = meas
+        if self._ready_to_feed():
+            self.observer.update_gimbal(meas)
+            self._newest(now_s, meas.t_s)
+        return True
+
+    def on_measurement(self, now_s: float, meas) -> EstimateOutput | None:
+        """Dispatch a measurement of :mod:`tethered_uav_ros.core.measurements` by type."""
+        if isinstance(meas, ImuMeasurement):
+            return self.on_imu(now_s, meas)
+        if isinstance(meas, GimbalMeasurement):
+            self.on_gimbal(now_s, meas)
+        elif isinstance(meas, LinkLengthMeasurement):
+            self.on_link_length(now_s, meas)
+        else:
+            raise TypeError(f'on_measurement: {type(meas).__name__} is not a measurement')
+        return None
+
+    def on_platform(self, now_s: float, t_s: float, platform: PlatformState) -> bool:
+        """The platform motion at ``t_s``; False if out of order."""
+        if not self._accept('platform', now_s, t_s):
+            return False
+        self.platform = platform
+        self.observer.set_platform(platform, t_s)
+        return True
+
+    def on_platform_accel(self, now_s: float, t_s: float) -> bool:
+        """The arrival of a platform acceleration (combined with the odometry by the adapter)."""
+        return self._accept('platform_accel', now_s, t_s)
+
+    def on_inputs(self, now_s: float, inputs: AppliedInputs) -> bool:
+        """The applied inputs (``controller/compensator``); False if out of order."""
+        if not self._accept('inputs', now_s, inputs.t_s):
+            return False
+        self.observer.set_inputs(inputs.t_s, inputs.thrust_n, inputs.thrust_rate_n_s,
+                                 inputs.winch_force_n)
+        return True
+
+    # --- start-up --------------------------------------------------------------------------
+
+    def start_given(self, now_s: float) -> None:
+        """Count the caller's initialisation at ``now_s`` as one sample of every needed input.
+
+        ``start='given'``: the observer's prior is as good as a sample, so the first estimate
+        is not withheld.
+        """
+        if self.config.start != 'given':
+            raise RuntimeError("start_given: the configuration's start is not 'given'")
+        for name in self.needed_inputs():
+            self._arrival[name] = max(self._arrival[name], now_s)
+        self._unfresh_s = -math.inf
+
+    def needed_encoders(self) -> tuple[str, ...]:
+        """The encoders the observer needs: none (planar), gimbal (fixed link), both."""
+        if self.config.mode == 'planar':
+            return ()
+        return ('gimbal',) if self.params.actuator.mode == 'fixed' else ('winch', 'gimbal')
+
+    def _ready_to_feed(self) -> bool:
+        if not self.initialized:
+            self._try_initialize()
+        return self.initialized
+
+    def _try_initialize(self) -> None:
+        latest = self._latest
+        missing = [name for name in self.needed_encoders() if latest[name] is None]
+        imu, gimbal, length = latest['imu'], latest['gimbal'], latest['winch']
+        if imu is None or missing:
+            self.withheld_reason = 'waiting for the first samples of ' + ', '.join(
+                (['imu'] if imu is None else []) + missing)
+            return
+        rotation = triad(imu.specific_force_flu, E3, imu.mag_flu_tesla, self._field_w,
+                         START_MIN_SIN)
+        l_m = self.params.actuator.fixed_length_m if length is None else length.length_m
+        t_s = max(s.t_s for s in (imu, gimbal, length) if s is not None)
+        state = TetherState(q=(l_m, gimbal.elevation_rad, gimbal.azimuth_rad),
+                            q_dot=np.zeros(3),
+                            rotation_wr=np.eye(3) if rotation is None else rotation,
+                            omega_r=imu.gyro_flu)
+        # At rest the accelerometer reads gravity: a TRIAD attitude good to a few degrees (on
+        # a moving deck, its accelerations), so the observer's outlier gate acts at once.
+        if rotation is not None:
+            self.observer.initialize(t_s, state, attitude_trusted=True)
+        else:
+            self.observer.initialize(t_s, state)
+        arrival = max(self._arrival[name] for name in ('imu', *self.needed_encoders()))
+        self._t_estimate, self._t_estimate_at_s = t_s, arrival
+        self.initialized = True
+        self.events.append(f'observer initialised at t={t_s:.3f} s: q={state.q.tolist()}')
+
+    # --- the ladder and publishing ---------------------------------------------------------
+
+    def age_s(self, name: str, now_s: float) -> float:
+        """Seconds since input ``name`` last arrived (``inf`` if never)."""
+        return now_s - self._arrival[name]
+
+    def is_stale(self, name: str, now_s: float) -> bool:
+        """Whether input ``name`` is older than its stale timeout (or never arrived)."""
+        return self.age_s(name, now_s) > self._timeouts[name]
+
+    def needed_inputs(self) -> list[str]:
+        """The inputs without which nothing is published (module docstring)."""
+        needed = ['imu', *self.needed_encoders()]
+        if self.config.mode == 'general' and self.config.platform_required:
+            needed.append('platform')
+        return needed
+
+    def stale_inputs(self, now_s: float) -> list[str]:
+        """Needed inputs older than their stale timeout (degraded_by or withheld)."""
+        return [name for name in self.needed_inputs() if self.is_stale(name, now_s)]
+
+    def quality(self, now_s: float) -> tuple[Quality, tuple[str, ...], str]:
+        """``(quality, degraded_by, reason)`` of an estimate published now (module doc)."""
+        horizon = self.config.gap_horizon_s
+        over, bridged = [], []
+        for name in self.needed_inputs():
+            age, timeout = self.age_s(name, now_s), self._timeouts[name]
+            if age > max(timeout, horizon):
+                over.append(name)
+            elif age > timeout:
+                bridged.append(name)
+        if over:
+            return Quality.WITHHELD, (), 'stale: ' + ', '.join(over)
+        if bridged:
+            ages = ', '.join(f'{name} {self.age_s(name, now_s):.2f} s' for name in bridged)
+            return Quality.DEGRADED, tuple(bridged), f'bridging a gap of {ages} by prediction'
+        if now_s < self._unfresh_s + self.config.recovery_s:
+            return Quality.DEGRADED, (RECOVERING,), (
+                f'recovering from a gap for {self.config.recovery_s:g} s (the observer '
+                're-converges)')
+        return Quality.NOMINAL, (), 'nominal'
+
+    def _note_gap(self, now_s: float) -> None:
+        """Remember the last publish step with a needed input stale (the recovery's start)."""
+        if self.stale_inputs(now_s):
+            self._unfresh_s = now_s
+
+    def on_watchdog(self, now_s: float) -> EstimateOutput | None:
+        """The publish step without IMU samples (module docstring); call it periodically."""
+        if self.age_s('imu', now_s) < self.watchdog_silence_s:
+            return None
+        output = self._publish(now_s, by_watchdog=True)
+        if output is not None:
+            self.published_by_watchdog += 1
+        return output
+
+    def estimate_at(self, now_s: float, t_s: float) -> EstimateOutput | None:
+        """The estimate at ``t_s`` unless withheld (the in-process runner's every step)."""
+        self._note_gap(now_s)
+        quality, degraded_by, reason = self.quality(now_s)
+        if quality is Quality.WITHHELD or not self.initialized:
+            self._set_health(quality, degraded_by, t_s, reason if self.initialized
+                             else self.withheld_reason)
+            return None
+        estimate = self.observer.estimate(t_s)
+        self.last_estimate = estimate
+        self._set_health(quality, degraded_by, t_s, reason)
+        return EstimateOutput(estimate, quality, degraded_by, by_watchdog=False)
+
+    def _publish(self, now_s: float, by_watchdog: bool) -> EstimateOutput | None:
+        self._note_gap(now_s)
+        quality, degraded_by, reason = self.quality(now_s)
+        if quality is Quality.WITHHELD:
+            self.withheld_reason = reason
+            self._set_health(quality, (), self._published_stamp_s, reason)
+            return None
+        if not self.initialized:
+            return None
+        t_s = self._t_estimate
+        if 'imu' in degraded_by and by_watchdog:
+            # Bridging an IMU gap: predict to the receive time on the sensors' clock.
+            t_s = max(t_s, self._t_estimate + (now_s - self._t_estimate_at_s))
+        if not t_s > self._published_stamp_s:
+            return None
+        estimate = self.observer.estimate(t_s)
+        self.last_estimate = estimate
+        self.published += 1
+        self._published_stamp_s = t_s
+        self.withheld_reason = ''
+        self._set_health(quality, degraded_by, t_s, reason)
+        return EstimateOutput(estimate, quality, degraded_by, by_watchdog)
+
+    def _set_health(self, quality: Quality, degraded_by: tuple[str, ...], stamp_s: float,
+                    reason: str) -> None:
+        if (quality, degraded_by) != (self.health.quality, self.health.degraded_by):
+            self.health = Health(quality, degraded_by, stamp_s, reason)
