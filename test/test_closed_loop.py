@@ -195,7 +195,7 @@ class RecordingEstimator:
         self.calls['platform'] += 1
 
     def estimate(self, t_s):
-        return SimpleNamespace(state=self.state)
+        return SimpleNamespace(state=self.state, link_force_n=None)
 
 
 def test_estimator_is_fed_by_the_simulated_sensors():

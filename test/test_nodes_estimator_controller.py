@@ -272,8 +272,8 @@ def test_estimator_hover_malformed_stale_and_sigint(probe, processes, isolated_r
     assert node.stop(timeout_s=EXIT_TIMEOUT_S) == 0, node.stderr()[-3000:]
 
 
-def test_controller_engage_commands_references_and_stale_hold(probe, processes,
-                                                              isolated_ros_env, tmp_path):
+def test_controller_engage_commands_references_safe_hold_and_resume(
+        probe, processes, isolated_ros_env, tmp_path):
     node = NodeProcess('controller', isolated_ros_env, tmp_path,
                        params_text=params_text(CONTROLLER_BLOCK))
     processes.append(node)
@@ -321,8 +321,10 @@ def test_controller_engage_commands_references_and_stale_hold(probe, processes,
     assert reference[-1].position[4] == pytest.approx(YAW, abs=EXACT_TOL)
     rejected = status(probe, 'controller: control')['rejected_references']
 
-    # Stale estimate: hold the last thrust with zero rates, then stop commanding; without
-    # estimates only the watchdog steps.
+    # Stale estimate (armed: no mavlink/armed publisher): the safe hold, streamed by the
+    # watchdog for as long as the estimate stays away, with zero rates; it blends from the
+    # last thrust to the quasi-static thrust of the last estimate with the last link-force
+    # feed-forward (5 N): at this exact equilibrium THRUST_N, the winch holding -5 N.
     watchdog_steps = int(status(probe, 'controller: control')['watchdog_steps'])
     feeder.estimate = False
     start = len(commands)
@@ -336,18 +338,46 @@ def test_controller_engage_commands_references_and_stale_hold(probe, processes,
 
     assert probe.spin_until(lambda: holding() is not None, WAIT_S, feeder.paced)
     k = holding()
-    # The hold repeats the last tracking thrust; 0.05 N allows for one lost command (the
+    # The hold starts at the last tracking thrust; 0.05 N allows for one lost command (the
     # thrust moves by less than that per 20 ms period in the 1 s transition).
     assert commands[k].twist.linear.z == pytest.approx(commands[k - 1].twist.linear.z, abs=0.05)
-    assert probe.spin_until(lambda: status(probe, 'controller: control').get('status')
-                            == 'stale_stopped', WAIT_S, feeder.paced), probe.diagnostics
-    assert status(probe, 'controller: control')['_level'] == str(ERROR)
-    assert status(probe, 'controller: control')['rejected_references'] == rejected
-    assert int(status(probe, 'controller: control')['watchdog_steps']) > watchdog_steps
+    assert probe.spin_until(lambda: status(probe, 'controller: control').get('mode')
+                            == 'safe_hold', WAIT_S, feeder.paced), probe.diagnostics
+    control = status(probe, 'controller: control')
+    assert control['_level'] == str(ERROR) and 'no fresh estimate' in control['_message']
+    assert control['rejected_references'] == rejected
+    assert int(control['watchdog_steps']) > watchdog_steps
+    # Unlike the old stop after stale_hold_s, the hold keeps streaming (PX4 stays in OFFBOARD)
+    # and reaches the hold values after safe_hold.blend_s (0.5 s).
     count = len(commands)
-    assert not probe.spin_until(lambda: len(commands) > count, 0.5, feeder.paced)
+    assert probe.spin_until(lambda: len(commands) > count + 10, WAIT_S, feeder.paced)
+    probe.spin_until(lambda: False, 0.6, feeder.paced)
+    held = commands[-1]
+    assert held.twist.linear.z == pytest.approx(THRUST_N, abs=1e-6)
+    assert (held.twist.angular.x, held.twist.angular.y, held.twist.angular.z) == (0.0, 0.0, 0.0)
+    assert winch[-1].effort[0] == pytest.approx(-LINK_FORCE_N, abs=1e-6)
+
+    # Estimates again: tracking resumes without a new engage, the thrust continues from the
+    # hold, and the reference restarts at the outputs as estimated (link_length 2.0) on its way
+    # back to the setpoint (2.3).
+    hold_count, reference_count = len(commands), len(reference)
+    feeder.estimate = True
+    assert probe.spin_until(lambda: status(probe, 'controller: control').get('mode')
+                            == 'tracking', WAIT_S, feeder.paced), probe.diagnostics
+    assert probe.spin_until(lambda: len(reference) > reference_count + 5, WAIT_S, feeder.paced)
+    resumed = reference[reference_count]
+    assert resumed.position[0] == pytest.approx(Q[0], abs=1e-3)
+    assert reference[-1].position[0] > resumed.position[0]
+    # The hold is stamped with the last estimate; the first newer stamp is the first step.
+    first_tracking = next(c for c in commands[hold_count:] if stamp_to_seconds(c.header.stamp)
+                          > stamp_to_seconds(held.header.stamp))
+    assert first_tracking.twist.linear.z == pytest.approx(THRUST_N, abs=1e-3)
+    assert 'tracking resumed without a new engage' in node.stderr()
     result = probe.call(engage, SetBool.Request(data=False), feeder.paced)
     assert result.success
+    probe.spin_until(lambda: False, 0.2, feeder.paced)  # commands already in flight
+    count = len(commands)
+    assert not probe.spin_until(lambda: len(commands) > count, 0.5, feeder.paced)
 
     assert node.stop(timeout_s=EXIT_TIMEOUT_S) == 0, node.stderr()[-3000:]
 

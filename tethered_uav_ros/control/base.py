@@ -26,8 +26,10 @@ if TYPE_CHECKING:
 #: ``tracking``: the control law is applied unmodified; ``saturated``: the thrust, the winch
 #: force or the torque / rate command was clamped to its bound this period (the law is
 #: applied with anti-windup); ``singularity_hold``: the controller is near a singularity (or
-#: met a non-finite value) and holds the safe behaviour documented by the controller.
-COMMAND_STATUSES = ('tracking', 'saturated', 'singularity_hold')
+#: met a non-finite value) and holds the safe behaviour documented by the controller;
+#: ``hold``: not the control law's command but a hold of the supervisor
+#: (:mod:`tethered_uav_ros.control.supervisor`: the pre-arm hold, the safe hold).
+COMMAND_STATUSES = ('tracking', 'saturated', 'singularity_hold', 'hold')
 
 
 def _finite_float(name: str, value: float) -> float:

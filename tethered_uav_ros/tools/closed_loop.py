@@ -17,7 +17,16 @@ then integrates ``n`` steps with the actuator model:
 
 The winch force always follows the command's profile (an ideal winch drive). Errors are
 ``reference - measured`` per output channel, measured on the TRUE state (also when the
-controller sees noise or an estimate); the yaw error is wrapped to ``(-pi, pi]``.
+controller sees noise or an estimate); angle errors are wrapped to ``(-pi, pi]``.
+
+The controller is driven by a :class:`~tethered_uav_ros.control.supervisor.ControlSupervisor`,
+the one the ``controller`` node uses: it engages on the first state with the given reference
+as its plan (no pre-arm hold: the vehicle counts as armed), computes ``dt`` from the stamps,
+measures the outputs and runs the same mode machine. With an estimator the observer sits in
+an :class:`~tethered_uav_ros.estimation.supervisor.EstimatorSupervisor` (the ``estimator``
+node's core, the observer initialised by the caller), so sensor gaps (``sensor_gaps``) walk the
+same ladder as on the vehicle: bridged by prediction (DEGRADED), then withheld (the
+supervisor's SAFE_HOLD), then resumed.
 """
 
 from __future__ import annotations
@@ -30,16 +39,23 @@ from typing import Callable, Mapping, Sequence
 import numpy as np
 
 from tethered_uav_ros.control.base import Command
+from tethered_uav_ros.control.supervisor import (ControlSupervisor, StateEstimate,
+                                                 SupervisorConfig, SupervisorOutput)
 from tethered_uav_ros.core.errors import SingularityError
-from tethered_uav_ros.core.flatness import FlatOutputs, flat_outputs_from_trajectory
-from tethered_uav_ros.core.frames import hat, link_direction, wrap_angle, yaw_from_rotation
+from tethered_uav_ros.core.frames import hat
+from tethered_uav_ros.core.measurements import AppliedInputs
 from tethered_uav_ros.core.model import Inputs, TetherState
+from tethered_uav_ros.core.outputs import measured_outputs, measured_values, output_errors
 from tethered_uav_ros.core.params import SystemParams
+from tethered_uav_ros.core.platform import PlatformState
+from tethered_uav_ros.core.trajectories import Trajectory
+from tethered_uav_ros.estimation.supervisor import (EstimatorSupervisor,
+                                                    EstimatorSupervisorConfig)
 from tethered_uav_ros.sim.actuators import RateLoop, RateLoopGains, RotorActuators
 from tethered_uav_ros.sim.plant import LINK_MODELS, CartesianPlant, PlantConfig
 from tethered_uav_ros.sim.platform_motion import PlatformMotion
-from tethered_uav_ros.sim.sensors import (GimbalEncoderModel, GimbalMeasurement, ImuModel,
-                                          ImuMeasurement, SensorSuite, WinchEncoderModel)
+from tethered_uav_ros.sim.sensors import (GimbalEncoderModel, ImuModel, SensorSuite,
+                                          WinchEncoderModel)
 
 ACTUATOR_MODELS = ('ideal', 'lag', 'px4_rate_loop')
 SENSOR_MODELS = ('ideal', 'noisy')
@@ -168,7 +184,7 @@ class ClosedLoopMetrics:
         link_force_min_n, link_force_max_n: over the whole run [N].
         thrust_saturation_fraction: fraction of control periods whose commanded thrust is
             on (or beyond) a thrust bound of the vehicle.
-        step_time_median_s, step_time_p99_s: wall time of ``controller.update`` [s].
+        step_time_median_s, step_time_p99_s: wall time of the supervisor step [s].
     """
 
     settle_time_s: float
@@ -196,7 +212,10 @@ class ClosedLoopLog:
         thrust_n: commanded ``f_R`` [N] at ``t``; body_rates_flu, torque_flu_nm: (N, 3).
         winch_force_n: commanded ``taubar_W`` [N] (0 where none is commanded).
         status: the command's status per period, shape (N,) of ``str``.
-        step_time_s: wall time of each ``controller.update`` [s].
+        mode: the supervisor's mode per period (:class:`~tethered_uav_ros.control.
+            supervisor.Mode` values), shape (N,) of ``str``.
+        step_time_s: wall time of each supervisor step [s] (``controller.update`` and the
+            reference).
         completed: the run reached ``duration_s``; otherwise ``failure`` says why.
         metrics: :class:`ClosedLoopMetrics`.
     """
@@ -215,6 +234,7 @@ class ClosedLoopLog:
     torque_flu_nm: np.ndarray
     winch_force_n: np.ndarray
     status: np.ndarray
+    mode: np.ndarray
     step_time_s: np.ndarray
     completed: bool
     failure: str
@@ -225,44 +245,21 @@ class ClosedLoopLog:
         return self.error[:, self.output_names.index(name)]
 
 
-def thrust_angle_rad(state: TetherState, rotation_wc: np.ndarray) -> float:
-    """``theta_A`` of (4.26) with ``z_L = e3`` (THEORY_NOTES section 3) [rad].
+@dataclass(frozen=True, eq=False)
+class ClosedLoopStep:
+    """What the supervisor got and gave at one control period (``run_closed_loop(trace=)``).
 
-    ``x_L`` is the horizontal projection of ``d_W``; returns ``nan`` for a vertical link.
+    Attributes:
+        now_s: the period's start [s] (the receive time and the stamps).
+        estimate: the estimate it stepped on, or ``None`` when the estimator withheld it.
+        platform: the platform state it had.
+        output: its output (``None`` when disengaged).
     """
-    d_w = rotation_wc @ link_direction(state.q[1], state.q[2])
-    horizontal = math.hypot(d_w[0], d_w[1])
-    if horizontal < 1e-9:
-        return math.nan
-    axis = state.rotation_wr[:, 2]
-    return math.atan2((d_w[0] * axis[0] + d_w[1] * axis[1]) / horizontal, axis[2])
 
-
-def _reference_values(names, flat: FlatOutputs) -> np.ndarray:
-    jets = {'link_length': flat.q[0, 0], 'elevation': flat.q[0, 1], 'azimuth': flat.q[0, 2]}
-    for name, jet in (('link_force', flat.force), ('thrust_angle', flat.thrust_angle),
-                      ('yaw', flat.yaw)):
-        jets[name] = math.nan if jet is None else float(jet[0])
-    return np.array([jets[name] for name in names])
-
-
-def _measured_values(names, state: TetherState, rotation_wc: np.ndarray,
-                     link_force: float) -> np.ndarray:
-    values = {'link_length': state.q[0], 'elevation': state.q[1], 'azimuth': state.q[2],
-              'link_force': link_force, 'yaw': yaw_from_rotation(state.rotation_wr)}
-    if 'thrust_angle' in names:
-        values['thrust_angle'] = thrust_angle_rad(state, rotation_wc)
-    return np.array([values[name] for name in names])
-
-
-def _reference_function(reference, params: SystemParams) -> Callable[[float], FlatOutputs]:
-    if hasattr(reference, 'names') and hasattr(reference, 'evaluate'):
-        fixed = params.actuator.fixed_length_m if 'link_length' not in reference.names else None
-        return lambda t: flat_outputs_from_trajectory(reference, t, fixed)
-    if not callable(reference):
-        raise ValueError(f'reference={reference!r}: must be a Trajectory or a callable '
-                         't -> FlatOutputs')
-    return reference
+    now_s: float
+    estimate: StateEstimate | None
+    platform: PlatformState
+    output: SupervisorOutput | None
 
 
 def _noisy(state: TetherState, noise: StateNoise, rng: np.random.Generator) -> TetherState:
@@ -311,22 +308,27 @@ class _Actuation:
         return self.rotors.update(self.dt, wanted)
 
 
-def run_closed_loop(params: SystemParams, controller, reference, platform_motion: PlatformMotion,
-                    initial_state: TetherState, config: ClosedLoopConfig,
-                    rng: np.random.Generator | None = None,
+def run_closed_loop(params: SystemParams, controller, reference: Trajectory,
+                    platform_motion: PlatformMotion, initial_state: TetherState,
+                    config: ClosedLoopConfig, rng: np.random.Generator | None = None,
                     progress: Callable[[float, float], None] | None = None, *,
                     estimator=None, link_force_estimate: float | None = None,
                     initial_thrust_n: float | None = None,
-                    sensor_models: Sequence | None = None) -> ClosedLoopLog:
+                    sensor_models: Sequence | None = None,
+                    supervisor_config: SupervisorConfig | None = None,
+                    estimator_config: EstimatorSupervisorConfig | None = None,
+                    sensor_gaps: Sequence[tuple[float, float]] = (),
+                    trace: list | None = None) -> ClosedLoopLog:
     """Fly ``controller`` on the Cartesian plant of ``params`` (module docstring).
 
     Args:
         params: the plant's (true) parameters.
         controller: a ``Controller`` (:mod:`tethered_uav_ros.control.base`) with an
             ``output_names`` attribute (the channels of its output set).
-        reference: a :class:`~tethered_uav_ros.core.trajectories.Trajectory` with named
-            channels (see :func:`~tethered_uav_ros.core.flatness.flat_outputs_from_trajectory`)
-            or a callable ``t -> FlatOutputs``.
+        reference: a :class:`~tethered_uav_ros.core.trajectories.Trajectory` with (at least)
+            the controller's channels (see
+            :func:`~tethered_uav_ros.core.flatness.flat_outputs_from_trajectory`): the
+            supervisor's plan from ``t = 0``, taken as checked.
         platform_motion: the platform (:class:`~tethered_uav_ros.sim.platform_motion.
             PlatformMotion`).
         initial_state: the model state at ``t = 0``.
@@ -334,14 +336,25 @@ def run_closed_loop(params: SystemParams, controller, reference, platform_motion
         rng: the generator of the ``noisy`` sensors and of the estimator's sensors
             (required for those, unused otherwise).
         progress: called as ``progress(t_s, duration_s)`` every ``config.progress_every_s``.
-        estimator: ``None`` or a ``StateEstimator`` (:mod:`tethered_uav_ros.estimation.base`)
-            fed by the simulator's IMU, winch and gimbal encoders (seeded by ``rng``), the
-            applied thrust and winch force and the platform; the controller then sees its
-            estimate. It is a stateful object, hence an argument and not configuration.
+        estimator: ``None`` or a ``StateEstimator`` (:mod:`tethered_uav_ros.estimation.base`),
+            initialised by the caller, fed by the simulator's IMU, winch and gimbal encoders
+            (seeded by ``rng``), the applied thrust and winch force and the platform through
+            an :class:`~tethered_uav_ros.estimation.supervisor.EstimatorSupervisor`; the
+            controller then sees its estimate (at every period, predicted to its start). It is
+            a stateful object, hence an argument and not configuration.
         sensor_models: the sensors feeding ``estimator`` (``SensorModel`` objects of
             :mod:`tethered_uav_ros.sim.sensors`, e.g. a noise-free ``ImuModel``); ``None``:
             the default ``ImuModel``, ``WinchEncoderModel`` and ``GimbalEncoderModel``.
-        link_force_estimate, initial_thrust_n: passed to ``controller.engage``.
+        link_force_estimate, initial_thrust_n: for ``controller.engage`` (via the
+            supervisor's engage).
+        supervisor_config: the supervisor's settings; default: ``rate_hz = 1 / T_c``, no
+            pre-arm hold, the node's defaults otherwise.
+        estimator_config: the estimator supervisor's settings; default: the node's defaults
+            with ``start='given'``, mode ``planar`` when no gimbal encoder is among the sensors
+            (the IMU-only observer), ``publish_rate_hz = 1 / T_c``.
+        sensor_gaps: ``(start_s, end_s)`` intervals in which every sensor sample is lost (the
+            platform and the applied inputs still arrive).
+        trace: if a list, one :class:`ClosedLoopStep` per period is appended to it.
 
     A :class:`SingularityError` or ``FloatingPointError`` of the plant ends the run early
     (``completed = False``, ``failure`` names it); the log holds what was flown.
@@ -354,95 +367,128 @@ def run_closed_loop(params: SystemParams, controller, reference, platform_motion
     unknown = [name for name in names if name not in OUTPUT_UNITS]
     if unknown:
         raise ValueError(f'controller.output_names={names!r}: unknown channels {unknown}')
-    reference_at = _reference_function(reference, params)
+    if not isinstance(reference, Trajectory):
+        raise ValueError(f'reference={reference!r}: must be a Trajectory of the channels '
+                         f'{names}')
+    period = config.control_period_s
+    supervisor = ControlSupervisor(params, controller, supervisor_config or SupervisorConfig(
+        rate_hz=1.0 / period, hold_until_armed=False))
     plant = CartesianPlant.from_tether_state(
         params, platform_motion, PlantConfig(dt_s=config.plant_dt_s,
                                              link_model=config.link_model),
         0.0, initial_state)
-    platform0 = platform_motion.state(0.0)
-    controller.engage(0.0, initial_state, platform0, link_force_estimate=link_force_estimate,
-                      thrust_n=initial_thrust_n)
     hover = Inputs(params.vehicle.mass_kg * params.gravity_m_s2, np.zeros(3))
     actuation = _Actuation(params, config, hover if initial_thrust_n is None
                            else Inputs(initial_thrust_n, np.zeros(3)))
-    suite = None
+    suite = core = None
     if estimator is not None:
         models = (sensor_models if sensor_models is not None
                   else (ImuModel(), WinchEncoderModel(), GimbalEncoderModel()))
         suite = SensorSuite(models, rng)
-        estimator.set_platform(platform0, 0.0)
-    steps, substeps, period = config.steps, config.substeps, config.control_period_s
+        planar = not any(isinstance(model, GimbalEncoderModel) for model in models)
+        core = EstimatorSupervisor(params, estimator, estimator_config or (
+            EstimatorSupervisorConfig(mode='planar' if planar else 'general',
+                                      publish_rate_hz=1.0 / period, start='given')))
+        core.on_platform(0.0, 0.0, platform_motion.state(0.0))
+        core.start_given(0.0)
+    gaps = tuple((float(a), float(b)) for a, b in sensor_gaps)
     rows: dict = {key: [] for key in ('t', 'q', 'q_dot', 'f_l', 'ref', 'meas', 'thrust',
-                                      'rates', 'torque', 'winch', 'status', 'timing')}
+                                      'rates', 'torque', 'winch', 'status', 'mode', 'timing')}
     failure = ''
     next_progress = config.progress_every_s
-    for k in range(steps):
+    for k in range(config.steps):
         t = k * period
         platform = platform_motion.state(t)
+        supervisor.on_platform(t, platform)
         true_state = plant.tether_state()
-        if estimator is not None:
-            seen = estimator.estimate(t).state
-        elif config.sensors == 'noisy':
-            seen = _noisy(true_state, config.noise, rng)
-        else:
-            seen = true_state
-        flat = reference_at(t)
+        estimate = _seen(core, config, rng, t, true_state)
         start = time.perf_counter()
-        command = controller.update(t, seen, platform, flat, period)
+        if k == 0:
+            supervisor.on_estimate(t, estimate)
+            engaged, message = supervisor.engage(t, plan=reference, thrust_n=initial_thrust_n,
+                                                 link_force_estimate=link_force_estimate)
+            if not engaged:
+                raise ValueError(f'run_closed_loop: {message}')
+            output = supervisor.step_again(t)
+        else:
+            output = None if estimate is None else supervisor.on_estimate(t, estimate)
+            if output is None:
+                output = supervisor.step_again(t)
         rows['timing'].append(time.perf_counter() - start)
+        if trace is not None:
+            trace.append(ClosedLoopStep(t, estimate, platform, output))
+        command = output.command
         try:
-            for j in range(substeps):
+            for j in range(config.substeps):
                 t_step = t + j * plant.config.dt_s
                 source = actuation.inputs(command, t, t_step, plant)
                 if j == 0:
                     applied = source(t) if callable(source) else source
                     link_force = plant.link_force(applied)
                 plant.step(source)
-                if suite is not None:
-                    _feed_estimator(estimator, suite, plant, source, platform_motion,
-                                    command, t)
+                if core is not None:
+                    _feed_estimator(core, suite, plant, source, platform_motion, command, t,
+                                    gaps)
         except (SingularityError, FloatingPointError) as error:
             failure = f'{type(error).__name__} at t={t:.4f} s: {error}'
         if failure:
             break
-        _record(rows, t, true_state, link_force, names, flat, platform, command)
+        _record(rows, t, true_state, link_force, names, platform, output)
         if progress is not None and t + period >= next_progress - _BOUND_TOLERANCE:
             progress(t + period, config.duration_s)
             next_progress += config.progress_every_s
     return _build_log(rows, names, params, config, failure)
 
 
-def _feed_estimator(estimator, suite: SensorSuite, plant: CartesianPlant, source,
-                    platform_motion: PlatformMotion, command: Command, t_period: float) -> None:
+def _seen(core: EstimatorSupervisor | None, config: ClosedLoopConfig,
+          rng: np.random.Generator | None, t: float,
+          true_state: TetherState) -> StateEstimate | None:
+    """What the controller sees at ``t``: the estimate (None if withheld) or the state."""
+    if core is not None:
+        output = core.estimate_at(t, t)
+        if output is None:
+            return None
+        estimate = output.estimate
+        return StateEstimate(t, estimate.state, estimate.link_force_n, output.degraded_by)
+    state = _noisy(true_state, config.noise, rng) if config.sensors == 'noisy' else true_state
+    return StateEstimate(t, state)
+
+
+def _feed_estimator(core: EstimatorSupervisor, suite: SensorSuite, plant: CartesianPlant,
+                    source, platform_motion: PlatformMotion, command: Command, t_period: float,
+                    gaps: Sequence[tuple[float, float]]) -> None:
     t_s = plant.t_s
     applied = source(t_s) if callable(source) else source
     # f_R' of the command's polynomial (exact for ideal actuators, the commanded rate
     # otherwise); the planar observer needs it (THEORY_NOTES section 5).
     thrust_rate = command.thrust_rate_n_s + command.thrust_accel_n_s2 * (t_s - t_period)
-    estimator.set_platform(platform_motion.state(t_s), t_s)
-    estimator.set_inputs(t_s, applied.thrust_n, thrust_rate, applied.winch_force_n)
-    for measurement in suite.poll(t_s, plant, source):
-        if isinstance(measurement, ImuMeasurement):
-            estimator.update_imu(measurement)
-        elif isinstance(measurement, GimbalMeasurement):
-            estimator.update_gimbal(measurement)
-        else:
-            estimator.update_link_length(measurement)
+    core.on_platform(t_s, t_s, platform_motion.state(t_s))
+    core.on_inputs(t_s, AppliedInputs(t_s, applied.thrust_n, thrust_rate,
+                                      applied.winch_force_n, 0.0))
+    # The sensors are polled in a gap too, so the seeded noise does not depend on the gaps.
+    measurements = suite.poll(t_s, plant, source)
+    if any(start <= t_s < end for start, end in gaps):
+        return
+    for measurement in measurements:
+        core.on_measurement(t_s, measurement)
 
 
-def _record(rows: dict, t: float, state: TetherState, link_force: float, names, flat,
-            platform, command: Command) -> None:
+def _record(rows: dict, t: float, state: TetherState, link_force: float, names,
+            platform: PlatformState, output: SupervisorOutput) -> None:
+    command = output.command
+    measured = measured_outputs(names, state, platform.rotation_wc, link_force)
     rows['t'].append(t)
     rows['q'].append(state.q)
     rows['q_dot'].append(state.q_dot)
     rows['f_l'].append(link_force)
-    rows['ref'].append(_reference_values(names, flat))
-    rows['meas'].append(_measured_values(names, state, platform.rotation_wc, link_force))
+    rows['ref'].append(output.reference[0])
+    rows['meas'].append(measured_values(names, measured))
     rows['thrust'].append(command.thrust_n)
     rows['rates'].append(command.body_rates_flu)
     rows['torque'].append(command.torque_flu_nm)
     rows['winch'].append(0.0 if command.winch_force_n is None else command.winch_force_n)
     rows['status'].append(command.status)
+    rows['mode'].append(output.mode.value)
 
 
 def _build_log(rows: dict, names, params: SystemParams, config: ClosedLoopConfig,
@@ -451,10 +497,7 @@ def _build_log(rows: dict, names, params: SystemParams, config: ClosedLoopConfig
     t = np.asarray(rows['t'], dtype=float)
     reference = np.asarray(rows['ref'], dtype=float).reshape(-1, n_out)
     measured = np.asarray(rows['meas'], dtype=float).reshape(-1, n_out)
-    error = reference - measured
-    if 'yaw' in names:
-        column = names.index('yaw')
-        error[:, column] = [wrap_angle(v) for v in error[:, column]]
+    error = output_errors(names, reference, measured)
     thrust = np.asarray(rows['thrust'], dtype=float)
     link_force = np.asarray(rows['f_l'], dtype=float)
     timing = np.asarray(rows['timing'], dtype=float)
@@ -482,7 +525,8 @@ def _build_log(rows: dict, names, params: SystemParams, config: ClosedLoopConfig
         thrust_n=thrust, body_rates_flu=np.asarray(rows['rates'], dtype=float).reshape(-1, 3),
         torque_flu_nm=np.asarray(rows['torque'], dtype=float).reshape(-1, 3),
         winch_force_n=np.asarray(rows['winch'], dtype=float),
-        status=np.asarray(rows['status'], dtype=str), step_time_s=timing,
+        status=np.asarray(rows['status'], dtype=str),
+        mode=np.asarray(rows['mode'], dtype=str), step_time_s=timing,
         completed=not failure, failure=failure, metrics=metrics)
 
 

@@ -1,0 +1,380 @@
+"""The controller's reference: setpoints, trajectories, their checks and rebasing (ROS-free).
+
+The reference is a trajectory of the controller's output channels (``names``, e.g. ``y^a =
+(l, phi, delta, f_L, psi)``) in the supervisor's time ``t`` [s] (seconds since engage) with
+derivatives to the 4th order (:mod:`tethered_uav_ros.core.trajectories`). It changes only
+through this class, and never jumps:
+
+- :meth:`ReferenceManager.hold`: the current outputs held (link force clipped into its
+  bounds), checked at ``t`` (engage);
+- :meth:`ReferenceManager.ramp_in`: from the outputs as estimated at the arming, a C4
+  transition of ``transition_duration_s`` to the target (a setpoint received before, else the
+  current outputs with the link force clipped); only the target is checked, the ramp into the
+  feasible set is exempt from the link-force bound by construction;
+- :meth:`ReferenceManager.rebase`: after a hold without estimates, from the outputs and
+  their rates as estimated now back to the plan (a setpoint schedule or a trajectory, which
+  went on during the hold): an offset that starts at the outputs, moving as they move, fades
+  out C4 over ``transition_duration_s``
+  (:class:`~tethered_uav_ros.core.trajectories.Rebased`), so the plan goes on where it is by
+  now; setpoints are refused until the fade is over. If the plan is infeasible after the
+  fade, the current outputs (link force clipped) are held instead, with the same fade;
+- :meth:`ReferenceManager.setpoint` (``reference/setpoint``): a C4 transition from the current
+  reference (:class:`~tethered_uav_ros.core.trajectories.SetpointSchedule`); NaN keeps a
+  channel; the yaw goes the short way;
+- :meth:`ReferenceManager.trajectory` (``reference/trajectory``): a degree-9
+  :class:`~tethered_uav_ros.core.trajectories.WaypointSpline` through the points, starting
+  from the current reference when its first point is later than its start time; a first point
+  at the start time must equal the current reference within ``start_tolerance`` (else a jump);
+  channels not named are held; the yaw is unwrapped from the current reference.
+
+Every new reference is checked by :func:`~tethered_uav_ros.core.flatness.check_feasibility`
+over ``[start, min(end, start + feasibility_horizon_s)]`` every ``feasibility_dt_s`` with the
+platform held at its current state (the start is after a ramp-in or rebase in progress: before
+its end the reference starts outside the feasible set on purpose). An infeasible, malformed
+or ill-timed reference (a trajectory while a transition runs, a setpoint while a trajectory
+runs) is rejected with its reason and the previous one is kept.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from tethered_uav_ros.core.flatness import (FlatnessMap, FlatOutputs, check_feasibility,
+                                            flat_outputs_from_trajectory)
+from tethered_uav_ros.core.frames import wrap_angle
+from tethered_uav_ros.core.params import SystemParams
+from tethered_uav_ros.core.platform import PlatformState
+from tethered_uav_ros.core.trajectories import (Constant, Rebased, SetpointSchedule, Stacked,
+                                                Trajectory, WaypointSpline, select)
+
+#: ``source`` values: no reference yet, a setpoint schedule, a trajectory (or a given plan
+#: that is not a schedule).
+SOURCES = ('none', 'setpoint', 'trajectory')
+
+
+def _positive(owner: str, name: str, value: float) -> float:
+    value = float(value)
+    if not (math.isfinite(value) and value > 0.0):
+        raise ValueError(f'{owner}.{name}={value!r}: must be finite and > 0')
+    return value
+
+
+@dataclass(frozen=True)
+class ReferenceConfig:
+    """Settings of :class:`ReferenceManager` (the controller node's parameters).
+
+    Attributes:
+        transition_duration_s: duration of a setpoint transition, of the ramp-in after the
+            arming and of the rebase after a hold [s] (``transition_duration_s``).
+        feasibility_horizon_s: longest stretch of a new reference that is checked [s]
+            (``feasibility.horizon_s``; 0 checks its start only).
+        feasibility_dt_s: sampling period of the check [s] (``feasibility.dt_s``).
+        start_tolerance: a trajectory whose first point is at its start time must begin this
+            close to the current reference (SI units of each channel).
+    """
+
+    transition_duration_s: float = 3.0
+    feasibility_horizon_s: float = 120.0
+    feasibility_dt_s: float = 0.02
+    start_tolerance: float = 1e-3
+
+    def __post_init__(self) -> None:
+        owner = 'ReferenceConfig'
+        for name in ('transition_duration_s', 'feasibility_dt_s', 'start_tolerance'):
+            object.__setattr__(self, name, _positive(owner, name, getattr(self, name)))
+        horizon = float(self.feasibility_horizon_s)
+        if not (math.isfinite(horizon) and horizon >= 0.0):
+            raise ValueError(f'{owner}.feasibility_horizon_s={horizon!r}: must be finite and '
+                             '>= 0')
+        object.__setattr__(self, 'feasibility_horizon_s', horizon)
+
+
+@dataclass(frozen=True)
+class Decision:
+    """The answer to a new reference: ``accepted``, else ``reason`` names why not."""
+
+    accepted: bool
+    reason: str = ''
+
+
+class ReferenceManager:
+    """The reference of one controller's output channels (module docstring).
+
+    Args:
+        params: the system parameters (link-force bounds, fixed length).
+        names: the output channels, in the controller's order.
+        output: the output set of ``names`` (``a``, ``b``, ``c``, ``fixed``, ``planar``).
+        flatness_map: the flatness map of that output set (the feasibility check); built at
+            the first check when not given.
+        config: :class:`ReferenceConfig`.
+    """
+
+    def __init__(self, params: SystemParams, names: Sequence[str], output: str,
+                 flatness_map: FlatnessMap | None = None,
+                 config: ReferenceConfig | None = None) -> None:
+        self.params = params
+        self.names = tuple(names)
+        self.output = output
+        self._flatness = flatness_map
+        self.config = config if config is not None else ReferenceConfig()
+        self.fixed_length_m = (params.actuator.fixed_length_m
+                               if 'link_length' not in self.names else None)
+        self.reference: Trajectory | None = None
+        self.source = 'none'
+        self.busy_until_s = -math.inf
+        self.rejected = 0
+        self.last_rejection = ''
+        self.accepted = 0
+        self._schedule: SetpointSchedule | None = None
+        self._ramp_in_until_s = -math.inf
+        self._fade_until_s = -math.inf
+        self._from_hold = False
+
+    @property
+    def flatness(self) -> FlatnessMap:
+        """The flatness map of the feasibility check (built on first use)."""
+        if self._flatness is None:
+            self._flatness = FlatnessMap(self.params, self.output)
+        return self._flatness
+
+    # --- evaluation ------------------------------------------------------------------------
+
+    def values(self, t: float) -> np.ndarray:
+        """The reference's values at ``t`` [s], one per channel."""
+        return np.asarray(self.reference.evaluate(t, 0))[0]
+
+    def jet(self, t: float, order: int) -> np.ndarray:
+        """Rows value .. ``order``-th derivative at ``t`` [s], one column per channel."""
+        return np.asarray(self.reference.evaluate(t, order))
+
+    def flat_outputs(self, t: float) -> FlatOutputs:
+        """:class:`~tethered_uav_ros.core.flatness.FlatOutputs` of the reference at ``t``."""
+        return flat_outputs_from_trajectory(self.reference, t, self.fixed_length_m)
+
+    def clipped_link_force(self, values: np.ndarray) -> np.ndarray:
+        """``values`` of the channels with the link force clipped into its bounds."""
+        link = self.params.link
+        target = np.array(values, dtype=float)
+        if 'link_force' in self.names:
+            i = self.names.index('link_force')
+            target[i] = min(max(target[i], link.force_min_n), link.force_max_n)
+        return target
+
+    def check(self, reference, t_start: float, t_end: float, platform: PlatformState) -> str:
+        """Empty if ``reference`` is feasible on ``[t_start, t_end]`` (horizon-bounded)."""
+        horizon = self.config.feasibility_horizon_s
+        end = min(t_end, t_start + horizon) if math.isfinite(t_end) else t_start
+        report = check_feasibility(self.flatness, reference, lambda _t: platform, t_start,
+                                   max(end, t_start), self.config.feasibility_dt_s)
+        if report.feasible:
+            return ''
+        parts = [f'{v.bound} at t+{v.t_s - t_start:.3g} s: value {v.value:.4g}, limit '
+                 f'{v.limit:.4g}' for v in report.violations]
+        return 'infeasible: ' + '; '.join(parts)
+
+    # --- references set by the supervisor ----------------------------------------------------
+
+    def hold(self, values: np.ndarray, t: float, platform: PlatformState) -> str:
+        """Hold the outputs ``values`` (link force clipped) from ``t``; '' or the reason not."""
+        initial = self.clipped_link_force(values)
+        if not np.all(np.isfinite(initial)):
+            return f'outputs {self._named(initial)} are not all defined'
+        schedule = SetpointSchedule(self.names, initial)
+        reason = self.check(schedule, t, t, platform)
+        if reason:
+            return f'current outputs {reason}'
+        self._set(schedule, 'setpoint', -math.inf)
+        self._ramp_in_until_s = self._fade_until_s = -math.inf
+        self._from_hold = True
+        return ''
+
+    def set_plan(self, plan: Trajectory) -> None:
+        """Take ``plan`` (channels ``names``, already checked by the caller) as the reference.
+
+        A :class:`~tethered_uav_ros.core.trajectories.SetpointSchedule` counts as setpoints
+        (later setpoints append to it), anything else as a trajectory until its end.
+        """
+        plan = select(plan, self.names) if tuple(plan.names) != self.names else plan
+        source = 'setpoint' if isinstance(plan, SetpointSchedule) else 'trajectory'
+        self._set(plan, source, plan.t_end)
+        self._ramp_in_until_s = self._fade_until_s = -math.inf
+        self._from_hold = False
+
+    def ramp_in(self, values: np.ndarray, t: float, platform: PlatformState) -> tuple[str, str]:
+        """From the outputs ``values`` at ``t`` to the target (module docstring).
+
+        Returns ``(reason, what)``: ``reason`` is empty when the ramp was taken, ``what``
+        describes it.
+        """
+        if not np.all(np.isfinite(values)):
+            return f'outputs {self._named(values)} are not all defined', ''
+        if self._from_hold or self.source != 'setpoint':
+            target = self.clipped_link_force(values)
+        else:
+            target = self._final_values(t)
+        initial = self._unwrapped(values, target)
+        duration = self.config.transition_duration_s
+        schedule = SetpointSchedule(self.names, initial, [(t, target, duration)])
+        end = t + duration
+        reason = self.check(schedule, end, end, platform)
+        if reason:
+            return reason, ''
+        self._set(schedule, 'setpoint', schedule.t_end)
+        self._ramp_in_until_s, self._fade_until_s = end, -math.inf
+        return '', f'reaching {self._named(target)} in {duration:g} s'
+
+    def rebase(self, values: np.ndarray, rates: np.ndarray, t: float,
+               platform: PlatformState) -> tuple[str, str]:
+        """Back to the plan from the outputs ``values`` and ``rates`` at ``t``.
+
+        The plan (the current reference: a setpoint schedule or a trajectory) goes on as it
+        was; an offset that starts at the outputs and their rates (the plan's rate where one is
+        not measured, NaN) fades out C4 over ``transition_duration_s``. Returns ``(reason,
+        what)``: ``reason`` is empty when a rebased reference was taken (the plan's, or, when
+        that is infeasible after the fade, the current outputs held with the link force
+        clipped), ``what`` says which.
+        """
+        if not np.all(np.isfinite(values)):
+            return f'outputs {self._named(values)} are not all defined', ''
+        rates = np.asarray(rates, dtype=float)
+        duration = self.config.transition_duration_s
+        end = t + duration
+        plan = self.reference
+        while isinstance(plan, Rebased) and t >= plan.t0 + plan.duration:
+            plan = plan.source  # a fade that is over: its source is the same reference
+        jet = np.asarray(plan.evaluate(t, 1))
+        offset = self._unwrapped(values, jet[0]) - jet[0]
+        # A rate that is not measured (link force, yaw) keeps the plan's.
+        candidate = Rebased(plan, offset, t, duration,
+                            offset_rate=np.where(np.isnan(rates), 0.0, rates - jet[1]))
+        reason = self.check(candidate, end, candidate.t_end, platform)
+        what = f'the {self.source} with a fading offset {self._named(offset)}'
+        schedule = self._schedule
+        if reason:
+            held = self.clipped_link_force(values)
+            hold = SetpointSchedule(self.names, held)
+            fallback = Rebased(hold, self._unwrapped(values, held) - held, t, duration,
+                               offset_rate=np.nan_to_num(rates, nan=0.0))
+            fallback_reason = self.check(fallback, end, end, platform)
+            if fallback_reason:
+                return (f'the plan is {reason}; holding the current outputs is '
+                        f'{fallback_reason}'), ''
+            candidate, schedule = fallback, hold
+            what = f'holding the current outputs {self._named(held)} (the plan is {reason})'
+        source = 'setpoint' if schedule is not None else 'trajectory'
+        self._set(candidate, source, max(self.busy_until_s, end))
+        # Setpoints append to the schedule under the fade once it is over (the two are then
+        # equal, so the append is C4); during the fade they are refused.
+        self._schedule = schedule
+        self._fade_until_s = end
+        self._ramp_in_until_s = end
+        return '', what
+
+    # --- references from users ---------------------------------------------------------------
+
+    def reject(self, what: str, reason: str) -> Decision:
+        """Count and remember a rejection of ``what`` (a topic name) for ``reason``."""
+        self.rejected += 1
+        self.last_rejection = f'{what}: {reason}'
+        return Decision(False, reason)
+
+    def setpoint(self, values: np.ndarray, t: float, platform: PlatformState) -> Decision:
+        """A transition to ``values`` (NaN keeps a channel) from ``t`` [s] (module doc)."""
+        what = 'reference/setpoint'
+        if self.source == 'trajectory' and t < self.busy_until_s:
+            return self.reject(what, f'a trajectory runs until t+{self.busy_until_s - t:.3g} s')
+        if t < self._fade_until_s:
+            return self.reject(what, 'the reference returns to its plan after a hold until '
+                               f't+{self._fade_until_s - t:.3g} s')
+        current = self.values(t)
+        schedule = self._schedule
+        if schedule is None:
+            schedule = SetpointSchedule(self.names, current)
+        values = np.array(values, dtype=float)
+        for i, name in enumerate(self.names):
+            if name == 'yaw' and not math.isnan(values[i]):
+                # The shortest way round: psi is defined modulo 2 pi.
+                values[i] = current[i] + wrap_angle(values[i] - current[i])
+        candidate = schedule.append(t, values, self.config.transition_duration_s)
+        reason = self.check(candidate, max(t, self._ramp_in_until_s), candidate.t_end, platform)
+        if reason:
+            return self.reject(what, reason)
+        self._set(candidate, 'setpoint', candidate.t_end)
+        self._from_hold = False
+        self.accepted += 1
+        return Decision(True)
+
+    def trajectory(self, joints: Sequence[str], times_s: np.ndarray, values: np.ndarray,
+                   t0: float, t: float, platform: PlatformState) -> Decision:
+        """A spline through ``values`` (m, joints) at ``t0 + times_s`` (module docstring).
+
+        ``t0`` is the trajectory's start time and ``t`` the current time [s].
+        """
+        what = 'reference/trajectory'
+        if t < self.busy_until_s:
+            return self.reject(what, f'the current {self.source} runs until t+'
+                               f'{self.busy_until_s - t:.3g} s')
+        joints = tuple(joints)
+        current = self.values(t)
+        columns = [self.names.index(name) for name in joints]
+        values = np.array(values, dtype=float)
+        for j, name in enumerate(joints):
+            if name == 'yaw':
+                values[:, j] = current[columns[j]] + np.unwrap(
+                    np.concatenate(([0.0], values[:, j] - current[columns[j]])))[1:]
+        times = t0 + np.asarray(times_s, dtype=float)
+        if times[0] > t0:
+            times = np.concatenate(([t0], times))
+            values = np.vstack((current[columns], values))
+        elif np.max(np.abs(values[0] - current[columns])) > self.config.start_tolerance:
+            return self.reject(what, 'its first point differs from the current reference '
+                               f'{current[columns].tolist()} (a jump); start it later than '
+                               'time_from_start 0 or at the current reference')
+        if times[-1] <= t:
+            return self.reject(what, 'it ends before the current time')
+        try:
+            spline = WaypointSpline(joints, times, values)
+        except ValueError as exc:
+            return self.reject(what, str(exc))
+        others = [name for name in self.names if name not in joints]
+        parts = [spline]
+        if others:
+            parts.append(Constant(tuple(others),
+                                  current[[self.names.index(name) for name in others]]))
+        candidate = select(Stacked(*parts), self.names)
+        reason = self.check(candidate, max(t, times[0], self._ramp_in_until_s), times[-1],
+                            platform)
+        if reason:
+            return self.reject(what, reason)
+        self._set(candidate, 'trajectory', float(times[-1]))
+        self._from_hold = False
+        self.accepted += 1
+        return Decision(True)
+
+    # --- helpers -----------------------------------------------------------------------------
+
+    def _set(self, reference: Trajectory, source: str, busy_until_s: float) -> None:
+        self.reference = reference
+        self._schedule = reference if isinstance(reference, SetpointSchedule) else None
+        self.source = source
+        self.busy_until_s = busy_until_s
+
+    def _final_values(self, t: float) -> np.ndarray:
+        """Where the current reference comes to rest (its value at ``t`` if it never ends)."""
+        end = self.reference.t_end
+        return self.values(end if math.isfinite(end) else t)
+
+    def _unwrapped(self, values: np.ndarray, near: np.ndarray) -> np.ndarray:
+        """``values`` with the yaw moved by whole turns to within pi of ``near``'s yaw."""
+        out = np.array(values, dtype=float)
+        if 'yaw' in self.names:
+            i = self.names.index('yaw')
+            out[i] = near[i] + wrap_angle(out[i] - near[i])
+        return out
+
+    def _named(self, values: np.ndarray) -> dict:
+        return dict(zip(self.names, np.round(np.asarray(values, dtype=float), 4).tolist()))

@@ -1,0 +1,704 @@
+"""The control supervisor: modes, engagement and the step from an estimate to a command.
+
+ROS-free and without a clock of its own: every call passes ``now_s``, the receive clock
+(monotonic in the ``controller`` node, the simulated time in the in-process runner); the
+estimates carry ``stamp_s`` on the sensors' clock, and the reference runs in ``t = stamp_s -
+stamp at engage``. The node (:mod:`tethered_uav_ros.nodes.controller`) and the in-process
+runner (:mod:`tethered_uav_ros.tools.closed_loop`) both drive one :class:`ControlSupervisor`,
+so the two paths compute the same commands from the same inputs.
+
+Modes (:class:`Mode`) and what each commands:
+
+========================  ========================================================================
+``DISENGAGED``            nothing (before engage, after disengage or a stop)
+``PREARM_HOLD``           hover thrust ``m g``, zero body rates and torque, zero winch force
+``TRACKING``              the control law on the reference (estimate nominal)
+``DEGRADED``              the control law on the reference; the estimate is degraded (the
+                          estimator bridges a sensor gap, or re-converges after one)
+``SAFE_HOLD``             no fresh estimate: the quasi-static thrust of the last valid estimate
+                          with the last link-force feed-forward (blended in from the last
+                          command), zero body rates and torque, the winch holding that force
+========================  ========================================================================
+
+An engaged supervisor's mode follows from the situation of its inputs at every step
+(:data:`MODE_OF`, the whole machine; the reason is kept apart in :attr:`ControlSupervisor.
+reason`):
+
+==================  ======================================================  =================
+situation           inputs                                                  mode
+==================  ======================================================  =================
+``DISARMED``        ``hold_until_armed`` and the autopilot reports disarmed  ``PREARM_HOLD``
+``DISARMED_STALE``  disarmed and no fresh estimate for ``stale_hold_s``       ``DISENGAGED``
+``NOMINAL``         armed, fresh estimate (and platform), not degraded       ``TRACKING``
+``DEGRADED``        armed, fresh estimate flagged degraded by the estimator  ``DEGRADED``
+``STALE``           armed, no fresh estimate or (required) platform          ``SAFE_HOLD``
+==================  ======================================================  =================
+
+Transitions with an entry action (:data:`ENTRY_ACTIONS`; all others only change the mode):
+
+- ``PREARM_HOLD -> TRACKING / DEGRADED`` (armed): the reference ramps in from the outputs as
+  estimated (:meth:`~tethered_uav_ros.control.reference_manager.ReferenceManager.ramp_in`),
+  the compensator starts at the hover thrust (no thrust jump). If that is not possible the
+  supervisor stops (``DISENGAGED``), as before any flight.
+- ``TRACKING / DEGRADED / PREARM_HOLD -> SAFE_HOLD``: the hold is computed from the last valid
+  estimate and the last link-force feed-forward, and blended in from the last command over
+  ``safe_hold_blend_s``. It streams for as long as the estimate stays away: the vehicle keeps
+  flying and the link taut, and PX4 stays in OFFBOARD.
+- ``SAFE_HOLD -> TRACKING`` (a fresh, nominal estimate): tracking resumes without a new
+  engage: the reference is rebased on the outputs and their rates as estimated now, an offset
+  fading out C4 into the plan, which went on during the hold
+  (:meth:`~tethered_uav_ros.control.reference_manager.ReferenceManager.rebase`), and the
+  compensator restarts at the held thrust. If no feasible rebase exists the hold goes on
+  (retried every :data:`RESUME_RETRY_S`). A fresh but degraded estimate (``SAFE_HOLD ->
+  DEGRADED``) keeps the hold: after a withheld gap the estimator reports its estimate as
+  ``recovering`` while the observer re-converges, and a rebase on that transient would make
+  the vehicle track it.
+- ``PREARM_HOLD -> DISENGAGED`` (disarmed, no estimate for ``stale_hold_s``): the pre-arm
+  stream stops, so the autopilot cannot be armed into a dead estimator.
+
+A later layer adds operation phases (a take-off from the platform, a landing) as rows of the
+same tables: a situation, the mode it maps to, the mode's command function in
+:data:`COMMANDS` (which may command thrust and rates directly instead of tracking a flat
+output) and, where needed, an entry action; the output set of the law is the controller and
+reference manager the supervisor holds, so switching between ``y^a`` and ``y^b`` is an entry
+action that swaps the pair.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+
+from tethered_uav_ros.control.base import Command
+from tethered_uav_ros.control.extended_model import OUTPUT_SETS
+from tethered_uav_ros.control.reference_manager import (Decision, ReferenceConfig,
+                                                        ReferenceManager)
+from tethered_uav_ros.core.flatness import FlatnessMap
+from tethered_uav_ros.core.model import TetherState, quasi_static_thrust_n
+from tethered_uav_ros.core.outputs import measured_outputs, measured_values, tracking_error
+from tethered_uav_ros.core.params import SystemParams
+from tethered_uav_ros.core.platform import PlatformState
+
+#: An estimate stamped less than this many control periods after the last stepped one is
+#: skipped (the step rate stays at most rate_hz; a quarter period of stamp jitter is taken).
+MIN_STEP_PERIODS = 0.75
+#: Weight of a new estimate interval in the running mean that is the controller's dt.
+DT_WEIGHT = 0.1
+#: Estimate intervals longer than this many control periods are gaps, not the estimate rate.
+MAX_INTERVAL_PERIODS = 3.0
+#: The watchdog steps when no step ran for this many control periods.
+WATCHDOG_PERIODS = 1.5
+#: A resume that found no feasible rebase is tried again after this long [s].
+RESUME_RETRY_S = 1.0
+#: The planar output set (Sect. 4.6.4).
+PLANAR_NAMES = ('elevation', 'thrust_angle')
+
+
+class Mode(str, enum.Enum):
+    """What the supervisor commands (module docstring)."""
+
+    DISENGAGED = 'disengaged'
+    PREARM_HOLD = 'prearm_hold'
+    TRACKING = 'tracking'
+    DEGRADED = 'degraded'
+    SAFE_HOLD = 'safe_hold'
+
+
+class Situation(str, enum.Enum):
+    """What the inputs say at a step of an engaged supervisor (module docstring)."""
+
+    DISARMED = 'disarmed'
+    DISARMED_STALE = 'disarmed_stale'
+    NOMINAL = 'nominal'
+    DEGRADED = 'degraded'
+    STALE = 'stale'
+
+
+#: The mode machine: the mode of an engaged supervisor in each situation.
+MODE_OF = {Situation.DISARMED: Mode.PREARM_HOLD, Situation.DISARMED_STALE: Mode.DISENGAGED,
+           Situation.NOMINAL: Mode.TRACKING, Situation.DEGRADED: Mode.DEGRADED,
+           Situation.STALE: Mode.SAFE_HOLD}
+#: Modes in which the control law tracks the reference.
+LAW_MODES = frozenset({Mode.TRACKING, Mode.DEGRADED})
+#: Entry actions ``(from, to) -> method name``; each returns the mode actually entered.
+ENTRY_ACTIONS = {
+    (Mode.PREARM_HOLD, Mode.TRACKING): '_start_tracking',
+    (Mode.PREARM_HOLD, Mode.DEGRADED): '_start_tracking',
+    (Mode.SAFE_HOLD, Mode.TRACKING): '_resume',
+    (Mode.SAFE_HOLD, Mode.DEGRADED): '_hold_until_nominal',
+    (Mode.TRACKING, Mode.SAFE_HOLD): '_enter_safe_hold',
+    (Mode.DEGRADED, Mode.SAFE_HOLD): '_enter_safe_hold',
+    (Mode.PREARM_HOLD, Mode.SAFE_HOLD): '_enter_safe_hold',
+    (Mode.PREARM_HOLD, Mode.DISENGAGED): '_stop_stale_before_arming',
+}
+#: The command of each engaged mode: ``mode -> method name``.
+COMMANDS = {Mode.PREARM_HOLD: '_prearm_command', Mode.TRACKING: '_law_command',
+            Mode.DEGRADED: '_law_command', Mode.SAFE_HOLD: '_safe_hold_command'}
+#: ``engage(link_force_estimate=...)`` default: the link force of the current estimate.
+FROM_ESTIMATE = object()
+
+
+def _positive(owner: str, name: str, value: float) -> float:
+    value = float(value)
+    if not (math.isfinite(value) and value > 0.0):
+        raise ValueError(f'{owner}.{name}={value!r}: must be finite and > 0')
+    return value
+
+
+def _non_negative(owner: str, name: str, value: float) -> float:
+    value = float(value)
+    if not (math.isfinite(value) and value >= 0.0):
+        raise ValueError(f'{owner}.{name}={value!r}: must be finite and >= 0')
+    return value
+
+
+def output_of(names: Sequence[str]) -> str:
+    """The output set (``a``, ``b``, ``c``, ``fixed``, ``planar``) whose channels are ``names``."""
+    names = tuple(names)
+    if names == PLANAR_NAMES:
+        return 'planar'
+    for output, channels in OUTPUT_SETS.items():
+        if tuple(channels) == names:
+            return output
+    raise ValueError(f'output channels {names}: not an output set of Table 4.4')
+
+
+@dataclass(frozen=True)
+class SupervisorConfig:
+    """Settings of :class:`ControlSupervisor` (the controller node's parameters).
+
+    Attributes:
+        rate_hz: largest step rate [Hz] and the start value of ``dt = 1 / rate_hz``
+            (``rate_hz``).
+        estimate_timeout_s: age [s] after which the estimate is stale
+            (``stale_timeout.estimate_s``).
+        platform_timeout_s: age [s] after which the platform is stale
+            (``stale_timeout.platform_s``).
+        platform_required: command only with a fresh platform (``platform_required``; false:
+            a platform at rest at the origin until the first one).
+        hold_until_armed: the pre-arm hold while disarmed (``hold_until_armed``).
+        stale_hold_s: while disarmed, how long the pre-arm hold streams without a fresh
+            estimate before the supervisor stops [s] (``stale_hold_s``).
+        safe_hold_blend_s: the safe hold's blend from the last command to the hold [s]
+            (``safe_hold.blend_s``; 0 = at once).
+        reference: :class:`~tethered_uav_ros.control.reference_manager.ReferenceConfig`.
+    """
+
+    rate_hz: float = 100.0
+    estimate_timeout_s: float = 0.1
+    platform_timeout_s: float = 0.5
+    platform_required: bool = True
+    hold_until_armed: bool = True
+    stale_hold_s: float = 0.5
+    safe_hold_blend_s: float = 0.5
+    reference: ReferenceConfig = field(default_factory=ReferenceConfig)
+
+    def __post_init__(self) -> None:
+        owner = 'SupervisorConfig'
+        for name in ('rate_hz', 'estimate_timeout_s', 'platform_timeout_s'):
+            object.__setattr__(self, name, _positive(owner, name, getattr(self, name)))
+        for name in ('stale_hold_s', 'safe_hold_blend_s'):
+            object.__setattr__(self, name, _non_negative(owner, name, getattr(self, name)))
+        if not isinstance(self.reference, ReferenceConfig):
+            raise ValueError(f'{owner}.reference={self.reference!r}: must be a ReferenceConfig')
+
+
+@dataclass(frozen=True, eq=False)
+class StateEstimate:
+    """The state estimate the controller steps on.
+
+    Attributes:
+        stamp_s: its time on the sensors' clock [s].
+        state: ``(q, q', R_R, omega_R)``.
+        link_force_n: ``f_L`` [N] (positive = tension) or ``None`` when not estimated.
+        degraded_by: why the estimate is degraded (``estimator/health``): the estimator's
+            inputs whose gap its prediction bridges, or ``recovering``; empty: nominal.
+    """
+
+    stamp_s: float
+    state: TetherState
+    link_force_n: float | None = None
+    degraded_by: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        stamp = float(self.stamp_s)
+        if not math.isfinite(stamp):
+            raise ValueError(f'StateEstimate.stamp_s={stamp!r}: must be finite')
+        object.__setattr__(self, 'stamp_s', stamp)
+        if self.link_force_n is not None:
+            force = float(self.link_force_n)
+            if not math.isfinite(force):
+                raise ValueError(f'StateEstimate.link_force_n={force!r}: must be finite or '
+                                 'None')
+            object.__setattr__(self, 'link_force_n', force)
+        object.__setattr__(self, 'degraded_by', tuple(self.degraded_by))
+
+    @property
+    def degraded(self) -> bool:
+        """Whether the estimator flagged this estimate as degraded."""
+        return bool(self.degraded_by)
+
+
+@dataclass(frozen=True)
+class Event:
+    """Something the adapter should log: ``level`` ``info``, ``warn`` or ``error``."""
+
+    level: str
+    text: str
+
+
+@dataclass(frozen=True, eq=False)
+class SupervisorOutput:
+    """One step's command and what to report with it.
+
+    Attributes:
+        stamp_s: the stamp of the estimate it was computed from [s].
+        t_s: the reference time of the step [s].
+        mode: the mode that produced it.
+        command: the :class:`~tethered_uav_ros.control.base.Command` (status ``hold`` in the
+            hold modes).
+        reference: rows value and rate of the reference at ``t_s``, one column per channel.
+        error, error_rate: ``reference - measured`` and its rate on the estimate (angles
+            wrapped; NaN where a rate is not measured).
+    """
+
+    stamp_s: float
+    t_s: float
+    mode: Mode
+    command: Command
+    reference: np.ndarray
+    error: np.ndarray
+    error_rate: np.ndarray
+
+
+@dataclass(frozen=True)
+class _SafeHold:
+    """A safe hold: from the last command to the hold values over the blend time."""
+
+    start_s: float
+    thrust_from_n: float
+    thrust_n: float
+    winch_from_n: float | None
+    winch_n: float | None
+    link_force_n: float
+
+
+class ControlSupervisor:
+    """Modes, engagement, dt, references and holds around one controller (module docstring).
+
+    Args:
+        params: the system parameters.
+        controller: a controller of Table 4.4 (``engage``, ``update``, ``output_names``).
+        config: :class:`SupervisorConfig`.
+        flatness_map: the flatness map of the controller's output set (built when needed
+            if not given; the hierarchical controller's own map is used when it has one).
+    """
+
+    def __init__(self, params: SystemParams, controller, config: SupervisorConfig | None = None,
+                 flatness_map: FlatnessMap | None = None) -> None:
+        self.params = params
+        self.controller = controller
+        self.config = config if config is not None else SupervisorConfig()
+        self.names = tuple(controller.output_names)
+        self.output = output_of(self.names)
+        if flatness_map is None:
+            flatness_map = getattr(controller, 'flatness_map', None)
+        self.reference = ReferenceManager(params, self.names, self.output, flatness_map,
+                                          self.config.reference)
+        vehicle = params.vehicle
+        #: The pre-arm hold's thrust: the weight, which holds the level vehicle with a slack
+        #: link (the state it is released into), clipped to what the rotors can give.
+        self.hover_thrust_n = min(max(vehicle.mass_kg * params.gravity_m_s2,
+                                      vehicle.thrust_min_n), vehicle.thrust_max_n)
+        self._active = params.actuator.mode == 'active'
+        self.mode = Mode.DISENGAGED
+        self.reason = 'not engaged'
+        #: The autopilot's armed state as the adapter knows it (the node's mavlink/armed).
+        self.armed = True
+        self.platform = PlatformState.static()
+        self._platform_at_s = -math.inf
+        self.estimate: StateEstimate | None = None
+        self._estimate_at_s = -math.inf
+        self._epoch_s = 0.0
+        self._period_s = 1.0 / self.config.rate_hz
+        self.dt_s = self._period_s
+        self._stepped_stamp_s = -math.inf
+        self._stepped_at_s = -math.inf
+        self._stepped: StateEstimate | None = None
+        self._stale_since_s: float | None = None
+        self.watchdog_steps = 0
+        self.last_command: Command | None = None
+        self.last_law_command: Command | None = None
+        self._basis: tuple[StateEstimate, PlatformState, np.ndarray] | None = None
+        self._hold: _SafeHold | None = None
+        self._resume_after_s = -math.inf
+        self._resume_failure = ''
+        self._events: list[Event] = []
+
+    # --- inputs ----------------------------------------------------------------------------
+
+    @property
+    def engaged(self) -> bool:
+        """Whether the supervisor commands (any mode but DISENGAGED)."""
+        return self.mode is not Mode.DISENGAGED
+
+    def on_platform(self, now_s: float, platform: PlatformState) -> None:
+        """A new platform state, received at ``now_s``."""
+        self.platform = platform
+        self._platform_at_s = now_s
+
+    def on_estimate(self, now_s: float, estimate: StateEstimate) -> SupervisorOutput | None:
+        """A new estimate, received at ``now_s``: the step, unless too soon or disengaged.
+
+        Estimates not newer than the last one are ignored. ``dt`` is the running mean
+        (weight :data:`DT_WEIGHT`) of the intervals between stepped stamps; an interval
+        shorter than :data:`MIN_STEP_PERIODS` control periods is skipped, one longer than
+        :data:`MAX_INTERVAL_PERIODS` is a gap and left out of the mean.
+        """
+        if self.estimate is not None and estimate.stamp_s <= self.estimate.stamp_s:
+            return None
+        self.estimate, self._estimate_at_s = estimate, now_s
+        if not self.engaged:
+            return None
+        interval_s = estimate.stamp_s - self._stepped_stamp_s
+        if interval_s < MIN_STEP_PERIODS * self._period_s:
+            return None
+        if interval_s <= MAX_INTERVAL_PERIODS * self._period_s:
+            self.dt_s += DT_WEIGHT * (interval_s - self.dt_s)
+        self._stepped_stamp_s = estimate.stamp_s
+        self._stepped = estimate
+        return self._step(now_s, estimate)
+
+    def on_watchdog(self, now_s: float) -> SupervisorOutput | None:
+        """Step without a new estimate when none ran for :data:`WATCHDOG_PERIODS` periods.
+
+        It steps on the estimate of the last step (an estimate the rate bound skipped is left
+        to the next step): the pre-arm hold keeps streaming, tracking goes on at that
+        estimate while it is fresh, and the stale logic runs once it is not.
+        """
+        if not self.engaged or now_s - self._stepped_at_s < WATCHDOG_PERIODS * self._period_s:
+            return None
+        return self.step_again(now_s)
+
+    def step_again(self, now_s: float) -> SupervisorOutput | None:
+        """Step now on the estimate of the last step (counted in ``watchdog_steps``)."""
+        if not self.engaged:
+            return None
+        self.watchdog_steps += 1
+        return self._step(now_s, self.estimate if self._stepped is None else self._stepped)
+
+    def drain_events(self) -> list[Event]:
+        """The events since the last call, oldest first."""
+        events, self._events = self._events, []
+        return events
+
+    def stale_reason(self, now_s: float) -> str:
+        """Empty when the estimate (and the required platform) is fresh, else the reason."""
+        if self.estimate is None or now_s - self._estimate_at_s > self.config.estimate_timeout_s:
+            return 'no fresh estimate (tether/state + vehicle/odom with one stamp)'
+        if (self.config.platform_required
+                and now_s - self._platform_at_s > self.config.platform_timeout_s):
+            return 'no fresh platform/odom'
+        return ''
+
+    def estimate_age_s(self, now_s: float) -> float:
+        """Seconds since the last estimate arrived (``inf`` before the first)."""
+        return now_s - self._estimate_at_s
+
+    def platform_age_s(self, now_s: float) -> float:
+        """Seconds since the last platform state arrived (``inf`` before the first)."""
+        return now_s - self._platform_at_s
+
+    # --- engage ----------------------------------------------------------------------------
+
+    def engage(self, now_s: float, *, plan=None, thrust_n: float | None = None,
+               link_force_estimate=FROM_ESTIMATE) -> tuple[bool, str]:
+        """Start commanding: ``(success, message)``.
+
+        Needs a fresh, not degraded estimate (and platform, if required). The reference
+        becomes the current outputs held (the link force clipped into its bounds, checked for
+        feasibility) or, given, ``plan`` (a trajectory of the output channels, taken as
+        checked); its time starts at the estimate's stamp. Disarmed (``hold_until_armed``):
+        the pre-arm hold until the arming. Else the controller's compensator is initialised
+        from the estimate (``thrust_n``: the thrust commanded until now, if known;
+        ``link_force_estimate``: ``f_L`` [N] for it, by default the estimate's).
+        """
+        if self.engaged:
+            return True, 'already engaged'
+        stale = self.stale_reason(now_s)
+        if stale:
+            return False, f'cannot engage: {stale}'
+        estimate = self.estimate
+        if estimate.degraded:
+            return False, ('cannot engage: the estimate is degraded '
+                           f'({", ".join(estimate.degraded_by)})')
+        measured = self._measured(estimate)
+        values = measured_values(self.names, measured)
+        if plan is None:
+            reason = self.reference.hold(values, 0.0, self.platform)
+            if reason:
+                return False, f'cannot engage: {reason}'
+        else:
+            self.reference.set_plan(plan)
+        self._epoch_s = estimate.stamp_s
+        self.dt_s = self._period_s
+        self._stepped_stamp_s, self._stepped = -math.inf, None
+        self._stale_since_s, self._hold, self._basis = None, None, None
+        self.last_command = self.last_law_command = None
+        held = self.reference.values(0.0)
+        outputs = dict(zip(self.names, np.round(held, 4).tolist()))
+        if self._prearm():
+            self.mode = Mode.PREARM_HOLD
+            self.reason = 'waiting for mavlink/armed'
+            message = (f'engaged: pre-arm hold (thrust {self.hover_thrust_n:.3g} N, zero '
+                       f'rates) until mavlink/armed; then tracking from {outputs}')
+        else:
+            force = (estimate.link_force_n if link_force_estimate is FROM_ESTIMATE
+                     else link_force_estimate)
+            self.controller.engage(0.0, estimate.state, self.platform,
+                                   link_force_estimate=force, thrust_n=thrust_n)
+            self.mode = Mode.TRACKING
+            self.reason = 'estimate nominal'
+            message = f'engaged: holding {outputs}' if plan is None else (
+                f'engaged: tracking the plan from {outputs}')
+        self._events.append(Event('info', message))
+        return True, message
+
+    def disengage(self, why: str = 'disengaged by request') -> bool:
+        """Stop commanding; returns whether it was engaged."""
+        was = self.engaged
+        if was:
+            self._events.append(Event('warn', f'{why}: the controller stops commanding'))
+        self.mode, self.reason = Mode.DISENGAGED, why
+        self._hold = None
+        return was
+
+    # --- references ------------------------------------------------------------------------
+
+    def t_now(self) -> float:
+        """The reference time of the newest estimate [s]."""
+        return self.estimate.stamp_s - self._epoch_s
+
+    def setpoint(self, values: np.ndarray) -> Decision:
+        """``reference/setpoint``: one value per channel, NaN keeps it (reference manager)."""
+        if not self.engaged:
+            return self.reference.reject('reference/setpoint',
+                                         'not engaged (call controller/engage first)')
+        return self.reference.setpoint(values, self.t_now(), self.platform)
+
+    def trajectory(self, joints: Sequence[str], times_s: np.ndarray, values: np.ndarray,
+                   stamp_s: float) -> Decision:
+        """``reference/trajectory``: times relative to ``stamp_s`` (0: the newest estimate)."""
+        if not self.engaged:
+            return self.reference.reject('reference/trajectory',
+                                         'not engaged (call controller/engage first)')
+        t = self.t_now()
+        t0 = stamp_s - self._epoch_s if stamp_s > 0.0 else t
+        return self.reference.trajectory(joints, times_s, values, t0, t, self.platform)
+
+    # --- the step --------------------------------------------------------------------------
+
+    def _prearm(self) -> bool:
+        return self.config.hold_until_armed and not self.armed
+
+    def _situation(self, now_s: float) -> Situation:
+        stale = self.stale_reason(now_s)
+        if stale and self._stale_since_s is None:
+            self._stale_since_s = now_s
+        elif not stale:
+            self._stale_since_s = None
+        if self._prearm():
+            if stale and now_s - self._stale_since_s > self.config.stale_hold_s:
+                self.reason = f'{stale} for more than stale_hold_s while disarmed'
+                return Situation.DISARMED_STALE
+            self.reason = 'waiting for mavlink/armed' + (f'; {stale}' if stale else '')
+            return Situation.DISARMED
+        if stale:
+            self.reason = stale
+            return Situation.STALE
+        if self.estimate.degraded:
+            self.reason = 'estimate degraded: ' + ', '.join(self.estimate.degraded_by)
+            return Situation.DEGRADED
+        self.reason = 'estimate nominal'
+        return Situation.NOMINAL
+
+    def _step(self, now_s: float, estimate: StateEstimate) -> SupervisorOutput | None:
+        self._stepped_at_s = now_s
+        if not self.engaged:
+            return None
+        wanted = MODE_OF[self._situation(now_s)]
+        if wanted is not self.mode:
+            action = ENTRY_ACTIONS.get((self.mode, wanted))
+            entered = wanted if action is None else getattr(self, action)(now_s, estimate,
+                                                                          wanted)
+            if entered is not self.mode:
+                self._note_transition(self.mode, entered)
+                self.mode = entered
+        if not self.engaged:
+            return None
+        output = getattr(self, COMMANDS[self.mode])(now_s, estimate)
+        self.last_command = output.command
+        return output
+
+    def _note_transition(self, old: Mode, new: Mode) -> None:
+        if old in LAW_MODES and new is Mode.PREARM_HOLD:
+            self._events.append(Event('warn', 'disarmed while tracking: back to the pre-arm '
+                                      'hold'))
+        elif {old, new} == set(LAW_MODES):
+            level = 'warn' if new is Mode.DEGRADED else 'info'
+            self._events.append(Event(level, f'{old.value} -> {new.value}: {self.reason}'))
+        elif old is Mode.SAFE_HOLD and new is Mode.PREARM_HOLD:
+            self._events.append(Event('warn', 'disarmed in the safe hold: back to the pre-arm '
+                                      'hold'))
+
+    def _measured(self, estimate: StateEstimate) -> dict:
+        return measured_outputs(self.names, estimate.state, self.platform.rotation_wc,
+                                estimate.link_force_n)
+
+    def _output(self, estimate: StateEstimate, command: Command) -> SupervisorOutput:
+        t = estimate.stamp_s - self._epoch_s
+        jet = self.reference.jet(t, 1)
+        error, rate = tracking_error(self.names, jet, self._measured(estimate))
+        return SupervisorOutput(estimate.stamp_s, t, self.mode, command, jet, error, rate)
+
+    # --- commands of the modes -------------------------------------------------------------
+
+    def _hold_command(self, thrust_n: float, thrust_rate_n_s: float, winch_n: float | None,
+                      winch_rate_n_s: float | None) -> Command:
+        vehicle = self.params.vehicle
+        winch_max = self.params.actuator.max_force_n if self._active else math.inf
+        return Command(thrust_n=thrust_n, thrust_rate_n_s=thrust_rate_n_s,
+                       body_rates_flu=np.zeros(3), torque_flu_nm=np.zeros(3),
+                       winch_force_n=winch_n if self._active else None,
+                       winch_force_rate_n_s=winch_rate_n_s if self._active else None,
+                       status='hold', singularity_margin=math.inf,
+                       thrust_bounds_n=(vehicle.thrust_min_n, vehicle.thrust_max_n),
+                       winch_force_bounds_n=(-winch_max, winch_max))
+
+    def _prearm_command(self, now_s: float, estimate: StateEstimate) -> SupervisorOutput:
+        return self._output(estimate, self._hold_command(self.hover_thrust_n, 0.0, 0.0, 0.0))
+
+    def _law_command(self, now_s: float, estimate: StateEstimate) -> SupervisorOutput:
+        t = estimate.stamp_s - self._epoch_s
+        command = self.controller.update(t, estimate.state, self.platform,
+                                         self.reference.flat_outputs(t), self.dt_s)
+        self.last_law_command = command
+        output = self._output(estimate, command)
+        self._basis = (estimate, self.platform, output.reference[0])
+        return output
+
+    def _safe_hold_command(self, now_s: float, estimate: StateEstimate) -> SupervisorOutput:
+        # The rates are the blend's secants over the next dt, so a runner integrating the
+        # command's profile follows the blend.
+        thrust, winch = self._blend(now_s)
+        thrust_next, winch_next = self._blend(now_s + self.dt_s)
+        winch_rate = None if winch is None else (winch_next - winch) / self.dt_s
+        command = self._hold_command(thrust, (thrust_next - thrust) / self.dt_s, winch,
+                                     winch_rate)
+        return self._output(estimate, command)
+
+    def _blend(self, now_s: float) -> tuple[float, float | None]:
+        """The safe hold's thrust and winch force at ``now_s`` (linear blend, then held)."""
+        hold = self._hold
+        blend = self.config.safe_hold_blend_s
+        alpha = 1.0 if blend <= 0.0 else min(max((now_s - hold.start_s) / blend, 0.0), 1.0)
+        thrust = hold.thrust_from_n + alpha * (hold.thrust_n - hold.thrust_from_n)
+        winch = None
+        if hold.winch_n is not None:
+            winch = hold.winch_from_n + alpha * (hold.winch_n - hold.winch_from_n)
+        return thrust, winch
+
+    # --- entry actions ---------------------------------------------------------------------
+
+    def _start_tracking(self, now_s: float, estimate: StateEstimate, wanted: Mode) -> Mode:
+        """Armed: the reference ramps in from the estimate, the compensator at hover thrust."""
+        t = estimate.stamp_s - self._epoch_s
+        values = measured_values(self.names, self._measured(estimate))
+        reason, what = self.reference.ramp_in(values, t, self.platform)
+        if reason:
+            self.disengage(f'armed, but tracking cannot start: {reason}')
+            return Mode.DISENGAGED
+        self.controller.engage(t, estimate.state, self.platform,
+                               link_force_estimate=estimate.link_force_n,
+                               thrust_n=self.hover_thrust_n)
+        self._events.append(Event('info', f'armed: tracking starts from the estimate at '
+                                  f't={t:.3f} s ({self._named(values)}), {what}'))
+        return wanted
+
+    def _enter_safe_hold(self, now_s: float, estimate: StateEstimate, wanted: Mode) -> Mode:
+        """No fresh estimate: the hold from the last valid estimate (module docstring)."""
+        params, link = self.params, self.params.link
+        if self._basis is not None:
+            basis, platform, reference = self._basis
+        else:
+            basis, platform, reference = self.estimate, self.platform, None
+        if reference is not None and 'link_force' in self.names:
+            force = float(reference[self.names.index('link_force')])
+        else:
+            force = 0.0 if basis.link_force_n is None else basis.link_force_n
+        force = min(max(force, link.force_min_n), link.force_max_n)
+        vehicle = params.vehicle
+        thrust = quasi_static_thrust_n(basis.state, platform, force, params)
+        thrust = min(max(thrust, vehicle.thrust_min_n), vehicle.thrust_max_n)
+        winch = None
+        if self._active:
+            limit = params.actuator.max_force_n
+            winch = min(max(-force, -limit), limit)
+        last = self.last_command
+        thrust_from = thrust if last is None else last.thrust_n
+        winch_from = winch
+        if winch is not None and last is not None and last.winch_force_n is not None:
+            winch_from = last.winch_force_n
+        self._hold = _SafeHold(now_s, thrust_from, thrust, winch_from, winch, force)
+        text = (f'{self.reason}: safe hold: thrust {thrust_from:.3g} -> {thrust:.3g} N over '
+                f'{self.config.safe_hold_blend_s:g} s (hover with the link force {force:.3g} N '
+                'along the last z_R), zero body rates')
+        if winch is not None:
+            text += f', winch force {winch:.3g} N'
+        self._events.append(Event('error', text + '; tracking resumes when the estimate '
+                                  'returns'))
+        self._resume_after_s = -math.inf
+        return wanted
+
+    def _resume(self, now_s: float, estimate: StateEstimate, wanted: Mode) -> Mode:
+        """A fresh estimate after a safe hold: rebase the reference, restart the compensator."""
+        if now_s < self._resume_after_s:
+            self.reason = self._resume_failure
+            return Mode.SAFE_HOLD
+        t = estimate.stamp_s - self._epoch_s
+        measured = self._measured(estimate)
+        values = measured_values(self.names, measured)
+        rates = np.array([measured[name][1] for name in self.names])
+        reason, what = self.reference.rebase(values, rates, t, self.platform)
+        if reason:
+            self._resume_after_s = now_s + RESUME_RETRY_S
+            self._resume_failure = self.reason = f'cannot resume: {reason}'
+            self._events.append(Event('error', f'estimate fresh again, but {self.reason}; the '
+                                      f'safe hold goes on (next try in {RESUME_RETRY_S:g} s)'))
+            return Mode.SAFE_HOLD
+        thrust, _ = self._blend(now_s)
+        self.controller.engage(t, estimate.state, self.platform,
+                               link_force_estimate=estimate.link_force_n, thrust_n=thrust)
+        self._hold = None
+        self._events.append(Event('info', f'estimate fresh again: tracking resumed without a '
+                                  f'new engage at t={t:.3f} s from {self._named(values)} '
+                                  f'(thrust {thrust:.3g} N), reference: {what}'))
+        return wanted
+
+    def _hold_until_nominal(self, now_s: float, estimate: StateEstimate, wanted: Mode) -> Mode:
+        """A fresh but degraded estimate after a hold (e.g. the observer re-converging)."""
+        self.reason = (f'estimate fresh again but degraded ({", ".join(estimate.degraded_by)}): '
+                       'the safe hold goes on until it is nominal')
+        return Mode.SAFE_HOLD
+
+    def _stop_stale_before_arming(self, now_s: float, estimate: StateEstimate,
+                                  wanted: Mode) -> Mode:
+        self.disengage(self.reason)
+        return Mode.DISENGAGED
+
+    def _named(self, values: np.ndarray) -> dict:
+        return dict(zip(self.names, np.round(np.asarray(values, dtype=float), 3).tolist()))
