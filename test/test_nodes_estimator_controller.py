@@ -33,8 +33,10 @@ from tethered_uav_ros.core.platform import PlatformState
 from tethered_uav_ros.estimation.hgo import DEFAULT_MAGNETIC_FIELD_ENU_T
 from tethered_uav_ros.nodes.common import (COMMAND, ERROR, LATCHED, SENSOR, joint_state,
                                            stamp_to_seconds)
+from tethered_uav_ros.control.supervisor import StateEstimate
 from tethered_uav_ros.nodes.conversions import (compensator_joint_state, platform_accel,
-                                                platform_odometry, tether_joint_state,
+                                                platform_odometry, platform_state_from_msgs,
+                                                tether_joint_state, tether_state_from_msgs,
                                                 vehicle_odometry)
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -530,3 +532,204 @@ def test_help_exits_0_without_ros(module):
     result = subprocess.run([sys.executable, '-m', f'tethered_uav_ros.nodes.{module}', '--help'],
                             cwd=REPO_ROOT, capture_output=True, text=True, timeout=60)
     assert result.returncode == 0 and 'usage' in result.stdout
+
+
+# --- the node and the in-process path: one supervisor, identical commands ----------------------
+
+PARITY_BLOCK = """
+controller:
+  ros__parameters:
+    controller: dfl
+    output: a
+    rotation_model: rate
+    rate_loop_bandwidth_rad_s: [20.0, 20.0, 10.0]
+    limits:
+      torque_max_nm: 2.0
+    poles:
+      link_length: [-4.0, -5.0, -6.0, -7.0]
+      elevation: [-4.0, -5.0, -6.0, -7.0]
+      azimuth: [-4.0, -5.0, -6.0, -7.0]
+      link_force: [-4.0, -6.0]
+      thrust_angle: [-4.0, -6.0]
+      yaw: [-4.0, -6.0]
+    rate_hz: 50.0
+    transition_duration_s: 1.0
+    hold_until_armed: false
+    diagnostics_period_s: 0.2
+    stale_timeout:
+      estimate_s: 30.0
+      platform_s: 30.0
+"""
+PARITY_PERIOD_S = 0.02
+PARITY_STEPS = 60
+PARITY_SETPOINT_AT = 20
+
+
+def _recorded_flight():
+    """Estimates of an in-process flight: the hover perturbed, then a setpoint, 1.2 s.
+
+    run_closed_loop (true state, the PX4-like rate loop) on the displaced, yawed platform of
+    this module; its trace gives the states and the log the link force of every period.
+    """
+    from tethered_uav_ros.control.base import PoleGains
+    from tethered_uav_ros.control.dfl import DflController
+    from tethered_uav_ros.core.params import load_system_params
+    from tethered_uav_ros.core.trajectories import SetpointSchedule
+    from tethered_uav_ros.sim.platform_motion import StaticPlatform
+    from tethered_uav_ros.tools.closed_loop import ClosedLoopConfig, run_closed_loop
+
+    params = load_system_params(config_path('cable'))
+    plan = SetpointSchedule(('link_length', 'elevation', 'azimuth', 'link_force', 'yaw'),
+                            [*Q, LINK_FORCE_N, YAW],
+                            [(0.2, [2.2, 0.85, 0.15, 6.0, YAW + 0.1], 1.0)])
+    start = TetherState(q=Q + [0.01, -0.01, 0.01], q_dot=np.zeros(3), rotation_wr=R_R,
+                        omega_r=np.zeros(3))
+    trace = []
+    log = run_closed_loop(
+        params, DflController(params, 'a', PoleGains.uniform(plan.names), rotation_model='rate',
+                              rate_loop_bandwidth_rad_s=(25.0, 25.0, 15.0)),
+        plan, StaticPlatform(PLATFORM.position_w, PLATFORM.rotation_wc), start,
+        ClosedLoopConfig(control_period_s=PARITY_PERIOD_S, plant_dt_s=0.002,
+                         duration_s=PARITY_PERIOD_S * (PARITY_STEPS + 1), settle_time_s=0.5,
+                         actuators='px4_rate_loop'),
+        link_force_estimate=LINK_FORCE_N, initial_thrust_n=THRUST_N, trace=trace)
+    assert log.completed, log.failure
+    return [(step.estimate.state, float(f)) for step, f in zip(trace, log.link_force_n)]
+
+
+def _in_process_supervisor():
+    """The supervisor as the node builds it from PARITY_BLOCK (the node's own construction)."""
+    from tethered_uav_ros.control.base import PoleGains
+    from tethered_uav_ros.control.dfl import DflController, DflLimits
+    from tethered_uav_ros.control.reference_manager import ReferenceConfig
+    from tethered_uav_ros.control.supervisor import ControlSupervisor, SupervisorConfig
+    from tethered_uav_ros.core.params import load_system_params
+
+    params = load_system_params(config_path('cable'))
+    poles = {name: (-4.0, -5.0, -6.0, -7.0) for name in ('link_length', 'elevation', 'azimuth')}
+    poles.update({'link_force': (-4.0, -6.0), 'yaw': (-4.0, -6.0)})
+    controller = DflController(params, 'a', PoleGains(poles), rotation_model='rate',
+                               rate_loop_bandwidth_rad_s=[20.0, 20.0, 10.0],
+                               limits=DflLimits.from_params(params, torque_max_nm=2.0))
+    config = SupervisorConfig(rate_hz=50.0, estimate_timeout_s=30.0, platform_timeout_s=30.0,
+                              hold_until_armed=False,
+                              reference=ReferenceConfig(transition_duration_s=1.0))
+    return ControlSupervisor(params, controller, config)
+
+
+def test_the_node_and_the_in_process_supervisor_give_identical_commands(
+        probe, processes, isolated_ros_env, tmp_path):
+    """One recorded input sequence through real topics and in-process: the same commands.
+
+    The estimates of an in-process flight (moving: a perturbed hover and a setpoint) are
+    published to the controller node one at a time, each as soon as the node's command for
+    the previous one has arrived; the node is engaged after the first and gets a setpoint
+    after PARITY_SETPOINT_AT. The in-process ControlSupervisor (what tools/closed_loop.py
+    runs) is fed the same messages, parsed by the same conversions, in the order the node's
+    commands show: a command with a new stamp is the step on that estimate, a repeated stamp
+    a watchdog step (the node's 20 Hz watchdog steps when no estimate came for 30 ms of wall
+    time, which a loaded machine causes now and then).
+
+    Tolerance 1e-9 (N, rad/s, relative and absolute): both sides compute from bit-identical
+    inputs (the replay converts the same stamps to the same float seconds, float64 fields
+    travel unchanged and the replay parses the same messages with the same conversions), so
+    only the evaluation order of floating point operations could differ, ~1e-16 relative,
+    amplified at most by the guarded
+    condition number of the decoupling matrix (< 1e7). A drift of the paths (another
+    reference time, dt, a lost or extra step, another hold) changes the commands by far more:
+    one period of dt or of reference time moves the thrust by ~1e-2 N here.
+    """
+    from tethered_uav_ros.nodes.conversions import setpoint_from_msg
+
+    flight = _recorded_flight()
+    node = NodeProcess('controller', isolated_ros_env, tmp_path,
+                       params_text=config_path('cable').read_text() + PARITY_BLOCK)
+    processes.append(node)
+    commands = probe.listen(TwistStamped, 'cmd/body_rate_thrust', COMMAND)
+    engage = probe.node.create_client(SetBool, 'controller/engage')
+    setpoint_pub = probe.node.create_publisher(JointState, 'reference/setpoint', COMMAND)
+    feeder = Feeder(probe, sensors=False, estimate=False)
+    base_sec = probe.node.get_clock().now().to_msg().sec
+
+    def stamp(k: int) -> Time:
+        ms = round(k * PARITY_PERIOD_S * 1000)
+        return Time(sec=base_sec + ms // 1000, nanosec=(ms % 1000) * 1_000_000)
+
+    def messages(k: int):
+        state, link_force = flight[k]
+        return (tether_joint_state(stamp(k), state, link_force),
+                vehicle_odometry(stamp(k), state, PLATFORM, 'odom', 'base_link'))
+
+    platform_msg = platform_odometry(stamp(0), PLATFORM, 'odom', 'platform')
+
+    def publish(k: int) -> None:
+        tether, odom = messages(k)
+        feeder.pubs['platform'].publish(platform_msg)
+        feeder.pubs['tether'].publish(tether)
+        feeder.pubs['vehicle'].publish(odom)
+
+    def inputs_fresh() -> bool:
+        return status(probe, 'controller: inputs').get('_level') == '0'
+
+    assert probe.spin_until(inputs_fresh, START_TIMEOUT_S, Pacer(0.1, lambda: publish(0))), \
+        node.stderr()
+    result = probe.call(engage, SetBool.Request(data=True))
+    assert result.success, result.message
+    setpoint = JointState(name=['link_length', 'yaw'], position=[2.3, YAW - 0.2])
+
+    def index_of(command) -> int:
+        """``k`` of a command's stamp (back from float seconds: ~0.24 us resolution now)."""
+        ms = (command.header.stamp.sec - base_sec) * 1000 + command.header.stamp.nanosec / 1e6
+        k = round(ms / (PARITY_PERIOD_S * 1000))
+        assert abs(ms - k * PARITY_PERIOD_S * 1000) < 1e-3, ms
+        return k
+
+    for k in range(1, PARITY_STEPS):
+
+        def arrived() -> bool:
+            return any(index_of(c) == k for c in commands[-5:])
+        assert probe.spin_until(arrived, WAIT_S, Pacer(0.2, lambda: publish(k))), \
+            node.stderr()[-3000:]
+        if k == PARITY_SETPOINT_AT:
+            setpoint_pub.publish(setpoint)
+            assert probe.spin_until(lambda: status(probe, 'controller: control').get(
+                'accepted_references') == '1', WAIT_S), probe.diagnostics
+    probe.spin_until(lambda: False, 0.2)  # commands still in flight
+    assert probe.call(engage, SetBool.Request(data=False)).success
+    received = list(commands)
+    assert node.stop(timeout_s=EXIT_TIMEOUT_S) == 0, node.stderr()[-3000:]
+
+    # The in-process path on the same messages.
+    supervisor = _in_process_supervisor()
+    clock = iter(np.arange(100.0, 1000.0, PARITY_PERIOD_S))
+
+    def estimate(k: int) -> StateEstimate:
+        state, link_force = tether_state_from_msgs(*messages(k))
+        return StateEstimate(stamp_to_seconds(stamp(k)), state, link_force)
+
+    supervisor.on_platform(next(clock), platform_state_from_msgs(platform_msg, None))
+    supervisor.on_estimate(next(clock), estimate(0))
+    assert supervisor.engage(next(clock))[0]
+    fed, repeats = 0, 0
+    for command in received:
+        k = index_of(command)
+        if k == fed:
+            output = supervisor.step_again(next(clock))
+            repeats += 1
+        else:
+            assert k == fed + 1, f'estimate {fed + 1} was never stepped by the node'
+            output = supervisor.on_estimate(next(clock), estimate(k))
+            fed = k
+        if k == PARITY_SETPOINT_AT and supervisor.reference.accepted == 0:
+            decision = supervisor.setpoint(setpoint_from_msg(setpoint, supervisor.names))
+            assert decision.accepted, decision.reason
+        expected = output.command
+        got = command.twist
+        np.testing.assert_allclose(
+            [got.linear.z, got.angular.x, got.angular.y, got.angular.z],
+            [expected.thrust_n, *expected.body_rates_flu], rtol=1e-9, atol=1e-9,
+            err_msg=f'command for estimate {k} (repeat {repeats})')
+    assert fed == PARITY_STEPS - 1 and supervisor.reference.accepted == 1
+    # The setpoint made a difference (else the test would not see a reference drift).
+    thrusts = [c.twist.linear.z for c in received]
+    assert max(thrusts) - min(thrusts) > 0.5
