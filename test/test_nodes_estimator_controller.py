@@ -8,6 +8,7 @@ mix-up changes the numbers). Every wait polls with a deadline (the bound turns a
 failure); nothing asserts on timing.
 """
 
+from collections import Counter
 import math
 from pathlib import Path
 import subprocess
@@ -19,6 +20,7 @@ from geometry_msgs.msg import AccelStamped, TwistStamped
 from nav_msgs.msg import Odometry
 import numpy as np
 import pytest
+from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Imu, JointState, MagneticField
 from std_msgs.msg import Bool
 from std_srvs.srv import SetBool
@@ -645,7 +647,10 @@ def test_the_node_and_the_in_process_supervisor_give_identical_commands(
     node = NodeProcess('controller', isolated_ros_env, tmp_path,
                        params_text=config_path('cable').read_text() + PARITY_BLOCK)
     processes.append(node)
-    commands = probe.listen(TwistStamped, 'cmd/body_rate_thrust', COMMAND)
+    # Reliable with a deep queue: every command must be seen (the node's is reliable, depth
+    # 1; a depth-1 reader would drop one when two arrive between two spins).
+    commands = probe.listen(TwistStamped, 'cmd/body_rate_thrust',
+                            QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE))
     engage = probe.node.create_client(SetBool, 'controller/engage')
     setpoint_pub = probe.node.create_publisher(JointState, 'reference/setpoint', COMMAND)
     feeder = Feeder(probe, sensors=False, estimate=False)
@@ -696,7 +701,13 @@ def test_the_node_and_the_in_process_supervisor_give_identical_commands(
                 'accepted_references') == '1', WAIT_S), probe.diagnostics
     probe.spin_until(lambda: False, 0.2)  # commands still in flight
     assert probe.call(engage, SetBool.Request(data=False)).success
+    probe.spin_until(lambda: False, 0.5)  # the last commands and a diagnostics report
     received = list(commands)
+    # Every step of the node was seen: its watchdog steps are the commands on estimate 0
+    # (never stepped on arrival: it came before the engage) and the repeated stamps.
+    counts = Counter(index_of(c) for c in received)
+    expected_watchdog = counts[0] + sum(n - 1 for k, n in counts.items() if k > 0)
+    assert int(status(probe, 'controller: control')['watchdog_steps']) == expected_watchdog
     assert node.stop(timeout_s=EXIT_TIMEOUT_S) == 0, node.stderr()[-3000:]
 
     # The in-process path on the same messages.

@@ -143,3 +143,28 @@ def test_rebase_returns_to_a_setpoint_or_fades_into_a_trajectory():
     start, planned = manager.jet(4.0, 4), plan.evaluate(4.0)
     np.testing.assert_allclose(start[1], [0.2, -0.1, 0.05, *planned[1, 3:]], atol=TOL)
     np.testing.assert_allclose(start[2:], planned[2:], atol=TOL)
+
+
+def test_references_during_a_fade_change_the_plan_under_it():
+    manager = held()
+    estimated = np.array([2.1, 0.75, 0.12, 4.0, 0.3])
+    rates = np.array([0.2, -0.1, 0.05, math.nan, math.nan])
+    assert manager.rebase(estimated, rates, 1.0, PLATFORM)[0] == ''
+    fade_end = 2.0
+    # A setpoint half way through the fade: accepted (relative to the plan, the held
+    # outputs, at rest), the reference continuous where it is taken, the new plan after.
+    before = manager.jet(1.5, 4)
+    decision = manager.setpoint(np.array([2.3, math.nan, math.nan, math.nan, math.nan]), 1.5,
+                                PLATFORM)
+    assert decision.accepted, decision.reason
+    np.testing.assert_allclose(manager.jet(1.5, 4), before, atol=TOL)
+    expected = SetpointSchedule(NAMES, HOVER, [(1.5, [2.3, 0.8, 0.1, 5.0, 0.3], 1.0)])
+    for t in (fade_end, 2.5, 4.0):
+        np.testing.assert_allclose(manager.jet(t, 4), expected.evaluate(t), atol=TOL)
+    # A trajectory once the plan is at rest, while a new fade runs, starts from the plan.
+    assert manager.rebase(estimated, rates, 3.0, PLATFORM)[0] == ''
+    decision = manager.trajectory(('link_length',), np.array([1.0]), np.array([[2.5]]), 3.2,
+                                  3.2, PLATFORM)
+    assert decision.accepted, decision.reason
+    assert manager.source == 'trajectory' and manager.busy_until_s == pytest.approx(4.2)
+    np.testing.assert_allclose(manager.values(4.2), [2.5, 0.8, 0.1, 5.0, 0.3], atol=1e-6)

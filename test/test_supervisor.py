@@ -206,11 +206,21 @@ def test_prearm_hold_streams_a_stale_estimate_for_stale_hold_s_then_stops():
     held = sup.on_watchdog(now(1) + 0.2)
     assert held.mode is Mode.PREARM_HOLD and is_hold(held.command)
     assert held.stamp_s == estimate(1).stamp_s and 'no fresh estimate' in sup.reason
-    assert sup.on_watchdog(now(1) + 0.65).mode is Mode.PREARM_HOLD
-    # Stale for more than stale_hold_s (0.5 s) while disarmed: stop.
-    assert sup.on_watchdog(now(1) + 0.75) is None
+    assert sup.on_watchdog(now(1) + 0.55).mode is Mode.PREARM_HOLD
+    # Stale (since +0.1 s) for more than stale_hold_s (0.5 s) while disarmed: stop.
+    assert sup.on_watchdog(now(1) + 0.65) is None
     assert sup.mode is Mode.DISENGAGED and 'stale_hold_s while disarmed' in sup.reason
     assert any(e.level == 'warn' and 'stops commanding' in e.text for e in sup.drain_events())
+
+
+def test_a_disarm_with_a_long_stale_estimate_stops_from_any_mode():
+    sup, _ = engaged()
+    feed(sup, 1)
+    sup.armed = False
+    # One step that sees both (e.g. the first after a long stall of the process).
+    assert sup.on_watchdog(now(1) + 1.0) is None
+    assert sup.mode is Mode.DISENGAGED and 'while disarmed' in sup.reason
+    assert any('stops commanding' in e.text for e in sup.drain_events())
 
 
 def test_degraded_keeps_tracking_without_a_new_engage():

@@ -16,8 +16,10 @@ through this class, and never jumps:
   went on during the hold): an offset that starts at the outputs, moving as they move, fades
   out C4 over ``transition_duration_s``
   (:class:`~tethered_uav_ros.core.trajectories.Rebased`), so the plan goes on where it is by
-  now; setpoints are refused until the fade is over. If the plan is infeasible after the
-  fade, the current outputs (link force clipped) are held instead, with the same fade;
+  now. If the plan is infeasible after the fade, the current outputs (link force clipped)
+  are held instead, with the same fade. The reference is the plan plus the fade: setpoints
+  and trajectories that arrive during the fade change the plan by the rules below (relative
+  to the plan) and keep the fade;
 - :meth:`ReferenceManager.setpoint` (``reference/setpoint``): a C4 transition from the current
   reference (:class:`~tethered_uav_ros.core.trajectories.SetpointSchedule`); NaN keeps a
   channel; the yaw goes the short way;
@@ -123,7 +125,10 @@ class ReferenceManager:
         self.config = config if config is not None else ReferenceConfig()
         self.fixed_length_m = (params.actuator.fixed_length_m
                                if 'link_length' not in self.names else None)
+        #: What is tracked: the plan, plus the fade of a rebase while it lasts.
         self.reference: Trajectory | None = None
+        #: The plan: a setpoint schedule, a trajectory or a given plan.
+        self.plan: Trajectory | None = None
         self.source = 'none'
         self.busy_until_s = -math.inf
         self.rejected = 0
@@ -131,7 +136,8 @@ class ReferenceManager:
         self.accepted = 0
         self._schedule: SetpointSchedule | None = None
         self._ramp_in_until_s = -math.inf
-        self._fade_until_s = -math.inf
+        #: The fade of the last rebase (a Rebased of the plan), None when there is none.
+        self._fade: Rebased | None = None
         self._from_hold = False
 
     @property
@@ -187,8 +193,9 @@ class ReferenceManager:
         reason = self.check(schedule, t, t, platform)
         if reason:
             return f'current outputs {reason}'
+        self._fade = None
         self._set(schedule, 'setpoint', -math.inf)
-        self._ramp_in_until_s = self._fade_until_s = -math.inf
+        self._ramp_in_until_s = -math.inf
         self._from_hold = True
         return ''
 
@@ -200,8 +207,9 @@ class ReferenceManager:
         """
         plan = select(plan, self.names) if tuple(plan.names) != self.names else plan
         source = 'setpoint' if isinstance(plan, SetpointSchedule) else 'trajectory'
+        self._fade = None
         self._set(plan, source, plan.t_end)
-        self._ramp_in_until_s = self._fade_until_s = -math.inf
+        self._ramp_in_until_s = -math.inf
         self._from_hold = False
 
     def ramp_in(self, values: np.ndarray, t: float, platform: PlatformState) -> tuple[str, str]:
@@ -223,8 +231,9 @@ class ReferenceManager:
         reason = self.check(schedule, end, end, platform)
         if reason:
             return reason, ''
+        self._fade = None
         self._set(schedule, 'setpoint', schedule.t_end)
-        self._ramp_in_until_s, self._fade_until_s = end, -math.inf
+        self._ramp_in_until_s = end
         return '', f'reaching {self._named(target)} in {duration:g} s'
 
     def rebase(self, values: np.ndarray, rates: np.ndarray, t: float,
@@ -243,17 +252,13 @@ class ReferenceManager:
         rates = np.asarray(rates, dtype=float)
         duration = self.config.transition_duration_s
         end = t + duration
-        plan = self.reference
-        while isinstance(plan, Rebased) and t >= plan.t0 + plan.duration:
-            plan = plan.source  # a fade that is over: its source is the same reference
-        jet = np.asarray(plan.evaluate(t, 1))
+        jet = np.asarray(self.plan.evaluate(t, 1))
         offset = self._unwrapped(values, jet[0]) - jet[0]
         # A rate that is not measured (link force, yaw) keeps the plan's.
-        candidate = Rebased(plan, offset, t, duration,
-                            offset_rate=np.where(np.isnan(rates), 0.0, rates - jet[1]))
-        reason = self.check(candidate, end, candidate.t_end, platform)
+        fade = Rebased(self.plan, offset, t, duration,
+                       offset_rate=np.where(np.isnan(rates), 0.0, rates - jet[1]))
+        reason = self.check(fade, end, fade.t_end, platform)
         what = f'the {self.source} with a fading offset {self._named(offset)}'
-        schedule = self._schedule
         if reason:
             held = self.clipped_link_force(values)
             hold = SetpointSchedule(self.names, held)
@@ -263,14 +268,11 @@ class ReferenceManager:
             if fallback_reason:
                 return (f'the plan is {reason}; holding the current outputs is '
                         f'{fallback_reason}'), ''
-            candidate, schedule = fallback, hold
-            what = f'holding the current outputs {self._named(held)} (the plan is {reason})'
-        source = 'setpoint' if schedule is not None else 'trajectory'
-        self._set(candidate, source, max(self.busy_until_s, end))
-        # Setpoints append to the schedule under the fade once it is over (the two are then
-        # equal, so the append is C4); during the fade they are refused.
-        self._schedule = schedule
-        self._fade_until_s = end
+            fade, what = fallback, (f'holding the current outputs {self._named(held)} '
+                                    f'(the plan is {reason})')
+            self._set(hold, 'setpoint', -math.inf)
+        self._fade = fade
+        self.reference = fade
         self._ramp_in_until_s = end
         return '', what
 
@@ -287,10 +289,7 @@ class ReferenceManager:
         what = 'reference/setpoint'
         if self.source == 'trajectory' and t < self.busy_until_s:
             return self.reject(what, f'a trajectory runs until t+{self.busy_until_s - t:.3g} s')
-        if t < self._fade_until_s:
-            return self.reject(what, 'the reference returns to its plan after a hold until '
-                               f't+{self._fade_until_s - t:.3g} s')
-        current = self.values(t)
+        current = self._plan_values(t)
         schedule = self._schedule
         if schedule is None:
             schedule = SetpointSchedule(self.names, current)
@@ -299,11 +298,12 @@ class ReferenceManager:
             if name == 'yaw' and not math.isnan(values[i]):
                 # The shortest way round: psi is defined modulo 2 pi.
                 values[i] = current[i] + wrap_angle(values[i] - current[i])
-        candidate = schedule.append(t, values, self.config.transition_duration_s)
+        plan = schedule.append(t, values, self.config.transition_duration_s)
+        candidate = self._faded(plan)
         reason = self.check(candidate, max(t, self._ramp_in_until_s), candidate.t_end, platform)
         if reason:
             return self.reject(what, reason)
-        self._set(candidate, 'setpoint', candidate.t_end)
+        self._set(plan, 'setpoint', plan.t_end)
         self._from_hold = False
         self.accepted += 1
         return Decision(True)
@@ -319,7 +319,7 @@ class ReferenceManager:
             return self.reject(what, f'the current {self.source} runs until t+'
                                f'{self.busy_until_s - t:.3g} s')
         joints = tuple(joints)
-        current = self.values(t)
+        current = self._plan_values(t)
         columns = [self.names.index(name) for name in joints]
         values = np.array(values, dtype=float)
         for j, name in enumerate(joints):
@@ -345,28 +345,41 @@ class ReferenceManager:
         if others:
             parts.append(Constant(tuple(others),
                                   current[[self.names.index(name) for name in others]]))
-        candidate = select(Stacked(*parts), self.names)
+        plan = select(Stacked(*parts), self.names)
+        candidate = self._faded(plan)
         reason = self.check(candidate, max(t, times[0], self._ramp_in_until_s), times[-1],
                             platform)
         if reason:
             return self.reject(what, reason)
-        self._set(candidate, 'trajectory', float(times[-1]))
+        self._set(plan, 'trajectory', float(times[-1]))
         self._from_hold = False
         self.accepted += 1
         return Decision(True)
 
     # --- helpers -----------------------------------------------------------------------------
 
-    def _set(self, reference: Trajectory, source: str, busy_until_s: float) -> None:
-        self.reference = reference
-        self._schedule = reference if isinstance(reference, SetpointSchedule) else None
+    def _set(self, plan: Trajectory, source: str, busy_until_s: float) -> None:
+        """A new plan; the reference is it plus the fade of a rebase, if one is set."""
+        self.plan = plan
+        self.reference = self._faded(plan)
+        self._schedule = plan if isinstance(plan, SetpointSchedule) else None
         self.source = source
         self.busy_until_s = busy_until_s
 
+    def _faded(self, plan: Trajectory) -> Trajectory:
+        """``plan`` with the fade of the last rebase (the same offset polynomial)."""
+        fade = self._fade
+        if fade is None:
+            return plan
+        return Rebased(plan, fade.offset, fade.t0, fade.duration, offset_rate=fade.offset_rate)
+
+    def _plan_values(self, t: float) -> np.ndarray:
+        return np.asarray(self.plan.evaluate(t, 0))[0]
+
     def _final_values(self, t: float) -> np.ndarray:
-        """Where the current reference comes to rest (its value at ``t`` if it never ends)."""
-        end = self.reference.t_end
-        return self.values(end if math.isfinite(end) else t)
+        """Where the plan comes to rest (its value at ``t`` if it never ends)."""
+        end = self.plan.t_end
+        return self._plan_values(end if math.isfinite(end) else t)
 
     def _unwrapped(self, values: np.ndarray, near: np.ndarray) -> np.ndarray:
         """``values`` with the yaw moved by whole turns to within pi of ``near``'s yaw."""

@@ -134,6 +134,9 @@ ENTRY_ACTIONS = {
     (Mode.DEGRADED, Mode.SAFE_HOLD): '_enter_safe_hold',
     (Mode.PREARM_HOLD, Mode.SAFE_HOLD): '_enter_safe_hold',
     (Mode.PREARM_HOLD, Mode.DISENGAGED): '_stop_stale_before_arming',
+    (Mode.TRACKING, Mode.DISENGAGED): '_stop_stale_before_arming',
+    (Mode.DEGRADED, Mode.DISENGAGED): '_stop_stale_before_arming',
+    (Mode.SAFE_HOLD, Mode.DISENGAGED): '_stop_stale_before_arming',
 }
 #: The command of each engaged mode: ``mode -> method name``.
 COMMANDS = {Mode.PREARM_HOLD: '_prearm_command', Mode.TRACKING: '_law_command',
@@ -329,7 +332,6 @@ class ControlSupervisor:
         self._stepped_stamp_s = -math.inf
         self._stepped_at_s = -math.inf
         self._stepped: StateEstimate | None = None
-        self._stale_since_s: float | None = None
         self.watchdog_steps = 0
         self.last_command: Command | None = None
         self.last_law_command: Command | None = None
@@ -447,7 +449,7 @@ class ControlSupervisor:
         self._epoch_s = estimate.stamp_s
         self.dt_s = self._period_s
         self._stepped_stamp_s, self._stepped = -math.inf, None
-        self._stale_since_s, self._hold, self._basis = None, None, None
+        self._hold, self._basis = None, None
         self.last_command = self.last_law_command = None
         held = self.reference.values(0.0)
         outputs = dict(zip(self.names, np.round(held, 4).tolist()))
@@ -505,14 +507,20 @@ class ControlSupervisor:
     def _prearm(self) -> bool:
         return self.config.hold_until_armed and not self.armed
 
+    def _stale_since_s(self, now_s: float) -> float:
+        """When the estimate (or the required platform) turned stale [s] (receive clock)."""
+        since = []
+        if now_s - self._estimate_at_s > self.config.estimate_timeout_s:
+            since.append(self._estimate_at_s + self.config.estimate_timeout_s)
+        if (self.config.platform_required
+                and now_s - self._platform_at_s > self.config.platform_timeout_s):
+            since.append(self._platform_at_s + self.config.platform_timeout_s)
+        return min(since)
+
     def _situation(self, now_s: float) -> Situation:
         stale = self.stale_reason(now_s)
-        if stale and self._stale_since_s is None:
-            self._stale_since_s = now_s
-        elif not stale:
-            self._stale_since_s = None
         if self._prearm():
-            if stale and now_s - self._stale_since_s > self.config.stale_hold_s:
+            if stale and now_s - self._stale_since_s(now_s) > self.config.stale_hold_s:
                 self.reason = f'{stale} for more than stale_hold_s while disarmed'
                 return Situation.DISARMED_STALE
             self.reason = 'waiting for mavlink/armed' + (f'; {stale}' if stale else '')
