@@ -7,9 +7,9 @@ simulated IMU and encoders, both behind the same supervisors as the nodes. In a 
 every IMU, winch and gimbal sample is lost (the platform and the applied inputs still
 arrive). Ladder thresholds (the nodes' defaults): the inputs are stale after 0.1 s, the
 estimator bridges up to ``gap_horizon_s`` = 0.5 s by prediction (DEGRADED), then withholds;
-the controller's estimate is stale 0.1 s later (SAFE_HOLD). When the samples return the
-estimate is ``recovering`` (DEGRADED) for ``gap_recovery_s`` = 0.35 s while the observer
-re-converges; the safe hold resumes only on a nominal estimate.
+the controller's estimate is stale 0.1 s later (SAFE_HOLD). When the samples return after a
+withheld gap the estimate is ``recovering`` (DEGRADED) for ``gap_recovery_s`` = 0.35 s
+while the observer re-converges; the safe hold resumes only on a nominal estimate.
 
 Assertions are physical: the modes in order and when, no new engage (the resume restarts the
 compensator itself: one more ``engage`` call of the law, none of the supervisor), the cable
@@ -86,12 +86,12 @@ def mode_changes(log) -> list[tuple[float, str]]:
 
 
 def assert_taut_airborne_and_smooth(log) -> None:
-    # Measured: f_L >= 3.99 N, >= 1.56 m above the deck, thrust steps <= 0.078 N per 10 ms.
+    # Measured: f_L >= 3.99 N, >= 1.56 m above the deck, thrust steps <= 0.05 N per 10 ms.
     assert log.link_force_n.min() > PARAMS.link.force_min_n
     heights = [vehicle_position_w(q, PLATFORM.state(t))[2] - PLATFORM.state(t).position_w[2]
                for q, t in zip(log.q, log.t)]
     assert min(heights) > 1.0
-    assert np.abs(np.diff(log.thrust_n)).max() < 0.25
+    assert np.abs(np.diff(log.thrust_n)).max() < 0.15
     assert log.metrics.thrust_saturation_fraction == 0.0
 
 
@@ -101,7 +101,7 @@ def test_a_short_gap_is_bridged_degraded_and_tracking_goes_on_without_a_new_enga
     changes = mode_changes(log)
     assert [mode for _, mode in changes] == ['tracking', 'degraded', 'tracking'], changes
     assert abs(changes[1][0] - (GAP_START_S + STALE_S)) <= SLACK_S
-    assert abs(changes[2][0] - (gap_end_s + RECOVERY_S)) <= SLACK_S
+    assert abs(changes[2][0] - gap_end_s) <= SLACK_S
     assert engages == 1
     assert_taut_airborne_and_smooth(log)
     # The prediction carries the loop: measured max errors during the gap and 0.5 s after
@@ -128,14 +128,14 @@ def test_a_long_gap_holds_safely_keeps_the_cable_taut_and_resumes_from_the_estim
     assert np.all(log.winch_force_n[hold] < -PARAMS.link.force_min_n)
     assert log.link_force_n[hold].min() > PARAMS.link.force_min_n
     assert_taut_airborne_and_smooth(log)
-    # The plan went on during the hold; the resume starts from the estimate, moving as the
-    # vehicle moves, and fades back into the plan over 3 s. Measured max errors after the
-    # resume 0.11 m, 0.071, 0.032 rad, 0.075 N, 0.025 rad; in the last second (fade over)
-    # 0.063 m, 0.038, 0.012 rad, 0.012 N, 6.5e-3 rad.
+    # The plan went on during the hold; the resume starts from the estimate and fades back
+    # into the plan over 3 s, the law braking the swing the vehicle had. Measured max errors
+    # after the resume 0.072 m, 0.031, 0.17 rad, 0.16 N, 0.026 rad; in the last second (the
+    # fade over) 7.7e-3 m, 0.021, 0.055 rad, 0.010 N, 7.6e-3 rad.
     resumed = log.t >= changes[3][0]
     after = np.abs(log.error[resumed]).max(axis=0)
-    assert np.all(after < [0.3, 0.2, 0.1, 0.2, 0.075]), dict(zip(log.output_names, after))
+    assert np.all(after < [0.25, 0.1, 0.5, 0.5, 0.08]), dict(zip(log.output_names, after))
     late = log.t >= log.t[-1] - 1.0
     worst = np.abs(log.error[late]).max(axis=0)
-    assert np.all(worst < [0.15, 0.1, 0.04, 0.04, 0.02]), dict(zip(log.output_names, worst))
+    assert np.all(worst < [0.03, 0.06, 0.15, 0.03, 0.025]), dict(zip(log.output_names, worst))
     assert np.all(worst[:3] < 0.8 * after[:3])

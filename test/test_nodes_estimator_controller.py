@@ -237,7 +237,8 @@ def test_estimator_hover_malformed_stale_and_sigint(probe, processes, isolated_r
     np.testing.assert_allclose([p.x, p.y, p.z], vehicle_position_w(Q, PLATFORM), atol=EXACT_TOL)
     np.testing.assert_allclose(rotation_from_quaternion_xyzw([q.x, q.y, q.z, q.w]), R_R,
                                atol=EXACT_TOL)
-    assert vehicle.header.stamp == last.header.stamp
+    # Published as a pair with one stamp (the probe may already hold the next tether/state).
+    assert any(t.header.stamp == vehicle.header.stamp for t in tether[-5:])
 
     # Malformed inputs are counted and dropped; the node keeps publishing.
     bad_gimbal = joint_state(probe.node.get_clock().now().to_msg(), ['elevation'], [0.8])

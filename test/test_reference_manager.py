@@ -124,8 +124,7 @@ def test_rebase_returns_to_a_setpoint_or_fades_into_a_trajectory():
     assert manager.setpoint(np.array([2.2, math.nan, math.nan, math.nan, math.nan]), 0.0,
                             PLATFORM).accepted
     estimated = np.array([2.1, 0.75, 0.12, 4.0, 0.3 + 2 * math.pi - 0.05])
-    rates = np.array([0.2, -0.1, 0.05, math.nan, math.nan])
-    reason, what = manager.rebase(estimated, rates, 0.5, PLATFORM)
+    reason, what = manager.rebase(estimated, 0.5, PLATFORM)
     assert reason == '' and 'setpoint' in what
     np.testing.assert_allclose(manager.values(0.5), [2.1, 0.75, 0.12, 4.0, 0.25], atol=TOL)
     np.testing.assert_allclose(manager.values(1.5), [2.2, 0.8, 0.1, 5.0, 0.3], atol=TOL)
@@ -133,23 +132,19 @@ def test_rebase_returns_to_a_setpoint_or_fades_into_a_trajectory():
     plan = Sinusoid(NAMES, offset=HOVER, amplitude=[0.1, 0.05, 0.05, 0.5, 0.1],
                     frequency_hz=[0.1] * 5, phase_rad=np.zeros(5))
     manager.set_plan(plan)
-    reason, what = manager.rebase(estimated, rates, 4.0, PLATFORM)
+    reason, what = manager.rebase(estimated, 4.0, PLATFORM)
     assert reason == '' and 'fading offset' in what
     assert isinstance(manager.reference, Rebased) and manager.source == 'trajectory'
     np.testing.assert_allclose(manager.values(4.0), [2.1, 0.75, 0.12, 4.0, 0.25], atol=TOL)
     np.testing.assert_allclose(manager.jet(5.0, 4), plan.evaluate(5.0), atol=TOL)
-    # It starts moving as the outputs move (where a rate is not measured, as the plan moves),
-    # with the plan's higher derivatives.
-    start, planned = manager.jet(4.0, 4), plan.evaluate(4.0)
-    np.testing.assert_allclose(start[1], [0.2, -0.1, 0.05, *planned[1, 3:]], atol=TOL)
-    np.testing.assert_allclose(start[2:], planned[2:], atol=TOL)
+    # ... with the plan's rates and higher derivatives (the fade starts at rest).
+    np.testing.assert_allclose(manager.jet(4.0, 4)[1:], plan.evaluate(4.0)[1:], atol=TOL)
 
 
 def test_references_during_a_fade_change_the_plan_under_it():
     manager = held()
     estimated = np.array([2.1, 0.75, 0.12, 4.0, 0.3])
-    rates = np.array([0.2, -0.1, 0.05, math.nan, math.nan])
-    assert manager.rebase(estimated, rates, 1.0, PLATFORM)[0] == ''
+    assert manager.rebase(estimated, 1.0, PLATFORM)[0] == ''
     fade_end = 2.0
     # A setpoint half way through the fade: accepted (relative to the plan, the held
     # outputs, at rest), the reference continuous where it is taken, the new plan after.
@@ -162,7 +157,7 @@ def test_references_during_a_fade_change_the_plan_under_it():
     for t in (fade_end, 2.5, 4.0):
         np.testing.assert_allclose(manager.jet(t, 4), expected.evaluate(t), atol=TOL)
     # A trajectory once the plan is at rest, while a new fade runs, starts from the plan.
-    assert manager.rebase(estimated, rates, 3.0, PLATFORM)[0] == ''
+    assert manager.rebase(estimated, 3.0, PLATFORM)[0] == ''
     decision = manager.trajectory(('link_length',), np.array([1.0]), np.array([[2.5]]), 3.2,
                                   3.2, PLATFORM)
     assert decision.accepted, decision.reason

@@ -125,13 +125,10 @@ def test_the_tables_cover_every_situation_and_name_real_methods():
         output_of(('link_length',))
 
 
-def test_engage_needs_a_fresh_nominal_estimate():
+def test_engage_needs_a_fresh_estimate():
     sup, law = make()
     assert sup.engage(now(0)) == (False, 'cannot engage: no fresh estimate (tether/state + '
                                   'vehicle/odom with one stamp)')
-    feed(sup, 0, degraded_by=('gimbal',))
-    ok, message = sup.engage(now(0))
-    assert not ok and 'degraded' in message and 'gimbal' in message
     feed(sup, 1)
     # 0.2 s later the estimate (timeout 0.1 s) is stale.
     ok, message = sup.engage(now(1) + 0.2)
@@ -147,6 +144,15 @@ def test_engage_needs_a_fresh_nominal_estimate():
     # A reference is refused while disengaged.
     assert not sup.setpoint(np.full(5, math.nan)).accepted
     assert 'not engaged' in sup.reference.last_rejection
+
+
+def test_engage_on_a_degraded_estimate_tracks_degraded():
+    sup, law = make(hold_until_armed=False)
+    feed(sup, 0, degraded_by=('gimbal',))
+    ok, message = sup.engage(now(0))
+    assert ok, message
+    assert sup.mode is Mode.DEGRADED and 'gimbal' in sup.reason and len(law.engages) == 1
+    assert feed(sup, 1).mode is Mode.TRACKING
 
 
 def test_engage_armed_tracks_at_once_and_holds_the_current_outputs():
@@ -314,8 +320,8 @@ def test_safe_hold_goes_on_when_no_feasible_rebase_exists():
                       rotation_wr=STATE.rotation_wr, omega_r=np.zeros(3))
     output = feed(sup, 20, state=far)
     assert output.mode is Mode.SAFE_HOLD and is_hold(output.command)
-    assert sup.reason.startswith('cannot resume') and 'link_force_max' in sup.reason
-    assert 'link_length_max' in sup.reason and len(law.engages) == 1
+    assert sup.reason.startswith('cannot resume') and 'link_length_max' in sup.reason
+    assert len(law.engages) == 1
     # Not retried at every estimate, but after RESUME_RETRY_S: the plan is still infeasible,
     # so the current outputs (now feasible) are held.
     assert feed(sup, 21).mode is Mode.SAFE_HOLD and sup.reason.startswith('cannot resume')

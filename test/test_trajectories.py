@@ -359,14 +359,6 @@ def test_rebased_starts_at_the_offset_and_fades_into_its_source():
     np.testing.assert_allclose(rebased.evaluate(2.0)[0], source.evaluate(2.0)[0] + offset / 2,
                                atol=1e-12)
     assert rebased.names == source.names
-    # With a rate offset it starts moving at the source's rate plus the offset's, and is still
-    # the source itself after the fade.
-    moving = Rebased(source, offset=offset, t0=1.0, duration=2.0, offset_rate=[0.5, -0.2])
-    jet = moving.evaluate(1.0)
-    np.testing.assert_allclose(jet[:2], plain[:2] + [offset, [0.5, -0.2]], atol=1e-12)
-    np.testing.assert_allclose(jet[2:], plain[2:], atol=1e-12)
-    np.testing.assert_array_equal(moving.evaluate_many([3.0, 4.0]),
-                                  source.evaluate_many([3.0, 4.0]))
     with pytest.raises(ValueError, match="duration"):
         Rebased(source, offset=offset, t0=1.0, duration=0.0)
     with pytest.raises(ValueError, match="offset"):

@@ -11,10 +11,9 @@ through this class, and never jumps:
   transition of ``transition_duration_s`` to the target (a setpoint received before, else the
   current outputs with the link force clipped); only the target is checked, the ramp into the
   feasible set is exempt from the link-force bound by construction;
-- :meth:`ReferenceManager.rebase`: after a hold without estimates, from the outputs and
-  their rates as estimated now back to the plan (a setpoint schedule or a trajectory, which
-  went on during the hold): an offset that starts at the outputs, moving as they move, fades
-  out C4 over ``transition_duration_s``
+- :meth:`ReferenceManager.rebase`: after a hold without estimates, from the outputs as
+  estimated now back to the plan (a setpoint schedule or a trajectory, which went on during
+  the hold): an offset that starts at the outputs fades out C4 over ``transition_duration_s``
   (:class:`~tethered_uav_ros.core.trajectories.Rebased`), so the plan goes on where it is by
   now. If the plan is infeasible after the fade, the current outputs (link force clipped)
   are held instead, with the same fade. The reference is the plan plus the fade: setpoints
@@ -56,6 +55,8 @@ from tethered_uav_ros.core.trajectories import (Constant, Rebased, SetpointSched
 #: ``source`` values: no reference yet, a setpoint schedule, a trajectory (or a given plan
 #: that is not a schedule).
 SOURCES = ('none', 'setpoint', 'trajectory')
+#: Instants at which the fade of a rebase is checked (its polynomial is of degree 9).
+FADE_CHECK_SAMPLES = 10
 
 
 def _positive(owner: str, name: str, value: float) -> float:
@@ -236,35 +237,33 @@ class ReferenceManager:
         self._ramp_in_until_s = end
         return '', f'reaching {self._named(target)} in {duration:g} s'
 
-    def rebase(self, values: np.ndarray, rates: np.ndarray, t: float,
+    def rebase(self, values: np.ndarray, t: float,
                platform: PlatformState) -> tuple[str, str]:
-        """Back to the plan from the outputs ``values`` and ``rates`` at ``t``.
+        """Back to the plan from the outputs ``values`` at ``t``: ``(reason, what)``.
 
-        The plan (the current reference: a setpoint schedule or a trajectory) goes on as it
-        was; an offset that starts at the outputs and their rates (the plan's rate where one is
-        not measured, NaN) fades out C4 over ``transition_duration_s``. Returns ``(reason,
-        what)``: ``reason`` is empty when a rebased reference was taken (the plan's, or, when
-        that is infeasible after the fade, the current outputs held with the link force
-        clipped), ``what`` says which.
+        The plan (a setpoint schedule or a trajectory) goes on as it was; an offset that
+        starts at the outputs fades out C4 over ``transition_duration_s``, so the reference
+        keeps the plan's rates and stays between the outputs and the plan. Checked: the fade
+        at :data:`FADE_CHECK_SAMPLES` instants without the link-force bounds (a slack cable
+        starts outside them, by construction) and its end with every bound; the plan after it
+        was checked when it was taken (this keeps the resume quick: a full check of a 10 s
+        trajectory costs ~0.4 s on a loaded 2-core machine, long enough for the next
+        estimate to go stale). If that fails, the current outputs held (link force clipped)
+        with the same fade; if that fails too, ``reason`` says why and nothing changes.
+        ``what`` describes the reference taken.
         """
         if not np.all(np.isfinite(values)):
             return f'outputs {self._named(values)} are not all defined', ''
-        rates = np.asarray(rates, dtype=float)
         duration = self.config.transition_duration_s
-        end = t + duration
-        jet = np.asarray(self.plan.evaluate(t, 1))
-        offset = self._unwrapped(values, jet[0]) - jet[0]
-        # A rate that is not measured (link force, yaw) keeps the plan's.
-        fade = Rebased(self.plan, offset, t, duration,
-                       offset_rate=np.where(np.isnan(rates), 0.0, rates - jet[1]))
-        reason = self.check(fade, end, fade.t_end, platform)
-        what = f'the {self.source} with a fading offset {self._named(offset)}'
+        current = self._plan_values(t)
+        fade = Rebased(self.plan, self._unwrapped(values, current) - current, t, duration)
+        reason = self._check_fade(fade, t, platform)
+        what = f'the {self.source} with a fading offset {self._named(fade.offset)}'
         if reason:
             held = self.clipped_link_force(values)
             hold = SetpointSchedule(self.names, held)
-            fallback = Rebased(hold, self._unwrapped(values, held) - held, t, duration,
-                               offset_rate=np.nan_to_num(rates, nan=0.0))
-            fallback_reason = self.check(fallback, end, end, platform)
+            fallback = Rebased(hold, self._unwrapped(values, held) - held, t, duration)
+            fallback_reason = self._check_fade(fallback, t, platform)
             if fallback_reason:
                 return (f'the plan is {reason}; holding the current outputs is '
                         f'{fallback_reason}'), ''
@@ -273,8 +272,20 @@ class ReferenceManager:
             self._set(hold, 'setpoint', -math.inf)
         self._fade = fade
         self.reference = fade
-        self._ramp_in_until_s = end
+        self._ramp_in_until_s = t + duration
         return '', what
+
+    def _check_fade(self, fade: Rebased, t: float, platform: PlatformState) -> str:
+        """Empty if ``fade`` is feasible on ``[t, t + duration]`` (rebase docstring)."""
+        end = t + fade.duration
+        report = check_feasibility(self.flatness, fade, lambda _t: platform, t, end,
+                                   fade.duration / FADE_CHECK_SAMPLES)
+        during = [v for v in report.violations if not v.bound.startswith('link_force')]
+        if during:
+            return 'infeasible during the fade: ' + '; '.join(
+                f'{v.bound} at t+{v.t_s - t:.3g} s: value {v.value:.4g}, limit {v.limit:.4g}'
+                for v in during)
+        return self.check(fade, end, end, platform)
 
     # --- references from users ---------------------------------------------------------------
 
@@ -371,7 +382,7 @@ class ReferenceManager:
         fade = self._fade
         if fade is None:
             return plan
-        return Rebased(plan, fade.offset, fade.t0, fade.duration, offset_rate=fade.offset_rate)
+        return Rebased(plan, fade.offset, fade.t0, fade.duration)
 
     def _plan_values(self, t: float) -> np.ndarray:
         return np.asarray(self.plan.evaluate(t, 0))[0]

@@ -45,8 +45,8 @@ Transitions with an entry action (:data:`ENTRY_ACTIONS`; all others only change 
   ``safe_hold_blend_s``. It streams for as long as the estimate stays away: the vehicle keeps
   flying and the link taut, and PX4 stays in OFFBOARD.
 - ``SAFE_HOLD -> TRACKING`` (a fresh, nominal estimate): tracking resumes without a new
-  engage: the reference is rebased on the outputs and their rates as estimated now, an offset
-  fading out C4 into the plan, which went on during the hold
+  engage: the reference is rebased on the outputs as estimated now, an offset fading out C4
+  into the plan, which went on during the hold
   (:meth:`~tethered_uav_ros.control.reference_manager.ReferenceManager.rebase`), and the
   compensator restarts at the held thrust. If no feasible rebase exists the hold goes on
   (retried every :data:`RESUME_RETRY_S`). A fresh but degraded estimate (``SAFE_HOLD ->
@@ -287,7 +287,6 @@ class _SafeHold:
     thrust_n: float
     winch_from_n: float | None
     winch_n: float | None
-    link_force_n: float
 
 
 class ControlSupervisor:
@@ -421,7 +420,8 @@ class ControlSupervisor:
                link_force_estimate=FROM_ESTIMATE) -> tuple[bool, str]:
         """Start commanding: ``(success, message)``.
 
-        Needs a fresh, not degraded estimate (and platform, if required). The reference
+        Needs a fresh estimate (and platform, if required); a degraded one is taken (the
+        pre-arm hold does not use it, and tracking on it is the ``DEGRADED`` mode). The reference
         becomes the current outputs held (the link force clipped into its bounds, checked for
         feasibility) or, given, ``plan`` (a trajectory of the output channels, taken as
         checked); its time starts at the estimate's stamp. Disarmed (``hold_until_armed``):
@@ -435,9 +435,6 @@ class ControlSupervisor:
         if stale:
             return False, f'cannot engage: {stale}'
         estimate = self.estimate
-        if estimate.degraded:
-            return False, ('cannot engage: the estimate is degraded '
-                           f'({", ".join(estimate.degraded_by)})')
         measured = self._measured(estimate)
         values = measured_values(self.names, measured)
         if plan is None:
@@ -463,8 +460,9 @@ class ControlSupervisor:
                      else link_force_estimate)
             self.controller.engage(0.0, estimate.state, self.platform,
                                    link_force_estimate=force, thrust_n=thrust_n)
-            self.mode = Mode.TRACKING
-            self.reason = 'estimate nominal'
+            self.mode = Mode.DEGRADED if estimate.degraded else Mode.TRACKING
+            self.reason = 'estimate nominal' if not estimate.degraded else (
+                'estimate degraded: ' + ', '.join(estimate.degraded_by))
             message = f'engaged: holding {outputs}' if plan is None else (
                 f'engaged: tracking the plan from {outputs}')
         self._events.append(Event('info', message))
@@ -661,7 +659,7 @@ class ControlSupervisor:
         winch_from = winch
         if winch is not None and last is not None and last.winch_force_n is not None:
             winch_from = last.winch_force_n
-        self._hold = _SafeHold(now_s, thrust_from, thrust, winch_from, winch, force)
+        self._hold = _SafeHold(now_s, thrust_from, thrust, winch_from, winch)
         text = (f'{self.reason}: safe hold: thrust {thrust_from:.3g} -> {thrust:.3g} N over '
                 f'{self.config.safe_hold_blend_s:g} s (hover with the link force {force:.3g} N '
                 'along the last z_R), zero body rates')
@@ -678,10 +676,8 @@ class ControlSupervisor:
             self.reason = self._resume_failure
             return Mode.SAFE_HOLD
         t = estimate.stamp_s - self._epoch_s
-        measured = self._measured(estimate)
-        values = measured_values(self.names, measured)
-        rates = np.array([measured[name][1] for name in self.names])
-        reason, what = self.reference.rebase(values, rates, t, self.platform)
+        values = measured_values(self.names, self._measured(estimate))
+        reason, what = self.reference.rebase(values, t, self.platform)
         if reason:
             self._resume_after_s = now_s + RESUME_RETRY_S
             self._resume_failure = self.reason = f'cannot resume: {reason}'

@@ -778,43 +778,32 @@ class SetpointSchedule(_TrajectoryBase):
 
 @dataclass(frozen=True, eq=False)
 class Rebased(_TrajectoryBase):
-    """``source`` plus an offset at ``t0`` that fades out C^4 over ``duration``.
+    """``source`` shifted by ``offset`` at ``t0``, the shift fading out C^4 over ``duration``.
 
-    ``y(t) = y_source(t) + o(t)``: per channel ``o`` is the degree-9 polynomial that starts at
-    ``t0`` with the value ``offset`` and the rate ``offset_rate`` (higher derivatives zero)
-    and comes to rest at 0 at ``t0 + duration`` with zero 1st..4th derivatives (the segment
-    of :class:`SetpointSchedule`; from rest it is ``offset (1 - s(tau))`` with the smoothstep
-    of :func:`smoothstep_c4`). Choose ``offset = y_now - y_source(t0)`` and ``offset_rate =
-    y_now' - y_source'(t0)`` to start from a measured ``y_now`` and rate: the reference then
-    starts where the output is, moving as it moves, and is the source itself from ``t0 +
-    duration`` on. Before ``t0`` the offset is held at its start value (zero derivatives).
+    ``y(t) = y_source(t) + offset (1 - s((t - t0) / duration))`` with the smoothstep ``s`` of
+    :func:`smoothstep_c4`: at ``t0`` the value is ``y_source(t0) + offset`` (choose
+    ``offset = y_now - y_source(t0)`` to start from a measured ``y_now``) with the source's
+    derivatives, and from ``t0 + duration`` on it is the source itself; in between it stays
+    between the two. The fading term has zero 1st..4th derivatives at both ends, so the
+    reference stays C^4. Before ``t0`` the full offset applies.
     """
 
     source: Trajectory
     offset: np.ndarray
     t0: float
     duration: float
-    offset_rate: np.ndarray | None = None
-    _coeffs: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         if not isinstance(self.source, Trajectory):
             raise ValueError(f"source={self.source!r}: must implement Trajectory")
         n = len(tuple(self.source.names))
-        offset = _check_vector("offset", self.offset, n)
-        rate = np.zeros(n) if self.offset_rate is None else _check_vector(
-            "offset_rate", self.offset_rate, n)
-        object.__setattr__(self, "offset", offset)
-        object.__setattr__(self, "offset_rate", rate)
+        object.__setattr__(self, "offset", _check_vector("offset", self.offset, n))
         object.__setattr__(self, "t0", _check_scalar("t0", self.t0))
         duration = _check_scalar("duration", self.duration)
         if duration <= 0.0:
             raise ValueError(f"duration={self.duration!r}: must be > 0 (a zero-length fade "
                              "would be a jump)")
         object.__setattr__(self, "duration", duration)
-        coeffs = [_hermite_to_rest(np.array([offset[i], rate[i], 0.0, 0.0, 0.0]), 0.0,
-                                   duration) for i in range(n)]
-        object.__setattr__(self, "_coeffs", np.array(coeffs))
 
     @property
     def names(self) -> tuple[str, ...]:  # type: ignore[override]
@@ -832,17 +821,12 @@ class Rebased(_TrajectoryBase):
         return max(self.t0 + self.duration, self.source.t_end)
 
     def _jets(self, ts: np.ndarray, order: int) -> np.ndarray:
-        out = self.source.evaluate_many(ts, order)
-        tau = (ts - self.t0) / self.duration
-        out[tau < 0.0, 0, :] += self.offset
-        active = (tau >= 0.0) & (tau < 1.0)
-        if np.any(active):
-            durations = np.full(int(active.sum()), self.duration)
-            for i in range(self._coeffs.shape[0]):
-                coeffs = np.broadcast_to(self._coeffs[i], (durations.shape[0],
-                                                           self._coeffs.shape[1]))
-                out[active, :, i] += _polynomial_jets(coeffs, tau[active], durations, order)
-        return out
+        fade = smoothstep_c4((ts - self.t0) / self.duration, order)
+        scale = self.duration ** np.arange(order + 1)
+        # d^k/dt^k of (1 - s(tau)) = [k == 0] - s^(k)(tau) / duration^k.
+        weights = -fade / scale[:, None]
+        weights[0] += 1.0
+        return self.source.evaluate_many(ts, order) + weights.T[:, :, None] * self.offset
 
 
 __all__ = [

@@ -30,12 +30,13 @@ clock of the stamps.
   mapped onto the sensors' clock (the newest sample's stamp plus the time since it arrived),
   the only case in which an estimate is stamped later than the newest sample. A needed input
   older than ``max(timeout, gap_horizon_s)`` (or never received) makes the quality WITHHELD:
-  nothing is published until it is fresh again. After any of this the estimate stays DEGRADED
+  nothing is published until it is fresh again. After that the estimate stays DEGRADED
   (``recovering``) for ``recovery_s`` once every needed input is fresh again: the observer
-  re-converges from its prediction (the rate errors of the high-gain observer fall to 1 % in
-  6.6 ``eps``, docs/observers.md), and a controller resuming from a hold should not lock onto
-  that transient. The quality is DEGRADED with ``degraded_by`` naming the bridged inputs, or
-  ``('recovering',)``.
+  re-converges from a prediction longer than the horizon (the rate errors of the high-gain
+  observer fall to 1 % in 6.6 ``eps``, docs/observers.md), and a controller resuming from a
+  hold should not lock onto that transient (a bridged gap needs no recovery: the controller
+  tracked through it). The quality is DEGRADED with ``degraded_by`` naming the bridged
+  inputs, or ``('recovering',)``.
 """
 
 from __future__ import annotations
@@ -95,8 +96,9 @@ class EstimatorSupervisorConfig:
         platform_required: general mode: publish only with a fresh (or bridged) platform.
         stale_timeouts_s: age [s] after which each input of :data:`INPUTS` is stale.
         gap_horizon_s: longest gap [s] of a needed input bridged by prediction (DEGRADED).
-        recovery_s: after a gap, how long the estimate stays DEGRADED (``recovering``) once
-            every needed input is fresh again [s]; 0.35 s is 7 ``eps`` of the default observer.
+        recovery_s: after a withheld gap, how long the estimate stays DEGRADED
+            (``recovering``) once every needed input is fresh again [s]; 0.35 s is 7 ``eps``
+            of the default observer.
         start: ``triad`` or ``given`` (:data:`STARTS`).
         magnetic_field_enu_t: the world field ``h_W`` [T] of the start-up TRIAD.
     """
@@ -209,7 +211,7 @@ class EstimatorSupervisor:
         self.withheld_reason = 'no samples yet'
         self.last_estimate: Estimate | None = None
         self.health = Health(Quality.WITHHELD, (), -math.inf, 'no samples yet')
-        #: The last publish step at which a needed input was stale (-inf: none since start).
+        #: The last publish step that withheld the estimate (-inf: none since the start).
         self._unfresh_s = -math.inf
         self.events: list[str] = []
 
@@ -409,8 +411,10 @@ class EstimatorSupervisor:
         return Quality.NOMINAL, (), 'nominal'
 
     def _note_gap(self, now_s: float) -> None:
-        """Remember the last publish step with a needed input stale (the recovery's start)."""
-        if self.stale_inputs(now_s):
+        """Remember the last publish step that withheld the estimate (the recovery's start)."""
+        horizon = self.config.gap_horizon_s
+        if any(self.age_s(name, now_s) > max(self._timeouts[name], horizon)
+               for name in self.needed_inputs()):
             self._unfresh_s = now_s
 
     def on_watchdog(self, now_s: float) -> EstimateOutput | None:

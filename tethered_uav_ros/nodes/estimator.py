@@ -120,9 +120,10 @@ class EstimatorNode(Node):
             'platform) that the observer\'s prediction bridges, published as degraded; after '
             'it nothing is published', 's', min=0.0, max=10.0, read_only=True)
         recovery_s = declare_validated(
-            self, 'gap_recovery_s', 0.35, 'after a gap, how long the estimate stays degraded '
-            '(recovering) once every needed input is fresh again: the observer re-converges '
-            '(6.6 eps for 1 % of the rate errors)', 's', min=0.0, max=10.0, read_only=True)
+            self, 'gap_recovery_s', 0.35, 'after a withheld gap, how long the estimate stays '
+            'degraded (recovering) once every needed input is fresh again: the observer '
+            're-converges (6.6 eps for 1 % of the rate errors)', 's', min=0.0, max=10.0,
+            read_only=True)
         diagnostics_period_s = declare_validated(
             self, 'diagnostics_period_s', 1.0, 'period of the /diagnostics status', 's',
             min=0.01, max=60.0, read_only=True)
