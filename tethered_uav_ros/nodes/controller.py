@@ -299,7 +299,7 @@ class ControllerNode(Node):
             self.get_logger().warn(f'malformed estimate dropped: {exc}',
                                    throttle_duration_sec=5.0)
             return
-        estimate = StateEstimate(stamp_s, state, link_force, self._bridged_at(stamp_s))
+        estimate = StateEstimate(stamp_s, state, link_force, self._degraded_by_at(stamp_s))
         self._update_armed_view()
         started = time.perf_counter()
         output = self.supervisor.on_estimate(time.monotonic(), estimate)
@@ -317,7 +317,7 @@ class ControllerNode(Node):
             degraded_by = ('withheld',)
         self._health.append((stamp_s, degraded_by))
 
-    def _bridged_at(self, stamp_s: float) -> tuple[str, ...]:
+    def _degraded_by_at(self, stamp_s: float) -> tuple[str, ...]:
         """Why the estimate at ``stamp_s`` is degraded (the health change before it), or ()."""
         latest = None
         for changed_s, degraded_by in self._health:
