@@ -441,6 +441,70 @@ def test_estimator_publishes_on_imu_samples_at_publish_rate(probe, processes,
     assert node.stop(timeout_s=EXIT_TIMEOUT_S) == 0, node.stderr()[-3000:]
 
 
+BRIDGING_BLOCK = """
+estimator:
+  ros__parameters:
+    publish_rate_hz: 50.0
+    diagnostics_period_s: 0.2
+    gap_horizon_s: 1.5
+    stale_timeout:
+      imu_s: 0.1
+      winch_s: 0.5
+      gimbal_s: 0.5
+      platform_s: 1.0
+"""
+
+
+def test_estimator_bridges_an_imu_gap_then_withholds_and_reports_it_on_health(
+        probe, processes, isolated_ros_env, tmp_path):
+    """The estimator's rungs of the ladder as a process: bridged, nominal again, withheld.
+
+    The IMU stops while the encoders go on: after stale_timeout.imu_s (0.1 s) the estimate
+    is still published (by the watchdog, at the encoders' stamps) and estimator/health says
+    degraded by the imu; the IMU back: nominal; the IMU away longer than gap_horizon_s
+    (1.5 s): nothing is published and health says withheld.
+    """
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    from tethered_uav_ros.nodes.conversions import health_from_msg
+
+    node = NodeProcess('estimator', isolated_ros_env, tmp_path,
+                       params_text=params_text(BRIDGING_BLOCK))
+    processes.append(node)
+    tether = probe.listen(JointState, 'tether/state', SENSOR)
+    health = probe.listen(DiagnosticArray, 'estimator/health', LATCHED)
+    feeder = Feeder(probe, sensors=True, estimate=False)
+
+    def quality() -> tuple:
+        return health_from_msg(health[-1])[1:] if health else ()
+
+    assert probe.spin_until(lambda: len(tether) > 10 and quality() == ('nominal', ()),
+                            START_TIMEOUT_S, feeder.paced), node.stderr()
+    by_watchdog = int(status(probe, 'estimator: estimate').get('published_by_watchdog', 0))
+    feeder.imu_enabled = False
+    assert probe.spin_until(lambda: quality() == ('degraded', ('imu',)), WAIT_S,
+                            feeder.paced), (health[-3:], node.stderr()[-2000:])
+    count = len(tether)
+    # Bridged: the watchdog goes on publishing (the encoders' stamps carry it).
+    assert probe.spin_until(lambda: len(tether) > count + 10, WAIT_S, feeder.paced)
+    assert int(status(probe, 'estimator: estimate').get('published_by_watchdog', 0)) \
+        > by_watchdog
+    assert status(probe, 'estimator: estimate').get('quality') in ('degraded', None)
+    feeder.imu_enabled = True
+    assert probe.spin_until(lambda: quality() == ('nominal', ()), WAIT_S, feeder.paced)
+    feeder.imu_enabled = False
+    assert probe.spin_until(lambda: quality()[:1] == ('withheld',), WAIT_S, feeder.paced), \
+        health[-3:]
+    probe.spin_until(lambda: False, 0.2, feeder.paced)  # drain messages already in flight
+    count = len(tether)
+    assert not probe.spin_until(lambda: len(tether) > count, 0.5, feeder.paced)
+    feeder.imu_enabled = True
+    assert probe.spin_until(lambda: len(tether) > count + 5, WAIT_S, feeder.paced)
+    assert 'estimate degraded' in node.stderr() and 'estimate withheld' in node.stderr()
+    probe.spin_until(lambda: False, 0.3)
+    assert node.stop(timeout_s=EXIT_TIMEOUT_S) == 0, node.stderr()[-3000:]
+
+
 def test_controller_steps_on_estimates_at_most_at_rate_hz(probe, processes,
                                                           isolated_ros_env, tmp_path):
     """Commands follow the estimates (their stamps), the watchdog streams between them.

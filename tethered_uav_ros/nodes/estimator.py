@@ -23,10 +23,11 @@ the world frame of the platform's odometry (``p_R = p_C + l R_C d`` lives where 
 that is set, and then ``platform/odom`` in any other frame is rejected; and
 ``estimator/health`` (latched) whenever the quality of the estimate changes (nominal;
 degraded: the observer's prediction bridges a gap shorter than ``gap_horizon_s``, or it
-re-converges for ``gap_recovery_s`` after one; withheld).
-A watchdog timer (period ``1 / publish_rate_hz`` within [0.01, 0.1] s) runs the publish step
-without IMU samples. Malformed messages are counted per topic, logged (throttled) and dropped;
-the thresholds and the safe behaviour are in docs/nodes.md.
+re-converges for ``gap_recovery_s`` after a withheld one; withheld). A watchdog timer
+(period ``max(0.1 s, 1 / publish_rate_hz)``) runs the publish step without IMU samples, and
+while the IMU is bridged a second one runs it at ``publish_rate_hz``. Malformed messages are
+counted per topic, logged (throttled) and dropped; the thresholds and the safe behaviour are
+in docs/nodes.md.
 """
 
 from __future__ import annotations
@@ -61,8 +62,8 @@ from tethered_uav_ros.nodes.conversions import (
 
 #: World frame of vehicle/odom before the first platform/odom (REP-105's continuous frame).
 DEFAULT_WORLD_FRAME = 'odom'
-#: Bounds of the watchdog timer's period [s] (1 / publish_rate_hz within them).
-_WATCHDOG_PERIOD_BOUNDS_S = (0.01, 0.1)
+#: Shortest period of the bridging timer [s] (1 / publish_rate_hz, at least this).
+_BRIDGING_MIN_PERIOD_S = 0.01
 
 
 def _positive_values(count: int) -> Callable[[Any], bool]:
@@ -152,8 +153,12 @@ class EstimatorNode(Node):
         self.create_subscription(AccelStamped, 'platform/accel', self._on_platform_accel,
                                  SENSOR)
         self.create_subscription(JointState, 'controller/compensator', self._on_inputs, SENSOR)
-        low, high = _WATCHDOG_PERIOD_BOUNDS_S
-        self.create_timer(min(max(1.0 / rate_hz, low), high), self._watchdog)
+        # The watchdog as before: it acts after the IMU silence watchdog_silence_s. While the
+        # IMU is bridged a second timer runs it at the publish rate, so the predicted estimate
+        # keeps the controller's stream (created and destroyed with the bridging).
+        self.create_timer(self.core.watchdog_silence_s, self._watchdog)
+        self._bridging_period_s = max(1.0 / rate_hz, _BRIDGING_MIN_PERIOD_S)
+        self._bridging_timer = None
         self._diagnostics = DiagnosticsPublisher(self, self.get_name(), hardware_id='estimator',
                                                  period_s=diagnostics_period_s)
         self._diagnostics.add('inputs', self._inputs_status)
@@ -352,6 +357,13 @@ class EstimatorNode(Node):
             self._health_published = health
             self._health_pub.publish(estimate_health(health.stamp_s, health.quality.value,
                                                      health.degraded_by, health.reason))
+            bridging = 'imu' in health.degraded_by
+            if bridging and self._bridging_timer is None:
+                self._bridging_timer = self.create_timer(self._bridging_period_s,
+                                                         self._watchdog)
+            elif not bridging and self._bridging_timer is not None:
+                self.destroy_timer(self._bridging_timer)
+                self._bridging_timer = None
             text = f'estimate {health.quality.value}: {health.reason}'
             # rclpy binds a severity to each call site: one call per level.
             if health.quality is Quality.NOMINAL:
