@@ -45,7 +45,7 @@ from typing import Sequence
 import numpy as np
 
 from tethered_uav_ros.core.flatness import (FlatnessMap, FlatOutputs, check_feasibility,
-                                            flat_outputs_from_trajectory)
+                                            flat_outputs_from_jet)
 from tethered_uav_ros.core.frames import wrap_angle
 from tethered_uav_ros.core.params import SystemParams
 from tethered_uav_ros.core.platform import PlatformState
@@ -158,9 +158,12 @@ class ReferenceManager:
         """Rows value .. ``order``-th derivative at ``t`` [s], one column per channel."""
         return np.asarray(self.reference.evaluate(t, order))
 
-    def flat_outputs(self, t: float) -> FlatOutputs:
-        """:class:`~tethered_uav_ros.core.flatness.FlatOutputs` of the reference at ``t``."""
-        return flat_outputs_from_trajectory(self.reference, t, self.fixed_length_m)
+    def flat_outputs(self, jet: np.ndarray) -> FlatOutputs:
+        """:class:`~tethered_uav_ros.core.flatness.FlatOutputs` of a jet of the reference.
+
+        ``jet`` is :meth:`jet` of order 4 (the caller evaluates the reference once a step).
+        """
+        return flat_outputs_from_jet(jet, self.names, self.fixed_length_m)
 
     def clipped_link_force(self, values: np.ndarray) -> np.ndarray:
         """``values`` of the channels with the link force clipped into its bounds."""

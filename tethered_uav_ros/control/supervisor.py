@@ -565,9 +565,10 @@ class ControlSupervisor:
         return measured_outputs(self.names, estimate.state, self.platform.rotation_wc,
                                 estimate.link_force_n)
 
-    def _output(self, estimate: StateEstimate, command: Command) -> SupervisorOutput:
+    def _output(self, estimate: StateEstimate, command: Command,
+                jet: np.ndarray | None = None) -> SupervisorOutput:
         t = estimate.stamp_s - self._epoch_s
-        jet = self.reference.jet(t, 1)
+        jet = self.reference.jet(t, 1) if jet is None else jet[:2]
         error, rate = tracking_error(self.names, jet, self._measured(estimate))
         return SupervisorOutput(estimate.stamp_s, t, self.mode, command, jet, error, rate)
 
@@ -590,10 +591,11 @@ class ControlSupervisor:
 
     def _law_command(self, now_s: float, estimate: StateEstimate) -> SupervisorOutput:
         t = estimate.stamp_s - self._epoch_s
+        jet = self.reference.jet(t, 4)
         command = self.controller.update(t, estimate.state, self.platform,
-                                         self.reference.flat_outputs(t), self.dt_s)
+                                         self.reference.flat_outputs(jet), self.dt_s)
         self.last_law_command = command
-        output = self._output(estimate, command)
+        output = self._output(estimate, command, jet)
         self._basis = (estimate, self.platform, output.reference[0])
         return output
 

@@ -617,6 +617,16 @@ def flat_outputs_from_trajectory(traj, t: float,
     return _jets_to_flat(np.asarray(traj.evaluate(t, 4)), tuple(traj.names), fixed_length)
 
 
+def flat_outputs_from_jet(jet: np.ndarray, names: Sequence[str],
+                          fixed_length: float | None = None) -> FlatOutputs:
+    """:class:`FlatOutputs` of a trajectory's jet (rows 0..4, one column per name).
+
+    As :func:`flat_outputs_from_trajectory` for a jet already evaluated (a caller that also
+    needs the jet's values evaluates the trajectory once).
+    """
+    return _jets_to_flat(np.asarray(jet), tuple(names), fixed_length)
+
+
 # --- feasibility (4.4.3.1, THEORY_NOTES section 3) -----------------------------------------
 
 

@@ -184,7 +184,7 @@ class ClosedLoopMetrics:
         link_force_min_n, link_force_max_n: over the whole run [N].
         thrust_saturation_fraction: fraction of control periods whose commanded thrust is
             on (or beyond) a thrust bound of the vehicle.
-        step_time_median_s, step_time_p99_s: wall time of the supervisor step [s].
+        step_time_median_s, step_time_p99_s: wall time of ``controller.update`` [s].
     """
 
     settle_time_s: float
@@ -214,8 +214,8 @@ class ClosedLoopLog:
         status: the command's status per period, shape (N,) of ``str``.
         mode: the supervisor's mode per period (:class:`~tethered_uav_ros.control.
             supervisor.Mode` values), shape (N,) of ``str``.
-        step_time_s: wall time of each supervisor step [s] (``controller.update`` and the
-            reference).
+        step_time_s: wall time of each ``controller.update`` [s] (NaN in the periods of a
+            supervisor's hold, which does not call it).
         completed: the run reached ``duration_s``; otherwise ``failure`` says why.
         metrics: :class:`ClosedLoopMetrics`.
     """
@@ -277,6 +277,29 @@ def _noisy(state: TetherState, noise: StateNoise, rng: np.random.Generator) -> T
                        q_dot=state.q_dot + np.asarray(noise.q_dot) * draws[3:6],
                        rotation_wr=state.rotation_wr @ exp,
                        omega_r=state.omega_r + np.asarray(noise.rates_rad_s) * draws[9:12])
+
+
+class _TimedLaw:
+    """A controller that keeps the wall time of its last ``update`` (the step-time metric)."""
+
+    def __init__(self, controller) -> None:
+        self.inner = controller
+        self.output_names = controller.output_names
+        self.update_s = math.nan
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def engage(self, *args, **kwargs) -> None:
+        """The inner controller's ``engage``."""
+        self.inner.engage(*args, **kwargs)
+
+    def update(self, *args) -> Command:
+        """The inner controller's ``update``, timed."""
+        start = time.perf_counter()
+        command = self.inner.update(*args)
+        self.update_s = time.perf_counter() - start
+        return command
 
 
 class _Actuation:
@@ -371,7 +394,8 @@ def run_closed_loop(params: SystemParams, controller, reference: Trajectory,
         raise ValueError(f'reference={reference!r}: must be a Trajectory of the channels '
                          f'{names}')
     period = config.control_period_s
-    supervisor = ControlSupervisor(params, controller, supervisor_config or SupervisorConfig(
+    law = _TimedLaw(controller)
+    supervisor = ControlSupervisor(params, law, supervisor_config or SupervisorConfig(
         rate_hz=1.0 / period, hold_until_armed=False))
     plant = CartesianPlant.from_tether_state(
         params, platform_motion, PlantConfig(dt_s=config.plant_dt_s,
@@ -402,7 +426,7 @@ def run_closed_loop(params: SystemParams, controller, reference: Trajectory,
         supervisor.on_platform(t, platform)
         true_state = plant.tether_state()
         estimate = _seen(core, config, rng, t, true_state)
-        start = time.perf_counter()
+        law.update_s = math.nan
         if k == 0:
             supervisor.on_estimate(t, estimate)
             engaged, message = supervisor.engage(t, plan=reference, thrust_n=initial_thrust_n,
@@ -414,7 +438,7 @@ def run_closed_loop(params: SystemParams, controller, reference: Trajectory,
             output = None if estimate is None else supervisor.on_estimate(t, estimate)
             if output is None:
                 output = supervisor.step_again(t)
-        rows['timing'].append(time.perf_counter() - start)
+        rows['timing'].append(law.update_s)
         if trace is not None:
             trace.append(ClosedLoopStep(t, estimate, platform, output))
         command = output.command
@@ -501,6 +525,7 @@ def _build_log(rows: dict, names, params: SystemParams, config: ClosedLoopConfig
     thrust = np.asarray(rows['thrust'], dtype=float)
     link_force = np.asarray(rows['f_l'], dtype=float)
     timing = np.asarray(rows['timing'], dtype=float)
+    law_steps = bool(np.any(np.isfinite(timing)))
     window = t >= config.settle_time_s
     low, high = params.vehicle.thrust_min_n, params.vehicle.thrust_max_n
     on_bound = ((thrust <= low + _BOUND_TOLERANCE * max(1.0, abs(low)))
@@ -515,8 +540,8 @@ def _build_log(rows: dict, names, params: SystemParams, config: ClosedLoopConfig
         link_force_min_n=float(link_force.min()) if link_force.size else math.nan,
         link_force_max_n=float(link_force.max()) if link_force.size else math.nan,
         thrust_saturation_fraction=float(on_bound.mean()) if thrust.size else 0.0,
-        step_time_median_s=float(np.median(timing)) if timing.size else math.nan,
-        step_time_p99_s=float(np.percentile(timing, 99.0)) if timing.size else math.nan)
+        step_time_median_s=float(np.nanmedian(timing)) if law_steps else math.nan,
+        step_time_p99_s=float(np.nanpercentile(timing, 99.0)) if law_steps else math.nan)
     return ClosedLoopLog(
         t=t, q=np.asarray(rows['q'], dtype=float).reshape(-1, 3),
         q_dot=np.asarray(rows['q_dot'], dtype=float).reshape(-1, 3), link_force_n=link_force,
