@@ -21,6 +21,8 @@ Frames and conventions (REP-103 / REP-105, THEORY_NOTES section 1):
   ``twist.angular`` = ``omega_R`` [rad/s].
 - ``controller/compensator`` (``JointState``): names ``thrust``, ``winch_force``; position =
   value [N], velocity = its time derivative [N/s].
+- ``estimator/health`` (``diagnostic_msgs/DiagnosticArray``, latched, published when it
+  changes): the quality of the estimates from ``header.stamp`` on (:func:`estimate_health`).
 - ``cmd/body_rate_thrust`` (``geometry_msgs/TwistStamped``): ``twist.angular`` = FLU body
   rates [rad/s], ``twist.linear.z`` = collective thrust [N] (x, y zero).
 - ``cmd/wrench`` (``geometry_msgs/WrenchStamped``): ``force.z`` = thrust [N], ``torque`` = body
@@ -34,11 +36,11 @@ non-finite values, a quaternion that is not of unit norm) rather than returning 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
 from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import AccelStamped, TwistStamped, WrenchStamped
 from nav_msgs.msg import Odometry
 from sensor_msgs.msg import Imu, JointState
@@ -46,6 +48,8 @@ from trajectory_msgs.msg import JointTrajectory
 
 from tethered_uav_ros.core.frames import (quaternion_xyzw_from_rotation,
                                           rotation_from_quaternion_xyzw)
+from tethered_uav_ros.core.measurements import (AppliedInputs, GimbalMeasurement,
+                                                ImuMeasurement, LinkLengthMeasurement)
 from tethered_uav_ros.core.model import TetherState, vehicle_position_w, vehicle_velocity_w
 from tethered_uav_ros.core.platform import PlatformState
 from tethered_uav_ros.ros.messages import (MalformedMessage, joint_state, seconds_to_stamp,
@@ -54,6 +58,9 @@ from tethered_uav_ros.ros.messages import (MalformedMessage, joint_state, second
 TETHER_NAMES = ('link_length', 'elevation', 'azimuth')
 GIMBAL_NAMES = ('elevation', 'azimuth')
 COMPENSATOR_NAMES = ('thrust', 'winch_force')
+#: Name of the one status of ``estimator/health``, and its level per quality.
+HEALTH_NAME = 'estimator: estimate quality'
+HEALTH_LEVELS = {'nominal': 0, 'degraded': 1, 'withheld': 2}
 LINK_LENGTH = 'link_length'
 #: A received quaternion whose norm is further than this from 1 is rejected (a sender that
 #: fills a message by hand with an unnormalised or zero quaternion is a bug, not noise).
@@ -100,53 +107,17 @@ def _stamp_seconds(what: str, stamp: Time) -> float:
 
 
 # --------------------------------------------------------------------------------------------
-# Measurements (the structural types of estimation.base)
+# Measurements (the types of core.measurements)
 # --------------------------------------------------------------------------------------------
 
-@dataclass(frozen=True, eq=False)
-class ImuData:
-    """One FLU IMU sample: ``t_s`` [s], specific force ``w5`` [m/s^2], gyro [rad/s], mag [T]."""
-
-    t_s: float
-    specific_force_flu: np.ndarray
-    gyro_flu: np.ndarray
-    mag_flu_tesla: np.ndarray
-
-    def __post_init__(self) -> None:
-        if not math.isfinite(self.t_s):
-            raise ValueError(f'ImuData.t_s={self.t_s!r}: must be finite')
-        for name in ('specific_force_flu', 'gyro_flu', 'mag_flu_tesla'):
-            value = np.asarray(getattr(self, name), dtype=float).reshape(-1)
-            if value.shape != (3,) or not np.all(np.isfinite(value)):
-                raise ValueError(f'ImuData.{name}={value.tolist()}: must be 3 finite values')
-            object.__setattr__(self, name, value)
-
-
-@dataclass(frozen=True)
-class LinkLengthData:
-    """One winch encoder sample: ``t_s`` [s], ``length_m`` = ``l`` [m]."""
-
-    t_s: float
-    length_m: float
-
-
-@dataclass(frozen=True)
-class GimbalData:
-    """One gimbal sample: ``t_s`` [s], ``phi``, ``delta`` [rad] in ``F_C``."""
-
-    t_s: float
-    elevation_rad: float
-    azimuth_rad: float
-
-
-def imu_from_msg(msg: Imu, mag_flu_tesla: np.ndarray) -> ImuData:
-    """:class:`ImuData` of an ``imu/data`` message (FLU) and the latest magnetometer [T]."""
+def imu_from_msg(msg: Imu, mag_flu_tesla: np.ndarray) -> ImuMeasurement:
+    """:class:`ImuMeasurement` of an ``imu/data`` message (FLU) and the latest magnetometer [T]."""
     t_s = _stamp_seconds('imu/data', msg.header.stamp)
-    return ImuData(t_s=t_s,
-                   specific_force_flu=_vec3('imu/data linear_acceleration',
-                                            msg.linear_acceleration),
-                   gyro_flu=_vec3('imu/data angular_velocity', msg.angular_velocity),
-                   mag_flu_tesla=np.asarray(mag_flu_tesla, dtype=float))
+    return ImuMeasurement(t_s=t_s,
+                          specific_force_flu=_vec3('imu/data linear_acceleration',
+                                                   msg.linear_acceleration),
+                          gyro_flu=_vec3('imu/data angular_velocity', msg.angular_velocity),
+                          mag_flu_tesla=np.asarray(mag_flu_tesla, dtype=float))
 
 
 def _positions(msg: JointState, names: Sequence[str], what: str,
@@ -167,18 +138,19 @@ def _positions(msg: JointState, names: Sequence[str], what: str,
     return out[0], (out[1] if velocities else None)
 
 
-def link_length_from_msg(msg: JointState) -> LinkLengthData:
-    """``winch/joint_state`` -> :class:`LinkLengthData` (position of ``link_length``)."""
+def link_length_from_msg(msg: JointState) -> LinkLengthMeasurement:
+    """``winch/joint_state`` -> :class:`LinkLengthMeasurement` (position of ``link_length``)."""
     t_s = _stamp_seconds('winch/joint_state', msg.header.stamp)
     position, _ = _positions(msg, (LINK_LENGTH,), 'winch/joint_state')
-    return LinkLengthData(t_s=t_s, length_m=float(position[0]))
+    return LinkLengthMeasurement(t_s=t_s, length_m=float(position[0]))
 
 
-def gimbal_from_msg(msg: JointState) -> GimbalData:
-    """``gimbal/joint_state`` -> :class:`GimbalData` (positions of elevation, azimuth)."""
+def gimbal_from_msg(msg: JointState) -> GimbalMeasurement:
+    """``gimbal/joint_state`` -> :class:`GimbalMeasurement` (positions of elevation, azimuth)."""
     t_s = _stamp_seconds('gimbal/joint_state', msg.header.stamp)
     position, _ = _positions(msg, GIMBAL_NAMES, 'gimbal/joint_state')
-    return GimbalData(t_s=t_s, elevation_rad=float(position[0]), azimuth_rad=float(position[1]))
+    return GimbalMeasurement(t_s=t_s, elevation_rad=float(position[0]),
+                             azimuth_rad=float(position[1]))
 
 
 # --------------------------------------------------------------------------------------------
@@ -275,23 +247,47 @@ def tether_state_from_msgs(tether: JointState,
 
 
 # --------------------------------------------------------------------------------------------
-# Controller outputs and the compensator
+# Estimate quality (estimator -> controller, mission)
 # --------------------------------------------------------------------------------------------
 
-@dataclass(frozen=True)
-class CompensatorData:
-    """Applied inputs of ``controller/compensator`` at ``t_s`` [s].
+def estimate_health(stamp: Time | float, quality: str, degraded_by: Sequence[str],
+                    reason: str) -> DiagnosticArray:
+    """``estimator/health``: the quality of ``tether/state`` from the estimate at ``stamp`` on.
 
-    ``f_R`` [N], ``f_R'`` [N/s], ``taubar_W`` [N], ``taubar_W'`` [N/s] (0 for passive or fixed
-    links).
+    One status named :data:`HEALTH_NAME`: level OK (``nominal``), WARN (``degraded``: the
+    observer's prediction bridges the inputs ``degraded_by``) or ERROR (``withheld``: nothing is
+    published); key-values ``quality`` and ``degraded_by`` (comma-separated input names).
     """
+    if quality not in HEALTH_LEVELS:
+        raise ValueError(f'quality={quality!r}: must be one of {tuple(HEALTH_LEVELS)}')
+    msg = DiagnosticArray()
+    msg.header.stamp = _stamp(stamp)
+    msg.status = [DiagnosticStatus(
+        level=bytes([HEALTH_LEVELS[quality]]), name=HEALTH_NAME, message=reason,
+        hardware_id='estimator',
+        values=[KeyValue(key='quality', value=quality),
+                KeyValue(key='degraded_by', value=','.join(degraded_by))])]
+    return msg
 
-    t_s: float
-    thrust_n: float
-    thrust_rate_n_s: float
-    winch_force_n: float
-    winch_force_rate_n_s: float
 
+def health_from_msg(msg: DiagnosticArray) -> tuple[float, str, tuple[str, ...]]:
+    """``(stamp [s], quality, degraded_by inputs)`` of an ``estimator/health`` message."""
+    statuses = [status for status in msg.status if status.name == HEALTH_NAME]
+    if len(statuses) != 1:
+        raise MalformedMessage(f'estimator/health has {len(statuses)} statuses named '
+                               f'{HEALTH_NAME!r} (needs one)')
+    values = {item.key: item.value for item in statuses[0].values}
+    quality = values.get('quality', '')
+    if quality not in HEALTH_LEVELS:
+        raise MalformedMessage(f'estimator/health quality {quality!r}: must be one of '
+                               f'{tuple(HEALTH_LEVELS)}')
+    degraded_by = tuple(name for name in values.get('degraded_by', '').split(',') if name)
+    return _stamp_seconds('estimator/health', msg.header.stamp), quality, degraded_by
+
+
+# --------------------------------------------------------------------------------------------
+# Controller outputs and the compensator
+# --------------------------------------------------------------------------------------------
 
 def compensator_joint_state(stamp: Time | float, thrust_n: float, thrust_rate_n_s: float,
                             winch_force_n: float, winch_force_rate_n_s: float) -> JointState:
@@ -300,14 +296,14 @@ def compensator_joint_state(stamp: Time | float, thrust_n: float, thrust_rate_n_
                        velocity=(thrust_rate_n_s, winch_force_rate_n_s))
 
 
-def compensator_from_msg(msg: JointState) -> CompensatorData:
+def compensator_from_msg(msg: JointState) -> AppliedInputs:
     """Parse ``controller/compensator`` (positions and velocities of both names)."""
     t_s = _stamp_seconds('controller/compensator', msg.header.stamp)
     position, velocity = _positions(msg, COMPENSATOR_NAMES, 'controller/compensator',
                                     velocities=True)
-    return CompensatorData(t_s=t_s, thrust_n=float(position[0]),
-                           thrust_rate_n_s=float(velocity[0]), winch_force_n=float(position[1]),
-                           winch_force_rate_n_s=float(velocity[1]))
+    return AppliedInputs(t_s=t_s, thrust_n=float(position[0]),
+                         thrust_rate_n_s=float(velocity[0]), winch_force_n=float(position[1]),
+                         winch_force_rate_n_s=float(velocity[1]))
 
 
 def body_rate_thrust(stamp: Time | float, body_rates_flu: np.ndarray, thrust_n: float,
