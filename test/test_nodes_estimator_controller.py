@@ -508,7 +508,7 @@ def test_estimator_bridges_an_imu_gap_then_withholds_and_reports_it_on_health(
 
 def test_controller_steps_on_estimates_at_most_at_rate_hz(probe, processes,
                                                           isolated_ros_env, tmp_path):
-    """Commands follow the estimates (their stamps), the watchdog streams between them.
+    """Commands follow the estimates (their stamps); no watchdog step while they are fresh.
 
     Estimate stamps are 10 ms apart (``k``); ``rate_hz`` is 50 Hz, so the controller steps
     on every other estimate and its ``dt`` is 20 ms; at 40 ms between estimates ``dt``
@@ -530,8 +530,9 @@ def test_controller_steps_on_estimates_at_most_at_rate_hz(probe, processes,
             feeder.publish(clock.next())
         return action
 
-    # Pre-arm hold with an estimate every 100 ms of wall time: the hold is streamed by the
-    # watchdog in between, stamped with the newest estimate.
+    # Pre-arm hold with an estimate every 100 ms of wall time (fresh: stale_timeout 0.5 s):
+    # one hold command per estimate, stamped with it; the watchdog never steps in between
+    # (extra steps on an old estimate would feed an overload, issue 10).
     slow = Pacer(0.1, every(2))
     assert probe.spin_until(lambda: status(probe, 'controller: inputs').get('_level') == '0',
                             START_TIMEOUT_S, slow), node.stderr()
@@ -543,16 +544,14 @@ def test_controller_steps_on_estimates_at_most_at_rate_hz(probe, processes,
         assert command.twist.linear.z == pytest.approx(MASS * G, abs=EXACT_TOL)
         w = command.twist.angular
         assert (w.x, w.y, w.z) == (0.0, 0.0, 0.0)
-    stamps = {clock.index(command.header.stamp) for command in hold}
-    assert stamps <= set(range(clock.k))
-    assert len(hold) > len(stamps)
-    assert probe.spin_until(lambda: int(status(probe, 'controller: control').get(
-        'watchdog_steps', 0)) > 0, WAIT_S, slow)
+    stamps = [clock.index(command.header.stamp) for command in hold]
+    assert set(stamps) <= set(range(clock.k)) and len(set(stamps)) == len(stamps), stamps
+    assert probe.spin_until(lambda: 'watchdog_steps' in status(probe, 'controller: control'),
+                            WAIT_S, slow)
+    assert status(probe, 'controller: control')['watchdog_steps'] == '0'
 
     # Armed, estimates at 100 Hz (odd then even k every 20 ms): tracking steps on every other
-    # one (one 10 ms after the last step is < 0.75 / rate_hz: skipped). Rounds every 20 ms of
-    # wall time keep the watchdog (1.5 / rate_hz = 30 ms after a step) from stepping on an
-    # odd one between rounds.
+    # one (one 10 ms after the last step is < 0.75 / rate_hz: skipped).
     armed.publish(Bool(data=True))
     both = Pacer(0.02, lambda: (feeder.publish(clock.next()), feeder.publish(clock.next())))
     clock.k += clock.k % 2 == 0

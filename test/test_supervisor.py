@@ -18,7 +18,7 @@ import pytest
 from tethered_uav_ros.control.base import Command
 from tethered_uav_ros.control.extended_model import OUTPUT_SETS
 from tethered_uav_ros.control.reference_manager import ReferenceConfig
-from tethered_uav_ros.control.supervisor import (COMMANDS, ENTRY_ACTIONS, LAW_MODES, MODE_OF,
+from tethered_uav_ros.control.supervisor import (COMMANDS, ENTRY_ACTIONS, MODE_OF,
                                                  RESUME_RETRY_S, ControlSupervisor, Mode,
                                                  Situation, StateEstimate, SupervisorConfig,
                                                  output_of)
@@ -207,7 +207,7 @@ def test_arming_without_defined_outputs_stops_before_any_flight():
 def test_prearm_hold_streams_a_stale_estimate_for_stale_hold_s_then_stops():
     sup, _ = engaged(armed=False)
     feed(sup, 1)
-    # The watchdog steps 1.5 periods after the last step; the estimate is stale from 0.1 s.
+    # The watchdog steps only once the estimate is stale (0.1 s), 1.5 periods after a step.
     assert sup.on_watchdog(now(1) + 0.02) is None
     held = sup.on_watchdog(now(1) + 0.2)
     assert held.mode is Mode.PREARM_HOLD and is_hold(held.command)
@@ -247,9 +247,9 @@ def test_safe_hold_blends_to_hover_with_the_link_force_and_keeps_streaming(degra
     sup, law = engaged()
     feed(sup, 1, degraded_by=('imu',) if degraded_before else ())
     last = sup.last_command
-    # No estimate: the watchdog steps; after 0.1 s the estimate is stale -> SAFE_HOLD.
-    fresh = sup.on_watchdog(now(1) + 0.05)
-    assert fresh.mode in LAW_MODES
+    # No estimate: while it is fresh (0.1 s) the watchdog never steps (no extra step on an
+    # old estimate while estimates flow, issue 10); once stale it does -> SAFE_HOLD.
+    assert sup.on_watchdog(now(1) + 0.05) is None and sup.watchdog_steps == 0
     t_hold = now(1) + 0.15
     first = sup.on_watchdog(t_hold)
     assert first.mode is Mode.SAFE_HOLD and is_hold(first.command)

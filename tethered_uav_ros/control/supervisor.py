@@ -90,7 +90,7 @@ MIN_STEP_PERIODS = 0.75
 DT_WEIGHT = 0.1
 #: Estimate intervals longer than this many control periods are gaps, not the estimate rate.
 MAX_INTERVAL_PERIODS = 3.0
-#: The watchdog steps when no step ran for this many control periods.
+#: With a stale estimate the watchdog steps when no step ran for this many control periods.
 WATCHDOG_PERIODS = 1.5
 #: A resume that found no feasible rebase is tried again after this long [s].
 RESUME_RETRY_S = 1.0
@@ -375,13 +375,17 @@ class ControlSupervisor:
         return self._step(now_s, estimate)
 
     def on_watchdog(self, now_s: float) -> SupervisorOutput | None:
-        """Step without a new estimate when none ran for :data:`WATCHDOG_PERIODS` periods.
+        """Step without a new estimate, only once the estimate is stale (issue 10).
 
-        It steps on the estimate of the last step (an estimate the rate bound skipped is left
-        to the next step): the pre-arm hold keeps streaming, tracking goes on at that
-        estimate while it is fresh, and the stale logic runs once it is not.
+        While estimates arrive within ``estimate_timeout_s`` every step follows one (a late
+        estimate is waited for, never stepped early on an old one: under load extra steps
+        would feed the overload). Once it is stale, the watchdog steps when none ran for
+        :data:`WATCHDOG_PERIODS` periods, on the estimate of the last step: the stale logic
+        runs (the safe hold, or the pre-arm hold's stop) and the hold keeps streaming.
         """
-        if not self.engaged or now_s - self._stepped_at_s < WATCHDOG_PERIODS * self._period_s:
+        if not self.engaged or now_s - self._estimate_at_s <= self.config.estimate_timeout_s:
+            return None
+        if now_s - self._stepped_at_s < WATCHDOG_PERIODS * self._period_s:
             return None
         return self.step_again(now_s)
 
