@@ -231,3 +231,30 @@ def test_configuration_is_validated():
         EstimatorSupervisorConfig(stale_timeouts_s={'lidar': 0.1})
     with pytest.raises(ValueError, match='stale_timeouts_s'):
         EstimatorSupervisorConfig(stale_timeouts_s={'imu': math.nan})
+
+
+def test_an_observer_without_a_finite_estimate_withholds_then_recovers():
+    from tethered_uav_ros.estimation.base import EstimatorFailure
+    feeder = started(20)
+    core = feeder.core
+    published = len(feeder.outputs)
+    estimate = core.observer.estimate
+
+    def failing(t_s):
+        raise EstimatorFailure('state_not_finite', 'q is nan')
+
+    core.observer.estimate = failing
+    for k in range(20, 30):
+        feeder.round(k)
+    # Nothing is published, nothing raises: WITHHELD with the cause, counted, one event.
+    assert len(feeder.outputs) == published
+    assert core.health.quality is Quality.WITHHELD and 'state_not_finite' in core.health.reason
+    assert core.failures >= 5 and 'state_not_finite' in core.withheld_reason
+    assert sum('state_not_finite' in text for text in core.events) == 1
+    core.observer.estimate = estimate
+    for k in range(30, 80):
+        feeder.round(k)
+    # A finite estimate again: recovering (DEGRADED) for recovery_s, then NOMINAL.
+    qualities = [o.quality for o in feeder.outputs[published:]]
+    assert qualities[0] is Quality.DEGRADED and qualities[-1] is Quality.NOMINAL
+    assert feeder.outputs[published].degraded_by == ('recovering',)

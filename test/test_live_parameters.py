@@ -125,3 +125,82 @@ def test_a_valid_change_takes_effect_and_an_invalid_one_is_refused_with_its_rule
     assert _get(probe, 'torque_limit_nm') == 0.5
     assert probe.spin_until(lambda: probe.winch('commanded_torque_nm') == '0.4', action=command)
     assert winch.alive(), winch.output()
+
+
+# --- the controller and the estimator, in-process: what each change reaches ------------------
+
+def _in_process(module: str, class_name: str):
+    """A node of ``module`` built in this process from ``config/cable.yaml``."""
+    import importlib
+
+    import rclpy
+
+    from tethered_uav_ros.core.params import config_path
+    from tethered_uav_ros.ros.parameters import use_command_line
+    args = ['--ros-args', '--params-file', str(config_path('cable'))]
+    use_command_line(args)
+    rclpy.init(args=args)
+    return getattr(importlib.import_module(f'tethered_uav_ros.nodes.{module}'), class_name)()
+
+
+@pytest.fixture
+def in_process(isolated_ros_env):
+    import rclpy
+
+    from tethered_uav_ros.ros.parameters import use_command_line
+    nodes = []
+
+    def make(module: str, class_name: str):
+        nodes.append(_in_process(module, class_name))
+        return nodes[-1]
+
+    yield make
+    for node in nodes:
+        node.destroy_node()
+    rclpy.try_shutdown()
+    use_command_line([])
+
+
+def _refused(node, name: str, value) -> str:
+    (result,) = node.set_parameters([Parameter(name, value=value)])
+    assert not result.successful, f'{name}={value!r} was accepted'
+    return result.reason
+
+
+def test_controller_changes_reach_the_supervisor_and_the_law(in_process):
+    node = in_process('controller', 'ControllerNode')
+    sup, law = node.supervisor, node.controller
+    assert all(node.set_parameters([Parameter('stale_timeout.estimate_s', value=0.35),
+                                    Parameter('safe_hold.blend_s', value=1.5),
+                                    Parameter('limits.torque_max_nm', value=0.8),
+                                    Parameter('transition_duration_s', value=2.0)]))
+    assert (sup.config.estimate_timeout_s, sup.config.safe_hold_blend_s) == (0.35, 1.5)
+    assert sup.reference.config.transition_duration_s == 2.0
+    assert law.limits.torque_max_nm == 0.8
+    assert node.set_parameters([Parameter('poles.yaw', value=[-1.0, -2.0])])[0].successful
+    assert law.gains.poles['yaw'] == (-1.0, -2.0)
+    # The link-force bounds: the reference checks and the hold use the new ones.
+    assert node.set_parameters([Parameter('link.force_max', value=12.0)])[0].successful
+    assert sup.params.link.force_max_n == 12.0
+    assert sup.reference.flatness.params.link.force_max_n == 12.0
+    # Refused with the rule, nothing changed.
+    assert 'taut' in _refused(node, 'link.force_min', 0.0)
+    assert 'must be > link.force_min' in _refused(node, 'link.force_max', 0.1)
+    assert 'left half-plane' in _refused(node, 'poles.elevation', [-1.0, -2.0, -3.0, 0.5])
+    assert 'read-only' in _refused(node, 'rate_hz', 50.0).lower()
+    assert sup.params.link.force_max_n == 12.0 and law.gains.poles['yaw'] == (-1.0, -2.0)
+
+
+def test_estimator_changes_reach_the_supervisor_and_the_observer(in_process):
+    node = in_process('estimator', 'EstimatorNode')
+    core, observer = node.core, node.core.observer
+    assert node.set_parameters([Parameter('observer.eps_s', value=0.08)])[0].successful
+    assert observer.config.eps_s == 0.08 and observer.hgo.eps_s == 0.08
+    assert all(node.set_parameters([Parameter('stale_timeout.gimbal_s', value=0.3),
+                                    Parameter('gap_horizon_s', value=1.0)]))
+    assert core.config.stale_timeouts_s['gimbal'] == 0.3 and core.config.gap_horizon_s == 1.0
+    # eps below the largest encoder period (0.02 s): the discretisation rule refuses it.
+    reason = _refused(node, 'observer.eps_s', 0.01)
+    assert 'observer.eps_s=0.01' in reason and 'max_sample_period_s' in reason
+    assert 'read-only' in _refused(node, 'publish_rate_hz', 10.0).lower()
+    assert observer.hgo.eps_s == 0.08

@@ -28,6 +28,8 @@ NODES = {
     'sim': ('SimNode', 'SIM_PARAMETERS', ('winch.port', 'gimbal.port', 'px4.listen_port',
                                           'px4.remote_port')),
     'recorder': ('RecorderNode', 'RECORDER_PARAMETERS', ()),
+    'controller': ('ControllerNode', 'CONTROLLER_PARAMETERS', ()),
+    'estimator': ('EstimatorNode', 'ESTIMATOR_PARAMETERS', ()),
 }
 
 

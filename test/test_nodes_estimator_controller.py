@@ -72,6 +72,9 @@ estimator:
   ros__parameters:
     publish_rate_hz: 50.0
     diagnostics_period_s: 0.2
+    stamp_limits:                # the sensors' clock of these tests advances with the pacing,
+      max_age_s: 1.0e6           # not with the wall clock: plausible stamps are not the
+      max_future_s: 1.0e6        # subject here
     stale_timeout:
       imu_s: 0.5
       winch_s: 0.5
@@ -87,6 +90,9 @@ controller:
     transition_duration_s: 1.0
     stale_hold_s: 0.5
     diagnostics_period_s: 0.2
+    stamp_limits:                # the sensors' clock of these tests advances with the pacing,
+      max_age_s: 1.0e6           # not with the wall clock: plausible stamps are not the
+      max_future_s: 1.0e6        # subject here
     stale_timeout:
       estimate_s: 0.5
       platform_s: 1.0
@@ -447,6 +453,9 @@ estimator:
   ros__parameters:
     publish_rate_hz: 50.0
     diagnostics_period_s: 0.2
+    stamp_limits:                # the sensors' clock of these tests advances with the pacing,
+      max_age_s: 1.0e6           # not with the wall clock: plausible stamps are not the
+      max_future_s: 1.0e6        # subject here
     gap_horizon_s: 1.5
     stale_timeout:
       imu_s: 0.1
@@ -623,6 +632,9 @@ controller:
     transition_duration_s: 1.0
     hold_until_armed: false
     diagnostics_period_s: 0.2
+    stamp_limits:                # the sensors' clock of these tests advances with the pacing,
+      max_age_s: 1.0e6           # not with the wall clock: plausible stamps are not the
+      max_future_s: 1.0e6        # subject here
     stale_timeout:
       estimate_s: 30.0
       platform_s: 30.0
@@ -684,18 +696,134 @@ def _in_process_supervisor():
     return ControlSupervisor(params, controller, config)
 
 
+class Lockstep:
+    """The estimates of ``flight`` through the controller node one at a time, and replayed.
+
+    Each estimate is published as soon as the node's command for the previous one has
+    arrived; the node is engaged after the first. ``node_actions[k]()`` runs once the command
+    for estimate ``k`` has arrived (before ``k + 1`` is published). :meth:`replay` feeds an
+    in-process ControlSupervisor the same messages, parsed by the same conversions, in the
+    order the node's commands show: a command with a new stamp is the step on that estimate,
+    a repeated stamp a watchdog step (the node's watchdog steps when no estimate came for 30
+    ms of wall time, which a loaded machine causes now and then); ``actions[k](supervisor)``
+    runs after the first step on estimate ``k``.
+    """
+
+    def __init__(self, probe, processes, isolated_ros_env, tmp_path, flight) -> None:
+        self.probe, self.flight = probe, flight
+        self.node = NodeProcess('controller', isolated_ros_env, tmp_path,
+                                params_text=config_path('cable').read_text() + PARITY_BLOCK)
+        processes.append(self.node)
+        # Reliable with a deep queue: every command must be seen (the node's is reliable,
+        # depth 1; a depth-1 reader would drop one when two arrive between two spins).
+        self.commands = probe.listen(TwistStamped, 'cmd/body_rate_thrust',
+                                     QoSProfile(depth=1000,
+                                                reliability=ReliabilityPolicy.RELIABLE))
+        self.engage = probe.node.create_client(SetBool, 'controller/engage')
+        self.feeder = Feeder(probe, sensors=False, estimate=False)
+        self.base_sec = probe.node.get_clock().now().to_msg().sec
+        self.platform_msg = platform_odometry(self.stamp(0), PLATFORM, 'odom', 'platform')
+
+    def stamp(self, k: int) -> Time:
+        ms = round(k * PARITY_PERIOD_S * 1000)
+        return Time(sec=self.base_sec + ms // 1000, nanosec=(ms % 1000) * 1_000_000)
+
+    def messages(self, k: int):
+        state, link_force = self.flight[k]
+        return (tether_joint_state(self.stamp(k), state, link_force),
+                vehicle_odometry(self.stamp(k), state, PLATFORM, 'odom', 'base_link'))
+
+    def publish(self, k: int) -> None:
+        tether, odom = self.messages(k)
+        pubs = self.feeder.pubs
+        pubs['platform'].publish(self.platform_msg)
+        pubs['tether'].publish(tether)
+        pubs['vehicle'].publish(odom)
+
+    def index_of(self, command) -> int:
+        """``k`` of a command's stamp (back from float seconds: ~0.24 us resolution now)."""
+        ms = ((command.header.stamp.sec - self.base_sec) * 1000
+              + command.header.stamp.nanosec / 1e6)
+        k = round(ms / (PARITY_PERIOD_S * 1000))
+        assert abs(ms - k * PARITY_PERIOD_S * 1000) < 1e-3, ms
+        return k
+
+    def fly(self, node_actions) -> list:
+        """The node's commands for estimates 0..PARITY_STEPS-1 (it is stopped afterwards)."""
+        probe, node, commands = self.probe, self.node, self.commands
+
+        def inputs_fresh() -> bool:
+            return status(probe, 'controller: inputs').get('_level') == '0'
+
+        assert probe.spin_until(inputs_fresh, START_TIMEOUT_S,
+                                Pacer(0.1, lambda: self.publish(0))), node.stderr()
+        result = probe.call(self.engage, SetBool.Request(data=True))
+        assert result.success, result.message
+        for k in range(1, PARITY_STEPS):
+
+            def arrived() -> bool:
+                return any(self.index_of(c) == k for c in commands[-5:])
+            assert probe.spin_until(arrived, WAIT_S, Pacer(0.2, lambda: self.publish(k))), \
+                node.stderr()[-3000:]
+            if k in node_actions:
+                node_actions[k]()
+        probe.spin_until(lambda: False, 0.2)  # commands still in flight
+        assert probe.call(self.engage, SetBool.Request(data=False)).success
+        probe.spin_until(lambda: False, 0.5)  # the last commands and a diagnostics report
+        received = list(commands)
+        # Every step of the node was seen: its watchdog steps are the commands on estimate 0
+        # (never stepped on arrival: it came before the engage) and the repeated stamps.
+        counts = Counter(self.index_of(c) for c in received)
+        expected_watchdog = counts[0] + sum(n - 1 for k, n in counts.items() if k > 0)
+        assert int(status(probe, 'controller: control')['watchdog_steps']) == expected_watchdog
+        assert node.stop(timeout_s=EXIT_TIMEOUT_S) == 0, node.stderr()[-3000:]
+        return received
+
+    def replay(self, received, actions) -> tuple[list, object]:
+        """The in-process commands for the node's ``received`` ones, and the supervisor."""
+        supervisor = _in_process_supervisor()
+        clock = iter(np.arange(100.0, 1000.0, PARITY_PERIOD_S))
+
+        def estimate(k: int) -> StateEstimate:
+            state, link_force = tether_state_from_msgs(*self.messages(k))
+            return StateEstimate(stamp_to_seconds(self.stamp(k)), state, link_force)
+
+        supervisor.on_platform(next(clock), platform_state_from_msgs(self.platform_msg, None))
+        supervisor.on_estimate(next(clock), estimate(0))
+        assert supervisor.engage(next(clock))[0]
+        fed, done, outputs = 0, set(), []
+        for command in received:
+            k = self.index_of(command)
+            if k == fed:
+                output = supervisor.step_again(next(clock))
+            else:
+                assert k == fed + 1, f'estimate {fed + 1} was never stepped by the node'
+                output = supervisor.on_estimate(next(clock), estimate(k))
+                fed = k
+            if k in actions and k not in done:
+                actions[k](supervisor)
+                done.add(k)
+            outputs.append(output.command)
+        assert fed == PARITY_STEPS - 1
+        return outputs, supervisor
+
+
+def assert_same_commands(lockstep, received, expected) -> None:
+    for command, output in zip(received, expected, strict=True):
+        got = command.twist
+        np.testing.assert_allclose(
+            [got.linear.z, got.angular.x, got.angular.y, got.angular.z],
+            [output.thrust_n, *output.body_rates_flu], rtol=1e-9, atol=1e-9,
+            err_msg=f'command for estimate {lockstep.index_of(command)}')
+
+
 def test_the_node_and_the_in_process_supervisor_give_identical_commands(
         probe, processes, isolated_ros_env, tmp_path):
     """One recorded input sequence through real topics and in-process: the same commands.
 
-    The estimates of an in-process flight (moving: a perturbed hover and a setpoint) are
-    published to the controller node one at a time, each as soon as the node's command for
-    the previous one has arrived; the node is engaged after the first and gets a setpoint
-    after PARITY_SETPOINT_AT. The in-process ControlSupervisor (what tools/closed_loop.py
-    runs) is fed the same messages, parsed by the same conversions, in the order the node's
-    commands show: a command with a new stamp is the step on that estimate, a repeated stamp
-    a watchdog step (the node's 20 Hz watchdog steps when no estimate came for 30 ms of wall
-    time, which a loaded machine causes now and then).
+    The estimates of an in-process flight (moving: a perturbed hover and a setpoint) go to the
+    controller node in lockstep (:class:`Lockstep`), with a setpoint after PARITY_SETPOINT_AT;
+    the in-process ControlSupervisor (what tools/closed_loop.py runs) gets the same messages.
 
     Tolerance 1e-9 (N, rad/s, relative and absolute): both sides compute from bit-identical
     inputs (the replay converts the same stamps to the same float seconds, float64 fields
@@ -708,104 +836,105 @@ def test_the_node_and_the_in_process_supervisor_give_identical_commands(
     """
     from tethered_uav_ros.nodes.conversions import setpoint_from_msg
 
-    flight = _recorded_flight()
-    node = NodeProcess('controller', isolated_ros_env, tmp_path,
-                       params_text=config_path('cable').read_text() + PARITY_BLOCK)
-    processes.append(node)
-    # Reliable with a deep queue: every command must be seen (the node's is reliable, depth
-    # 1; a depth-1 reader would drop one when two arrive between two spins).
-    commands = probe.listen(TwistStamped, 'cmd/body_rate_thrust',
-                            QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE))
-    engage = probe.node.create_client(SetBool, 'controller/engage')
+    lockstep = Lockstep(probe, processes, isolated_ros_env, tmp_path, _recorded_flight())
     setpoint_pub = probe.node.create_publisher(JointState, 'reference/setpoint', COMMAND)
-    feeder = Feeder(probe, sensors=False, estimate=False)
-    base_sec = probe.node.get_clock().now().to_msg().sec
-
-    def stamp(k: int) -> Time:
-        ms = round(k * PARITY_PERIOD_S * 1000)
-        return Time(sec=base_sec + ms // 1000, nanosec=(ms % 1000) * 1_000_000)
-
-    def messages(k: int):
-        state, link_force = flight[k]
-        return (tether_joint_state(stamp(k), state, link_force),
-                vehicle_odometry(stamp(k), state, PLATFORM, 'odom', 'base_link'))
-
-    platform_msg = platform_odometry(stamp(0), PLATFORM, 'odom', 'platform')
-
-    def publish(k: int) -> None:
-        tether, odom = messages(k)
-        feeder.pubs['platform'].publish(platform_msg)
-        feeder.pubs['tether'].publish(tether)
-        feeder.pubs['vehicle'].publish(odom)
-
-    def inputs_fresh() -> bool:
-        return status(probe, 'controller: inputs').get('_level') == '0'
-
-    assert probe.spin_until(inputs_fresh, START_TIMEOUT_S, Pacer(0.1, lambda: publish(0))), \
-        node.stderr()
-    result = probe.call(engage, SetBool.Request(data=True))
-    assert result.success, result.message
     setpoint = JointState(name=['link_length', 'yaw'], position=[2.3, YAW - 0.2])
 
-    def index_of(command) -> int:
-        """``k`` of a command's stamp (back from float seconds: ~0.24 us resolution now)."""
-        ms = (command.header.stamp.sec - base_sec) * 1000 + command.header.stamp.nanosec / 1e6
-        k = round(ms / (PARITY_PERIOD_S * 1000))
-        assert abs(ms - k * PARITY_PERIOD_S * 1000) < 1e-3, ms
-        return k
+    def send_setpoint() -> None:
+        setpoint_pub.publish(setpoint)
+        assert probe.spin_until(lambda: status(probe, 'controller: control').get(
+            'accepted_references') == '1', WAIT_S), probe.diagnostics
 
-    for k in range(1, PARITY_STEPS):
+    def accept_setpoint(supervisor) -> None:
+        decision = supervisor.setpoint(setpoint_from_msg(setpoint, supervisor.names))
+        assert decision.accepted, decision.reason
 
-        def arrived() -> bool:
-            return any(index_of(c) == k for c in commands[-5:])
-        assert probe.spin_until(arrived, WAIT_S, Pacer(0.2, lambda: publish(k))), \
-            node.stderr()[-3000:]
-        if k == PARITY_SETPOINT_AT:
-            setpoint_pub.publish(setpoint)
-            assert probe.spin_until(lambda: status(probe, 'controller: control').get(
-                'accepted_references') == '1', WAIT_S), probe.diagnostics
-    probe.spin_until(lambda: False, 0.2)  # commands still in flight
-    assert probe.call(engage, SetBool.Request(data=False)).success
-    probe.spin_until(lambda: False, 0.5)  # the last commands and a diagnostics report
-    received = list(commands)
-    # Every step of the node was seen: its watchdog steps are the commands on estimate 0
-    # (never stepped on arrival: it came before the engage) and the repeated stamps.
-    counts = Counter(index_of(c) for c in received)
-    expected_watchdog = counts[0] + sum(n - 1 for k, n in counts.items() if k > 0)
-    assert int(status(probe, 'controller: control')['watchdog_steps']) == expected_watchdog
-    assert node.stop(timeout_s=EXIT_TIMEOUT_S) == 0, node.stderr()[-3000:]
-
-    # The in-process path on the same messages.
-    supervisor = _in_process_supervisor()
-    clock = iter(np.arange(100.0, 1000.0, PARITY_PERIOD_S))
-
-    def estimate(k: int) -> StateEstimate:
-        state, link_force = tether_state_from_msgs(*messages(k))
-        return StateEstimate(stamp_to_seconds(stamp(k)), state, link_force)
-
-    supervisor.on_platform(next(clock), platform_state_from_msgs(platform_msg, None))
-    supervisor.on_estimate(next(clock), estimate(0))
-    assert supervisor.engage(next(clock))[0]
-    fed, repeats = 0, 0
-    for command in received:
-        k = index_of(command)
-        if k == fed:
-            output = supervisor.step_again(next(clock))
-            repeats += 1
-        else:
-            assert k == fed + 1, f'estimate {fed + 1} was never stepped by the node'
-            output = supervisor.on_estimate(next(clock), estimate(k))
-            fed = k
-        if k == PARITY_SETPOINT_AT and supervisor.reference.accepted == 0:
-            decision = supervisor.setpoint(setpoint_from_msg(setpoint, supervisor.names))
-            assert decision.accepted, decision.reason
-        expected = output.command
-        got = command.twist
-        np.testing.assert_allclose(
-            [got.linear.z, got.angular.x, got.angular.y, got.angular.z],
-            [expected.thrust_n, *expected.body_rates_flu], rtol=1e-9, atol=1e-9,
-            err_msg=f'command for estimate {k} (repeat {repeats})')
-    assert fed == PARITY_STEPS - 1 and supervisor.reference.accepted == 1
+    received = lockstep.fly({PARITY_SETPOINT_AT: send_setpoint})
+    expected, supervisor = lockstep.replay(received, {PARITY_SETPOINT_AT: accept_setpoint})
+    assert_same_commands(lockstep, received, expected)
+    assert supervisor.reference.accepted == 1
     # The setpoint made a difference (else the test would not see a reference drift).
     thrusts = [c.twist.linear.z for c in received]
     assert max(thrusts) - min(thrusts) > 0.5
+
+
+#: Estimate after whose command the poles of the link length are changed (mid-flight).
+TUNE_AT = 25
+TUNED_POLES = (-2.0, -3.0, -4.0, -5.0)
+
+
+def test_a_pole_set_by_a_parameter_client_changes_the_commands_bumplessly(
+        probe, processes, isolated_ros_env, tmp_path):
+    """``ros2 param set``-equivalent from another process: the node's commands follow it.
+
+    An rclpy AsyncParameterClient in this (the test's) process sets ``poles.link_length`` on
+    the controller node after the command for estimate TUNE_AT; invalid values are refused
+    with their rule and change nothing. The node's commands equal those of the in-process
+    supervisor whose law gets the same poles at the same estimate (1e-9, as the parity test:
+    the node applies the change at the next step, with no reset and no extra step), and
+    differ from the commands of the same flight without the change (the poles took effect).
+    Bumpless: the compensator is kept, so the thrust of the first step after the change is
+    the one the old step integrated (equal to the untuned flight's), and every later command
+    moves only by what the new gains make of the same errors.
+    """
+    from rclpy.parameter import Parameter
+    from rclpy.parameter_client import AsyncParameterClient
+
+    from tethered_uav_ros.control.base import PoleGains
+
+    lockstep = Lockstep(probe, processes, isolated_ros_env, tmp_path, _recorded_flight())
+    client = AsyncParameterClient(probe.node, 'controller')
+    refusals = {}
+
+    def wait(future):
+        assert probe.spin_until(future.done, WAIT_S), 'the parameter service did not answer'
+        return future.result()
+
+    def set_one(name: str, value) -> tuple[bool, str]:
+        (result,) = wait(client.set_parameters([Parameter(name, value=value)])).results
+        return result.successful, result.reason
+
+    def tune() -> None:
+        assert probe.spin_until(client.services_are_ready, WAIT_S)
+        refusals['pole'] = set_one('poles.link_length', [-4.0, 5.0, -6.0, -7.0])
+        refusals['length'] = set_one('poles.link_length', [-4.0, -5.0])
+        refusals['cable'] = set_one('link.force_min', -1.0)
+        refusals['read_only'] = set_one('rate_hz', 20.0)
+        assert set_one('poles.link_length', list(TUNED_POLES)) == (True, '')
+        (value,) = wait(client.get_parameters(['poles.link_length'])).values
+        assert tuple(value.double_array_value) == TUNED_POLES
+
+    def retune(supervisor) -> None:
+        gains = dict(supervisor.controller.gains.poles)
+        gains['link_length'] = TUNED_POLES
+        supervisor.controller.gains = PoleGains(gains)
+
+    received = lockstep.fly({TUNE_AT: tune})
+    ok, reason = refusals['pole']
+    assert not ok and 'poles.link_length' in reason and 'left half-plane' in reason, reason
+    ok, reason = refusals['length']
+    assert not ok and 'must be 4 finite values < 0' in reason, reason
+    ok, reason = refusals['cable']
+    assert not ok and 'link.force_min' in reason and 'taut' in reason, reason
+    ok, reason = refusals['read_only']
+    assert not ok and 'read-only' in reason.lower(), reason
+    assert 'poles.* changed at run time' in lockstep.node.stderr()
+
+    expected, _ = lockstep.replay(received, {TUNE_AT: retune})
+    assert_same_commands(lockstep, received, expected)
+    untuned, _ = lockstep.replay(received, {})
+    index = [lockstep.index_of(c) for c in received]
+    # The first command after the change: the next after the first step on TUNE_AT (a
+    # watchdog step on that estimate, while the client talked to the node, or the step on the
+    # next estimate).
+    first = index.index(TUNE_AT) + 1
+    before = slice(0, first)
+    # Up to the change the two flights are one.
+    for a, b in zip(expected[before], untuned[before]):
+        assert (a.thrust_n, *a.body_rates_flu) == (b.thrust_n, *b.body_rates_flu)
+    # No thrust jump: the first tuned step's thrust is the untuned one (integrated before).
+    assert expected[first].thrust_n == pytest.approx(untuned[first].thrust_n, abs=1e-12)
+    # The poles took effect: the rate commands differ from the untuned ones from then on.
+    rate_change = max(np.abs(a.body_rates_flu - b.body_rates_flu).max()
+                      for a, b in zip(expected[first:], untuned[first:]))
+    assert rate_change > 1e-4, rate_change

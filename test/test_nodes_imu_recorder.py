@@ -6,6 +6,7 @@ ROS_DOMAIN_ID) and observe them from an rclpy node inside the test process, whic
 same domain. Every wait polls with a deadline; none of them is a timing assertion.
 """
 
+from dataclasses import dataclass
 import math
 import os
 from pathlib import Path
@@ -22,11 +23,12 @@ from sensor_msgs.msg import Imu, JointState, MagneticField
 from std_msgs.msg import String
 
 from ros_testing import NodeProcess, RosProbe, wait_until
+from tethered_uav_ros.core.specs import NON_EMPTY, Rule, check_fields, param
 from tethered_uav_ros.ros.device_thread import DeviceThread
 from tethered_uav_ros.ros.diagnostics import OK, STALE, RateMeter, Staleness
 from tethered_uav_ros.ros.messages import (MalformedMessage, joint_state, joint_values,
                                            seconds_to_stamp, stamp_to_seconds)
-from tethered_uav_ros.ros.parameters import ParameterError, declare_validated
+from tethered_uav_ros.ros.parameters import ParameterError, declare_config
 from tethered_uav_ros.ros.qos import COMMAND, LATCHED, SENSOR
 
 # Generous bounds for discovery and start-up on a loaded 2-core machine; the waits end as
@@ -123,15 +125,26 @@ def test_qos_profiles_match_the_conventions():
     assert LATCHED.durability is DurabilityPolicy.TRANSIENT_LOCAL
 
 
-def test_declare_validated_descriptor_and_runtime_rejection(probe):
+@dataclass(frozen=True)
+class _Tunable:
+    """Three parameters of a node, with their specs (declare_config's own test)."""
+
+    gain: float = param(2.0, description='a gain', unit='1/s', min=0.5, max=10.0, tunable=True)
+    mode: str = param('a', description='a mode', unit='name', choices=('a', 'b'), tunable=True)
+    count: int = param(4, description='a count', unit='samples', min=0, max=100,
+                       rules=(Rule('must be even', lambda v: v % 2 == 0),), tunable=True)
+
+    def __post_init__(self) -> None:
+        check_fields(self)
+
+
+def test_declare_config_descriptor_and_runtime_rejection(probe):
     node = probe.node
-    gain = declare_validated(node, 'gain', 2.0, 'a gain', '1/s', min=0.5, max=10.0)
-    mode = declare_validated(node, 'mode', 'a', 'a mode', 'name', choices=('a', 'b'))
-    even = declare_validated(node, 'count', 4, 'a count', 'samples', min=0, max=100,
-                             rule=lambda v: v % 2 == 0, rule_text='must be even')
-    assert (gain, mode, even) == (2.0, 'a', 4)
+    applied = []
+    config = declare_config(node, _Tunable, apply=applied.append)
+    assert (config.gain, config.mode, config.count) == (2.0, 'a', 4)
     descriptor = node.describe_parameter('gain')
-    assert '[1/s]' in descriptor.description
+    assert '[1/s]' in descriptor.description and not descriptor.read_only
     assert (descriptor.floating_point_range[0].from_value,
             descriptor.floating_point_range[0].to_value) == (0.5, 10.0)
     assert node.describe_parameter('count').integer_range[0].to_value == 100
@@ -142,8 +155,9 @@ def test_declare_validated_descriptor_and_runtime_rejection(probe):
     result = node.set_parameters([Parameter('count', value=5)])[0]
     assert not result.successful and result.reason == 'count=5: must be even'
     assert not node.set_parameters([Parameter('gain', value=11.0)])[0].successful
+    assert applied == []
     assert node.set_parameters([Parameter('count', value=6)])[0].successful
-    assert node.get_parameter('count').value == 6
+    assert node.get_parameter('count').value == 6 and applied[-1].count == 6
 
 
 def test_device_thread_steps_survives_errors_and_stops(probe):
@@ -193,20 +207,33 @@ def test_device_thread_rejects_a_negative_error_pause(probe):
         DeviceThread(probe.node, 'device', lambda: None, error_pause_s=-1.0)
 
 
-def test_declare_validated_rejects_an_invalid_default_with_parameter_error(probe):
+@dataclass(frozen=True)
+class _Names:
+    names: tuple = param((), description='names', unit='text', ros_type='string_array')
+
+
+@dataclass(frozen=True)
+class _Required:
+    topics: tuple = param((), description='topics', unit='names', ros_type='string_array',
+                          rules=(Rule('must not be empty', len),))
+
+
+@dataclass(frozen=True)
+class _Named:
+    name: str = param('', description='a name', unit='text', rules=(NON_EMPTY,))
+
+
+def test_declare_config_rejects_an_invalid_default_with_parameter_error(probe):
     with pytest.raises(ParameterError) as info:
-        declare_validated(probe.node, 'name', '', 'a name', 'text', rule=bool,
-                          rule_text='must be non-empty')
+        declare_config(probe.node, _Named)
     error = info.value
-    assert (error.name, error.value, error.rule) == ('name', '', 'must be non-empty')
-    empty = declare_validated(probe.node, 'names', [], 'names', 'text', read_only=True,
-                              param_type=Parameter.Type.STRING_ARRAY)
-    assert empty == [] and probe.node.get_parameter('names').value == []
+    assert (error.name, error.value, error.rule) == ('name', '', 'must be a non-empty string')
+    empty = declare_config(probe.node, _Names)
+    assert empty.names == () and probe.node.get_parameter('names').value == []
     assert probe.node.describe_parameter('names').read_only
     with pytest.raises(ParameterError) as info:
-        declare_validated(probe.node, 'topics', [], 'topics', 'names', rule=len,
-                          rule_text='must not be empty', param_type=Parameter.Type.STRING_ARRAY)
-    assert (info.value.value, info.value.rule) == ([], 'must not be empty')
+        declare_config(probe.node, _Required)
+    assert (list(info.value.value), info.value.rule) == ([], 'must not be empty')
 
 
 def test_rate_meter_and_staleness_with_an_injected_clock():

@@ -165,6 +165,14 @@ class ReferenceManager:
         """
         return flat_outputs_from_jet(jet, self.names, self.fixed_length_m)
 
+    def set_params(self, params: SystemParams) -> None:
+        """New system parameters for the checks (only the link-force bounds may differ)."""
+        self.params = params
+        if self._flatness is not None:
+            # The bounds are read from the map's parameters by check_feasibility; the map's
+            # function does not depend on them.
+            self._flatness.params = params
+
     def clipped_link_force(self, values: np.ndarray) -> np.ndarray:
         """``values`` of the channels with the link force clipped into its bounds."""
         link = self.params.link

@@ -68,7 +68,7 @@ from __future__ import annotations
 
 import enum
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Sequence
 
 import numpy as np
@@ -339,6 +339,38 @@ class ControlSupervisor:
         self._resume_after_s = -math.inf
         self._resume_failure = ''
         self._events: list[Event] = []
+
+    # --- run-time changes -------------------------------------------------------------------
+
+    def configure(self, config: SupervisorConfig) -> None:
+        """New settings from the next step on (the node's live tuning).
+
+        Timeouts, holds and the transition duration may change; ``rate_hz`` may not (``dt``
+        and the step rate bound are set up from it). A safe hold in progress keeps its blend
+        start and values, so the command does not jump.
+        """
+        if config.rate_hz != self.config.rate_hz:
+            raise ValueError(f'SupervisorConfig.rate_hz={config.rate_hz!r}: cannot change at '
+                             f'run time (is {self.config.rate_hz!r})')
+        self.config = config
+        self.reference.config = config.reference
+
+    def set_link_force_bounds(self, params: SystemParams) -> None:
+        """New ``link.force_min`` / ``link.force_max`` for the reference checks and the hold.
+
+        ``params`` must equal the current parameters but for those two bounds (the model of
+        the law and of the flatness map does not contain them, so nothing is rebuilt). New
+        references and the next safe hold use them; the reference in force is kept.
+        """
+        current = self.params
+        same = replace(params, link=replace(params.link, force_min_n=current.link.force_min_n,
+                                            force_max_n=current.link.force_max_n))
+        # repr: the parameters hold numpy arrays, whose == is elementwise.
+        if repr(same) != repr(current):
+            raise ValueError('set_link_force_bounds: only link.force_min and link.force_max '
+                             'may differ from the parameters in force')
+        self.params = params
+        self.reference.set_params(params)
 
     # --- inputs ----------------------------------------------------------------------------
 

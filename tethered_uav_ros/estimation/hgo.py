@@ -33,7 +33,7 @@ from __future__ import annotations
 import functools
 import math
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Optional, Sequence
 
 import casadi as ca
@@ -619,6 +619,19 @@ class GeneralObserver:
             # Out of order (an older command arriving late): the history stays sorted.
             return
         self._input_history.append((values[3], values[0], values[2]))
+
+    def set_eps(self, eps_s: float) -> None:
+        """A new steady-state ``eps`` [s] (live tuning): the state is kept, the gain changes.
+
+        Checked as :class:`GeneralObserverConfig` checks it (``ValueError``). With switched
+        gains the transient one stays in force until its switch time, then this one.
+        """
+        config = replace(self.config, eps_s=float(eps_s))
+        transient_running = (self.config.eps_transient_s is not None
+                             and self.hgo.eps_s != self.config.eps_s)
+        self.config = config
+        if not transient_running:
+            self.hgo.set_eps(config.eps_s)
 
     def set_platform(self, platform_state: PlatformState, t_s: float | None = None) -> None:
         """The platform motion ``X_C`` used by the model and by ``d_W = R_C d``."""

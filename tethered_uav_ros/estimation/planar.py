@@ -42,7 +42,7 @@ elevation moves.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Optional
 
 import numpy as np
@@ -198,6 +198,15 @@ class PlanarObserver:
         if not all(math.isfinite(v) for v in values):
             raise ValueError(f'PlanarObserver.set_inputs{values!r}: must be finite')
         self._u1, self._u1_dot, self._times['inputs_s'] = values
+
+    def set_eps(self, eps_s: float) -> None:
+        """A new ``eps`` [s] of both HGOs (live tuning): their states are kept.
+
+        Checked as :class:`PlanarObserverConfig` checks it (``ValueError``).
+        """
+        self.config = replace(self.config, eps_s=float(eps_s))
+        for observer in self.observers.values():
+            observer.set_eps(self.config.eps_s)
 
     def set_platform(self, platform_state: PlatformState, t_s: float | None = None) -> None:
         """Recorded only: the reduced model's platform is static (Sect. 4.3)."""

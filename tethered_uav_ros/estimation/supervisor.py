@@ -37,6 +37,11 @@ clock of the stamps.
   hold should not lock onto that transient (a bridged gap needs no recovery: the controller
   tracked through it). The quality is DEGRADED with ``degraded_by`` naming the bridged
   inputs, or ``('recovering',)``.
+- **No estimate.** When the observer has no finite estimate
+  (:class:`~tethered_uav_ros.estimation.base.EstimatorFailure`: a poisoned state it restarts
+  from its next samples) nothing is published for that step: the quality is WITHHELD with the
+  cause as the reason, counted in ``failures``, and the recovery of a withheld gap follows
+  (the controller's estimate goes stale and it holds safely, as for any gap).
 """
 
 from __future__ import annotations
@@ -55,7 +60,7 @@ from tethered_uav_ros.core.model import TetherState
 from tethered_uav_ros.core.params import SystemParams
 from tethered_uav_ros.core.platform import PlatformState
 from tethered_uav_ros.estimation.attitude import triad
-from tethered_uav_ros.estimation.base import Estimate
+from tethered_uav_ros.estimation.base import Estimate, EstimatorFailure
 from tethered_uav_ros.estimation.hgo import DEFAULT_MAGNETIC_FIELD_ENU_T
 
 #: Observer modes: the general observer (IMU + encoders) or the planar IMU-only one.
@@ -196,6 +201,9 @@ class EstimatorSupervisor:
         self.watchdog_silence_s = max(WATCHDOG_MIN_SILENCE_S, self._period_s)
         self.out_of_order = dict.fromkeys(INPUTS, 0)
         self.malformed = dict.fromkeys(INPUTS, 0)
+        #: Estimates the observer could not give (:class:`EstimatorFailure`), and the last one.
+        self.failures = 0
+        self.last_failure = ''
         self._last_stamp = dict.fromkeys(INPUTS, -math.inf)
         self._arrival = dict.fromkeys(INPUTS, -math.inf)
         self.mag_flu_tesla: np.ndarray | None = None
@@ -214,6 +222,21 @@ class EstimatorSupervisor:
         #: The last publish step that withheld the estimate (-inf: none since the start).
         self._unfresh_s = -math.inf
         self.events: list[str] = []
+
+    def configure(self, config: EstimatorSupervisorConfig) -> None:
+        """New stale timeouts and gap thresholds from the next sample on (live tuning).
+
+        The mode, the publish rate, the start and the field may not change (the schedule and
+        the start-up are set up from them).
+        """
+        fixed = ('mode', 'publish_rate_hz', 'start', 'platform_required')
+        changed = [name for name in fixed if getattr(config, name) != getattr(self.config, name)]
+        if changed or tuple(config.magnetic_field_enu_t) != tuple(
+                self.config.magnetic_field_enu_t):
+            raise ValueError(f'EstimatorSupervisor.configure: {changed or "the field"} cannot '
+                             'change at run time')
+        self.config = config
+        self._timeouts = dict(config.stale_timeouts_s)
 
     # --- inputs ----------------------------------------------------------------------------
 
@@ -434,10 +457,27 @@ class EstimatorSupervisor:
             self._set_health(quality, degraded_by, t_s, reason if self.initialized
                              else self.withheld_reason)
             return None
-        estimate = self.observer.estimate(t_s)
+        estimate = self._estimate(now_s, t_s)
+        if estimate is None:
+            return None
         self.last_estimate = estimate
         self._set_health(quality, degraded_by, t_s, reason)
         return EstimateOutput(estimate, quality, degraded_by, by_watchdog=False)
+
+    def _estimate(self, now_s: float, t_s: float) -> Estimate | None:
+        """The observer's estimate at ``t_s``, or None (withheld) when it has none."""
+        try:
+            return self.observer.estimate(t_s)
+        except EstimatorFailure as exc:
+            self.failures += 1
+            self.last_failure = str(exc)
+            self.withheld_reason = str(exc)
+            self._unfresh_s = now_s
+            if self.health.quality is not Quality.WITHHELD:
+                self.events.append(f'{exc}: nothing published until the observer has a '
+                                   'finite estimate again')
+            self._set_health(Quality.WITHHELD, (), self._published_stamp_s, str(exc))
+            return None
 
     def _publish(self, now_s: float, by_watchdog: bool) -> EstimateOutput | None:
         self._note_gap(now_s)
@@ -454,7 +494,9 @@ class EstimatorSupervisor:
             t_s = max(t_s, self._t_estimate + (now_s - self._t_estimate_at_s))
         if not t_s > self._published_stamp_s:
             return None
-        estimate = self.observer.estimate(t_s)
+        estimate = self._estimate(now_s, t_s)
+        if estimate is None:
+            return None
         self.last_estimate = estimate
         self.published += 1
         self._published_stamp_s = t_s

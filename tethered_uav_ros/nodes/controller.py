@@ -23,12 +23,20 @@ first message: disarmed if some node publishes the topic, armed if none does, a 
 
 Triggering: the callback that completes a new estimate runs the supervisor's step (at most
 ``rate_hz``, module doc of the supervisor), so every command follows its estimate with no timer
-wait and carries its stamp; a watchdog timer at 20 Hz (half the bridge's default
-``command_timeout_s``, 0.1 s) steps when no step ran for ``1.5 / rate_hz``. Modes, the
+wait and carries its stamp; a watchdog timer at 20 Hz steps only once the estimate is stale
+(``stale_timeout.estimate_s``): the safe hold and its stream. Modes, the
 pre-arm hold, the safe hold and the resume are those of the supervisor (docs/nodes.md). In
 ``DISENGAGED`` nothing is published; in the hold modes the command topics and
 ``controller/compensator``; in ``TRACKING`` and ``DEGRADED`` also ``controller/reference`` and
 ``controller/error``.
+
+Parameters: the specs of :class:`ControllerSettings` (read-only), :class:`ControllerTuning`,
+:class:`DflPoles` / :class:`SflPoles` of the configured law, ``link.force_min`` /
+``link.force_max`` and ``stamp_limits.*`` (tunable, applied at the next step with the law's
+compensator kept: bumpless), :class:`HierarchicalSettings` (read-only); ``--help`` lists them.
+Inputs with a stamp implausibly far from their receive time are dropped and counted
+(``stamp_limits``). ``/diagnostics`` reports the law's backend (``compiled`` generated C code,
+``interpreted`` CasADi, or ``numpy``) and why.
 """
 
 from __future__ import annotations
@@ -36,6 +44,7 @@ from __future__ import annotations
 import math
 import time
 from collections import OrderedDict, deque
+from dataclasses import dataclass, replace
 from typing import Any, Mapping
 
 from diagnostic_msgs.msg import DiagnosticArray
@@ -49,7 +58,7 @@ from trajectory_msgs.msg import JointTrajectory
 
 from tethered_uav_ros.control.base import PoleGains
 from tethered_uav_ros.control.dfl import DflController, DflLimits
-from tethered_uav_ros.control.extended_model import OUTPUT_SETS, RELATIVE_DEGREES
+from tethered_uav_ros.control.extended_model import OUTPUT_SETS
 from tethered_uav_ros.control.hierarchical import (HierarchicalController, HierarchicalGains,
                                                    HierarchicalLimits)
 from tethered_uav_ros.control.planar_sfl import (PlanarSflController, PlanarSflGains,
@@ -59,16 +68,18 @@ from tethered_uav_ros.control.supervisor import (LAW_MODES, ControlSupervisor, M
                                                  StateEstimate, SupervisorConfig,
                                                  SupervisorOutput)
 from tethered_uav_ros.core.flatness import FlatnessMap
+from tethered_uav_ros.core.health import DiagnosticsSettings, StampLimits
+from tethered_uav_ros.core.specs import FRAME_NAME, check_fields, param, require, vector
 from tethered_uav_ros.nodes.conversions import (
     body_rate_thrust, compensator_joint_state, health_from_msg,
     platform_state_from_msgs, setpoint_from_msg, tether_state_from_msgs, waypoints_from_msg,
     winch_command, wrench)
 from tethered_uav_ros.ros.diagnostics import (ERROR, OK, STALE, WARN, DiagnosticsPublisher,
-                                              RateMeter, Staleness)
-from tethered_uav_ros.ros.messages import (MalformedMessage, joint_state, seconds_to_stamp,
-                                           stamp_to_seconds)
-from tethered_uav_ros.ros.parameters import (ParameterError, declare_system_parameters,
-                                             declare_validated)
+                                              RateMeter, Staleness, StartupReport)
+from tethered_uav_ros.ros.messages import (MalformedMessage, StampCheck, joint_state,
+                                           seconds_to_stamp, stamp_to_seconds)
+from tethered_uav_ros.ros.parameters import (ParameterError, config_entries, declare_config,
+                                             declare_system_parameters, system_entries)
 from tethered_uav_ros.ros.process import run_node
 from tethered_uav_ros.ros.qos import COMMAND, LATCHED, SENSOR
 
@@ -76,8 +87,8 @@ CONTROLLERS = ('dfl', 'hierarchical', 'sfl')
 OUTPUTS_OF = {'dfl': ('a', 'b', 'c', 'fixed'), 'hierarchical': ('a', 'b', 'c'),
               'sfl': ('planar',)}
 ROTATION_MODELS = ('rate', 'torque')
-#: Default closed-loop poles [1/s] of the DFL error dynamics (4.56) by relative degree.
-DEFAULT_POLES = {4: [-4.0, -5.0, -6.0, -7.0], 2: [-4.0, -6.0]}
+#: System parameters the controller applies at run time (the reference's bounds, the hold).
+LIVE_SYSTEM_NAMES = ('link.force_min', 'link.force_max')
 #: Estimates (tether/state, vehicle/odom) kept while waiting for the matching partner.
 _PAIRING_DEPTH = 20
 #: estimator/health changes kept to flag the estimates stamped after each.
@@ -87,20 +98,165 @@ _HEALTH_DEPTH = 8
 _WATCHDOG_PERIOD_S = 0.05
 #: Reasons of DISENGAGED that are no failure.
 _QUIET_REASONS = ('not engaged', 'disengaged by request')
+_POLES_4 = vector(4, below=0.0)
+_POLES_2 = vector(2, below=0.0)
+_POSITIVE_3 = vector(3, above=0.0)
+_STABLE = 'left half-plane: a stable error'
+_RESTART = 'read-only: the hierarchical law caches its gains, restart to change them'
 
 
-def _left_half_plane(count: int):
-    def rule(value) -> bool:
-        return len(value) == count and all(math.isfinite(v) and v < 0.0 for v in value)
-    return rule
+@dataclass(frozen=True)
+class ControllerSettings:
+    """The controller node's structure and timing (read-only: they need a restart)."""
+
+    controller: str = param('dfl', description="control law: 'dfl' (Sect. 4.6), "
+                            "'hierarchical' (4.5) or 'sfl' (planar, 4.6.4)", unit='choice',
+                            choices=CONTROLLERS)
+    output: str = param('a', description="flat output: 'a' (l, phi, delta, f_L, psi), 'b' "
+                        "(theta_A for f_L), 'c' (passive), 'fixed', 'planar'", unit='choice',
+                        choices=('a', 'b', 'c', 'fixed', 'planar'))
+    rotation_model: str = param('rate', description="DFL rotational input: 'rate' (PX4 rate "
+                                "loop omega' = K_w (omega_cmd - omega)) or 'torque' (rigid "
+                                'body)', unit='choice', choices=ROTATION_MODELS)
+    rate_loop_bandwidth_rad_s: tuple = param(
+        (20.0, 20.0, 10.0), description="diagonal of K_w, the autopilot's rate-loop "
+        'bandwidth (roll, pitch, yaw)', unit='rad/s', rules=(_POSITIVE_3,))
+    rate_hz: float = param(100.0, description='largest control rate (steps follow the '
+                           'estimates; dt about 1/rate_hz)', unit='Hz', min=1.0, max=1000.0)
+    hold_until_armed: bool = param(True, description='while mavlink/armed is false, stream the '
+                                   'hold command (hover thrust, zero rates, zero winch force) '
+                                   'instead of tracking; tracking starts on arming',
+                                   unit='bool')
+    platform_required: bool = param(True, description='command only with fresh platform/odom '
+                                    '(false: a platform at rest at the origin until the first '
+                                    'one)', unit='bool')
+    feasibility_horizon_s: float = param(120.0, description='longest stretch of a new '
+                                         'reference that is checked', unit='s', min=0.0,
+                                         max=3600.0, name='feasibility.horizon_s')
+    feasibility_dt_s: float = param(0.02, description='sampling period of the feasibility '
+                                    'check', unit='s', min=1e-3, max=1.0,
+                                    name='feasibility.dt_s')
+    base_frame_id: str = param('base_link', description='frame_id of the commands (FLU body)',
+                               unit='frame name', rules=(FRAME_NAME,))
+
+    def __post_init__(self) -> None:
+        check_fields(self)
+        require(self.output in OUTPUTS_OF[self.controller], 'output', self.output,
+                f'controller {self.controller!r} supports outputs '
+                f'{list(OUTPUTS_OF[self.controller])}')
 
 
-def _positive_triple(value) -> bool:
-    return len(value) == 3 and all(math.isfinite(v) and v > 0.0 for v in value)
+@dataclass(frozen=True)
+class ControllerTuning:
+    """What may change in flight: timeouts, holds, transitions and the torque bound."""
+
+    transition_duration_s: float = param(3.0, description='duration of the smooth transition '
+                                         'to a setpoint (and of the ramp-in and the rebase)',
+                                         unit='s', min=0.05, max=600.0, tunable=True)
+    stale_hold_s: float = param(0.5, description='while disarmed: how long the pre-arm hold '
+                                'streams without a fresh estimate before the node stops '
+                                'commanding (in the air the safe hold never stops)', unit='s',
+                                min=0.0, max=10.0, tunable=True)
+    safe_hold_blend_s: float = param(0.5, description='blend of the safe hold from the last '
+                                     'command to the hold thrust and winch force', unit='s',
+                                     min=0.0, max=10.0, name='safe_hold.blend_s', tunable=True)
+    estimate_timeout_s: float = param(0.1, description='age after which the estimate is stale '
+                                      '(safe hold)', unit='s', min=1e-3, max=60.0,
+                                      name='stale_timeout.estimate_s', tunable=True)
+    platform_timeout_s: float = param(0.5, description='age after which platform/odom is '
+                                      'stale', unit='s', min=1e-3, max=60.0,
+                                      name='stale_timeout.platform_s', tunable=True)
+    platform_accel_timeout_s: float = param(0.5, description='age after which platform/accel '
+                                            'is stale (then not used)', unit='s', min=1e-3,
+                                            max=60.0, name='stale_timeout.platform_accel_s',
+                                            tunable=True)
+    torque_max_nm: float = param(2.0, description='per-axis bound of the body torque (torque '
+                                 'model, hold)', unit='N m', min=1e-3, max=100.0,
+                                 name='limits.torque_max_nm', tunable=True)
+
+    def __post_init__(self) -> None:
+        check_fields(self)
 
 
-def _valid_frame(value: str) -> bool:
-    return bool(value) and ' ' not in value
+@dataclass(frozen=True)
+class DflPoles:
+    """Error poles of DFL (4.56), one set per output channel (``poles.<channel>``)."""
+
+    link_length: tuple = param((-4.0, -5.0, -6.0, -7.0), description='DFL error poles of '
+                               'link_length (relative degree 4, (4.56))', unit='1/s',
+                               rules=(_POLES_4,), note=_STABLE, tunable=True)
+    elevation: tuple = param((-4.0, -5.0, -6.0, -7.0), description='DFL error poles of '
+                             'elevation (relative degree 4, (4.56))', unit='1/s',
+                             rules=(_POLES_4,), note=_STABLE, tunable=True)
+    azimuth: tuple = param((-4.0, -5.0, -6.0, -7.0), description='DFL error poles of azimuth '
+                           '(relative degree 4, (4.56))', unit='1/s', rules=(_POLES_4,),
+                           tunable=True)
+    link_force: tuple = param((-4.0, -6.0), description='DFL error poles of link_force '
+                              '(relative degree 2, (4.56))', unit='1/s', rules=(_POLES_2,),
+                              tunable=True)
+    thrust_angle: tuple = param((-4.0, -6.0), description='DFL error poles of thrust_angle '
+                                '(relative degree 2, (4.56))', unit='1/s', rules=(_POLES_2,),
+                                tunable=True)
+    yaw: tuple = param((-4.0, -6.0), description='DFL error poles of yaw (relative degree 2, '
+                       '(4.56))', unit='1/s', rules=(_POLES_2,), note=_STABLE, tunable=True)
+
+    def __post_init__(self) -> None:
+        check_fields(self, 'poles.')
+
+    def gains(self, names) -> PoleGains:
+        """The :class:`PoleGains` of the output channels ``names``."""
+        return PoleGains({name: getattr(self, name) for name in names})
+
+
+_HC = HierarchicalGains()
+
+
+@dataclass(frozen=True)
+class HierarchicalSettings:
+    """Gains of HC (4.34), (4.40), (4.41) (``hierarchical.<gain>``)."""
+
+    kp_q: tuple = param(_HC.kp_q, description='HC gain kp_q ((4.34))', unit='1/s^2',
+                        rules=(_POSITIVE_3,), note=_RESTART)
+    kd_q: tuple = param(_HC.kd_q, description='HC gain kd_q ((4.34))', unit='1/s',
+                        rules=(_POSITIVE_3,), note=_RESTART)
+    kp_attitude: tuple = param(_HC.kp_attitude, description='HC gain kp_attitude ((4.41))',
+                               unit='1/s^2', rules=(_POSITIVE_3,), note=_RESTART)
+    kd_attitude: tuple = param(_HC.kd_attitude, description='HC gain kd_attitude ((4.41))',
+                               unit='1/s', rules=(_POSITIVE_3,), note=_RESTART)
+    k_rate: tuple = param(_HC.k_rate, description='HC gain k_rate ((4.40))', unit='1/s',
+                          rules=(_POSITIVE_3,), note=_RESTART)
+
+    def __post_init__(self) -> None:
+        check_fields(self, 'hierarchical.')
+
+
+@dataclass(frozen=True)
+class SflPoles:
+    """Error poles of SFL^b_r (``sfl.poles_<channel>``)."""
+
+    poles_elevation: tuple = param((-4.0, -6.0), description='SFL^b_r error poles of '
+                                   'elevation', unit='1/s', rules=(_POLES_2,), note=_STABLE,
+                                   tunable=True)
+    poles_thrust_angle: tuple = param((-8.0, -12.0), description='SFL^b_r error poles of '
+                                      'thrust_angle', unit='1/s', rules=(_POLES_2,),
+                                      note=_STABLE, tunable=True)
+
+    def __post_init__(self) -> None:
+        check_fields(self, 'sfl.')
+
+    def gains(self) -> PlanarSflGains:
+        """PD gains with these poles: ``K_P = p1 p2``, ``K_D = -(p1 + p2)``."""
+        (e1, e2), (t1, t2) = self.poles_elevation, self.poles_thrust_angle
+        return PlanarSflGains(kp_elevation=e1 * e2, kd_elevation=-(e1 + e2),
+                              kp_thrust_angle=t1 * t2, kd_thrust_angle=-(t1 + t2))
+
+
+#: Everything ``--help`` lists.
+CONTROLLER_PARAMETERS = (
+    system_entries(LIVE_SYSTEM_NAMES) + config_entries(ControllerSettings)
+    + config_entries(ControllerTuning) + config_entries(DflPoles, 'poles.')
+    + config_entries(HierarchicalSettings, 'hierarchical.') + config_entries(SflPoles, 'sfl.')
+    + config_entries(StampLimits) + config_entries(DiagnosticsSettings))
 
 
 class ControllerNode(Node):
@@ -110,72 +266,25 @@ class ControllerNode(Node):
 
     def __init__(self) -> None:
         super().__init__(self.NODE_NAME)
-        self.params = declare_system_parameters(self)
-        self.kind = declare_validated(self, 'controller', 'dfl', "control law: 'dfl' (Sect. "
-                                      "4.6), 'hierarchical' (4.5) or 'sfl' (planar, 4.6.4)",
-                                      'choice', choices=CONTROLLERS, read_only=True)
-        self.output = declare_validated(self, 'output', 'a', "flat output: 'a' (l, phi, delta, "
-                                        "f_L, psi), 'b' (theta_A for f_L), 'c' (passive), "
-                                        "'fixed', 'planar'", 'choice',
-                                        choices=('a', 'b', 'c', 'fixed', 'planar'),
-                                        read_only=True)
-        if self.output not in OUTPUTS_OF[self.kind]:
-            raise ParameterError('output', self.output, f'controller {self.kind!r} supports '
-                                 f'outputs {list(OUTPUTS_OF[self.kind])}')
-        self.rate_hz = declare_validated(
-            self, 'rate_hz', 100.0, 'largest control rate (steps follow the estimates; dt '
-            'about 1/rate_hz)', 'Hz', min=1.0, max=1000.0, read_only=True)
-        self.transition_s = declare_validated(
-            self, 'transition_duration_s', 3.0, 'duration of the smooth transition to a '
-            'setpoint', 's', min=0.05, max=600.0, read_only=True)
-        self.hold_s = declare_validated(
-            self, 'stale_hold_s', 0.5, 'while disarmed: how long the pre-arm hold streams '
-            'without a fresh estimate before the node stops commanding (in the air the safe '
-            'hold never stops)', 's', min=0.0, max=10.0, read_only=True)
-        self.blend_s = declare_validated(
-            self, 'safe_hold.blend_s', 0.5, 'blend of the safe hold from the last command to '
-            'the hold thrust and winch force', 's', min=0.0, max=10.0, read_only=True)
-        timeouts = {name: declare_validated(
-            self, f'stale_timeout.{name}_s', default, f'age after which {name} is stale', 's',
-            min=1e-3, max=60.0, read_only=True)
-            for name, default in (('estimate', 0.1), ('platform', 0.5),
-                                  ('platform_accel', 0.5))}
-        self._accel_stale = Staleness(timeouts['platform_accel'])
-        self.hold_until_armed = declare_validated(
-            self, 'hold_until_armed', True, 'while mavlink/armed is false, stream the hold '
-            'command (hover thrust, zero rates, zero winch force) instead of tracking; '
-            'tracking starts on arming', 'bool', read_only=True)
-        self.platform_required = declare_validated(
-            self, 'platform_required', True, 'command only with fresh platform/odom (false: '
-            'a platform at rest at the origin until the first one)', 'bool', read_only=True)
-        self.horizon_s = declare_validated(
-            self, 'feasibility.horizon_s', 120.0, 'longest stretch of a new reference that is '
-            'checked', 's', min=0.0, max=3600.0, read_only=True)
-        self.check_dt_s = declare_validated(
-            self, 'feasibility.dt_s', 0.02, 'sampling period of the feasibility check', 's',
-            min=1e-3, max=1.0, read_only=True)
-        self.base_frame_id = declare_validated(
-            self, 'base_frame_id', 'base_link', 'frame_id of the commands (FLU body)', 'frame',
-            rule=_valid_frame, rule_text='must be a non-empty frame name', read_only=True)
-        diagnostics_period_s = declare_validated(
-            self, 'diagnostics_period_s', 1.0, 'period of the /diagnostics status', 's',
-            min=0.01, max=60.0, read_only=True)
+        self.params = declare_system_parameters(self, LIVE_SYSTEM_NAMES,
+                                                apply=self._apply_system)
+        self.settings = declare_config(self, ControllerSettings)
+        self.kind, self.output = self.settings.controller, self.settings.output
+        self.rate_hz = self.settings.rate_hz
+        self.base_frame_id = self.settings.base_frame_id
+        self.tuning = declare_config(self, ControllerTuning, apply=self._apply_tuning)
+        self._accel_stale = Staleness(self.tuning.platform_accel_timeout_s)
         self.controller = self._make_controller()
+        self._stamps = StampCheck(self, declare_config(self, StampLimits,
+                                                       apply=self._apply_stamp_limits))
+        diagnostics = declare_config(self, DiagnosticsSettings)
         # The hierarchical controller owns the reference's map already; build it only once.
         flatness = getattr(self.controller, 'flatness_map', None)
         if flatness is None:
             flatness = FlatnessMap(self.params, self.output)
-        config = SupervisorConfig(
-            rate_hz=self.rate_hz, estimate_timeout_s=timeouts['estimate'],
-            platform_timeout_s=timeouts['platform'], platform_required=self.platform_required,
-            hold_until_armed=self.hold_until_armed, stale_hold_s=self.hold_s,
-            safe_hold_blend_s=self.blend_s,
-            reference=ReferenceConfig(transition_duration_s=self.transition_s,
-                                      feasibility_horizon_s=self.horizon_s,
-                                      feasibility_dt_s=self.check_dt_s))
-        self.supervisor = ControlSupervisor(self.params, self.controller, config, flatness)
+        self.supervisor = ControlSupervisor(self.params, self.controller,
+                                            self._supervisor_config(self.tuning), flatness)
         self.names = self.supervisor.names
-
         self._tethers: OrderedDict = OrderedDict()
         self._odoms: OrderedDict = OrderedDict()
         self._health: deque = deque(maxlen=_HEALTH_DEPTH)
@@ -210,62 +319,93 @@ class ControllerNode(Node):
         self.create_timer(_WATCHDOG_PERIOD_S, self._watchdog)
         self._diagnostics = DiagnosticsPublisher(self, self.get_name(),
                                                  hardware_id='controller',
-                                                 period_s=diagnostics_period_s)
+                                                 period_s=diagnostics.diagnostics_period_s)
         self._diagnostics.add('control', self._control_status)
         self._diagnostics.add('inputs', self._inputs_status)
+        law = f'{self.kind} output {self.output}'
+        if self.kind == 'dfl':
+            law += f' ({self.settings.rotation_model} model)'
+        self.startup = StartupReport(
+            self, f'{law} at up to {self.rate_hz:g} Hz, {self._backend()[0]} backend',
+            ['tether/state', 'vehicle/odom']
+            + (['platform/odom'] if self.settings.platform_required else []),
+            self._diagnostics)
 
     # --- parameters ----------------------------------------------------------------------
 
     def _make_controller(self):
-        torque_max = declare_validated(self, 'limits.torque_max_nm', 2.0, 'per-axis bound of '
-                                       'the body torque (torque model, hold)', 'N m',
-                                       min=1e-3, max=100.0, read_only=True)
-        poles = {name: list(declare_validated(
-            self, f'poles.{name}', DEFAULT_POLES[degree], f'DFL error poles of {name} '
-            f'(relative degree {degree}, (4.56))', '1/s', rule=_left_half_plane(degree),
-            rule_text=f'must be {degree} finite values < 0 (left half-plane)', read_only=True))
-            for name, degree in RELATIVE_DEGREES.items()}
-        rotation_model = declare_validated(
-            self, 'rotation_model', 'rate', "DFL rotational input: 'rate' (PX4 rate loop "
-            "omega' = K_w (omega_cmd - omega)) or 'torque' (rigid body)", 'choice',
-            choices=ROTATION_MODELS, read_only=True)
-        bandwidth = list(declare_validated(
-            self, 'rate_loop_bandwidth_rad_s', [20.0, 20.0, 10.0], 'diagonal of K_w, the '
-            "autopilot's rate-loop bandwidth (roll, pitch, yaw)", 'rad/s',
-            rule=_positive_triple, rule_text='must be 3 finite values > 0', read_only=True))
-        defaults = HierarchicalGains()
-        hc = {name: list(declare_validated(
-            self, f'hierarchical.{name}', list(getattr(defaults, name)), f'HC gain {name} '
-            '((4.34), (4.40), (4.41))', unit, rule=_positive_triple,
-            rule_text='must be 3 finite values > 0', read_only=True))
-            for name, unit in (('kp_q', '1/s^2'), ('kd_q', '1/s'), ('kp_attitude', '1/s^2'),
-                               ('kd_attitude', '1/s'), ('k_rate', '1/s'))}
-        sfl = {name: list(declare_validated(
-            self, f'sfl.poles_{name}', default, f'SFL^b_r error poles of {name}', '1/s',
-            rule=_left_half_plane(2), rule_text='must be 2 finite values < 0 (left '
-            'half-plane)', read_only=True))
-            for name, default in (('elevation', [-4.0, -6.0]), ('thrust_angle', [-8.0, -12.0]))}
-        params = self.params
+        """Declare the law's gains (tunable for the configured law) and build it."""
+        kind, params = self.kind, self.params
+        dfl = declare_config(self, DflPoles, prefix='poles.',
+                             apply=self._apply_dfl_poles if kind == 'dfl' else None)
+        hc = declare_config(self, HierarchicalSettings, prefix='hierarchical.')
+        sfl = declare_config(self, SflPoles, prefix='sfl.',
+                             apply=self._apply_sfl_poles if kind == 'sfl' else None)
+        torque_max = self.tuning.torque_max_nm
         try:
-            if self.kind == 'dfl':
-                names = OUTPUT_SETS[self.output]
+            if kind == 'dfl':
                 return DflController(
-                    params, self.output, PoleGains({name: poles[name] for name in names}),
-                    rotation_model=rotation_model, rate_loop_bandwidth_rad_s=bandwidth,
+                    params, self.output, dfl.gains(OUTPUT_SETS[self.output]),
+                    rotation_model=self.settings.rotation_model,
+                    rate_loop_bandwidth_rad_s=self.settings.rate_loop_bandwidth_rad_s,
                     limits=DflLimits.from_params(params, torque_max_nm=torque_max))
-            if self.kind == 'hierarchical':
+            if kind == 'hierarchical':
+                gains = HierarchicalGains(kp_q=hc.kp_q, kd_q=hc.kd_q, kp_attitude=hc.kp_attitude,
+                                          kd_attitude=hc.kd_attitude, k_rate=hc.k_rate)
                 return HierarchicalController(
-                    params, self.output, HierarchicalGains(**hc),
+                    params, self.output, gains,
                     HierarchicalLimits.from_params(params, torque_max_nm=torque_max))
-            (e1, e2), (t1, t2) = sfl['elevation'], sfl['thrust_angle']
-            gains = PlanarSflGains(kp_elevation=e1 * e2, kd_elevation=-(e1 + e2),
-                                   kp_thrust_angle=t1 * t2, kd_thrust_angle=-(t1 + t2))
-            return PlanarSflController(params, gains,
+            return PlanarSflController(params, sfl.gains(),
                                        PlanarSflLimits.from_params(params,
                                                                    torque_max_nm=torque_max))
         except ValueError as exc:
-            raise ParameterError(f'controller/output ({self.kind}, {self.output})',
+            raise ParameterError(f'controller/output ({kind}, {self.output})',
                                  f'actuator.mode={params.actuator.mode}', str(exc)) from exc
+
+    def _supervisor_config(self, tuning: ControllerTuning) -> SupervisorConfig:
+        settings = self.settings
+        return SupervisorConfig(
+            rate_hz=settings.rate_hz, estimate_timeout_s=tuning.estimate_timeout_s,
+            platform_timeout_s=tuning.platform_timeout_s,
+            platform_required=settings.platform_required,
+            hold_until_armed=settings.hold_until_armed, stale_hold_s=tuning.stale_hold_s,
+            safe_hold_blend_s=tuning.safe_hold_blend_s,
+            reference=ReferenceConfig(transition_duration_s=tuning.transition_duration_s,
+                                      feasibility_horizon_s=settings.feasibility_horizon_s,
+                                      feasibility_dt_s=settings.feasibility_dt_s))
+
+    # --- live tuning (docs/node_infrastructure.md): each takes effect at the next step -----
+
+    def _tuned(self, what: str) -> None:
+        self.get_logger().info(f'{self.get_name()}: {what} changed at run time: in force from '
+                               'the next step')
+
+    def _apply_dfl_poles(self, poles: DflPoles) -> None:
+        # The compensator state (f_R, f_R', taubar_W, ...) is kept: the command changes only
+        # by what the new gains make of the same errors (bumpless; test_live_parameters).
+        self.controller.gains = poles.gains(self.controller.output_names)
+        self._tuned('poles.*')
+
+    def _apply_sfl_poles(self, poles: SflPoles) -> None:
+        self.controller.gains = poles.gains()
+        self._tuned('sfl.poles_*')
+
+    def _apply_tuning(self, tuning: ControllerTuning) -> None:
+        self.tuning = tuning
+        self.supervisor.configure(self._supervisor_config(tuning))
+        self._accel_stale.timeout_s = tuning.platform_accel_timeout_s
+        limits = self.controller.limits
+        if limits.torque_max_nm != tuning.torque_max_nm:
+            self.controller.limits = replace(limits, torque_max_nm=tuning.torque_max_nm)
+        self._tuned('timeouts, holds, transitions or limits.torque_max_nm')
+
+    def _apply_system(self, params) -> None:
+        self.params = params
+        self.supervisor.set_link_force_bounds(params)
+        self._tuned('link.force_min / link.force_max')
+
+    def _apply_stamp_limits(self, limits: StampLimits) -> None:
+        self._stamps.limits = limits
 
     # --- estimate and platform -------------------------------------------------------------
 
@@ -277,10 +417,14 @@ class ControllerNode(Node):
         self._pair()
 
     def _on_tether(self, msg: JointState) -> None:
-        self._remember(self._tethers, msg)
+        self.startup.arrived('tether/state')
+        if self._stamps.plausible(msg.header.stamp, 'tether/state'):
+            self._remember(self._tethers, msg)
 
     def _on_vehicle(self, msg: Odometry) -> None:
-        self._remember(self._odoms, msg)
+        self.startup.arrived('vehicle/odom')
+        if self._stamps.plausible(msg.header.stamp, 'vehicle/odom'):
+            self._remember(self._odoms, msg)
 
     def _pair(self) -> None:
         """Use the newest stamp present in both topics (one estimate of the estimator)."""
@@ -328,6 +472,9 @@ class ControllerNode(Node):
         return () if latest is None else latest[1]
 
     def _on_platform(self, msg: Odometry) -> None:
+        self.startup.arrived('platform/odom')
+        if not self._stamps.plausible(msg.header.stamp, 'platform/odom'):
+            return
         try:
             accel = self._accel_msg if self._accel_stale.level() == OK else None
             platform = platform_state_from_msgs(msg, accel)
@@ -343,6 +490,8 @@ class ControllerNode(Node):
         components = (a.linear.x, a.linear.y, a.linear.z, a.angular.x, a.angular.y, a.angular.z)
         if not all(math.isfinite(v) for v in components):
             self._malformed['platform/accel'] += 1
+            return
+        if not self._stamps.plausible(msg.header.stamp, 'platform/accel'):
             return
         self._accel_msg = msg
         self._accel_stale.mark()
@@ -455,13 +604,22 @@ class ControllerNode(Node):
 
     # --- diagnostics ---------------------------------------------------------------------
 
+    def _backend(self) -> tuple[str, str]:
+        """How the law is evaluated: ``compiled`` / ``interpreted`` (DFL) or ``numpy``."""
+        backend = getattr(self.controller, 'backend', None)
+        if backend is None:
+            return 'numpy', f'the {self.kind} law is numpy code (no generated kernel)'
+        return backend, self.controller.backend_reason
+
     def _control_status(self) -> tuple[int, str, Mapping[str, Any]]:
         sup, reference = self.supervisor, self.supervisor.reference
         new_rejections = reference.rejected - self._rejected_reported
         self._rejected_reported = reference.rejected
         law = sup.last_law_command
         command_status = 'none' if sup.last_command is None else sup.last_command.status
-        values = {'controller': self.kind, 'output': self.output, 'engaged': sup.engaged,
+        backend, backend_reason = self._backend()
+        values = {'controller': self.kind, 'output': self.output, 'backend': backend,
+                  'backend_reason': backend_reason, 'engaged': sup.engaged,
                   'mode': sup.mode.value, 'reason': sup.reason,
                   'command_status': command_status, 'reference_source': reference.source,
                   'rate_hz': self._step_rate.rate_hz(), 'dt_s': sup.dt_s,
@@ -480,6 +638,8 @@ class ControllerNode(Node):
             return ERROR, 'singularity hold (re-engage to leave a DFL hold)', values
         if mode is Mode.DEGRADED:
             return WARN, f'degraded: {sup.reason}', values
+        if backend == 'interpreted':
+            return WARN, f'{mode.value}; interpreted backend: {backend_reason}', values
         if new_rejections:
             return WARN, f'{new_rejections} reference(s) rejected: {reference.last_rejection}', \
                 values
@@ -494,6 +654,7 @@ class ControllerNode(Node):
                                   'platform_age_s': sup.platform_age_s(now),
                                   'platform_accel_age_s': self._accel_stale.age_s()}
         values.update({f'malformed_{topic}': n for topic, n in self._malformed.items()})
+        values.update(self._stamps.gate.counts())
         reason = sup.stale_reason(now)
         if reason:
             return STALE, reason, values
@@ -502,7 +663,7 @@ class ControllerNode(Node):
 
 def main(args: list[str] | None = None) -> None:
     """Console-script entry point ``controller``."""
-    run_node(ControllerNode, args)
+    run_node(ControllerNode, args, parameters=CONTROLLER_PARAMETERS)
 
 
 if __name__ == '__main__':

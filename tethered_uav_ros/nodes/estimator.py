@@ -28,13 +28,22 @@ re-converges for ``gap_recovery_s`` after a withheld one; withheld). A watchdog 
 while the IMU is bridged a second one runs it at ``publish_rate_hz``. Malformed messages are
 counted per topic, logged (throttled) and dropped; the thresholds and the safe behaviour are
 in docs/nodes.md.
+
+Parameters: the specs of :class:`EstimatorSettings` (read-only), :class:`EstimatorTuning`
+(stale timeouts, gap thresholds), :class:`GeneralObserverSettings` /
+:class:`PlanarObserverSettings` (``eps_s`` of the configured observer tunable: the state is
+kept) and ``stamp_limits.*``; ``--help`` lists them. An observer without a finite estimate
+(:class:`~tethered_uav_ros.estimation.base.EstimatorFailure`) makes the supervisor withhold
+that estimate (reported on ``estimator/health`` and ``/diagnostics``), never a crash.
+``/diagnostics`` reports the observer model's backend and why.
 """
 
 from __future__ import annotations
 
 import math
 import time
-from typing import Any, Callable, Mapping
+from dataclasses import dataclass, fields
+from typing import Any, Mapping
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
@@ -43,10 +52,14 @@ from nav_msgs.msg import Odometry
 from rclpy.node import Node
 from sensor_msgs.msg import Imu, JointState, MagneticField
 
+from tethered_uav_ros.core.errors import InvalidParameterError
+from tethered_uav_ros.core.health import DiagnosticsSettings, StampLimits
 from tethered_uav_ros.core.platform import PlatformState
+from tethered_uav_ros.core.specs import FRAME_NAME, Rule, check_fields, param, require, vector
 from tethered_uav_ros.estimation.attitude import AttitudeFilterConfig
 from tethered_uav_ros.estimation.hgo import (DEFAULT_MAGNETIC_FIELD_ENU_T, MAX_INPUT_DELAY_S,
-                                             GeneralObserver, GeneralObserverConfig)
+                                             MAX_PERIOD_OVER_EPS, GeneralObserver,
+                                             GeneralObserverConfig)
 from tethered_uav_ros.estimation.planar import PlanarObserver, PlanarObserverConfig
 from tethered_uav_ros.estimation.supervisor import (DEFAULT_STALE_TIMEOUTS_S, INPUTS, MODES,
                                                     EstimateOutput, EstimatorSupervisor,
@@ -55,10 +68,10 @@ from tethered_uav_ros.nodes.conversions import (
     compensator_from_msg, estimate_health, gimbal_from_msg, imu_from_msg,
     link_length_from_msg, platform_state_from_msgs, tether_joint_state, vehicle_odometry)
 from tethered_uav_ros.ros.diagnostics import (ERROR, OK, STALE, WARN, DiagnosticsPublisher,
-                                              RateMeter)
-from tethered_uav_ros.ros.messages import MalformedMessage, stamp_to_seconds
-from tethered_uav_ros.ros.parameters import (ParameterError, declare_system_parameters,
-                                             declare_validated)
+                                              RateMeter, StartupReport)
+from tethered_uav_ros.ros.messages import MalformedMessage, StampCheck, stamp_to_seconds
+from tethered_uav_ros.ros.parameters import (ParameterError, config_entries, declare_config,
+                                             declare_system_parameters, system_entries)
 from tethered_uav_ros.ros.process import run_node
 from tethered_uav_ros.ros.qos import LATCHED, SENSOR
 
@@ -66,24 +79,181 @@ from tethered_uav_ros.ros.qos import LATCHED, SENSOR
 DEFAULT_WORLD_FRAME = 'odom'
 #: Shortest period of the bridging timer [s] (1 / publish_rate_hz, at least this).
 _BRIDGING_MIN_PERIOD_S = 0.01
+_GENERAL = GeneralObserverConfig()
+_ATTITUDE = AttitudeFilterConfig()
+_PLANAR = PlanarObserverConfig()
+#: An empty frame name, or one without spaces.
+_OPTIONAL_FRAME = Rule("must be empty or a frame name without spaces",
+                       lambda value: isinstance(value, str) and ' ' not in value)
+_EPS = 'with max_sample_period_s <= eps_s (the discretisation matches (4.85))'
 
 
-def _positive_values(count: int) -> Callable[[Any], bool]:
-    def rule(value) -> bool:
-        return len(value) == count and all(math.isfinite(v) and v > 0.0 for v in value)
-    return rule
+@dataclass(frozen=True)
+class EstimatorSettings:
+    """The estimator node's structure (read-only: they need a restart)."""
+
+    mode: str = param('general', description="observer: 'general' (IMU + encoders, Sect. 4.7) "
+                      "or 'planar' (IMU only, Sect. 4.8)", unit='choice', choices=MODES)
+    publish_rate_hz: float = param(100.0, description='rate of tether/state and vehicle/odom '
+                                   '(on imu/data stamps)', unit='Hz', min=1.0, max=1000.0)
+    world_frame_id: str = param('', description="world frame of vehicle/odom (REP-105); '' = "
+                                "the frame of platform/odom ('odom' before the first one); a "
+                                'name = platform/odom must use it', unit='frame name',
+                                rules=(_OPTIONAL_FRAME,))
+    base_frame_id: str = param('base_link', description='child frame of vehicle/odom (FLU '
+                               'body)', unit='frame name', rules=(FRAME_NAME,))
+    platform_required: bool = param(True, description='general mode: publish only with fresh '
+                                    'platform/odom (false: a platform at rest at the origin '
+                                    'until the first one)', unit='bool')
+
+    def __post_init__(self) -> None:
+        check_fields(self)
 
 
-def _finite_nonzero_3(value) -> bool:
-    return len(value) == 3 and all(math.isfinite(v) for v in value) and any(value)
+def _timeout(name: str) -> Any:
+    return param(DEFAULT_STALE_TIMEOUTS_S[name], description=f'age after which {name} is '
+                 'stale', unit='s', min=1e-3, max=60.0, name=f'stale_timeout.{name}_s',
+                 tunable=True)
 
 
-def _valid_frame(value: str) -> bool:
-    return bool(value) and ' ' not in value
+@dataclass(frozen=True)
+class EstimatorTuning:
+    """What may change in flight: the stale timeouts and the gap ladder's thresholds."""
+
+    imu: float = _timeout('imu')
+    mag: float = _timeout('mag')
+    winch: float = _timeout('winch')
+    gimbal: float = _timeout('gimbal')
+    platform: float = _timeout('platform')
+    platform_accel: float = _timeout('platform_accel')
+    inputs: float = _timeout('inputs')
+    gap_horizon_s: float = param(0.5, description="longest gap of a needed input (imu, "
+                                 "encoders, platform) that the observer's prediction bridges, "
+                                 'published as degraded; after it nothing is published',
+                                 unit='s', min=0.0, max=10.0, tunable=True)
+    gap_recovery_s: float = param(0.35, description='after a withheld gap, how long the '
+                                  'estimate stays degraded (recovering) once every needed '
+                                  'input is fresh again: the observer re-converges (6.6 eps '
+                                  'for 1 % of the rate errors)', unit='s', min=0.0, max=10.0,
+                                  tunable=True)
+
+    def __post_init__(self) -> None:
+        check_fields(self)
+
+    def timeouts(self) -> dict[str, float]:
+        """``stale_timeouts_s`` of :class:`EstimatorSupervisorConfig`."""
+        return {name: getattr(self, name) for name in INPUTS}
 
 
-def _optional_frame(value: str) -> bool:
-    return ' ' not in value
+@dataclass(frozen=True)
+class GeneralObserverSettings:
+    """The general observer's parameters (``observer.*``, :class:`GeneralObserverConfig`)."""
+
+    eps_s: float = param(_GENERAL.eps_s, description='HGO eps (4.85)', unit='s', min=1e-4,
+                         max=10.0, note=_EPS, tunable=True)
+    alphas: tuple = param(_GENERAL.alphas, description='HGO (alpha_1, alpha_2), s^2 + alpha_1 '
+                          's + alpha_2 Hurwitz', unit='1', rules=(vector(2, above=0.0),),
+                          note='Hurwitz')
+    eps_transient_s: float = param(0.0, description='switched gain (Sect. 4.9.2): eps during '
+                                   'the first gain_switch_time_s; 0 = one gain', unit='s',
+                                   min=0.0, max=10.0)
+    gain_switch_time_s: float = param(_GENERAL.gain_switch_time_s, description='duration of '
+                                      'the transient gain', unit='s', min=1e-3, max=600.0)
+    max_sample_period_s: float = param(_GENERAL.max_sample_period_s, description='largest '
+                                       'encoder period (<= eps)', unit='s', min=1e-5, max=1.0)
+    min_link_force_n: float = param(_GENERAL.min_link_force_n, description='below this |f_L| '
+                                    'the attitude is predicted only (4.106)', unit='N',
+                                    min=1e-3, max=1e3)
+    input_delay_s: float = param(_GENERAL.input_delay_s, description='f_R acting at a sample '
+                                 'is the controller/compensator value stamped this much '
+                                 'earlier (command link + rotor lag)', unit='s', min=0.0,
+                                 max=MAX_INPUT_DELAY_S)
+    max_link_rate_m_s: float = param(_GENERAL.max_link_rate_m_s, description="saturation of "
+                                     "l' (peaking)", unit='m/s', min=1e-3, max=100.0)
+    max_angle_rate_rad_s: float = param(_GENERAL.max_angle_rate_rad_s, description="saturation "
+                                        "of phi', delta'", unit='rad/s', min=1e-3, max=100.0)
+    magnetic_field_enu_t: tuple = param(DEFAULT_MAGNETIC_FIELD_ENU_T, description='Earth field '
+                                        'h_W in ENU (direction used)', unit='T',
+                                        rules=(vector(3, not_all_zero=True),))
+    attitude_kp_1_s: float = param(_ATTITUDE.kp_1_s, description='complementary filter k_P',
+                                   unit='1/s', min=1e-3, max=100.0)
+    attitude_ki_1_s2: float = param(_ATTITUDE.ki_1_s2, description='complementary filter k_I '
+                                    '(0: no gyro bias estimate)', unit='1/s^2', min=0.0,
+                                    max=1e3)
+
+    def __post_init__(self) -> None:
+        check_fields(self, 'observer.')
+        require(self.max_sample_period_s <= MAX_PERIOD_OVER_EPS * self.eps_s, 'observer.eps_s',
+                self.eps_s, f'must be >= observer.max_sample_period_s '
+                f'({self.max_sample_period_s:g} s) / {MAX_PERIOD_OVER_EPS:g}')
+        try:
+            self.config()
+        except ValueError as exc:
+            raise InvalidParameterError('observer.*', '', str(exc)) from exc
+
+    def config(self) -> GeneralObserverConfig:
+        """The :class:`GeneralObserverConfig` (its rules between fields raise ValueError)."""
+        return GeneralObserverConfig(
+            eps_s=self.eps_s, alphas=self.alphas, eps_transient_s=self.eps_transient_s or None,
+            gain_switch_time_s=self.gain_switch_time_s,
+            max_sample_period_s=self.max_sample_period_s,
+            magnetic_field_enu_t=self.magnetic_field_enu_t,
+            min_link_force_n=self.min_link_force_n, max_link_rate_m_s=self.max_link_rate_m_s,
+            max_angle_rate_rad_s=self.max_angle_rate_rad_s, input_delay_s=self.input_delay_s,
+            attitude=AttitudeFilterConfig(kp_1_s=self.attitude_kp_1_s,
+                                          ki_1_s2=self.attitude_ki_1_s2))
+
+
+def _planar(name: str, description: str, unit: str, low: float, high: float,
+            **spec: Any) -> Any:
+    return param(getattr(_PLANAR, name), description=description, unit=unit, min=low, max=high,
+                 **spec)
+
+
+@dataclass(frozen=True)
+class PlanarObserverSettings:
+    """The planar observer's parameters (``planar.*``, :class:`PlanarObserverConfig`)."""
+
+    eps_s: float = _planar('eps_s', 'planar HGO eps (4.100)', 's', 1e-4, 10.0, note=_EPS,
+                           tunable=True)
+    max_sample_period_s: float = _planar('max_sample_period_s', 'largest IMU period (<= eps)',
+                                         's', 1e-5, 1.0)
+    discount_rate_1_s: float = _planar('discount_rate_1_s', 'lambda of the prediction errors',
+                                       '1/s', 1e-3, 1e3)
+    min_link_force_n: float = _planar('min_link_force_n', 'below this |f_L| predict only '
+                                      '(4.106)', 'N', 1e-3, 1e3)
+    max_elevation_rate_rad_s: float = _planar('max_elevation_rate_rad_s', "saturation of phi'",
+                                              'rad/s', 1e-3, 100.0)
+    max_elevation_accel_rad_s2: float = _planar('max_elevation_accel_rad_s2', 'saturation of '
+                                                "phi''", 'rad/s^2', 1e-3, 1e4)
+    alphas: tuple = param(_PLANAR.alphas, description='planar HGO (alpha_1..alpha_3), Hurwitz',
+                          unit='1', rules=(vector(3, above=0.0),), note='Hurwitz')
+    sign_from_link_type: bool = param(_PLANAR.sign_from_link_type, description="use the link "
+                                      "type's sign of eta (cable +, strut -) and run one "
+                                      'observer', unit='bool')
+
+    def __post_init__(self) -> None:
+        check_fields(self, 'planar.')
+        require(self.max_sample_period_s <= MAX_PERIOD_OVER_EPS * self.eps_s, 'planar.eps_s',
+                self.eps_s, f'must be >= planar.max_sample_period_s '
+                f'({self.max_sample_period_s:g} s) / {MAX_PERIOD_OVER_EPS:g}')
+        try:
+            self.config()
+        except ValueError as exc:
+            raise InvalidParameterError('planar.*', '', str(exc)) from exc
+
+    def config(self) -> PlanarObserverConfig:
+        """The :class:`PlanarObserverConfig` (its rules between fields raise ValueError)."""
+        values = {f.name: getattr(self, f.name) for f in fields(self)}
+        return PlanarObserverConfig(**values)
+
+
+#: Everything ``--help`` lists.
+ESTIMATOR_PARAMETERS = (
+    system_entries() + config_entries(EstimatorSettings) + config_entries(EstimatorTuning)
+    + config_entries(GeneralObserverSettings, 'observer.')
+    + config_entries(PlanarObserverSettings, 'planar.') + config_entries(StampLimits)
+    + config_entries(DiagnosticsSettings))
 
 
 class EstimatorNode(Node):
@@ -94,48 +264,19 @@ class EstimatorNode(Node):
     def __init__(self) -> None:
         super().__init__(self.NODE_NAME)
         self.params = declare_system_parameters(self)
-        self.mode = declare_validated(self, 'mode', 'general', "observer: 'general' (IMU + "
-                                      "encoders, Sect. 4.7) or 'planar' (IMU only, Sect. 4.8)",
-                                      'choice', choices=MODES, read_only=True)
-        rate_hz = declare_validated(self, 'publish_rate_hz', 100.0, 'rate of tether/state and '
-                                    'vehicle/odom (on imu/data stamps)', 'Hz', min=1.0,
-                                    max=1000.0, read_only=True)
-        self.required_world_frame = declare_validated(
-            self, 'world_frame_id', '', "world frame of vehicle/odom (REP-105); '' = the "
-            "frame of platform/odom ('odom' before the first one); a name = platform/odom "
-            'must use it', 'frame', rule=_optional_frame,
-            rule_text='must be empty or a frame name without spaces', read_only=True)
+        self.settings = declare_config(self, EstimatorSettings)
+        self.mode = self.settings.mode
+        self.required_world_frame = self.settings.world_frame_id
         self.world_frame_id = self.required_world_frame or DEFAULT_WORLD_FRAME
-        self.base_frame_id = declare_validated(
-            self, 'base_frame_id', 'base_link', 'child frame of vehicle/odom (FLU body)',
-            'frame', rule=_valid_frame, rule_text='must be a non-empty frame name',
-            read_only=True)
-        platform_required = declare_validated(
-            self, 'platform_required', True, 'general mode: publish only with fresh '
-            'platform/odom (false: a platform at rest at the origin until the first one)',
-            'bool', read_only=True)
-        timeouts = {name: declare_validated(
-            self, f'stale_timeout.{name}_s', default, f'age after which {name} is stale', 's',
-            min=1e-3, max=60.0, read_only=True)
-            for name, default in DEFAULT_STALE_TIMEOUTS_S.items()}
-        gap_horizon_s = declare_validated(
-            self, 'gap_horizon_s', 0.5, 'longest gap of a needed input (imu, encoders, '
-            'platform) that the observer\'s prediction bridges, published as degraded; after '
-            'it nothing is published', 's', min=0.0, max=10.0, read_only=True)
-        recovery_s = declare_validated(
-            self, 'gap_recovery_s', 0.35, 'after a withheld gap, how long the estimate stays '
-            'degraded (recovering) once every needed input is fresh again: the observer '
-            're-converges (6.6 eps for 1 % of the rate errors)', 's', min=0.0, max=10.0,
-            read_only=True)
-        diagnostics_period_s = declare_validated(
-            self, 'diagnostics_period_s', 1.0, 'period of the /diagnostics status', 's',
-            min=0.01, max=60.0, read_only=True)
+        self.base_frame_id = self.settings.base_frame_id
+        self.tuning = declare_config(self, EstimatorTuning, apply=self._apply_tuning)
+        self._stamps = StampCheck(self, declare_config(self, StampLimits,
+                                                       apply=self._apply_stamp_limits))
+        diagnostics = declare_config(self, DiagnosticsSettings)
+        rate_hz = self.settings.publish_rate_hz
         observer = self._make_observer()
-        self.core = EstimatorSupervisor(self.params, observer, EstimatorSupervisorConfig(
-            mode=self.mode, publish_rate_hz=rate_hz, platform_required=platform_required,
-            stale_timeouts_s=timeouts, gap_horizon_s=gap_horizon_s, recovery_s=recovery_s,
-            start='triad',
-            magnetic_field_enu_t=self._magnetic_field_enu_t))
+        self.core = EstimatorSupervisor(self.params, observer,
+                                        self._supervisor_config(self.tuning))
         self._rates = {name: RateMeter() for name in INPUTS}
         self._accel_msg: AccelStamped | None = None
         self._health_published = None
@@ -162,90 +303,77 @@ class EstimatorNode(Node):
         self._bridging_period_s = max(1.0 / rate_hz, _BRIDGING_MIN_PERIOD_S)
         self._bridging_timer = None
         self._diagnostics = DiagnosticsPublisher(self, self.get_name(), hardware_id='estimator',
-                                                 period_s=diagnostics_period_s)
+                                                 period_s=diagnostics.diagnostics_period_s)
         self._diagnostics.add('inputs', self._inputs_status)
         self._diagnostics.add('estimate', self._estimate_status)
+        needed = ['imu/data'] + (['imu/mag'] if self.mode == 'general' else [])
+        needed += [f'{name}/joint_state' for name in self.core.needed_encoders()]
+        if 'platform' in self.core.needed_inputs():
+            needed.append('platform/odom')
+        self.startup = StartupReport(
+            self, f'{self.mode} observer, {self._backend()[0]} model backend, publishing at '
+            f'{rate_hz:g} Hz', needed, self._diagnostics)
 
     # --- parameters ----------------------------------------------------------------------
 
     def _make_observer(self):
         """Declare the observer parameters of both modes and build the selected observer."""
-        general = GeneralObserverConfig()
-        attitude = AttitudeFilterConfig()
-        g = {
-            'eps_s': declare_validated(self, 'observer.eps_s', general.eps_s, 'HGO eps (4.85)',
-                                       's', min=1e-4, max=10.0, read_only=True),
-            'alphas': list(declare_validated(
-                self, 'observer.alphas', list(general.alphas), 'HGO (alpha_1, alpha_2), '
-                's^2 + alpha_1 s + alpha_2 Hurwitz', '-', rule=_positive_values(2),
-                rule_text='must be 2 values > 0 (Hurwitz)', read_only=True)),
-            'eps_transient_s': declare_validated(
-                self, 'observer.eps_transient_s', 0.0, 'switched gain (Sect. 4.9.2): eps '
-                'during the first gain_switch_time_s; 0 = one gain', 's', min=0.0, max=10.0,
-                read_only=True),
-            'gain_switch_time_s': declare_validated(
-                self, 'observer.gain_switch_time_s', general.gain_switch_time_s,
-                'duration of the transient gain', 's', min=1e-3, max=600.0, read_only=True),
-            'max_sample_period_s': declare_validated(
-                self, 'observer.max_sample_period_s', general.max_sample_period_s,
-                'largest encoder period (<= eps)', 's', min=1e-5, max=1.0, read_only=True),
-            'min_link_force_n': declare_validated(
-                self, 'observer.min_link_force_n', general.min_link_force_n, 'below this |f_L| '
-                'the attitude is predicted only (4.106)', 'N', min=1e-3, max=1e3,
-                read_only=True),
-            'input_delay_s': declare_validated(
-                self, 'observer.input_delay_s', general.input_delay_s, 'f_R acting at a '
-                'sample is the controller/compensator value stamped this much earlier (command '
-                'link + rotor lag)', 's', min=0.0, max=MAX_INPUT_DELAY_S, read_only=True),
-            'max_link_rate_m_s': declare_validated(
-                self, 'observer.max_link_rate_m_s', general.max_link_rate_m_s,
-                "saturation of l' (peaking)", 'm/s', min=1e-3, max=100.0, read_only=True),
-            'max_angle_rate_rad_s': declare_validated(
-                self, 'observer.max_angle_rate_rad_s', general.max_angle_rate_rad_s,
-                "saturation of phi', delta'", 'rad/s', min=1e-3, max=100.0, read_only=True),
-            'magnetic_field_enu_t': tuple(declare_validated(
-                self, 'observer.magnetic_field_enu_t', list(DEFAULT_MAGNETIC_FIELD_ENU_T),
-                'Earth field h_W in ENU (direction used)', 'T', rule=_finite_nonzero_3,
-                rule_text='must be 3 finite values, not all zero', read_only=True)),
-        }
-        self._magnetic_field_enu_t = g['magnetic_field_enu_t']
-        kp = declare_validated(self, 'observer.attitude_kp_1_s', attitude.kp_1_s,
-                               'complementary filter k_P', '1/s', min=1e-3, max=100.0,
-                               read_only=True)
-        ki = declare_validated(self, 'observer.attitude_ki_1_s2', attitude.ki_1_s2,
-                               'complementary filter k_I (0: no gyro bias estimate)', '1/s^2',
-                               min=0.0, max=1e3, read_only=True)
-        planar = PlanarObserverConfig()
-        p = {name: declare_validated(self, f'planar.{name}', getattr(planar, name), text, unit,
-                                     min=low, max=high, read_only=True)
-             for name, text, unit, low, high in (
-                 ('eps_s', 'planar HGO eps (4.100)', 's', 1e-4, 10.0),
-                 ('max_sample_period_s', 'largest IMU period (<= eps)', 's', 1e-5, 1.0),
-                 ('discount_rate_1_s', 'lambda of the prediction errors', '1/s', 1e-3, 1e3),
-                 ('min_link_force_n', 'below this |f_L| predict only (4.106)', 'N', 1e-3, 1e3),
-                 ('max_elevation_rate_rad_s', "saturation of phi'", 'rad/s', 1e-3, 100.0),
-                 ('max_elevation_accel_rad_s2', "saturation of phi''", 'rad/s^2', 1e-3, 1e4))}
-        p['alphas'] = list(declare_validated(
-            self, 'planar.alphas', list(planar.alphas), 'planar HGO (alpha_1..alpha_3), '
-            'Hurwitz', '-', rule=_positive_values(3), rule_text='must be 3 values > 0 '
-            '(Hurwitz)', read_only=True))
-        p['sign_from_link_type'] = declare_validated(
-            self, 'planar.sign_from_link_type', planar.sign_from_link_type, 'use the link '
-            "type's sign of eta (cable +, strut -) and run one observer", 'bool',
-            read_only=True)
+        general = declare_config(self, GeneralObserverSettings, prefix='observer.',
+                                 apply=self._apply_general if self.mode == 'general' else None)
+        planar = declare_config(self, PlanarObserverSettings, prefix='planar.',
+                                apply=self._apply_planar if self.mode == 'planar' else None)
+        self._magnetic_field_enu_t = general.magnetic_field_enu_t
         try:
             if self.mode == 'general':
-                eps_transient = g.pop('eps_transient_s') or None
-                config = GeneralObserverConfig(
-                    eps_transient_s=eps_transient,
-                    attitude=AttitudeFilterConfig(kp_1_s=kp, ki_1_s2=ki), **g)
-                return GeneralObserver(self.params, config)
-            return PlanarObserver(self.params, PlanarObserverConfig(**p))
+                return GeneralObserver(self.params, general.config())
+            return PlanarObserver(self.params, planar.config())
         except ValueError as exc:
             prefix = 'observer' if self.mode == 'general' else 'planar'
             raise ParameterError(f'{prefix}.* (mode={self.mode})', '', str(exc)) from exc
 
+    def _supervisor_config(self, tuning: EstimatorTuning) -> EstimatorSupervisorConfig:
+        settings = self.settings
+        return EstimatorSupervisorConfig(
+            mode=self.mode, publish_rate_hz=settings.publish_rate_hz,
+            platform_required=settings.platform_required, stale_timeouts_s=tuning.timeouts(),
+            gap_horizon_s=tuning.gap_horizon_s, recovery_s=tuning.gap_recovery_s,
+            start='triad', magnetic_field_enu_t=self._magnetic_field_enu_t)
+
+    # --- live tuning (docs/node_infrastructure.md) -----------------------------------------
+
+    def _apply_tuning(self, tuning: EstimatorTuning) -> None:
+        self.tuning = tuning
+        self.core.configure(self._supervisor_config(tuning))
+        self.get_logger().info(f'{self.get_name()}: stale timeouts / gap ladder changed at run '
+                               'time')
+
+    def _apply_general(self, general: GeneralObserverSettings) -> None:
+        # Validated by the live group (GeneralObserverSettings.config() in its build); the
+        # observer's state is kept, only the gain changes (bumpless).
+        self.core.observer.set_eps(general.eps_s)
+        self.get_logger().info(f'{self.get_name()}: observer.eps_s={general.eps_s:g} s in force')
+
+    def _apply_planar(self, planar: PlanarObserverSettings) -> None:
+        self.core.observer.set_eps(planar.eps_s)
+        self.get_logger().info(f'{self.get_name()}: planar.eps_s={planar.eps_s:g} s in force')
+
+    def _apply_stamp_limits(self, limits: StampLimits) -> None:
+        self._stamps.limits = limits
+
+    def _backend(self) -> tuple[str, str]:
+        """How the observer's model is evaluated: ``compiled`` / ``interpreted`` or ``numpy``."""
+        observer = self.core.observer
+        backend = getattr(observer, 'backend', None)
+        if backend is None:
+            return 'numpy', f'the {self.mode} observer is numpy code (no generated kernel)'
+        return backend, observer.backend_reason
+
     # --- inputs --------------------------------------------------------------------------
+
+    def _arrived(self, topic: str, msg) -> bool:
+        """Note the topic for the start-up line; False for an implausible stamp (counted)."""
+        self.startup.arrived(topic)
+        return self._stamps.plausible(msg.header.stamp, topic)
 
     def _reject(self, name: str, exc: Exception) -> None:
         self.core.count_malformed(name)
@@ -254,6 +382,8 @@ class EstimatorNode(Node):
 
     def _on_mag(self, msg: MagneticField) -> None:
         self._rates['mag'].tick()
+        if not self._arrived('imu/mag', msg):
+            return
         m = msg.magnetic_field
         values = np.array([m.x, m.y, m.z], dtype=float)
         if not np.all(np.isfinite(values)) or not np.any(values):
@@ -264,6 +394,8 @@ class EstimatorNode(Node):
 
     def _on_imu(self, msg: Imu) -> None:
         self._rates['imu'].tick()
+        if not self._arrived('imu/data', msg):
+            return
         mag = self.core.mag_for_imu()
         if mag is None:
             return
@@ -276,6 +408,8 @@ class EstimatorNode(Node):
 
     def _on_winch(self, msg: JointState) -> None:
         self._rates['winch'].tick()
+        if not self._arrived('winch/joint_state', msg):
+            return
         try:
             sample = link_length_from_msg(msg)
         except (MalformedMessage, ValueError) as exc:
@@ -286,6 +420,8 @@ class EstimatorNode(Node):
 
     def _on_gimbal(self, msg: JointState) -> None:
         self._rates['gimbal'].tick()
+        if not self._arrived('gimbal/joint_state', msg):
+            return
         try:
             sample = gimbal_from_msg(msg)
         except (MalformedMessage, ValueError) as exc:
@@ -296,6 +432,8 @@ class EstimatorNode(Node):
 
     def _on_platform(self, msg: Odometry) -> None:
         self._rates['platform'].tick()
+        if not self._arrived('platform/odom', msg):
+            return
         now = time.monotonic()
         try:
             frame = msg.header.frame_id
@@ -313,6 +451,8 @@ class EstimatorNode(Node):
 
     def _on_platform_accel(self, msg: AccelStamped) -> None:
         self._rates['platform_accel'].tick()
+        if not self._arrived('platform/accel', msg):
+            return
         values = [msg.accel.linear.x, msg.accel.linear.y, msg.accel.linear.z,
                   msg.accel.angular.x, msg.accel.angular.y, msg.accel.angular.z]
         if not all(math.isfinite(v) for v in values):
@@ -324,6 +464,8 @@ class EstimatorNode(Node):
 
     def _on_inputs(self, msg: JointState) -> None:
         self._rates['inputs'].tick()
+        if not self._arrived('controller/compensator', msg):
+            return
         try:
             inputs = compensator_from_msg(msg)
         except (MalformedMessage, ValueError) as exc:
@@ -386,6 +528,7 @@ class EstimatorNode(Node):
             values[f'{name}_age_s'] = core.age_s(name, now)
             values[f'{name}_malformed'] = core.malformed[name]
             values[f'{name}_out_of_order'] = core.out_of_order[name]
+        values.update(self._stamps.gate.counts())
         stale = core.stale_inputs(now)
         if stale:
             return STALE, 'stale: ' + ', '.join(stale), values
@@ -397,7 +540,12 @@ class EstimatorNode(Node):
     def _estimate_status(self) -> tuple[int, str, Mapping[str, Any]]:
         core = self.core
         health = core.health
-        values: dict[str, Any] = {'mode': self.mode, 'published': core.published,
+        backend, backend_reason = self._backend()
+        values: dict[str, Any] = {'mode': self.mode, 'backend': backend,
+                                  'backend_reason': backend_reason,
+                                  'estimate_failures': core.failures,
+                                  'last_failure': core.last_failure,
+                                  'published': core.published,
                                   'published_by_watchdog': core.published_by_watchdog,
                                   'publishing': not core.withheld_reason,
                                   'initialized': core.initialized,
@@ -418,6 +566,8 @@ class EstimatorNode(Node):
             return ERROR, f'not publishing: {core.withheld_reason}', values
         if health.quality is Quality.DEGRADED:
             return WARN, f'degraded: {health.reason}', values
+        if backend == 'interpreted':
+            return WARN, f'interpreted model backend: {backend_reason}', values
         if not values.get('converged', False):
             reason = 'prediction only' if values.get('prediction_only') else 'not converged'
             return WARN, reason, values
@@ -426,7 +576,7 @@ class EstimatorNode(Node):
 
 def main(args: list[str] | None = None) -> None:
     """Console-script entry point ``estimator``."""
-    run_node(EstimatorNode, args)
+    run_node(EstimatorNode, args, parameters=ESTIMATOR_PARAMETERS)
 
 
 if __name__ == '__main__':

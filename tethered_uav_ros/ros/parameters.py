@@ -6,8 +6,7 @@ declares every field as a ROS parameter with a descriptor built from the spec (d
 unit, ``FloatingPointRange`` / ``IntegerRange``, the rule text in ``additional_constraints``),
 builds the dataclass from the values (its ``__post_init__`` checks the same specs and the rules
 between fields) and returns it. :func:`declare_system_parameters` does this for the shared
-``/**`` block. :func:`declare_validated` declares one parameter from the same spec
-attributes (for nodes not yet converted to a config dataclass).
+``/**`` block.
 
 - Start-up: a value that breaks its type, range, choices or rules raises
   :class:`ParameterError` (name, value, rule); ``run_node`` turns it into exit code 2.
@@ -26,7 +25,7 @@ from __future__ import annotations
 
 import math
 import weakref
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Callable, Iterable, Mapping, NamedTuple, Sequence
 
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
@@ -39,7 +38,7 @@ from rclpy.parameter import Parameter, get_parameter_value
 from tethered_uav_ros.core.errors import InvalidParameterError
 from tethered_uav_ros.core.params import (SystemParams, system_parameter_specs,
                                           system_params_from_dict)
-from tethered_uav_ros.core.specs import Rule, Spec, field_specs
+from tethered_uav_ros.core.specs import Spec, field_specs
 
 _INT64_MIN = -(2 ** 63)
 _INT64_MAX = 2 ** 63 - 1
@@ -74,9 +73,13 @@ def config_entries(cls: Any, prefix: str = '', skip: Iterable[str] = ()) -> list
             for e in field_specs(cls, prefix) if e.field not in skipped]
 
 
-def system_entries() -> list[ParameterEntry]:
-    """The shared system parameters (the ``/**`` block of ``config/*.yaml``)."""
-    return [ParameterEntry(name, default, spec)
+def system_entries(tunable: Iterable[str] = ()) -> list[ParameterEntry]:
+    """The shared system parameters (the ``/**`` block of ``config/*.yaml``).
+
+    ``tunable``: the names a node declares tunable (:func:`declare_system_parameters`).
+    """
+    live = set(tunable)
+    return [ParameterEntry(name, default, replace(spec, tunable=True) if name in live else spec)
             for name, (default, spec) in system_parameter_specs().items()]
 
 
@@ -386,43 +389,39 @@ def _prefixed(prefix: str, name: str) -> str:
     return name if name.startswith(prefix) else prefix + name
 
 
-def declare_validated(node: Node, name: str, default: Any, description: str, unit: str, *,
-                      min: float | int | None = None, max: float | int | None = None,
-                      choices: Iterable[Any] | None = None,
-                      rule: Callable[[Any], bool] | None = None,
-                      rule_text: str | None = None, read_only: bool = False,
-                      param_type: Parameter.Type | None = None) -> Any:
-    """Declare one parameter from the attributes of a :class:`Spec`; return its value.
-
-    For a node whose parameters are not yet fields of a config dataclass. ``rule`` is a
-    predicate described by ``rule_text``; ``param_type`` is needed for an empty-array
-    default.
-
-    :raises ParameterError: the params-file value violates the type, range or rule.
-    """
-    rules = () if rule is None else (Rule(rule_text or rule.__name__, rule),)
-    spec = Spec(description, unit, min=min, max=max,
-                choices=None if choices is None else tuple(choices), rules=rules,
-                ros_type=None if param_type is None else param_type.name.lower())
-    return parameters_of(node).declare(name, default, spec, read_only=read_only)
-
-
-def declare_system_parameters(node: Node) -> SystemParams:
-    """Declare the shared system parameters (read-only) and build :class:`SystemParams`.
+def declare_system_parameters(node: Node, tunable: Iterable[str] = (),
+                              apply: Callable[[SystemParams], None] | None = None
+                              ) -> SystemParams:
+    """Declare the shared system parameters and build :class:`SystemParams`.
 
     Names as in :data:`tethered_uav_ros.core.params.SYSTEM_PARAMETER_NAMES`;
     ``vehicle.mass`` and ``vehicle.inertia_diag`` have no default and must be in the file.
+    All are read-only except the names in ``tunable`` when ``apply`` is given (the controller's
+    link-force bounds): a change of those is checked by the same specs and by building new
+    :class:`SystemParams` (the rules between fields, e.g. a cable's ``link.force_min > 0``),
+    then ``apply(new_params)`` runs.
 
     :raises ParameterError: a missing required value, a wrong type, or a violated rule of
         the core dataclasses (the message names the parameter, the value and the rule).
     """
     registry = parameters_of(node)
-    values = {name: registry.declare(name, default, spec)
-              for name, (default, spec) in system_parameter_specs().items()}
+    specs = system_parameter_specs()
+    live = set(tunable) if apply is not None else set()
+    unknown = live - set(specs)
+    if unknown:
+        raise TypeError(f'declare_system_parameters: no system parameters {sorted(unknown)}')
+    values = {name: registry.declare(name, default, spec, read_only=name not in live)
+              for name, (default, spec) in specs.items()}
     try:
-        return system_params_from_dict(values)
+        params = system_params_from_dict(values)
     except InvalidParameterError as exc:
         raise ParameterError(exc.name, exc.value, exc.rule) from exc
+    if live:
+        registry.add_live_group({name: name for name in live},
+                                {name: values[name] for name in live},
+                                lambda changed: system_params_from_dict({**values, **changed}),
+                                apply)
+    return params
 
 
 # --------------------------------------------------------------------------------------------
