@@ -26,7 +26,7 @@ from tethered_uav_ros.nodes.conversions import (
     body_rate_thrust, compensator_from_msg, compensator_joint_state, estimate_health,
     gimbal_from_msg, health_from_msg, imu_from_msg, link_length_from_msg, platform_accel,
     platform_odometry,
-    platform_state_from_msgs, setpoint_from_msg, tether_joint_state, tether_state_from_msgs,
+    platform_state_from_msgs, setpoint_from_msg, tether_joint_state, tether_state_from_msg,
     vehicle_odometry, waypoints_from_msg, winch_command, wrench)
 from tethered_uav_ros.ros.messages import MalformedMessage, joint_state
 from tethered_uav_ros.ros.parameters import ParameterError, declare_system_parameters
@@ -73,10 +73,15 @@ def test_tether_state_and_vehicle_odometry_round_trip(rng):
                         rotation_wr=random_rotation(rng), omega_r=[0.1, -0.3, 0.25])
     tether = tether_joint_state(STAMP_S, state, 7.25)
     odom = vehicle_odometry(STAMP_S, state, platform, 'odom', 'base_link')
-    assert list(tether.name) == ['link_length', 'elevation', 'azimuth']
+    assert list(tether.name) == ['link_length', 'elevation', 'azimuth', 'attitude_x',
+                                 'attitude_y', 'attitude_z', 'attitude_w', 'body_rate_x',
+                                 'body_rate_y', 'body_rate_z']
     assert tether.effort[0] == 7.25 and math.isnan(tether.effort[1])
+    # The quaternion is the odometry's (one convention for both).
+    o = odom.pose.pose.orientation
+    assert list(tether.position[3:7]) == [o.x, o.y, o.z, o.w]
     assert (odom.header.frame_id, odom.child_frame_id) == ('odom', 'base_link')
-    back, link_force = tether_state_from_msgs(tether, odom)
+    back, link_force = tether_state_from_msg(tether)
     assert link_force == 7.25
     np.testing.assert_allclose(back.q, state.q, atol=TOL)
     np.testing.assert_allclose(back.q_dot, state.q_dot, atol=TOL)
@@ -93,17 +98,25 @@ def test_tether_state_and_vehicle_odometry_round_trip(rng):
 def test_tether_state_rejects_malformed_messages(rng):
     state = TetherState(q=[2.0, 0.5, 0.1], q_dot=[0.0, 0.1, 0.0], rotation_wr=np.eye(3),
                         omega_r=[0.0, 0.0, 0.0])
-    odom = vehicle_odometry(STAMP_S, state, PlatformState.static(), 'odom', 'base_link')
     missing = joint_state(STAMP_S, ['link_length', 'elevation'], [1.0, 0.2], [0.0, 0.0])
     with pytest.raises(MalformedMessage, match='azimuth'):
-        tether_state_from_msgs(missing, odom)
+        tether_state_from_msg(missing)
     nan = tether_joint_state(STAMP_S, state, 3.0)
     nan.velocity[1] = math.nan
     with pytest.raises(MalformedMessage, match='velocity'):
-        tether_state_from_msgs(nan, odom)
-    odom.pose.pose.orientation.w = 2.0
+        tether_state_from_msg(nan)
+    rates = tether_joint_state(STAMP_S, state, 3.0)
+    rates.velocity[8] = math.inf
+    with pytest.raises(MalformedMessage, match='body rates'):
+        tether_state_from_msg(rates)
+    unnormalised = tether_joint_state(STAMP_S, state, 3.0)
+    unnormalised.position[6] = 2.0
     with pytest.raises(MalformedMessage, match='norm'):
-        tether_state_from_msgs(tether_joint_state(STAMP_S, state, 3.0), odom)
+        tether_state_from_msg(unnormalised)
+    short = tether_joint_state(STAMP_S, state, 3.0)
+    short.velocity = short.velocity[:3]
+    with pytest.raises(MalformedMessage, match='velocities'):
+        tether_state_from_msg(short)
 
 
 def test_measurements_from_messages():

@@ -258,3 +258,30 @@ def test_an_observer_without_a_finite_estimate_withholds_then_recovers():
     qualities = [o.quality for o in feeder.outputs[published:]]
     assert qualities[0] is Quality.DEGRADED and qualities[-1] is Quality.NOMINAL
     assert feeder.outputs[published].degraded_by == ('recovering',)
+
+
+def test_after_a_watchdog_estimate_the_next_imu_sample_waits_a_period():
+    feeder = started(21)
+    core = feeder.core
+    # A stall of the IMU (0.15 s, under its 0.1 s timeout + horizon: bridged) after k = 20:
+    # the watchdog publishes at the newest stamp; the IMU sample 10 ms after that stamp is
+    # then not due (publish_rate_hz 50: 20 ms), the one 20 ms after it is.
+    feeder.silent = {'imu'}
+    feeder.round(21, receive_s=now(21) + 0.15)
+    by_watchdog = feeder.outputs[-1]
+    assert by_watchdog.by_watchdog
+    feeder.silent = set()
+    t_s = by_watchdog.estimate.t_s
+    k = round((t_s - STAMP0_S) / PERIOD_S)
+    assert core.on_imu(now(k + 1) + 0.15, imu(k + 1)) is None
+    output = core.on_imu(now(k + 2) + 0.15, imu(k + 2))
+    assert output is not None and output.estimate.t_s == pytest.approx(stamp(k + 2))
+
+
+def test_every_imu_sample_publishes_an_estimate_when_asked():
+    feeder = Feeder(make(every_imu_sample=True))
+    for k in range(41):
+        feeder.round(k)
+    stamps = [o.estimate.t_s for o in feeder.outputs if not o.by_watchdog]
+    # IMU at 100 Hz, publish_rate_hz 50 (the default schedule would give every other one).
+    assert len(stamps) >= 39 and np.allclose(np.diff(stamps), PERIOD_S)

@@ -39,7 +39,7 @@ from tethered_uav_ros.ros.messages import joint_state, stamp_to_seconds
 from tethered_uav_ros.ros.qos import COMMAND, LATCHED, SENSOR
 from tethered_uav_ros.nodes.conversions import (compensator_joint_state, platform_accel,
                                                 platform_odometry, platform_state_from_msgs,
-                                                tether_joint_state, tether_state_from_msgs,
+                                                tether_joint_state, tether_state_from_msg,
                                                 vehicle_odometry)
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -234,10 +234,14 @@ def test_estimator_hover_malformed_stale_and_sigint(probe, processes, isolated_r
                             feeder.paced), node.stderr()
 
     last = tether[-1]
-    assert list(last.name) == ['link_length', 'elevation', 'azimuth']
-    np.testing.assert_allclose(last.position, Q, atol=EXACT_TOL)
-    np.testing.assert_allclose(last.velocity, np.zeros(3), atol=EXACT_TOL)
+    assert list(last.name[:3]) == ['link_length', 'elevation', 'azimuth']
+    np.testing.assert_allclose(last.position[:3], Q, atol=EXACT_TOL)
+    np.testing.assert_allclose(last.velocity[:3], np.zeros(3), atol=EXACT_TOL)
     assert last.effort[0] == pytest.approx(LINK_FORCE_N, abs=EXACT_TOL)
+    # The one estimate message carries the whole state (the controller reads only it).
+    state, link_force = tether_state_from_msg(last)
+    np.testing.assert_allclose(state.rotation_wr, R_R, atol=EXACT_TOL)
+    np.testing.assert_allclose(state.omega_r, np.zeros(3), atol=EXACT_TOL)
     vehicle = odom[-1]
     assert (vehicle.header.frame_id, vehicle.child_frame_id) == ('odom', 'base_link')
     p, q = vehicle.pose.pose.position, vehicle.pose.pose.orientation
@@ -719,6 +723,7 @@ class Lockstep:
         self.commands = probe.listen(TwistStamped, 'cmd/body_rate_thrust',
                                      QoSProfile(depth=1000,
                                                 reliability=ReliabilityPolicy.RELIABLE))
+        self.references = probe.listen(JointState, 'controller/reference', SENSOR)
         self.engage = probe.node.create_client(SetBool, 'controller/engage')
         self.feeder = Feeder(probe, sensors=False, estimate=False)
         self.base_sec = probe.node.get_clock().now().to_msg().sec
@@ -785,7 +790,7 @@ class Lockstep:
         clock = iter(np.arange(100.0, 1000.0, PARITY_PERIOD_S))
 
         def estimate(k: int) -> StateEstimate:
-            state, link_force = tether_state_from_msgs(*self.messages(k))
+            state, link_force = tether_state_from_msg(self.messages(k)[0])
             return StateEstimate(stamp_to_seconds(self.stamp(k)), state, link_force)
 
         supervisor.on_platform(next(clock), platform_state_from_msgs(self.platform_msg, None))
@@ -856,6 +861,13 @@ def test_the_node_and_the_in_process_supervisor_give_identical_commands(
     # The setpoint made a difference (else the test would not see a reference drift).
     thrusts = [c.twist.linear.z for c in received]
     assert max(thrusts) - min(thrusts) > 0.5
+    # controller/reference decimated to monitor_rate_hz (10 Hz) on the stamps: estimates 20 ms
+    # apart, each published one at least 75 ms after the last: every 4th step (best effort:
+    # one may be lost in transport, never one in between).
+    published = [lockstep.index_of(msg) for msg in lockstep.references]
+    assert len(published) >= PARITY_STEPS // 8, published
+    assert all(b - a > 0 and (b - a) % 4 == 0 for a, b in zip(published, published[1:])), \
+        published
 
 
 #: Estimate after whose command the poles of the link length are changed (mid-flight).

@@ -127,8 +127,7 @@ def test_the_tables_cover_every_situation_and_name_real_methods():
 
 def test_engage_needs_a_fresh_estimate():
     sup, law = make()
-    assert sup.engage(now(0)) == (False, 'cannot engage: no fresh estimate (tether/state + '
-                                  'vehicle/odom with one stamp)')
+    assert sup.engage(now(0)) == (False, 'cannot engage: no fresh estimate (tether/state)')
     feed(sup, 1)
     # 0.2 s later the estimate (timeout 0.1 s) is stale.
     ok, message = sup.engage(now(1) + 0.2)
@@ -392,3 +391,18 @@ def test_references_go_through_the_reference_manager_in_supervisor_time():
     times, values = np.array([0.5, 1.0]), np.array([[2.2], [2.3]])
     decision = sup.trajectory(('link_length',), times, values, stamp_s=0.0)
     assert not decision.accepted and 'runs until' in decision.reason
+
+
+@pytest.mark.parametrize('every_estimate', [False, True])
+def test_the_rate_bound_and_stepping_on_every_estimate(every_estimate):
+    sup, law = engaged(every_estimate=every_estimate)
+    # Estimates half a control period apart (an estimator at twice rate_hz).
+    steps = 0
+    for k in range(2, 22):
+        sup.on_platform(now(k) / 2, PLATFORM)
+        state = StateEstimate(STAMP0_S + k * PERIOD_S / 2, STATE, LINK_FORCE_N)
+        steps += sup.on_estimate(now(k) / 2, state) is not None
+    # Bounded: every other one (0.5 period < MIN_STEP_PERIODS); unbounded: each one.
+    assert steps == (20 if every_estimate else 10)
+    # dt follows the stepped intervals: half a period when each estimate is stepped.
+    assert sup.dt_s == pytest.approx(PERIOD_S / 2 if every_estimate else PERIOD_S, rel=0.2)

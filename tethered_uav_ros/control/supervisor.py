@@ -67,9 +67,10 @@ action that swaps the pair.
 from __future__ import annotations
 
 import enum
+import functools
 import math
 from dataclasses import dataclass, field, replace
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -188,6 +189,9 @@ class SupervisorConfig:
             estimate before the supervisor stops [s] (``stale_hold_s``).
         safe_hold_blend_s: the safe hold's blend from the last command to the hold [s]
             (``safe_hold.blend_s``; 0 = at once).
+        every_estimate: step on every new estimate (``step_every_estimate``): no rate bound
+            (control on every IMU sample with an estimator publishing each one); ``rate_hz``
+            then only starts ``dt``.
         reference: :class:`~tethered_uav_ros.control.reference_manager.ReferenceConfig`.
     """
 
@@ -198,6 +202,7 @@ class SupervisorConfig:
     hold_until_armed: bool = True
     stale_hold_s: float = 0.5
     safe_hold_blend_s: float = 0.5
+    every_estimate: bool = False
     reference: ReferenceConfig = field(default_factory=ReferenceConfig)
 
     def __post_init__(self) -> None:
@@ -254,7 +259,6 @@ class Event:
     text: str
 
 
-@dataclass(frozen=True, eq=False)
 class SupervisorOutput:
     """One step's command and what to report with it.
 
@@ -267,15 +271,36 @@ class SupervisorOutput:
         reference: rows value and rate of the reference at ``t_s``, one column per channel.
         error, error_rate: ``reference - measured`` and its rate on the estimate (angles
             wrapped; NaN where a rate is not measured).
+
+    ``reference``, ``error`` and ``error_rate`` are computed on first access, from the jet
+    the law used (a hold evaluates the reference only then): an adapter that publishes them
+    decimated pays nothing for the other steps (issue 10).
     """
 
-    stamp_s: float
-    t_s: float
-    mode: Mode
-    command: Command
-    reference: np.ndarray
-    error: np.ndarray
-    error_rate: np.ndarray
+    def __init__(self, stamp_s: float, t_s: float, mode: Mode, command: Command,
+                 reference: Callable[[], np.ndarray], measured: Callable[[], dict],
+                 names: tuple[str, ...]) -> None:
+        self.stamp_s, self.t_s, self.mode, self.command = stamp_s, t_s, mode, command
+        self._reference_of, self._measured_of, self._names = reference, measured, names
+
+    @functools.cached_property
+    def reference(self) -> np.ndarray:
+        """Rows value and rate of the reference at ``t_s``."""
+        return self._reference_of()
+
+    @functools.cached_property
+    def _errors(self) -> tuple[np.ndarray, np.ndarray]:
+        return tracking_error(self._names, self.reference, self._measured_of())
+
+    @property
+    def error(self) -> np.ndarray:
+        """``reference - measured`` (angles wrapped)."""
+        return self._errors[0]
+
+    @property
+    def error_rate(self) -> np.ndarray:
+        """The rate of :attr:`error` (NaN where a rate is not measured)."""
+        return self._errors[1]
 
 
 @dataclass(frozen=True)
@@ -349,9 +374,10 @@ class ControlSupervisor:
         and the step rate bound are set up from it). A safe hold in progress keeps its blend
         start and values, so the command does not jump.
         """
-        if config.rate_hz != self.config.rate_hz:
-            raise ValueError(f'SupervisorConfig.rate_hz={config.rate_hz!r}: cannot change at '
-                             f'run time (is {self.config.rate_hz!r})')
+        for name in ('rate_hz', 'every_estimate'):
+            if getattr(config, name) != getattr(self.config, name):
+                raise ValueError(f'SupervisorConfig.{name}={getattr(config, name)!r}: cannot '
+                                 f'change at run time (is {getattr(self.config, name)!r})')
         self.config = config
         self.reference.config = config.reference
 
@@ -398,7 +424,7 @@ class ControlSupervisor:
         if not self.engaged:
             return None
         interval_s = estimate.stamp_s - self._stepped_stamp_s
-        if interval_s < MIN_STEP_PERIODS * self._period_s:
+        if not self.config.every_estimate and interval_s < MIN_STEP_PERIODS * self._period_s:
             return None
         if interval_s <= MAX_INTERVAL_PERIODS * self._period_s:
             self.dt_s += DT_WEIGHT * (interval_s - self.dt_s)
@@ -436,7 +462,7 @@ class ControlSupervisor:
     def stale_reason(self, now_s: float) -> str:
         """Empty when the estimate (and the required platform) is fresh, else the reason."""
         if self.estimate is None or now_s - self._estimate_at_s > self.config.estimate_timeout_s:
-            return 'no fresh estimate (tether/state + vehicle/odom with one stamp)'
+            return 'no fresh estimate (tether/state)'
         if (self.config.platform_required
                 and now_s - self._platform_at_s > self.config.platform_timeout_s):
             return 'no fresh platform/odom'
@@ -604,9 +630,20 @@ class ControlSupervisor:
     def _output(self, estimate: StateEstimate, command: Command,
                 jet: np.ndarray | None = None) -> SupervisorOutput:
         t = estimate.stamp_s - self._epoch_s
-        jet = self.reference.jet(t, 1) if jet is None else jet[:2]
-        error, rate = tracking_error(self.names, jet, self._measured(estimate))
-        return SupervisorOutput(estimate.stamp_s, t, self.mode, command, jet, error, rate)
+        platform, reference = self.platform, self.reference
+        if jet is None:
+            def reference_rows() -> np.ndarray:
+                return reference.jet(t, 1)
+        else:
+            def reference_rows() -> np.ndarray:
+                return jet[:2]
+
+        def measured() -> dict:
+            return measured_outputs(self.names, estimate.state, platform.rotation_wc,
+                                    estimate.link_force_n)
+
+        return SupervisorOutput(estimate.stamp_s, t, self.mode, command, reference_rows,
+                                measured, self.names)
 
     # --- commands of the modes -------------------------------------------------------------
 
@@ -632,7 +669,7 @@ class ControlSupervisor:
                                          self.reference.flat_outputs(jet), self.dt_s)
         self.last_law_command = command
         output = self._output(estimate, command, jet)
-        self._basis = (estimate, self.platform, output.reference[0])
+        self._basis = (estimate, self.platform, jet[0])
         return output
 
     def _safe_hold_command(self, now_s: float, estimate: StateEstimate) -> SupervisorOutput:

@@ -106,6 +106,8 @@ class EstimatorSupervisorConfig:
             of the default observer.
         start: ``triad`` or ``given`` (:data:`STARTS`).
         magnetic_field_enu_t: the world field ``h_W`` [T] of the start-up TRIAD.
+        every_imu_sample: every accepted IMU sample is due (estimation on every IMU
+            sample); ``publish_rate_hz`` then only sets the watchdog's period.
     """
 
     mode: str = 'general'
@@ -117,6 +119,7 @@ class EstimatorSupervisorConfig:
     recovery_s: float = 0.35
     start: str = 'triad'
     magnetic_field_enu_t: tuple = DEFAULT_MAGNETIC_FIELD_ENU_T
+    every_imu_sample: bool = False
 
     def __post_init__(self) -> None:
         owner = 'EstimatorSupervisorConfig'
@@ -229,7 +232,7 @@ class EstimatorSupervisor:
         The mode, the publish rate, the start and the field may not change (the schedule and
         the start-up are set up from them).
         """
-        fixed = ('mode', 'publish_rate_hz', 'start', 'platform_required')
+        fixed = ('mode', 'publish_rate_hz', 'start', 'platform_required', 'every_imu_sample')
         changed = [name for name in fixed if getattr(config, name) != getattr(self.config, name)]
         if changed or tuple(config.magnetic_field_enu_t) != tuple(
                 self.config.magnetic_field_enu_t):
@@ -282,7 +285,8 @@ class EstimatorSupervisor:
             return None
         self.observer.update_imu(meas)
         self._newest(now_s, meas.t_s)
-        if meas.t_s < self._last_due_s + (1.0 - JITTER_FRACTION) * self._period_s:
+        if (not self.config.every_imu_sample
+                and meas.t_s < self._last_due_s + (1.0 - JITTER_FRACTION) * self._period_s):
             return None
         self._last_due_s = meas.t_s
         return self._publish(now_s, by_watchdog=False)
@@ -500,6 +504,9 @@ class EstimatorSupervisor:
         self.last_estimate = estimate
         self.published += 1
         self._published_stamp_s = t_s
+        # The schedule counts from any published stamp: after a watchdog's estimate the next
+        # IMU sample is due a period later, not at once (a burst at the IMU rate).
+        self._last_due_s = max(self._last_due_s, t_s)
         self.withheld_reason = ''
         self._set_health(quality, degraded_by, t_s, reason)
         return EstimateOutput(estimate, quality, degraded_by, by_watchdog)

@@ -15,9 +15,10 @@ law is one of
 - ``controller: sfl``: :class:`~tethered_uav_ros.control.planar_sfl.PlanarSflController`,
   output ``planar`` (Sect. 4.6.4).
 
-Inputs: the estimate is the pair of ``tether/state`` and ``vehicle/odom`` with one stamp (the
-newest stamp present in both), flagged degraded by the latest ``estimator/health`` change
-stamped at or before it (nominal without one); the platform is ``platform/odom`` +
+Inputs: the estimate is one ``tether/state`` (``q``, ``q'``, ``f_L``, the attitude and the body
+rates: :func:`~tethered_uav_ros.nodes.conversions.tether_state_from_msg`; one subscription
+and one callback per estimate, issue 10), flagged degraded by the latest ``estimator/health``
+change stamped at or before it (nominal without one); the platform is ``platform/odom`` +
 ``platform/accel`` (while fresh); ``mavlink/armed`` is the autopilot's armed state (before its
 first message: disarmed if some node publishes the topic, armed if none does, a bench set-up).
 
@@ -43,7 +44,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections import OrderedDict, deque
+from collections import deque
 from dataclasses import dataclass, replace
 from typing import Any, Mapping
 
@@ -72,7 +73,7 @@ from tethered_uav_ros.core.health import DiagnosticsSettings, StampLimits
 from tethered_uav_ros.core.specs import FRAME_NAME, check_fields, param, require, vector
 from tethered_uav_ros.nodes.conversions import (
     body_rate_thrust, compensator_joint_state, health_from_msg,
-    platform_state_from_msgs, setpoint_from_msg, tether_state_from_msgs, waypoints_from_msg,
+    platform_state_from_msgs, setpoint_from_msg, tether_state_from_msg, waypoints_from_msg,
     winch_command, wrench)
 from tethered_uav_ros.ros.diagnostics import (ERROR, OK, STALE, WARN, DiagnosticsPublisher,
                                               RateMeter, Staleness, StartupReport)
@@ -89,8 +90,6 @@ OUTPUTS_OF = {'dfl': ('a', 'b', 'c', 'fixed'), 'hierarchical': ('a', 'b', 'c'),
 ROTATION_MODELS = ('rate', 'torque')
 #: System parameters the controller applies at run time (the reference's bounds, the hold).
 LIVE_SYSTEM_NAMES = ('link.force_min', 'link.force_max')
-#: Estimates (tether/state, vehicle/odom) kept while waiting for the matching partner.
-_PAIRING_DEPTH = 20
 #: estimator/health changes kept to flag the estimates stamped after each.
 _HEALTH_DEPTH = 8
 #: Watchdog period [s]: half the bridge's default command_timeout_s (0.1 s), so the command
@@ -123,6 +122,10 @@ class ControllerSettings:
         'bandwidth (roll, pitch, yaw)', unit='rad/s', rules=(_POSITIVE_3,))
     rate_hz: float = param(100.0, description='largest control rate (steps follow the '
                            'estimates; dt about 1/rate_hz)', unit='Hz', min=1.0, max=1000.0)
+    step_every_estimate: bool = param(False, description='step on every new estimate, without '
+                                      'the rate_hz bound (control on every IMU sample with '
+                                      'the estimator\'s publish_every_imu_sample); rate_hz '
+                                      'then only starts dt', unit='bool')
     hold_until_armed: bool = param(True, description='while mavlink/armed is false, stream the '
                                    'hold command (hover thrust, zero rates, zero winch force) '
                                    'instead of tracking; tracking starts on arming',
@@ -173,6 +176,10 @@ class ControllerTuning:
     torque_max_nm: float = param(2.0, description='per-axis bound of the body torque (torque '
                                  'model, hold)', unit='N m', min=1e-3, max=100.0,
                                  name='limits.torque_max_nm', tunable=True)
+    monitor_rate_hz: float = param(10.0, description='rate of controller/reference and '
+                                   'controller/error while tracking (decimated: the error is '
+                                   'computed only for a published step); 0 = every step',
+                                   unit='Hz', min=0.0, max=1000.0, tunable=True)
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -285,16 +292,15 @@ class ControllerNode(Node):
         self.supervisor = ControlSupervisor(self.params, self.controller,
                                             self._supervisor_config(self.tuning), flatness)
         self.names = self.supervisor.names
-        self._tethers: OrderedDict = OrderedDict()
-        self._odoms: OrderedDict = OrderedDict()
         self._health: deque = deque(maxlen=_HEALTH_DEPTH)
         self._accel_msg: AccelStamped | None = None
-        self._malformed = {'tether/state': 0, 'vehicle/odom': 0, 'platform/odom': 0,
+        self._malformed = {'tether/state': 0, 'platform/odom': 0,
                            'platform/accel': 0, 'reference/setpoint': 0,
                            'reference/trajectory': 0, 'estimator/health': 0}
         self._armed: bool | None = None
         self._rejected_reported = 0
         self._step_rate = RateMeter()
+        self._monitor_stamp_s = -math.inf
         self._step_ms = math.nan
         self._max_step_ms = 0.0
 
@@ -306,7 +312,6 @@ class ControllerNode(Node):
         self._reference_pub = self.create_publisher(JointState, 'controller/reference', SENSOR)
         self._error_pub = self.create_publisher(JointState, 'controller/error', SENSOR)
         self.create_subscription(JointState, 'tether/state', self._on_tether, SENSOR)
-        self.create_subscription(Odometry, 'vehicle/odom', self._on_vehicle, SENSOR)
         self.create_subscription(DiagnosticArray, 'estimator/health', self._on_health, LATCHED)
         self.create_subscription(Odometry, 'platform/odom', self._on_platform, SENSOR)
         self.create_subscription(AccelStamped, 'platform/accel', self._on_platform_accel,
@@ -327,7 +332,7 @@ class ControllerNode(Node):
             law += f' ({self.settings.rotation_model} model)'
         self.startup = StartupReport(
             self, f'{law} at up to {self.rate_hz:g} Hz, {self._backend()[0]} backend',
-            ['tether/state', 'vehicle/odom']
+            ['tether/state']
             + (['platform/odom'] if self.settings.platform_required else []),
             self._diagnostics)
 
@@ -370,6 +375,7 @@ class ControllerNode(Node):
             platform_required=settings.platform_required,
             hold_until_armed=settings.hold_until_armed, stale_hold_s=tuning.stale_hold_s,
             safe_hold_blend_s=tuning.safe_hold_blend_s,
+            every_estimate=settings.step_every_estimate,
             reference=ReferenceConfig(transition_duration_s=tuning.transition_duration_s,
                                       feasibility_horizon_s=settings.feasibility_horizon_s,
                                       feasibility_dt_s=settings.feasibility_dt_s))
@@ -409,42 +415,19 @@ class ControllerNode(Node):
 
     # --- estimate and platform -------------------------------------------------------------
 
-    def _remember(self, store: OrderedDict, msg) -> None:
-        key = (msg.header.stamp.sec, msg.header.stamp.nanosec)
-        store[key] = msg
-        while len(store) > _PAIRING_DEPTH:
-            store.popitem(last=False)
-        self._pair()
-
     def _on_tether(self, msg: JointState) -> None:
+        """One estimate: the supervisor's step on it (at most rate_hz), then the command."""
         self.startup.arrived('tether/state')
-        if self._stamps.plausible(msg.header.stamp, 'tether/state'):
-            self._remember(self._tethers, msg)
-
-    def _on_vehicle(self, msg: Odometry) -> None:
-        self.startup.arrived('vehicle/odom')
-        if self._stamps.plausible(msg.header.stamp, 'vehicle/odom'):
-            self._remember(self._odoms, msg)
-
-    def _pair(self) -> None:
-        """Use the newest stamp present in both topics (one estimate of the estimator)."""
-        common = [key for key in self._tethers if key in self._odoms]
-        if not common:
+        if not self._stamps.plausible(msg.header.stamp, 'tether/state'):
             return
-        key = max(common)
-        tether, odom = self._tethers.pop(key), self._odoms.pop(key)
-        for store in (self._tethers, self._odoms):
-            for old in [k for k in store if k < key]:
-                del store[old]
-        stamp_s = key[0] + key[1] * 1e-9
         try:
-            state, link_force = tether_state_from_msgs(tether, odom)
+            state, link_force = tether_state_from_msg(msg)
         except (MalformedMessage, ValueError) as exc:
-            topic = 'vehicle/odom' if 'odom' in str(exc) else 'tether/state'
-            self._malformed[topic] += 1
+            self._malformed['tether/state'] += 1
             self.get_logger().warn(f'malformed estimate dropped: {exc}',
                                    throttle_duration_sec=5.0)
             return
+        stamp_s = stamp_to_seconds(msg.header.stamp)
         estimate = StateEstimate(stamp_s, state, link_force, self._degraded_by_at(stamp_s))
         self._update_armed_view()
         started = time.perf_counter()
@@ -583,13 +566,23 @@ class ControllerNode(Node):
                 stamp, command.thrust_n, command.thrust_rate_n_s,
                 0.0 if winch is None else winch,
                 0.0 if winch is None else command.winch_force_rate_n_s))
-            if output.mode in LAW_MODES:
+            if output.mode in LAW_MODES and self._monitor_due(output.stamp_s):
                 self._reference_pub.publish(joint_state(stamp, self.names,
                                                         position=output.reference[0],
                                                         velocity=output.reference[1]))
                 self._error_pub.publish(joint_state(stamp, self.names, position=output.error,
                                                     velocity=output.error_rate))
         self._log_events()
+
+    def _monitor_due(self, stamp_s: float) -> bool:
+        """Whether controller/reference and /error are due at ``stamp_s`` (monitor_rate_hz)."""
+        rate_hz = self.tuning.monitor_rate_hz
+        # On the estimate stamps, with a quarter period of slack as the estimator's schedule:
+        # steps at exactly the rate with stamp jitter are all published.
+        if rate_hz > 0.0 and stamp_s - self._monitor_stamp_s < 0.75 / rate_hz:
+            return False
+        self._monitor_stamp_s = stamp_s
+        return True
 
     def _log_events(self) -> None:
         log = self.get_logger()

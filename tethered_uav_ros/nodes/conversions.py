@@ -11,10 +11,15 @@ Frames and conventions (REP-103 / REP-105, THEORY_NOTES section 1):
   ``accel.angular`` = ``omega_C'`` [rad/s^2]: the time derivatives of those ``F_C`` vectors
   (note ``v_C'`` is not the platform's acceleration expressed in ``F_C``, which is
   ``v_C' + omega_C x v_C``). Higher derivatives are taken as zero (Sect. 4.7.2).
-- ``tether/state`` (``sensor_msgs/JointState``): names ``link_length``, ``elevation``,
-  ``azimuth`` (``q`` in ``F_C``); position = ``q`` [m, rad, rad], velocity = ``q'``; effort of
-  ``link_length`` = ``f_L`` [N] (positive = tension), effort of the angles NaN (not
-  estimated).
+- ``tether/state`` (``sensor_msgs/JointState``), the one estimate message: names
+  ``link_length``, ``elevation``, ``azimuth`` (``q`` in ``F_C``); position = ``q`` [m, rad,
+  rad], velocity = ``q'``; effort of ``link_length`` = ``f_L`` [N] (positive = tension),
+  effort of the angles NaN (not estimated). Then the vehicle's attitude and body rates, so
+  that one message carries the whole state ``x`` of (4.15): ``attitude_x``, ``attitude_y``,
+  ``attitude_z``, ``attitude_w`` (position = the quaternion of ``R_R``, FLU body -> ENU
+  world, ROS order) and ``body_rate_x``, ``body_rate_y``, ``body_rate_z`` (velocity =
+  ``omega_R`` [rad/s], FLU); the other fields of those entries are NaN. Readers that look
+  the tether joints up by name are unaffected by the extra entries.
 - ``vehicle/odom`` (``nav_msgs/Odometry``): ``pose`` = ``p_R = p_C + l R_C d`` [m] and
   ``R_R`` (FLU body -> ENU world) in the world frame ``header.frame_id``; ``twist`` in
   ``child_frame_id`` (``base_link``, FLU): ``twist.linear`` = ``R_R^T p_R'`` [m/s],
@@ -56,6 +61,11 @@ from tethered_uav_ros.ros.messages import (MalformedMessage, joint_state, second
                                            stamp_to_seconds)
 
 TETHER_NAMES = ('link_length', 'elevation', 'azimuth')
+#: The attitude quaternion (positions) and body rates (velocities) in ``tether/state``.
+ATTITUDE_NAMES = ('attitude_x', 'attitude_y', 'attitude_z', 'attitude_w')
+BODY_RATE_NAMES = ('body_rate_x', 'body_rate_y', 'body_rate_z')
+ESTIMATE_NAMES = TETHER_NAMES + ATTITUDE_NAMES + BODY_RATE_NAMES
+_NAN3, _NAN4 = (math.nan,) * 3, (math.nan,) * 4
 GIMBAL_NAMES = ('elevation', 'azimuth')
 COMPENSATOR_NAMES = ('thrust', 'winch_force')
 #: Name of the one status of ``estimator/health``, and its level per quality.
@@ -83,7 +93,11 @@ def _vec3(what: str, v) -> np.ndarray:
 
 
 def _rotation(what: str, q) -> np.ndarray:
-    xyzw = _finite_vector(what, (q.x, q.y, q.z, q.w))
+    return _rotation_xyzw(what, (q.x, q.y, q.z, q.w))
+
+
+def _rotation_xyzw(what: str, values: Sequence[float]) -> np.ndarray:
+    xyzw = _finite_vector(what, values)
     norm = float(np.linalg.norm(xyzw))
     if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
         raise MalformedMessage(f'{what} = {xyzw.tolist()} has norm {norm:.6g}, not 1')
@@ -204,9 +218,12 @@ def platform_accel(stamp: Time | float, platform: PlatformState, frame_id: str) 
 # --------------------------------------------------------------------------------------------
 
 def tether_joint_state(stamp: Time | float, state: TetherState, link_force_n: float) -> JointState:
-    """``tether/state``: ``q``, ``q'`` and ``f_L`` (effort of ``link_length``; angles NaN)."""
-    return joint_state(_stamp(stamp), TETHER_NAMES, position=state.q, velocity=state.q_dot,
-                       effort=(float(link_force_n), math.nan, math.nan))
+    """``tether/state``: ``q``, ``q'``, ``f_L``, the attitude and the body rates (module doc)."""
+    quaternion = [float(v) for v in quaternion_xyzw_from_rotation(state.rotation_wr)]
+    return joint_state(_stamp(stamp), ESTIMATE_NAMES,
+                       position=[*state.q, *quaternion, *_NAN3],
+                       velocity=[*state.q_dot, *_NAN4, *state.omega_r],
+                       effort=(float(link_force_n),) + (math.nan,) * 9)
 
 
 def vehicle_odometry(stamp: Time | float, state: TetherState, platform: PlatformState,
@@ -224,25 +241,35 @@ def vehicle_odometry(stamp: Time | float, state: TetherState, platform: Platform
     return msg
 
 
-def tether_state_from_msgs(tether: JointState,
-                           vehicle: Odometry) -> tuple[TetherState, float | None]:
-    """``(TetherState, f_L [N] or None)`` from ``tether/state`` and ``vehicle/odom``.
+def tether_state_from_msg(tether: JointState) -> tuple[TetherState, float | None]:
+    """``(TetherState, f_L [N] or None)`` from one ``tether/state`` (module docstring).
 
-    ``q``, ``q'`` from the joint state, ``R_R`` and ``omega_R`` from the odometry; ``f_L`` is
-    the effort of ``link_length`` (``None`` when the effort array is empty).
+    ``f_L`` is the effort of ``link_length`` (``None`` when the effort array is empty).
     """
-    q, q_dot = _positions(tether, TETHER_NAMES, 'tether/state', velocities=True)
+    index = {name: i for i, name in enumerate(tether.name)}
+    missing = [name for name in ESTIMATE_NAMES if name not in index]
+    if missing:
+        raise MalformedMessage(f'tether/state lacks names {missing} (has {list(tether.name)})')
+    n = len(tether.name)
+    if len(tether.position) != n or len(tether.velocity) != n:
+        raise MalformedMessage(f'tether/state has {len(tether.position)} positions and '
+                               f'{len(tether.velocity)} velocities for {n} names')
+    position, velocity = tether.position, tether.velocity
+    q = _finite_vector('tether/state position', [position[index[k]] for k in TETHER_NAMES])
+    q_dot = _finite_vector('tether/state velocity', [velocity[index[k]] for k in TETHER_NAMES])
+    omega = _finite_vector('tether/state body rates',
+                           [velocity[index[k]] for k in BODY_RATE_NAMES])
+    rotation = _rotation_xyzw('tether/state attitude',
+                              [position[index[k]] for k in ATTITUDE_NAMES])
     link_force = None
-    if len(tether.effort) == len(tether.name):
-        value = float(tether.effort[list(tether.name).index(LINK_LENGTH)])
+    if len(tether.effort) == n:
+        value = float(tether.effort[index[LINK_LENGTH]])
         if not math.isfinite(value):
             raise MalformedMessage(f'tether/state effort of link_length is {value!r}')
         link_force = value
     elif len(tether.effort) != 0:
         raise MalformedMessage(f'tether/state effort has {len(tether.effort)} values for '
-                               f'{len(tether.name)} names')
-    rotation = _rotation('vehicle/odom orientation', vehicle.pose.pose.orientation)
-    omega = _vec3('vehicle/odom twist.angular', vehicle.twist.twist.angular)
+                               f'{n} names')
     return TetherState(q=q, q_dot=q_dot, rotation_wr=rotation, omega_r=omega), link_force
 
 

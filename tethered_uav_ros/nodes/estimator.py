@@ -96,6 +96,14 @@ class EstimatorSettings:
                       "or 'planar' (IMU only, Sect. 4.8)", unit='choice', choices=MODES)
     publish_rate_hz: float = param(100.0, description='rate of tether/state and vehicle/odom '
                                    '(on imu/data stamps)', unit='Hz', min=1.0, max=1000.0)
+    publish_every_imu_sample: bool = param(False, description='publish an estimate on every '
+                                           'accepted IMU sample (control on every IMU sample); '
+                                           'publish_rate_hz then sets only the watchdog',
+                                           unit='bool')
+    vehicle_odom_rate_hz: float = param(0.0, description='rate of vehicle/odom (for users: '
+                                        'rviz, the analysis; the controller needs only '
+                                        'tether/state); 0 = with every estimate', unit='Hz',
+                                        min=0.0, max=1000.0)
     world_frame_id: str = param('', description="world frame of vehicle/odom (REP-105); '' = "
                                 "the frame of platform/odom ('odom' before the first one); a "
                                 'name = platform/odom must use it', unit='frame name',
@@ -280,6 +288,7 @@ class EstimatorNode(Node):
         self._rates = {name: RateMeter() for name in INPUTS}
         self._accel_msg: AccelStamped | None = None
         self._health_published = None
+        self._odom_stamp_s = -math.inf
 
         self._tether_pub = self.create_publisher(JointState, 'tether/state', SENSOR)
         self._odom_pub = self.create_publisher(Odometry, 'vehicle/odom', SENSOR)
@@ -337,7 +346,8 @@ class EstimatorNode(Node):
             mode=self.mode, publish_rate_hz=settings.publish_rate_hz,
             platform_required=settings.platform_required, stale_timeouts_s=tuning.timeouts(),
             gap_horizon_s=tuning.gap_horizon_s, recovery_s=tuning.gap_recovery_s,
-            start='triad', magnetic_field_enu_t=self._magnetic_field_enu_t)
+            start='triad', magnetic_field_enu_t=self._magnetic_field_enu_t,
+            every_imu_sample=settings.publish_every_imu_sample)
 
     # --- live tuning (docs/node_infrastructure.md) -----------------------------------------
 
@@ -488,8 +498,12 @@ class EstimatorNode(Node):
         platform = self.core.platform if self.mode == 'general' else PlatformState.static()
         self._tether_pub.publish(tether_joint_state(estimate.t_s, estimate.state,
                                                     estimate.link_force_n))
-        self._odom_pub.publish(vehicle_odometry(estimate.t_s, estimate.state, platform,
-                                                self.world_frame_id, self.base_frame_id))
+        odom_rate_hz = self.settings.vehicle_odom_rate_hz
+        # A quarter period of slack on the stamps, as the estimate's own schedule.
+        if odom_rate_hz <= 0.0 or estimate.t_s >= self._odom_stamp_s + 0.75 / odom_rate_hz:
+            self._odom_stamp_s = estimate.t_s
+            self._odom_pub.publish(vehicle_odometry(estimate.t_s, estimate.state, platform,
+                                                    self.world_frame_id, self.base_frame_id))
 
     def _report(self) -> None:
         """Log the supervisor's events; publish a changed quality (before its estimate)."""
