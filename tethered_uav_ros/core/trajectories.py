@@ -1010,8 +1010,61 @@ class SetpointSchedule(_TrajectoryBase):
             return evaluator.jets(local, order)
 
 
+@dataclass(frozen=True, eq=False)
+class Rebased(_TrajectoryBase):
+    """``source`` shifted by ``offset`` at ``t0``, the shift fading out C^4 over ``duration``.
+
+    ``y(t) = y_source(t) + offset (1 - s((t - t0) / duration))`` with the smoothstep ``s`` of
+    :func:`smoothstep_c4`: at ``t0`` the value is ``y_source(t0) + offset`` (choose
+    ``offset = y_now - y_source(t0)`` to start from a measured ``y_now``) with the source's
+    derivatives, and from ``t0 + duration`` on it is the source itself; in between it stays
+    between the two. The fading term has zero 1st..4th derivatives at both ends, so the
+    reference stays C^4. Before ``t0`` the full offset applies.
+    """
+
+    source: Trajectory
+    offset: np.ndarray
+    t0: float
+    duration: float
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.source, Trajectory):
+            raise ValueError(f"source={self.source!r}: must implement Trajectory")
+        n = len(tuple(self.source.names))
+        object.__setattr__(self, "offset", _check_vector("offset", self.offset, n))
+        object.__setattr__(self, "t0", _check_scalar("t0", self.t0))
+        duration = _check_scalar("duration", self.duration)
+        if duration <= 0.0:
+            raise ValueError(f"duration={self.duration!r}: must be > 0 (a zero-length fade "
+                             "would be a jump)")
+        object.__setattr__(self, "duration", duration)
+
+    @property
+    def names(self) -> tuple[str, ...]:  # type: ignore[override]
+        """The source's channels."""
+        return tuple(self.source.names)
+
+    @property
+    def t_start(self) -> float:
+        """Start of the fade or of the source, whichever is earlier [s]."""
+        return min(self.t0, self.source.t_start)
+
+    @property
+    def t_end(self) -> float:
+        """End of the fade or of the source, whichever is later [s]."""
+        return max(self.t0 + self.duration, self.source.t_end)
+
+    def _jets(self, ts: np.ndarray, order: int) -> np.ndarray:
+        fade = smoothstep_c4((ts - self.t0) / self.duration, order)
+        scale = self.duration ** np.arange(order + 1)
+        # d^k/dt^k of (1 - s(tau)) = [k == 0] - s^(k)(tau) / duration^k.
+        weights = -fade / scale[:, None]
+        weights[0] += 1.0
+        return self.source.evaluate_many(ts, order) + weights.T[:, :, None] * self.offset
+
+
 __all__ = [
     "MAX_ORDER", "SPLINE_DEGREE", "Trajectory", "Constant", "RestToRest", "Sinusoid",
     "FigureEightOnSphere", "WaypointSpline", "Stacked", "Selected", "select", "Transition",
-    "SetpointSchedule", "smoothstep_c4",
+    "SetpointSchedule", "Rebased", "smoothstep_c4",
 ]

@@ -175,7 +175,12 @@ class AttitudeFilterConfig:
         initial_gyro_bias_flu_rad_s: the bias estimate at start [rad/s] (e.g. from the
             ingest's stationary calibration).
         max_gap_s: longest stamp gap [s] integrated with the gyro (module docstring);
-            ``>= max_period_s`` and at most :data:`MAX_SUBSTEPS` periods.
+            ``>= max_period_s`` and at most :data:`MAX_SUBSTEPS` periods. The default, 3 s,
+            covers the stalls the estimator's gap ladder rides out and resumes from (a
+            withheld gap of a few seconds): the gyro held over such a gap keeps the attitude
+            closer than a restart whose accelerometer is taken as gravity, which in tethered
+            flight is off by the link force's tilt (measured in the ladder's closed loop
+            after a 2 s gap: elevation error 0.021 vs 0.038 rad one second later).
     """
 
     kp_1_s: float = 4.0
@@ -183,7 +188,7 @@ class AttitudeFilterConfig:
     max_period_s: float = 0.02
     max_gyro_bias_rad_s: float = 0.1
     initial_gyro_bias_flu_rad_s: tuple = (0.0, 0.0, 0.0)
-    max_gap_s: float = 0.5
+    max_gap_s: float = 3.0
 
     def __post_init__(self) -> None:
         for name in ('kp_1_s', 'ki_1_s2', 'max_period_s', 'max_gyro_bias_rad_s', 'max_gap_s'):

@@ -33,7 +33,7 @@ from __future__ import annotations
 import functools
 import math
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Optional, Sequence
 
 import casadi as ca
@@ -42,6 +42,8 @@ from scipy.linalg import expm
 
 from tethered_uav_ros.core.codegen import CodegenSettings, Kernel, VectorLayout
 from tethered_uav_ros.core.frames import is_rotation
+from tethered_uav_ros.core.measurements import (GimbalMeasurement, ImuMeasurement,
+                                                LinkLengthMeasurement)
 from tethered_uav_ros.core.model import MIN_COS_AZIMUTH, MIN_LINK_LENGTH_M, TetherState
 from tethered_uav_ros.core.params import SystemParams
 from tethered_uav_ros.core.platform import PLATFORM_VECTOR_SIZE, PlatformState
@@ -51,8 +53,7 @@ from tethered_uav_ros.core.symbolic import (MODEL_CONSTANT_SIZE, ModelConstants,
 from tethered_uav_ros.estimation.attitude import (
     AttitudeFilterConfig, ComplementaryAttitudeFilter, angle_between9, matvec9, triad9)
 from tethered_uav_ros.estimation.base import (
-    Estimate, EstimatorFailure, EstimatorHealth, GimbalSample, ImuSample, LinkLengthSample,
-    SensorTimes)
+    Estimate, EstimatorFailure, EstimatorHealth, SensorTimes)
 
 #: Largest sample period relative to ``eps`` accepted by the configurations (module doc).
 MAX_PERIOD_OVER_EPS = 1.0
@@ -619,6 +620,19 @@ class GeneralObserver:
             return
         self._input_history.append((values[3], values[0], values[2]))
 
+    def set_eps(self, eps_s: float) -> None:
+        """A new steady-state ``eps`` [s] (live tuning): the state is kept, the gain changes.
+
+        Checked as :class:`GeneralObserverConfig` checks it (``ValueError``). With switched
+        gains the transient one stays in force until its switch time, then this one.
+        """
+        config = replace(self.config, eps_s=float(eps_s))
+        transient_running = (self.config.eps_transient_s is not None
+                             and self.hgo.eps_s != self.config.eps_s)
+        self.config = config
+        if not transient_running:
+            self.hgo.set_eps(config.eps_s)
+
     def set_platform(self, platform_state: PlatformState, t_s: float | None = None) -> None:
         """The platform motion ``X_C`` used by the model and by ``d_W = R_C d``."""
         self._platform = platform_state
@@ -629,7 +643,7 @@ class GeneralObserver:
 
     # --- measurements ------------------------------------------------------------------
 
-    def update_imu(self, meas: ImuSample) -> None:
+    def update_imu(self, meas: ImuMeasurement) -> None:
         """Attitude step: gyro prediction, corrected by (4.80)-(4.83) when ``|f_L|`` allows."""
         try:
             t_s = float(meas.t_s)
@@ -715,7 +729,7 @@ class GeneralObserver:
         return triad9((sign * force[0], sign * force[1], sign * force[2]), d_w, mag,
                       self._field_w, self.config.min_sin_link_field)
 
-    def update_link_length(self, meas: LinkLengthSample) -> None:
+    def update_link_length(self, meas: LinkLengthMeasurement) -> None:
         """HGO step of the ``l`` channel (4.85)."""
         try:
             t_s, length = float(meas.t_s), float(meas.length_m)
@@ -728,7 +742,7 @@ class GeneralObserver:
         if self._channel_step(0, t_s, length):
             self._times['link_length_s'] = t_s
 
-    def update_gimbal(self, meas: GimbalSample) -> None:
+    def update_gimbal(self, meas: GimbalMeasurement) -> None:
         """HGO step of the ``phi`` and ``delta`` channels (4.85)."""
         try:
             t_s = float(meas.t_s)

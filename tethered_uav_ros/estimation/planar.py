@@ -44,18 +44,19 @@ elevation moves.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Optional
 
 import numpy as np
 
 from tethered_uav_ros.core.frames import rot_y, wrap_angle
+from tethered_uav_ros.core.measurements import (GimbalMeasurement, ImuMeasurement,
+                                                LinkLengthMeasurement)
 from tethered_uav_ros.core.model import TetherState
 from tethered_uav_ros.core.params import SystemParams
 from tethered_uav_ros.core.platform import PlatformState
 from tethered_uav_ros.estimation.base import (
-    Estimate, EstimatorFailure, EstimatorHealth, GimbalSample, ImuSample, LinkLengthSample,
-    SensorTimes)
+    Estimate, EstimatorFailure, EstimatorHealth, SensorTimes)
 from tethered_uav_ros.estimation.hgo import (
     MAX_PERIOD_OVER_EPS, ChainHighGainObserver, check_hurwitz)
 
@@ -200,16 +201,25 @@ class PlanarObserver:
             raise ValueError(f'PlanarObserver.set_inputs{values!r}: must be finite')
         self._u1, self._u1_dot, self._times['inputs_s'] = values
 
+    def set_eps(self, eps_s: float) -> None:
+        """A new ``eps`` [s] of both HGOs (live tuning): their states are kept.
+
+        Checked as :class:`PlanarObserverConfig` checks it (``ValueError``).
+        """
+        self.config = replace(self.config, eps_s=float(eps_s))
+        for observer in self.observers.values():
+            observer.set_eps(self.config.eps_s)
+
     def set_platform(self, platform_state: PlatformState, t_s: float | None = None) -> None:
         """Recorded only: the reduced model's platform is static (Sect. 4.3)."""
         if t_s is not None:
             self._times['platform_s'] = float(t_s)
 
-    def update_link_length(self, meas: LinkLengthSample) -> None:
+    def update_link_length(self, meas: LinkLengthMeasurement) -> None:
         """Not used by the IMU-only observer; the time is recorded for the health."""
         self._times['link_length_s'] = float(meas.t_s)
 
-    def update_gimbal(self, meas: GimbalSample) -> None:
+    def update_gimbal(self, meas: GimbalMeasurement) -> None:
         """Not used by the IMU-only observer; the time is recorded for the health."""
         self._times['gimbal_s'] = float(meas.t_s)
 
@@ -242,7 +252,7 @@ class PlanarObserver:
 
     # --- measurements ------------------------------------------------------------------
 
-    def update_imu(self, meas: ImuSample) -> None:
+    def update_imu(self, meas: ImuMeasurement) -> None:
         """One step of the active observers, the prediction errors and the selection.
 
         A sample with a missing or non-finite field is rejected and counted in
