@@ -57,6 +57,9 @@
     connection_url: udpin:127.0.0.1:14540   # PX4 SITL offboard link (here: the simulator)
     heartbeat_type: 6            # MAV_TYPE_GCS; use 18 (onboard controller) beside a real GCS
     highres_imu_rate_hz: 100.0   # Hz; the observers need >= 50 Hz (max_sample_period 0.02 s)
+    command_timeout_s: 0.3       # s; longer than the controller's stale_timeout.estimate_s
+                                 # (0.2 s) plus a command period: a late estimate is bridged
+                                 # by the controller's own hold, not by this stale guard
 /**/winch_driver:
   ros__parameters:
     port_url: socket://127.0.0.1:5760       # a real winch: /dev/ttyACM0
