@@ -148,8 +148,8 @@ def print_table(results: list[dict], imu_rate_hz: float | None) -> None:
 
 
 def configured_imu_rate(config: str) -> float | None:
-    import yaml
-    document = yaml.safe_load((REPO_ROOT / 'config' / f'{config}.yaml').read_text())
+    from tethered_uav_ros.core.params import load_params_document
+    document = load_params_document(REPO_ROOT / 'config' / f'{config}.yaml')
     block = (document.get('/**/mavlink_bridge') or {}).get('ros__parameters') or {}
     return block.get('highres_imu_rate_hz')
 

@@ -54,7 +54,7 @@ def command_gaps(bag: Path, topic: str = '/tether/cmd/body_rate_thrust') -> list
 
 def main() -> int:
     """Fly, sample, print the figures; 1 when a goal is missed or the flight failed."""
-    import yaml
+    from tethered_uav_ros.core.params import load_params_document
 
     parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     parser.add_argument('--config', default='cable')
@@ -64,7 +64,7 @@ def main() -> int:
     args = parser.parse_args()
     run_dir = args.run_dir or REPO_ROOT / 'runs' / time.strftime('soak-%Y%m%d-%H%M%S')
     run_dir.mkdir(parents=True, exist_ok=True)
-    config = yaml.safe_load((REPO_ROOT / 'config' / f'{args.config}.yaml').read_text())
+    config = load_params_document(REPO_ROOT / 'config' / f'{args.config}.yaml')
     rate_hz = config['/**/controller']['ros__parameters']['rate_hz']
     env = dict(os.environ, TETHERED_UAV_PROGRESS='off')
     env.setdefault('ROS_DOMAIN_ID', str(random.SystemRandom().randrange(60, 100)))

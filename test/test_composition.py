@@ -34,14 +34,14 @@ START_TIMEOUT_S = 40.0
 EXIT_TIMEOUT_S = 15.0
 
 
-# --- executors, in process ----------------------------------------------------------------------
-
-@pytest.fixture
 def cable_params_text() -> str:
     """config/cable.yaml stacked on config/base.yaml, as one params file's text."""
     return yaml.safe_dump(load_params_document(REPO_ROOT / 'config' / 'cable.yaml'))
 
 
+# --- executors, in process ----------------------------------------------------------------------
+
+@pytest.fixture
 def context(ros_domain_id):
     import rclpy
     from rclpy.context import Context
@@ -298,6 +298,8 @@ PARITY_BLOCK = """
       gimbal_s: 2.0
       platform_s: 2.0
       platform_accel_s: 2.0
+    stamp_limits:
+      max_future_s: 60.0
 /**/controller:
   ros__parameters:
     use_sim_time: true
@@ -307,6 +309,8 @@ PARITY_BLOCK = """
       estimate_s: 2.0
       platform_s: 2.0
       platform_accel_s: 2.0
+    stamp_limits:
+      max_future_s: 60.0
 /**/imu_ingest:
   ros__parameters:
     use_sim_time: true
@@ -391,8 +395,10 @@ class Replay(RosProbe):
         node = self.node
         inner = ('imu/data', 'imu/mag', 'tether/state', 'vehicle/odom', 'controller/compensator')
         return (all(p.get_subscription_count() >= 1 for p in self.pubs.values())
-                and all(node.count_publishers(t) >= 1 and node.count_subscribers(t) >= 2
-                        for t in ('tether/state', 'vehicle/odom'))
+                # tether/state: this probe and the controller (which needs nothing else of
+                # the estimate); vehicle/odom: this probe.
+                and node.count_publishers('tether/state') >= 1
+                and node.count_subscribers('tether/state') >= 2
                 and all(node.count_publishers(t) >= 1 and node.count_subscribers(t) >= 1
                         for t in inner)
                 and node.count_publishers('cmd/body_rate_thrust') >= 1

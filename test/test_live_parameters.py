@@ -135,9 +135,9 @@ def _in_process(module: str, class_name: str):
 
     import rclpy
 
-    from tethered_uav_ros.core.params import config_path
+    from tethered_uav_ros.core.params import params_file_args
     from tethered_uav_ros.ros.parameters import use_command_line
-    args = ['--ros-args', '--params-file', str(config_path('cable'))]
+    args = ['--ros-args', *params_file_args('cable')]
     use_command_line(args)
     rclpy.init(args=args)
     return getattr(importlib.import_module(f'tethered_uav_ros.nodes.{module}'), class_name)()

@@ -717,7 +717,7 @@ class Lockstep:
     def __init__(self, probe, processes, isolated_ros_env, tmp_path, flight) -> None:
         self.probe, self.flight = probe, flight
         self.node = NodeProcess('controller', isolated_ros_env, tmp_path,
-                                params_text=config_path('cable').read_text() + PARITY_BLOCK)
+                                params_text=params_text(PARITY_BLOCK))
         processes.append(self.node)
         # Reliable with a deep queue: every command must be seen (the node's is reliable,
         # depth 1; a depth-1 reader would drop one when two arrive between two spins).

@@ -67,7 +67,7 @@ from tethered_uav_ros.estimation.supervisor import (DEFAULT_STALE_TIMEOUTS_S, IN
 from tethered_uav_ros.nodes.conversions import (
     compensator_from_msg, estimate_health, gimbal_from_msg, imu_from_msg,
     link_length_from_msg, platform_state_from_msgs, tether_joint_state, vehicle_odometry)
-from tethered_uav_ros.nodes.markers import MarkerPublisher
+from tethered_uav_ros.nodes.markers import MARKER_PARAMETERS, MarkerPublisher
 from tethered_uav_ros.ros.diagnostics import (ERROR, OK, STALE, WARN, DiagnosticsPublisher,
                                               RateMeter, StartupReport)
 from tethered_uav_ros.ros.messages import MalformedMessage, StampCheck, stamp_to_seconds
@@ -263,7 +263,7 @@ ESTIMATOR_PARAMETERS = (
     system_entries() + config_entries(EstimatorSettings) + config_entries(EstimatorTuning)
     + config_entries(GeneralObserverSettings, 'observer.')
     + config_entries(PlanarObserverSettings, 'planar.') + config_entries(StampLimits)
-    + config_entries(DiagnosticsSettings))
+    + config_entries(DiagnosticsSettings) + MARKER_PARAMETERS)
 
 
 class EstimatorNode(Node):
