@@ -188,7 +188,7 @@ def test_a_short_seeded_campaign_reports_both_vehicles(tmp_path, capsys):
     assert exit_info.value.code == 0
     out = capsys.readouterr().out
     assert 'tethered, y^b' in out and 'free-flying, SE(3)' in out
-    assert 'campaign: 2/2 runs' in out
+    assert '| tethered, y^b | 2 |' in out, out
     assert (tmp_path / 'campaign.png').stat().st_size > 10_000
     # The same seed draws the same scenario (reproducible campaigns).
     assert landing_campaign.draw_scenario(5, 'deck', 0.0) == \

@@ -17,6 +17,8 @@ from typing import TYPE_CHECKING, Callable, Mapping, Protocol
 import numpy as np
 
 from tethered_uav_ros.control.extended_model import RELATIVE_DEGREES
+from tethered_uav_ros.core.frames import (E3, rotation_from_thrust_axis_and_yaw, vee,
+                                          yaw_from_rotation)
 from tethered_uav_ros.core.model import Inputs, TetherState
 from tethered_uav_ros.core.platform import PlatformState
 
@@ -299,3 +301,36 @@ class PoleGains:
         poles = self.poles[name] + ((self.integral_poles[name],)
                                     if name in self.integral_poles else ())
         return float(min(-np.real(p) for p in poles))
+
+
+def clamp_rate_norm(rates_flu: np.ndarray, max_rate_rad_s: float) -> tuple[np.ndarray, bool]:
+    """Scale body rates [rad/s] to the norm bound ``max_rate_rad_s``; True when scaled.
+
+    Scaling (not clipping per axis) keeps the direction of the commanded rotation.
+    """
+    norm = float(np.linalg.norm(rates_flu))
+    if norm > max_rate_rad_s:
+        return rates_flu * (max_rate_rad_s / norm), True
+    return rates_flu, False
+
+
+def level_hold(state: TetherState, inertia: np.ndarray, attitude_gain_1_s: float,
+               rate_gain_1_s: float, max_rate_rad_s: float,
+               max_torque_nm: float) -> tuple[np.ndarray, np.ndarray]:
+    """Body rates and torque [rad/s, N m] (FLU) that level the vehicle at its current yaw.
+
+    The singularity hold of every controller: the attitude error to the level attitude of
+    the same ZYX yaw, ``e_R = -(1/2) vee(R*^T R - R^T R*)`` as in (4.39), a rate command
+    ``K e_R`` (norm-bounded) and, for torque-level vehicles, its rate loop with the
+    gyroscopic term, clipped per axis. A non-finite torque component (an overflowing rate
+    estimate, ``inf - inf``) is not applied: it is set to zero.
+    """
+    rotation, omega = state.rotation_wr, state.omega_r
+    level = rotation_from_thrust_axis_and_yaw(E3, yaw_from_rotation(rotation))
+    attitude_error = -0.5 * vee(level.T @ rotation - rotation.T @ level)
+    rates, _ = clamp_rate_norm(attitude_gain_1_s * attitude_error, max_rate_rad_s)
+    with np.errstate(over='ignore', invalid='ignore'):
+        torque = np.clip(inertia @ (rate_gain_1_s * (rates - omega))
+                         + np.cross(omega, inertia @ omega), -max_torque_nm, max_torque_nm)
+    torque[~np.isfinite(torque)] = 0.0
+    return rates, torque

@@ -20,13 +20,13 @@ from typing import TYPE_CHECKING
 import casadi as ca
 import numpy as np
 
-from tethered_uav_ros.control.base import Command, PoleGains, check_update
+from tethered_uav_ros.control.base import (Command, PoleGains, check_update, clamp_rate_norm,
+                                           level_hold)
 from tethered_uav_ros.control.extended_model import (MARGIN_NAMES, OUTPUT_SETS,
                                                      REQUIRED_ACTUATOR_MODE, ROTATION_MODELS,
                                                      ExtendedModel, parametric_model)
 from tethered_uav_ros.core.codegen import CodegenSettings, Kernel, VectorLayout
-from tethered_uav_ros.core.frames import (E3, link_direction, rotation_from_thrust_axis_and_yaw,
-                                          vee, yaw_from_rotation)
+from tethered_uav_ros.core.frames import E3, link_direction
 from tethered_uav_ros.core.model import TetherState
 from tethered_uav_ros.core.params import SystemParams
 from tethered_uav_ros.core.platform import PLATFORM_VECTOR_SIZE, PlatformState
@@ -763,10 +763,7 @@ class DflController:
         return command
 
     def _clamp_rates(self, rates: np.ndarray) -> tuple[np.ndarray, bool]:
-        norm = float(np.linalg.norm(rates))
-        if norm > self.limits.body_rate_max_rad_s:
-            return rates * (self.limits.body_rate_max_rad_s / norm), True
-        return rates, False
+        return clamp_rate_norm(rates, self.limits.body_rate_max_rad_s)
 
     @staticmethod
     def _reference_jet(reference, name: str, degree: int) -> np.ndarray:
@@ -788,17 +785,10 @@ class DflController:
         return self._hold_command(state)
 
     def _hold_command(self, state: TetherState) -> Command:
-        limits, inertia = self.limits, self._inertia
-        rotation, omega = state.rotation_wr, state.omega_r
-        level = rotation_from_thrust_axis_and_yaw(E3, yaw_from_rotation(rotation))
-        attitude_error = -0.5 * vee(level.T @ rotation - rotation.T @ level)
-        rates, _ = self._clamp_rates(limits.hold_attitude_gain_1_s * attitude_error)
-        with np.errstate(over='ignore', invalid='ignore'):
-            torque = np.clip(inertia @ (limits.hold_rate_gain_1_s * (rates - omega))
-                             + np.cross(omega, inertia @ omega),
-                             -limits.torque_max_nm, limits.torque_max_nm)
-        # An overflowing rate estimate (inf - inf) leaves no defined torque: none is applied.
-        torque[~np.isfinite(torque)] = 0.0
+        limits = self.limits
+        rates, torque = level_hold(state, self._inertia, limits.hold_attitude_gain_1_s,
+                                   limits.hold_rate_gain_1_s, limits.body_rate_max_rad_s,
+                                   limits.torque_max_nm)
         comp = self._compensator
         winch = dict(winch_force_n=None, winch_force_rate_n_s=None)
         if self._active:

@@ -52,12 +52,12 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from tethered_uav_ros.control.base import Command, check_update
+from tethered_uav_ros.control.base import Command, check_update, clamp_rate_norm, level_hold
 from tethered_uav_ros.control.extended_model import OUTPUT_SETS
 from tethered_uav_ros.core.errors import SingularityError
 from tethered_uav_ros.core.flatness import FlatnessMap
 from tethered_uav_ros.core.frames import (E3, link_direction, rotation_from_thrust_axis_and_yaw,
-                                          vee, wrap_angle, yaw_from_rotation)
+                                          vee, wrap_angle)
 from tethered_uav_ros.core.model import (TetherState, acceleration_bias, check_regular,
                                          link_jacobian)
 from tethered_uav_ros.core.params import SystemParams
@@ -340,10 +340,7 @@ class HierarchicalController:
         return rates, torque, rate_clamped or bool(np.any(torque != raw))
 
     def _clamp_rates(self, rates: np.ndarray) -> tuple[np.ndarray, bool]:
-        norm = float(np.linalg.norm(rates))
-        if norm > self.limits.body_rate_max_rad_s:
-            return rates * (self.limits.body_rate_max_rad_s / norm), True
-        return rates, False
+        return clamp_rate_norm(rates, self.limits.body_rate_max_rad_s)
 
     def _winch(self, force_n: float) -> dict:
         bound = self.limits.winch_force_max_n
@@ -351,17 +348,10 @@ class HierarchicalController:
                     winch_force_accel_n_s2=0.0, winch_force_bounds_n=(-bound, bound))
 
     def _hold(self, state: TetherState, margin: float) -> Command:
-        limits, inertia = self.limits, self._inertia
-        rotation, omega = state.rotation_wr, state.omega_r
-        level = rotation_from_thrust_axis_and_yaw(E3, yaw_from_rotation(rotation))
-        attitude_error = -0.5 * vee(level.T @ rotation - rotation.T @ level)
-        rates, _ = self._clamp_rates(limits.hold_attitude_gain_1_s * attitude_error)
-        with np.errstate(over='ignore', invalid='ignore'):
-            torque = np.clip(inertia @ (limits.hold_rate_gain_1_s * (rates - omega))
-                             + np.cross(omega, inertia @ omega),
-                             -limits.torque_max_nm, limits.torque_max_nm)
-        # An overflowing rate estimate (inf - inf) leaves no defined torque: none is applied.
-        torque[~np.isfinite(torque)] = 0.0
+        limits = self.limits
+        rates, torque = level_hold(state, self._inertia, limits.hold_attitude_gain_1_s,
+                                   limits.hold_rate_gain_1_s, limits.body_rate_max_rad_s,
+                                   limits.torque_max_nm)
         winch = self._winch(self._last_winch) if self._active else dict(
             winch_force_n=None, winch_force_rate_n_s=None)
         return Command(thrust_n=self._last_thrust, thrust_rate_n_s=0.0, body_rates_flu=rates,

@@ -40,15 +40,14 @@ from typing import Sequence
 
 import rclpy
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
-from rclpy.executors import ExternalShutdownException
 from rclpy.impl.implementation_singleton import rclpy_implementation
 from rclpy.node import Node
 
 from tethered_uav_ros.ros.parameters import (ParameterError, undeclared_parameters,
                                              use_command_line)
 from tethered_uav_ros.ros.process import (DEFAULT_SPIN_TIMEOUT_S, EXIT_INVALID_PARAMETER,
-                                          SHUTDOWN_RACE_WAIT_S, ComposedProcess,
-                                          params_file_problem, params_files, shutting_down)
+                                          ComposedProcess, params_file_problem, params_files,
+                                          spin_until_stopped)
 
 NODES_PACKAGE = 'tethered_uav_ros.nodes'
 PROG = 'composition'
@@ -155,14 +154,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         composed = ComposedProcess(nodes, spin_timeout_s)
         rclpy.logging.get_logger(PROG).info(f'{PROG}: {len(nodes)} nodes in one process; '
                                             f'{composed.describe()}')
-        try:
-            composed.spin()
-        except (KeyboardInterrupt, ExternalShutdownException):
-            pass
-        except RuntimeError:
-            # As in run_node: a SIGINT landing while a message is taken is still the stop.
-            if not shutting_down(SHUTDOWN_RACE_WAIT_S):
-                raise
+        spin_until_stopped(composed.spin)
     finally:
         if composed is not None:
             composed.shutdown()

@@ -17,6 +17,7 @@
 
 from __future__ import annotations
 
+import functools
 import inspect
 import sys
 import threading
@@ -206,6 +207,24 @@ class ComposedProcess:
         self.events.shutdown()
 
 
+def spin_until_stopped(spin: Callable[[], None]) -> None:
+    """Run ``spin`` until SIGINT / SIGTERM shut the context down (a normal exit).
+
+    A SIGINT that lands while the executor takes a message makes rclpy raise a plain
+    RuntimeError ("Unable to convert call argument") from the context being shut down (seen
+    with several sensor streams); that is still the requested shutdown. The signal handler
+    may not have finished shutting the context down when the error surfaces (seen on a
+    loaded machine), hence the wait before it counts as a real error.
+    """
+    try:
+        spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except RuntimeError:
+        if not shutting_down(SHUTDOWN_RACE_WAIT_S):
+            raise
+
+
 def run_node(node_factory: Callable[[], Node], args: Sequence[str] | None = None, *,
              node_name: str | None = None, description: str | None = None,
              parameters: Iterable[ParameterEntry] = (), executor: str = 'events') -> None:
@@ -259,21 +278,8 @@ def run_node(node_factory: Callable[[], Node], args: Sequence[str] | None = None
         sys.exit(EXIT_INVALID_PARAMETER)
     composed = ComposedProcess([node]) if executor == 'events' else None
     try:
-        if composed is None:
-            rclpy.spin(node)
-        else:
-            composed.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        # SIGINT / SIGTERM: rclpy's signal handler shut the context down; a normal exit.
-        pass
-    except RuntimeError:
-        # A SIGINT that lands while the executor takes a message makes rclpy raise a plain
-        # RuntimeError ("Unable to convert call argument") from the context being shut down
-        # (seen with several sensor streams); that is still the requested shutdown, so it
-        # ends with exit code 0. The signal handler may not have finished shutting the
-        # context down when the error surfaces (seen on a loaded machine), hence the wait.
-        if not shutting_down(SHUTDOWN_RACE_WAIT_S):
-            raise
+        spin_until_stopped(functools.partial(rclpy.spin, node) if composed is None
+                           else composed.spin)
     finally:
         if composed is not None:
             composed.shutdown()

@@ -14,9 +14,9 @@ and counts a landing as successful with no tip-over, no slide beyond 5 cm and a 
 at most 0.3 m/s (and the landed state reached). Runs execute in parallel on the local
 cores (``--engine local``, a process pool) or on a Dask cluster (``--engine dask``; a
 local cluster of ``--workers`` processes, or ``--scheduler HOST:PORT`` of a running one)
-with the same function per run. A one-line status with elapsed and remaining time is
-printed periodically on a terminal (and at the end only when not on one); the summary
-table and a PNG close the run::
+with the same function per run. On a terminal a progress bar counts the runs with the
+elapsed and the remaining time (``tools/progress.py``; ``TETHERED_UAV_PROGRESS=lines`` for a
+log file); the summary table and a PNG close the run::
 
     python -m tethered_uav_ros.tools.landing_campaign --runs 200 --surface deck --out DIR
 """
@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tethered_uav_ros.tools.progress import Progress
 from tethered_uav_ros.tools.operation import (OperationScenario, run_free_flying_landing,
                                               run_operation)
 
@@ -67,27 +68,7 @@ def one_run(seed: int, surface: str, slope_deg: float) -> dict:
             'wall_s': time.perf_counter() - started}
 
 
-class _Status:
-    """A periodic one-line status; silent (but for the last line) when not on a terminal."""
-
-    def __init__(self, total: int, every_s: float = 10.0) -> None:
-        self.total, self.every_s = total, every_s
-        self.start = time.monotonic()
-        self.last = -math.inf
-        self.interactive = sys.stdout.isatty()
-
-    def update(self, done: int, final: bool = False) -> None:
-        now = time.monotonic()
-        if not final and (not self.interactive or now - self.last < self.every_s):
-            return
-        self.last = now
-        elapsed = now - self.start
-        remaining = elapsed / done * (self.total - done) if done else math.nan
-        print(f'campaign: {done}/{self.total} runs, {elapsed:.0f} s elapsed, '
-              f'~{remaining:.0f} s remaining', flush=True)
-
-
-def run_local(seeds, surface: str, slope_deg: float, workers: int, status: _Status) -> list:
+def run_local(seeds, surface: str, slope_deg: float, workers: int, progress: Progress) -> list:
     """The runs on a local process pool."""
     from concurrent.futures import ProcessPoolExecutor, as_completed
     results = []
@@ -95,12 +76,12 @@ def run_local(seeds, surface: str, slope_deg: float, workers: int, status: _Stat
         futures = [pool.submit(one_run, seed, surface, slope_deg) for seed in seeds]
         for future in as_completed(futures):
             results.append(future.result())
-            status.update(len(results))
+            progress.advance()
     return results
 
 
 def run_dask(seeds, surface: str, slope_deg: float, workers: int, scheduler: str | None,
-             status: _Status) -> list:
+             progress: Progress) -> list:
     """The runs on Dask: a local cluster of ``workers`` processes, or ``scheduler``'s."""
     from dask.distributed import Client, LocalCluster, as_completed
     if scheduler:
@@ -117,7 +98,7 @@ def run_dask(seeds, surface: str, slope_deg: float, workers: int, scheduler: str
         results = []
         for future in as_completed(futures):
             results.append(future.result())
-            status.update(len(results))
+            progress.advance()
         return results
     finally:
         client.close()
@@ -205,15 +186,15 @@ def main(argv: list[str] | None = None) -> None:
     if args.runs < 1 or args.workers < 1:
         parser.error('--runs and --workers must be >= 1')
     seeds = range(args.first_seed, args.first_seed + args.runs)
-    status = _Status(args.runs)
+    progress = Progress(args.runs, 'campaign', unit='runs')
     print(f'campaign: {args.runs} seeded runs on the {args.surface}, engine {args.engine} '
           f'({args.workers} workers)', flush=True)
     if args.engine == 'local':
-        results = run_local(seeds, args.surface, args.slope_deg, args.workers, status)
+        results = run_local(seeds, args.surface, args.slope_deg, args.workers, progress)
     else:
         results = run_dask(seeds, args.surface, args.slope_deg, args.workers, args.scheduler,
-                           status)
-    status.update(len(results), final=True)
+                           progress)
+    progress.close()
     results.sort(key=lambda r: r['seed'])
     summary = summarize(results)
     out = Path(args.out)
