@@ -504,6 +504,22 @@ def _blend(start_jet: np.ndarray, target_jet: np.ndarray, tau: float,
                      start_jet[2] + s[2] * diff[0] + 2.0 * s[1] * diff[1] + s[0] * diff[2]])
 
 
+def _ya_transition(t0: float, start_q: np.ndarray, goal_q: np.ndarray, start_force: np.ndarray,
+                   end_force: np.ndarray, yaw: np.ndarray) -> Callable[[float], Callable]:
+    """A y^a rest-to-rest transition from ``t0``: a factory of references by duration.
+
+    ``q`` goes from ``start_q`` to ``goal_q`` and the link force from ``start_force`` to
+    ``end_force`` (jets) over the duration the phase planner chooses; the yaw jet is held.
+    """
+    def make(duration: float) -> Callable[[float], FlatOutputs]:
+        def reference(t: float) -> FlatOutputs:
+            tau = min(max((t - t0) / duration, 0.0), 1.0)
+            return FlatOutputs(q=_rest_to_rest_jet(start_q, goal_q, tau, duration),
+                               force=_blend(start_force, end_force, tau, duration), yaw=yaw)
+        return reference
+    return make
+
+
 def _rest_to_rest_jet(start: np.ndarray, goal: np.ndarray, tau: float,
                       duration: float) -> np.ndarray:
     profile = smoothstep_c4(np.array([tau]), 4)[:, 0]
@@ -781,15 +797,9 @@ class OperationManager:
         if not self._static(platform) or not self.aligned:
             start_force = np.array([self.balance_tension_at(start_q, platform), 0.0, 0.0])
             flight_force = np.array([self.config.flight_link_force_n, 0.0, 0.0])
-
-            def make_a(duration: float):
-                def reference(t: float) -> FlatOutputs:
-                    tau = min(max((t - t0) / duration, 0.0), 1.0)
-                    return FlatOutputs(q=_rest_to_rest_jet(start_q, goal, tau, duration),
-                                       force=_blend(start_force, flight_force, tau, duration),
-                                       yaw=yaw)
-                return reference
-            return self._choose('climb', make_a, t0, platform, output='a')
+            return self._choose('climb', _ya_transition(t0, start_q, goal, start_force,
+                                                        flight_force, yaw),
+                                t0, platform, output='a')
         flight_b = yb_from_ya(self.map_a, self._flight_flat_a(),
                               self._platform_at(t0, platform)).thrust_angle
 
@@ -818,15 +828,9 @@ class OperationManager:
         if not self._static(platform) or not self.aligned:
             start_force = np.array([self.config.flight_link_force_n, 0.0, 0.0])
             hold_force = np.array([self.f_min_n + 1.0, 0.0, 0.0])
-
-            def make_a(duration: float):
-                def reference(t: float) -> FlatOutputs:
-                    tau = min(max((t - t0) / duration, 0.0), 1.0)
-                    return FlatOutputs(q=_rest_to_rest_jet(start_q, goal, tau, duration),
-                                       force=_blend(start_force, hold_force, tau, duration),
-                                       yaw=yaw)
-                return reference
-            return self._choose('approach', make_a, t0, platform, output='a')
+            return self._choose('approach', _ya_transition(t0, start_q, goal, start_force,
+                                                           hold_force, yaw),
+                                t0, platform, output='a')
 
         def make(duration: float):
             def reference(t: float) -> FlatOutputs:
