@@ -40,6 +40,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from tethered_uav_ros.tools.progress import Progress
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
 RUN_SIM = REPO_ROOT / 'scripts' / 'run_sim.sh'
 COMPOSE = {'separate': 'none', 'composed': 'imu_ingest estimator controller',
@@ -171,13 +173,17 @@ def main() -> None:
     work = Path(tempfile.mkdtemp(prefix='bench_sitl_'))
     print(f'load average before: {os.getloadavg()}; runs in {work}', flush=True)
     results = []
+    progress = Progress(args.repeat * len(variants), 'bench_sitl', unit='flights')
     for repeat in range(args.repeat):
         for variant in variants:
-            print(f'flight {repeat + 1}/{args.repeat} {variant} ...', flush=True)
+            progress.set_status(f'flight {repeat + 1}/{args.repeat} {variant}')
             result = fly(args.config, args.duration, variant, args.hog, work)
-            print(f"  exit {result['exit']}, {result['wall_s']:.0f} s: " + ' / '.join(
-                result['tail']), flush=True)
+            progress.print(f"flight {repeat + 1}/{args.repeat} {variant}: exit "
+                           f"{result['exit']}, {result['wall_s']:.0f} s: "
+                           + ' / '.join(result['tail']))
+            progress.advance()
             results.append(result)
+    progress.close()
     print(f'load average after: {os.getloadavg()}')
     print_table(results, configured_imu_rate(args.config))
     (work / 'bench_sitl.json').write_text(json.dumps(results, indent=2))
