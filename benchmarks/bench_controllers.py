@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import time
 from pathlib import Path
 
@@ -181,15 +182,12 @@ def initial(params: SystemParams):
     return state, nominal
 
 
-#: The progress display of main()'s closed-loop runs (silent until main() sets it).
-PROGRESS = [Progress(1, 'bench_controllers', style='off')]
-
-
 def fly(name: str, controller, config: ClosedLoopConfig, out: Path, plant_params=None,
-        rng=None, plot=True, disturbance=None):
+        rng=None, plot=True, disturbance=None, progress: Progress | None = None):
     params = plant_params or make_params()
     state, nominal = initial(make_params())
-    progress = PROGRESS[0]
+    if progress is None:
+        progress = Progress(1, name, style='off')
     progress.set_status(name)
     start = time.perf_counter()
     log = run_closed_loop(params, controller, AGGRESSIVE, SHIP, state, config, rng=rng,
@@ -272,7 +270,7 @@ def identify_px4_like_loop(config: ClosedLoopConfig, motor_lag_s: float):
     return fit_rate_loop(t, command, measured)
 
 
-def run_robust_table(ideal: ClosedLoopConfig, out: Path) -> dict:
+def run_robust_table(ideal: ClosedLoopConfig, out: Path, progress: Progress) -> dict:
     print(ROBUST_HELP.splitlines()[0])
     motor_lag = 0.025
     fits = {lag: identify_px4_like_loop(ideal, lag) for lag in (0.02, 0.025, 0.03)}
@@ -293,6 +291,7 @@ def run_robust_table(ideal: ClosedLoopConfig, out: Path) -> dict:
         for key, factory in factories:
             rng = np.random.default_rng(7) if config.sensors == 'noisy' else None
             results[(label, key)] = fly(f'd_{key}_{label}', factory(), config, out,
+                                        progress=progress,
                                         plant_params=make_params(**scales), rng=rng,
                                         plot=False, disturbance=disturbance)
     return results
@@ -369,33 +368,34 @@ def main() -> None:
     logs = {}
     runs = ((8 + int(have_rotorpy)) if sections & set('abce') else 0) + (
         3 * len(robust_rows(None, 0.025)) if 'd' in sections else 0)
-    PROGRESS[0] = Progress(max(runs, 1), 'bench_controllers')
+    progress = Progress(max(runs, 1), 'bench_controllers')
+    run = functools.partial(fly, progress=progress)
 
     if sections & set('abce'):
         print('(a) HC^a vs DFL^a, ideal actuators, torque level')
-        logs['hc'] = fly('a_hc_a', HierarchicalController(params, 'a'), ideal, out)
-        logs['dfl'] = fly('a_dfl_a', DflController(params, 'a'), ideal, out)
+        logs['hc'] = run('a_hc_a', HierarchicalController(params, 'a'), ideal, out)
+        logs['dfl'] = run('a_dfl_a', DflController(params, 'a'), ideal, out)
         print('(b) SE(3) geometric controller, tether unmodelled')
-        logs['se3'] = fly('b_se3', Se3Controller(params), ideal, out)
+        logs['se3'] = run('b_se3', Se3Controller(params), ideal, out)
         if have_rotorpy:
-            logs['rotorpy'] = fly('b_rotorpy_se3control', RotorPySe3Peer(params), ideal, out)
+            logs['rotorpy'] = run('b_rotorpy_se3control', RotorPySe3Peer(params), ideal, out)
         print('(c) body rates through a PX4-like rate loop (PID, 20 ms motor lag)')
-        logs['hc_px4'] = fly('c_hc_a_px4', HierarchicalController(params, 'a'), rate_cfg, out)
-        logs['dfl_px4'] = fly('c_dfl_a_torque_model_px4', DflController(params, 'a'), rate_cfg,
+        logs['hc_px4'] = run('c_hc_a_px4', HierarchicalController(params, 'a'), rate_cfg, out)
+        logs['dfl_px4'] = run('c_dfl_a_torque_model_px4', DflController(params, 'a'), rate_cfg,
                               out)
         bandwidth = np.array(rate_cfg.rate_loop_gains.kp)
-        logs['dfl_rate_px4'] = fly('c_dfl_a_rate_model_px4', DflController(
+        logs['dfl_rate_px4'] = run('c_dfl_a_rate_model_px4', DflController(
             params, 'a', rotation_model='rate', rate_loop_bandwidth_rad_s=bandwidth), rate_cfg,
             out)
         fit = identify_px4_like_loop(ideal, rate_cfg.motor_time_constant_s)
         identified = np.array(fit.bandwidth_rad_s)
-        logs['dfl_torque_inv_px4'] = fly('c_dfl_a_torque_model_loop_inverse_px4', DflController(
+        logs['dfl_torque_inv_px4'] = run('c_dfl_a_torque_model_loop_inverse_px4', DflController(
             params, 'a', rate_loop_bandwidth_rad_s=identified), rate_cfg, out)
-        logs['dfl_rate_id_px4'] = fly('c_dfl_a_rate_model_identified_px4', DflController(
+        logs['dfl_rate_id_px4'] = run('c_dfl_a_rate_model_identified_px4', DflController(
             params, 'a', rotation_model='rate', rate_loop_bandwidth_rad_s=identified), rate_cfg,
             out)
-    robust = run_robust_table(ideal, out) if 'd' in sections else {}
-    PROGRESS[0].close()
+    robust = run_robust_table(ideal, out, progress) if 'd' in sections else {}
+    progress.close()
 
     print()
     if logs:

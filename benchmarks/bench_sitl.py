@@ -34,6 +34,7 @@ import math
 import multiprocessing
 import os
 import random
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -190,7 +191,7 @@ def main() -> None:
     print(f'\nraw figures: {work / "bench_sitl.json"}')
     if not args.keep:
         for r in results:
-            subprocess.run(['rm', '-rf', os.path.join(r['run_dir'], 'bag')], check=False)
+            shutil.rmtree(os.path.join(r['run_dir'], 'bag'), ignore_errors=True)
     sys.exit(0)
 
 
