@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import TYPE_CHECKING, Callable, Mapping, Protocol
 
 import numpy as np
@@ -20,7 +20,9 @@ from tethered_uav_ros.control.extended_model import RELATIVE_DEGREES
 from tethered_uav_ros.core.frames import (E3, rotation_from_thrust_axis_and_yaw, vee,
                                           yaw_from_rotation)
 from tethered_uav_ros.core.model import Inputs, TetherState
+from tethered_uav_ros.core.params import SystemParams
 from tethered_uav_ros.core.platform import PlatformState
+from tethered_uav_ros.core.specs import check_fields, param
 
 if TYPE_CHECKING:
     from tethered_uav_ros.core.flatness import FlatOutputs
@@ -175,6 +177,55 @@ class Command:
                           winch_force_n=self.winch_force_at(elapsed))
 
         return profile
+
+
+@dataclass(frozen=True)
+class ActuatorLimits:
+    """The actuator bounds every controller of Table 4.4 clamps to (the base of its limits).
+
+    Attributes:
+        thrust_min_n, thrust_max_n: thrust clamp [N], ``0 <= min < max``.
+        torque_max_nm: per-axis bound of ``tau_R`` [N m] (FLU): the torque model and the
+            holds (the node's tunable ``limits.torque_max_nm``; its spec is written here).
+        body_rate_max_rad_s: bound of the body-rate command [rad/s].
+
+    A subclass adds its guards; every field without a spec must be a finite number > 0
+    (``thrust_min_n`` >= 0). :meth:`from_params` takes the bounds from the vehicle (and the
+    winch force bound from the actuator, where the subclass has ``winch_force_max_n``).
+    """
+
+    thrust_min_n: float = 0.0
+    thrust_max_n: float = 40.0
+    torque_max_nm: float = param(2.0, description='per-axis bound of the body torque (torque '
+                                 'model, hold)', unit='N m', min=1e-3, max=100.0,
+                                 name='limits.torque_max_nm', tunable=True)
+    body_rate_max_rad_s: float = 6.0
+
+    def __post_init__(self) -> None:
+        check_fields(self)
+        owner = type(self).__name__
+        for item in fields(self):
+            value = getattr(self, item.name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) \
+                    or not math.isfinite(value):
+                raise ValueError(f'{owner}.{item.name}={value!r}: must be a finite number')
+            object.__setattr__(self, item.name, float(value))
+            if item.name != 'thrust_min_n' and value <= 0.0:
+                raise ValueError(f'{owner}.{item.name}={value!r}: must be > 0')
+        if not 0.0 <= self.thrust_min_n < self.thrust_max_n:
+            raise ValueError(f'{owner}.thrust_min_n={self.thrust_min_n}, thrust_max_n='
+                             f'{self.thrust_max_n}: need 0 <= min < max')
+
+    @classmethod
+    def from_params(cls, params: SystemParams, **overrides):
+        """Bounds from the vehicle and actuator parameters, guards at their defaults."""
+        values = {'thrust_min_n': params.vehicle.thrust_min_n,
+                  'thrust_max_n': params.vehicle.thrust_max_n,
+                  'body_rate_max_rad_s': params.vehicle.max_body_rate_rad_s}
+        if 'winch_force_max_n' in {item.name for item in fields(cls)}:
+            values['winch_force_max_n'] = params.actuator.max_force_n
+        values.update(overrides)
+        return cls(**values)
 
 
 def check_update(owner: str, engaged: bool, dt: float) -> float:

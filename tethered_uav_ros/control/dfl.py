@@ -13,15 +13,15 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from types import SimpleNamespace
 from typing import TYPE_CHECKING
 
 import casadi as ca
 import numpy as np
 
-from tethered_uav_ros.control.base import (Command, PoleGains, check_update, clamp_rate_norm,
-                                           level_hold)
+from tethered_uav_ros.control.base import (ActuatorLimits, Command, PoleGains, check_update,
+                                           clamp_rate_norm, level_hold)
 from tethered_uav_ros.control.extended_model import (MARGIN_NAMES, OUTPUT_SETS,
                                                      REQUIRED_ACTUATOR_MODE, ROTATION_MODELS,
                                                      ExtendedModel, parametric_model)
@@ -47,13 +47,13 @@ _JET_FIELDS = {'link_force': 'force', 'thrust_angle': 'thrust_angle', 'yaw': 'ya
 
 
 @dataclass(frozen=True)
-class DflLimits:
+class DflLimits(ActuatorLimits):
     """Actuator bounds and singularity guards of :class:`DflController`.
 
     Attributes:
-        thrust_min_n, thrust_max_n: thrust clamp of the compensator [N].
-        torque_max_nm: per-axis bound of ``tau_R`` [N m] (FLU), torque model.
-        body_rate_max_rad_s: bound of the body-rate command's norm [rad/s].
+        thrust_min_n, thrust_max_n, torque_max_nm, body_rate_max_rad_s: the bounds of
+            :class:`~tethered_uav_ros.control.base.ActuatorLimits` (the thrust clamp of the
+            compensator, the torque model's bound, the body-rate command's norm).
         winch_force_max_n: bound of ``|taubar_W|`` [N] (active actuator).
         min_link_length_m: guard on ``l`` [m] (``l = 0`` singular).
         min_cos_azimuth: guard on ``|cos(delta)|`` (``delta = +-pi/2`` singular).
@@ -72,10 +72,6 @@ class DflLimits:
             [rad s].
     """
 
-    thrust_min_n: float = 0.0
-    thrust_max_n: float = 40.0
-    torque_max_nm: float = 2.0
-    body_rate_max_rad_s: float = 6.0
     winch_force_max_n: float = 100.0
     min_link_length_m: float = 0.1
     min_cos_azimuth: float = 0.1
@@ -92,29 +88,10 @@ class DflLimits:
     max_integral_angle_rad_s: float = 1.0
 
     def __post_init__(self) -> None:
-        for item in fields(self):
-            value = getattr(self, item.name)
-            if not isinstance(value, (int, float)) or not np.isfinite(value):
-                raise ValueError(f'DflLimits.{item.name}={value!r}: must be a finite number')
-            object.__setattr__(self, item.name, float(value))
-            if item.name != 'thrust_min_n' and value <= 0.0:
-                raise ValueError(f'DflLimits.{item.name}={value!r}: must be > 0')
-        if not 0.0 <= self.thrust_min_n < self.thrust_max_n:
-            raise ValueError(f'DflLimits.thrust_min_n={self.thrust_min_n}, thrust_max_n='
-                             f'{self.thrust_max_n}: need 0 <= min < max')
+        super().__post_init__()
         if self.max_condition_number <= 1.0:
             raise ValueError(f'DflLimits.max_condition_number={self.max_condition_number}: '
                              'must be > 1')
-
-    @classmethod
-    def from_params(cls, params: SystemParams, **overrides) -> 'DflLimits':
-        """Bounds from the vehicle and actuator parameters, guards at their defaults."""
-        values = {'thrust_min_n': params.vehicle.thrust_min_n,
-                  'thrust_max_n': params.vehicle.thrust_max_n,
-                  'body_rate_max_rad_s': params.vehicle.max_body_rate_rad_s,
-                  'winch_force_max_n': params.actuator.max_force_n}
-        values.update(overrides)
-        return cls(**values)
 
     def integral_bound(self, output_name: str) -> float:
         """The bound of the integral of ``output_name``'s error (its unit times s)."""

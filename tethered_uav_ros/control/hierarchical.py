@@ -52,7 +52,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from tethered_uav_ros.control.base import Command, check_update, clamp_rate_norm, level_hold
+from tethered_uav_ros.control.base import (ActuatorLimits, Command, check_update, clamp_rate_norm,
+                                           level_hold)
 from tethered_uav_ros.control.extended_model import OUTPUT_SETS
 from tethered_uav_ros.core.errors import SingularityError
 from tethered_uav_ros.core.flatness import FlatnessMap
@@ -118,13 +119,12 @@ class HierarchicalGains:
 
 
 @dataclass(frozen=True)
-class HierarchicalLimits:
+class HierarchicalLimits(ActuatorLimits):
     """Actuator bounds and singularity guards of :class:`HierarchicalController`.
 
     Attributes:
-        thrust_min_n, thrust_max_n: thrust clamp [N], ``0 <= min < max``.
-        torque_max_nm: per-axis bound of ``tau_R`` [N m] (FLU).
-        body_rate_max_rad_s: bound of the rate command's norm [rad/s].
+        thrust_min_n, thrust_max_n, torque_max_nm, body_rate_max_rad_s: the bounds of
+            :class:`~tethered_uav_ros.control.base.ActuatorLimits`.
         winch_force_max_n: bound of ``|taubar_W|`` [N].
         min_thrust_vector_n: guard on ``|F*|`` [N] (``f_R = 0``: ``z*`` undefined, Table 4.4).
         min_yaw_margin: guard on ``|y_c x z*|`` (``z*`` along the lateral heading axis:
@@ -133,39 +133,11 @@ class HierarchicalLimits:
         hold_rate_gain_1_s: rate-tracking gain of the hold's torque [1/s].
     """
 
-    thrust_min_n: float = 0.0
-    thrust_max_n: float = 40.0
-    torque_max_nm: float = 2.0
-    body_rate_max_rad_s: float = 6.0
     winch_force_max_n: float = 100.0
     min_thrust_vector_n: float = 0.5
     min_yaw_margin: float = 0.05
     hold_attitude_gain_1_s: float = 2.0
     hold_rate_gain_1_s: float = 20.0
-
-    def __post_init__(self) -> None:
-        for item in fields(self):
-            value = getattr(self, item.name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) \
-                    or not np.isfinite(value):
-                raise ValueError(f'HierarchicalLimits.{item.name}={value!r}: must be a finite '
-                                 'number')
-            object.__setattr__(self, item.name, float(value))
-            if item.name != 'thrust_min_n' and value <= 0.0:
-                raise ValueError(f'HierarchicalLimits.{item.name}={value!r}: must be > 0')
-        if not 0.0 <= self.thrust_min_n < self.thrust_max_n:
-            raise ValueError(f'HierarchicalLimits.thrust_min_n={self.thrust_min_n}: need '
-                             f'0 <= thrust_min_n < thrust_max_n={self.thrust_max_n}')
-
-    @classmethod
-    def from_params(cls, params: SystemParams, **overrides) -> 'HierarchicalLimits':
-        """Bounds from the vehicle and actuator parameters, guards at their defaults."""
-        values = {'thrust_min_n': params.vehicle.thrust_min_n,
-                  'thrust_max_n': params.vehicle.thrust_max_n,
-                  'body_rate_max_rad_s': params.vehicle.max_body_rate_rad_s,
-                  'winch_force_max_n': params.actuator.max_force_n}
-        values.update(overrides)
-        return cls(**values)
 
 
 class HierarchicalController:

@@ -52,7 +52,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from tethered_uav_ros.control.base import Command, check_update
+from tethered_uav_ros.control.base import ActuatorLimits, Command, check_update
 from tethered_uav_ros.control.dfl import _clamped_polynomial
 from tethered_uav_ros.core.model import TetherState
 from tethered_uav_ros.core.outputs import pitch_rad
@@ -87,49 +87,25 @@ class PlanarSflGains:
 
 
 @dataclass(frozen=True)
-class PlanarSflLimits:
+class PlanarSflLimits(ActuatorLimits):
     """Bounds and the singularity guard of :class:`PlanarSflController`.
 
     Attributes:
-        thrust_min_n, thrust_max_n: thrust clamp [N], ``0 <= min < max``.
-        torque_max_nm: bound of ``|tau_y|`` [N m].
-        body_rate_max_rad_s: bound of ``|omega_y|`` [rad/s].
+        thrust_min_n, thrust_max_n, torque_max_nm, body_rate_max_rad_s: the bounds of
+            :class:`~tethered_uav_ros.control.base.ActuatorLimits` (``|tau_y|``,
+            ``|omega_y|``).
         min_cos_thrust_link: guard on ``|cos(phi + theta)|`` (thrust along the link), in
             ``(0, 1)``; at the default 0.05 the law's thrust gain ``1/(a2 cos)`` is at most
             20 m l.
     """
 
-    thrust_min_n: float = 0.0
-    thrust_max_n: float = 40.0
-    torque_max_nm: float = 2.0
-    body_rate_max_rad_s: float = 6.0
     min_cos_thrust_link: float = 0.05
 
     def __post_init__(self) -> None:
-        for item in fields(self):
-            value = getattr(self, item.name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) \
-                    or not math.isfinite(value):
-                raise ValueError(f'PlanarSflLimits.{item.name}={value!r}: must be finite')
-            object.__setattr__(self, item.name, float(value))
-        if not 0.0 <= self.thrust_min_n < self.thrust_max_n:
-            raise ValueError(f'PlanarSflLimits.thrust_min_n={self.thrust_min_n}: need '
-                             f'0 <= thrust_min_n < thrust_max_n={self.thrust_max_n}')
-        for name in ('torque_max_nm', 'body_rate_max_rad_s'):
-            if getattr(self, name) <= 0.0:
-                raise ValueError(f'PlanarSflLimits.{name}={getattr(self, name)}: must be > 0')
-        if not 0.0 < self.min_cos_thrust_link < 1.0:
+        super().__post_init__()
+        if not self.min_cos_thrust_link < 1.0:
             raise ValueError(f'PlanarSflLimits.min_cos_thrust_link={self.min_cos_thrust_link}'
                              ': must be in (0, 1)')
-
-    @classmethod
-    def from_params(cls, params: SystemParams, **overrides) -> 'PlanarSflLimits':
-        """Thrust and rate bounds from the vehicle parameters."""
-        values = {'thrust_min_n': params.vehicle.thrust_min_n,
-                  'thrust_max_n': params.vehicle.thrust_max_n,
-                  'body_rate_max_rad_s': params.vehicle.max_body_rate_rad_s}
-        values.update(overrides)
-        return cls(**values)
 
 
 def planar_coefficients(params: SystemParams) -> tuple[float, float, float]:

@@ -26,7 +26,12 @@ through this class, and never jumps:
   :class:`~tethered_uav_ros.core.trajectories.WaypointSpline` through the points, starting
   from the current reference when its first point is later than its start time; a first point
   at the start time must equal the current reference within ``start_tolerance`` (else a jump);
-  channels not named are held; the yaw is unwrapped from the current reference.
+  channels not named are held; the yaw is unwrapped from the current reference;
+- :meth:`ReferenceManager.set_offsets` (the node's ``reference_offset.*``): offsets added to
+  the plan, one per channel (:class:`ReferenceOffsets`); a change moves them C4 over
+  ``transition_duration_s`` from their current value, so the reference never jumps. The plan
+  (setpoints, trajectories) stays without them; the holds, the ramp-in and the rebase start
+  the plan at the outputs less the offsets, so the reference starts at the outputs.
 
 Every new reference is checked by :func:`~tethered_uav_ros.core.flatness.check_feasibility`
 over ``[start, min(end, start + feasibility_horizon_s)]`` every ``feasibility_dt_s`` with the
@@ -49,8 +54,9 @@ from tethered_uav_ros.core.flatness import (FlatnessMap, FlatOutputs, check_feas
 from tethered_uav_ros.core.frames import wrap_angle
 from tethered_uav_ros.core.params import SystemParams
 from tethered_uav_ros.core.platform import PlatformState
+from tethered_uav_ros.core.specs import check_fields, param, require
 from tethered_uav_ros.core.trajectories import (Constant, Rebased, SetpointSchedule, Stacked,
-                                                Trajectory, WaypointSpline, select)
+                                                Summed, Trajectory, WaypointSpline, select)
 
 #: ``source`` values: no reference yet, a setpoint schedule, a trajectory (or a given plan
 #: that is not a schedule).
@@ -59,41 +65,84 @@ SOURCES = ('none', 'setpoint', 'trajectory')
 FADE_CHECK_SAMPLES = 10
 
 
-def _positive(owner: str, name: str, value: float) -> float:
-    value = float(value)
-    if not (math.isfinite(value) and value > 0.0):
-        raise ValueError(f'{owner}.{name}={value!r}: must be finite and > 0')
-    return value
-
-
 @dataclass(frozen=True)
 class ReferenceConfig:
     """Settings of :class:`ReferenceManager` (the controller node's parameters).
 
+    Each field carries its parameter's spec (``core.specs.param``), checked on creation; the
+    controller node declares its parameters from these fields (the bound is written here only).
+
     Attributes:
         transition_duration_s: duration of a setpoint transition, of the ramp-in after the
-            arming and of the rebase after a hold [s] (``transition_duration_s``).
+            arming, of the rebase after a hold and of a change of the offsets [s]
+            (``transition_duration_s``).
         feasibility_horizon_s: longest stretch of a new reference that is checked [s]
             (``feasibility.horizon_s``; 0 checks its start only).
         feasibility_dt_s: sampling period of the check [s] (``feasibility.dt_s``).
         start_tolerance: a trajectory whose first point is at its start time must begin this
-            close to the current reference (SI units of each channel).
+            close to the current reference (SI units of each channel; not a node parameter).
     """
 
-    transition_duration_s: float = 3.0
-    feasibility_horizon_s: float = 120.0
-    feasibility_dt_s: float = 0.02
-    start_tolerance: float = 1e-3
+    transition_duration_s: float = param(3.0, description='duration of the smooth transition '
+                                         'to a setpoint (and of the ramp-in, the rebase and a '
+                                         'change of reference_offset.*)', unit='s', min=0.05,
+                                         max=600.0, tunable=True)
+    feasibility_horizon_s: float = param(120.0, description='longest stretch of a new '
+                                         'reference that is checked', unit='s', min=0.0,
+                                         max=3600.0, name='feasibility.horizon_s')
+    feasibility_dt_s: float = param(0.02, description='sampling period of the feasibility '
+                                    'check', unit='s', min=1e-3, max=1.0,
+                                    name='feasibility.dt_s')
+    start_tolerance: float = param(1e-3, description='a trajectory whose first point is at its '
+                                   'start time must begin this close to the current reference',
+                                   unit='SI unit of each channel', above=0.0, max=1.0)
 
     def __post_init__(self) -> None:
-        owner = 'ReferenceConfig'
-        for name in ('transition_duration_s', 'feasibility_dt_s', 'start_tolerance'):
-            object.__setattr__(self, name, _positive(owner, name, getattr(self, name)))
-        horizon = float(self.feasibility_horizon_s)
-        if not (math.isfinite(horizon) and horizon >= 0.0):
-            raise ValueError(f'{owner}.feasibility_horizon_s={horizon!r}: must be finite and '
-                             '>= 0')
-        object.__setattr__(self, 'feasibility_horizon_s', horizon)
+        check_fields(self)
+
+
+#: The output channels that may carry an offset, in the order of :class:`ReferenceOffsets`.
+OFFSET_CHANNELS = ('link_length', 'elevation', 'azimuth', 'link_force', 'thrust_angle', 'yaw')
+
+
+def _offset(channel: str, unit: str, bound: float) -> float:
+    return param(0.0, description=f'offset added to the reference of {channel} (a trim of the '
+                 "mission's reference, moved C4 over transition_duration_s; 0 on a channel the "
+                 'output set lacks)', unit=unit, min=-bound, max=bound,
+                 name=f'reference_offset.{channel}', tunable=True,
+                 note='a trim: larger moves are setpoints')
+
+
+@dataclass(frozen=True)
+class ReferenceOffsets:
+    """Offsets added to the reference of each output channel (``reference_offset.<channel>``).
+
+    The reference tracked is the plan (setpoints, trajectories, the holds) plus these offsets;
+    :meth:`ReferenceManager.set_offsets` moves them C4 over ``transition_duration_s`` (no jump
+    of the reference or of its derivatives up to the 4th) after a feasibility check of the
+    offset reference. Units: m (``link_length``), N (``link_force``), rad (the angles).
+    """
+
+    link_length: float = _offset('link_length', 'm', 2.0)
+    elevation: float = _offset('elevation', 'rad', 0.5)
+    azimuth: float = _offset('azimuth', 'rad', 0.5)
+    link_force: float = _offset('link_force', 'N', 20.0)
+    thrust_angle: float = _offset('thrust_angle', 'rad', 0.5)
+    yaw: float = _offset('yaw', 'rad', math.pi)
+
+    def __post_init__(self) -> None:
+        check_fields(self)
+
+    def values(self, names: Sequence[str]) -> np.ndarray:
+        """The offsets of the channels ``names``, in that order.
+
+        :raises InvalidParameterError: a non-zero offset of a channel not in ``names``.
+        """
+        for name in OFFSET_CHANNELS:
+            value = getattr(self, name)
+            require(name in names or value == 0.0, f'reference_offset.{name}', value,
+                    f'must be 0: the output channels {list(names)} have no {name}')
+        return np.array([getattr(self, name) for name in names], dtype=float)
 
 
 @dataclass(frozen=True)
@@ -140,6 +189,8 @@ class ReferenceManager:
         #: The fade of the last rebase (a Rebased of the plan), None when there is none.
         self._fade: Rebased | None = None
         self._from_hold = False
+        #: The offsets over time (a SetpointSchedule of the channels), None while all are 0.
+        self._offsets: SetpointSchedule | None = None
 
     @property
     def flatness(self) -> FlatnessMap:
@@ -201,8 +252,9 @@ class ReferenceManager:
         initial = self.clipped_link_force(values)
         if not np.all(np.isfinite(initial)):
             return f'outputs {self._named(initial)} are not all defined'
-        schedule = SetpointSchedule(self.names, initial)
-        reason = self.check(schedule, t, t, platform)
+        self._offsets_at_rest()
+        schedule = SetpointSchedule(self.names, initial - self.offset_values(t))
+        reason = self.check(self._with_offsets(schedule), t, t, platform)
         if reason:
             return f'current outputs {reason}'
         self._fade = None
@@ -219,6 +271,7 @@ class ReferenceManager:
         """
         plan = select(plan, self.names) if tuple(plan.names) != self.names else plan
         source = 'setpoint' if isinstance(plan, SetpointSchedule) else 'trajectory'
+        self._offsets_at_rest()
         self._fade = None
         self._set(plan, source, plan.t_end)
         self._ramp_in_until_s = -math.inf
@@ -232,15 +285,17 @@ class ReferenceManager:
         """
         if not np.all(np.isfinite(values)):
             return f'outputs {self._named(values)} are not all defined', ''
+        # The plan is without the offsets: it starts at the outputs less the offsets.
+        offsets = self.offset_values(t)
         if self._from_hold or self.source != 'setpoint':
-            target = self.clipped_link_force(values)
+            target = self.clipped_link_force(values) - offsets
         else:
             target = self._final_values(t)
-        initial = self._unwrapped(values, target)
+        initial = self._unwrapped(values - offsets, target)
         duration = self.config.transition_duration_s
         schedule = SetpointSchedule(self.names, initial, [(t, target, duration)])
         end = t + duration
-        reason = self.check(schedule, end, end, platform)
+        reason = self.check(self._with_offsets(schedule), end, end, platform)
         if reason:
             return reason, ''
         self._fade = None
@@ -266,13 +321,14 @@ class ReferenceManager:
         if not np.all(np.isfinite(values)):
             return f'outputs {self._named(values)} are not all defined', ''
         duration = self.config.transition_duration_s
-        current = self._plan_values(t)
+        offsets = self.offset_values(t)
+        current = self._plan_values(t) + offsets
         fade = Rebased(self.plan, self._unwrapped(values, current) - current, t, duration)
         reason = self._check_fade(fade, t, platform)
         what = f'the {self.source} with a fading offset {self._named(fade.offset)}'
         if reason:
             held = self.clipped_link_force(values)
-            hold = SetpointSchedule(self.names, held)
+            hold = SetpointSchedule(self.names, held - offsets)
             fallback = Rebased(hold, self._unwrapped(values, held) - held, t, duration)
             fallback_reason = self._check_fade(fallback, t, platform)
             if fallback_reason:
@@ -282,21 +338,22 @@ class ReferenceManager:
                                     f'(the plan is {reason})')
             self._set(hold, 'setpoint', -math.inf)
         self._fade = fade
-        self.reference = fade
+        self.reference = self._with_offsets(fade)
         self._ramp_in_until_s = t + duration
         return '', what
 
     def _check_fade(self, fade: Rebased, t: float, platform: PlatformState) -> str:
         """Empty if ``fade`` is feasible on ``[t, t + duration]`` (rebase docstring)."""
         end = t + fade.duration
-        report = check_feasibility(self.flatness, fade, lambda _t: platform, t, end,
+        reference = self._with_offsets(fade)
+        report = check_feasibility(self.flatness, reference, lambda _t: platform, t, end,
                                    fade.duration / FADE_CHECK_SAMPLES)
         during = [v for v in report.violations if not v.bound.startswith('link_force')]
         if during:
             return 'infeasible during the fade: ' + '; '.join(
                 f'{v.bound} at t+{v.t_s - t:.3g} s: value {v.value:.4g}, limit {v.limit:.4g}'
                 for v in during)
-        return self.check(fade, end, end, platform)
+        return self.check(reference, end, end, platform)
 
     # --- references from users ---------------------------------------------------------------
 
@@ -321,7 +378,7 @@ class ReferenceManager:
                 # The shortest way round: psi is defined modulo 2 pi.
                 values[i] = current[i] + wrap_angle(values[i] - current[i])
         plan = schedule.append(t, values, self.config.transition_duration_s)
-        candidate = self._faded(plan)
+        candidate = self._shaped(plan)
         reason = self.check(candidate, max(t, self._ramp_in_until_s), candidate.t_end, platform)
         if reason:
             return self.reject(what, reason)
@@ -368,7 +425,7 @@ class ReferenceManager:
             parts.append(Constant(tuple(others),
                                   current[[self.names.index(name) for name in others]]))
         plan = select(Stacked(*parts), self.names)
-        candidate = self._faded(plan)
+        candidate = self._shaped(plan)
         reason = self.check(candidate, max(t, times[0], self._ramp_in_until_s), times[-1],
                             platform)
         if reason:
@@ -378,12 +435,66 @@ class ReferenceManager:
         self.accepted += 1
         return Decision(True)
 
+    # --- offsets ----------------------------------------------------------------------------
+
+    def _offsets_at_rest(self) -> None:
+        """The offsets where their last move ends, for all time (an engage restarts ``t``)."""
+        schedule = self._offsets
+        if schedule is not None and schedule.transitions:
+            self._offsets = SetpointSchedule(self.names, np.asarray(
+                schedule.evaluate(schedule.t_end, 0))[0])
+
+    def offset_values(self, t: float) -> np.ndarray:
+        """The offsets at ``t`` [s], one per channel (zeros while none was set)."""
+        if self._offsets is None:
+            return np.zeros(len(self.names))
+        return np.asarray(self._offsets.evaluate(t, 0))[0]
+
+    def set_offsets(self, values: np.ndarray, t: float | None, platform: PlatformState,
+                    dry_run: bool = False) -> Decision:
+        """New offsets ``values`` (one per channel) from ``t`` [s]: a C4 move, bumpless.
+
+        ``t`` None (nothing is commanded: before engage, or disengaged): they are taken as
+        they are, and the next engage starts with them. Else the offsets move from their
+        value at ``t`` (a move in progress is joined C4) to ``values`` over
+        ``transition_duration_s``, and the offset reference is checked from ``t`` (after a
+        ramp-in or rebase in progress) to the end of the move or of the plan, as a new
+        reference is. ``dry_run``: only the answer, nothing changes (the node's parameter
+        check before it applies the change).
+        """
+        what = 'reference_offset'
+        target = np.array(values, dtype=float)
+        if target.shape != (len(self.names),) or not np.all(np.isfinite(target)):
+            return self.reject(what, f'{target.tolist()}: must be {len(self.names)} finite '
+                               'values')
+        if t is None or self.reference is None:
+            if not dry_run:
+                self._offsets = (SetpointSchedule(self.names, target) if np.any(target)
+                                 else None)
+            return Decision(True)
+        duration = self.config.transition_duration_s
+        schedule = self._offsets
+        if schedule is None or t >= schedule.t_end:
+            # At rest: a new schedule from the offsets in force (short and quick to evaluate).
+            schedule = SetpointSchedule(self.names, self.offset_values(t))
+        offsets = schedule.append(t, target, duration)
+        candidate = Summed(self._faded(self.plan), offsets)
+        plan_end = self.plan.t_end
+        end = max(t + duration, plan_end if math.isfinite(plan_end) else -math.inf)
+        reason = self.check(candidate, max(t, self._ramp_in_until_s), end, platform)
+        if reason:
+            return self.reject(what, f'{self._named(target)}: {reason}')
+        if not dry_run:
+            self._offsets = offsets
+            self.reference = candidate
+        return Decision(True)
+
     # --- helpers -----------------------------------------------------------------------------
 
     def _set(self, plan: Trajectory, source: str, busy_until_s: float) -> None:
         """A new plan; the reference is it plus the fade of a rebase, if one is set."""
         self.plan = plan
-        self.reference = self._faded(plan)
+        self.reference = self._shaped(plan)
         self._schedule = plan if isinstance(plan, SetpointSchedule) else None
         self.source = source
         self.busy_until_s = busy_until_s
@@ -394,6 +505,14 @@ class ReferenceManager:
         if fade is None:
             return plan
         return Rebased(plan, fade.offset, fade.t0, fade.duration)
+
+    def _shaped(self, plan: Trajectory) -> Trajectory:
+        """What is tracked for ``plan``: it with the fade of the last rebase, plus the offsets."""
+        return self._with_offsets(self._faded(plan))
+
+    def _with_offsets(self, reference: Trajectory) -> Trajectory:
+        """``reference`` plus the offsets (itself while they have always been 0)."""
+        return reference if self._offsets is None else Summed(reference, self._offsets)
 
     def _plan_values(self, t: float) -> np.ndarray:
         return np.asarray(self.plan.evaluate(t, 0))[0]

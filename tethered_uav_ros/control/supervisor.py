@@ -77,12 +77,13 @@ import numpy as np
 from tethered_uav_ros.control.base import Command
 from tethered_uav_ros.control.extended_model import OUTPUT_SETS
 from tethered_uav_ros.control.reference_manager import (Decision, ReferenceConfig,
-                                                        ReferenceManager)
+                                                        ReferenceManager, ReferenceOffsets)
 from tethered_uav_ros.core.flatness import FlatnessMap
 from tethered_uav_ros.core.model import TetherState, quasi_static_thrust_n
 from tethered_uav_ros.core.outputs import measured_outputs, measured_values, tracking_error
 from tethered_uav_ros.core.params import SystemParams
 from tethered_uav_ros.core.platform import PlatformState
+from tethered_uav_ros.core.specs import check_fields, param, require
 
 #: An estimate stamped less than this many control periods after the last stepped one is
 #: skipped (the step rate stays at most rate_hz; a quarter period of stamp jitter is taken).
@@ -146,20 +147,6 @@ COMMANDS = {Mode.PREARM_HOLD: '_prearm_command', Mode.TRACKING: '_law_command',
 FROM_ESTIMATE = object()
 
 
-def _positive(owner: str, name: str, value: float) -> float:
-    value = float(value)
-    if not (math.isfinite(value) and value > 0.0):
-        raise ValueError(f'{owner}.{name}={value!r}: must be finite and > 0')
-    return value
-
-
-def _non_negative(owner: str, name: str, value: float) -> float:
-    value = float(value)
-    if not (math.isfinite(value) and value >= 0.0):
-        raise ValueError(f'{owner}.{name}={value!r}: must be finite and >= 0')
-    return value
-
-
 def output_of(names: Sequence[str]) -> str:
     """The output set (``a``, ``b``, ``c``, ``fixed``, ``planar``) whose channels are ``names``."""
     names = tuple(names)
@@ -174,6 +161,10 @@ def output_of(names: Sequence[str]) -> str:
 @dataclass(frozen=True)
 class SupervisorConfig:
     """Settings of :class:`ControlSupervisor` (the controller node's parameters).
+
+    Each field carries its parameter's spec (``core.specs.param``: name, unit, bound, whether
+    it is tunable), checked on creation; the controller node declares its parameters from
+    these fields, so each bound is written here only.
 
     Attributes:
         rate_hz: largest step rate [Hz] and the start value of ``dt = 1 / rate_hz``
@@ -195,24 +186,38 @@ class SupervisorConfig:
         reference: :class:`~tethered_uav_ros.control.reference_manager.ReferenceConfig`.
     """
 
-    rate_hz: float = 100.0
-    estimate_timeout_s: float = 0.1
-    platform_timeout_s: float = 0.5
-    platform_required: bool = True
-    hold_until_armed: bool = True
-    stale_hold_s: float = 0.5
-    safe_hold_blend_s: float = 0.5
-    every_estimate: bool = False
+    rate_hz: float = param(100.0, description='largest control rate (steps follow the '
+                           'estimates; dt about 1/rate_hz)', unit='Hz', min=1.0, max=1000.0)
+    estimate_timeout_s: float = param(0.1, description='age after which the estimate is stale '
+                                      '(safe hold)', unit='s', min=1e-3, max=60.0,
+                                      name='stale_timeout.estimate_s', tunable=True)
+    platform_timeout_s: float = param(0.5, description='age after which platform/odom is '
+                                      'stale', unit='s', min=1e-3, max=60.0,
+                                      name='stale_timeout.platform_s', tunable=True)
+    platform_required: bool = param(True, description='command only with fresh platform/odom '
+                                    '(false: a platform at rest at the origin until the first '
+                                    'one)', unit='bool')
+    hold_until_armed: bool = param(True, description='while mavlink/armed is false, stream the '
+                                   'hold command (hover thrust, zero rates, zero winch force) '
+                                   'instead of tracking; tracking starts on arming',
+                                   unit='bool')
+    stale_hold_s: float = param(0.5, description='while disarmed: how long the pre-arm hold '
+                                'streams without a fresh estimate before the node stops '
+                                'commanding (in the air the safe hold never stops)', unit='s',
+                                min=0.0, max=10.0, tunable=True)
+    safe_hold_blend_s: float = param(0.5, description='blend of the safe hold from the last '
+                                     'command to the hold thrust and winch force', unit='s',
+                                     min=0.0, max=10.0, name='safe_hold.blend_s', tunable=True)
+    every_estimate: bool = param(False, description='step on every new estimate, without the '
+                                 'rate_hz bound (control on every IMU sample with the '
+                                 "estimator's publish_every_imu_sample); rate_hz then only "
+                                 'starts dt', unit='bool', name='step_every_estimate')
     reference: ReferenceConfig = field(default_factory=ReferenceConfig)
 
     def __post_init__(self) -> None:
-        owner = 'SupervisorConfig'
-        for name in ('rate_hz', 'estimate_timeout_s', 'platform_timeout_s'):
-            object.__setattr__(self, name, _positive(owner, name, getattr(self, name)))
-        for name in ('stale_hold_s', 'safe_hold_blend_s'):
-            object.__setattr__(self, name, _non_negative(owner, name, getattr(self, name)))
-        if not isinstance(self.reference, ReferenceConfig):
-            raise ValueError(f'{owner}.reference={self.reference!r}: must be a ReferenceConfig')
+        check_fields(self)
+        require(isinstance(self.reference, ReferenceConfig), 'reference', self.reference,
+                'must be a ReferenceConfig')
 
 
 @dataclass(frozen=True, eq=False)
@@ -561,6 +566,17 @@ class ControlSupervisor:
         t = self.t_now()
         t0 = stamp_s - self._epoch_s if stamp_s > 0.0 else t
         return self.reference.trajectory(joints, times_s, values, t0, t, self.platform)
+
+    def set_reference_offsets(self, offsets: ReferenceOffsets, dry_run: bool = False) -> Decision:
+        """``reference_offset.*``: new offsets of the reference from the newest estimate's time.
+
+        Engaged, they move C4 and the offset reference is checked (reference manager);
+        ``dry_run`` only answers. :raises InvalidParameterError: a non-zero offset of a
+        channel the output set lacks.
+        """
+        values = offsets.values(self.names)
+        t = self.t_now() if self.engaged and self.estimate is not None else None
+        return self.reference.set_offsets(values, t, self.platform, dry_run)
 
     # --- the step --------------------------------------------------------------------------
 

@@ -25,6 +25,8 @@ from tethered_uav_ros.core.errors import InvalidParameterError
 
 #: Key of a :class:`Spec` in a dataclass field's metadata.
 SPEC_KEY = 'tethered_uav_ros.spec'
+#: Key of ``(cls, field name)`` in the metadata of a field made by :func:`shared`.
+SOURCE_KEY = 'tethered_uav_ros.spec_source'
 
 
 @dataclass(frozen=True)
@@ -240,13 +242,21 @@ def shared(cls: Any, field_name: str, prefix: str = '') -> Any:
     """A dataclass field with the default and :class:`Spec` of ``cls.field_name``.
 
     For a node config that uses one of another dataclass' parameters (the winch driver uses
-    ``actuator.radius``): the bound stays written once, on ``cls``. ``prefix`` goes before
-    the parameter name (``'actuator.'``).
+    ``actuator.radius``, the controller node the supervisor's timeouts): the bound stays
+    written once, on ``cls``. ``prefix`` goes before the parameter name (``'actuator.'``).
+    The field remembers its source (:func:`spec_source`), so a test can tell a shared spec
+    from one written again.
     """
     source = {f.name: f for f in dataclasses.fields(cls)}[field_name]
     spec = source.metadata[SPEC_KEY]
     spec = dataclasses.replace(spec, name=prefix + (spec.name or field_name))
-    return dataclasses.field(default=source.default, metadata={SPEC_KEY: spec})
+    return dataclasses.field(default=source.default,
+                             metadata={SPEC_KEY: spec, SOURCE_KEY: (cls, field_name)})
+
+
+def spec_source(cls: Any, field_name: str) -> tuple[Any, str] | None:
+    """``(cls, field name)`` whose spec :func:`shared` gave ``cls.field_name``, else None."""
+    return {f.name: f for f in dataclasses.fields(cls)}[field_name].metadata.get(SOURCE_KEY)
 
 
 def build(cls: Any, values: Mapping[str, Any], prefix: str = '',

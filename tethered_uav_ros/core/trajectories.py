@@ -789,6 +789,47 @@ class Selected(_TrajectoryBase):
         return _jet_of(self.source, t, order)[:, self._columns]
 
 
+@dataclass(frozen=True, eq=False)
+class Summed(_TrajectoryBase):
+    """``first + second``, channel by channel (a reference plus its offsets).
+
+    Both must have the same channels in the same order; the jets add (every derivative), so
+    the sum is as smooth as the rougher part.
+    """
+
+    first: Trajectory
+    second: Trajectory
+
+    def __post_init__(self) -> None:
+        for label in ("first", "second"):
+            if not isinstance(getattr(self, label), Trajectory):
+                raise ValueError(f"{label}={getattr(self, label)!r}: must implement Trajectory")
+        if tuple(self.first.names) != tuple(self.second.names):
+            raise ValueError(f"second.names={tuple(self.second.names)}: must equal "
+                             f"first.names={tuple(self.first.names)}")
+
+    @property
+    def names(self) -> tuple[str, ...]:  # type: ignore[override]
+        """The channels of both parts."""
+        return tuple(self.first.names)
+
+    @property
+    def t_start(self) -> float:
+        """Earlier start of the parts [s]."""
+        return min(self.first.t_start, self.second.t_start)
+
+    @property
+    def t_end(self) -> float:
+        """Later end of the parts [s]."""
+        return max(self.first.t_end, self.second.t_end)
+
+    def _jets(self, ts: np.ndarray, order: int) -> np.ndarray:
+        return self.first.evaluate_many(ts, order) + self.second.evaluate_many(ts, order)
+
+    def _jet(self, t: float, order: int) -> np.ndarray:
+        return _jet_of(self.first, t, order) + _jet_of(self.second, t, order)
+
+
 def select(trajectory: Trajectory, names: Iterable[str]) -> Selected:
     """Reorder / subset the channels of ``trajectory`` by name.
 
@@ -1066,5 +1107,5 @@ class Rebased(_TrajectoryBase):
 __all__ = [
     "MAX_ORDER", "SPLINE_DEGREE", "Trajectory", "Constant", "RestToRest", "Sinusoid",
     "FigureEightOnSphere", "WaypointSpline", "Stacked", "Selected", "select", "Transition",
-    "SetpointSchedule", "Rebased", "smoothstep_c4",
+    "SetpointSchedule", "Rebased", "Summed", "smoothstep_c4",
 ]

@@ -57,20 +57,23 @@ from std_msgs.msg import Bool
 from std_srvs.srv import SetBool
 from trajectory_msgs.msg import JointTrajectory
 
-from tethered_uav_ros.control.base import PoleGains
+from tethered_uav_ros.control.base import ActuatorLimits, PoleGains
 from tethered_uav_ros.control.dfl import DflController, DflLimits
 from tethered_uav_ros.control.extended_model import OUTPUT_SETS
 from tethered_uav_ros.control.hierarchical import (HierarchicalController, HierarchicalGains,
                                                    HierarchicalLimits)
 from tethered_uav_ros.control.planar_sfl import (PlanarSflController, PlanarSflGains,
                                                  PlanarSflLimits)
-from tethered_uav_ros.control.reference_manager import Decision, ReferenceConfig
+from tethered_uav_ros.control.reference_manager import (Decision, ReferenceConfig,
+                                                        ReferenceOffsets)
 from tethered_uav_ros.control.supervisor import (LAW_MODES, ControlSupervisor, Mode,
                                                  StateEstimate, SupervisorConfig,
                                                  SupervisorOutput)
+from tethered_uav_ros.core.errors import InvalidParameterError
 from tethered_uav_ros.core.flatness import FlatnessMap
 from tethered_uav_ros.core.health import DiagnosticsSettings, StampLimits
-from tethered_uav_ros.core.specs import FRAME_NAME, check_fields, param, require, vector
+from tethered_uav_ros.core.specs import (FRAME_NAME, check_fields, param, require, shared,
+                                         vector)
 from tethered_uav_ros.nodes.conversions import (
     body_rate_thrust, compensator_joint_state, health_from_msg,
     platform_state_from_msgs, setpoint_from_msg, tether_state_from_msg, waypoints_from_msg,
@@ -106,7 +109,11 @@ _RESTART = 'read-only: the hierarchical law caches its gains, restart to change 
 
 @dataclass(frozen=True)
 class ControllerSettings:
-    """The controller node's structure and timing (read-only: they need a restart)."""
+    """The controller node's structure and timing (read-only: they need a restart).
+
+    Fields of the supervisor and the reference manager take their specs from those core
+    dataclasses (``shared``): each bound is written once, on the core field.
+    """
 
     controller: str = param('dfl', description="control law: 'dfl' (Sect. 4.6), "
                             "'hierarchical' (4.5) or 'sfl' (planar, 4.6.4)", unit='choice',
@@ -120,25 +127,12 @@ class ControllerSettings:
     rate_loop_bandwidth_rad_s: tuple = param(
         (20.0, 20.0, 10.0), description="diagonal of K_w, the autopilot's rate-loop "
         'bandwidth (roll, pitch, yaw)', unit='rad/s', rules=(_POSITIVE_3,))
-    rate_hz: float = param(100.0, description='largest control rate (steps follow the '
-                           'estimates; dt about 1/rate_hz)', unit='Hz', min=1.0, max=1000.0)
-    step_every_estimate: bool = param(False, description='step on every new estimate, without '
-                                      'the rate_hz bound (control on every IMU sample with '
-                                      'the estimator\'s publish_every_imu_sample); rate_hz '
-                                      'then only starts dt', unit='bool')
-    hold_until_armed: bool = param(True, description='while mavlink/armed is false, stream the '
-                                   'hold command (hover thrust, zero rates, zero winch force) '
-                                   'instead of tracking; tracking starts on arming',
-                                   unit='bool')
-    platform_required: bool = param(True, description='command only with fresh platform/odom '
-                                    '(false: a platform at rest at the origin until the first '
-                                    'one)', unit='bool')
-    feasibility_horizon_s: float = param(120.0, description='longest stretch of a new '
-                                         'reference that is checked', unit='s', min=0.0,
-                                         max=3600.0, name='feasibility.horizon_s')
-    feasibility_dt_s: float = param(0.02, description='sampling period of the feasibility '
-                                    'check', unit='s', min=1e-3, max=1.0,
-                                    name='feasibility.dt_s')
+    rate_hz: float = shared(SupervisorConfig, 'rate_hz')
+    step_every_estimate: bool = shared(SupervisorConfig, 'every_estimate')
+    hold_until_armed: bool = shared(SupervisorConfig, 'hold_until_armed')
+    platform_required: bool = shared(SupervisorConfig, 'platform_required')
+    feasibility_horizon_s: float = shared(ReferenceConfig, 'feasibility_horizon_s')
+    feasibility_dt_s: float = shared(ReferenceConfig, 'feasibility_dt_s')
     base_frame_id: str = param('base_link', description='frame_id of the commands (FLU body)',
                                unit='frame name', rules=(FRAME_NAME,))
 
@@ -151,31 +145,22 @@ class ControllerSettings:
 
 @dataclass(frozen=True)
 class ControllerTuning:
-    """What may change in flight: timeouts, holds, transitions and the torque bound."""
+    """What may change in flight: timeouts, holds, transitions and the torque bound.
 
-    transition_duration_s: float = param(3.0, description='duration of the smooth transition '
-                                         'to a setpoint (and of the ramp-in and the rebase)',
-                                         unit='s', min=0.05, max=600.0, tunable=True)
-    stale_hold_s: float = param(0.5, description='while disarmed: how long the pre-arm hold '
-                                'streams without a fresh estimate before the node stops '
-                                'commanding (in the air the safe hold never stops)', unit='s',
-                                min=0.0, max=10.0, tunable=True)
-    safe_hold_blend_s: float = param(0.5, description='blend of the safe hold from the last '
-                                     'command to the hold thrust and winch force', unit='s',
-                                     min=0.0, max=10.0, name='safe_hold.blend_s', tunable=True)
-    estimate_timeout_s: float = param(0.1, description='age after which the estimate is stale '
-                                      '(safe hold)', unit='s', min=1e-3, max=60.0,
-                                      name='stale_timeout.estimate_s', tunable=True)
-    platform_timeout_s: float = param(0.5, description='age after which platform/odom is '
-                                      'stale', unit='s', min=1e-3, max=60.0,
-                                      name='stale_timeout.platform_s', tunable=True)
+    Specs shared with :class:`SupervisorConfig`, :class:`ReferenceConfig` and
+    :class:`~tethered_uav_ros.control.base.ActuatorLimits` where those own the value.
+    """
+
+    transition_duration_s: float = shared(ReferenceConfig, 'transition_duration_s')
+    stale_hold_s: float = shared(SupervisorConfig, 'stale_hold_s')
+    safe_hold_blend_s: float = shared(SupervisorConfig, 'safe_hold_blend_s')
+    estimate_timeout_s: float = shared(SupervisorConfig, 'estimate_timeout_s')
+    platform_timeout_s: float = shared(SupervisorConfig, 'platform_timeout_s')
     platform_accel_timeout_s: float = param(0.5, description='age after which platform/accel '
                                             'is stale (then not used)', unit='s', min=1e-3,
                                             max=60.0, name='stale_timeout.platform_accel_s',
                                             tunable=True)
-    torque_max_nm: float = param(2.0, description='per-axis bound of the body torque (torque '
-                                 'model, hold)', unit='N m', min=1e-3, max=100.0,
-                                 name='limits.torque_max_nm', tunable=True)
+    torque_max_nm: float = shared(ActuatorLimits, 'torque_max_nm')
     monitor_rate_hz: float = param(10.0, description='rate of controller/reference and '
                                    'controller/error while tracking (decimated: the error is '
                                    'computed only for a published step); 0 = every step',
@@ -261,7 +246,8 @@ class SflPoles:
 #: Everything ``--help`` lists.
 CONTROLLER_PARAMETERS = (
     system_entries(LIVE_SYSTEM_NAMES) + config_entries(ControllerSettings)
-    + config_entries(ControllerTuning) + config_entries(DflPoles, 'poles.')
+    + config_entries(ControllerTuning) + config_entries(ReferenceOffsets)
+    + config_entries(DflPoles, 'poles.')
     + config_entries(HierarchicalSettings, 'hierarchical.') + config_entries(SflPoles, 'sfl.')
     + config_entries(StampLimits) + config_entries(DiagnosticsSettings))
 
@@ -292,6 +278,12 @@ class ControllerNode(Node):
         self.supervisor = ControlSupervisor(self.params, self.controller,
                                             self._supervisor_config(self.tuning), flatness)
         self.names = self.supervisor.names
+        offsets = declare_config(self, ReferenceOffsets, apply=self._apply_offsets,
+                                 check=self._check_offsets)
+        try:
+            self.supervisor.set_reference_offsets(offsets)
+        except InvalidParameterError as exc:
+            raise ParameterError(exc.name, exc.value, exc.rule) from exc
         self._health: deque = deque(maxlen=_HEALTH_DEPTH)
         self._accel_msg: AccelStamped | None = None
         self._malformed = {'tether/state': 0, 'platform/odom': 0,
@@ -404,6 +396,20 @@ class ControllerNode(Node):
         if limits.torque_max_nm != tuning.torque_max_nm:
             self.controller.limits = replace(limits, torque_max_nm=tuning.torque_max_nm)
         self._tuned('timeouts, holds, transitions or limits.torque_max_nm')
+
+    def _check_offsets(self, offsets: ReferenceOffsets) -> None:
+        decision = self.supervisor.set_reference_offsets(offsets, dry_run=True)
+        if not decision.accepted:
+            raise ValueError(f'reference_offset.*: {decision.reason}')
+
+    def _apply_offsets(self, offsets: ReferenceOffsets) -> None:
+        # Through the reference manager: a C4 move over transition_duration_s (bumpless); the
+        # check just ran on the same state (no step runs between a parameter's check and its
+        # application).
+        decision = self.supervisor.set_reference_offsets(offsets)
+        if not decision.accepted:
+            raise ValueError(decision.reason)
+        self._tuned('reference_offset.*')
 
     def _apply_system(self, params) -> None:
         self.params = params

@@ -354,12 +354,16 @@ def parameters_of(node: Node) -> NodeParameters:
 
 def declare_config(node: Node, cls: Any, *, prefix: str = '',
                    given: Mapping[str, Any] | None = None,
-                   apply: Callable[[Any], None] | None = None) -> Any:
+                   apply: Callable[[Any], None] | None = None,
+                   check: Callable[[Any], None] | None = None) -> Any:
     """Declare the spec'd fields of dataclass ``cls`` on ``node`` and build an instance.
 
     ``given`` supplies fields that are not parameters of this node (values from elsewhere);
     ``apply``, when given, receives a new instance after every valid run-time change of a
-    ``tunable`` field (those are declared writable; all others read-only).
+    ``tunable`` field (those are declared writable; all others read-only). ``check``, when
+    given, sees that instance first and refuses the change by raising ``ValueError`` (an
+    :class:`~tethered_uav_ros.core.errors.InvalidParameterError` names the parameter): a
+    rule that needs the node's state (the controller's offset reference must be feasible).
 
     :raises ParameterError: a value breaks its spec or a rule between fields.
     """
@@ -380,7 +384,13 @@ def declare_config(node: Node, cls: Any, *, prefix: str = '',
     except InvalidParameterError as exc:
         raise ParameterError(_prefixed(prefix, exc.name), exc.value, exc.rule) from exc
     if live:
-        registry.add_live_group(fields, values, build, apply, prefix)
+        def build_checked(field_values: dict[str, Any]) -> Any:
+            candidate = build(field_values)
+            if check is not None:
+                check(candidate)
+            return candidate
+
+        registry.add_live_group(fields, values, build_checked, apply, prefix)
     return config
 
 
