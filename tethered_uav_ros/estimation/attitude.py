@@ -40,6 +40,7 @@ from typing import Optional
 import numpy as np
 
 from tethered_uav_ros.core.frames import orthonormalize
+from tethered_uav_ros.core.specs import check_fields, param
 
 #: Largest ``max_gap_s / max_period_s``: the bound on the sub-steps of one update.
 MAX_SUBSTEPS = 1000
@@ -183,22 +184,21 @@ class AttitudeFilterConfig:
             after a 2 s gap: elevation error 0.021 vs 0.038 rad one second later).
     """
 
-    kp_1_s: float = 4.0
-    ki_1_s2: float = 4.0
+    kp_1_s: float = param(4.0, description='complementary filter k_P', unit='1/s', min=1e-3,
+                          max=100.0)
+    ki_1_s2: float = param(4.0, description='complementary filter k_I (0: no gyro bias '
+                           'estimate)', unit='1/s^2', min=0.0, max=1e3)
     max_period_s: float = 0.02
     max_gyro_bias_rad_s: float = 0.1
     initial_gyro_bias_flu_rad_s: tuple = (0.0, 0.0, 0.0)
     max_gap_s: float = 3.0
 
     def __post_init__(self) -> None:
-        for name in ('kp_1_s', 'ki_1_s2', 'max_period_s', 'max_gyro_bias_rad_s', 'max_gap_s'):
+        check_fields(self)
+        for name in ('max_period_s', 'max_gyro_bias_rad_s', 'max_gap_s'):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value)):
                 raise ValueError(f'AttitudeFilterConfig.{name}={value!r}: must be finite')
-        if self.kp_1_s <= 0.0:
-            raise ValueError(f'AttitudeFilterConfig.kp_1_s={self.kp_1_s!r}: must be > 0 1/s')
-        if self.ki_1_s2 < 0.0:
-            raise ValueError(f'AttitudeFilterConfig.ki_1_s2={self.ki_1_s2!r}: must be >= 0')
         if self.max_period_s <= 0.0:
             raise ValueError(f'AttitudeFilterConfig.max_period_s={self.max_period_s!r}: '
                              'must be > 0 s')

@@ -47,6 +47,7 @@ from tethered_uav_ros.core.measurements import (GimbalMeasurement, ImuMeasuremen
 from tethered_uav_ros.core.model import MIN_COS_AZIMUTH, MIN_LINK_LENGTH_M, TetherState
 from tethered_uav_ros.core.params import SystemParams
 from tethered_uav_ros.core.platform import PLATFORM_VECTOR_SIZE, PlatformState
+from tethered_uav_ros.core.specs import check_fields, param, require, vector
 from tethered_uav_ros.core.symbolic import (MODEL_CONSTANT_SIZE, ModelConstants, hat,
                                             link_dynamics, model_constant_vector,
                                             pack_platform_vector)
@@ -67,6 +68,20 @@ _TIME_TOLERANCE_S = 1e-9
 MAX_INPUT_DELAY_S = 0.5
 #: Inputs remembered for ``input_delay_s`` (0.64 s of 100 Hz commands).
 _INPUT_HISTORY_LENGTH = 64
+
+
+#: Why eps has a lower bound beyond its range (the discretisation).
+EPS_NOTE = 'with max_sample_period_s <= eps_s (the discretisation matches (4.85))'
+
+
+def check_sampling(name: str, eps_s: float, max_sample_period_s: float) -> None:
+    """``max_sample_period_s <= MAX_PERIOD_OVER_EPS * eps`` (module docstring), else raise.
+
+    :raises InvalidParameterError: naming ``name`` (the ``eps`` that is too small).
+    """
+    require(max_sample_period_s <= MAX_PERIOD_OVER_EPS * eps_s, name, eps_s,
+            f'must be >= max_sample_period_s ({max_sample_period_s:g} s) / '
+            f'{MAX_PERIOD_OVER_EPS:g}')
 
 
 def check_hurwitz(owner: str, alphas: Sequence[float]) -> tuple:
@@ -396,64 +411,63 @@ class GeneralObserverConfig:
         attitude: the complementary filter's gains.
     """
 
-    eps_s: float = 0.05
-    alphas: tuple = (2.0, 1.0)
+    eps_s: float = param(0.05, description='HGO eps (4.85)', unit='s', min=1e-4, max=10.0,
+                         note=EPS_NOTE, tunable=True)
+    alphas: tuple = param((2.0, 1.0), description='HGO (alpha_1, alpha_2), s^2 + alpha_1 s + '
+                          'alpha_2 Hurwitz', unit='1', rules=(vector(2, above=0.0),),
+                          note='Hurwitz')
     eps_transient_s: Optional[float] = None
-    gain_switch_time_s: float = 1.0
-    max_sample_period_s: float = 0.02
-    magnetic_field_enu_t: tuple = DEFAULT_MAGNETIC_FIELD_ENU_T
-    min_link_force_n: float = 0.5
+    gain_switch_time_s: float = param(1.0, description='duration of the transient gain',
+                                      unit='s', min=1e-3, max=600.0)
+    max_sample_period_s: float = param(0.02, description='largest encoder period (<= eps)',
+                                       unit='s', min=1e-5, max=1.0)
+    magnetic_field_enu_t: tuple = param(DEFAULT_MAGNETIC_FIELD_ENU_T, description='Earth field '
+                                        'h_W in ENU (direction used)', unit='T',
+                                        rules=(vector(3, not_all_zero=True),))
+    min_link_force_n: float = param(0.5, description='below this |f_L| the attitude is '
+                                    'predicted only (4.106)', unit='N', min=1e-3, max=1e3)
     min_sin_link_field: float = 0.1
-    max_link_rate_m_s: float = 5.0
-    max_angle_rate_rad_s: float = 5.0
+    max_link_rate_m_s: float = param(5.0, description="saturation of l' (peaking)",
+                                     unit='m/s', min=1e-3, max=100.0)
+    max_angle_rate_rad_s: float = param(5.0, description="saturation of phi', delta'",
+                                        unit='rad/s', min=1e-3, max=100.0)
     azimuth_margin_rad: float = 0.05
     converged_attitude_rad: float = 0.02
     max_correction_rad: float = 0.3
     reacquire_after_s: float = 1.0
-    input_delay_s: float = 0.0
+    input_delay_s: float = param(0.0, description='f_R acting at a sample is the '
+                                 'controller/compensator value stamped this much earlier '
+                                 '(command link + rotor lag)', unit='s', min=0.0,
+                                 max=MAX_INPUT_DELAY_S)
     converged_innovation: float = 0.01
     health_time_constant_s: float = 0.2
     attitude: AttitudeFilterConfig = field(default_factory=AttitudeFilterConfig)
 
     def __post_init__(self) -> None:
         owner = 'GeneralObserverConfig'
-        positive = ('eps_s', 'gain_switch_time_s', 'max_sample_period_s', 'min_link_force_n',
-                    'min_sin_link_field', 'max_link_rate_m_s', 'max_angle_rate_rad_s',
-                    'azimuth_margin_rad', 'converged_attitude_rad', 'converged_innovation',
-                    'health_time_constant_s', 'max_correction_rad', 'reacquire_after_s')
-        for name in positive:
+        check_fields(self)
+        for name in ('min_sin_link_field', 'azimuth_margin_rad', 'converged_attitude_rad',
+                     'converged_innovation', 'health_time_constant_s', 'max_correction_rad',
+                     'reacquire_after_s'):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0.0):
                 raise ValueError(f'{owner}.{name}={value!r}: must be finite and > 0')
-        if not (isinstance(self.input_delay_s, (int, float)) and math.isfinite(self.input_delay_s)
-                and 0.0 <= self.input_delay_s <= MAX_INPUT_DELAY_S):
-            raise ValueError(f'{owner}.input_delay_s={self.input_delay_s!r}: must be in '
-                             f'[0, {MAX_INPUT_DELAY_S}] s')
         object.__setattr__(self, 'alphas', check_hurwitz(f'{owner}.alphas', self.alphas))
-        if len(self.alphas) != 2:
-            raise ValueError(f'{owner}.alphas={self.alphas!r}: needs 2 values (second order)')
-        gains = [self.eps_s]
+        check_sampling('eps_s', self.eps_s, self.max_sample_period_s)
         if self.eps_transient_s is not None:
             eps_t = self.eps_transient_s
-            if not (isinstance(eps_t, (int, float)) and math.isfinite(eps_t)
-                    and 0.0 < eps_t <= self.eps_s):
-                raise ValueError(f'{owner}.eps_transient_s={eps_t!r}: must be in (0, eps_s]')
-            gains.append(eps_t)
-        if self.max_sample_period_s > MAX_PERIOD_OVER_EPS * min(gains):
-            raise ValueError(f'{owner}.max_sample_period_s={self.max_sample_period_s!r}: must '
-                             f'be <= {MAX_PERIOD_OVER_EPS} * eps = '
-                             f'{MAX_PERIOD_OVER_EPS * min(gains):.3g} s')
+            require(isinstance(eps_t, (int, float)) and math.isfinite(eps_t)
+                    and 0.0 < eps_t <= self.eps_s, 'eps_transient_s', eps_t,
+                    'must be in (0, eps_s]')
+            check_sampling('eps_transient_s', eps_t, self.max_sample_period_s)
         if self.min_sin_link_field >= 1.0:
             raise ValueError(f'{owner}.min_sin_link_field={self.min_sin_link_field!r}: must '
                              'be < 1')
         if self.azimuth_margin_rad >= 0.5 * math.pi:
             raise ValueError(f'{owner}.azimuth_margin_rad={self.azimuth_margin_rad!r}: must '
                              'be < pi/2')
-        h = np.asarray(self.magnetic_field_enu_t, dtype=float)
-        if h.shape != (3,) or not np.all(np.isfinite(h)) or np.linalg.norm(h) <= 0.0:
-            raise ValueError(f'{owner}.magnetic_field_enu_t={self.magnetic_field_enu_t!r}: '
-                             'must be a finite non-zero 3-vector [T]')
-        object.__setattr__(self, 'magnetic_field_enu_t', tuple(h.tolist()))
+        object.__setattr__(self, 'magnetic_field_enu_t',
+                           tuple(float(v) for v in self.magnetic_field_enu_t))
 
 
 #: The general observer's model kernel: ``(q'', f_L)`` of (4.11)-(4.12) at the estimate with

@@ -55,10 +55,11 @@ from tethered_uav_ros.core.measurements import (GimbalMeasurement, ImuMeasuremen
 from tethered_uav_ros.core.model import TetherState
 from tethered_uav_ros.core.params import SystemParams
 from tethered_uav_ros.core.platform import PlatformState
+from tethered_uav_ros.core.specs import check_fields, param, vector
 from tethered_uav_ros.estimation.base import (
     Estimate, EstimatorFailure, EstimatorHealth, SensorTimes)
 from tethered_uav_ros.estimation.hgo import (
-    MAX_PERIOD_OVER_EPS, ChainHighGainObserver, check_hurwitz)
+    EPS_NOTE, ChainHighGainObserver, check_hurwitz, check_sampling)
 
 SIGNS = (1, -1)
 
@@ -87,34 +88,36 @@ class PlanarObserverConfig:
             run one observer; a bar always runs both.
     """
 
-    eps_s: float = 0.05
-    alphas: tuple = (3.0, 3.0, 1.0)
-    max_sample_period_s: float = 0.01
-    discount_rate_1_s: float = 2.0
-    min_link_force_n: float = 0.5
-    max_elevation_rate_rad_s: float = 3.0
-    max_elevation_accel_rad_s2: float = 30.0
+    eps_s: float = param(0.05, description='planar HGO eps (4.100)', unit='s', min=1e-4,
+                         max=10.0, note=EPS_NOTE, tunable=True)
+    alphas: tuple = param((3.0, 3.0, 1.0), description='planar HGO (alpha_1..alpha_3), Hurwitz',
+                          unit='1', rules=(vector(3, above=0.0),), note='Hurwitz')
+    max_sample_period_s: float = param(0.01, description='largest IMU period (<= eps)',
+                                       unit='s', min=1e-5, max=1.0)
+    discount_rate_1_s: float = param(2.0, description='lambda of the prediction errors',
+                                     unit='1/s', min=1e-3, max=1e3)
+    min_link_force_n: float = param(0.5, description='below this |f_L| predict only (4.106)',
+                                    unit='N', min=1e-3, max=1e3)
+    max_elevation_rate_rad_s: float = param(3.0, description="saturation of phi'",
+                                            unit='rad/s', min=1e-3, max=100.0)
+    max_elevation_accel_rad_s2: float = param(30.0, description="saturation of phi''",
+                                              unit='rad/s^2', min=1e-3, max=1e4)
     lock_error_m_s2: float = 0.1
     lock_ratio: float = 5.0
     lock_time_s: float = 1.0
     lock_min_time_s: float = 3.0
-    sign_from_link_type: bool = False
+    sign_from_link_type: bool = param(False, description="use the link type's sign of eta "
+                                      '(cable +, strut -) and run one observer', unit='bool')
 
     def __post_init__(self) -> None:
         owner = 'PlanarObserverConfig'
-        for name in ('eps_s', 'max_sample_period_s', 'discount_rate_1_s', 'min_link_force_n',
-                     'max_elevation_rate_rad_s', 'max_elevation_accel_rad_s2',
-                     'lock_error_m_s2', 'lock_ratio', 'lock_time_s', 'lock_min_time_s'):
+        check_fields(self)
+        for name in ('lock_error_m_s2', 'lock_ratio', 'lock_time_s', 'lock_min_time_s'):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0.0):
                 raise ValueError(f'{owner}.{name}={value!r}: must be finite and > 0')
         object.__setattr__(self, 'alphas', check_hurwitz(f'{owner}.alphas', self.alphas))
-        if len(self.alphas) != 3:
-            raise ValueError(f'{owner}.alphas={self.alphas!r}: needs 3 values (third order)')
-        if self.max_sample_period_s > MAX_PERIOD_OVER_EPS * self.eps_s:
-            raise ValueError(f'{owner}.max_sample_period_s={self.max_sample_period_s!r}: must '
-                             f'be <= {MAX_PERIOD_OVER_EPS} * eps_s = '
-                             f'{MAX_PERIOD_OVER_EPS * self.eps_s:.3g} s')
+        check_sampling('eps_s', self.eps_s, self.max_sample_period_s)
         if self.lock_ratio <= 1.0:
             raise ValueError(f'{owner}.lock_ratio={self.lock_ratio!r}: must be > 1')
 

@@ -53,15 +53,17 @@ from typing import Mapping
 
 import numpy as np
 
+from tethered_uav_ros.core.errors import InvalidParameterError
 from tethered_uav_ros.core.frames import E3
 from tethered_uav_ros.core.measurements import (AppliedInputs, GimbalMeasurement,
                                                 ImuMeasurement, LinkLengthMeasurement)
 from tethered_uav_ros.core.model import TetherState
 from tethered_uav_ros.core.params import SystemParams
 from tethered_uav_ros.core.platform import PlatformState
+from tethered_uav_ros.core.specs import check_fields, param, shared
 from tethered_uav_ros.estimation.attitude import triad
 from tethered_uav_ros.estimation.base import Estimate, EstimatorFailure
-from tethered_uav_ros.estimation.hgo import DEFAULT_MAGNETIC_FIELD_ENU_T
+from tethered_uav_ros.estimation.hgo import GeneralObserverConfig
 
 #: Observer modes: the general observer (IMU + encoders) or the planar IMU-only one.
 MODES = ('general', 'planar')
@@ -91,9 +93,39 @@ class Quality(str, enum.Enum):
     WITHHELD = 'withheld'
 
 
+def _timeout(name: str) -> float:
+    return param(DEFAULT_STALE_TIMEOUTS_S[name], description=f'age after which {name} is '
+                 'stale', unit='s', min=1e-3, max=60.0, name=f'stale_timeout.{name}_s',
+                 tunable=True)
+
+
+@dataclass(frozen=True)
+class StaleTimeouts:
+    """The stale timeout [s] of each input of :data:`INPUTS` (``stale_timeout.<input>_s``)."""
+
+    imu: float = _timeout('imu')
+    mag: float = _timeout('mag')
+    winch: float = _timeout('winch')
+    gimbal: float = _timeout('gimbal')
+    platform: float = _timeout('platform')
+    platform_accel: float = _timeout('platform_accel')
+    inputs: float = _timeout('inputs')
+
+    def __post_init__(self) -> None:
+        check_fields(self)
+
+    def as_dict(self) -> dict[str, float]:
+        """``{input: timeout}`` in :data:`INPUTS` order."""
+        return {name: float(getattr(self, name)) for name in INPUTS}
+
+
 @dataclass(frozen=True)
 class EstimatorSupervisorConfig:
     """Settings of :class:`EstimatorSupervisor` (the estimator node's parameters).
+
+    The fields carry their parameters' specs (``core.specs.param``; the timeouts those of
+    :class:`StaleTimeouts`), checked on creation; the estimator node declares its parameters
+    from them, so each bound is written here only.
 
     Attributes:
         mode: ``general`` or ``planar`` (:data:`MODES`).
@@ -110,46 +142,48 @@ class EstimatorSupervisorConfig:
             sample); ``publish_rate_hz`` then only sets the watchdog's period.
     """
 
-    mode: str = 'general'
-    publish_rate_hz: float = 100.0
-    platform_required: bool = True
+    mode: str = param('general', description="observer: 'general' (IMU + encoders, Sect. 4.7) "
+                      "or 'planar' (IMU only, Sect. 4.8)", unit='choice', choices=MODES)
+    publish_rate_hz: float = param(100.0, description='rate of tether/state and vehicle/odom '
+                                   '(on imu/data stamps)', unit='Hz', min=1.0, max=1000.0)
+    platform_required: bool = param(True, description='general mode: publish only with fresh '
+                                    'platform/odom (false: a platform at rest at the origin '
+                                    'until the first one)', unit='bool')
     stale_timeouts_s: Mapping[str, float] = field(
         default_factory=lambda: dict(DEFAULT_STALE_TIMEOUTS_S))
-    gap_horizon_s: float = 0.5
-    recovery_s: float = 0.35
-    start: str = 'triad'
-    magnetic_field_enu_t: tuple = DEFAULT_MAGNETIC_FIELD_ENU_T
-    every_imu_sample: bool = False
+    gap_horizon_s: float = param(0.5, description="longest gap of a needed input (imu, "
+                                 "encoders, platform) that the observer's prediction bridges, "
+                                 'published as degraded; after it nothing is published',
+                                 unit='s', min=0.0, max=10.0, tunable=True)
+    recovery_s: float = param(0.35, description='after a withheld gap, how long the estimate '
+                              'stays degraded (recovering) once every needed input is fresh '
+                              'again: the observer re-converges (6.6 eps for 1 % of the rate '
+                              'errors)', unit='s', min=0.0, max=10.0, tunable=True,
+                              name='gap_recovery_s')
+    start: str = param('triad', description='start-up: the quasi-static TRIAD '
+                       'initialisation, or an observer initialised by the caller',
+                       unit='choice', choices=STARTS)
+    magnetic_field_enu_t: tuple = shared(GeneralObserverConfig, 'magnetic_field_enu_t')
+    every_imu_sample: bool = param(False, description='publish an estimate on every accepted '
+                                   'IMU sample (control on every IMU sample); publish_rate_hz '
+                                   'then sets only the watchdog', unit='bool',
+                                   name='publish_every_imu_sample')
 
     def __post_init__(self) -> None:
         owner = 'EstimatorSupervisorConfig'
-        if self.mode not in MODES:
-            raise ValueError(f'{owner}.mode={self.mode!r}: must be one of {MODES}')
-        if self.start not in STARTS:
-            raise ValueError(f'{owner}.start={self.start!r}: must be one of {STARTS}')
-        for name in ('publish_rate_hz',):
-            value = float(getattr(self, name))
-            if not (math.isfinite(value) and value > 0.0):
-                raise ValueError(f'{owner}.{name}={value!r}: must be finite and > 0')
-        for name in ('gap_horizon_s', 'recovery_s'):
-            value = float(getattr(self, name))
-            if not (math.isfinite(value) and value >= 0.0):
-                raise ValueError(f'{owner}.{name}={value!r}: must be finite and >= 0')
+        check_fields(self)
         timeouts = dict(DEFAULT_STALE_TIMEOUTS_S)
         for name, value in dict(self.stale_timeouts_s).items():
             if name not in timeouts:
                 raise ValueError(f'{owner}.stale_timeouts_s[{name!r}]: unknown input; known: '
                                  f'{INPUTS}')
-            value = float(value)
-            if not (math.isfinite(value) and value > 0.0):
-                raise ValueError(f'{owner}.stale_timeouts_s[{name!r}]={value!r}: must be '
-                                 'finite and > 0')
             timeouts[name] = value
-        object.__setattr__(self, 'stale_timeouts_s', timeouts)
-        field_w = np.asarray(self.magnetic_field_enu_t, dtype=float)
-        if field_w.shape != (3,) or not np.all(np.isfinite(field_w)) or not np.any(field_w):
-            raise ValueError(f'{owner}.magnetic_field_enu_t={self.magnetic_field_enu_t!r}: '
-                             'must be 3 finite values, not all zero')
+        try:
+            checked = StaleTimeouts(**timeouts)
+        except InvalidParameterError as exc:
+            raise InvalidParameterError(f'{owner}.stale_timeouts_s ({exc.name})', exc.value,
+                                        exc.rule) from exc
+        object.__setattr__(self, 'stale_timeouts_s', checked.as_dict())
 
 
 @dataclass(frozen=True, eq=False)

@@ -55,15 +55,13 @@ from sensor_msgs.msg import Imu, JointState, MagneticField
 from tethered_uav_ros.core.errors import InvalidParameterError
 from tethered_uav_ros.core.health import DiagnosticsSettings, StampLimits
 from tethered_uav_ros.core.platform import PlatformState
-from tethered_uav_ros.core.specs import FRAME_NAME, Rule, check_fields, param, require, vector
+from tethered_uav_ros.core.specs import FRAME_NAME, Rule, check_fields, param, shared
 from tethered_uav_ros.estimation.attitude import AttitudeFilterConfig
-from tethered_uav_ros.estimation.hgo import (DEFAULT_MAGNETIC_FIELD_ENU_T, MAX_INPUT_DELAY_S,
-                                             MAX_PERIOD_OVER_EPS, GeneralObserver,
-                                             GeneralObserverConfig)
+from tethered_uav_ros.estimation.hgo import GeneralObserver, GeneralObserverConfig
 from tethered_uav_ros.estimation.planar import PlanarObserver, PlanarObserverConfig
-from tethered_uav_ros.estimation.supervisor import (DEFAULT_STALE_TIMEOUTS_S, INPUTS, MODES,
-                                                    EstimateOutput, EstimatorSupervisor,
-                                                    EstimatorSupervisorConfig, Quality)
+from tethered_uav_ros.estimation.supervisor import (INPUTS, EstimateOutput, EstimatorSupervisor,
+                                                    EstimatorSupervisorConfig, Quality,
+                                                    StaleTimeouts)
 from tethered_uav_ros.nodes.conversions import (
     compensator_from_msg, estimate_health, gimbal_from_msg, imu_from_msg,
     link_length_from_msg, platform_state_from_msgs, tether_joint_state, vehicle_odometry)
@@ -81,27 +79,18 @@ from tethered_uav_ros.viz.scene import flight_state_from_estimate
 DEFAULT_WORLD_FRAME = 'odom'
 #: Shortest period of the bridging timer [s] (1 / publish_rate_hz, at least this).
 _BRIDGING_MIN_PERIOD_S = 0.01
-_GENERAL = GeneralObserverConfig()
-_ATTITUDE = AttitudeFilterConfig()
-_PLANAR = PlanarObserverConfig()
 #: An empty frame name, or one without spaces.
 _OPTIONAL_FRAME = Rule("must be empty or a frame name without spaces",
                        lambda value: isinstance(value, str) and ' ' not in value)
-_EPS = 'with max_sample_period_s <= eps_s (the discretisation matches (4.85))'
 
 
 @dataclass(frozen=True)
 class EstimatorSettings:
     """The estimator node's structure (read-only: they need a restart)."""
 
-    mode: str = param('general', description="observer: 'general' (IMU + encoders, Sect. 4.7) "
-                      "or 'planar' (IMU only, Sect. 4.8)", unit='choice', choices=MODES)
-    publish_rate_hz: float = param(100.0, description='rate of tether/state and vehicle/odom '
-                                   '(on imu/data stamps)', unit='Hz', min=1.0, max=1000.0)
-    publish_every_imu_sample: bool = param(False, description='publish an estimate on every '
-                                           'accepted IMU sample (control on every IMU sample); '
-                                           'publish_rate_hz then sets only the watchdog',
-                                           unit='bool')
+    mode: str = shared(EstimatorSupervisorConfig, 'mode')
+    publish_rate_hz: float = shared(EstimatorSupervisorConfig, 'publish_rate_hz')
+    publish_every_imu_sample: bool = shared(EstimatorSupervisorConfig, 'every_imu_sample')
     vehicle_odom_rate_hz: float = param(0.0, description='rate of vehicle/odom (for users: '
                                         'rviz, the analysis; the controller needs only '
                                         'tether/state); 0 = with every estimate', unit='Hz',
@@ -112,40 +101,25 @@ class EstimatorSettings:
                                 rules=(_OPTIONAL_FRAME,))
     base_frame_id: str = param('base_link', description='child frame of vehicle/odom (FLU '
                                'body)', unit='frame name', rules=(FRAME_NAME,))
-    platform_required: bool = param(True, description='general mode: publish only with fresh '
-                                    'platform/odom (false: a platform at rest at the origin '
-                                    'until the first one)', unit='bool')
+    platform_required: bool = shared(EstimatorSupervisorConfig, 'platform_required')
 
     def __post_init__(self) -> None:
         check_fields(self)
-
-
-def _timeout(name: str) -> Any:
-    return param(DEFAULT_STALE_TIMEOUTS_S[name], description=f'age after which {name} is '
-                 'stale', unit='s', min=1e-3, max=60.0, name=f'stale_timeout.{name}_s',
-                 tunable=True)
 
 
 @dataclass(frozen=True)
 class EstimatorTuning:
     """What may change in flight: the stale timeouts and the gap ladder's thresholds."""
 
-    imu: float = _timeout('imu')
-    mag: float = _timeout('mag')
-    winch: float = _timeout('winch')
-    gimbal: float = _timeout('gimbal')
-    platform: float = _timeout('platform')
-    platform_accel: float = _timeout('platform_accel')
-    inputs: float = _timeout('inputs')
-    gap_horizon_s: float = param(0.5, description="longest gap of a needed input (imu, "
-                                 "encoders, platform) that the observer's prediction bridges, "
-                                 'published as degraded; after it nothing is published',
-                                 unit='s', min=0.0, max=10.0, tunable=True)
-    gap_recovery_s: float = param(0.35, description='after a withheld gap, how long the '
-                                  'estimate stays degraded (recovering) once every needed '
-                                  'input is fresh again: the observer re-converges (6.6 eps '
-                                  'for 1 % of the rate errors)', unit='s', min=0.0, max=10.0,
-                                  tunable=True)
+    imu: float = shared(StaleTimeouts, 'imu')
+    mag: float = shared(StaleTimeouts, 'mag')
+    winch: float = shared(StaleTimeouts, 'winch')
+    gimbal: float = shared(StaleTimeouts, 'gimbal')
+    platform: float = shared(StaleTimeouts, 'platform')
+    platform_accel: float = shared(StaleTimeouts, 'platform_accel')
+    inputs: float = shared(StaleTimeouts, 'inputs')
+    gap_horizon_s: float = shared(EstimatorSupervisorConfig, 'gap_horizon_s')
+    gap_recovery_s: float = shared(EstimatorSupervisorConfig, 'recovery_s')
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -159,45 +133,28 @@ class EstimatorTuning:
 class GeneralObserverSettings:
     """The general observer's parameters (``observer.*``, :class:`GeneralObserverConfig`)."""
 
-    eps_s: float = param(_GENERAL.eps_s, description='HGO eps (4.85)', unit='s', min=1e-4,
-                         max=10.0, note=_EPS, tunable=True)
-    alphas: tuple = param(_GENERAL.alphas, description='HGO (alpha_1, alpha_2), s^2 + alpha_1 '
-                          's + alpha_2 Hurwitz', unit='1', rules=(vector(2, above=0.0),),
-                          note='Hurwitz')
+    eps_s: float = shared(GeneralObserverConfig, 'eps_s')
+    alphas: tuple = shared(GeneralObserverConfig, 'alphas')
     eps_transient_s: float = param(0.0, description='switched gain (Sect. 4.9.2): eps during '
                                    'the first gain_switch_time_s; 0 = one gain', unit='s',
                                    min=0.0, max=10.0)
-    gain_switch_time_s: float = param(_GENERAL.gain_switch_time_s, description='duration of '
-                                      'the transient gain', unit='s', min=1e-3, max=600.0)
-    max_sample_period_s: float = param(_GENERAL.max_sample_period_s, description='largest '
-                                       'encoder period (<= eps)', unit='s', min=1e-5, max=1.0)
-    min_link_force_n: float = param(_GENERAL.min_link_force_n, description='below this |f_L| '
-                                    'the attitude is predicted only (4.106)', unit='N',
-                                    min=1e-3, max=1e3)
-    input_delay_s: float = param(_GENERAL.input_delay_s, description='f_R acting at a sample '
-                                 'is the controller/compensator value stamped this much '
-                                 'earlier (command link + rotor lag)', unit='s', min=0.0,
-                                 max=MAX_INPUT_DELAY_S)
-    max_link_rate_m_s: float = param(_GENERAL.max_link_rate_m_s, description="saturation of "
-                                     "l' (peaking)", unit='m/s', min=1e-3, max=100.0)
-    max_angle_rate_rad_s: float = param(_GENERAL.max_angle_rate_rad_s, description="saturation "
-                                        "of phi', delta'", unit='rad/s', min=1e-3, max=100.0)
-    magnetic_field_enu_t: tuple = param(DEFAULT_MAGNETIC_FIELD_ENU_T, description='Earth field '
-                                        'h_W in ENU (direction used)', unit='T',
-                                        rules=(vector(3, not_all_zero=True),))
-    attitude_kp_1_s: float = param(_ATTITUDE.kp_1_s, description='complementary filter k_P',
-                                   unit='1/s', min=1e-3, max=100.0)
-    attitude_ki_1_s2: float = param(_ATTITUDE.ki_1_s2, description='complementary filter k_I '
-                                    '(0: no gyro bias estimate)', unit='1/s^2', min=0.0,
-                                    max=1e3)
+    gain_switch_time_s: float = shared(GeneralObserverConfig, 'gain_switch_time_s')
+    max_sample_period_s: float = shared(GeneralObserverConfig, 'max_sample_period_s')
+    min_link_force_n: float = shared(GeneralObserverConfig, 'min_link_force_n')
+    input_delay_s: float = shared(GeneralObserverConfig, 'input_delay_s')
+    max_link_rate_m_s: float = shared(GeneralObserverConfig, 'max_link_rate_m_s')
+    max_angle_rate_rad_s: float = shared(GeneralObserverConfig, 'max_angle_rate_rad_s')
+    magnetic_field_enu_t: tuple = shared(GeneralObserverConfig, 'magnetic_field_enu_t')
+    attitude_kp_1_s: float = shared(AttitudeFilterConfig, 'kp_1_s', 'attitude_')
+    attitude_ki_1_s2: float = shared(AttitudeFilterConfig, 'ki_1_s2', 'attitude_')
 
     def __post_init__(self) -> None:
         check_fields(self, 'observer.')
-        require(self.max_sample_period_s <= MAX_PERIOD_OVER_EPS * self.eps_s, 'observer.eps_s',
-                self.eps_s, f'must be >= observer.max_sample_period_s '
-                f'({self.max_sample_period_s:g} s) / {MAX_PERIOD_OVER_EPS:g}')
         try:
             self.config()
+        except InvalidParameterError:
+            # Names a field (declare_config adds the prefix): the rule as the core says it.
+            raise
         except ValueError as exc:
             raise InvalidParameterError('observer.*', '', str(exc)) from exc
 
@@ -214,41 +171,27 @@ class GeneralObserverSettings:
                                           ki_1_s2=self.attitude_ki_1_s2))
 
 
-def _planar(name: str, description: str, unit: str, low: float, high: float,
-            **spec: Any) -> Any:
-    return param(getattr(_PLANAR, name), description=description, unit=unit, min=low, max=high,
-                 **spec)
-
-
 @dataclass(frozen=True)
 class PlanarObserverSettings:
     """The planar observer's parameters (``planar.*``, :class:`PlanarObserverConfig`)."""
 
-    eps_s: float = _planar('eps_s', 'planar HGO eps (4.100)', 's', 1e-4, 10.0, note=_EPS,
-                           tunable=True)
-    max_sample_period_s: float = _planar('max_sample_period_s', 'largest IMU period (<= eps)',
-                                         's', 1e-5, 1.0)
-    discount_rate_1_s: float = _planar('discount_rate_1_s', 'lambda of the prediction errors',
-                                       '1/s', 1e-3, 1e3)
-    min_link_force_n: float = _planar('min_link_force_n', 'below this |f_L| predict only '
-                                      '(4.106)', 'N', 1e-3, 1e3)
-    max_elevation_rate_rad_s: float = _planar('max_elevation_rate_rad_s', "saturation of phi'",
-                                              'rad/s', 1e-3, 100.0)
-    max_elevation_accel_rad_s2: float = _planar('max_elevation_accel_rad_s2', 'saturation of '
-                                                "phi''", 'rad/s^2', 1e-3, 1e4)
-    alphas: tuple = param(_PLANAR.alphas, description='planar HGO (alpha_1..alpha_3), Hurwitz',
-                          unit='1', rules=(vector(3, above=0.0),), note='Hurwitz')
-    sign_from_link_type: bool = param(_PLANAR.sign_from_link_type, description="use the link "
-                                      "type's sign of eta (cable +, strut -) and run one "
-                                      'observer', unit='bool')
+    eps_s: float = shared(PlanarObserverConfig, 'eps_s')
+    max_sample_period_s: float = shared(PlanarObserverConfig, 'max_sample_period_s')
+    discount_rate_1_s: float = shared(PlanarObserverConfig, 'discount_rate_1_s')
+    min_link_force_n: float = shared(PlanarObserverConfig, 'min_link_force_n')
+    max_elevation_rate_rad_s: float = shared(PlanarObserverConfig, 'max_elevation_rate_rad_s')
+    max_elevation_accel_rad_s2: float = shared(PlanarObserverConfig,
+                                               'max_elevation_accel_rad_s2')
+    alphas: tuple = shared(PlanarObserverConfig, 'alphas')
+    sign_from_link_type: bool = shared(PlanarObserverConfig, 'sign_from_link_type')
 
     def __post_init__(self) -> None:
         check_fields(self, 'planar.')
-        require(self.max_sample_period_s <= MAX_PERIOD_OVER_EPS * self.eps_s, 'planar.eps_s',
-                self.eps_s, f'must be >= planar.max_sample_period_s '
-                f'({self.max_sample_period_s:g} s) / {MAX_PERIOD_OVER_EPS:g}')
         try:
             self.config()
+        except InvalidParameterError:
+            # Names a field (declare_config adds the prefix): the rule as the core says it.
+            raise
         except ValueError as exc:
             raise InvalidParameterError('planar.*', '', str(exc)) from exc
 
