@@ -9,7 +9,11 @@ describe / set / get`` do. What must hold:
 - a valid change takes effect (observed on ``/diagnostics``: a winch command is clamped to
   the new torque limit);
 - an invalid change is refused with its rule as the reason, by the same rules as at start-up
-  (a range, and a rule between two parameters), and the value in force is unchanged.
+  (a range, and a rule between two parameters), and the value in force is unchanged;
+- the controller as a process: a reference offset set live moves the commands without a
+  jump (compared with the same flight without it and with the offset as a step) and equals
+  the in-process supervisor's; an offset out of range, on a channel the law lacks or with an
+  infeasible reference is refused with its rule.
 """
 
 from __future__ import annotations
@@ -129,15 +133,15 @@ def test_a_valid_change_takes_effect_and_an_invalid_one_is_refused_with_its_rule
 
 # --- the controller and the estimator, in-process: what each change reaches ------------------
 
-def _in_process(module: str, class_name: str):
-    """A node of ``module`` built in this process from ``config/cable.yaml``."""
+def _in_process(module: str, class_name: str, config: str = 'cable'):
+    """A node of ``module`` built in this process from ``config/<config>.yaml``."""
     import importlib
 
     import rclpy
 
     from tethered_uav_ros.core.params import params_file_args
     from tethered_uav_ros.ros.parameters import use_command_line
-    args = ['--ros-args', *params_file_args('cable')]
+    args = ['--ros-args', *params_file_args(config)]
     use_command_line(args)
     rclpy.init(args=args)
     return getattr(importlib.import_module(f'tethered_uav_ros.nodes.{module}'), class_name)()
@@ -150,8 +154,8 @@ def in_process(isolated_ros_env):
     from tethered_uav_ros.ros.parameters import use_command_line
     nodes = []
 
-    def make(module: str, class_name: str):
-        nodes.append(_in_process(module, class_name))
+    def make(module: str, class_name: str, config: str = 'cable'):
+        nodes.append(_in_process(module, class_name, config))
         return nodes[-1]
 
     yield make
@@ -189,6 +193,26 @@ def test_controller_changes_reach_the_supervisor_and_the_law(in_process):
     assert 'left half-plane' in _refused(node, 'poles.elevation', [-1.0, -2.0, -3.0, 0.5])
     assert 'read-only' in _refused(node, 'rate_hz', 50.0).lower()
     assert sup.params.link.force_max_n == 12.0 and law.gains.poles['yaw'] == (-1.0, -2.0)
+    # The offsets: before engage taken as they are (nothing is commanded), checked by rule.
+    assert node.set_parameters([Parameter('reference_offset.yaw', value=0.2)])[0].successful
+    assert sup.reference.offset_values(0.0).tolist() == [0.0, 0.0, 0.0, 0.0, 0.2]
+    assert 'have no thrust_angle' in _refused(node, 'reference_offset.thrust_angle', 0.1)
+    assert 'reference_offset.link_length' in _refused(node, 'reference_offset.link_length', 3.0)
+
+
+def test_sfl_poles_and_the_torque_limit_reach_the_planar_law(in_process):
+    """The planar SFL law (config planar_imu_only): its poles and torque bound set live."""
+    node = in_process('controller', 'ControllerNode', 'planar_imu_only')
+    law = node.controller
+    assert all(r.successful for r in node.set_parameters(
+        [Parameter('sfl.poles_elevation', value=[-2.0, -3.0]),
+         Parameter('limits.torque_max_nm', value=0.7)]))
+    # K_P = p1 p2, K_D = -(p1 + p2) (SflPoles.gains).
+    assert (law.gains.kp_elevation, law.gains.kd_elevation) == (6.0, 5.0)
+    assert law.limits.torque_max_nm == 0.7
+    assert 'left half-plane' in _refused(node, 'sfl.poles_thrust_angle', [-1.0, 1.0])
+    assert 'limits.torque_max_nm' in _refused(node, 'limits.torque_max_nm', 0.0)
+    assert (law.gains.kp_elevation, law.limits.torque_max_nm) == (6.0, 0.7)
 
 
 def test_estimator_changes_reach_the_supervisor_and_the_observer(in_process):
@@ -204,3 +228,115 @@ def test_estimator_changes_reach_the_supervisor_and_the_observer(in_process):
     assert 'observer.eps_s=0.01' in reason and 'max_sample_period_s' in reason
     assert 'read-only' in _refused(node, 'publish_rate_hz', 10.0).lower()
     assert observer.hgo.eps_s == 0.08
+
+
+# --- the controller as a process: a reference offset set live, applied bumplessly ----------
+
+#: Estimate after whose command the offset is set (mid-flight, as the DFL pole test).
+OFFSET_AT = 25
+OFFSET_ELEVATION_RAD = 0.05
+#: transition_duration_s set live before the offset: the move of the offset takes this long.
+OFFSET_MOVE_S = 3.0
+
+
+def test_a_reference_offset_set_live_moves_the_commands_without_a_jump(
+        isolated_ros_env, processes, tmp_path):
+    """``ros2 param set``-equivalent on the running controller: a reference offset.
+
+    The estimates of a recorded flight go through the controller node in lockstep (the
+    parity test's :class:`Lockstep` of test_nodes_estimator_controller); after the command
+    for estimate OFFSET_AT a parameter client in this process sets ``transition_duration_s``
+    and then ``reference_offset.elevation``, after three refusals: out of range (the
+    descriptor's), a channel the output set ``a`` lacks, and an offset whose reference is
+    infeasible (the same feasibility check as a new reference). The node's commands equal
+    those of the in-process supervisor given the same changes at the same estimate (1e-9, as
+    the parity test), so the change reached the reference manager and took effect at the next
+    step.
+
+    Bumpless: the offset moves C4 over OFFSET_MOVE_S, so the reference's jet at the change is
+    the one without it. The first command after the change has the untuned thrust (the
+    compensator integrated it before, 1e-12) and rates within 1e-2 rad/s of the untuned ones:
+    in one 20 ms step the 4th derivative that the rate command feeds forward grows to about
+    15120 tau / T^4 * 0.05 rad (tau = dt / T) ~ 0.06 rad/s^4, which moves the rates by ~1e-3
+    rad/s (7.5e-4 measured). The same offset as a step of the reference moves them by 0.44
+    rad/s (measured): the replay with a step shows what the smooth move avoids (> 0.1 rad/s).
+    Later the commands move away from the untuned ones (the offset takes effect).
+    """
+    from dataclasses import replace
+
+    import numpy as np
+    from rclpy.parameter_client import AsyncParameterClient
+
+    from test_nodes_estimator_controller import (WAIT_S, Lockstep, Probe as ControllerProbe,
+                                                 _recorded_flight, assert_same_commands)
+    from tethered_uav_ros.control.reference_manager import ReferenceOffsets
+    from tethered_uav_ros.core.trajectories import Constant, Summed
+
+    probe = ControllerProbe()
+    try:
+        lockstep = Lockstep(probe, processes, isolated_ros_env, tmp_path, _recorded_flight())
+        client = AsyncParameterClient(probe.node, 'controller')
+        answers = {}
+
+        def set_one(name: str, value) -> tuple[bool, str]:
+            future = client.set_parameters([Parameter(name, value=value)])
+            assert probe.spin_until(future.done, WAIT_S), 'the parameter service did not answer'
+            (result,) = future.result().results
+            return result.successful, result.reason
+
+        def tune() -> None:
+            assert probe.spin_until(client.services_are_ready, WAIT_S)
+            answers['move'] = set_one('transition_duration_s', OFFSET_MOVE_S)
+            answers['range'] = set_one('reference_offset.elevation', 0.9)
+            answers['channel'] = set_one('reference_offset.thrust_angle', 0.1)
+            answers['infeasible'] = set_one('reference_offset.link_force', -19.0)
+            answers['offset'] = set_one('reference_offset.elevation', OFFSET_ELEVATION_RAD)
+
+        received = lockstep.fly({OFFSET_AT: tune})
+        stderr = lockstep.node.stderr()
+    finally:
+        probe.close()
+    assert answers['move'] == (True, '') and answers['offset'] == (True, ''), answers
+    ok, reason = answers['range']
+    assert not ok and 'reference_offset.elevation' in reason and '0.5' in reason, reason
+    ok, reason = answers['channel']
+    assert not ok and reason.startswith('reference_offset.thrust_angle=0.1: must be 0'), reason
+    ok, reason = answers['infeasible']
+    assert not ok and 'infeasible' in reason and 'link_force_min' in reason, reason
+    assert 'reference_offset.* changed at run time' in stderr
+
+    def slower(supervisor) -> None:
+        reference = replace(supervisor.config.reference, transition_duration_s=OFFSET_MOVE_S)
+        supervisor.configure(replace(supervisor.config, reference=reference))
+
+    def offset(supervisor) -> None:
+        slower(supervisor)
+        decision = supervisor.set_reference_offsets(
+            ReferenceOffsets(elevation=OFFSET_ELEVATION_RAD))
+        assert decision.accepted, decision.reason
+
+    def step(supervisor) -> None:
+        slower(supervisor)
+        manager = supervisor.reference
+        values = ReferenceOffsets(elevation=OFFSET_ELEVATION_RAD).values(supervisor.names)
+        manager.reference = Summed(manager.reference, Constant(supervisor.names, values))
+
+    expected, supervisor = lockstep.replay(received, {OFFSET_AT: offset})
+    assert_same_commands(lockstep, received, expected)
+    untuned, _ = lockstep.replay(received, {OFFSET_AT: slower})
+    stepped, _ = lockstep.replay(received, {OFFSET_AT: step})
+    index = [lockstep.index_of(c) for c in received]
+    first = index.index(OFFSET_AT) + 1
+    for a, b in zip(expected[:first], untuned[:first]):
+        assert (a.thrust_n, *a.body_rates_flu) == (b.thrust_n, *b.body_rates_flu)
+
+    def rate_change(commands, k: int) -> float:
+        return float(np.abs(commands[k].body_rates_flu - untuned[k].body_rates_flu).max())
+
+    assert expected[first].thrust_n == pytest.approx(untuned[first].thrust_n, abs=1e-12)
+    assert rate_change(expected, first) < 1e-2, rate_change(expected, first)
+    assert rate_change(stepped, first) > 0.1, rate_change(stepped, first)
+    assert max(rate_change(expected, k) for k in range(first, len(expected))) > 1e-2
+    # Part of the way (the flight ends before the move does), always towards the new value.
+    moved = supervisor.reference.offset_values(supervisor.t_now())
+    assert 0.0 < moved[supervisor.names.index('elevation')] < OFFSET_ELEVATION_RAD

@@ -34,7 +34,11 @@ pre-arm hold, the safe hold and the resume are those of the supervisor (docs/nod
 Parameters: the specs of :class:`ControllerSettings` (read-only), :class:`ControllerTuning`,
 :class:`DflPoles` / :class:`SflPoles` of the configured law, ``link.force_min`` /
 ``link.force_max`` and ``stamp_limits.*`` (tunable, applied at the next step with the law's
-compensator kept: bumpless), :class:`HierarchicalSettings` (read-only); ``--help`` lists them.
+compensator kept: bumpless), the reference offsets
+(:class:`~tethered_uav_ros.control.reference_manager.ReferenceOffsets`, tunable: checked by
+the supervisor, moved C4), :class:`HierarchicalSettings` (read-only); ``--help`` lists them.
+Where a parameter sets a field of the supervisor, the reference manager or the law's limits,
+its spec is that field's (``shared``): the bound is written once, on the core.
 Inputs with a stamp implausibly far from their receive time are dropped and counted
 (``stamp_limits``). ``/diagnostics`` reports the law's backend (``compiled`` generated C code,
 ``interpreted`` CasADi, or ``numpy``) and why.
