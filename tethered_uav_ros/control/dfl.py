@@ -25,7 +25,7 @@ from tethered_uav_ros.control.base import (ActuatorLimits, Command, PoleGains, c
 from tethered_uav_ros.control.extended_model import (MARGIN_NAMES, OUTPUT_SETS,
                                                      REQUIRED_ACTUATOR_MODE, ROTATION_MODELS,
                                                      ExtendedModel, parametric_model)
-from tethered_uav_ros.core.codegen import CodegenSettings, Kernel, VectorLayout
+from tethered_uav_ros.core.codegen import CodegenSettings, Kernel, KernelBacked, VectorLayout
 from tethered_uav_ros.core.frames import E3, link_direction
 from tethered_uav_ros.core.model import TetherState
 from tethered_uav_ros.core.params import SystemParams
@@ -352,7 +352,7 @@ def prebuild_kernels(settings: CodegenSettings | None = None) -> list:
             for output in OUTPUT_SETS for rotation in ROTATION_MODELS]
 
 
-class DflController:
+class DflController(KernelBacked):
     """DFL tracking controller for ``y^a``, ``y^b``, ``y^c`` or the fixed-length output.
 
     Outputs (``output``): ``'a'`` ``(l, phi, delta, f_L, psi)`` (active actuator, (4.54)),
@@ -474,16 +474,6 @@ class DflController:
         self._margin = 0.0
         #: ``cond(E)`` of the last tracking step (``nan`` before the first).
         self.condition_number = math.nan
-
-    @property
-    def backend(self) -> str:
-        """``'compiled'`` (generated C code) or ``'interpreted'`` (CasADi's virtual machine)."""
-        return self._kernel.backend
-
-    @property
-    def backend_reason(self) -> str:
-        """Why :attr:`backend` is used (the library, or why it could not be compiled)."""
-        return self._kernel.backend_reason
 
     @property
     def gains(self) -> PoleGains:

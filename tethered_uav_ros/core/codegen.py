@@ -286,6 +286,26 @@ def _backend(function: ca.Function, settings: CodegenSettings) -> tuple:
         return result
 
 
+class KernelBacked:
+    """``backend`` and ``backend_reason`` of an object that evaluates its model with a kernel.
+
+    The object keeps its :class:`Kernel` as ``self._kernel`` (the DFL law, the general
+    observer); a node reports both on ``/diagnostics``.
+    """
+
+    _kernel: 'Kernel'
+
+    @property
+    def backend(self) -> str:
+        """``'compiled'`` (generated C code) or ``'interpreted'`` (CasADi's virtual machine)."""
+        return self._kernel.backend
+
+    @property
+    def backend_reason(self) -> str:
+        """Why :attr:`backend` is used (the library, or why it could not be compiled)."""
+        return self._kernel.backend_reason
+
+
 class Kernel:
     """One ``casadi.Function`` ``x -> y`` (dense column vectors) on preallocated buffers.
 

@@ -19,7 +19,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
-from typing import Any, Callable, Iterator, Mapping, NamedTuple
+from typing import Any, Callable, Iterable, Iterator, Mapping, NamedTuple
 
 from tethered_uav_ros.core.errors import InvalidParameterError
 
@@ -230,6 +230,18 @@ def check_fields(instance: Any, prefix: str = '') -> None:
         violated = entry.spec.violation(value)
         if violated is not None:
             raise InvalidParameterError(entry.name, value, violated)
+
+
+def check_positive(instance: Any, names: Iterable[str]) -> None:
+    """Each field ``names`` of ``instance`` a finite number > 0 (fields without a spec).
+
+    :raises InvalidParameterError: the first that is not, named ``<class>.<field>``.
+    """
+    for name in names:
+        value = getattr(instance, name)
+        if not (_is_finite_number(value) and value > 0.0):
+            raise InvalidParameterError(f'{type(instance).__name__}.{name}', value,
+                                        'must be finite and > 0')
 
 
 def require(ok: bool, name: str, value: Any, rule: str) -> None:

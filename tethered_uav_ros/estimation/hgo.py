@@ -40,14 +40,14 @@ import casadi as ca
 import numpy as np
 from scipy.linalg import expm
 
-from tethered_uav_ros.core.codegen import CodegenSettings, Kernel, VectorLayout
+from tethered_uav_ros.core.codegen import CodegenSettings, Kernel, KernelBacked, VectorLayout
 from tethered_uav_ros.core.frames import is_rotation
 from tethered_uav_ros.core.measurements import (GimbalMeasurement, ImuMeasurement,
                                                 LinkLengthMeasurement)
 from tethered_uav_ros.core.model import MIN_COS_AZIMUTH, MIN_LINK_LENGTH_M, TetherState
 from tethered_uav_ros.core.params import SystemParams
 from tethered_uav_ros.core.platform import PLATFORM_VECTOR_SIZE, PlatformState
-from tethered_uav_ros.core.specs import check_fields, param, require, vector
+from tethered_uav_ros.core.specs import check_fields, check_positive, param, require, vector
 from tethered_uav_ros.core.symbolic import (MODEL_CONSTANT_SIZE, ModelConstants, hat,
                                             link_dynamics, model_constant_vector,
                                             pack_platform_vector)
@@ -446,12 +446,9 @@ class GeneralObserverConfig:
     def __post_init__(self) -> None:
         owner = 'GeneralObserverConfig'
         check_fields(self)
-        for name in ('min_sin_link_field', 'azimuth_margin_rad', 'converged_attitude_rad',
-                     'converged_innovation', 'health_time_constant_s', 'max_correction_rad',
-                     'reacquire_after_s'):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0.0):
-                raise ValueError(f'{owner}.{name}={value!r}: must be finite and > 0')
+        check_positive(self, ('min_sin_link_field', 'azimuth_margin_rad', 'converged_attitude_rad',
+                              'converged_innovation', 'health_time_constant_s',
+                              'max_correction_rad', 'reacquire_after_s'))
         object.__setattr__(self, 'alphas', check_hurwitz(f'{owner}.alphas', self.alphas))
         check_sampling('eps_s', self.eps_s, self.max_sample_period_s)
         if self.eps_transient_s is not None:
@@ -521,7 +518,7 @@ def _vector3(value) -> tuple:
 _SAMPLE_ERRORS = (TypeError, ValueError, AttributeError)
 
 
-class GeneralObserver:
+class GeneralObserver(KernelBacked):
     """Attitude filter + HGO of the general model (Sect. 4.7), :class:`StateEstimator`.
 
     - IMU sample: the measured attitude (4.80)-(4.83) from the accelerometer, the magnetometer
@@ -592,16 +589,6 @@ class GeneralObserver:
         self._innovation = [math.inf] * 3
         #: ``(t_s, hgo.version, z)`` of the last IMU sample's channel prediction.
         self._sample_prediction: Optional[tuple] = None
-
-    @property
-    def backend(self) -> str:
-        """Backend of the model kernel: ``'compiled'`` or ``'interpreted'``."""
-        return self._kernel.backend
-
-    @property
-    def backend_reason(self) -> str:
-        """Why :attr:`backend` is used."""
-        return self._kernel.backend_reason
 
     # --- inputs ------------------------------------------------------------------------
 

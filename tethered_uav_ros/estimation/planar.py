@@ -55,7 +55,7 @@ from tethered_uav_ros.core.measurements import (GimbalMeasurement, ImuMeasuremen
 from tethered_uav_ros.core.model import TetherState
 from tethered_uav_ros.core.params import SystemParams
 from tethered_uav_ros.core.platform import PlatformState
-from tethered_uav_ros.core.specs import check_fields, param, vector
+from tethered_uav_ros.core.specs import check_fields, check_positive, param, vector
 from tethered_uav_ros.estimation.base import (
     Estimate, EstimatorFailure, EstimatorHealth, SensorTimes)
 from tethered_uav_ros.estimation.hgo import (
@@ -112,10 +112,7 @@ class PlanarObserverConfig:
     def __post_init__(self) -> None:
         owner = 'PlanarObserverConfig'
         check_fields(self)
-        for name in ('lock_error_m_s2', 'lock_ratio', 'lock_time_s', 'lock_min_time_s'):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0.0):
-                raise ValueError(f'{owner}.{name}={value!r}: must be finite and > 0')
+        check_positive(self, ('lock_error_m_s2', 'lock_ratio', 'lock_time_s', 'lock_min_time_s'))
         object.__setattr__(self, 'alphas', check_hurwitz(f'{owner}.alphas', self.alphas))
         check_sampling('eps_s', self.eps_s, self.max_sample_period_s)
         if self.lock_ratio <= 1.0:

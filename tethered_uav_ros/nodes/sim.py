@@ -41,6 +41,7 @@ from std_msgs.msg import Bool
 from tethered_uav_ros.core.frames import quaternion_xyzw_from_rotation
 from tethered_uav_ros.core.health import DiagnosticsSettings
 from tethered_uav_ros.core.specs import FRAME_NAME, check_fields, param
+from tethered_uav_ros.nodes.conversions import platform_accel, platform_odometry
 from tethered_uav_ros.nodes.markers import MARKER_PARAMETERS, MarkerPublisher
 from tethered_uav_ros.protocols import mavlink_px4 as px4
 from tethered_uav_ros.protocols.mavlink_px4 import px4_mode_name
@@ -169,8 +170,9 @@ class SimNode(Node):
         if truth.armed:
             self.startup.arrived('arming')
         stamp = self.get_clock().now().to_msg()
-        self._odom_pub.publish(self._platform_odom(truth, stamp))
-        self._accel_pub.publish(self._platform_accel(truth, stamp))
+        self._odom_pub.publish(platform_odometry(stamp, truth.platform, self.world_frame,
+                                                 self.platform_frame))
+        self._accel_pub.publish(platform_accel(stamp, truth.platform, self.platform_frame))
         self._tether_pub.publish(self._tether_state(truth, stamp))
         self._vehicle_pub.publish(self._vehicle_odom(truth, stamp))
         self._wrench_pub.publish(self._wrench(truth, stamp))
@@ -190,23 +192,6 @@ class SimNode(Node):
     @staticmethod
     def _set_vector(target: Any, values: np.ndarray) -> None:
         target.x, target.y, target.z = (float(v) for v in values)
-
-    def _platform_odom(self, truth: HilTruth, stamp: Any) -> Odometry:
-        msg = Odometry()
-        msg.header.stamp, msg.header.frame_id = stamp, self.world_frame
-        msg.child_frame_id = self.platform_frame
-        platform = truth.platform
-        self._set_pose(msg, platform.position_w, platform.rotation_wc)
-        self._set_vector(msg.twist.twist.linear, platform.velocity_c)
-        self._set_vector(msg.twist.twist.angular, platform.angular_velocity_c)
-        return msg
-
-    def _platform_accel(self, truth: HilTruth, stamp: Any) -> AccelStamped:
-        msg = AccelStamped()
-        msg.header.stamp, msg.header.frame_id = stamp, self.platform_frame
-        self._set_vector(msg.accel.linear, truth.platform.velocity_c_dot)
-        self._set_vector(msg.accel.angular, truth.platform.angular_velocity_c_dot)
-        return msg
 
     def _tether_state(self, truth: HilTruth, stamp: Any) -> JointState:
         msg = JointState()

@@ -43,7 +43,7 @@ from __future__ import annotations
 import math
 import socket
 import time
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
@@ -76,6 +76,8 @@ MAX_REQUESTS_PER_CYCLE = 6
 
 #: Added to the stop wait [s]: the thread may not get the CPU at once on a loaded machine.
 STOP_MARGIN_S = 1.0
+#: What :meth:`WinchDriverNode._request` returns for a request that failed (counted).
+_FAILED = object()
 
 #: Everything ``--help`` lists, in the order of ``docs/nodes_drivers.md``.
 WINCH_PARAMETERS = (config_entries(DeviceLinkConfig) + config_entries(WinchDriverConfig)
@@ -306,13 +308,8 @@ class WinchDriverNode(Node):
             with self._lock:
                 self._phase = phase
                 self._applied_torque_nm = torque_nm
-        try:
-            feedback = client.read_feedback()
-        except LinkError:
-            raise
-        except ProtocolError as exc:
-            self._on_reply_failure(exc)
-        else:
+        feedback = self._request(client.read_feedback)
+        if feedback is not _FAILED:
             self._publish_feedback(feedback.pos_turns, feedback.vel_turns_s)
         # A stop requested during the feedback request does not wait for a status read too.
         if now_s >= self._next_status_s and not self.device.stopping:
@@ -337,6 +334,19 @@ class WinchDriverNode(Node):
             self._feedback_rate.tick()
             self._feedback_stale.mark()
 
+    def _request(self, call: Callable[[], Any]) -> Any:
+        """``call()`` on the device, or :data:`_FAILED` after a protocol error (counted).
+
+        A :class:`LinkError` propagates: the link itself failed, the device thread reconnects.
+        """
+        try:
+            return call()
+        except LinkError:
+            raise
+        except ProtocolError as exc:
+            self._on_reply_failure(exc)
+            return _FAILED
+
     def _on_reply_failure(self, exc: ProtocolError) -> None:
         if isinstance(exc, CommandRejectedError):
             name = 'rejected_by_device'
@@ -356,15 +366,16 @@ class WinchDriverNode(Node):
         """Read the error bitfield (and in active mode the state); re-arm when allowed."""
         self._next_status_s = now_s + self.config.status_period_s
         client = self._client
-        try:
+
+        def read_and_rearm() -> int:
             code = client.read_errors()
             if code == 0 and self.active and not (
                     self._armed and client.read_state() == AXIS_STATE_CLOSED_LOOP_CONTROL):
                 self._arm()
-        except LinkError:
-            raise
-        except ProtocolError as exc:
-            self._on_reply_failure(exc)
+            return code
+
+        code = self._request(read_and_rearm)
+        if code is _FAILED:
             return
         if (code == AXIS_ERROR_WATCHDOG_TIMER_EXPIRED and self.active
                 and self.config.auto_clear_watchdog):
@@ -378,13 +389,7 @@ class WinchDriverNode(Node):
                 f'{self.NODE_NAME}: the ODrive watchdog expired (error 0x{code:X}): the driver '
                 'or the link stalled. Clearing it and re-arming; if it repeats, raise '
                 'watchdog_timeout_s or reduce the load.', throttle_duration_sec=5.0)
-            try:
-                client.clear_errors()
-                self._arm()
-            except LinkError:
-                raise
-            except ProtocolError as exc:
-                self._on_reply_failure(exc)
+            self._request(lambda: (client.clear_errors(), self._arm()))
             return
         with self._lock:
             previous = self._device_error_code
