@@ -2,7 +2,10 @@
 
 Each node is built in-process from ``config/cable.yaml`` (free ports) and the names it
 declared are compared with its ``--help`` list, so the help cannot drift from the node; the
-executable's ``--help`` is then run without ROS and must show each of them with its unit.
+executable's ``--help`` is then run without ROS and must show each of them with its unit and
+its range (every rule of its spec). The same in-process start must log the node's one
+start-up line, ``"<node>: <what it runs>; waiting for <inputs>"`` (or ``"; running"``), and
+name in it everything the node waits for.
 """
 
 from __future__ import annotations
@@ -52,7 +55,7 @@ def _port_args(names) -> list[str]:
 
 
 @pytest.mark.parametrize('module', sorted(NODES))
-def test_help_lists_what_the_node_declares(module, isolated_ros_env, tmp_path):
+def test_help_lists_what_the_node_declares(module, isolated_ros_env, tmp_path, capfd):
     import rclpy
     from tethered_uav_ros.ros.parameters import use_command_line
     class_name, entries_name, ports = NODES[module]
@@ -68,11 +71,18 @@ def test_help_lists_what_the_node_declares(module, isolated_ros_env, tmp_path):
         node = getattr(node_module, class_name)()
         # rclpy's own parameters are not the node's.
         declared = set(node._parameters) - {'use_sim_time', 'start_type_description_service'}
+        waiting_for = node.startup.waiting_for
+        name = node.get_name()
     finally:
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
         use_command_line([])
+    # rcutils logs to the process' stderr: the start-up line, once, with what it waits for.
+    lines = [line for line in capfd.readouterr().err.splitlines() if f'{name}: ' in line
+             and ('; waiting for ' in line or line.endswith('; running'))]
+    assert len(lines) == 1, f'{module}: start-up lines {lines}'
+    assert all(what in lines[0] for what in waiting_for), (lines[0], waiting_for)
     listed = [entry.name for entry in getattr(node_module, entries_name)]
     assert len(listed) == len(set(listed)), f'{module}: --help lists a name twice'
     assert set(listed) == declared, (f'{module}: declared but not listed '
@@ -97,3 +107,4 @@ def test_help_shows_each_parameter_with_its_unit_without_starting_ros(module,
                      if line.startswith(f'  {entry.name} (')), None)
         assert line is not None, f'{module} --help lacks {entry.name}:\n{result.stdout}'
         assert f'[{entry.spec.unit}]' in line and ('tunable' in line or 'read-only' in line)
+        assert entry.spec.rule_text() in line, f'{module} --help: {line} lacks its range'
