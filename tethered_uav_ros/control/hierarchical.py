@@ -63,6 +63,7 @@ from tethered_uav_ros.core.model import (TetherState, acceleration_bias, check_r
                                          link_jacobian)
 from tethered_uav_ros.core.params import SystemParams
 from tethered_uav_ros.core.platform import PlatformState
+from tethered_uav_ros.core.specs import Rule, check_fields, param
 
 if TYPE_CHECKING:
     from tethered_uav_ros.core.flatness import FlatOutputs
@@ -71,12 +72,26 @@ HC_OUTPUTS = ('a', 'b', 'c')
 _REQUIRED_MODE = {'a': 'active', 'b': 'active', 'c': 'passive'}
 
 
-def _positive_triple(owner: str, name: str, value) -> tuple:
-    array = np.broadcast_to(np.asarray(value, dtype=float), (3,))
-    if not (np.all(np.isfinite(array)) and np.all(array > 0.0)):
-        raise ValueError(f'{owner}.{name}={value!r}: must be 3 finite values > 0 (diagonal '
-                         'gain; scalar broadcast)')
-    return tuple(float(v) for v in array)
+def _triple(value) -> np.ndarray:
+    """``value`` as 3 floats (a scalar broadcast; another shape raises ValueError)."""
+    return np.broadcast_to(np.asarray(value, dtype=float), (3,))
+
+
+#: A diagonal gain: 3 finite values > 0 (a scalar is broadcast).
+_GAIN = Rule('must be 3 finite values > 0 (a diagonal gain; a scalar is broadcast)',
+             lambda value: bool(np.all(np.isfinite(_triple(value)))
+                                and np.all(_triple(value) > 0.0)))
+#: The integral gain: 3 finite values >= 0 (0: no integral action).
+_GAIN_OR_0 = Rule('must be 3 finite values >= 0 (0 = no integral action; a scalar is '
+                  'broadcast)', lambda value: bool(np.all(np.isfinite(_triple(value)))
+                                                   and np.all(_triple(value) >= 0.0)))
+#: Why the node cannot change them at run time.
+_CACHED = 'the law caches its gains: read-only in a node, restart it to change them'
+
+
+def _gain(default: tuple, equation: str, unit: str) -> tuple:
+    return param(default, description=f'HC gain {equation}', unit=unit, rules=(_GAIN,),
+                 note=_CACHED)
 
 
 @dataclass(frozen=True)
@@ -97,25 +112,21 @@ class HierarchicalGains:
         integral_limit: bound of each component of the integrated error [m s, rad s], > 0.
     """
 
-    kp_q: tuple = (9.0, 9.0, 9.0)
-    kd_q: tuple = (6.0, 6.0, 6.0)
-    kp_attitude: tuple = (400.0, 400.0, 100.0)
-    kd_attitude: tuple = (40.0, 40.0, 20.0)
-    k_rate: tuple = (20.0, 20.0, 10.0)
-    ki_q: tuple = (0.0, 0.0, 0.0)
-    integral_limit: tuple = (0.5, 0.5, 0.5)
+    kp_q: tuple = _gain((9.0, 9.0, 9.0), 'kp_q ((4.34))', '1/s^2')
+    kd_q: tuple = _gain((6.0, 6.0, 6.0), 'kd_q ((4.34))', '1/s')
+    kp_attitude: tuple = _gain((400.0, 400.0, 100.0), 'kp_attitude ((4.41))', '1/s^2')
+    kd_attitude: tuple = _gain((40.0, 40.0, 20.0), 'kd_attitude ((4.41))', '1/s')
+    k_rate: tuple = _gain((20.0, 20.0, 10.0), 'k_rate ((4.40))', '1/s')
+    ki_q: tuple = param((0.0, 0.0, 0.0), description='HC integral gain ki_q on q_d - q',
+                        unit='1/s^3', rules=(_GAIN_OR_0,))
+    integral_limit: tuple = param((0.5, 0.5, 0.5), description='bound of each component of '
+                                  'the integrated error', unit='m s or rad s', rules=(_GAIN,))
 
     def __post_init__(self) -> None:
+        check_fields(self)
         for item in fields(self):
-            if item.name == 'ki_q':
-                value = np.broadcast_to(np.asarray(self.ki_q, dtype=float), (3,))
-                if not (np.all(np.isfinite(value)) and np.all(value >= 0.0)):
-                    raise ValueError(f'HierarchicalGains.ki_q={self.ki_q!r}: must be 3 finite '
-                                     'values >= 0 (0 = no integral action)')
-                object.__setattr__(self, 'ki_q', tuple(float(v) for v in value))
-                continue
-            object.__setattr__(self, item.name, _positive_triple(
-                'HierarchicalGains', item.name, getattr(self, item.name)))
+            object.__setattr__(self, item.name,
+                               tuple(float(v) for v in _triple(getattr(self, item.name))))
 
 
 @dataclass(frozen=True)

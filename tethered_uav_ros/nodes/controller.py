@@ -108,7 +108,6 @@ _POLES_4 = vector(4, below=0.0)
 _POLES_2 = vector(2, below=0.0)
 _POSITIVE_3 = vector(3, above=0.0)
 _STABLE = 'left half-plane: a stable error'
-_RESTART = 'read-only: the hierarchical law caches its gains, restart to change them'
 
 
 @dataclass(frozen=True)
@@ -204,23 +203,15 @@ class DflPoles:
         return PoleGains({name: getattr(self, name) for name in names})
 
 
-_HC = HierarchicalGains()
-
-
 @dataclass(frozen=True)
 class HierarchicalSettings:
-    """Gains of HC (4.34), (4.40), (4.41) (``hierarchical.<gain>``)."""
+    """Gains of HC (4.34), (4.40), (4.41) (``hierarchical.<gain>``; specs of the core's)."""
 
-    kp_q: tuple = param(_HC.kp_q, description='HC gain kp_q ((4.34))', unit='1/s^2',
-                        rules=(_POSITIVE_3,), note=_RESTART)
-    kd_q: tuple = param(_HC.kd_q, description='HC gain kd_q ((4.34))', unit='1/s',
-                        rules=(_POSITIVE_3,), note=_RESTART)
-    kp_attitude: tuple = param(_HC.kp_attitude, description='HC gain kp_attitude ((4.41))',
-                               unit='1/s^2', rules=(_POSITIVE_3,), note=_RESTART)
-    kd_attitude: tuple = param(_HC.kd_attitude, description='HC gain kd_attitude ((4.41))',
-                               unit='1/s', rules=(_POSITIVE_3,), note=_RESTART)
-    k_rate: tuple = param(_HC.k_rate, description='HC gain k_rate ((4.40))', unit='1/s',
-                          rules=(_POSITIVE_3,), note=_RESTART)
+    kp_q: tuple = shared(HierarchicalGains, 'kp_q')
+    kd_q: tuple = shared(HierarchicalGains, 'kd_q')
+    kp_attitude: tuple = shared(HierarchicalGains, 'kp_attitude')
+    kd_attitude: tuple = shared(HierarchicalGains, 'kd_attitude')
+    k_rate: tuple = shared(HierarchicalGains, 'k_rate')
 
     def __post_init__(self) -> None:
         check_fields(self, 'hierarchical.')
