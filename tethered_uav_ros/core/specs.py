@@ -19,12 +19,14 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
-from typing import Any, Callable, Iterator, Mapping, NamedTuple
+from typing import Any, Callable, Iterable, Iterator, Mapping, NamedTuple
 
 from tethered_uav_ros.core.errors import InvalidParameterError
 
 #: Key of a :class:`Spec` in a dataclass field's metadata.
 SPEC_KEY = 'tethered_uav_ros.spec'
+#: Key of ``(cls, field name)`` in the metadata of a field made by :func:`shared`.
+SOURCE_KEY = 'tethered_uav_ros.spec_source'
 
 
 @dataclass(frozen=True)
@@ -230,6 +232,18 @@ def check_fields(instance: Any, prefix: str = '') -> None:
             raise InvalidParameterError(entry.name, value, violated)
 
 
+def check_positive(instance: Any, names: Iterable[str]) -> None:
+    """Each field ``names`` of ``instance`` a finite number > 0 (fields without a spec).
+
+    :raises InvalidParameterError: the first that is not, named ``<class>.<field>``.
+    """
+    for name in names:
+        value = getattr(instance, name)
+        if not (_is_finite_number(value) and value > 0.0):
+            raise InvalidParameterError(f'{type(instance).__name__}.{name}', value,
+                                        'must be finite and > 0')
+
+
 def require(ok: bool, name: str, value: Any, rule: str) -> None:
     """Raise :class:`InvalidParameterError` naming ``name``, ``value``, ``rule`` unless ok."""
     if not ok:
@@ -240,13 +254,21 @@ def shared(cls: Any, field_name: str, prefix: str = '') -> Any:
     """A dataclass field with the default and :class:`Spec` of ``cls.field_name``.
 
     For a node config that uses one of another dataclass' parameters (the winch driver uses
-    ``actuator.radius``): the bound stays written once, on ``cls``. ``prefix`` goes before
-    the parameter name (``'actuator.'``).
+    ``actuator.radius``, the controller node the supervisor's timeouts): the bound stays
+    written once, on ``cls``. ``prefix`` goes before the parameter name (``'actuator.'``).
+    The field remembers its source (:func:`spec_source`), so a test can tell a shared spec
+    from one written again.
     """
     source = {f.name: f for f in dataclasses.fields(cls)}[field_name]
     spec = source.metadata[SPEC_KEY]
     spec = dataclasses.replace(spec, name=prefix + (spec.name or field_name))
-    return dataclasses.field(default=source.default, metadata={SPEC_KEY: spec})
+    return dataclasses.field(default=source.default,
+                             metadata={SPEC_KEY: spec, SOURCE_KEY: (cls, field_name)})
+
+
+def spec_source(cls: Any, field_name: str) -> tuple[Any, str] | None:
+    """``(cls, field name)`` whose spec :func:`shared` gave ``cls.field_name``, else None."""
+    return {f.name: f for f in dataclasses.fields(cls)}[field_name].metadata.get(SOURCE_KEY)
 
 
 def build(cls: Any, values: Mapping[str, Any], prefix: str = '',
