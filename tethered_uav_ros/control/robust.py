@@ -53,11 +53,12 @@ class RobustDflConfig:
     integral_action: bool = param(True, description='integrate the output errors (one extra '
                                   'pole per channel)', unit='switch')
     integral_pole_q: float = param(-2.0, description='integral pole of l, phi, delta',
-                                   unit='1/s', min=-50.0, below=0.0)
+                                   unit='1/s', min=-50.0, below=0.0, tunable=True)
     integral_pole_force: float = param(-2.0, description='integral pole of f_L (and '
-                                       'theta_A)', unit='1/s', min=-50.0, below=0.0)
+                                       'theta_A)', unit='1/s', min=-50.0, below=0.0,
+                                       tunable=True)
     integral_pole_yaw: float = param(-2.0, description='integral pole of the yaw',
-                                     unit='1/s', min=-50.0, below=0.0)
+                                     unit='1/s', min=-50.0, below=0.0, tunable=True)
     disturbance_source: str = param('controller', description="where the fed-forward force "
                                     "and thrust scale come from: 'controller' (its own "
                                     "extended HGO on the state it gets), 'external' (set by "
@@ -65,7 +66,7 @@ class RobustDflConfig:
                                     choices=DISTURBANCE_SOURCES)
     thrust_lag_s: float = param(0.0, description="time constant of the rotors' thrust lag "
                                 'the command leads (0: none)', unit='s', min=0.0,
-                                max=MAX_THRUST_LAG_S)
+                                max=MAX_THRUST_LAG_S, tunable=True)
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -132,11 +133,10 @@ class RobustDflController:
         self.config = config if config is not None else RobustDflConfig()
         self.dfl = DflController(params, output, None, rotation_model,
                                  rate_loop_bandwidth_rad_s, limits, codegen=codegen)
-        base = gains if gains is not None else PoleGains.uniform(self.dfl.output_names)
-        self.dfl.gains = robust_gains(base, self.config, self.dfl.output_names)
-        self.dfl.thrust_lag_s = self.config.thrust_lag_s
         self.params = params
         self.output_names = self.dfl.output_names
+        self.gains = gains if gains is not None else PoleGains.uniform(self.output_names)
+        self.dfl.thrust_lag_s = self.config.thrust_lag_s
         self.observer = None
         if self.config.disturbance_source == 'controller':
             self.observer = DisturbanceObserver(
@@ -148,6 +148,46 @@ class RobustDflController:
     def backend(self) -> str:
         """Which code runs the law: ``'compiled'`` or ``'interpreted'``."""
         return self.dfl.backend
+
+    @property
+    def backend_reason(self) -> str:
+        """Why :attr:`backend` is used (:attr:`DflController.backend_reason`)."""
+        return self.dfl.backend_reason
+
+    @property
+    def gains(self) -> PoleGains:
+        """The error poles without integral action; assigning keeps the integral poles."""
+        return self._base_gains
+
+    @gains.setter
+    def gains(self, gains: PoleGains) -> None:
+        self.dfl.gains = robust_gains(gains, self.config, self.output_names)
+        self._base_gains = PoleGains(gains.poles)
+
+    @property
+    def limits(self) -> DflLimits:
+        """The wrapped law's bounds and guards (:attr:`DflController.limits`)."""
+        return self.dfl.limits
+
+    @limits.setter
+    def limits(self, limits: DflLimits) -> None:
+        self.dfl.limits = limits
+
+    def retune(self, config: RobustDflConfig) -> None:
+        """Apply a new ``config`` at the next step: integral poles and thrust lag only.
+
+        The integrals and the compensator are kept (a new pole changes the command by what
+        the new gains make of the same errors, as a new error pole does). The switches
+        (``enabled``, ``integral_action``, ``disturbance_source``) build a different law:
+        changing them raises ``ValueError``.
+        """
+        for name in ('enabled', 'integral_action', 'disturbance_source'):
+            if getattr(config, name) != getattr(self.config, name):
+                raise ValueError(f'robust.{name}={getattr(config, name)!r}: read-only, '
+                                 'restart to change it')
+        self.config = config
+        self.gains = self._base_gains
+        self.dfl.thrust_lag_s = config.thrust_lag_s
 
     @property
     def holding(self) -> bool:

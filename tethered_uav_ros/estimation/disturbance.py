@@ -82,7 +82,8 @@ class DisturbanceObserverConfig:
     """Settings of :class:`DisturbanceObserver` (module docstring)."""
 
     eps_s: float = param(0.02, description='eps of the extended HGO: the residual estimate '
-                         'settles in about 10 eps', unit='s', above=0.0, max=1.0)
+                         'settles in about 10 eps', unit='s', above=0.0, max=1.0,
+                         tunable=True)
     alphas: tuple = param((3.0, 3.0, 1.0), description='(alpha_1, alpha_2, alpha_3) of '
                           's^3 + alpha_1 s^2 + alpha_2 s + alpha_3 (Hurwitz; (3, 3, 1): a '
                           'triple root at -1/eps)', unit='1',
@@ -103,12 +104,12 @@ class DisturbanceObserverConfig:
                                       'thrust-scale error k_T - 1', unit='1', above=0.0,
                                       max=1.0)
     thrust_scale_walk: float = param(0.02, description='random walk of k_T', unit='1/sqrt(s)',
-                                     min=0.0, max=10.0)
+                                     min=0.0, max=10.0, tunable=True)
     force_walk: float = param(2.0, description='random walk of the external force',
-                              unit='N/sqrt(s)', above=0.0, max=1000.0)
+                              unit='N/sqrt(s)', above=0.0, max=1000.0, tunable=True)
     force_noise_n: float = param(0.3, description='standard deviation of the residual force '
                                  'per sample, as the Kalman filter sees it', unit='N',
-                                 above=0.0, max=100.0)
+                                 above=0.0, max=100.0, tunable=True)
     max_thrust_scale_error: float = param(0.3, description='bound of |k_T - 1|', unit='1',
                                           above=0.0, below=0.5)
 
@@ -213,6 +214,20 @@ class DisturbanceObserver:
     def backend(self) -> str:
         """Backend of the model kernel: ``'compiled'`` or ``'interpreted'``."""
         return self._kernel.backend
+
+    def retune(self, config: DisturbanceObserverConfig) -> None:
+        """Apply ``config`` from the next step: ``eps_s`` and the Kalman split's numbers.
+
+        The chains' states are kept (the switched-gain change of Sect. 4.9.2); every other
+        field shapes the chains' bounds and raises ``ValueError`` when changed.
+        """
+        live = ('eps_s', 'thrust_scale_walk', 'force_walk', 'force_noise_n')
+        for name in self.config.__dataclass_fields__:
+            if name not in live and getattr(config, name) != getattr(self.config, name):
+                raise ValueError(f'disturbance.{name}={getattr(config, name)!r}: read-only, '
+                                 'restart to change it')
+        self.chains.set_eps(config.eps_s)
+        self.config = config
 
     def initialize(self, t_s: float, q: Sequence[float], q_dot: Sequence[float]) -> None:
         """Start the chains at ``(q, q')`` with zero residual and the separation's prior."""

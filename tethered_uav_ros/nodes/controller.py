@@ -9,7 +9,9 @@ law is one of
 
 - ``controller: dfl``: :class:`~tethered_uav_ros.control.dfl.DflController`, output ``a``,
   ``b``, ``c`` or ``fixed`` (Sect. 4.6), rotation model ``rate`` (PX4's rate loop as
-  ``omega' = K_w (omega_cmd - omega)``, the default) or ``torque``;
+  ``omega' = K_w (omega_cmd - omega)``, the default) or ``torque``; with ``robust.enabled``
+  the robust DFL (:class:`~tethered_uav_ros.control.robust.RobustDflController`: integral
+  action, its own disturbance observer ``disturbance.*``, docs/robust_control.md);
 - ``controller: hierarchical``: :class:`~tethered_uav_ros.control.hierarchical.
   HierarchicalController`, output ``a``, ``b`` or ``c`` (Sect. 4.5);
 - ``controller: sfl``: :class:`~tethered_uav_ros.control.planar_sfl.PlanarSflController`,
@@ -34,7 +36,11 @@ pre-arm hold, the safe hold and the resume are those of the supervisor (docs/nod
 Parameters: the specs of :class:`ControllerSettings` (read-only), :class:`ControllerTuning`,
 :class:`DflPoles` / :class:`SflPoles` of the configured law, ``link.force_min`` /
 ``link.force_max`` and ``stamp_limits.*`` (tunable, applied at the next step with the law's
-compensator kept: bumpless), :class:`HierarchicalSettings` (read-only); ``--help`` lists them.
+compensator kept: bumpless), :class:`HierarchicalSettings` (read-only),
+:class:`~tethered_uav_ros.control.robust.RobustDflConfig` (``robust.*``: integral poles and
+thrust lag tunable) and :class:`~tethered_uav_ros.estimation.disturbance.
+DisturbanceObserverConfig` (``disturbance.*``: ``eps_s`` and the force / thrust-scale split
+tunable); ``--help`` lists them.
 Inputs with a stamp implausibly far from their receive time are dropped and counted
 (``stamp_limits``). ``/diagnostics`` reports the law's backend (``compiled`` generated C code,
 ``interpreted`` CasADi, or ``numpy``) and why.
@@ -58,19 +64,22 @@ from std_srvs.srv import SetBool
 from trajectory_msgs.msg import JointTrajectory
 
 from tethered_uav_ros.control.base import PoleGains
-from tethered_uav_ros.control.dfl import DflController, DflLimits
+from tethered_uav_ros.control.dfl import DflLimits
 from tethered_uav_ros.control.extended_model import OUTPUT_SETS
 from tethered_uav_ros.control.hierarchical import (HierarchicalController, HierarchicalGains,
                                                    HierarchicalLimits)
 from tethered_uav_ros.control.planar_sfl import (PlanarSflController, PlanarSflGains,
                                                  PlanarSflLimits)
 from tethered_uav_ros.control.reference_manager import Decision, ReferenceConfig
+from tethered_uav_ros.control.robust import (RobustDflConfig, RobustDflController,
+                                             make_dfl_controller)
 from tethered_uav_ros.control.supervisor import (LAW_MODES, ControlSupervisor, Mode,
                                                  StateEstimate, SupervisorConfig,
                                                  SupervisorOutput)
 from tethered_uav_ros.core.flatness import FlatnessMap
 from tethered_uav_ros.core.health import DiagnosticsSettings, StampLimits
 from tethered_uav_ros.core.specs import FRAME_NAME, check_fields, param, require, vector
+from tethered_uav_ros.estimation.disturbance import DisturbanceObserverConfig
 from tethered_uav_ros.nodes.conversions import (
     body_rate_thrust, compensator_joint_state, health_from_msg,
     platform_state_from_msgs, setpoint_from_msg, tether_state_from_msg, waypoints_from_msg,
@@ -263,6 +272,8 @@ CONTROLLER_PARAMETERS = (
     system_entries(LIVE_SYSTEM_NAMES) + config_entries(ControllerSettings)
     + config_entries(ControllerTuning) + config_entries(DflPoles, 'poles.')
     + config_entries(HierarchicalSettings, 'hierarchical.') + config_entries(SflPoles, 'sfl.')
+    + config_entries(RobustDflConfig, 'robust.')
+    + config_entries(DisturbanceObserverConfig, 'disturbance.')
     + config_entries(StampLimits) + config_entries(DiagnosticsSettings))
 
 
@@ -329,7 +340,8 @@ class ControllerNode(Node):
         self._diagnostics.add('inputs', self._inputs_status)
         law = f'{self.kind} output {self.output}'
         if self.kind == 'dfl':
-            law += f' ({self.settings.rotation_model} model)'
+            robust = ', robust' if isinstance(self.controller, RobustDflController) else ''
+            law += f' ({self.settings.rotation_model} model{robust})'
         self.startup = StartupReport(
             self, f'{law} at up to {self.rate_hz:g} Hz, {self._backend()[0]} backend',
             ['tether/state']
@@ -346,14 +358,23 @@ class ControllerNode(Node):
         hc = declare_config(self, HierarchicalSettings, prefix='hierarchical.')
         sfl = declare_config(self, SflPoles, prefix='sfl.',
                              apply=self._apply_sfl_poles if kind == 'sfl' else None)
+        robust = declare_config(self, RobustDflConfig, prefix='robust.',
+                                apply=self._apply_robust if kind == 'dfl' else None)
+        disturbance = declare_config(self, DisturbanceObserverConfig, prefix='disturbance.',
+                                     apply=self._apply_disturbance if kind == 'dfl' else None)
+        if robust.enabled and robust.disturbance_source == 'external':
+            raise ParameterError('robust.disturbance_source', 'external',
+                                 "no topic brings the controller node an external estimate: "
+                                 "'controller' (its own observer) or 'off'")
         torque_max = self.tuning.torque_max_nm
         try:
             if kind == 'dfl':
-                return DflController(
+                return make_dfl_controller(
                     params, self.output, dfl.gains(OUTPUT_SETS[self.output]),
                     rotation_model=self.settings.rotation_model,
                     rate_loop_bandwidth_rad_s=self.settings.rate_loop_bandwidth_rad_s,
-                    limits=DflLimits.from_params(params, torque_max_nm=torque_max))
+                    limits=DflLimits.from_params(params, torque_max_nm=torque_max),
+                    config=robust, disturbance=disturbance)
             if kind == 'hierarchical':
                 gains = HierarchicalGains(kp_q=hc.kp_q, kd_q=hc.kd_q, kp_attitude=hc.kp_attitude,
                                           kd_attitude=hc.kd_attitude, k_rate=hc.k_rate)
@@ -391,6 +412,25 @@ class ControllerNode(Node):
         # by what the new gains make of the same errors (bumpless; test_live_parameters).
         self.controller.gains = poles.gains(self.controller.output_names)
         self._tuned('poles.*')
+
+    def _apply_robust(self, config: RobustDflConfig) -> None:
+        if not isinstance(self.controller, RobustDflController):
+            self.get_logger().warn(f'{self.get_name()}: robust.* changed, but the plain DFL '
+                                   'flies (robust.enabled is false): no effect')
+            return
+        # Integral poles and thrust lag; the integrals and the compensator are kept.
+        self.controller.retune(config)
+        self._tuned('robust.*')
+
+    def _apply_disturbance(self, config: DisturbanceObserverConfig) -> None:
+        observer = getattr(self.controller, 'observer', None)
+        if observer is None:
+            self.get_logger().warn(f'{self.get_name()}: disturbance.* changed, but no '
+                                   'disturbance observer runs (robust.enabled false or '
+                                   "robust.disturbance_source 'off'): no effect")
+            return
+        observer.retune(config)
+        self._tuned('disturbance.*')
 
     def _apply_sfl_poles(self, poles: SflPoles) -> None:
         self.controller.gains = poles.gains()
@@ -622,6 +662,12 @@ class ControllerNode(Node):
                   'accepted_references': reference.accepted,
                   'rejected_references': reference.rejected,
                   'last_rejection': reference.last_rejection}
+        estimate = getattr(self.controller, 'last_disturbance', None)
+        if estimate is not None:
+            # The robust DFL's fed-forward force [N] (F_W) and thrust scale.
+            values['disturbance_force_n'] = [round(float(v), 3)
+                                             for v in estimate.external_force_w_n]
+            values['thrust_scale'] = estimate.thrust_scale
         mode = sup.mode
         if mode is Mode.SAFE_HOLD:
             return ERROR, f'safe_hold: {sup.reason}', values
