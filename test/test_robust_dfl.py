@@ -21,6 +21,7 @@ from tethered_uav_ros.core.flatness import FlatnessMap, flat_outputs_from_trajec
 from tethered_uav_ros.core.model import TetherState
 from tethered_uav_ros.core.params import ActuatorParams, LinkParams, SystemParams, VehicleParams
 from tethered_uav_ros.core.trajectories import Sinusoid
+from tethered_uav_ros.estimation.disturbance import DisturbanceObserverConfig
 from tethered_uav_ros.sim.disturbances import GustModel, PlantDisturbance
 from tethered_uav_ros.sim.platform_motion import ConstantVelocityPlatform
 from tethered_uav_ros.tools.closed_loop import ClosedLoopConfig, run_closed_loop
@@ -200,3 +201,34 @@ def test_plain_dfl_when_disabled():
     assert robust.dfl.gains.integral_poles == dict.fromkeys(robust.output_names, -2.0)
     with pytest.raises(ValueError, match='external'):
         robust.set_disturbance_estimate((1.0, 0.0, 0.0))
+
+
+@pytest.mark.parametrize('output,split', [('a', True), ('a', False), ('c', True),
+                                          ('fixed', False)])
+def test_generated_observer_step_gives_the_step_by_step_numbers(output, split):
+    """The generated step (one kernel) and the Python step by step agree in closed loop.
+
+    Two independent formulations of the same operations (the chains, the trapezoidal model
+    term, the residual force, the Kalman split), run on the same flight with a force and a
+    mass error. The trajectories agree to 1e-9 (rounding differs: ``inv`` of the
+    3x3 innovation covariance and the sums' order; measured 4e-14 on q over 2 s).
+    """
+    disturbance = DisturbanceObserverConfig(estimate_thrust_scale=split)
+    logs, estimates = [], []
+    for generated in (True, False):
+        controller = RobustDflController(make_params(output), output, rotation_model='torque',
+                                         disturbance=disturbance,
+                                         generated_observer=generated)
+        logs.append(fly(controller, output, plant_params=make_params(output, mass_scale=1.05),
+                        disturbance=PlantDisturbance(wind_force_w_n=(0.8, -0.5, 0.3)),
+                        duration_s=1.5))
+        assert logs[-1].completed, logs[-1].failure
+        estimates.append(controller.last_disturbance)
+    assert controller.observer.backend in ('compiled', 'interpreted')
+    np.testing.assert_allclose(logs[0].q, logs[1].q, rtol=0.0, atol=1e-9)
+    np.testing.assert_allclose(logs[0].thrust_n, logs[1].thrust_n, rtol=0.0, atol=1e-7)
+    np.testing.assert_allclose(estimates[0].external_force_w_n,
+                               estimates[1].external_force_w_n, rtol=0.0, atol=1e-7)
+    assert estimates[0].thrust_scale == pytest.approx(estimates[1].thrust_scale, abs=1e-9)
+    # The estimate is not trivially zero (the flight has a force to find).
+    assert np.linalg.norm(estimates[0].external_force_w_n) > 0.1

@@ -119,6 +119,8 @@ class RobustDflController:
         config: :class:`RobustDflConfig`.
         disturbance: the :class:`DisturbanceObserverConfig` of the controller's own observer
             (``disturbance_source = 'controller'``).
+        generated_observer: the observer's step in generated code (default) or step by step
+            in Python (the same numbers; the reference of the tests and benchmarks).
 
     Attributes:
         dfl: the wrapped :class:`DflController`.
@@ -129,7 +131,7 @@ class RobustDflController:
                  rotation_model: str = 'torque', rate_loop_bandwidth_rad_s=None,
                  limits: DflLimits | None = None, config: RobustDflConfig | None = None,
                  disturbance: DisturbanceObserverConfig | None = None, *,
-                 codegen=None) -> None:
+                 codegen=None, generated_observer: bool = True) -> None:
         self.config = config if config is not None else RobustDflConfig()
         self.dfl = DflController(params, output, None, rotation_model,
                                  rate_loop_bandwidth_rad_s, limits, codegen=codegen)
@@ -141,7 +143,7 @@ class RobustDflController:
         if self.config.disturbance_source == 'controller':
             self.observer = DisturbanceObserver(
                 params, disturbance if disturbance is not None else DisturbanceObserverConfig(),
-                codegen=codegen)
+                codegen=codegen, generated=generated_observer)
         self.last_disturbance: DisturbanceEstimate | None = None
 
     @property

@@ -64,7 +64,7 @@ SELF_TEST_TOLERANCE = 1e-12
 #: Modules with a ``prebuild_kernels(settings)`` function, built by :func:`main`. Named, not
 #: imported, so that the core does not depend on the controllers and observers.
 PREBUILD_MODULES = ('tethered_uav_ros.core.trajectories', 'tethered_uav_ros.control.dfl',
-                    'tethered_uav_ros.estimation.hgo')
+                    'tethered_uav_ros.estimation.hgo', 'tethered_uav_ros.estimation.disturbance')
 
 
 @dataclass(frozen=True)

@@ -48,25 +48,48 @@ The controller's integral action removes what the feed-forward leaves.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Optional, Sequence
 
 import numpy as np
 
-from tethered_uav_ros.core.codegen import CodegenSettings, Kernel
+import casadi as ca
+
+from tethered_uav_ros.core.codegen import CodegenSettings, Kernel, VectorLayout
 from tethered_uav_ros.core.model import MIN_COS_AZIMUTH, MIN_LINK_LENGTH_M
 from tethered_uav_ros.core.params import SystemParams
-from tethered_uav_ros.core.platform import PlatformState
+from tethered_uav_ros.core.platform import PLATFORM_VECTOR_SIZE, PlatformState
 from tethered_uav_ros.core.specs import check_fields, param, require, vector
-from tethered_uav_ros.core.symbolic import model_constant_vector, pack_platform_vector
-from tethered_uav_ros.estimation.hgo import (OBSERVER_MODEL_INPUTS, OBSERVER_MODEL_OUTPUTS,
-                                             ChainHighGainObserver, check_hurwitz,
-                                             observer_model_function)
+from tethered_uav_ros.core.symbolic import (MODEL_CONSTANT_SIZE, model_constant_vector,
+                                            pack_platform_vector, unpack_platform)
+from tethered_uav_ros.estimation.hgo import (FORGET_AFTER_EPS, OBSERVER_MODEL_INPUTS,
+                                             OBSERVER_MODEL_OUTPUTS, ChainHighGainObserver,
+                                             check_hurwitz, observer_model_function)
 
 #: Largest sample period relative to ``eps`` (as for the general observer's HGO).
 MAX_PERIOD_OVER_EPS = 1.0
 _STATE_INPUTS = OBSERVER_MODEL_INPUTS.slices()['winch'].stop
+#: Time stamps closer than this [s] are the same instant (as the chains').
+_TIME_TOLERANCE_S = 1e-9
+
+#: Inputs of the generated step (:func:`disturbance_step_function`): the chains' states,
+#: forcings and last measurements (channel-major), the new measurements, the period and its
+#: discretisation (``ChainHighGainObserver.discretisation``), the chains' bounds, the inputs,
+#: attitude and platform held over the interval and those given now, the model constants,
+#: ``(m, Jbar_W, fixed length)``, the split's state and ``(dt, force walk^2, k_T walk^2,
+#: noise^2, force bound, k_T bound)``.
+DISTURBANCE_STEP_INPUTS = VectorLayout((
+    ('z', 9), ('forcing', 9), ('previous', 3), ('measurement', 3), ('dt', 1),
+    ('coefficients', 24), ('lower', 9), ('upper', 9), ('held_rotation', 9),
+    ('held_thrust', 1), ('held_winch', 1), ('held_platform', PLATFORM_VECTOR_SIZE),
+    ('rotation', 9), ('thrust', 1), ('winch', 1), ('platform', PLATFORM_VECTOR_SIZE),
+    ('model', MODEL_CONSTANT_SIZE), ('physical', 3), ('theta', 4), ('covariance', 16),
+    ('split', 6)))
+DISTURBANCE_STEP_OUTPUTS = VectorLayout((
+    ('z', 9), ('forcing', 9), ('theta', 4), ('covariance', 16), ('residual_force', 3),
+    ('finite', 1)))
 
 
 def _hurwitz(value) -> bool:
@@ -163,6 +186,142 @@ def residual_force_w(q: Sequence[float], residual: Sequence[float], params: Syst
     return np.asarray(rotation_wc, dtype=float) @ force_c
 
 
+def _wrap(angle):
+    """The chains' angle wrap to ``(-pi, pi]`` in CasADi (floor modulo)."""
+    remainder = ca.fmod(angle + math.pi, 2.0 * math.pi)
+    wrapped = ca.if_else(remainder < 0.0, remainder + 2.0 * math.pi, remainder) - math.pi
+    return ca.if_else(wrapped == -math.pi, math.pi, wrapped)
+
+
+def _finite(vector):
+    return ca.mmin(ca.fabs(vector) <= np.finfo(float).max)
+
+
+def _clip(value, low, high):
+    return ca.fmin(ca.fmax(value, low), high)
+
+
+@functools.lru_cache(maxsize=None)
+def disturbance_step_function(mode: str, split: bool) -> ca.Function:
+    """One :meth:`DisturbanceObserver.update` of channels at a common time, generated.
+
+    The same operations as the step-by-step path (the chains' corrected step (4.85) of
+    order 3 with the trapezoidal ``sigma``, the saturation, the residual force and the
+    Kalman split), for a link-actuator ``mode``; ``split``: the force / thrust-scale
+    separation (else the whole residual is the force). Layouts
+    :data:`DISTURBANCE_STEP_INPUTS` / :data:`DISTURBANCE_STEP_OUTPUTS`; ``finite`` is 0 when a
+    chain's result is not finite (the caller then takes the step-by-step path, which
+    restarts that channel).
+    """
+    x = ca.SX.sym('x', DISTURBANCE_STEP_INPUTS.size)
+    part = DISTURBANCE_STEP_INPUTS.split(x)
+    fixed = mode == 'fixed'
+    channels = (1, 2) if fixed else (0, 1, 2)
+    model = observer_model_function(mode)
+    dt = part['dt']
+    mass, jbar, fixed_length = (part['physical'][i] for i in range(3))
+    z = [[part['z'][3 * ch + i] for i in range(3)] for ch in range(3)]
+    last = [[part['forcing'][3 * ch + i] for i in range(3)] for ch in range(3)]
+    lower = [[part['lower'][3 * ch + i] for i in range(3)] for ch in range(3)]
+    upper = [[part['upper'][3 * ch + i] for i in range(3)] for ch in range(3)]
+
+    def saturate(ch, values):
+        values = [_clip(v, lower[ch][i], upper[ch][i]) for i, v in enumerate(values)]
+        if ch == 1:
+            values[0] = _wrap(values[0])
+        return values
+
+    powers = [1.0, dt, dt * dt / 2.0, dt * dt * dt / 6.0]
+
+    def predicted(ch):
+        return saturate(ch, [sum(powers[k] * z[ch][i + k] + powers[k + 1] * last[ch][i + k]
+                                 for k in range(3 - i)) for i in range(3)])
+
+    def sigma(states, rotation, thrust, winch, platform):
+        if fixed:
+            states = [[fixed_length, 0.0, 0.0]] + states[1:]
+        q = ca.vertcat(*(s[0] for s in states))
+        q_dot = ca.vertcat(*(s[1] for s in states))
+        inputs = ca.vertcat(q, q_dot, rotation, ca.DM.zeros(4), thrust, winch, platform,
+                            part['model'])
+        q_ddot = model(inputs)[:3]
+        regular = ca.logic_and(ca.fabs(q[0]) >= MIN_LINK_LENGTH_M,
+                               ca.fabs(ca.cos(q[2])) >= MIN_COS_AZIMUTH)
+        return ca.if_else(ca.logic_and(regular, _finite(q_ddot)), q_ddot, ca.DM.zeros(3))
+
+    start = sigma(z, part['held_rotation'], part['held_thrust'], part['held_winch'],
+                  part['held_platform'])
+    end = sigma([predicted(ch) for ch in range(3)], part['rotation'], part['thrust'],
+                part['winch'], part['platform'])
+    forcing_sigma = 0.5 * (start + end)
+    c = part['coefficients']
+    new_z, new_forcing, checks = [list(row) for row in z], [list(row) for row in last], []
+    for ch in channels:
+        forcing = [0.0, forcing_sigma[ch], 0.0]
+        measurement = part['measurement'][ch]
+        previous = part['previous'][ch]
+        innovation = measurement - predicted(ch)[0]
+        y1, y0 = measurement, previous
+        if ch == 1:
+            innovation = _wrap(innovation)
+            y1 = z[ch][0] + _wrap(measurement - z[ch][0])
+            y0 = y1 - _wrap(measurement - previous)
+        slope = y1 - y0
+        values = [sum(c[i * 3 + j] * z[ch][j] + c[9 + i * 3 + j] * forcing[j] for j in range(3))
+                  + c[18 + i] * y0 + c[21 + i] * slope for i in range(3)]
+        new_z[ch] = saturate(ch, values)
+        new_forcing[ch] = forcing
+        checks += [*new_z[ch], innovation]
+    # The residual force in F_W (residual_force_w) at the corrected estimate.
+    rotation_wc = unpack_platform(part['platform'])['rotation_wc']
+    length = fixed_length if fixed else new_z[0][0]
+    phi, delta = new_z[1][0], new_z[2][0]
+    cos_phi, sin_phi, cos_delta, sin_delta = ca.cos(phi), ca.sin(phi), ca.cos(delta), \
+        ca.sin(delta)
+    u_phi = ca.vertcat(-sin_phi, 0.0, cos_phi)
+    u_delta = ca.vertcat(-sin_delta * cos_phi, -cos_delta, -sin_delta * sin_phi)
+    force_c = (mass * length * cos_delta * new_z[1][2] * u_phi
+               + mass * length * new_z[2][2] * u_delta)
+    if not fixed:
+        d = ca.vertcat(cos_delta * cos_phi, -sin_delta, cos_delta * sin_phi)
+        force_c = force_c + (mass + jbar) * new_z[0][2] * d
+    dt_split, force_walk, scale_walk, noise, bound, scale_bound = (part['split'][i]
+                                                                   for i in range(6))
+    force = _clip(rotation_wc @ force_c, -bound, bound)
+    theta_old = part['theta']
+    covariance_old = ca.reshape(part['covariance'], 4, 4)
+    if split:
+        covariance = covariance_old + ca.diag(ca.vertcat(force_walk, force_walk, force_walk,
+                                                         scale_walk) * dt_split)
+        rotation_wr = ca.reshape(part['rotation'], 3, 3).T
+        regressor = ca.horzcat(ca.DM.eye(3), part['thrust'] * rotation_wr[:, 2])
+        innovation = force - regressor @ theta_old
+        gain = covariance @ regressor.T @ ca.inv(
+            regressor @ covariance @ regressor.T + noise * ca.DM.eye(3))
+        theta = theta_old + gain @ innovation
+        theta = ca.vertcat(_clip(theta[:3], -bound, bound),
+                           _clip(theta[3], -scale_bound, scale_bound))
+        updated = (ca.DM.eye(4) - gain @ regressor) @ covariance
+        updated = 0.5 * (updated + updated.T)
+        good = _finite(theta)
+        theta = ca.if_else(good, theta, theta_old)
+        covariance = ca.if_else(good, ca.reshape(updated, 16, 1), part['covariance'])
+    else:
+        theta = ca.vertcat(force, 0.0)
+        covariance = part['covariance']
+    y = ca.vertcat(*(v for row in new_z for v in row), *(v for row in new_forcing for v in row),
+                   theta, covariance, force, _finite(ca.vertcat(*checks)))
+    return ca.Function(f'disturbance_step_{mode}{"_split" if split else ""}', [x],
+                       [ca.densify(ca.cse(y))], ['x'], ['y'])
+
+
+def prebuild_kernels(settings: CodegenSettings | None = None) -> list:
+    """The generated steps of every link-actuator mode (with and without the split)."""
+    return [Kernel(disturbance_step_function(mode, split), settings)
+            for mode, split in (('active', True), ('active', False), ('passive', True),
+                                ('passive', False), ('fixed', False))]
+
+
 class DisturbanceObserver:
     """The extended HGO and the force / thrust-scale separation of the module docstring.
 
@@ -179,7 +338,7 @@ class DisturbanceObserver:
     """
 
     def __init__(self, params: SystemParams, config: DisturbanceObserverConfig, *,
-                 codegen: CodegenSettings | None = None) -> None:
+                 codegen: CodegenSettings | None = None, generated: bool = True) -> None:
         self.params, self.config = params, config
         cfg = config
         self._fixed = params.actuator.mode == 'fixed'
@@ -209,11 +368,24 @@ class DisturbanceObserver:
         self._t_separation: Optional[float] = None
         self._residual_force = np.zeros(3)
         self._rotation_wc = np.eye(3)
+        self._step_kernel = None
+        if generated:
+            split = cfg.estimate_thrust_scale and not self._fixed
+            self._step_kernel = Kernel(disturbance_step_function(params.actuator.mode, split),
+                                       codegen)
+            self._step_x = DISTURBANCE_STEP_INPUTS.split(self._step_kernel.input)
+            self._step_out = DISTURBANCE_STEP_OUTPUTS.slices()
+            self._step_x['model'][:] = self._x['model']
+            self._step_x['lower'][:] = lower.reshape(-1)
+            self._step_x['upper'][:] = upper.reshape(-1)
+            self._step_x['physical'][:] = (mass, params.actuator.jbar_kg,
+                                           params.actuator.fixed_length_m
+                                           if self._fixed else 0.0)
 
     @property
     def backend(self) -> str:
-        """Backend of the model kernel: ``'compiled'`` or ``'interpreted'``."""
-        return self._kernel.backend
+        """Backend of the generated step (else of the model kernel)."""
+        return (self._kernel if self._step_kernel is None else self._step_kernel).backend
 
     def retune(self, config: DisturbanceObserverConfig) -> None:
         """Apply ``config`` from the next step: ``eps_s`` and the Kalman split's numbers.
@@ -287,6 +459,8 @@ class DisturbanceObserver:
         t_s = float(t_s)
         rotation_wr = np.asarray(rotation_wr, dtype=float)
         held = (tuple(rotation_wr.reshape(-1).tolist()), float(thrust_n), float(winch_force_n))
+        if self._step_kernel is not None and self._generated_update(t_s, q, held, platform):
+            return
         if self._held is not None:
             starts = {self.chains.time(ch) for ch in self._channels
                       if self.chains.initialized(ch)}
@@ -309,6 +483,61 @@ class DisturbanceObserver:
         pack_platform_vector(platform, self._x['platform'])
         self._held = held
         self.separate(t_s, rotation_wr, thrust_n, platform)
+
+    def _generated_update(self, t_s: float, q: Sequence[float], held: tuple,
+                          platform: PlatformState) -> bool:
+        """:meth:`update` in the generated step, when every channel is at one earlier time.
+
+        Returns False (nothing changed) where the step-by-step path is needed: before the
+        first inputs, a channel without a state or at another time, a period outside
+        ``(0, FORGET_AFTER_EPS eps]``, or a result that is not finite.
+        """
+        chains, channels = self.chains, self._channels
+        if self._held is None or not all(chains.initialized(ch) for ch in channels):
+            return False
+        t_prev = chains.time(channels[0])
+        dt = t_s - t_prev
+        if not (_TIME_TOLERANCE_S < dt <= FORGET_AFTER_EPS * self.config.eps_s) or any(
+                chains.time(ch) != t_prev or chains.channel_state(ch)[2] is None
+                for ch in channels):
+            return False
+        x, cfg = self._step_x, self.config
+        states = [chains.channel_state(ch) for ch in range(3)]
+        x['z'][:] = [v for z, _, _ in states for v in z]
+        x['forcing'][:] = [v for _, f, _ in states for v in f]
+        x['previous'][:] = [0.0 if y is None else y for _, _, y in states]
+        x['measurement'][:] = [float(v) for v in q]
+        x['dt'][0] = dt
+        x['coefficients'][:] = chains.discretisation(dt)
+        rotation, thrust, winch = self._held
+        x['held_rotation'][:] = rotation
+        x['held_thrust'][0], x['held_winch'][0] = thrust, winch
+        x['held_platform'][:] = self._x['platform']
+        x['rotation'][:] = held[0]
+        x['thrust'][0], x['winch'][0] = held[1], held[2]
+        pack_platform_vector(platform, x['platform'])
+        x['theta'][:] = self._theta
+        x['covariance'][:] = self._covariance.reshape(-1)
+        t_split = 0.0 if self._t_separation is None else max(0.0, t_s - self._t_separation)
+        x['split'][:] = (t_split, cfg.force_walk ** 2, cfg.thrust_scale_walk ** 2,
+                         cfg.force_noise_n ** 2, cfg.max_force_n, cfg.max_thrust_scale_error)
+        values = self._step_kernel()
+        out = self._step_out
+        if not values[out['finite']][0]:
+            return False
+        z, forcing = values[out['z']].tolist(), values[out['forcing']].tolist()
+        for ch in channels:
+            chains.set_channel_state(ch, t_s, z[3 * ch:3 * ch + 3],
+                                     forcing[3 * ch:3 * ch + 3], float(q[ch]))
+        self._x['platform'][:] = x['platform']
+        self._held = held
+        self._rotation_wc = platform.rotation_wc
+        self._residual_force = values[out['residual_force']].copy()
+        self._theta = values[out['theta']].copy()
+        self._covariance = values[out['covariance']].reshape(4, 4).copy()
+        if cfg.estimate_thrust_scale and not self._fixed:
+            self._t_separation = t_s
+        return True
 
     def separate(self, t_s: float, rotation_wr: np.ndarray, thrust_n: float,
                  platform: PlatformState) -> None:

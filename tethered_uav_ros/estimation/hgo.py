@@ -248,6 +248,27 @@ class ChainHighGainObserver:
         self._last_period, self._last_coefficients = dt, values
         return values
 
+    def discretisation(self, dt: float) -> list:
+        """``[Phi, G0 (row-major), G0 H, G1 H / dt]`` for the period ``dt`` (one float list).
+
+        What :meth:`step` applies; for a caller that runs the step elsewhere (the disturbance
+        observer's generated step).
+        """
+        return self._coefficients(dt)
+
+    def channel_state(self, channel: int) -> tuple:
+        """``(z, forcing, last measurement)`` of ``channel`` (lists, the measurement or None)."""
+        return self._z[channel], self._forcing[channel], self._y_prev[channel]
+
+    def set_channel_state(self, channel: int, t_s: float, z: Sequence[float],
+                          forcing: Sequence[float], measurement: float) -> None:
+        """The result of a corrected step computed elsewhere (as :meth:`step` stores it)."""
+        self._z[channel] = [float(v) for v in z]
+        self._t[channel] = float(t_s)
+        self._forcing[channel] = [float(v) for v in forcing]
+        self._y_prev[channel] = float(measurement)
+        self.version += 1
+
     def _matrices(self, dt: float) -> tuple:
         """``(Phi, G0, G0 H, G1 H / dt)`` of the module docstring as numpy arrays."""
         r = self.order
