@@ -16,6 +16,10 @@ does): the node's step, ``flat_outputs_from_trajectory`` then ``DflController.up
 ``update_from_trajectory``; its parts on the compiled path (jets alone, ``update`` alone).
 A new ``PlatformState`` every step (a moving deck), so its packing is included. Target 100 us.
 
+Robust DFL^a (``control/robust.py``) on the same kind of step, interleaved with the plain
+DFL^a: without its disturbance observer, with the observer step by step in Python and with
+the observer's generated step (the ratio of the last two is the gain of the generated step).
+
 Observer: the general observer of ``config/cable.yaml`` (its observer settings) on exact
 samples of a vehicle flying a sinusoidal reference (IMU 250 Hz, encoders 100 Hz, inputs set
 at every IMU sample like the controller's compensator topic): ``update_imu`` plus the
@@ -34,6 +38,7 @@ Usage: ``python benchmarks/bench_step.py [--steps 1500] [--imu-samples 2500]``.
 from __future__ import annotations
 
 import argparse
+import functools
 import math
 import os
 import time
@@ -42,6 +47,8 @@ from types import SimpleNamespace
 import numpy as np
 
 from tethered_uav_ros.control.dfl import DflController
+from tethered_uav_ros.control.robust import (RobustDflConfig, RobustDflController,
+                                             make_dfl_controller)
 from tethered_uav_ros.core.codegen import CodegenSettings
 from tethered_uav_ros.core.flatness import FlatnessMap, flat_outputs_from_trajectory
 from tethered_uav_ros.core.frames import E3
@@ -156,6 +163,51 @@ def bench_controller(label: str, config: str, output: str, rotation: str, steps:
               f'{holding or "none"})', flush=True)
 
 
+ROBUST_PATHS = (('DFL^a', dict(enabled=False)),
+                ('robust, observer off', dict(enabled=True, disturbance_source='off')),
+                ('robust, observer step by step', dict(enabled=True)),
+                ('robust, observer generated', dict(enabled=True)))
+
+
+def bench_robust(steps: int) -> dict:
+    """The node's DFL^a step (cable, rate model, setpoint in transition), plain and robust.
+
+    Interleaved call by call: the plain law, the robust law without its observer, and with
+    its observer step by step in Python (before) or in the generated kernel (after).
+    """
+    params = load_system_params(config_path('cable'))
+    flatness = FlatnessMap(params, 'a')
+    reference = references(NAMES['a'], steps * DT_S)['setpoint']
+    ts = DT_S * np.arange(steps)
+    platforms = [SHIP.state(float(t)) for t in ts]
+    states = [flatness.evaluate(flat_outputs_from_trajectory(reference, float(t)), p).state
+              for t, p in zip(ts, platforms)]
+    nominal = flatness.evaluate(flat_outputs_from_trajectory(reference, 0.0), platforms[0])
+    controllers = {}
+    for label, config in ROBUST_PATHS:
+        controller = make_dfl_controller(params, 'a', rotation_model='rate',
+                                         rate_loop_bandwidth_rad_s=BANDWIDTH,
+                                         config=RobustDflConfig(**config))
+        if label.endswith('step by step'):
+            controller = RobustDflController(params, 'a', rotation_model='rate',
+                                             rate_loop_bandwidth_rad_s=BANDWIDTH,
+                                             config=RobustDflConfig(**config),
+                                             generated_observer=False)
+        controller.engage(0.0, nominal.state, platforms[0], nominal.link_force,
+                          nominal.inputs.thrust_n)
+        controllers[label] = controller
+    parts = {label: [] for label in controllers}
+    for k, (t, state, platform) in enumerate(zip(ts.tolist(), states, platforms)):
+        calls = [(label, functools.partial(c.update_from_trajectory, t, state, platform,
+                                           reference, DT_S))
+                 for label, c in controllers.items()]
+        for label, call in calls[k % len(calls):] + calls[:k % len(calls)]:
+            parts[label].append(timed(call))
+    print(f'  robust DFL^a done (observer {controllers[ROBUST_PATHS[-1][0]].observer.backend})',
+          flush=True)
+    return parts
+
+
 def flight_samples(params, count: int) -> list:
     """Exact IMU, encoder and input samples of a flight along a sinusoidal reference."""
     names = NAMES['a']
@@ -253,6 +305,7 @@ def main() -> None:
     print('controller (building the kernels at first use may take a while):', flush=True)
     for case in CASES:
         bench_controller(*case, args.steps, controller_rows)
+    robust_parts = bench_robust(args.steps)
     print('observer:', flush=True)
     bench_observer(args.imu_samples, observer_rows)
     load_after = os.getloadavg()
@@ -270,6 +323,17 @@ def main() -> None:
         print(f'  {label:<28s} {mi:7.1f} / {pi:5.1f} {mc:7.1f} / {pc:5.1f} {mi / mc:6.2f} '
               f'{wc:6.1f} {md:8.1f} / {pd:5.1f} {mj:5.1f} / {pj:5.1f} {ml:5.1f} / {pl:5.1f}  '
               f'{verdict}')
+    print('robust DFL^a step (cable, rate model, update_from_trajectory on a setpoint in '
+          'transition) [us]: CPU median / p90, wall median, ratio to DFL^a')
+    plain = summary(robust_parts['DFL^a'])[0]
+    for label, samples in robust_parts.items():
+        median, p90, wall = summary(samples)
+        verdict = 'met' if median <= 100.0 else 'NOT met'
+        print(f'  {label:<34s} {median:7.1f} / {p90:5.1f} {wall:7.1f} {median / plain:6.2f}  '
+              f'<= 100 us {verdict}')
+    before = summary(robust_parts['robust, observer step by step'])[0]
+    after = summary(robust_parts['robust, observer generated'])[0]
+    print(f'  observer generated / step by step: {after / before:.2f}')
     print('observer per call [us]: CPU median / p90, and the wall median of the compiled path')
     print(f'  {"case":<34s} {"interpreted":>15s} {"compiled":>15s} {"ratio":>6s} '
           f'{"wall":>6s}  target')

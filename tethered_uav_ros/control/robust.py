@@ -144,12 +144,19 @@ class RobustDflController:
             self.observer = DisturbanceObserver(
                 params, disturbance if disturbance is not None else DisturbanceObserverConfig(),
                 codegen=codegen, generated=generated_observer)
-        self.last_disturbance: DisturbanceEstimate | None = None
+        self._t_observed: float | None = None
 
     @property
     def backend(self) -> str:
         """Which code runs the law: ``'compiled'`` or ``'interpreted'``."""
         return self.dfl.backend
+
+    @property
+    def last_disturbance(self) -> DisturbanceEstimate | None:
+        """The observer's estimate at its last step (``None`` before one or without it)."""
+        if self.observer is None or self._t_observed is None:
+            return None
+        return self.observer.estimate(self._t_observed)
 
     @property
     def backend_reason(self) -> str:
@@ -221,6 +228,7 @@ class RobustDflController:
         if self.observer is not None:
             self.observer.initialize(t, state.q, state.q_dot)
             self.dfl.set_disturbance_estimate()
+        self._t_observed = None
         self.dfl.engage(t, state, platform, link_force_estimate, thrust_n)
 
     def update(self, t: float, state: TetherState, platform: PlatformState, reference,
@@ -245,9 +253,7 @@ class RobustDflController:
         winch = compensator[2] if compensator.size == 4 else 0.0
         self.observer.update(t, state.q, state.rotation_wr, float(compensator[0]),
                              float(winch), platform)
-        estimate = self.observer.estimate(t)
-        self.last_disturbance = estimate
-        if np.all(np.isfinite(estimate.external_force_w_n)) \
-                and math.isfinite(estimate.thrust_scale):
-            self.dfl.set_disturbance_estimate(estimate.external_force_w_n,
-                                              estimate.thrust_scale)
+        self._t_observed = float(t)
+        force, scale = self.observer.feedforward()
+        if np.all(np.isfinite(force)) and math.isfinite(scale):
+            self.dfl.set_disturbance_estimate(force, scale)

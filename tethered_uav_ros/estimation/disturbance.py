@@ -503,10 +503,10 @@ class DisturbanceObserver:
             return False
         x, cfg = self._step_x, self.config
         states = [chains.channel_state(ch) for ch in range(3)]
-        x['z'][:] = [v for z, _, _ in states for v in z]
-        x['forcing'][:] = [v for _, f, _ in states for v in f]
+        x['z'][:] = states[0][0] + states[1][0] + states[2][0]
+        x['forcing'][:] = states[0][1] + states[1][1] + states[2][1]
         x['previous'][:] = [0.0 if y is None else y for _, _, y in states]
-        x['measurement'][:] = [float(v) for v in q]
+        x['measurement'][:] = q
         x['dt'][0] = dt
         x['coefficients'][:] = chains.discretisation(dt)
         rotation, thrust, winch = self._held
@@ -570,6 +570,10 @@ class DisturbanceObserver:
             self._theta = theta
             covariance = (np.eye(4) - gain @ regressor) @ covariance
             self._covariance = 0.5 * (covariance + covariance.T)
+
+    def feedforward(self) -> tuple[np.ndarray, float]:
+        """``(external_force_w_n, thrust_scale)`` of the last separation (as :meth:`estimate`)."""
+        return self._theta[:3], 1.0 + float(self._theta[3])
 
     def residual(self, t_s: float) -> list:
         """``rho`` of ``(l, phi, delta)`` predicted to ``t_s`` (zeros without a state)."""
