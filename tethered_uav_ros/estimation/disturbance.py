@@ -130,7 +130,7 @@ class DisturbanceObserverConfig:
                                      min=0.0, max=10.0, tunable=True)
     force_walk: float = param(2.0, description='random walk of the external force',
                               unit='N/sqrt(s)', above=0.0, max=1000.0, tunable=True)
-    force_noise_n: float = param(0.3, description='standard deviation of the residual force '
+    force_noise_n: float = param(3.0, description='standard deviation of the residual force '
                                  'per sample, as the Kalman filter sees it', unit='N',
                                  above=0.0, max=100.0, tunable=True)
     max_thrust_scale_error: float = param(0.3, description='bound of |k_T - 1|', unit='1',
