@@ -53,11 +53,12 @@ class RobustDflConfig:
     integral_action: bool = param(True, description='integrate the output errors (one extra '
                                   'pole per channel)', unit='switch')
     integral_pole_q: float = param(-2.0, description='integral pole of l, phi, delta',
-                                   unit='1/s', min=-50.0, below=0.0)
+                                   unit='1/s', min=-50.0, below=0.0, tunable=True)
     integral_pole_force: float = param(-2.0, description='integral pole of f_L (and '
-                                       'theta_A)', unit='1/s', min=-50.0, below=0.0)
+                                       'theta_A)', unit='1/s', min=-50.0, below=0.0,
+                                       tunable=True)
     integral_pole_yaw: float = param(-2.0, description='integral pole of the yaw',
-                                     unit='1/s', min=-50.0, below=0.0)
+                                     unit='1/s', min=-50.0, below=0.0, tunable=True)
     disturbance_source: str = param('controller', description="where the fed-forward force "
                                     "and thrust scale come from: 'controller' (its own "
                                     "extended HGO on the state it gets), 'external' (set by "
@@ -65,7 +66,7 @@ class RobustDflConfig:
                                     choices=DISTURBANCE_SOURCES)
     thrust_lag_s: float = param(0.0, description="time constant of the rotors' thrust lag "
                                 'the command leads (0: none)', unit='s', min=0.0,
-                                max=MAX_THRUST_LAG_S)
+                                max=MAX_THRUST_LAG_S, tunable=True)
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -118,6 +119,8 @@ class RobustDflController:
         config: :class:`RobustDflConfig`.
         disturbance: the :class:`DisturbanceObserverConfig` of the controller's own observer
             (``disturbance_source = 'controller'``).
+        generated_observer: the observer's step in generated code (default) or step by step
+            in Python (the same numbers; the reference of the tests and benchmarks).
 
     Attributes:
         dfl: the wrapped :class:`DflController`.
@@ -128,26 +131,72 @@ class RobustDflController:
                  rotation_model: str = 'torque', rate_loop_bandwidth_rad_s=None,
                  limits: DflLimits | None = None, config: RobustDflConfig | None = None,
                  disturbance: DisturbanceObserverConfig | None = None, *,
-                 codegen=None) -> None:
+                 codegen=None, generated_observer: bool = True) -> None:
         self.config = config if config is not None else RobustDflConfig()
         self.dfl = DflController(params, output, None, rotation_model,
                                  rate_loop_bandwidth_rad_s, limits, codegen=codegen)
-        base = gains if gains is not None else PoleGains.uniform(self.dfl.output_names)
-        self.dfl.gains = robust_gains(base, self.config, self.dfl.output_names)
-        self.dfl.thrust_lag_s = self.config.thrust_lag_s
         self.params = params
         self.output_names = self.dfl.output_names
+        self.gains = gains if gains is not None else PoleGains.uniform(self.output_names)
+        self.dfl.thrust_lag_s = self.config.thrust_lag_s
         self.observer = None
         if self.config.disturbance_source == 'controller':
             self.observer = DisturbanceObserver(
                 params, disturbance if disturbance is not None else DisturbanceObserverConfig(),
-                codegen=codegen)
-        self.last_disturbance: DisturbanceEstimate | None = None
+                codegen=codegen, generated=generated_observer)
+        self._t_observed: float | None = None
 
     @property
     def backend(self) -> str:
         """Which code runs the law: ``'compiled'`` or ``'interpreted'``."""
         return self.dfl.backend
+
+    @property
+    def last_disturbance(self) -> DisturbanceEstimate | None:
+        """The observer's estimate at its last step (``None`` before one or without it)."""
+        if self.observer is None or self._t_observed is None:
+            return None
+        return self.observer.estimate(self._t_observed)
+
+    @property
+    def backend_reason(self) -> str:
+        """Why :attr:`backend` is used (:attr:`DflController.backend_reason`)."""
+        return self.dfl.backend_reason
+
+    @property
+    def gains(self) -> PoleGains:
+        """The error poles without integral action; assigning keeps the integral poles."""
+        return self._base_gains
+
+    @gains.setter
+    def gains(self, gains: PoleGains) -> None:
+        self.dfl.gains = robust_gains(gains, self.config, self.output_names)
+        self._base_gains = PoleGains(gains.poles)
+
+    @property
+    def limits(self) -> DflLimits:
+        """The wrapped law's bounds and guards (:attr:`DflController.limits`)."""
+        return self.dfl.limits
+
+    @limits.setter
+    def limits(self, limits: DflLimits) -> None:
+        self.dfl.limits = limits
+
+    def retune(self, config: RobustDflConfig) -> None:
+        """Apply a new ``config`` at the next step: integral poles and thrust lag only.
+
+        The integrals and the compensator are kept (a new pole changes the command by what
+        the new gains make of the same errors, as a new error pole does). The switches
+        (``enabled``, ``integral_action``, ``disturbance_source``) build a different law:
+        changing them raises ``ValueError``.
+        """
+        for name in ('enabled', 'integral_action', 'disturbance_source'):
+            if getattr(config, name) != getattr(self.config, name):
+                raise ValueError(f'robust.{name}={getattr(config, name)!r}: read-only, '
+                                 'restart to change it')
+        self.config = config
+        self.gains = self._base_gains
+        self.dfl.thrust_lag_s = config.thrust_lag_s
 
     @property
     def holding(self) -> bool:
@@ -179,6 +228,7 @@ class RobustDflController:
         if self.observer is not None:
             self.observer.initialize(t, state.q, state.q_dot)
             self.dfl.set_disturbance_estimate()
+        self._t_observed = None
         self.dfl.engage(t, state, platform, link_force_estimate, thrust_n)
 
     def update(self, t: float, state: TetherState, platform: PlatformState, reference,
@@ -203,9 +253,7 @@ class RobustDflController:
         winch = compensator[2] if compensator.size == 4 else 0.0
         self.observer.update(t, state.q, state.rotation_wr, float(compensator[0]),
                              float(winch), platform)
-        estimate = self.observer.estimate(t)
-        self.last_disturbance = estimate
-        if np.all(np.isfinite(estimate.external_force_w_n)) \
-                and math.isfinite(estimate.thrust_scale):
-            self.dfl.set_disturbance_estimate(estimate.external_force_w_n,
-                                              estimate.thrust_scale)
+        self._t_observed = float(t)
+        force, scale = self.observer.feedforward()
+        if np.all(np.isfinite(force)) and math.isfinite(scale):
+            self.dfl.set_disturbance_estimate(force, scale)
