@@ -9,16 +9,14 @@ the report and the bag (the simulator's true link state and ``mavlink/armed``).
 - bridge SIGSTOP 1.5 s: PX4's failsafe leaves OFFBOARD, the vehicle stays airborne and the
   mission re-enters OFFBOARD (or ends in a controlled hold), never disarming in the air.
 
-The last two rest on the degradation ladder (``control/supervisor.py``). The bridge case is a
-strict expected failure: the outcome it asserts is not reached yet (its marker says why), and
-it fails the suite the day it is.
+The last two rest on the degradation ladder (``control/supervisor.py``); the bridge case also
+on the supervisor's ``FAILSAFE_HOLD`` (the winch at the failsafe link force while PX4 is not in
+OFFBOARD or its stream is stale) and on the emulator's hold being PX4's position hold.
 """
 
 import json
 import math
 from pathlib import Path
-
-import pytest
 
 from conftest import ros_subprocess_env
 from tethered_uav_ros.tools import fault_injection as fi
@@ -102,12 +100,6 @@ def test_estimator_stop_1_5_s_degrades_then_tracks_again_without_a_new_engage(
     assert outcome.output.count('controller/engage(true): ok') == 1, _explain(outcome)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    'known unsafe outcome, measured: in the failsafe hold the PX4 emulator holds the level '
-    'attitude at hover thrust with no altitude loop, while the controller keeps commanding '
-    'the winch tension of the reference (5 N); the winch pulls the vehicle below the anchor '
-    '(height -2.97 m). Needs a failsafe-aware winch command (tension to link.force_min when '
-    'PX4 leaves OFFBOARD) and an altitude loop in the emulator\'s hold.'))
 def test_bridge_stop_1_5_s_failsafe_keeps_the_vehicle_airborne_and_the_mission_recovers(
         tmp_path, ros_domain_id):
     outcome = _fly(fi.Fault('stop1.5_mavlink_bridge', 'stop', 'mavlink_bridge', 1.5),

@@ -150,7 +150,7 @@ def test_node_watch_grace_allows_a_restart(tmp_path):
 
 
 def _diag(view, t, published=None, commands=None, setpoints=None, state='fresh',
-          quality=None, controller_mode='tracking'):
+          quality=None, controller_mode='tracking', waiting_for_offboard=None):
     if commands is not None:
         view.observe(t, '/tether/mavlink_bridge: command', 0, 'ok', {
             'commands_received': str(commands), 'setpoints_sent': str(setpoints or commands),
@@ -160,7 +160,10 @@ def _diag(view, t, published=None, commands=None, setpoints=None, state='fresh',
         if quality is not None:
             values['quality'] = quality
         view.observe(t, 'estimator: estimate', 0, 'converged', values)
-    view.observe(t, 'controller: control', 0, controller_mode, {'mode': controller_mode})
+    control = {'mode': controller_mode}
+    if waiting_for_offboard is not None:
+        control['waiting_for_offboard'] = str(waiting_for_offboard)
+    view.observe(t, 'controller: control', 0, controller_mode, control)
 
 
 def test_liveness_judges_counters_that_stop_growing_not_latched_values():
@@ -218,6 +221,10 @@ def test_reentry_needs_stream_and_estimate_healthy_together_for_settle_s():
 @pytest.mark.parametrize('change, reason', [
     ({'state': 'stale'}, 'bridge command stale'),
     ({'controller_mode': 'safe_hold'}, 'controller safe_hold'),
+    ({'controller_mode': 'failsafe_hold', 'waiting_for_offboard': False},
+     'controller failsafe_hold'),
+    # The failsafe hold waiting only for OFFBOARD is ready: the re-entry is what it needs.
+    ({'controller_mode': 'failsafe_hold', 'waiting_for_offboard': True}, ''),
     ({'quality': 'withheld'}, 'estimate withheld'),
 ])
 def test_reentry_refuses_a_stale_stream_a_holding_controller_a_withheld_estimate(change,

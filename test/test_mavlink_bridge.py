@@ -60,6 +60,10 @@ class StandBody:
     def attitude_enu_flu(self):
         return self.rotation.copy(), self.omega_flu.copy()
 
+    def position_velocity_enu(self):
+        # Held at its centre: PX4's position hold sees it at rest where it is.
+        return np.zeros(3), np.zeros(3)
+
     def apply(self, thrust_n, torque_flu_nm):
         self.thrust_n = thrust_n
         self.torque_flu = np.asarray(torque_flu_nm, dtype=float)
@@ -373,11 +377,44 @@ def test_malformed_and_foreign_packets_are_counted():
         assert r.emulator.counters.rx_bad_packets == 1
 
 
-@pytest.mark.parametrize('action', [OffboardLossAction.LAND, OffboardLossAction.DISARM])
-def test_emulator_failsafe_actions_in_step_mode(action):
-    """Deterministic ``step(t)`` on simulated time, fed by a raw MAVLink peer socket."""
-    loss_t = 0.5
-    body = StandBody()
+class FreeBody(StandBody):
+    """:class:`StandBody` free to translate: ``m p'' = T R e_z - m g e_z + f_ext`` (ENU)."""
+
+    def __init__(self, external_force_enu: np.ndarray) -> None:
+        super().__init__()
+        self.mass_kg = HOVER_THRUST_N / GRAVITY_MPS2
+        self.external_force_enu = np.asarray(external_force_enu, dtype=float)
+        self.position_enu = np.zeros(3)
+        self.velocity_enu = np.zeros(3)
+
+    def imu_flu(self):
+        force = self.rotation[:, 2] * self.thrust_n + self.external_force_enu
+        return self.rotation.T @ force / self.mass_kg, self.omega_flu.copy(), \
+            self.rotation.T @ self.mag_enu_t
+
+    def position_velocity_enu(self):
+        return self.position_enu.copy(), self.velocity_enu.copy()
+
+    def advance(self, t_s: float, dt_s: float) -> None:
+        accel = ((self.rotation[:, 2] * self.thrust_n + self.external_force_enu) / self.mass_kg
+                 - GRAVITY_MPS2 * frames.E3)
+        # Semi-implicit Euler: stable for the oscillatory hold loop at this step.
+        self.velocity_enu = self.velocity_enu + dt_s * accel
+        self.position_enu = self.position_enu + dt_s * self.velocity_enu
+        super().advance(t_s, dt_s)
+
+
+def _offboard_then_silent(action: OffboardLossAction, body: StandBody, loss_t: float,
+                          dt_s: float, silent_s: float,
+                          on_step: Callable[[Px4Emulator], None] | None = None
+                          ) -> tuple[Px4Emulator, list[float]]:
+    """Step an emulator (simulated time) into OFFBOARD, armed, then without setpoints.
+
+    A raw MAVLink peer sends a GCS HEARTBEAT and a rates setpoint each step for 0.6 s, then
+    OFFBOARD and arm; then nothing for ``silent_s`` (the failsafe fires after ``loss_t``).
+    ``on_step(emulator)`` runs after each silent step. Returns the emulator (closed) and the
+    thrust [N] of each silent step.
+    """
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as peer:
         peer.bind(('127.0.0.1', 0))
         config = EmulatorConfig(
@@ -387,15 +424,15 @@ def test_emulator_failsafe_actions_in_step_mode(action):
         emulator = Px4Emulator(config, body)
         codec = px4.MavlinkCodec(255, 0)
         address = ('127.0.0.1', emulator.port)
-        fields, _ = px4.attitude_target_from_rates_thrust(OMEGA_FLU, THRUST_N, THRUST_MODEL)
+        fields, _ = px4.attitude_target_from_rates_thrust(np.zeros(3), HOVER_THRUST_N,
+                                                          THRUST_MODEL)
 
         def send(msg):
             peer.sendto(codec.pack(msg), address)
 
-        dt_s = 0.01
         t_s = 100.0
         try:
-            for _ in range(60):
+            for _ in range(int(round(0.6 / dt_s))):
                 send(codec.mav.heartbeat_encode(px4.MAV_TYPE_GCS, px4.MAV_AUTOPILOT_INVALID,
                                                 0, 0, px4.MAV_STATE_ACTIVE, 3))
                 send(codec.mav.set_attitude_target_encode(
@@ -410,25 +447,68 @@ def test_emulator_failsafe_actions_in_step_mode(action):
             emulator.step(t_s)
             assert emulator.counters.acks_sent == {176: [0], 400: [0]}
             assert emulator.armed and emulator.main_mode == px4.Px4MainMode.OFFBOARD
-            last_signal_s = emulator.last_offboard_signal_s
             thrusts = []
-            while t_s < last_signal_s + loss_t + 1.5:
+            end_s = emulator.last_offboard_signal_s + silent_s
+            while t_s < end_s:
                 t_s += dt_s
                 emulator.step(t_s)
+                body.advance(t_s, dt_s)
                 thrusts.append(body.thrust_n)
-            # Simulated time: the failsafe fires on the first step past COM_OF_LOSS_T.
-            assert loss_t < emulator.failsafe_time_s - last_signal_s <= loss_t + dt_s + 1e-9
-            assert not emulator.armed
-            if action is OffboardLossAction.LAND:
-                assert (emulator.main_mode, emulator.sub_mode) == (
-                    px4.Px4MainMode.AUTO, px4.Px4AutoSubMode.LAND)
-                fired = int(round((emulator.failsafe_time_s - last_signal_s) / dt_s))
-                ramp = np.array(thrusts[fired + 10:fired + 90])
-                # After the motor lag (0.1 s = 3 time constants) the thrust only decreases.
-                assert np.all(np.diff(ramp) < 0.0)
-            assert body.thrust_n < 0.05 * HOVER_THRUST_N
+                if on_step is not None:
+                    on_step(emulator)
         finally:
             emulator.close()
+    return emulator, thrusts
+
+
+@pytest.mark.parametrize('action', [OffboardLossAction.LAND, OffboardLossAction.DISARM])
+def test_emulator_failsafe_actions_in_step_mode(action):
+    """Deterministic ``step(t)`` on simulated time, fed by a raw MAVLink peer socket."""
+    loss_t, dt_s = 0.5, 0.01
+    emulator, thrusts = _offboard_then_silent(action, StandBody(), loss_t, dt_s, loss_t + 1.5)
+    last_signal_s = emulator.last_offboard_signal_s
+    # Simulated time: the failsafe fires on the first step past COM_OF_LOSS_T.
+    assert loss_t < emulator.failsafe_time_s - last_signal_s <= loss_t + dt_s + 1e-9
+    assert not emulator.armed
+    if action is OffboardLossAction.LAND:
+        assert (emulator.main_mode, emulator.sub_mode) == (
+            px4.Px4MainMode.AUTO, px4.Px4AutoSubMode.LAND)
+        fired = int(round((emulator.failsafe_time_s - last_signal_s) / dt_s))
+        ramp = np.array(thrusts[fired + 10:fired + 90])
+        # After the motor lag (0.1 s = 3 time constants) the thrust only decreases.
+        assert np.all(np.diff(ramp) < 0.0)
+    assert thrusts[-1] < 0.05 * HOVER_THRUST_N
+
+
+def test_emulator_hold_failsafe_holds_position_and_altitude_against_a_pull():
+    """The hold failsafe is PX4's position hold, not a level hover that a winch drags away.
+
+    A 5 N pull towards an anchor below and aside (as a winch holding the reference tension
+    while the companion is silent) acts all along. A level hover at the weight's thrust would
+    sink at 4 N / m = 2.6 m/s^2 (26 m in the 20 s checked); the position hold must keep the
+    vehicle at the point where the failsafe began.
+    """
+    loss_t, dt_s = 0.5, 0.004
+    body = FreeBody(5.0 * np.array([-0.6, 0.0, -0.8]))
+    offsets = []
+
+    def log(emulator: Px4Emulator) -> None:
+        if emulator.failsafe_active:
+            offsets.append(body.position_enu - emulator.position_hold.target_enu)
+
+    emulator, _ = _offboard_then_silent(OffboardLossAction.HOLD, body, loss_t, dt_s,
+                                        loss_t + 20.0, log)
+    assert (emulator.main_mode, emulator.sub_mode) == (px4.Px4MainMode.AUTO,
+                                                       px4.Px4AutoSubMode.LOITER)
+    assert emulator.armed
+    offsets = np.array(offsets)
+    assert len(offsets) > 0.9 * 20.0 / dt_s
+    # Measured (this deterministic run): the pull drags it at most 1.09 m aside and 0.47 m
+    # down before the velocity integrator takes the load, 0.015 m from the hold point after
+    # 20 s. Bounds about 2x (transient) and 3x (final) those.
+    assert np.max(np.hypot(offsets[:, 0], offsets[:, 1])) < 2.0
+    assert offsets[:, 2].min() > -1.0
+    assert np.linalg.norm(offsets[-1]) < 0.05
 
 
 def test_emulator_clock_is_disciplined_to_the_wall_clock():

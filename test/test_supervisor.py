@@ -21,7 +21,7 @@ from tethered_uav_ros.control.reference_manager import ReferenceConfig
 from tethered_uav_ros.control.supervisor import (COMMANDS, ENTRY_ACTIONS, MODE_OF,
                                                  RESUME_RETRY_S, ControlSupervisor, Mode,
                                                  Situation, StateEstimate, SupervisorConfig,
-                                                 output_of)
+                                                 failsafe_link_force_n, output_of)
 from tethered_uav_ros.core.flatness import FlatnessMap
 from tethered_uav_ros.core.frames import (E3, link_direction, rot_z,
                                           rotation_from_thrust_axis_and_yaw)
@@ -406,3 +406,95 @@ def test_the_rate_bound_and_stepping_on_every_estimate(every_estimate):
     assert steps == (20 if every_estimate else 10)
     # dt follows the stepped intervals: half a period when each estimate is stepped.
     assert sup.dt_s == pytest.approx(PERIOD_S / 2 if every_estimate else PERIOD_S, rel=0.2)
+
+
+#: The failsafe link force of config/cable.yaml: link.force_min (1 N), the bound nearest 0.
+FAILSAFE_FORCE_N = PARAMS.link.force_min_n
+#: The quasi-static thrust with that force along the link: z_R . (m g e3 + f d_W) (4.10).
+FAILSAFE_THRUST_N = float(STATE.rotation_wr[:, 2] @ (MASS * G * E3 + FAILSAFE_FORCE_N * D_W))
+
+
+@pytest.mark.parametrize('bounds, expected', [((1.0, 30.0), 1.0), ((-20.0, 20.0), 0.0),
+                                              ((-25.0, -0.5), -0.5)])
+def test_the_failsafe_link_force_is_the_bound_nearest_zero(bounds, expected):
+    # Cable: just taut; bar: no force; strut: its smallest push.
+    assert failsafe_link_force_n(*bounds) == expected
+
+
+def test_autopilot_out_of_offboard_gives_the_failsafe_hold_then_resumes_on_offboard():
+    sup, law = engaged()
+    sup.on_autopilot_mode('OFFBOARD')
+    assert feed(sup, 1).mode is Mode.TRACKING
+    last = sup.last_command
+    sup.on_autopilot_mode('AUTO.LOITER')
+    first = feed(sup, 2)
+    assert first.mode is Mode.FAILSAFE_HOLD and is_hold(first.command)
+    assert sup.reason == 'autopilot in AUTO.LOITER, not OFFBOARD'
+    # Blended from the last command to the failsafe force (the winch no longer pulls with the
+    # reference's 5 N against the autopilot's hold) and its quasi-static thrust.
+    assert first.command.winch_force_n == pytest.approx(last.winch_force_n)
+    assert first.command.thrust_n == pytest.approx(last.thrust_n)
+    k_blended = 2 + int(round(0.6 / PERIOD_S))
+    for k in range(3, k_blended + 20):
+        output = feed(sup, k)
+        assert output.mode is Mode.FAILSAFE_HOLD and is_hold(output.command)
+    assert output.command.winch_force_n == pytest.approx(-FAILSAFE_FORCE_N)
+    assert output.command.thrust_n == pytest.approx(FAILSAFE_THRUST_N, abs=1e-9)
+    assert len(law.engages) == 1
+    errors = [e.text for e in sup.drain_events() if e.level == 'error']
+    assert len(errors) == 1 and 'failsafe hold' in errors[0] and '-1 N' in errors[0]
+    # Nothing but the mode keeps it holding: the mission's re-entry may request OFFBOARD.
+    assert sup.waiting_for_offboard(now(k_blended + 19))
+    assert not sup.waiting_for_offboard(now(k_blended + 19) + 0.2)  # the estimate stale
+    # OFFBOARD again (the mission re-entered it): tracking resumes without a new engage of
+    # the supervisor, the compensator at the held thrust.
+    sup.on_autopilot_mode('OFFBOARD')
+    k = k_blended + 20
+    output = feed(sup, k)
+    assert output.mode is Mode.TRACKING and output.command.thrust_n == LAW_THRUST_N
+    assert len(law.engages) == 2
+    assert law.engages[1]['thrust'] == pytest.approx(FAILSAFE_THRUST_N)
+
+
+def test_a_stale_autopilot_stream_gives_the_failsafe_hold_even_with_a_fresh_estimate():
+    sup, _ = engaged(stream_timeout_s=0.5)
+    sup.on_autopilot_mode('OFFBOARD')
+    # Without any stream message the stream is not judged (no autopilot: a bench set-up).
+    for k in range(1, 60):
+        assert feed(sup, k).mode is Mode.TRACKING
+    sup.on_autopilot_stream(now(60))
+    assert feed(sup, 60).mode is Mode.TRACKING
+    # 0.5 s of stream age is still fresh; the first estimate after it is not.
+    k_limit = 60 + int(round(0.5 / PERIOD_S))
+    assert feed(sup, k_limit).mode is Mode.TRACKING
+    output = feed(sup, k_limit + 1)
+    assert output.mode is Mode.FAILSAFE_HOLD
+    assert sup.reason.startswith('autopilot stream stale')
+    sup.on_autopilot_stream(now(k_limit + 2))
+    assert feed(sup, k_limit + 2).mode is Mode.TRACKING
+
+
+def test_a_bridge_stall_goes_safe_hold_then_failsafe_hold_and_disarmed_is_prearm():
+    sup, law = engaged(stream_timeout_s=0.5)
+    sup.on_autopilot_mode('OFFBOARD')
+    sup.on_autopilot_stream(now(1))
+    feed(sup, 1)
+    # Nothing arrives (the bridge stopped): the estimate is stale first (0.1 s) ...
+    assert sup.on_watchdog(now(1) + 0.15).mode is Mode.SAFE_HOLD
+    assert sup.on_watchdog(now(1) + 0.4).command.winch_force_n < -FAILSAFE_FORCE_N - 1.0
+    # ... the stream 0.5 s after its last message: the winch goes to the failsafe force.
+    first = sup.on_watchdog(now(1) + 0.55)
+    assert first.mode is Mode.FAILSAFE_HOLD and 'no fresh estimate' in sup.reason
+    held = sup.on_watchdog(now(1) + 1.5).command
+    assert held.winch_force_n == pytest.approx(-FAILSAFE_FORCE_N)
+    assert held.thrust_n == pytest.approx(FAILSAFE_THRUST_N, abs=1e-9)
+    # The autopilot back in OFFBOARD, the estimate not yet: the hold keeps its values.
+    sup.on_autopilot_stream(now(1) + 1.6)
+    output = sup.on_watchdog(now(1) + 1.6)
+    assert output.mode is Mode.SAFE_HOLD
+    assert output.command.winch_force_n == pytest.approx(-FAILSAFE_FORCE_N)
+    # Disarmed in any mode: the pre-arm hold, whatever the autopilot's mode.
+    sup.on_autopilot_mode('AUTO.LOITER')
+    sup.armed = False
+    assert feed(sup, 200).mode is Mode.PREARM_HOLD
+    assert len(law.engages) == 1

@@ -18,6 +18,12 @@ Modes (:class:`Mode`) and what each commands:
 ``SAFE_HOLD``             no fresh estimate: the quasi-static thrust of the last valid estimate
                           with the last link-force feed-forward (blended in from the last
                           command), zero body rates and torque, the winch holding that force
+``FAILSAFE_HOLD``         the autopilot does not take the commands (it is armed but not in
+                          OFFBOARD, or its stream through the bridge is stale): the winch goes
+                          to the failsafe link force :func:`failsafe_link_force_n` (blended
+                          in from the last command) so it no longer pulls against the
+                          autopilot's own hold; thrust and rates as ``SAFE_HOLD`` with that
+                          force, which is what the autopilot gets when it re-enters OFFBOARD
 ========================  ========================================================================
 
 An engaged supervisor's mode follows from the situation of its inputs at every step
@@ -29,6 +35,8 @@ situation           inputs                                                  mode
 ==================  ======================================================  =================
 ``DISARMED``        ``hold_until_armed`` and the autopilot reports disarmed  ``PREARM_HOLD``
 ``DISARMED_STALE``  disarmed and no fresh estimate for ``stale_hold_s``       ``DISENGAGED``
+``AUTOPILOT_LOST``  armed, and the autopilot's mode is known and not           ``FAILSAFE_HOLD``
+                    OFFBOARD, or its stream is stale (``stream_timeout_s``)
 ``NOMINAL``         armed, fresh estimate (and platform), not degraded       ``TRACKING``
 ``DEGRADED``        armed, fresh estimate flagged degraded by the estimator  ``DEGRADED``
 ``STALE``           armed, no fresh estimate or (required) platform          ``SAFE_HOLD``
@@ -55,6 +63,17 @@ Transitions with an entry action (:data:`ENTRY_ACTIONS`; all others only change 
   the vehicle track it.
 - ``PREARM_HOLD -> DISENGAGED`` (disarmed, no estimate for ``stale_hold_s``): the pre-arm
   stream stops, so the autopilot cannot be armed into a dead estimator.
+- ``TRACKING / DEGRADED / SAFE_HOLD / PREARM_HOLD -> FAILSAFE_HOLD``: the autopilot's own
+  failsafe flies the vehicle (PX4's Hold: position and altitude where it began) and the
+  controller's commands do not reach it or are ignored. A winch still pulling the tension
+  of the reference would drag the vehicle down the link against that hold (measured in
+  SITL before this mode: 2.97 m below the anchor after a 1.5 s bridge stall); so the hold is
+  computed as ``SAFE_HOLD``'s but with the failsafe link force, the winch blends to it over
+  ``safe_hold_blend_s``, and the commands keep streaming (the autopilot needs a fresh
+  stream before it may re-enter OFFBOARD). ``FAILSAFE_HOLD -> TRACKING`` (OFFBOARD again,
+  the stream and a nominal estimate fresh) is the resume of ``SAFE_HOLD -> TRACKING``;
+  ``FAILSAFE_HOLD -> SAFE_HOLD`` (the autopilot back, the estimate not) keeps the failsafe
+  hold's values.
 
 A later layer adds operation phases (a take-off from the platform, a landing) as rows of the
 same tables: a situation, the mode it maps to, the mode's command function in
@@ -107,6 +126,7 @@ class Mode(str, enum.Enum):
     TRACKING = 'tracking'
     DEGRADED = 'degraded'
     SAFE_HOLD = 'safe_hold'
+    FAILSAFE_HOLD = 'failsafe_hold'
 
 
 class Situation(str, enum.Enum):
@@ -117,12 +137,13 @@ class Situation(str, enum.Enum):
     NOMINAL = 'nominal'
     DEGRADED = 'degraded'
     STALE = 'stale'
+    AUTOPILOT_LOST = 'autopilot_lost'
 
 
 #: The mode machine: the mode of an engaged supervisor in each situation.
 MODE_OF = {Situation.DISARMED: Mode.PREARM_HOLD, Situation.DISARMED_STALE: Mode.DISENGAGED,
            Situation.NOMINAL: Mode.TRACKING, Situation.DEGRADED: Mode.DEGRADED,
-           Situation.STALE: Mode.SAFE_HOLD}
+           Situation.STALE: Mode.SAFE_HOLD, Situation.AUTOPILOT_LOST: Mode.FAILSAFE_HOLD}
 #: Modes in which the control law tracks the reference.
 LAW_MODES = frozenset({Mode.TRACKING, Mode.DEGRADED})
 #: Entry actions ``(from, to) -> method name``; each returns the mode actually entered.
@@ -138,12 +159,33 @@ ENTRY_ACTIONS = {
     (Mode.TRACKING, Mode.DISENGAGED): '_stop_stale_before_arming',
     (Mode.DEGRADED, Mode.DISENGAGED): '_stop_stale_before_arming',
     (Mode.SAFE_HOLD, Mode.DISENGAGED): '_stop_stale_before_arming',
+    (Mode.TRACKING, Mode.FAILSAFE_HOLD): '_enter_failsafe_hold',
+    (Mode.DEGRADED, Mode.FAILSAFE_HOLD): '_enter_failsafe_hold',
+    (Mode.SAFE_HOLD, Mode.FAILSAFE_HOLD): '_enter_failsafe_hold',
+    (Mode.PREARM_HOLD, Mode.FAILSAFE_HOLD): '_enter_failsafe_hold',
+    (Mode.FAILSAFE_HOLD, Mode.TRACKING): '_resume',
+    (Mode.FAILSAFE_HOLD, Mode.DEGRADED): '_hold_until_nominal',
+    (Mode.FAILSAFE_HOLD, Mode.DISENGAGED): '_stop_stale_before_arming',
 }
 #: The command of each engaged mode: ``mode -> method name``.
 COMMANDS = {Mode.PREARM_HOLD: '_prearm_command', Mode.TRACKING: '_law_command',
-            Mode.DEGRADED: '_law_command', Mode.SAFE_HOLD: '_safe_hold_command'}
+            Mode.DEGRADED: '_law_command', Mode.SAFE_HOLD: '_safe_hold_command',
+            Mode.FAILSAFE_HOLD: '_safe_hold_command'}
 #: ``engage(link_force_estimate=...)`` default: the link force of the current estimate.
 FROM_ESTIMATE = object()
+#: The autopilot's mode name in which it takes the controller's commands.
+OFFBOARD = 'OFFBOARD'
+
+
+def failsafe_link_force_n(force_min_n: float, force_max_n: float) -> float:
+    """The link force [N] the winch holds while the autopilot flies its own failsafe.
+
+    The bound of ``[link.force_min, link.force_max]`` nearest to zero (0 when the range holds
+    it): the least pull or push the link may have. A cable keeps ``force_min`` (taut, but too
+    little to drag the vehicle against the autopilot's position hold), a bar is left without
+    force, a strut keeps its smallest push.
+    """
+    return min(max(0.0, force_min_n), force_max_n)
 
 
 def _positive(owner: str, name: str, value: float) -> float:
@@ -192,6 +234,9 @@ class SupervisorConfig:
         every_estimate: step on every new estimate (``step_every_estimate``): no rate bound
             (control on every IMU sample with an estimator publishing each one); ``rate_hz``
             then only starts ``dt``.
+        stream_timeout_s: age [s] of the autopilot's stream (the bridge's ``mavlink/imu/raw``)
+            after which the autopilot is taken as not receiving the commands
+            (``failsafe.stream_timeout_s``); the ``FAILSAFE_HOLD``.
         reference: :class:`~tethered_uav_ros.control.reference_manager.ReferenceConfig`.
     """
 
@@ -203,11 +248,12 @@ class SupervisorConfig:
     stale_hold_s: float = 0.5
     safe_hold_blend_s: float = 0.5
     every_estimate: bool = False
+    stream_timeout_s: float = 0.5
     reference: ReferenceConfig = field(default_factory=ReferenceConfig)
 
     def __post_init__(self) -> None:
         owner = 'SupervisorConfig'
-        for name in ('rate_hz', 'estimate_timeout_s', 'platform_timeout_s'):
+        for name in ('rate_hz', 'estimate_timeout_s', 'platform_timeout_s', 'stream_timeout_s'):
             object.__setattr__(self, name, _positive(owner, name, getattr(self, name)))
         for name in ('stale_hold_s', 'safe_hold_blend_s'):
             object.__setattr__(self, name, _non_negative(owner, name, getattr(self, name)))
@@ -346,6 +392,9 @@ class ControlSupervisor:
         self.reason = 'not engaged'
         #: The autopilot's armed state as the adapter knows it (the node's mavlink/armed).
         self.armed = True
+        #: The autopilot's mode name (the node's mavlink/mode); None: not known, not judged.
+        self.autopilot_mode: str | None = None
+        self._stream_at_s: float | None = None
         self.platform = PlatformState.static()
         self._platform_at_s = -math.inf
         self.estimate: StateEstimate | None = None
@@ -409,6 +458,39 @@ class ControlSupervisor:
         """A new platform state, received at ``now_s``."""
         self.platform = platform
         self._platform_at_s = now_s
+
+    def on_autopilot_mode(self, mode: str) -> None:
+        """The autopilot's mode name (``OFFBOARD``, ``AUTO.LOITER``, ...)."""
+        self.autopilot_mode = str(mode)
+
+    def on_autopilot_stream(self, now_s: float) -> None:
+        """A message of the autopilot's stream arrived at ``now_s`` (its link is alive).
+
+        Before the first call the stream is not judged (a set-up without an autopilot).
+        """
+        self._stream_at_s = now_s
+
+    def autopilot_lost(self, now_s: float) -> str:
+        """Empty when the autopilot takes the commands as far as known, else the reason."""
+        if self.autopilot_mode is not None and self.autopilot_mode != OFFBOARD:
+            return f'autopilot in {self.autopilot_mode}, not {OFFBOARD}'
+        if (self._stream_at_s is not None
+                and now_s - self._stream_at_s > self.config.stream_timeout_s):
+            return (f'autopilot stream stale ({now_s - self._stream_at_s:.2f} s > '
+                    f'stream_timeout_s {self.config.stream_timeout_s:g} s: bridge or link '
+                    'stalled)')
+        return ''
+
+    def waiting_for_offboard(self, now_s: float) -> bool:
+        """In ``FAILSAFE_HOLD`` only because the autopilot is not in OFFBOARD.
+
+        The stream and a nominal estimate are fresh: OFFBOARD again resumes tracking at the
+        next estimate (what the mission's re-entry waits for).
+        """
+        return (self.mode is Mode.FAILSAFE_HOLD and self.autopilot_mode not in (None, OFFBOARD)
+                and not self.stale_reason(now_s) and not self.estimate.degraded
+                and (self._stream_at_s is None
+                     or now_s - self._stream_at_s <= self.config.stream_timeout_s))
 
     def on_estimate(self, now_s: float, estimate: StateEstimate) -> SupervisorOutput | None:
         """A new estimate, received at ``now_s``: the step, unless too soon or disengaged.
@@ -585,6 +667,10 @@ class ControlSupervisor:
                 return Situation.DISARMED_STALE
             self.reason = 'waiting for mavlink/armed' + (f'; {stale}' if stale else '')
             return Situation.DISARMED
+        lost = self.autopilot_lost(now_s)
+        if lost:
+            self.reason = lost + (f'; {stale}' if stale else '')
+            return Situation.AUTOPILOT_LOST
         if stale:
             self.reason = stale
             return Situation.STALE
@@ -712,14 +798,29 @@ class ControlSupervisor:
 
     def _enter_safe_hold(self, now_s: float, estimate: StateEstimate, wanted: Mode) -> Mode:
         """No fresh estimate: the hold from the last valid estimate (module docstring)."""
+        return self._start_hold(now_s, wanted, None)
+
+    def _enter_failsafe_hold(self, now_s: float, estimate: StateEstimate,
+                             wanted: Mode) -> Mode:
+        """The autopilot flies its failsafe: the hold with the failsafe link force."""
+        link = self.params.link
+        return self._start_hold(now_s, wanted,
+                                failsafe_link_force_n(link.force_min_n, link.force_max_n))
+
+    def _start_hold(self, now_s: float, wanted: Mode, force: float | None) -> Mode:
+        """A hold from the last valid estimate with link force ``force`` (None: the last one).
+
+        The thrust is the quasi-static thrust (hover with that force along the last ``z_R``);
+        thrust and winch force blend in from the last command.
+        """
         params, link = self.params, self.params.link
         if self._basis is not None:
             basis, platform, reference = self._basis
         else:
             basis, platform, reference = self.estimate, self.platform, None
-        if reference is not None and 'link_force' in self.names:
+        if force is None and reference is not None and 'link_force' in self.names:
             force = float(reference[self.names.index('link_force')])
-        else:
+        elif force is None:
             force = 0.0 if basis.link_force_n is None else basis.link_force_n
         force = min(max(force, link.force_min_n), link.force_max_n)
         vehicle = params.vehicle
@@ -735,13 +836,15 @@ class ControlSupervisor:
         if winch is not None and last is not None and last.winch_force_n is not None:
             winch_from = last.winch_force_n
         self._hold = _SafeHold(now_s, thrust_from, thrust, winch_from, winch)
-        text = (f'{self.reason}: safe hold: thrust {thrust_from:.3g} -> {thrust:.3g} N over '
+        what = 'safe hold' if wanted is Mode.SAFE_HOLD else 'failsafe hold'
+        text = (f'{self.reason}: {what}: thrust {thrust_from:.3g} -> {thrust:.3g} N over '
                 f'{self.config.safe_hold_blend_s:g} s (hover with the link force {force:.3g} N '
                 'along the last z_R), zero body rates')
         if winch is not None:
-            text += f', winch force {winch:.3g} N'
-        self._events.append(Event('error', text + '; tracking resumes when the estimate '
-                                  'returns'))
+            text += f', winch force {winch_from:.3g} -> {winch:.3g} N'
+        until = ('the estimate returns' if wanted is Mode.SAFE_HOLD else
+                 'the autopilot is in OFFBOARD again with a fresh stream and estimate')
+        self._events.append(Event('error', f'{text}; tracking resumes when {until}'))
         self._resume_after_s = -math.inf
         return wanted
 

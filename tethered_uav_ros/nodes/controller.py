@@ -20,7 +20,10 @@ rates: :func:`~tethered_uav_ros.nodes.conversions.tether_state_from_msg`; one su
 and one callback per estimate, issue 10), flagged degraded by the latest ``estimator/health``
 change stamped at or before it (nominal without one); the platform is ``platform/odom`` +
 ``platform/accel`` (while fresh); ``mavlink/armed`` is the autopilot's armed state (before its
-first message: disarmed if some node publishes the topic, armed if none does, a bench set-up).
+first message: disarmed if some node publishes the topic, armed if none does, a bench set-up);
+``mavlink/mode`` and the arrival of ``mavlink/imu/raw`` (not deserialized) tell whether the
+autopilot takes the commands (OFFBOARD, stream younger than ``failsafe.stream_timeout_s``):
+if not, the supervisor's ``FAILSAFE_HOLD`` (the winch at the failsafe link force).
 
 Triggering: the callback that completes a new estimate runs the supervisor's step (at most
 ``rate_hz``, module doc of the supervisor), so every command follows its estimate with no timer
@@ -52,8 +55,8 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import AccelStamped, TwistStamped, WrenchStamped
 from nav_msgs.msg import Odometry
 from rclpy.node import Node
-from sensor_msgs.msg import JointState
-from std_msgs.msg import Bool
+from sensor_msgs.msg import Imu, JointState
+from std_msgs.msg import Bool, String
 from std_srvs.srv import SetBool
 from trajectory_msgs.msg import JointTrajectory
 
@@ -176,6 +179,11 @@ class ControllerTuning:
     torque_max_nm: float = param(2.0, description='per-axis bound of the body torque (torque '
                                  'model, hold)', unit='N m', min=1e-3, max=100.0,
                                  name='limits.torque_max_nm', tunable=True)
+    stream_timeout_s: float = param(0.5, description='age of the autopilot stream '
+                                    '(mavlink/imu/raw) after which the autopilot is taken as '
+                                    'not receiving the commands: the failsafe hold, the winch '
+                                    'at the failsafe link force', unit='s', min=1e-3,
+                                    max=60.0, name='failsafe.stream_timeout_s', tunable=True)
     monitor_rate_hz: float = param(10.0, description='rate of controller/reference and '
                                    'controller/error while tracking (decimated: the error is '
                                    'computed only for a published step); 0 = every step',
@@ -320,6 +328,10 @@ class ControllerNode(Node):
         self.create_subscription(JointTrajectory, 'reference/trajectory', self._on_trajectory,
                                  COMMAND)
         self.create_subscription(Bool, 'mavlink/armed', self._on_armed, LATCHED)
+        self.create_subscription(String, 'mavlink/mode', self._on_mode, LATCHED)
+        # Only the arrival matters (the autopilot's link is alive): raw, not deserialized.
+        self.create_subscription(Imu, 'mavlink/imu/raw', self._on_autopilot_stream, SENSOR,
+                                 raw=True)
         self.create_service(SetBool, 'controller/engage', self._on_engage)
         self.create_timer(_WATCHDOG_PERIOD_S, self._watchdog)
         self._diagnostics = DiagnosticsPublisher(self, self.get_name(),
@@ -376,6 +388,7 @@ class ControllerNode(Node):
             hold_until_armed=settings.hold_until_armed, stale_hold_s=tuning.stale_hold_s,
             safe_hold_blend_s=tuning.safe_hold_blend_s,
             every_estimate=settings.step_every_estimate,
+            stream_timeout_s=tuning.stream_timeout_s,
             reference=ReferenceConfig(transition_duration_s=tuning.transition_duration_s,
                                       feasibility_horizon_s=settings.feasibility_horizon_s,
                                       feasibility_dt_s=settings.feasibility_dt_s))
@@ -485,6 +498,14 @@ class ControllerNode(Node):
             self.get_logger().info(f'mavlink/armed: {armed}')
         self._armed = armed
         self.supervisor.armed = armed
+
+    def _on_mode(self, msg: String) -> None:
+        if msg.data != self.supervisor.autopilot_mode:
+            self.get_logger().info(f'mavlink/mode: {msg.data}')
+        self.supervisor.on_autopilot_mode(msg.data)
+
+    def _on_autopilot_stream(self, _raw: bytes) -> None:
+        self.supervisor.on_autopilot_stream(time.monotonic())
 
     def _update_armed_view(self) -> None:
         """Before the first ``mavlink/armed``: disarmed if the topic has a publisher."""
@@ -614,6 +635,7 @@ class ControllerNode(Node):
         values = {'controller': self.kind, 'output': self.output, 'backend': backend,
                   'backend_reason': backend_reason, 'engaged': sup.engaged,
                   'mode': sup.mode.value, 'reason': sup.reason,
+                  'waiting_for_offboard': sup.waiting_for_offboard(time.monotonic()),
                   'command_status': command_status, 'reference_source': reference.source,
                   'rate_hz': self._step_rate.rate_hz(), 'dt_s': sup.dt_s,
                   'watchdog_steps': sup.watchdog_steps, 'step_time_ms': self._step_ms,
@@ -623,8 +645,8 @@ class ControllerNode(Node):
                   'rejected_references': reference.rejected,
                   'last_rejection': reference.last_rejection}
         mode = sup.mode
-        if mode is Mode.SAFE_HOLD:
-            return ERROR, f'safe_hold: {sup.reason}', values
+        if mode in (Mode.SAFE_HOLD, Mode.FAILSAFE_HOLD):
+            return ERROR, f'{mode.value}: {sup.reason}', values
         if mode is Mode.DISENGAGED and sup.reason not in _QUIET_REASONS:
             return ERROR, f'stopped: {sup.reason}', values
         if mode in LAW_MODES and command_status == 'singularity_hold':

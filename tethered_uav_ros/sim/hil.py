@@ -560,6 +560,11 @@ class PlantVehicleIO:
         state = self._sim.plant.state
         return state.rotation_wr, state.omega_r
 
+    def position_velocity_enu(self) -> tuple[np.ndarray, np.ndarray]:
+        """True ``(p_R [m], p_R' [m/s])`` in ``F_W`` (ENU): PX4's EKF has them on a vehicle."""
+        state = self._sim.plant.state
+        return state.position_w, state.velocity_w
+
     def apply(self, thrust_n: float, torque_flu_nm: np.ndarray) -> None:
         """Store the autopilot's commanded thrust [N] and torque FLU [N m] for the rotors."""
         thrust = float(thrust_n)

@@ -17,6 +17,11 @@ address the last packet came from). It follows the PX4 rules of ``docs/mavlink.m
   ``1 - (e / 400 deg/s)^2`` factor, saturation-aware anti-windup and a limit, D on the measured
   rate), torque and thrust saturation, first-order motor lag;
 - offboard-loss failsafe after ``COM_OF_LOSS_T`` (``COM_OBL_RC_ACT``: hold, land, disarm);
+  the hold (``AUTO.LOITER``, also ``POSCTL`` without sticks) is PX4's position hold: the
+  position and altitude where it began are held by PX4's cascade (position P -> velocity PI
+  -> acceleration -> tilt and collective thrust, :class:`PositionHold`) on the vehicle's
+  position and velocity (:meth:`VehicleIO.position_velocity_enu`; PX4 has them from its own
+  EKF), so an external pull (a winch) is resisted instead of dragging a level hover away;
 - HIGHRES_IMU (FRD, gauss) at the requested interval (default 50 Hz, capped), ATTITUDE and
   ATTITUDE_QUATERNION (NED/FRD), TIMESYNC answers and requests;
 - a magnetometer slower than the IMU, as on real hardware: it samples at ``mag_hz``
@@ -51,6 +56,9 @@ SITL_OFFBOARD_REMOTE_PORT = 14540
 #: PX4's rate controller scales the integrator gain by ``1 - (e / e_ref)^2`` with this e_ref.
 _RATE_I_REFERENCE_RADPS = math.radians(400.0)
 _UDP_MAX_PACKET = 65535
+#: Gravity the position hold's thrust vector is scaled with [m/s^2] (its integrator absorbs a
+#: difference to the plant's).
+HOLD_GRAVITY_M_S2 = 9.81
 
 
 class VehicleIO(Protocol):
@@ -65,11 +73,14 @@ class VehicleIO(Protocol):
     def apply(self, thrust_n: float, torque_flu_nm: np.ndarray) -> None:
         """Actuate collective thrust [N] along body ``+z`` and body torque FLU [N m]."""
 
+    def position_velocity_enu(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(position_enu [m], velocity_enu [m/s])``: what PX4's EKF estimates."""
+
 
 class OffboardLossAction(enum.IntEnum):
     """``COM_OBL_RC_ACT`` values the emulator implements (PX4 numbering)."""
 
-    HOLD = 0  # position hold: here level attitude, hover thrust, zero yaw rate
+    HOLD = 0  # position hold where the failsafe began (PositionHold), zero yaw rate
     LAND = 4  # level attitude, thrust ramping down, then disarm
     DISARM = 7  # motors off at once
 
@@ -100,7 +111,14 @@ class EmulatorConfig:
         rate_int_limit_nm: integrator limit per axis [N m] [MC_*R_INT_LIM].
         torque_limit_nm: torque saturation per axis (roll, pitch, yaw) [N m].
         motor_time_constant_s: first-order lag of thrust and torque [s].
-        attitude_gain_radps_per_rad: level-hold attitude P gain [1/s] (failsafe only).
+        attitude_gain_radps_per_rad: attitude P gain of the hold modes [1/s] [MC_ROLL_P].
+        hold_position_p: position -> velocity gains (horizontal, vertical) [1/s]
+            [MPC_XY_P, MPC_Z_P].
+        hold_velocity_p, hold_velocity_i: velocity -> acceleration PI gains (horizontal,
+            vertical) [1/s, 1/s^2] [MPC_XY_VEL_P_ACC, MPC_XY_VEL_I_ACC, MPC_Z_VEL_*_ACC].
+        hold_speed_max_m_s: velocity setpoint limit of the hold (horizontal, vertical) [m/s]
+            [MPC_XY_VEL_MAX, MPC_Z_VEL_MAX_UP].
+        hold_tilt_max_rad: tilt limit of the hold [rad] [MPC_TILTMAX_AIR].
         land_duration_s: thrust ramp from hover to zero during the land failsafe [s].
         imu_default_hz, imu_max_hz: HIGHRES_IMU default rate and cap [Hz] [IMU_INTEG_RATE].
         mag_hz: magnetometer sample rate [Hz], checked at each HIGHRES_IMU (so at most the
@@ -131,6 +149,11 @@ class EmulatorConfig:
     torque_limit_nm: tuple[float, float, float] = (1.0, 1.0, 0.5)
     motor_time_constant_s: float = 0.03
     attitude_gain_radps_per_rad: float = 6.0
+    hold_position_p: tuple[float, float] = (0.95, 1.0)
+    hold_velocity_p: tuple[float, float] = (1.8, 4.0)
+    hold_velocity_i: tuple[float, float] = (0.4, 2.0)
+    hold_speed_max_m_s: tuple[float, float] = (2.0, 1.0)
+    hold_tilt_max_rad: float = math.radians(35.0)
     land_duration_s: float = 5.0
     imu_default_hz: float = 50.0
     imu_max_hz: float = 250.0
@@ -158,7 +181,8 @@ class EmulatorConfig:
             if not 1 <= value <= 255:
                 raise ValueError(f'{owner}.{name}={value} must be in 1..255')
         for name in ('com_of_loss_t_s', 'gcs_timeout_s', 'motor_time_constant_s',
-                     'attitude_gain_radps_per_rad', 'land_duration_s', 'imu_default_hz',
+                     'attitude_gain_radps_per_rad', 'hold_tilt_max_rad', 'land_duration_s',
+                     'imu_default_hz',
                      'imu_max_hz', 'mag_hz', 'attitude_hz', 'heartbeat_hz', 'timesync_hz'):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
@@ -168,6 +192,14 @@ class EmulatorConfig:
                              f'imu_max_hz={self.imu_max_hz}')
         for name in ('rate_p', 'rate_i', 'rate_d', 'rate_int_limit_nm'):
             _triple(owner, name, getattr(self, name), 0.0)
+        for name in ('hold_position_p', 'hold_velocity_p', 'hold_velocity_i',
+                     'hold_speed_max_m_s'):
+            value = getattr(self, name)
+            if len(value) != 2 or not all(math.isfinite(v) and v >= 0.0 for v in value):
+                raise ValueError(f'{owner}.{name}={value} must be 2 finite values >= 0')
+        if self.hold_tilt_max_rad >= math.pi / 2.0:
+            raise ValueError(f'{owner}.hold_tilt_max_rad={self.hold_tilt_max_rad} must be '
+                             '< pi/2')
         _triple(owner, 'torque_limit_nm', self.torque_limit_nm, 1e-9)
         if self.offboard_loss_action not in tuple(OffboardLossAction):
             raise ValueError(f'{owner}.offboard_loss_action={self.offboard_loss_action} must be '
@@ -231,6 +263,67 @@ class RateController:
         torque = np.clip(raw, -self._limit, self._limit)
         self._saturation = np.sign(raw - torque)
         return np.where(controlled, torque, 0.0)
+
+
+class PositionHold:
+    """PX4's multicopter position hold, the cascade of its position controller.
+
+    The hold point is the position where the hold began (:meth:`reset` forgets it). Per axis
+    (horizontal gains on x, y, vertical on z, ENU): ``v_sp = K_p (p_hold - p)`` limited to the
+    hold speeds, ``a_sp = K_v (v_sp - v) + K_i int (v_sp - v) dt`` (the integrator bounded to
+    the accelerations the tilt limit and the weight allow), the thrust vector
+    ``F = T_hover (a_sp / g + e_z)`` with its tilt limited to ``hold_tilt_max_rad``; the
+    collective thrust is ``F`` projected on the current body ``z`` (as PX4 does), and the
+    body rates turn the body ``z`` towards ``F`` with the attitude gain, yaw rate zero.
+    """
+
+    def __init__(self, config: EmulatorConfig) -> None:
+        self._config = config
+        xy_p, z_p = config.hold_position_p
+        self._kp = np.array([xy_p, xy_p, z_p])
+        xy_v, z_v = config.hold_velocity_p
+        self._kv = np.array([xy_v, xy_v, z_v])
+        xy_i, z_i = config.hold_velocity_i
+        self._ki = np.array([xy_i, xy_i, z_i])
+        tilt_acc = HOLD_GRAVITY_M_S2 * math.tan(config.hold_tilt_max_rad)
+        self._integral_limit = np.array([tilt_acc, tilt_acc, 0.5 * HOLD_GRAVITY_M_S2])
+        self.target_enu: np.ndarray | None = None
+        self.integral_m_s2 = np.zeros(3)
+
+    def reset(self) -> None:
+        """Forget the hold point and the integrator (a new hold starts where it is)."""
+        self.target_enu = None
+        self.integral_m_s2 = np.zeros(3)
+
+    def update(self, position_enu: np.ndarray, velocity_enu: np.ndarray,
+               rotation_enu_flu: np.ndarray, dt_s: float) -> tuple[np.ndarray, float]:
+        """Rates FRD [rad/s] and collective thrust [N] that hold the hold point."""
+        config = self._config
+        position = np.asarray(position_enu, dtype=float)
+        if self.target_enu is None:
+            self.target_enu = position.copy()
+        velocity_sp = self._kp * (self.target_enu - position)
+        xy_max, z_max = config.hold_speed_max_m_s
+        horizontal = math.hypot(velocity_sp[0], velocity_sp[1])
+        if horizontal > xy_max:
+            velocity_sp[:2] *= xy_max / horizontal
+        velocity_sp[2] = min(max(velocity_sp[2], -z_max), z_max)
+        velocity_error = velocity_sp - np.asarray(velocity_enu, dtype=float)
+        self.integral_m_s2 = np.clip(self.integral_m_s2 + self._ki * velocity_error * dt_s,
+                                     -self._integral_limit, self._integral_limit)
+        acceleration = self._kv * velocity_error + self.integral_m_s2
+        force = config.hover_thrust_n * (acceleration / HOLD_GRAVITY_M_S2 + frames.E3)
+        force[2] = max(force[2], 0.1 * config.hover_thrust_n)
+        lateral = math.hypot(force[0], force[1])
+        lateral_max = force[2] * math.tan(config.hold_tilt_max_rad)
+        if lateral > lateral_max:
+            force[:2] *= lateral_max / lateral
+        z_body = rotation_enu_flu[:, 2]
+        thrust = float(force @ z_body)
+        axis_flu = rotation_enu_flu.T @ np.cross(z_body, force / np.linalg.norm(force))
+        rates_flu = config.attitude_gain_radps_per_rad * axis_flu
+        rates_flu[2] = 0.0
+        return frames.vector_flu_to_frd(rates_flu), thrust
 
 
 @dataclass(frozen=True)
@@ -313,6 +406,7 @@ class Px4Emulator:
         self._remote = (config.host, config.send_port)
         self.counters = EmulatorCounters()
         self.rate_controller = RateController(config)
+        self.position_hold = PositionHold(config)
         self.armed = False
         self.main_mode = int(px4.Px4MainMode.POSCTL)
         self.sub_mode = 0
@@ -485,7 +579,7 @@ class Px4Emulator:
             self.rate_controller.reset()
             thrust_cmd, torque_cmd = 0.0, np.zeros(3)
         else:
-            rate_sp_frd, thrust_cmd = self._rate_setpoint(t_s, rotation_enu_flu)
+            rate_sp_frd, thrust_cmd = self._rate_setpoint(t_s, dt_s, rotation_enu_flu)
             torque_cmd = self.rate_controller.update(rate_sp_frd, omega_frd, dt_s)
         thrust_cmd = min(max(thrust_cmd, 0.0), self.config.thrust_model.max_thrust_n)
         # Exact discretization of the first-order motor lag over dt.
@@ -494,12 +588,18 @@ class Px4Emulator:
         self.torque_frd_nm = self.torque_frd_nm + alpha * (torque_cmd - self.torque_frd_nm)
         self.vehicle.apply(self.thrust_n, frames.vector_frd_to_flu(self.torque_frd_nm))
 
-    def _rate_setpoint(self, t_s: float, rotation_enu_flu: np.ndarray) -> tuple[np.ndarray, float]:
+    def _rate_setpoint(self, t_s: float, dt_s: float,
+                       rotation_enu_flu: np.ndarray) -> tuple[np.ndarray, float]:
         """Rates FRD [rad/s] and thrust [N] the current mode asks for."""
         if self.main_mode == px4.Px4MainMode.OFFBOARD and self.last_setpoint is not None:
             sp = self.last_setpoint.setpoint
             thrust = 0.0 if math.isnan(sp.thrust_n) else sp.thrust_n
             return sp.omega_frd_radps, thrust
+        landing = (self.main_mode == px4.Px4MainMode.AUTO
+                   and self.sub_mode == px4.Px4AutoSubMode.LAND)
+        if self.main_mode in (px4.Px4MainMode.AUTO, px4.Px4MainMode.POSCTL) and not landing:
+            position, velocity = self.vehicle.position_velocity_enu()
+            return self.position_hold.update(position, velocity, rotation_enu_flu, dt_s)
         _, pitch, roll = frames.euler_zyx_from_rotation(
             frames.rotation_enu_flu_to_ned_frd(rotation_enu_flu))
         gain = self.config.attitude_gain_radps_per_rad
@@ -507,8 +607,7 @@ class Px4Emulator:
         rate_sp = np.array([-gain * roll, -gain * pitch, 0.0])
         tilt_cos = max(math.cos(roll) * math.cos(pitch), 0.5)
         thrust = self.config.hover_thrust_n / tilt_cos
-        if (self.main_mode == px4.Px4MainMode.AUTO
-                and self.sub_mode == px4.Px4AutoSubMode.LAND):
+        if landing:
             remaining = 1.0 - (t_s - self._land_start_s) / self.config.land_duration_s
             if remaining <= 0.0:
                 self._disarm()
@@ -641,11 +740,14 @@ class Px4Emulator:
                           px4.MSG_ID_ATTITUDE_QUATERNION)}
 
     def _set_mode(self, main_mode: int, sub_mode: int) -> None:
+        if (int(main_mode), int(sub_mode)) != (self.main_mode, self.sub_mode):
+            self.position_hold.reset()
         self.main_mode, self.sub_mode = int(main_mode), int(sub_mode)
 
     def _disarm(self) -> None:
         self.armed = False
         self.rate_controller.reset()
+        self.position_hold.reset()
 
     def _send_telemetry(self, t_s: float) -> None:
         mav = self._codec.mav

@@ -369,7 +369,7 @@ def stream_fresh(view: DiagnosticsView, now_s: float, max_age_s: float) -> str:
 
 def estimate_healthy(view: DiagnosticsView, health_quality: str | None, now_s: float,
                      max_age_s: float) -> str:
-    """'' when the estimate is healthy and the controller tracks on it, else why not.
+    """'' when the estimate is healthy and the controller tracks on it (or would, in OFFBOARD).
 
     ``health_quality`` is the latest ``estimator/health`` quality (None when that topic has
     not published: then the estimator's ``/diagnostics`` decide: level OK, publishing).
@@ -394,7 +394,10 @@ def estimate_healthy(view: DiagnosticsView, health_quality: str | None, now_s: f
         return 'no recent controller diagnostics'
     values = control[2]
     if 'mode' in values:
-        if values['mode'] != 'tracking':
+        # The controller's failsafe hold waits for OFFBOARD itself when nothing else is wrong
+        # (``waiting_for_offboard``): the re-entry is what it needs to track again.
+        waits = values['mode'] == 'failsafe_hold' and values.get('waiting_for_offboard') == 'True'
+        if values['mode'] != 'tracking' and not waits:
             return f"controller {values['mode']}"
     elif (values.get('engaged') != 'True'
           or values.get('status') not in ('tracking', 'saturated')):
