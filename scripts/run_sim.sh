@@ -3,6 +3,7 @@
 #
 # usage: scripts/run_sim.sh [CONFIG] [--duration S] [--run-dir DIR] [--ports free]
 #                           [--replay-fps F] [--compose "a b c" | none]
+#                           [--mavlink-proxy AUTOPILOT_PORT:BRIDGE_PORT]
 #        scripts/run_sim.sh [CONFIG] --in-process [SCENARIO ARGS...]
 #
 #   CONFIG         config/<CONFIG>.yaml (default: cable).
@@ -11,6 +12,10 @@
 #   --ports free   the simulator and the drivers use free ports picked for this run (written
 #                  to DIR/ports.yaml) instead of the config's fixed SITL ports, so several
 #                  flights can run side by side on one machine (each in its own ROS_DOMAIN_ID).
+#   --mavlink-proxy A:B
+#                  with --ports free: the autopilot's MAVLink goes through a UDP proxy that the
+#                  caller runs (tools/fault_injection.py, to cut the link): the emulator sends
+#                  to 127.0.0.1:A, the bridge listens on 127.0.0.1:B.
 #   --compose "a b" | none
 #                  run these nodes in one process (scripts/launch_stack.sh --compose); default:
 #                  the config's `/**/launch` block.
@@ -76,6 +81,7 @@ fi
 DURATION_S=30
 RUN_DIR=""
 PORTS=config
+MAVLINK_PROXY=""
 ANALYSIS_ARGS=()
 COMPOSE_ARGS=()
 while [[ $# -gt 0 ]]; do
@@ -90,6 +96,10 @@ while [[ $# -gt 0 ]]; do
             [[ -n "${2:-}" ]] || { echo "run_sim.sh: --compose takes node names or 'none'" >&2; exit 2; }
             COMPOSE_ARGS=(--compose "$2"); shift 2 ;;
         --sitl) shift ;;
+        --mavlink-proxy)
+            [[ "${2:-}" =~ ^[0-9]+:[0-9]+$ ]] \
+                || { echo "run_sim.sh: --mavlink-proxy takes AUTOPILOT_PORT:BRIDGE_PORT" >&2; exit 2; }
+            MAVLINK_PROXY=$2; shift 2 ;;
         --replay-fps)
             # Checked now, not after the flight: analyze_bag.py takes (0, 60].
             [[ "${2:-}" =~ ^[0-9]+([.][0-9]+)?$ ]] \
@@ -118,10 +128,14 @@ TOPICS=(tether/state vehicle/odom sim/truth/tether_state sim/truth/vehicle_odom
         sim/truth/markers tether/markers mission/phase estimator/health)
 
 PORT_PARAMS=()
+if [[ -n $MAVLINK_PROXY && $PORTS != free ]]; then
+    echo "run_sim.sh: --mavlink-proxy needs --ports free" >&2
+    exit 2
+fi
 if [[ $PORTS == free ]]; then
     # Ports the kernel hands out now (bound to 127.0.0.1, then released): a later bind can in
     # principle lose the race to another program, which the simulator then reports at start.
-    "$PYTHON" - "$RUN_DIR/ports.yaml" <<'PORTS_PY'
+    "$PYTHON" - "$RUN_DIR/ports.yaml" "$MAVLINK_PROXY" <<'PORTS_PY'
 import socket
 import sys
 
@@ -134,6 +148,10 @@ def free(kind):
 
 winch, gimbal = free(socket.SOCK_STREAM), free(socket.SOCK_STREAM)
 listen, remote = free(socket.SOCK_DGRAM), free(socket.SOCK_DGRAM)
+# Through a proxy: the emulator sends to its autopilot-side port, the bridge listens on its own.
+bridge = remote
+if sys.argv[2]:
+    remote, bridge = (int(port) for port in sys.argv[2].split(':'))
 with open(sys.argv[1], 'w') as out:
     out.write(f'''# Free ports picked by run_sim.sh --ports free for this run.
 /**/sim:
@@ -143,7 +161,7 @@ with open(sys.argv[1], 'w') as out:
     px4: {{listen_port: {listen}, remote_port: {remote}}}
 /**/mavlink_bridge:
   ros__parameters:
-    connection_url: udpin:127.0.0.1:{remote}
+    connection_url: udpin:127.0.0.1:{bridge}
 /**/winch_driver:
   ros__parameters:
     port_url: socket://127.0.0.1:{winch}

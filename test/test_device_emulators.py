@@ -18,8 +18,8 @@ from tethered_uav_ros.protocols.gimbal_board import (
     GimbalStatus)
 from tethered_uav_ros.protocols.odrive_ascii import (
     AXIS_ERROR_WATCHDOG_TIMER_EXPIRED, AXIS_STATE_CLOSED_LOOP_CONTROL, AXIS_STATE_IDLE,
-    CommandRejectedError, DeviceStateError, NoReplyError, ODriveAsciiClient, ProtocolError,
-    WinchGeometry)
+    CommandRejectedError, DeviceStateError, LinkError, NoReplyError, ODriveAsciiClient,
+    ProtocolError, WinchGeometry)
 from tethered_uav_ros.sim.device_emulators import GimbalBoardEmulator, ODriveAsciiEmulator
 
 REPLY_TIMEOUT_S = 0.3
@@ -322,3 +322,41 @@ def test_gimbal_noise_is_seeded_and_of_the_requested_size() -> None:
     with pytest.raises(ValueError):
         GimbalBoardEmulator(lambda: (0.0, 0.0), rate_hz=100.0, calibration=CALIBRATION,
                             noise_std_counts=1.0)
+
+
+def _wait_for(condition: Callable[[], bool], what: str) -> None:
+    deadline = time.monotonic() + RECEIVE_DEADLINE_S
+    while not condition():
+        assert time.monotonic() < deadline, f'timed out waiting for {what}'
+        time.sleep(0.01)
+
+
+def test_a_dropped_client_sees_the_end_of_the_connection_and_may_reconnect(board, motor,
+                                                                           clock) -> None:
+    """``drop_client``: the fault of a device reset or a cut cable, for both emulators."""
+    assert board.drop_client() is False  # no client yet: nothing dropped
+    parser = GimbalLineParser(CALIBRATION)
+    with serial.serial_for_url(f'socket://127.0.0.1:{board.port}', timeout=0.05) as port:
+        _collect(port, parser, 5)
+        assert board.drop_client() is True and board.connections_dropped == 1
+        # The client reads what was in flight, then the end of the stream (pyserial's
+        # socket:// raises SerialException on a closed peer).
+        with pytest.raises(serial.SerialException):
+            deadline = time.monotonic() + RECEIVE_DEADLINE_S
+            while time.monotonic() < deadline:
+                port.read(256)
+    with serial.serial_for_url(f'socket://127.0.0.1:{board.port}', timeout=0.05) as port:
+        _assert_true_angles(_collect(port, GimbalLineParser(CALIBRATION), 5))
+    assert board.connections_accepted == 2
+    with ODriveAsciiEmulator(motor.read, axis=1, clock=clock) as odrive:
+        for attempt in range(2):
+            with serial.serial_for_url(f'socket://127.0.0.1:{odrive.port}',
+                                       timeout=REPLY_TIMEOUT_S) as port:
+                client = ODriveAsciiClient(port, axis=1, timeout_s=REPLY_TIMEOUT_S)
+                client.configure_torque_control(watchdog_timeout_s=0.5)
+                _wait_for(lambda: odrive.connections_accepted == attempt + 1, 'the client')
+                if attempt == 0:
+                    assert odrive.drop_client() is True
+                    with pytest.raises((LinkError, NoReplyError)):
+                        client.configure_torque_control(watchdog_timeout_s=0.5)
+        assert odrive.connections_dropped == 1 and odrive.connections_accepted == 2

@@ -18,6 +18,8 @@ import json
 import math
 from pathlib import Path
 
+import pytest
+
 from conftest import ros_subprocess_env
 from tethered_uav_ros.tools import fault_injection as fi
 
@@ -117,3 +119,38 @@ def test_bridge_stop_1_5_s_failsafe_keeps_the_vehicle_airborne_and_the_mission_r
         # Or ended in a controlled hold, named.
         assert result['vehicle'] == 'airborne, armed, holding' and outcome.failure, result
     assert math.isfinite(outcome.max_link_force_n), _explain(outcome)
+
+
+def test_the_udp_link_proxy_relays_both_ways_and_cuts_the_link_on_request():
+    """No ROS: an 'autopilot' and a 'bridge' socket on loopback talk through the relay."""
+    import socket
+    import time
+
+    def receive(sock):
+        sock.settimeout(2.0)
+        return sock.recvfrom(2048)
+
+    proxy = fi.UdpLinkProxy()
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as autopilot, \
+            socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as bridge:
+        bridge.bind(('127.0.0.1', proxy.bridge_port))
+        autopilot.bind(('127.0.0.1', 0))
+        try:
+            autopilot.sendto(b'heartbeat', ('127.0.0.1', proxy.autopilot_port))
+            data, relay = receive(bridge)
+            assert data == b'heartbeat'
+            bridge.sendto(b'setpoint', relay)  # the bridge replies to where it came from
+            data, source = receive(autopilot)
+            assert data == b'setpoint' and source[1] == proxy.autopilot_port
+            proxy.cut(1.0)
+            autopilot.sendto(b'lost', ('127.0.0.1', proxy.autopilot_port))
+            bridge.sendto(b'lost too', relay)
+            bridge.settimeout(0.1)
+            with pytest.raises(socket.timeout):
+                bridge.recvfrom(2048)
+            time.sleep(1.0)  # the cut is over (not a timed assertion: only its end is waited)
+            autopilot.sendto(b'back', ('127.0.0.1', proxy.autopilot_port))
+            assert receive(bridge)[0] == b'back'
+            assert proxy.dropped == 2 and proxy.forwarded == 3
+        finally:
+            proxy.close()

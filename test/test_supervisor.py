@@ -18,8 +18,8 @@ import pytest
 from tethered_uav_ros.control.base import Command
 from tethered_uav_ros.control.extended_model import OUTPUT_SETS
 from tethered_uav_ros.control.reference_manager import ReferenceConfig
-from tethered_uav_ros.control.supervisor import (COMMANDS, ENTRY_ACTIONS, MODE_OF,
-                                                 RESUME_RETRY_S, ControlSupervisor, Mode,
+from tethered_uav_ros.control.supervisor import (COMMANDS, ENTRY_ACTIONS, MODE_CONFIRM_S,
+                                                 MODE_OF, RESUME_RETRY_S, ControlSupervisor, Mode,
                                                  Situation, StateEstimate, SupervisorConfig,
                                                  failsafe_link_force_n, output_of)
 from tethered_uav_ros.core.flatness import FlatnessMap
@@ -470,8 +470,15 @@ def test_a_stale_autopilot_stream_gives_the_failsafe_hold_even_with_a_fresh_esti
     output = feed(sup, k_limit + 1)
     assert output.mode is Mode.FAILSAFE_HOLD
     assert sup.reason.startswith('autopilot stream stale')
-    sup.on_autopilot_stream(now(k_limit + 2))
-    assert feed(sup, k_limit + 2).mode is Mode.TRACKING
+    # The stream is back, but the latched OFFBOARD is from before the stall (PX4 may have
+    # left it meanwhile): confirmed by a new mode message or MODE_CONFIRM_S later.
+    for k in range(k_limit + 2, k_limit + 2 + int(MODE_CONFIRM_S / PERIOD_S)):
+        sup.on_autopilot_stream(now(k))
+        assert feed(sup, k).mode is Mode.FAILSAFE_HOLD, k
+    assert 'not confirmed yet' in sup.reason
+    k = k_limit + 3 + int(MODE_CONFIRM_S / PERIOD_S)
+    sup.on_autopilot_stream(now(k))
+    assert feed(sup, k).mode is Mode.TRACKING
 
 
 def test_a_bridge_stall_goes_safe_hold_then_failsafe_hold_and_disarmed_is_prearm():
@@ -488,9 +495,13 @@ def test_a_bridge_stall_goes_safe_hold_then_failsafe_hold_and_disarmed_is_prearm
     held = sup.on_watchdog(now(1) + 1.5).command
     assert held.winch_force_n == pytest.approx(-FAILSAFE_FORCE_N)
     assert held.thrust_n == pytest.approx(FAILSAFE_THRUST_N, abs=1e-9)
-    # The autopilot back in OFFBOARD, the estimate not yet: the hold keeps its values.
+    # The stream back, the mode not yet confirmed; then the autopilot in OFFBOARD again (a
+    # new mode message), the estimate not yet: the hold keeps its values.
     sup.on_autopilot_stream(now(1) + 1.6)
-    output = sup.on_watchdog(now(1) + 1.6)
+    assert sup.on_watchdog(now(1) + 1.6).mode is Mode.FAILSAFE_HOLD
+    sup.on_autopilot_mode('OFFBOARD', now(1) + 1.65)
+    sup.on_autopilot_stream(now(1) + 1.7)
+    output = sup.on_watchdog(now(1) + 1.7)
     assert output.mode is Mode.SAFE_HOLD
     assert output.command.winch_force_n == pytest.approx(-FAILSAFE_FORCE_N)
     # Disarmed in any mode: the pre-arm hold, whatever the autopilot's mode.

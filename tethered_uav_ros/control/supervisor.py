@@ -175,6 +175,10 @@ COMMANDS = {Mode.PREARM_HOLD: '_prearm_command', Mode.TRACKING: '_law_command',
 FROM_ESTIMATE = object()
 #: The autopilot's mode name in which it takes the controller's commands.
 OFFBOARD = 'OFFBOARD'
+#: After a stale autopilot stream, a mode older than the stream's return is confirmed only
+#: this long after it [s]: the mode is latched and changes with PX4's 1 Hz HEARTBEAT, so
+#: the OFFBOARD of before the stall may be outdated for up to a heartbeat period.
+MODE_CONFIRM_S = 1.5
 
 
 def failsafe_link_force_n(force_min_n: float, force_max_n: float) -> float:
@@ -394,7 +398,9 @@ class ControlSupervisor:
         self.armed = True
         #: The autopilot's mode name (the node's mavlink/mode); None: not known, not judged.
         self.autopilot_mode: str | None = None
+        self._mode_at_s = -math.inf
         self._stream_at_s: float | None = None
+        self._stream_back_at_s = -math.inf
         self.platform = PlatformState.static()
         self._platform_at_s = -math.inf
         self.estimate: StateEstimate | None = None
@@ -459,15 +465,19 @@ class ControlSupervisor:
         self.platform = platform
         self._platform_at_s = now_s
 
-    def on_autopilot_mode(self, mode: str) -> None:
-        """The autopilot's mode name (``OFFBOARD``, ``AUTO.LOITER``, ...)."""
+    def on_autopilot_mode(self, mode: str, now_s: float = -math.inf) -> None:
+        """The autopilot's mode name (``OFFBOARD``, ``AUTO.LOITER``, ...) received at ``now_s``."""
         self.autopilot_mode = str(mode)
+        self._mode_at_s = now_s
 
     def on_autopilot_stream(self, now_s: float) -> None:
         """A message of the autopilot's stream arrived at ``now_s`` (its link is alive).
 
         Before the first call the stream is not judged (a set-up without an autopilot).
         """
+        if (self._stream_at_s is not None
+                and now_s - self._stream_at_s > self.config.stream_timeout_s):
+            self._stream_back_at_s = now_s
         self._stream_at_s = now_s
 
     def autopilot_lost(self, now_s: float) -> str:
@@ -479,6 +489,10 @@ class ControlSupervisor:
             return (f'autopilot stream stale ({now_s - self._stream_at_s:.2f} s > '
                     f'stream_timeout_s {self.config.stream_timeout_s:g} s: bridge or link '
                     'stalled)')
+        if (self.autopilot_mode is not None and self._mode_at_s < self._stream_back_at_s
+                and now_s - self._stream_back_at_s < MODE_CONFIRM_S):
+            return (f'autopilot stream back after a stall, mode {self.autopilot_mode} not '
+                    f'confirmed yet (for {MODE_CONFIRM_S:g} s or a new mode)')
         return ''
 
     def waiting_for_offboard(self, now_s: float) -> bool:

@@ -502,7 +502,7 @@ class ControllerNode(Node):
     def _on_mode(self, msg: String) -> None:
         if msg.data != self.supervisor.autopilot_mode:
             self.get_logger().info(f'mavlink/mode: {msg.data}')
-        self.supervisor.on_autopilot_mode(msg.data)
+        self.supervisor.on_autopilot_mode(msg.data, time.monotonic())
 
     def _on_autopilot_stream(self, _raw: bytes) -> None:
         self.supervisor.on_autopilot_stream(time.monotonic())

@@ -22,10 +22,16 @@ autopilot on UDP, ODrive ASCII winch and gimbal encoder board on TCP), plus thes
   landing gear touches the platform's surface (true contact, ``docs/operation.md``);
 - ``/diagnostics``: real-time factor, overruns, link force, the autopilot's armed state,
   mode and failsafe, the device emulators' state.
+
+Fault injection (``tools/fault_injection.py``): ``SIGUSR1`` makes the winch emulator drop its
+client's TCP connection, ``SIGUSR2`` the gimbal board's (as a device reset or a cut cable
+would); the drivers must reconnect (``<device>_connections`` and ``<device>_drops`` in the
+``devices`` status).
 """
 
 from __future__ import annotations
 
+import signal
 import sys
 import threading
 from dataclasses import dataclass
@@ -129,6 +135,10 @@ class SimNode(Node):
         self._fault_logged = False
         self._thread = threading.Thread(target=self._run, name='hil_sim', daemon=True)
         self._thread.start()
+        if threading.current_thread() is threading.main_thread():
+            for signum, device in ((signal.SIGUSR1, 'winch'), (signal.SIGUSR2, 'gimbal')):
+                signal.signal(signum, lambda _signum, _frame, device=device:
+                              self._drop_client(device))
         emulator = self.sim.emulator_config
         self.startup = StartupReport(
             self, f'{self.params.link.link_type} link ({config.link_model} model), actuator '
@@ -139,6 +149,14 @@ class SimNode(Node):
                else 'the vehicle is held at the initial state until armed'
                + (' (contact on)' if config.contact is not None else '')), ['arming'],
             self._diagnostics)
+
+    def _drop_client(self, device: str) -> None:
+        """A fault on request: the emulator of ``device`` drops its client's connection."""
+        emulator = getattr(self.sim, f'{device}_emulator')
+        dropped = emulator.drop_client()
+        self.get_logger().warn(f'{self.NODE_NAME}: fault injected: the {device} emulator '
+                               + ('dropped its client connection' if dropped
+                                  else 'had no client to drop'))
 
     # --- simulation thread --------------------------------------------------------------------
 
@@ -281,10 +299,12 @@ class SimNode(Node):
         winch, gimbal = self.sim.winch_emulator, self.sim.gimbal_emulator
         return OK, 'ok', {
             'winch_url': winch.url, 'winch_connections': winch.connections_accepted,
+            'winch_drops': winch.connections_dropped,
             'winch_state': winch.current_state, 'winch_error': winch.error,
             'winch_motor_torque_nm': winch.commanded_torque_nm,
             'winch_watchdog_trips': winch.watchdog_trips, 'gimbal_url': gimbal.url,
             'gimbal_connections': gimbal.connections_accepted,
+            'gimbal_drops': gimbal.connections_dropped,
             'gimbal_lines_sent': gimbal.lines_sent}
 
 

@@ -59,7 +59,10 @@ class _LoopbackServer(abc.ABC):
         self._thread: threading.Thread | None = None
         self._stopping = threading.Event()
         self._bound_port: int | None = None
+        self._client: socket.socket | None = None
+        self._client_lock = threading.Lock()
         self.connections_accepted = 0
+        self.connections_dropped = 0
 
     @property
     def port(self) -> int:
@@ -118,7 +121,31 @@ class _LoopbackServer(abc.ABC):
                 conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
                 conn.settimeout(None)
                 self.connections_accepted += 1
-                self._handle(conn)
+                with self._client_lock:
+                    self._client = conn
+                try:
+                    self._handle(conn)
+                finally:
+                    with self._client_lock:
+                        self._client = None
+
+    def drop_client(self) -> bool:
+        """Drop the connected client as a device reset or a cut cable would (a fault).
+
+        The connection is shut down both ways (the client sees end of file, then a refused
+        or reset send); the server accepts the next connection as usual. Returns whether a
+        client was connected. Safe from any thread and from a signal handler.
+        """
+        with self._client_lock:
+            client = self._client
+            if client is None:
+                return False
+            try:
+                client.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                return False
+            self.connections_dropped += 1
+            return True
 
     def _on_poll(self) -> None:
         """Called every poll period while no client is connected."""

@@ -13,6 +13,12 @@ processes of that run are ever signalled):
 - ``stop1.5_<node>``, ``stop5_<node>``: SIGSTOP, then SIGCONT after 1.5 s / 5 s. Expected:
   never disarmed in the air, still airborne, the link force within ``link.force_max``; the
   table says whether the flight recovered (exit 0) or failed naming the cause.
+- ``link_loss2_mavlink``: the MAVLink link between the bridge and the autopilot is cut for
+  2 s (both directions): the flight runs with ``--mavlink-proxy`` through a
+  :class:`UdpLinkProxy` that drops every packet meanwhile. Expected: as for a stop.
+- ``drop_tcp_winch``, ``drop_tcp_gimbal``: the device emulator drops its client's TCP
+  connection (``SIGUSR1`` / ``SIGUSR2`` to the ``sim`` node). Expected: as for a stop, and the
+  driver reconnects (the simulator's ``<device>_connections`` grows past 1 after the drop).
 - ``cpu_hog``: two busy processes (one per core of the 2-core machine) for 10 s. Expected:
   as for a stop, and the flight should recover.
 - ``sigint``, ``sigterm``: the signal to ``run_sim.sh``'s PID alone. Expected: exit 130 / 143,
@@ -37,9 +43,12 @@ import math
 import os
 from pathlib import Path
 import random
+import select
 import signal
+import socket
 import subprocess
 import sys
+import threading
 import time
 from typing import Callable, Sequence
 
@@ -51,16 +60,22 @@ NODES = ('sim', 'winch_driver', 'gimbal_driver', 'imu_ingest', 'estimator', 'con
 RUN_TIMEOUT_S = 300.0
 #: Height above the anchor up to which a disarm may be a landing [m] (LandedConfig's).
 LANDED_HEIGHT_M = 0.15
+#: The signal that makes the ``sim`` node's emulator of a device drop its client (nodes/sim.py).
+DROP_SIGNALS = {'winch': signal.SIGUSR1, 'gimbal': signal.SIGUSR2}
 
 
 @dataclass(frozen=True)
 class Fault:
-    """One fault: ``kind`` (kill9, stop, cpu_hog, sigint, sigterm), its node and duration."""
+    """One fault: its ``kind``, node, duration and (``drop_tcp``) device.
+
+    Kinds: kill9, stop, link_loss, drop_tcp, cpu_hog, sigint, sigterm.
+    """
 
     name: str
     kind: str
     node: str = ''
     duration_s: float = 0.0
+    device: str = ''
     at_s: float = 4.0
     #: 'fails_named' (exit != 0 naming the node), 'safe' (airborne, never disarmed in the
     #: air), 'interrupted' (exit 130 / 143, stop within 2 s), 'recovers' (safe and exit 0).
@@ -72,6 +87,8 @@ def all_faults() -> list[Fault]:
     faults = [Fault(f'kill9_{n}', 'kill9', n, expect='fails_named') for n in NODES]
     for duration in (1.5, 5.0):
         faults += [Fault(f'stop{duration:g}_{n}', 'stop', n, duration) for n in NODES]
+    faults += [Fault('link_loss2_mavlink', 'link_loss', duration_s=2.0)]
+    faults += [Fault(f'drop_tcp_{d}', 'drop_tcp', 'sim', device=d) for d in DROP_SIGNALS]
     faults += [Fault('cpu_hog', 'cpu_hog', duration_s=10.0, expect='recovers'),
                Fault('sigint', 'sigint', expect='interrupted'),
                Fault('sigterm', 'sigterm', expect='interrupted')]
@@ -91,6 +108,9 @@ class Outcome:
     max_link_force_n: float = math.nan
     min_link_force_n: float = math.nan
     disarms_in_air: int = 0
+    #: drop_tcp: the connections the device emulator accepted and dropped (last diagnostics).
+    connections: int = 0
+    drops: int = 0
     problems: list[str] = field(default_factory=list)
     output: str = ''
     run_dir: Path = Path()
@@ -98,6 +118,66 @@ class Outcome:
     @property
     def passed(self) -> bool:
         return not self.problems
+
+
+class UdpLinkProxy:
+    """A UDP relay between the autopilot emulator and the bridge that can cut the link.
+
+    The emulator sends to :attr:`autopilot_port` (its ``px4.remote_port``); the relay forwards
+    from its own socket to the bridge on :attr:`bridge_port` (``udpin``), and the bridge's
+    replies back to the emulator's address. :meth:`cut` drops every packet both ways for a
+    while (counted in :attr:`dropped`). Loopback only; a thread until :meth:`close`.
+    """
+
+    def __init__(self) -> None:
+        self._autopilot_side = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._autopilot_side.bind(('127.0.0.1', 0))
+        self._bridge_side = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._bridge_side.bind(('127.0.0.1', 0))
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+            probe.bind(('127.0.0.1', 0))
+            self.bridge_port = int(probe.getsockname()[1])
+        self.autopilot_port = int(self._autopilot_side.getsockname()[1])
+        self._autopilot_address: tuple[str, int] | None = None
+        self._cut_until_s = -math.inf
+        self.forwarded = self.dropped = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name='udp_link_proxy', daemon=True)
+        self._thread.start()
+
+    def cut(self, duration_s: float) -> None:
+        """Drop every packet, both ways, for ``duration_s`` from now."""
+        self._cut_until_s = time.monotonic() + duration_s
+
+    def _run(self) -> None:
+        sockets = [self._autopilot_side, self._bridge_side]
+        while not self._stop.is_set():
+            readable, _, _ = select.select(sockets, [], [], 0.1)
+            for sock in readable:
+                try:
+                    data, address = sock.recvfrom(65535)
+                except OSError:
+                    continue
+                if time.monotonic() < self._cut_until_s:
+                    self.dropped += 1
+                    continue
+                try:
+                    if sock is self._autopilot_side:
+                        self._autopilot_address = address
+                        self._bridge_side.sendto(data, ('127.0.0.1', self.bridge_port))
+                    elif self._autopilot_address is not None:
+                        self._autopilot_side.sendto(data, self._autopilot_address)
+                    self.forwarded += 1
+                except OSError:
+                    # The peer is not bound yet (start-up) or gone: a lost datagram, as on UDP.
+                    self.dropped += 1
+
+    def close(self) -> None:
+        """Stop the relay and release its sockets."""
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+        self._autopilot_side.close()
+        self._bridge_side.close()
 
 
 def _pids(run_dir: Path) -> dict[str, int]:
@@ -133,18 +213,22 @@ def _bag_checks(run_dir: Path, outcome: Outcome, force_max_n: float) -> None:
 
     bag = run_dir / 'bag'
     truth_topic, armed_topic = '/tether/sim/truth/tether_state', '/tether/mavlink/armed'
+    device = outcome.fault.device
+    topics = (truth_topic, armed_topic) + (('/diagnostics',) if device else ())
     typestore = get_typestore(Stores.ROS2_JAZZY)
     heights: list[tuple[int, float]] = []
     forces: list[float] = []
     armed: list[tuple[int, bool]] = []
     try:
         with Reader(bag) as reader:
-            connections = [c for c in reader.connections
-                           if c.topic in (truth_topic, armed_topic)]
+            connections = [c for c in reader.connections if c.topic in topics]
             for connection, t_ns, raw in reader.messages(connections=connections):
                 msg = typestore.deserialize_cdr(raw, connection.msgtype)
                 if connection.topic == armed_topic:
                     armed.append((t_ns, bool(msg.data)))
+                    continue
+                if connection.topic == '/diagnostics':
+                    _device_counts(msg, device, outcome)
                     continue
                 names = list(msg.name)
                 length, elevation, azimuth = (msg.position[names.index(n)] for n in (
@@ -176,6 +260,15 @@ def _bag_checks(run_dir: Path, outcome: Outcome, force_max_n: float) -> None:
                                 f'link.force_max {force_max_n} N')
 
 
+def _device_counts(msg, device: str, outcome: Outcome) -> None:
+    """The emulator's accepted and dropped connections from the sim's ``devices`` status."""
+    for status in msg.status:
+        if status.name.endswith('sim: devices'):
+            values = {kv.key: kv.value for kv in status.values}
+            outcome.connections = int(values.get(f'{device}_connections', outcome.connections))
+            outcome.drops = int(values.get(f'{device}_drops', outcome.drops))
+
+
 def run_fault(fault: Fault, config: str, duration_s: float, out_dir: Path,
               env: dict[str, str] | None = None,
               log: Callable[[str], None] = print) -> Outcome:
@@ -194,11 +287,14 @@ def run_fault(fault: Fault, config: str, duration_s: float, out_dir: Path,
     force_max_n = float(document.get('/**', {}).get('ros__parameters', {}).get('link', {}).get(
         'force_max', math.inf))
     hogs: list[subprocess.Popen] = []
+    proxy = UdpLinkProxy() if fault.kind == 'link_loss' else None
+    proxy_args = ([] if proxy is None else
+                  ['--mavlink-proxy', f'{proxy.autopilot_port}:{proxy.bridge_port}'])
     with open(out_path, 'w') as sink:
         proc = subprocess.Popen(
             ['bash', str(RUN_SIM), config, '--duration', str(duration_s), '--run-dir',
-             str(run_dir), '--ports', 'free', '--replay-fps', '1'], cwd=REPO_ROOT, env=env,
-            stdout=sink, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+             str(run_dir), '--ports', 'free', '--replay-fps', '1', *proxy_args], cwd=REPO_ROOT,
+            env=env, stdout=sink, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
     stopped: list[int] = []
     try:
         deadline = time.monotonic() + RUN_TIMEOUT_S
@@ -211,7 +307,8 @@ def run_fault(fault: Fault, config: str, duration_s: float, out_dir: Path,
             time.sleep(fault.at_s)
             pid = _pids(run_dir).get(fault.node) if fault.node else None
             log(f'fault {fault.name}: injecting'
-                + (f' into {fault.node} (pid {pid})' if fault.node else ''))
+                + (f' into {fault.node} (pid {pid})' if fault.node else '')
+                + (f' ({fault.device})' if fault.device else ''))
             sent_s = time.monotonic()
             if fault.kind == 'kill9' and pid:
                 os.kill(pid, signal.SIGKILL)
@@ -221,6 +318,11 @@ def run_fault(fault: Fault, config: str, duration_s: float, out_dir: Path,
                 time.sleep(fault.duration_s)
                 os.kill(pid, signal.SIGCONT)
                 stopped.remove(pid)
+            elif fault.kind == 'link_loss' and proxy is not None:
+                proxy.cut(fault.duration_s)
+                time.sleep(fault.duration_s)
+            elif fault.kind == 'drop_tcp' and pid:
+                os.kill(pid, DROP_SIGNALS[fault.device])
             elif fault.kind == 'cpu_hog':
                 hogs = _hog(fault.duration_s)
             elif fault.kind in ('sigint', 'sigterm'):
@@ -245,6 +347,8 @@ def run_fault(fault: Fault, config: str, duration_s: float, out_dir: Path,
         for hog in hogs:
             hog.kill()
             hog.wait()
+        if proxy is not None:
+            proxy.close()
         if proc.poll() is None:
             proc.kill()
             proc.wait()
@@ -275,6 +379,10 @@ def _judge(outcome: Outcome, force_max_n: float) -> None:
     if outcome.disarms_in_air:
         outcome.problems.append(f'{outcome.disarms_in_air} disarm(s) above '
                                 f'{LANDED_HEIGHT_M} m')
+    if fault.device and not (outcome.drops >= 1 and outcome.connections >= 2):
+        outcome.problems.append(f'the {fault.device} driver did not reconnect (emulator: '
+                                f'{outcome.drops} drop(s), {outcome.connections} '
+                                'connection(s))')
     if fault.kind != 'kill9' or fault.node not in ('sim', 'recorder'):
         if outcome.min_height_m < 0.3:
             outcome.problems.append(f'fell: height {outcome.min_height_m:.2f} m')

@@ -362,6 +362,7 @@ class MissionClient:
         #: The latest estimator/health quality (None: that topic has not published).
         self.health_quality: str | None = None
         self._evidence: list[Any] = []
+        self._detector: Any = None
         self._SENSOR, self._JointState, self._TwistStamped = SENSOR, JointState, TwistStamped
         self._Bool, self._String = Bool, String
 
@@ -428,36 +429,63 @@ class MissionClient:
     def publish_phase(self, phase: str) -> None:
         self.phase_pub.publish(self._String(data=phase))
 
-    def watch_landing(self, detector: Any, contact_topic: str) -> None:
-        """Feed ``detector`` from the estimate, the commands and the contact topic.
+    def prepare_landing(self, contact_topic: str) -> None:
+        """Subscribe now to the evidence of the landed condition, for :meth:`watch_landing`.
 
-        Only for the ending: ``tether/state`` and ``cmd/body_rate_thrust`` run at 50-100 Hz,
-        and every message costs this client CPU that the flight stack shares.
+        ``tether/state``, ``cmd/body_rate_thrust`` and the contact topic, subscribed once the
+        stack is up, not at the ending: a subscription created at the ending must first be
+        matched by the publishers (DDS endpoint discovery), which on the loaded machine took
+        longer than the ending waits (``landed.confirm_s + 0.5`` s), so the landed check got
+        no estimate at all. Until :meth:`watch_landing` the messages arrive serialized and
+        are dropped unread (``raw``: no deserialization, the least this client can spend on
+        the CPU the flight stack shares at 50-100 Hz).
         """
+        if self._evidence:
+            return
+        from rclpy.serialization import deserialize_message
+
         from tethered_uav_ros.ros.messages import MalformedMessage, joint_values
 
         names = ('link_length', 'elevation', 'azimuth')
 
-        def on_state(msg: Any) -> None:
+        def on_state(raw: bytes) -> None:
+            if self._detector is None:
+                return
             try:
-                values = joint_values(msg, names, required=('position', 'velocity'))
+                values = joint_values(deserialize_message(raw, self._JointState), names,
+                                      required=('position', 'velocity'))
             except MalformedMessage:
                 return
-            detector.observe_estimate(time.monotonic(), [values[n].position for n in names],
-                                      [values[n].velocity for n in names])
+            self._detector.observe_estimate(time.monotonic(),
+                                            [values[n].position for n in names],
+                                            [values[n].velocity for n in names])
 
-        def on_command(msg: Any) -> None:
-            detector.observe_thrust(time.monotonic(), float(msg.twist.linear.z))
+        def on_command(raw: bytes) -> None:
+            if self._detector is not None:
+                msg = deserialize_message(raw, self._TwistStamped)
+                self._detector.observe_thrust(time.monotonic(), float(msg.twist.linear.z))
 
-        def on_contact(msg: Any) -> None:
-            detector.observe_contact(time.monotonic(), bool(msg.data))
+        def on_contact(raw: bytes) -> None:
+            if self._detector is not None:
+                msg = deserialize_message(raw, self._Bool)
+                self._detector.observe_contact(time.monotonic(), bool(msg.data))
 
         self._evidence = [
             self.node.create_subscription(self._JointState, 'tether/state', on_state,
-                                          self._SENSOR),
+                                          self._SENSOR, raw=True),
             self.node.create_subscription(self._TwistStamped, 'cmd/body_rate_thrust',
-                                          on_command, self._SENSOR),
-            self.node.create_subscription(self._Bool, contact_topic, on_contact, self._SENSOR)]
+                                          on_command, self._SENSOR, raw=True),
+            self.node.create_subscription(self._Bool, contact_topic, on_contact, self._SENSOR,
+                                          raw=True)]
+
+    def watch_landing(self, detector: Any, contact_topic: str) -> None:
+        """Feed ``detector`` from the estimate, the commands and the contact topic from now on.
+
+        Subscribes first if :meth:`prepare_landing` was not called (then discovery may keep
+        the first messages away for a while).
+        """
+        self.prepare_landing(contact_topic)
+        self._detector = detector
 
     def spin_for(self, duration_s: float, until: Callable[[], bool] | None = None,
                  every: Callable[[], None] | None = None) -> bool:
@@ -589,6 +617,7 @@ class Mission:
             raise MissionError(EXIT_TIMEOUT, f'stack not ready after {self.params.stack_timeout_s}'
                                f' s: no messages on {silent}, no services {missing}')
         c.stop_counting('tether/state', 'mavlink/imu/raw')
+        c.prepare_landing(self.params.contact_topic)
         self.log(f'stack is up after {time.monotonic() - start:.1f} s')
 
     def _joint_state(self, names: Sequence[str], values: Sequence[float]) -> Any:
