@@ -239,8 +239,12 @@ class SupervisorConfig:
             (control on every IMU sample with an estimator publishing each one); ``rate_hz``
             then only starts ``dt``.
         stream_timeout_s: age [s] of the autopilot's stream (the bridge's ``mavlink/imu/raw``)
-            after which the autopilot is taken as not receiving the commands
-            (``failsafe.stream_timeout_s``); the ``FAILSAFE_HOLD``.
+            after which the autopilot is taken as flying its own failsafe
+            (``failsafe.stream_timeout_s``); the ``FAILSAFE_HOLD``. Set it to PX4's
+            ``COM_OF_LOSS_T`` (1 s by default): until then PX4 keeps flying the last setpoint
+            it got, which balances the link force of before; a winch going slack earlier
+            pushes the vehicle away (measured in a 2 s link cut with 0.5 s: the elevation
+            rose from 0.80 to 1.21 rad before PX4's hold began).
         reference: :class:`~tethered_uav_ros.control.reference_manager.ReferenceConfig`.
     """
 
@@ -252,7 +256,7 @@ class SupervisorConfig:
     stale_hold_s: float = 0.5
     safe_hold_blend_s: float = 0.5
     every_estimate: bool = False
-    stream_timeout_s: float = 0.5
+    stream_timeout_s: float = 1.0
     reference: ReferenceConfig = field(default_factory=ReferenceConfig)
 
     def __post_init__(self) -> None:

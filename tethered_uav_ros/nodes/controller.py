@@ -179,10 +179,11 @@ class ControllerTuning:
     torque_max_nm: float = param(2.0, description='per-axis bound of the body torque (torque '
                                  'model, hold)', unit='N m', min=1e-3, max=100.0,
                                  name='limits.torque_max_nm', tunable=True)
-    stream_timeout_s: float = param(0.5, description='age of the autopilot stream '
+    stream_timeout_s: float = param(1.0, description='age of the autopilot stream '
                                     '(mavlink/imu/raw) after which the autopilot is taken as '
-                                    'not receiving the commands: the failsafe hold, the winch '
-                                    'at the failsafe link force', unit='s', min=1e-3,
+                                    'flying its own failsafe (set it to PX4\'s COM_OF_LOSS_T): '
+                                    'the failsafe hold, the winch at the failsafe link force',
+                                    unit='s', min=1e-3,
                                     max=60.0, name='failsafe.stream_timeout_s', tunable=True)
     monitor_rate_hz: float = param(10.0, description='rate of controller/reference and '
                                    'controller/error while tracking (decimated: the error is '
