@@ -434,11 +434,10 @@ class MissionClient:
 
         ``tether/state``, ``cmd/body_rate_thrust`` and the contact topic, subscribed once the
         stack is up, not at the ending: a subscription created at the ending must first be
-        matched by the publishers (DDS endpoint discovery), which on the loaded machine took
-        longer than the ending waits (``landed.confirm_s + 0.5`` s), so the landed check got
-        no estimate at all. Until :meth:`watch_landing` the messages arrive serialized and
-        are dropped unread (``raw``: no deserialization, the least this client can spend on
-        the CPU the flight stack shares at 50-100 Hz).
+        matched by the publishers (DDS endpoint discovery) within the ending's wait
+        (``landed.confirm_s + 0.5`` s). Until :meth:`watch_landing` the messages arrive
+        serialized and are dropped unread (``raw``: no deserialization, the least this client
+        can spend on the CPU the flight stack shares at 50-100 Hz).
         """
         if self._evidence:
             return
@@ -451,9 +450,13 @@ class MissionClient:
         def on_state(raw: bytes) -> None:
             if self._detector is None:
                 return
+            msg = deserialize_message(raw, self._JointState)
+            # Only q and q' are read: tether/state carries f_L in the effort of link_length
+            # and NaN in the other efforts, which joint_values refuses for a requested name
+            # (every estimate was dropped so, and the landed check never had one).
+            msg.effort = []
             try:
-                values = joint_values(deserialize_message(raw, self._JointState), names,
-                                      required=('position', 'velocity'))
+                values = joint_values(msg, names, required=('position', 'velocity'))
             except MalformedMessage:
                 return
             self._detector.observe_estimate(time.monotonic(),
