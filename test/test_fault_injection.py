@@ -154,7 +154,7 @@ def test_bridge_stop_1_5_s_the_failsafe_hold_keeps_the_vehicle_up_with_the_winch
     'known unsafe outcome, measured: on the ship deck of config/cable.yaml (1 m/s forward) '
     'PX4\'s hold keeps its world position, the deck moves on under it, and the mission '
     're-enters OFFBOARD 2-3.4 s later from a state far from the plan (e.g. l 3.07 m, '
-    'elevation 2.52 rad instead of 2.0 m, 0.8 rad); the resumed law recovered in 1 of 3 '
+    'elevation 2.52 rad instead of 2.0 m, 0.8 rad); the resumed law recovered in 1 of 4 '
     'flights and diverged in the others (link length error 6 m, singularity hold). Needs a '
     'resume that copes with that offset, or a failsafe that follows the platform.'))
 def test_bridge_stop_1_5_s_the_mission_then_recovers_or_holds_under_control(bridge_stop):
