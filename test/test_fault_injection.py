@@ -16,7 +16,6 @@ bridge flight is judged twice: during PX4's hold (airborne, the winch slack: ass
 as a whole (the recovery after the re-entry: an expected failure, its marker says why).
 """
 
-import json
 import math
 from pathlib import Path
 
