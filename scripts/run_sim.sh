@@ -115,7 +115,8 @@ TOPICS=(tether/state vehicle/odom sim/truth/tether_state sim/truth/vehicle_odom
         sim/truth/wrench controller/reference controller/error controller/compensator
         cmd/body_rate_thrust cmd/wrench winch/command winch/joint_state gimbal/joint_state
         imu/data platform/odom mavlink/armed mavlink/mode mavlink/latency /diagnostics
-        sim/truth/markers tether/markers mission/phase estimator/health)
+        sim/truth/markers tether/markers mission/phase estimator/health sim/truth/contact
+        operation/phase operation/landed)
 
 PORT_PARAMS=()
 if [[ $PORTS == free ]]; then

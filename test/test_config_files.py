@@ -33,9 +33,9 @@ def _blocks(name: str) -> dict:
 
 
 def test_every_setup_of_the_folder_is_listed():
-    # The six setups of the README; a new file must be added to the README's list too.
-    assert SETUPS == ('bar', 'cable', 'fixed_cable', 'passive_leash', 'planar_imu_only',
-                      'strut')
+    # The nine setups of the README; a new file must be added to the README's list too.
+    assert SETUPS == ('bar', 'cable', 'deck', 'fixed_cable', 'passive_leash',
+                      'planar_imu_only', 'slope30', 'slope50', 'strut')
 
 
 @pytest.mark.parametrize('setup', SETUPS)

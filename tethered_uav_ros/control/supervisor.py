@@ -56,12 +56,15 @@ Transitions with an entry action (:data:`ENTRY_ACTIONS`; all others only change 
 - ``PREARM_HOLD -> DISENGAGED`` (disarmed, no estimate for ``stale_hold_s``): the pre-arm
   stream stops, so the autopilot cannot be armed into a dead estimator.
 
-A later layer adds operation phases (a take-off from the platform, a landing) as rows of the
-same tables: a situation, the mode it maps to, the mode's command function in
-:data:`COMMANDS` (which may command thrust and rates directly instead of tracking a flat
-output) and, where needed, an entry action; the output set of the law is the controller and
-reference manager the supervisor holds, so switching between ``y^a`` and ``y^b`` is an entry
-action that swaps the pair.
+The operation's phases (a take-off from the platform, the tethered flight, a landing back on
+it; :mod:`tethered_uav_ros.control.operation_host`) live inside the law modes: given an
+:class:`~tethered_uav_ros.control.operation_host.OperationHost`, ``TRACKING`` and
+``DEGRADED`` command what the host decides (a flat-output reference for its ``y^a`` or
+``y^b`` law, or a direct command on the feet) instead of the reference manager's plan; the
+arming starts the host's phase machine (no ramp-in: the vehicle stands on the surface); the
+pre-arm hold and a safe hold while the vehicle stands on its feet command idle thrust with
+the winch holding the hold tension (the hover thrust of the ordinary holds would lift it
+off blind); a resume re-engages the host's law. The mode machine is unchanged.
 """
 
 from __future__ import annotations
@@ -323,11 +326,16 @@ class ControlSupervisor:
         config: :class:`SupervisorConfig`.
         flatness_map: the flatness map of the controller's output set (built when needed
             if not given; the hierarchical controller's own map is used when it has one).
+        operation: an :class:`~tethered_uav_ros.control.operation_host.OperationHost` whose
+            phases the law modes command (module docstring), or ``None``.
     """
 
     def __init__(self, params: SystemParams, controller, config: SupervisorConfig | None = None,
-                 flatness_map: FlatnessMap | None = None) -> None:
+                 flatness_map: FlatnessMap | None = None, operation=None) -> None:
         self.params = params
+        #: The operation's phases (:class:`~tethered_uav_ros.control.operation_host.
+        #: OperationHost`), or ``None``: references only.
+        self.operation = operation
         self.controller = controller
         self.config = config if config is not None else SupervisorConfig()
         self.names = tuple(controller.output_names)
@@ -499,6 +507,8 @@ class ControlSupervisor:
         estimate = self.estimate
         measured = self._measured(estimate)
         values = measured_values(self.names, measured)
+        if self.operation is not None:
+            return self._engage_operation(estimate)
         if plan is None:
             reason = self.reference.hold(values, 0.0, self.platform)
             if reason:
@@ -527,6 +537,28 @@ class ControlSupervisor:
                 'estimate degraded: ' + ', '.join(estimate.degraded_by))
             message = f'engaged: holding {outputs}' if plan is None else (
                 f'engaged: tracking the plan from {outputs}')
+        self._events.append(Event('info', message))
+        return True, message
+
+    def _engage_operation(self, estimate: StateEstimate) -> tuple[bool, str]:
+        """Engage with the operation's phases: no reference is held (module docstring)."""
+        self._epoch_s = estimate.stamp_s
+        self.dt_s = self._period_s
+        self._stepped_stamp_s, self._stepped = -math.inf, None
+        self._hold, self._basis = None, None
+        self.last_command = self.last_law_command = None
+        phase = self.operation.phase.value
+        if self._prearm():
+            self.mode = Mode.PREARM_HOLD
+            self.reason = 'waiting for mavlink/armed'
+            message = (f'engaged: operation in {phase}; pre-arm hold on the surface (idle '
+                       'thrust, the winch at the hold tension) until mavlink/armed')
+        else:
+            self.operation.reengage()
+            self.mode = Mode.DEGRADED if estimate.degraded else Mode.TRACKING
+            self.reason = 'estimate nominal' if not estimate.degraded else (
+                'estimate degraded: ' + ', '.join(estimate.degraded_by))
+            message = f'engaged: the operation commands (phase {phase})'
         self._events.append(Event('info', message))
         return True, message
 
@@ -660,10 +692,18 @@ class ControlSupervisor:
                        winch_force_bounds_n=(-winch_max, winch_max))
 
     def _prearm_command(self, now_s: float, estimate: StateEstimate) -> SupervisorOutput:
+        if self.operation is not None and self.operation.on_ground:
+            return self._output(estimate, self.operation.ground_hold())
         return self._output(estimate, self._hold_command(self.hover_thrust_n, 0.0, 0.0, 0.0))
 
     def _law_command(self, now_s: float, estimate: StateEstimate) -> SupervisorOutput:
         t = estimate.stamp_s - self._epoch_s
+        if self.operation is not None:
+            command = self.operation.command(t, estimate.state, self.platform, self.dt_s)
+            self.last_law_command = command
+            self._basis = (estimate, self.platform, None)
+            return self._output(estimate, command,
+                                np.full((2, len(self.names)), np.nan))
         jet = self.reference.jet(t, 4)
         command = self.controller.update(t, estimate.state, self.platform,
                                          self.reference.flat_outputs(jet), self.dt_s)
@@ -696,8 +736,15 @@ class ControlSupervisor:
     # --- entry actions ---------------------------------------------------------------------
 
     def _start_tracking(self, now_s: float, estimate: StateEstimate, wanted: Mode) -> Mode:
-        """Armed: the reference ramps in from the estimate, the compensator at hover thrust."""
+        """Armed: the reference ramps in from the estimate, the compensator at hover thrust.
+
+        With the operation's phases: the host's phase machine commands from now on.
+        """
         t = estimate.stamp_s - self._epoch_s
+        if self.operation is not None:
+            self._events.append(Event('info', f'armed at t={t:.3f} s: the operation commands '
+                                      f'(phase {self.operation.phase.value})'))
+            return wanted
         values = measured_values(self.names, self._measured(estimate))
         reason, what = self.reference.ramp_in(values, t, self.platform)
         if reason:
@@ -712,6 +759,18 @@ class ControlSupervisor:
 
     def _enter_safe_hold(self, now_s: float, estimate: StateEstimate, wanted: Mode) -> Mode:
         """No fresh estimate: the hold from the last valid estimate (module docstring)."""
+        if self.operation is not None and self.operation.on_ground:
+            hold = self.operation.ground_hold()
+            last = self.last_command
+            self._hold = _SafeHold(now_s, hold.thrust_n if last is None else last.thrust_n,
+                                   hold.thrust_n,
+                                   hold.winch_force_n if last is None or last.winch_force_n
+                                   is None else last.winch_force_n, hold.winch_force_n)
+            self._events.append(Event('error', f'{self.reason}: safe hold on the surface: '
+                                      'idle thrust, the winch holding the hold tension; the '
+                                      'operation resumes when the estimate returns'))
+            self._resume_after_s = -math.inf
+            return wanted
         params, link = self.params, self.params.link
         if self._basis is not None:
             basis, platform, reference = self._basis
@@ -751,6 +810,12 @@ class ControlSupervisor:
             self.reason = self._resume_failure
             return Mode.SAFE_HOLD
         t = estimate.stamp_s - self._epoch_s
+        if self.operation is not None:
+            self.operation.reengage()
+            self._hold = None
+            self._events.append(Event('info', f'estimate fresh again: the operation resumes '
+                                      f'at t={t:.3f} s (phase {self.operation.phase.value})'))
+            return wanted
         values = measured_values(self.names, self._measured(estimate))
         reason, what = self.reference.rebase(values, t, self.platform)
         if reason:

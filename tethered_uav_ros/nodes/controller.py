@@ -52,14 +52,16 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import AccelStamped, TwistStamped, WrenchStamped
 from nav_msgs.msg import Odometry
 from rclpy.node import Node
-from sensor_msgs.msg import JointState
-from std_msgs.msg import Bool
-from std_srvs.srv import SetBool
+from sensor_msgs.msg import Imu, JointState
+from std_msgs.msg import Bool, String
+from std_srvs.srv import SetBool, Trigger
 from trajectory_msgs.msg import JointTrajectory
 
 from tethered_uav_ros.control.base import PoleGains
 from tethered_uav_ros.control.dfl import DflController, DflLimits
 from tethered_uav_ros.control.extended_model import OUTPUT_SETS
+from tethered_uav_ros.control.operation import OperationConfig
+from tethered_uav_ros.control.operation_host import OperationHost, OperationSettings
 from tethered_uav_ros.control.hierarchical import (HierarchicalController, HierarchicalGains,
                                                    HierarchicalLimits)
 from tethered_uav_ros.control.planar_sfl import (PlanarSflController, PlanarSflGains,
@@ -263,7 +265,9 @@ CONTROLLER_PARAMETERS = (
     system_entries(LIVE_SYSTEM_NAMES) + config_entries(ControllerSettings)
     + config_entries(ControllerTuning) + config_entries(DflPoles, 'poles.')
     + config_entries(HierarchicalSettings, 'hierarchical.') + config_entries(SflPoles, 'sfl.')
-    + config_entries(StampLimits) + config_entries(DiagnosticsSettings))
+    + config_entries(StampLimits) + config_entries(DiagnosticsSettings)
+    + config_entries(OperationSettings, 'operation.')
+    + config_entries(OperationConfig, 'operation.'))
 
 
 class ControllerNode(Node):
@@ -289,8 +293,10 @@ class ControllerNode(Node):
         flatness = getattr(self.controller, 'flatness_map', None)
         if flatness is None:
             flatness = FlatnessMap(self.params, self.output)
+        self.operation = self._make_operation()
         self.supervisor = ControlSupervisor(self.params, self.controller,
-                                            self._supervisor_config(self.tuning), flatness)
+                                            self._supervisor_config(self.tuning), flatness,
+                                            operation=self.operation)
         self.names = self.supervisor.names
         self._health: deque = deque(maxlen=_HEALTH_DEPTH)
         self._accel_msg: AccelStamped | None = None
@@ -321,6 +327,8 @@ class ControllerNode(Node):
                                  COMMAND)
         self.create_subscription(Bool, 'mavlink/armed', self._on_armed, LATCHED)
         self.create_service(SetBool, 'controller/engage', self._on_engage)
+        if self.operation is not None:
+            self._operation_interfaces()
         self.create_timer(_WATCHDOG_PERIOD_S, self._watchdog)
         self._diagnostics = DiagnosticsPublisher(self, self.get_name(),
                                                  hardware_id='controller',
@@ -343,6 +351,7 @@ class ControllerNode(Node):
         kind, params = self.kind, self.params
         dfl = declare_config(self, DflPoles, prefix='poles.',
                              apply=self._apply_dfl_poles if kind == 'dfl' else None)
+        self._poles = dfl
         hc = declare_config(self, HierarchicalSettings, prefix='hierarchical.')
         sfl = declare_config(self, SflPoles, prefix='sfl.',
                              apply=self._apply_sfl_poles if kind == 'sfl' else None)
@@ -367,6 +376,70 @@ class ControllerNode(Node):
             raise ParameterError(f'controller/output ({kind}, {self.output})',
                                  f'actuator.mode={params.actuator.mode}', str(exc)) from exc
 
+    def _make_operation(self) -> OperationHost | None:
+        """``operation.*``: the host of the operation's phases (docs/operation.md), or None."""
+        settings = declare_config(self, OperationSettings, prefix='operation.')
+        config = declare_config(self, OperationConfig, prefix='operation.')
+        if not settings.enabled:
+            return None
+        if self.kind != 'dfl' or self.params.actuator.mode != 'active':
+            raise ParameterError('operation.enabled', True, 'needs controller dfl and '
+                                 f'actuator.mode active (is {self.kind}, '
+                                 f'{self.params.actuator.mode})')
+        limits = DflLimits.from_params(self.params, torque_max_nm=self.tuning.torque_max_nm)
+        laws = {output: DflController(self.params, output,
+                                      self._poles.gains(OUTPUT_SETS[output]),
+                                      rotation_model=self.settings.rotation_model,
+                                      rate_loop_bandwidth_rad_s=(
+                                          self.settings.rate_loop_bandwidth_rad_s),
+                                      limits=limits)
+                for output in ('a', 'b')}
+        return OperationHost(self.params, config, settings, laws)
+
+    def _operation_interfaces(self) -> None:
+        """IMU in, take-off and landing requests, the phase and the landed state out."""
+        self._phase_pub = self.create_publisher(String, 'operation/phase', LATCHED)
+        self._landed_pub = self.create_publisher(Bool, 'operation/landed', LATCHED)
+        self._landed = None
+        self.create_subscription(Imu, 'imu/data', self._on_imu, SENSOR)
+        self.create_service(Trigger, 'operation/take_off', self._on_take_off)
+        self.create_service(Trigger, 'operation/land', self._on_land)
+        self._malformed['imu/data'] = 0
+
+    def _on_imu(self, msg: Imu) -> None:
+        a = msg.linear_acceleration
+        try:
+            self.operation.on_imu((a.x, a.y, a.z))
+        except ValueError as exc:
+            self._malformed['imu/data'] += 1
+            self.get_logger().warn(f'malformed imu/data dropped: {exc}',
+                                   throttle_duration_sec=5.0)
+
+    def _on_take_off(self, _request: Trigger.Request,
+                     response: Trigger.Response) -> Trigger.Response:
+        response.success, response.message = self.operation.take_off()
+        self.get_logger().info(f'operation/take_off: {response.message}')
+        return response
+
+    def _on_land(self, _request: Trigger.Request,
+                 response: Trigger.Response) -> Trigger.Response:
+        response.success, response.message = self.operation.land()
+        self.get_logger().info(f'operation/land: {response.message}')
+        return response
+
+    def _report_operation(self) -> None:
+        """``operation/phase`` on every change, ``operation/landed`` on every change."""
+        phase = self.operation.phase_changed()
+        if phase is not None:
+            self._phase_pub.publish(String(data=phase.value))
+            failure = self.operation.failure
+            self.get_logger().info(f'operation phase: {phase.value}'
+                                   + (f' ({failure})' if failure else ''))
+        landed = self.operation.may_disarm
+        if landed != self._landed:
+            self._landed = landed
+            self._landed_pub.publish(Bool(data=landed))
+
     def _supervisor_config(self, tuning: ControllerTuning) -> SupervisorConfig:
         settings = self.settings
         return SupervisorConfig(
@@ -390,6 +463,9 @@ class ControllerNode(Node):
         # The compensator state (f_R, f_R', taubar_W, ...) is kept: the command changes only
         # by what the new gains make of the same errors (bumpless; test_live_parameters).
         self.controller.gains = poles.gains(self.controller.output_names)
+        if self.operation is not None:
+            for law in self.operation.controllers.values():
+                law.gains = poles.gains(law.output_names)
         self._tuned('poles.*')
 
     def _apply_sfl_poles(self, poles: SflPoles) -> None:
@@ -572,6 +648,8 @@ class ControllerNode(Node):
                                                         velocity=output.reference[1]))
                 self._error_pub.publish(joint_state(stamp, self.names, position=output.error,
                                                     velocity=output.error_rate))
+        if self.operation is not None:
+            self._report_operation()
         self._log_events()
 
     def _monitor_due(self, stamp_s: float) -> bool:

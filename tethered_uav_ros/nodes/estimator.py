@@ -51,12 +51,15 @@ from geometry_msgs.msg import AccelStamped
 from nav_msgs.msg import Odometry
 from rclpy.node import Node
 from sensor_msgs.msg import Imu, JointState, MagneticField
+from std_msgs.msg import String
 
 from tethered_uav_ros.core.errors import InvalidParameterError
 from tethered_uav_ros.core.health import DiagnosticsSettings, StampLimits
 from tethered_uav_ros.core.platform import PlatformState
 from tethered_uav_ros.core.specs import FRAME_NAME, Rule, check_fields, param, require, vector
+from tethered_uav_ros.control.operation import GROUND_PHASES
 from tethered_uav_ros.estimation.attitude import AttitudeFilterConfig
+from tethered_uav_ros.estimation.ground import GroundSettings, SurfaceSwitchingEstimator
 from tethered_uav_ros.estimation.hgo import (DEFAULT_MAGNETIC_FIELD_ENU_T, MAX_INPUT_DELAY_S,
                                              MAX_PERIOD_OVER_EPS, GeneralObserver,
                                              GeneralObserverConfig)
@@ -263,7 +266,10 @@ ESTIMATOR_PARAMETERS = (
     system_entries() + config_entries(EstimatorSettings) + config_entries(EstimatorTuning)
     + config_entries(GeneralObserverSettings, 'observer.')
     + config_entries(PlanarObserverSettings, 'planar.') + config_entries(StampLimits)
-    + config_entries(DiagnosticsSettings) + MARKER_PARAMETERS)
+    + config_entries(DiagnosticsSettings) + MARKER_PARAMETERS
+    + config_entries(GroundSettings, 'ground.'))
+#: ``operation/phase`` values of the phases on the feet (the ground estimator's).
+_GROUND_PHASE_NAMES = frozenset(phase.value for phase in GROUND_PHASES)
 
 
 class EstimatorNode(Node):
@@ -309,6 +315,9 @@ class EstimatorNode(Node):
         self.create_subscription(AccelStamped, 'platform/accel', self._on_platform_accel,
                                  SENSOR)
         self.create_subscription(JointState, 'controller/compensator', self._on_inputs, SENSOR)
+        if isinstance(observer, SurfaceSwitchingEstimator):
+            self.create_subscription(String, 'operation/phase', self._on_operation_phase,
+                                     LATCHED)
         # The watchdog as before: it acts after the IMU silence watchdog_silence_s. While the
         # IMU is bridged a second timer runs it at the publish rate, so the predicted estimate
         # keeps the controller's stream (created and destroyed with the bridging).
@@ -336,7 +345,12 @@ class EstimatorNode(Node):
         planar = declare_config(self, PlanarObserverSettings, prefix='planar.',
                                 apply=self._apply_planar if self.mode == 'planar' else None)
         self._magnetic_field_enu_t = general.magnetic_field_enu_t
+        ground = declare_config(self, GroundSettings, prefix='ground.')
         try:
+            if self.mode == 'general' and ground.enabled:
+                return SurfaceSwitchingEstimator(
+                    self.params, GeneralObserver(self.params, general.config()),
+                    on_surface=True, magnetic_field_enu_t=general.magnetic_field_enu_t)
             if self.mode == 'general':
                 return GeneralObserver(self.params, general.config())
             return PlanarObserver(self.params, planar.config())
@@ -443,6 +457,18 @@ class EstimatorNode(Node):
             return
         self.core.on_gimbal(time.monotonic(), sample)
         self._report()
+
+    def _on_operation_phase(self, msg: String) -> None:
+        """The controller's operation phase: the ground estimator on the feet (ground.*)."""
+        observer, t_s = self.core.observer, self.core.observer.ground_time_s()
+        on_surface = str(msg.data) in _GROUND_PHASE_NAMES
+        if t_s is None or not self.core.initialized:
+            observer.on_surface = on_surface
+            return
+        if observer.set_on_surface(on_surface, t_s):
+            self.get_logger().info(f'operation/phase {msg.data}: the '
+                                   + ('ground estimator' if on_surface else 'general observer')
+                                   + f' from t={t_s:.3f} s')
 
     def _on_platform(self, msg: Odometry) -> None:
         self._rates['platform'].tick()

@@ -124,11 +124,23 @@ class MissionParams:
     contact_topic: str = 'sim/truth/contact'
     landed: LandedConfig = field(default_factory=LandedConfig)
     reentry: ReentryConfig = field(default_factory=ReentryConfig)
+    #: The whole operation (the controller's ``operation.enabled``): armed at rest on the
+    #: platform, ``operation/take_off``, the flight, ``operation/land``, disarm when the
+    #: controller reports ``operation/landed`` (from the estimate, not the truth).
+    operation: bool = False
+    #: Take-off request to the FLIGHT phase, at most [s].
+    take_off_timeout_s: float = 60.0
+    #: The tethered flight in FLIGHT (the flight point held) before the landing request [s].
+    flight_hold_s: float = 10.0
+    #: Landing request to ``operation/landed``, at most [s] (a deck's touchdown window is
+    #: waited for up to the controller's ``operation.max_window_wait``).
+    operation_landing_timeout_s: float = 90.0
 
     def __post_init__(self) -> None:
         positive = ('duration_s', 'stack_timeout_s', 'service_timeout_s', 'retry_delay_s',
                     'progress_period_s', 'period_s', 'waypoint_dt_s', 'liveness_timeout_s',
-                    'landing_timeout_s')
+                    'landing_timeout_s', 'take_off_timeout_s', 'flight_hold_s',
+                    'operation_landing_timeout_s')
         for name in positive:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
@@ -141,6 +153,8 @@ class MissionParams:
         if not self.engage_settle_s > 1.0:
             raise ValueError(f'engage_settle_s={self.engage_settle_s!r}: must be > 1 s (PX4 '
                              'needs a running setpoint stream before OFFBOARD)')
+        if not isinstance(self.operation, bool):
+            raise ValueError(f'operation={self.operation!r}: must be true or false')
         if not (isinstance(self.attempts, int) and 1 <= self.attempts <= 20):
             raise ValueError(f'attempts={self.attempts!r}: must be an integer in 1..20')
         if self.setpoint_hold_s >= self.duration_s:
@@ -397,11 +411,28 @@ class MissionClient:
         self.engage_client = self.node.create_client(SetBool, 'controller/engage')
         self.offboard_client = self.node.create_client(Trigger, 'mavlink/set_offboard')
         self.arm_client = self.node.create_client(SetBool, 'mavlink/arm')
+        self.take_off_client = self.node.create_client(Trigger, 'operation/take_off')
+        self.land_client = self.node.create_client(Trigger, 'operation/land')
+        #: The controller's operation phase and landed state (None: not published yet).
+        self.operation_phase: str | None = None
+        self.operation_landed: bool | None = None
+        self.operation_phases: list[tuple[float, str]] = []
+        self.node.create_subscription(String, 'operation/phase', self._on_operation_phase,
+                                      LATCHED)
+        self.node.create_subscription(Bool, 'operation/landed', self._on_operation_landed,
+                                      LATCHED)
         self.SetBool, self.Trigger = SetBool, Trigger
 
     def _on_armed(self, msg: Any) -> None:
         self.counts['mavlink/armed'] += 1
         self.armed = bool(msg.data)
+
+    def _on_operation_phase(self, msg: Any) -> None:
+        self.operation_phase = str(msg.data)
+        self.operation_phases.append((time.monotonic(), self.operation_phase))
+
+    def _on_operation_landed(self, msg: Any) -> None:
+        self.operation_landed = bool(msg.data)
 
     def _on_mode(self, msg: Any) -> None:
         self.mode = str(msg.data)
@@ -526,6 +557,7 @@ class Mission:
         self._offboard_seen = False
         self._trajectory_start_s: float | None = None
         self._trajectory_shape: tuple[list[str], np.ndarray, np.ndarray] | None = None
+        self._operation_phase: str | None = None
         self.nodes = None if pid_file is None else NodeWatch(pid_file, params.node_grace_s)
         self.liveness = Liveness(client.diagnostics, params.liveness_timeout_s)
         self.reentry = ReentryGate(params.reentry)
@@ -559,6 +591,9 @@ class Mission:
         needed = ('tether/state', 'mavlink/imu/raw', 'mavlink/armed')
         services = {'controller/engage': c.engage_client,
                     'mavlink/set_offboard': c.offboard_client, 'mavlink/arm': c.arm_client}
+        if self.params.operation:
+            services.update({'operation/take_off': c.take_off_client,
+                             'operation/land': c.land_client})
 
         def ready() -> bool:
             return (all(c.counts[t] > 0 for t in needed)
@@ -716,6 +751,9 @@ class Mission:
         self.flying = True
         self._armed_at_s = time.monotonic()
         self.liveness.start(self._armed_at_s)
+        if p.operation:
+            self._operation()
+            return
         c.setpoint_pub.publish(self._joint_state(list(p.setpoint), p.setpoint.values()))
         self.phase('setpoint')
         self.log(f'setpoint {dict(p.setpoint)}; holding {p.setpoint_hold_s} s')
@@ -730,6 +768,62 @@ class Mission:
         rms = {n: math.sqrt(s / c.error_count) for n, s in c.error_sq_sum.items()}
         self.log('done; RMS tracking error over the mission: '
                  + (' '.join(f'{n}={v:.3g}' for n, v in rms.items()) or 'no controller/error'))
+
+    # --- the whole operation ------------------------------------------------------------------
+
+    def _follow_operation(self) -> None:
+        """Mirror the controller's phase on ``mission/phase``; an abort fails the flight."""
+        c = self.client
+        phase = c.operation_phase
+        if phase is not None and phase != self._operation_phase:
+            self._operation_phase = phase
+            self.phase(phase)
+            self.log(f'operation phase: {phase}')
+        if phase == 'abort_hold':
+            raise MissionError(EXIT_ABORTED, 'the operation aborted into its hold (the '
+                               "controller's log names the cause)")
+
+    def _fly_until(self, done: Callable[[], bool], timeout_s: float, what: str) -> None:
+        def check() -> None:
+            self._check_in_flight()
+            self._follow_operation()
+            self._progress()
+        if not self.client.spin_for(timeout_s, done, every=check):
+            raise MissionError(EXIT_ABORTED, f'{what} not done within {timeout_s:g} s (operation '
+                               f'phase {self.client.operation_phase})')
+        self._follow_operation()
+
+    def _operation(self) -> None:
+        """Take off from the platform, fly, land back on it, disarm (``operation``)."""
+        p, c = self.params, self.client
+        self._fly_until(lambda: c.operation_phase is not None, p.service_timeout_s,
+                        'the first operation/phase')
+        self._call_with_retries('operation/take_off', c.take_off_client, c.Trigger.Request())
+        self._fly_until(lambda: c.operation_phase == 'flight', p.take_off_timeout_s,
+                        'the take-off (operation/phase flight)')
+        self.log(f'tethered flight: the flight point held for {p.flight_hold_s:g} s')
+        flight_end_s = time.monotonic() + p.flight_hold_s
+        self._fly_until(lambda: time.monotonic() >= flight_end_s, p.flight_hold_s + 1.0,
+                        'the flight')
+        self._call_with_retries('operation/land', c.land_client, c.Trigger.Request())
+        self._fly_until(lambda: c.operation_landed is True, p.operation_landing_timeout_s,
+                        'the landing (operation/landed)')
+        self._disarm_landed('operation/landed (the controller: from the estimate)')
+
+    def _disarm_landed(self, why: str) -> None:
+        """Disarm a vehicle the controller reports landed (or never lifted), then disengage."""
+        c, p = self.client, self.params
+        self.phase('landed')
+        response = c.call(c.arm_client, c.SetBool.Request(data=False), p.service_timeout_s)
+        self.log(f'{why}: mavlink/arm(false): {_outcome(response)}')
+        if response is None or not response.success:
+            raise MissionError(EXIT_REFUSED, f'{why}, but mavlink/arm(false): '
+                               f'{_outcome(response)}')
+        self.vehicle = LEFT_LANDED
+        self.phase('disarmed')
+        self.engaged = False
+        response = c.call(c.engage_client, c.SetBool.Request(data=False), p.service_timeout_s)
+        self.log(f'controller/engage(false): {_outcome(response)}')
 
     # --- the safe ending ----------------------------------------------------------------------
 
@@ -761,6 +855,11 @@ class Mission:
         signals_before = self.interrupts.count
         c, p = self.client, self.params
         try:
+            if self.vehicle == LEFT_LANDED:
+                return
+            if p.operation and self.flying and c.armed is True:
+                self._end_operation()
+                return
             if not self.flying and c.armed is not True:
                 if self.engaged:
                     self.engaged = False
@@ -823,6 +922,20 @@ class Mission:
         finally:
             self.interrupts.raising = True
 
+    def _end_operation(self) -> None:
+        """The operation's ending after a failure: disarm only on the feet, else hold."""
+        c = self.client
+        on_feet = c.operation_landed is True or c.operation_phase in ('grounded', 'tension_up')
+        if on_feet:
+            self._disarm_landed(f'on the surface (operation phase {c.operation_phase})')
+            return
+        self.vehicle = LEFT_HOLDING
+        self.phase('holding')
+        self.log(f'ENDED AIRBORNE, NOT DISARMED (operation phase {c.operation_phase}): the '
+                 f"controller's operation holds its reference; armed={c.armed} mode={c.mode}. "
+                 'Land the vehicle with operation/land, the ground station or the RC; never '
+                 'disarm it in the air')
+
 
 def _outcome(response: Any) -> str:
     if response is None:
@@ -831,15 +944,20 @@ def _outcome(response: Any) -> str:
 
 
 def write_result(path: Path | None, status: int, reason: str, vehicle: str,
-                 offboard_requests: int) -> None:
-    """The outcome as JSON for ``scripts/run_sim.sh`` (written atomically)."""
+                 offboard_requests: int, operation_phases: Sequence[str] = ()) -> None:
+    """The outcome as JSON for ``scripts/run_sim.sh`` (written atomically).
+
+    ``operation_phases``: the controller's operation phases in the order seen (the whole
+    operation; empty otherwise).
+    """
     if path is None:
         return
     import json
 
     tmp = Path(f'{path}.tmp')
     tmp.write_text(json.dumps({'status': status, 'reason': reason, 'vehicle': vehicle,
-                               'offboard_reentries': offboard_requests}) + '\n')
+                               'offboard_reentries': offboard_requests,
+                               'operation_phases': list(operation_phases)}) + '\n')
     tmp.replace(path)
 
 
@@ -904,6 +1022,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             mission.log('interrupted: the safe ending runs')
     finally:
         vehicle = LEFT_NOT_FLOWN
+        phases: list[str] = []
         if mission is not None:
             mission.end(completed)
             vehicle = mission.vehicle
@@ -911,9 +1030,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                 mission.log('success' if vehicle != LEFT_HOLDING else
                             'success (the vehicle is left holding in the air, see above)')
             offboard = mission.offboard_requests
+            phases = [phase for _, phase in client.operation_phases]
         else:
             offboard = 0
-        write_result(args.result, status, reason, vehicle, offboard)
+        write_result(args.result, status, reason, vehicle, offboard, phases)
         if client is not None:
             client.close()
         rclpy.try_shutdown()
