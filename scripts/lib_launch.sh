@@ -56,9 +56,13 @@ declare -gA TL_TOPIC_TYPES=(
     [/diagnostics]=diagnostic_msgs/msg/DiagnosticArray
     [mission/phase]=std_msgs/msg/String
     [estimator/health]=diagnostic_msgs/msg/DiagnosticArray
+    [sim/truth/contact]=std_msgs/msg/Bool
+    [operation/phase]=std_msgs/msg/String
+    [operation/landed]=std_msgs/msg/Bool
 )
 #: Topics whose publishers are latched: recorded transient-local so a late recorder gets them.
 TL_LATCHED_TOPICS="mavlink/armed mavlink/mode mission/phase estimator/health"
+TL_LATCHED_TOPICS+=" operation/phase operation/landed"
 #: The default recording: everything in the table (sorted, so the bag layout is stable).
 TL_DEFAULT_RECORD_TOPICS="$(printf '%s\n' "${!TL_TOPIC_TYPES[@]}" | sort | tr '\n' ' ')"
 
