@@ -1,19 +1,21 @@
 # The whole operation on a ship deck (issue 12): the vehicle starts at rest on the deck,
 # takes off on the mission's request, flies tethered, lands back on the deck and is
-# disarmed there (docs/operation.md). The cable setup's vehicle, link and winch.
+# disarmed there (docs/operation.md). The cable setup's vehicle, link and winch; the deck
+# of the in-process runner (tools/operation.py --surface deck), without the ship's way.
 # Stacked on config/base.yaml (the shared values): only what this setup changes.
 /**/sim:
   ros__parameters:
     platform:
-      kind: ship                 # the deck of a moving boat
-      heave_amplitude: 0.2       # m
+      kind: ship                 # the deck of a ship, the issue's sea state
+      heave_amplitude: 0.3       # m
       heave_frequency: 0.8       # rad/s
-      roll_amplitude: 0.05       # rad
+      roll_amplitude: 0.174533   # rad, 10 deg
       roll_frequency: 0.6        # rad/s
-      pitch_amplitude: 0.03      # rad
+      pitch_amplitude: 0.087266  # rad, 5 deg
       pitch_frequency: 0.5       # rad/s
-      forward_speed: 1.0         # m/s
-      yaw_rate: 0.03             # rad/s
+      mount_yaw: 1.570796        # rad, winch and gimbal athwartships: the roll lies in the
+                                 # link's vertical plane, so the thrust angle can follow it
+                                 # (docs/operation.md); the pitch is met by timing
     initial:
       link_length: 1.0           # m, the centre of mass 1 m from the anchor in the deck's
                                  # plane: the controller's operation.touchdown_xy

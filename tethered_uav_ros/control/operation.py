@@ -1174,6 +1174,10 @@ class OperationManager:
             return self._command(inputs, 'b', self._abort_reference)
         return self._command(inputs, direct=self._direct(inputs, idle, -self.hold_tension_n))
 
+    def abort(self, inputs: OperationInputs, why: str) -> OperationCommand:
+        """Stop the phases in ``ABORT_HOLD`` now (a host's own check failed): the command."""
+        return self._abort(inputs, why)
+
     def balance_tension(self, inputs: OperationInputs) -> float:
         """The link force of the surface-aligned hover at the current pose [N].
 

@@ -56,6 +56,8 @@ class OperationSettings:
         slope_rad: the surface's tilt from level [rad] (a static slope; a deck: its mean).
         moving_deck: the surface rolls and pitches (a ship deck): the touchdown and lift-off
             instants are timed by the deck-motion predictor.
+        max_tracking_error: the divergence bound of the tracking phases [m, rad].
+        divergence_time_s: how long it must be exceeded to abort [s].
     """
 
     enabled: bool = param(False, description='host the operation phases: start at rest on '
@@ -67,6 +69,15 @@ class OperationSettings:
     moving_deck: bool = param(False, description='the surface rolls and pitches (ship deck): '
                               'touchdown and lift-off timed by the deck-motion predictor',
                               unit='bool', name='moving_deck')
+    max_tracking_error: float = param(0.5, description='in a tracking phase, an estimate this '
+                                      'far from the reference in any of l, phi, delta for '
+                                      'divergence_time aborts the phases (a diverged take-off '
+                                      'or landing is never flown on as if nominal)',
+                                      unit='m, rad', above=0.0, max=10.0,
+                                      name='max_tracking_error')
+    divergence_time_s: float = param(0.3, description='how long max_tracking_error must be '
+                                     'exceeded', unit='s', above=0.0, max=10.0,
+                                     name='divergence_time')
 
     def __post_init__(self) -> None:
         check_fields(self, 'operation.')
@@ -97,6 +108,7 @@ class OperationHost:
         self._thrust_n = params.vehicle.thrust_min_n
         self._winch_n = -self.manager.hold_tension_n
         self._force_engage = False
+        self._diverged_since: float | None = None
         self.last: OperationCommand | None = None
         self._reported_phase: Phase | None = None
 
@@ -177,6 +189,10 @@ class OperationHost:
                                  encoder_rates=np.asarray(state.q_dot, dtype=float).copy(),
                                  encoder_q=None)
         decision = self.manager.update(inputs)
+        if decision.output is not None and decision.phase != Phase.ABORT_HOLD:
+            why = self._diverged(t_s, state, decision)
+            if why:
+                decision = self.manager.abort(inputs, why)
         self.last = decision
         if decision.output is None:
             direct = decision.direct
@@ -198,6 +214,22 @@ class OperationHost:
         return replace(command, thrust_n=command.thrust_n * gain,
                        thrust_rate_n_s=command.thrust_rate_n_s * gain,
                        thrust_accel_n_s2=command.thrust_accel_n_s2 * gain)
+
+    def _diverged(self, t_s: float, state: TetherState, decision: OperationCommand) -> str:
+        """Why the estimate has left the reference for ``divergence_time`` ('' if it has not)."""
+        error = np.asarray(decision.reference.q[0], dtype=float) - state.q
+        error[1:] = (error[1:] + math.pi) % (2.0 * math.pi) - math.pi
+        worst = float(np.max(np.abs(error)))
+        if worst <= self.settings.max_tracking_error:
+            self._diverged_since = None
+            return ''
+        if self._diverged_since is None:
+            self._diverged_since = t_s
+        if t_s - self._diverged_since < self.settings.divergence_time_s:
+            return ''
+        return (f'{decision.phase.value}: the estimate left the reference by {worst:.2f} (l m, '
+                f'phi rad, delta rad: {np.round(error, 2).tolist()}) for '
+                f'{self.settings.divergence_time_s:g} s')
 
     def _hold(self, thrust_n: float, rates_flu: np.ndarray, winch_n: float) -> Command:
         vehicle, actuator = self.params.vehicle, self.params.actuator

@@ -819,6 +819,12 @@ class Mission:
         if response is None or not response.success:
             raise MissionError(EXIT_REFUSED, f'{why}, but mavlink/arm(false): '
                                f'{_outcome(response)}')
+        # The disarm as the autopilot reports it (HEARTBEAT, after the ACK): the bag and the
+        # controller see it before the stack stops.
+        if not c.spin_for(p.service_timeout_s, lambda: c.armed is False):
+            raise MissionError(EXIT_ABORTED, f'{why}: mavlink/arm(false) succeeded but '
+                               f'mavlink/armed did not report disarmed within '
+                               f'{p.service_timeout_s} s')
         self.vehicle = LEFT_LANDED
         self.phase('disarmed')
         self.engaged = False
