@@ -417,7 +417,7 @@ class FakeStack:
     """An in-process rclpy node in /tether with the stack's topics and services."""
 
     def __init__(self, refuse_arm: bool = False, landed: bool = False,
-                 stall_after_s: float | None = None) -> None:
+                 stall_after_s: float | None = None, operation: str | None = None) -> None:
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
         from rclpy.context import Context
@@ -471,6 +471,43 @@ class FakeStack:
                                       self.trajectories.append, LATCHED)
         self.node.create_timer(0.02, self._tick)
         self.node.create_timer(0.25, self._diagnostics)
+        # The controller's operation phases (operation.enabled): 'nominal' walks them on the
+        # requests, 'abort' aborts in the climb.
+        self.operation = operation
+        self._script: list[tuple[float, str]] = []
+        if operation is not None:
+            self.phase_pub = self.node.create_publisher(String, 'operation/phase', LATCHED)
+            self.landed_pub = self.node.create_publisher(Bool, 'operation/landed', LATCHED)
+            self.phase_pub.publish(String(data='grounded'))
+            self.landed_pub.publish(Bool(data=False))
+            self.node.create_service(Trigger, 'operation/take_off', self._take_off)
+            self.node.create_service(Trigger, 'operation/land', self._land)
+            self.node.create_timer(0.05, self._play)
+
+    def _take_off(self, _request, response):
+        self.calls.append('take_off')
+        phases = ['tension_up', 'thrust_ramp', 'climb']
+        phases += ['abort_hold'] if self.operation == 'abort' else ['flight']
+        self._schedule(phases)
+        response.success, response.message = True, 'take-off requested'
+        return response
+
+    def _land(self, _request, response):
+        self.calls.append('land')
+        self._schedule(['approach', 'wait_window', 'descent', 'ramp_down', 'landed'])
+        response.success, response.message = True, 'landing requested'
+        return response
+
+    def _schedule(self, phases):
+        start = time.monotonic()
+        self._script = [(start + 0.2 * (i + 1), phase) for i, phase in enumerate(phases)]
+
+    def _play(self):
+        while self._script and time.monotonic() >= self._script[0][0]:
+            phase = self._script.pop(0)[1]
+            self.phase_pub.publish(self.String(data=phase))
+            if phase == 'landed':
+                self.landed_pub.publish(self.Bool(data=True))
 
     def _diagnostics(self):
         """The counters the mission judges liveness by; frozen after ``stall_after_s``."""
@@ -612,7 +649,7 @@ def test_mission_sequence_against_a_fake_stack(fake_stack, isolated_ros_env, tmp
     assert 'success' in output
     assert json.loads(result.read_text()) == {
         'status': 0, 'reason': 'success', 'vehicle': mission.LEFT_HOLDING,
-        'offboard_reentries': 0}
+        'offboard_reentries': 0, 'operation_phases': []}
 
 
 def test_mission_disarms_only_once_landed(fake_stack, isolated_ros_env, tmp_path):
@@ -804,3 +841,51 @@ def test_record_bag_sh_records_with_the_real_recorder_and_stops_cleanly(
     assert counts['/tether/mavlink/armed'] == 1  # latched, published before the recorder
     assert counts['/tether/tether/state'] > 0 and counts['/tether/mavlink/imu/raw'] > 0
     assert 'closed' in log.read_text()
+
+
+def _operation_config(tmp_path: Path) -> Path:
+    config = tmp_path / 'operation.yaml'
+    config.write_text(textwrap.dedent('''\
+        /**/mission:
+          ros__parameters:
+            engage_settle_s: 1.1
+            progress_period_s: 0.5
+            retry_delay_s: 0.1
+            attempts: 2
+            operation: true
+            flight_hold_s: 0.5
+            take_off_timeout_s: 5.0
+            operation_landing_timeout_s: 5.0
+        '''))
+    return config
+
+
+def test_mission_operation_takes_off_lands_and_disarms_on_operation_landed(
+        fake_stack, isolated_ros_env, tmp_path):
+    """The whole operation: arm on the deck, take-off, flight, landing, disarm when the
+    controller reports operation/landed (no setpoint or trajectory is published)."""
+    stack = fake_stack(landed=True, operation='nominal')
+    result = tmp_path / 'result.json'
+    status, output = _run_mission(stack, isolated_ros_env, tmp_path, '--config',
+                                  str(_operation_config(tmp_path)), '--result', str(result))
+    assert status == 0, output
+    assert stack.calls == ['engage(True)', 'set_offboard', 'arm(True)', 'take_off', 'land',
+                           'arm(False)', 'engage(False)'], output
+    assert not stack.setpoints and not stack.trajectories
+    outcome = json.loads(result.read_text())
+    assert outcome['vehicle'] == mission.LEFT_LANDED and outcome['status'] == 0, outcome
+    assert outcome['operation_phases'] == [
+        'grounded', 'tension_up', 'thrust_ramp', 'climb', 'flight', 'approach', 'wait_window',
+        'descent', 'ramp_down', 'landed'], outcome
+    assert 'operation/landed (the controller: from the estimate): mavlink/arm(false)' in output
+
+
+def test_mission_operation_abort_in_the_air_fails_and_never_disarms(
+        fake_stack, isolated_ros_env, tmp_path):
+    stack = fake_stack(operation='abort')
+    status, output = _run_mission(stack, isolated_ros_env, tmp_path, '--config',
+                                  str(_operation_config(tmp_path)))
+    assert status == mission.EXIT_ABORTED, output
+    assert 'the operation aborted into its hold' in output, output
+    assert 'arm(False)' not in stack.calls and 'land' not in stack.calls, stack.calls
+    assert 'ENDED AIRBORNE, NOT DISARMED (operation phase abort_hold)' in output, output

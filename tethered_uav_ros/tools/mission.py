@@ -34,6 +34,15 @@ no command itself; the controller does. The sequence:
    vehicle armed and engaged in the hold and says so (``ENDED AIRBORNE``). Disarmed (or
    never armed), it disengages.
 
+The whole operation (``operation: true``, with the controller's ``operation.enabled``,
+``docs/operation.md``): after the arming on the platform (idle thrust), ``operation/take_off``;
+wait for the controller's ``operation/phase`` to reach ``flight`` (``take_off_timeout_s``);
+hold the flight point ``flight_hold_s``; ``operation/land``; wait for ``operation/landed``
+(``operation_landing_timeout_s``: the controller's landed condition, from the estimate); disarm
+and disengage. The operation's phases are mirrored on ``mission/phase`` and written to the
+result (``operation_phases``); ``abort_hold`` fails the flight. After a failure the ending
+disarms only a vehicle on its feet (``grounded``, ``tension_up`` or landed).
+
 In flight it judges live evidence, not latched state: every node of the launcher's ``pids``
 file alive (``--pids``), and the counters of the nodes' ``/diagnostics`` growing (commands
 reaching the bridge, setpoints sent, estimates published, autopilot messages) within
