@@ -5,9 +5,11 @@ rolling, heaving deck (``initial.on_platform``, ``contact.enabled``), the whole 
 the bridge in separate processes, the mission in its operation mode (engage, OFFBOARD, arm on
 the deck, ``operation/take_off``, the tethered flight, ``operation/land``, disarm when the
 controller reports ``operation/landed``, which it derives from the estimate, the IMU and the
-applied inputs). The assertions read the mission's result and the bag: the phases in order,
-the landed state reported before the disarm, and from the simulator's ground truth that the
-vehicle stood on the deck at the disarm and touched down gently.
+applied inputs). The assertions read the mission's result and the bag
+(:mod:`tethered_uav_ros.tools.analyze_operation`): the phases in order, the landed state
+reported before the disarm, and from the simulator's ground truth that the vehicle stood on
+the deck at the disarm and touched down within the issue's 0.3 m/s. The tilt and the slide
+are printed by that tool, not asserted here (docs/operation.md gives the measured spread).
 
 Free ports (``--ports free``) and the session's ROS domain keep it out of the way of a stack
 running beside the suite.
@@ -17,12 +19,12 @@ import json
 from pathlib import Path
 import subprocess
 
-import numpy as np
 import pytest
 
 from conftest import ros_subprocess_env
 from tethered_uav_ros.control.operation import OperationConfig, Phase
-from tethered_uav_ros.tools.analyze_bag import find_topic, read_bag
+from tethered_uav_ros.tools.analyze_bag import read_bag
+from tethered_uav_ros.tools.analyze_operation import figures
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 RUN_SIM = REPO_ROOT / 'scripts' / 'run_sim.sh'
@@ -75,32 +77,11 @@ def test_the_whole_operation_on_the_deck_ends_landed_and_disarmed(deck_flight):
 def test_the_disarm_follows_the_landed_state_with_the_vehicle_on_the_deck(deck_flight):
     proc, run_dir = deck_flight
     assert proc.returncode == 0, _explain(proc, run_dir)
-    topics = read_bag(run_dir / 'bag', progress_style='off')
-    armed, landed = find_topic(topics, 'mavlink/armed'), find_topic(topics, 'operation/landed')
-    contact, truth = find_topic(topics, 'sim/truth/contact'), find_topic(
-        topics, 'sim/truth/tether_state')
-    armed_t, armed_v = armed.times_s(), armed.values('data')
-    assert armed_v[-1] == 0.0 and np.any(armed_v == 1.0), armed_v
-    disarm_t = armed_t[np.flatnonzero((armed_v[:-1] == 1.0) & (armed_v[1:] == 0.0))[-1] + 1]
-    landed_t, landed_v = landed.times_s(), landed.values('data')
-    assert np.any((landed_v == 1.0) & (landed_t <= disarm_t)), (landed_t, landed_v, disarm_t)
-    # The truth: on the deck from before the disarm to the end of the bag.
-    contact_t, contact_v = contact.times_s(), contact.values('data')
-    after = contact_t >= disarm_t - 1.0
-    assert after.sum() > 10 and np.all(contact_v[after] == 1.0), contact_v[after]
-    t = truth.times_s()
-    q = np.column_stack([truth.values(f'position.{n}')
-                         for n in ('link_length', 'elevation', 'azimuth')])
-    height = q[:, 0] * np.cos(q[:, 2]) * np.sin(q[:, 1])
+    result = figures(read_bag(run_dir / 'bag', progress_style='off'))
+    assert result.flown and result.disarmed, result
+    # operation/landed (the controller's, from the estimate) came first; the truth then had
+    # the vehicle standing on the deck.
+    assert result.landed_before_disarm and result.contact_at_disarm, result
     standing = OperationConfig().standing_height_m
-    at_disarm = np.abs(t - disarm_t) < 1.0
-    assert np.all(np.abs(height[at_disarm] - standing) < STANDING_TOLERANCE_M), height[at_disarm]
-    # The touchdown: the first contact after the flight, the normal speed from the truth's
-    # height above the deck (finite differences at the simulator's 25 Hz).
-    flown = np.flatnonzero(height > standing + 0.5)
-    assert flown.size, 'the vehicle never left the deck'
-    airborne_until = contact_t[(contact_t > t[flown[-1]]) & (contact_v == 1.0)][0]
-    rate = np.gradient(height, t)
-    before = (t > airborne_until - 0.5) & (t <= airborne_until + 0.04)
-    speed = float(np.max(-rate[before]))
-    assert 0.0 < speed <= TOUCHDOWN_SPEED_MAX_M_S, speed
+    assert abs(result.height_at_disarm_m - standing) < STANDING_TOLERANCE_M, result
+    assert 0.0 < result.touchdown_speed_m_s <= TOUCHDOWN_SPEED_MAX_M_S, result
