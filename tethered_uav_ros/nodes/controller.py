@@ -31,6 +31,12 @@ pre-arm hold, the safe hold and the resume are those of the supervisor (docs/nod
 ``controller/compensator``; in ``TRACKING`` and ``DEGRADED`` also ``controller/reference`` and
 ``controller/error``.
 
+The whole operation (``operation.enabled``, docs/operation.md): the supervisor hosts an
+:class:`~tethered_uav_ros.control.operation_host.OperationHost` (take-off from the platform,
+tethered flight, landing, landed detection from the estimate); the node adds ``imu/data`` in
+(the accelerometer for the normal-force estimate), the services ``operation/take_off`` and
+``operation/land`` and the latched ``operation/phase`` and ``operation/landed``.
+
 Parameters: the specs of :class:`ControllerSettings` (read-only), :class:`ControllerTuning`,
 :class:`DflPoles` / :class:`SflPoles` of the configured law, ``link.force_min`` /
 ``link.force_max`` and ``stamp_limits.*`` (tunable, applied at the next step with the law's
