@@ -430,7 +430,7 @@ class FakeStack:
         from trajectory_msgs.msg import JointTrajectory
 
         from tethered_uav_ros.ros.messages import joint_state
-        from tethered_uav_ros.ros.qos import LATCHED, SENSOR
+        from tethered_uav_ros.ros.qos import LATCHED, LATCHED_EVENTS, SENSOR
 
         self.context = Context()
         rclpy.init(context=self.context)
@@ -476,7 +476,8 @@ class FakeStack:
         self.operation = operation
         self._script: list[tuple[float, str]] = []
         if operation is not None:
-            self.phase_pub = self.node.create_publisher(String, 'operation/phase', LATCHED)
+            self.phase_pub = self.node.create_publisher(String, 'operation/phase',
+                                                        LATCHED_EVENTS)
             self.landed_pub = self.node.create_publisher(Bool, 'operation/landed', LATCHED)
             self.phase_pub.publish(String(data='grounded'))
             self.landed_pub.publish(Bool(data=False))

@@ -265,3 +265,35 @@ def test_a_diverged_tracking_phase_aborts_into_the_hold_and_is_never_flown_on():
     # The hold in the air is a y^b reference at the pose of the abort (never idle thrust).
     assert command.thrust_n == pytest.approx(1.0 * LAW_THRUST_N)
     assert host.controllers['b'].updates and not host.land()[0]
+
+
+def test_in_flight_the_reference_manager_flies_setpoints_from_the_flight_point():
+    supervisor, host = make(armed=True)
+    feed(supervisor, 1)
+    host.manager.phase = Phase.FLIGHT
+    flight = TetherState(q=np.array(CONFIG.flight_q), q_dot=np.zeros(3),
+                         rotation_wr=np.eye(3), omega_r=np.zeros(3))
+    feed(supervisor, 2, flight)
+    assert host.flight_from_references is True
+    law = host.controllers['a']
+    held = law.updates[-1][1]
+    assert held.q[0] == pytest.approx(CONFIG.flight_q) and not np.any(held.q[1:])
+    assert held.force[0] == pytest.approx(CONFIG.flight_link_force_n)
+    # reference/setpoint while flying: the reference manager's transition (1 s here, the
+    # ReferenceConfig default 3 s), followed by the operation's y^a law.
+    target = np.array([np.nan, CONFIG.flight_q[1] + 0.1, np.nan, np.nan, np.nan])
+    decision = supervisor.setpoint(target)
+    assert decision.accepted, decision.reason
+    plan, flown = [], []
+    for k in range(3, 3 + int(4.0 * RATE_HZ)):
+        output = feed(supervisor, k, flight)
+        plan.append(output.reference[0][1])
+        flown.append(law.updates[-1][1].q[0][1])
+    assert plan[0] < CONFIG.flight_q[1] + 0.01
+    assert plan[-1] == pytest.approx(CONFIG.flight_q[1] + 0.1, abs=1e-9)
+    assert np.all(np.diff(plan) >= -1e-12)
+    # The law flies the plan plus the manager's integral on the q references (the estimate
+    # here stays at the flight point, so it winds up to its clamp, 0.15 rad).
+    offsets = np.array(flown) - np.array(plan)
+    limit = CONFIG.reference_integral_limit + 1e-12
+    assert np.all(offsets >= -1e-12) and np.all(offsets <= limit)

@@ -109,6 +109,9 @@ class OperationHost:
         self._winch_n = -self.manager.hold_tension_n
         self._force_engage = False
         self._diverged_since: float | None = None
+        #: In FLIGHT the supervisor's reference manager gives the reference: ``True`` once
+        #: set, ``None`` if it could not take over (the flight point is then held).
+        self.flight_from_references: bool | None = False
         self.last: OperationCommand | None = None
         self._reported_phase: Phase | None = None
 

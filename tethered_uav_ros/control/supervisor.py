@@ -699,11 +699,7 @@ class ControlSupervisor:
     def _law_command(self, now_s: float, estimate: StateEstimate) -> SupervisorOutput:
         t = estimate.stamp_s - self._epoch_s
         if self.operation is not None:
-            command = self.operation.command(t, estimate.state, self.platform, self.dt_s)
-            self.last_law_command = command
-            self._basis = (estimate, self.platform, None)
-            return self._output(estimate, command,
-                                np.full((2, len(self.names)), np.nan))
+            return self._operation_command(t, estimate)
         jet = self.reference.jet(t, 4)
         command = self.controller.update(t, estimate.state, self.platform,
                                          self.reference.flat_outputs(jet), self.dt_s)
@@ -711,6 +707,48 @@ class ControlSupervisor:
         output = self._output(estimate, command, jet)
         self._basis = (estimate, self.platform, jet[0])
         return output
+
+    def _operation_command(self, t: float, estimate: StateEstimate) -> SupervisorOutput:
+        """The operation host's command; in FLIGHT the reference manager's plan (y^a)."""
+        host = self.operation
+        jet = None
+        if host.phase.value == 'flight' and self.output == 'a':
+            if host.flight_from_references is False:
+                self._fly_references_in_flight(t)
+            if host.flight_from_references:
+                jet = self.reference.jet(t, 4)
+        command = host.command(t, estimate.state, self.platform, self.dt_s)
+        self.last_law_command = command
+        self._basis = (estimate, self.platform, None if jet is None else jet[0])
+        return self._output(estimate, command, np.full((2, len(self.names)), np.nan)
+                            if jet is None else jet)
+
+    def _fly_references_in_flight(self, t: float) -> None:
+        """FLIGHT: hold the flight point in the reference manager and fly its plan.
+
+        From then on ``reference/setpoint`` and ``reference/trajectory`` (checked and
+        transitioned by the reference manager as without the operation) are the flight's
+        ``y^a`` reference; a landing request plans the approach from the flight point, so the
+        mission brings the reference back there first.
+        """
+        host, cfg = self.operation, self.operation.config
+        point = dict(zip(('link_length', 'elevation', 'azimuth'), cfg.flight_q),
+                     link_force=cfg.flight_link_force_n, yaw=cfg.yaw_rad)
+        values = np.array([point[name] for name in self.names])
+        host.flight_from_references = True
+        reason = self.reference.hold(values, t, self.platform)
+        if reason:
+            host.flight_from_references = None
+            self._events.append(Event('warn', f'flight: the references cannot take over '
+                                      f'({reason}); the flight point is held'))
+            return
+        reference = self.reference
+
+        def flight(s: float):
+            return reference.flat_outputs(reference.jet(s, 4))
+        host.set_flight_reference(flight)
+        self._events.append(Event('info', f'flight at t={t:.3f} s: reference/setpoint and '
+                                  f'reference/trajectory are flown from {self._named(values)}'))
 
     def _safe_hold_command(self, now_s: float, estimate: StateEstimate) -> SupervisorOutput:
         # The rates are the blend's secants over the next dt, so a runner integrating the

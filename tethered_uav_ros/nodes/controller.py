@@ -90,7 +90,7 @@ from tethered_uav_ros.ros.messages import (MalformedMessage, StampCheck, joint_s
 from tethered_uav_ros.ros.parameters import (ParameterError, config_entries, declare_config,
                                              declare_system_parameters, system_entries)
 from tethered_uav_ros.ros.process import run_node
-from tethered_uav_ros.ros.qos import COMMAND, LATCHED, SENSOR
+from tethered_uav_ros.ros.qos import COMMAND, LATCHED, LATCHED_EVENTS, SENSOR
 
 CONTROLLERS = ('dfl', 'hierarchical', 'sfl')
 OUTPUTS_OF = {'dfl': ('a', 'b', 'c', 'fixed'), 'hierarchical': ('a', 'b', 'c'),
@@ -404,7 +404,7 @@ class ControllerNode(Node):
 
     def _operation_interfaces(self) -> None:
         """IMU in, take-off and landing requests, the phase and the landed state out."""
-        self._phase_pub = self.create_publisher(String, 'operation/phase', LATCHED)
+        self._phase_pub = self.create_publisher(String, 'operation/phase', LATCHED_EVENTS)
         self._landed_pub = self.create_publisher(Bool, 'operation/landed', LATCHED)
         self._landed = None
         self.create_subscription(Imu, 'imu/data', self._on_imu, SENSOR)

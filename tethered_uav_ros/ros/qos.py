@@ -23,6 +23,13 @@ COMMAND = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
 LATCHED = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                      reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+#: Latched events whose every change matters (``operation/phase``): as :data:`LATCHED`, depth
+#: 20, so phases that change within one executor turn of a loaded subscriber are all
+#: delivered in order (depth 1 dropped a 60 ms descent between two mission turns); a late
+#: joiner gets the recent ones. Compatible with :data:`LATCHED` on either side.
+LATCHED_EVENTS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=20,
+                            reliability=ReliabilityPolicy.RELIABLE,
+                            durability=DurabilityPolicy.TRANSIENT_LOCAL)
 #: Diagnostics: reliable so a monitor sees every status array; a few in flight at most.
 DIAGNOSTICS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
                              reliability=ReliabilityPolicy.RELIABLE,

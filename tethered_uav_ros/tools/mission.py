@@ -76,7 +76,7 @@ import os
 import signal
 import sys
 import time
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
@@ -139,8 +139,13 @@ class MissionParams:
     operation: bool = False
     #: Take-off request to the FLIGHT phase, at most [s].
     take_off_timeout_s: float = 60.0
-    #: The tethered flight in FLIGHT (the flight point held) before the landing request [s].
+    #: The tethered flight in FLIGHT before the landing request [s].
     flight_hold_s: float = 10.0
+    #: In FLIGHT fly the tension profile and figure-eight of ``reference/trajectory`` around
+    #: ``setpoint`` over ``flight_hold_s`` (``setpoint`` must be the controller's flight
+    #: point ``operation.flight_q``, ``operation.flight_link_force``, ``operation.yaw``: the
+    #: trajectory leaves and returns to it, and the approach starts there); false: hold it.
+    flight_trajectory: bool = False
     #: Landing request to ``operation/landed``, at most [s] (a deck's touchdown window is
     #: waited for up to the controller's ``operation.max_window_wait``).
     operation_landing_timeout_s: float = 90.0
@@ -162,8 +167,9 @@ class MissionParams:
         if not self.engage_settle_s > 1.0:
             raise ValueError(f'engage_settle_s={self.engage_settle_s!r}: must be > 1 s (PX4 '
                              'needs a running setpoint stream before OFFBOARD)')
-        if not isinstance(self.operation, bool):
-            raise ValueError(f'operation={self.operation!r}: must be true or false')
+        for name in ('operation', 'flight_trajectory'):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f'{name}={getattr(self, name)!r}: must be true or false')
         if not (isinstance(self.attempts, int) and 1 <= self.attempts <= 20):
             raise ValueError(f'attempts={self.attempts!r}: must be an integer in 1..20')
         if self.setpoint_hold_s >= self.duration_s:
@@ -366,7 +372,7 @@ class MissionClient:
         from std_srvs.srv import SetBool, Trigger
         from trajectory_msgs.msg import JointTrajectory
 
-        from tethered_uav_ros.ros.qos import DIAGNOSTICS_QOS, LATCHED, SENSOR
+        from tethered_uav_ros.ros.qos import DIAGNOSTICS_QOS, LATCHED, LATCHED_EVENTS, SENSOR
         from tethered_uav_ros.tools.flight_safety import DiagnosticsView
 
         self._rclpy = rclpy
@@ -427,7 +433,7 @@ class MissionClient:
         self.operation_landed: bool | None = None
         self.operation_phases: list[tuple[float, str]] = []
         self.node.create_subscription(String, 'operation/phase', self._on_operation_phase,
-                                      LATCHED)
+                                      LATCHED_EVENTS)
         self.node.create_subscription(Bool, 'operation/landed', self._on_operation_landed,
                                       LATCHED)
         self.SetBool, self.Trigger = SetBool, Trigger
@@ -644,11 +650,11 @@ class Mission:
         msg.position = [float(v) for v in values]
         return msg
 
-    def _trajectory(self) -> Any:
+    def _trajectory(self, params: MissionParams | None = None) -> Any:
         from builtin_interfaces.msg import Duration
         from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-        names, times, positions = trajectory_waypoints(self.params)
+        names, times, positions = trajectory_waypoints(self.params if params is None else params)
         self._trajectory_shape = (names, times, positions)
         msg = JointTrajectory()
         msg.header.stamp = self.client.node.get_clock().now().to_msg()
@@ -810,7 +816,16 @@ class Mission:
         self._call_with_retries('operation/take_off', c.take_off_client, c.Trigger.Request())
         self._fly_until(lambda: c.operation_phase == 'flight', p.take_off_timeout_s,
                         'the take-off (operation/phase flight)')
-        self.log(f'tethered flight: the flight point held for {p.flight_hold_s:g} s')
+        if p.flight_trajectory:
+            trajectory = self._trajectory(replace(p, duration_s=p.flight_hold_s,
+                                                  setpoint_hold_s=0.0))
+            c.trajectory_pub.publish(trajectory)
+            self._trajectory_start_s = time.monotonic()
+            self.log(f'tethered flight: tension profile and figure-eight, '
+                     f'{len(trajectory.points)} waypoints over {p.flight_hold_s:g} s around '
+                     f'{dict(p.setpoint)}')
+        else:
+            self.log(f'tethered flight: the flight point held for {p.flight_hold_s:g} s')
         flight_end_s = time.monotonic() + p.flight_hold_s
         self._fly_until(lambda: time.monotonic() >= flight_end_s, p.flight_hold_s + 1.0,
                         'the flight')
