@@ -297,3 +297,25 @@ def test_in_flight_the_reference_manager_flies_setpoints_from_the_flight_point()
     offsets = np.array(flown) - np.array(plan)
     limit = CONFIG.reference_integral_limit + 1e-12
     assert np.all(offsets >= -1e-12) and np.all(offsets <= limit)
+
+
+def test_a_stale_estimate_in_the_thrust_ramp_holds_its_thrust_below_the_hover():
+    supervisor, host = make(armed=True)
+    feed(supervisor, 1)
+    host.take_off()
+    k = 2
+    while host.phase is not Phase.THRUST_RAMP:
+        feed(supervisor, k)
+        k += 1
+    for _ in range(int(2.0 * RATE_HZ)):
+        last = feed(supervisor, k).command
+        k += 1
+    assert host.phase is Phase.THRUST_RAMP and last.thrust_n > 0.5 * MASS * G
+    # The estimate late (the vehicle may be lifting off unseen): neither idle (a drop) nor
+    # the hover (a blind climb): the ramp's thrust, at most 0.9 of the hover thrust.
+    supervisor.on_watchdog(now(k - 1) + 0.3)
+    held = supervisor.on_watchdog(now(k - 1) + 1.0).command
+    assert supervisor.mode is Mode.SAFE_HOLD
+    cap = 0.9 * host.manager.hover_thrust_n
+    assert held.thrust_n == pytest.approx(min(last.thrust_n, cap), rel=1e-12)
+    assert held.winch_force_n == pytest.approx(last.winch_force_n, rel=1e-12)

@@ -1174,6 +1174,11 @@ class OperationManager:
             return self._command(inputs, 'b', self._abort_reference)
         return self._command(inputs, direct=self._direct(inputs, idle, -self.hold_tension_n))
 
+    @property
+    def hover_thrust_n(self) -> float:
+        """The surface-aligned hover thrust of the thrust ramp [N] (``m g`` before it)."""
+        return self._hover_thrust_n
+
     def abort(self, inputs: OperationInputs, why: str) -> OperationCommand:
         """Stop the phases in ``ABORT_HOLD`` now (a host's own check failed): the command."""
         return self._abort(inputs, why)

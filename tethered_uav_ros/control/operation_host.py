@@ -47,6 +47,11 @@ from tethered_uav_ros.core.platform import PlatformState
 from tethered_uav_ros.core.specs import check_fields, param
 
 
+#: The hold on the feet during the thrust ramp: at most this share of the hover thrust (the
+#: vehicle settles onto its feet instead of dropping or climbing blind).
+GROUND_HOLD_HOVER_SHARE = 0.9
+
+
 @dataclass(frozen=True)
 class OperationSettings:
     """The surface the operation takes off from and lands on (``operation.*``).
@@ -179,7 +184,18 @@ class OperationHost:
     # --- commands ------------------------------------------------------------------------------
 
     def ground_hold(self) -> Command:
-        """Idle thrust, zero rates, the winch holding the hold tension (module docstring)."""
+        """The hold on the feet (module docstring).
+
+        Idle thrust, zero rates, the winch holding the hold tension; during the thrust ramp
+        (the vehicle may be just lifting off, undetected while the estimate is late) the
+        thrust is held at most at ``GROUND_HOLD_HOVER_SHARE`` of the surface-aligned hover
+        thrust with the winch force of the ramp, so a short gap neither drops a vehicle that
+        has just lifted off nor lets it climb.
+        """
+        if self.manager.phase == Phase.THRUST_RAMP:
+            thrust = min(self._thrust_n, GROUND_HOLD_HOVER_SHARE * self.manager.hover_thrust_n)
+            return self._hold(max(thrust, self.params.vehicle.thrust_min_n), np.zeros(3),
+                              self._winch_n)
         return self._hold(self.params.vehicle.thrust_min_n, np.zeros(3),
                           -self.manager.hold_tension_n)
 
