@@ -2,6 +2,10 @@
 # on the slope, takes off on the mission's request, flies tethered, lands back on it with
 # the thrust axis on the surface normal (y^b, inclined hovering) and is disarmed there
 # (docs/operation.md). The cable setup's vehicle, link and winch.
+# SITL limit (docs/operation.md): the emulated winch starts idle, without a brake, so the
+# vehicle slides down the slope (tan 50 deg > mu 0.6) before the stack tensions the link; the
+# flight needs a winch brake in the simulator first. The in-process runner flies it
+# (python -m tethered_uav_ros.tools.operation --surface slope --slope-deg 50).
 # Stacked on config/base.yaml (the shared values): only what this setup changes.
 /**/sim:
   ros__parameters:
