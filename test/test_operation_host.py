@@ -250,8 +250,8 @@ def test_a_diverged_tracking_phase_aborts_into_the_hold_and_is_never_flown_on():
     supervisor, host = make(armed=True)
     feed(supervisor, 1)
     host.manager.phase = Phase.FLIGHT
-    # 0.6 rad of elevation off the flight point (bound 0.5): not yet at once, after 0.3 s.
-    off = TetherState(q=np.array(CONFIG.flight_q) + [0.0, -0.6, 0.0], q_dot=np.zeros(3),
+    # 1.2 rad of elevation off the flight point (bound 1.0): not yet at once, after 0.3 s.
+    off = TetherState(q=np.array(CONFIG.flight_q) + [0.0, -1.2, 0.0], q_dot=np.zeros(3),
                       rotation_wr=np.eye(3), omega_r=np.zeros(3))
     k = 2
     while k * PERIOD_S < 2 * PERIOD_S + 0.3 - 1e-9:
@@ -260,8 +260,8 @@ def test_a_diverged_tracking_phase_aborts_into_the_hold_and_is_never_flown_on():
         k += 1
     command = feed(supervisor, k + 1, off).command
     assert host.phase is Phase.ABORT_HOLD
-    # 0.6 rad plus the manager's integral on the q reference (k_i 0.6 1/s over the 0.3 s).
-    assert 'flight: the estimate left the reference by 0.7' in host.failure, host.failure
+    # 1.2 rad plus the manager's integral on the q reference (k_i 0.6 1/s, clamped at 0.15).
+    assert 'flight: the estimate left the reference by 1.3' in host.failure, host.failure
     # The hold in the air is a y^b reference at the pose of the abort (never idle thrust).
     assert command.thrust_n == pytest.approx(1.0 * LAW_THRUST_N)
     assert host.controllers['b'].updates and not host.land()[0]

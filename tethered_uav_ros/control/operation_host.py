@@ -74,7 +74,7 @@ class OperationSettings:
     moving_deck: bool = param(False, description='the surface rolls and pitches (ship deck): '
                               'touchdown and lift-off timed by the deck-motion predictor',
                               unit='bool', name='moving_deck')
-    max_tracking_error: float = param(0.5, description='in a tracking phase, an estimate this '
+    max_tracking_error: float = param(1.0, description='in a tracking phase, an estimate this '
                                       'far from the reference in any of l, phi, delta for '
                                       'divergence_time aborts the phases (a diverged take-off '
                                       'or landing is never flown on as if nominal)',
