@@ -66,9 +66,11 @@ DESCENT        y^b        along the surface normal at the constant rate ``descen
                           contact is detected from the estimator: ``N^`` above
                           ``contact_normal_n``, or the estimated normal rate stalled (above
                           ``stall_fraction`` of the commanded one) while the reference still
-                          descends, or the encoders' height within ``contact_height_m`` of
-                          the standing height (a timed descent is wrong by the hover error
-                          of a mass or thrust-model error, issue facts).
+                          descends and the encoders put the centre of mass within
+                          ``stall_height`` of its standing height, or the encoders' height
+                          within ``contact_height_m`` of the standing height (a timed
+                          descent is wrong by the hover error of a mass or thrust-model
+                          error, issue facts).
 RAMP_DOWN      direct     thrust ramps to idle while the winch holds the balancing tension;
                           body rates = the deck's rotation (the rate loop does not fight the
                           feet).
@@ -180,6 +182,10 @@ class OperationConfig:
         stall_fraction: contact when the estimated rate towards the surface falls below
             this fraction of the descent rate for ``stall_time_s``.
         stall_time_s: see ``stall_fraction`` [s].
+        stall_height_m: the stall counts only within this of the standing height [m]: a
+            vehicle that stops descending higher up is not on its feet (in SITL under load a
+            late estimate looked stalled 0.3 m above the deck and the ramp-down dropped the
+            vehicle at 1.46 m/s).
         contact_height_m: contact when the encoders put the centre of mass this close to
             its standing height [m].
         clearance_m: height of the pre-touchdown pose above the touchdown pose [m].
@@ -241,6 +247,10 @@ class OperationConfig:
                                   unit='1', above=0.0, max=1.0)
     stall_time_s: float = param(0.15, description='how long the stall must last', unit='s',
                                 above=0.0, max=10.0, name='stall_time')
+    stall_height_m: float = param(0.05, description='the stall counts only with the encoders '
+                                  "putting the centre of mass this close to its standing "
+                                  'height (a late estimate also looks stalled)', unit='m',
+                                  above=0.0, max=1.0, name='stall_height')
     contact_height_m: float = param(0.01, description='contact when the encoders put the '
                                     'centre of mass this close to its standing height',
                                     unit='m', above=0.0, max=0.5, name='contact_height')
@@ -1120,9 +1130,11 @@ class OperationManager:
             return self._command(inputs, self._hold_output, self._hold(t))
         if phase == Phase.DESCENT:
             encoder_q = inputs.estimate.q if inputs.encoder_q is None else inputs.encoder_q
-            low = point_c_from_q(encoder_q)[2] < cfg.standing_height_m + cfg.contact_height_m
+            height = point_c_from_q(encoder_q)[2]
+            low = height < cfg.standing_height_m + cfg.contact_height_m
             pressed = n_hat > cfg.contact_normal_n or low
-            if elapsed > cfg.descent_ramp_time_s:
+            near = height < cfg.standing_height_m + cfg.stall_height_m
+            if elapsed > cfg.descent_ramp_time_s and near:
                 rate = float(link_jacobian(inputs.estimate.q)[2] @ inputs.estimate.q_dot)
                 stalled = -rate < cfg.stall_fraction * cfg.descent_rate_m_s
                 if stalled:
@@ -1132,6 +1144,8 @@ class OperationManager:
                 pressed = pressed or (self._stall_since is not None
                                       and t - self._stall_since >= cfg.stall_time_s
                                       - cfg.detection_time_s)
+            else:
+                self._stall_since = None
             if self._held(pressed, t):
                 self.touchdown_s = t
                 # the ramp starts from what the rotors were given (the law's thrust x gain)
