@@ -177,9 +177,18 @@ class OperationHost:
         self._reported_phase = phase
         return phase
 
-    def reengage(self) -> None:
-        """The law is re-engaged at the next tracking step (after a safe hold)."""
+    def reengage(self, thrust_n: float | None = None, winch_force_n: float | None = None
+                 ) -> None:
+        """The law is re-engaged at the next tracking step (after a safe hold).
+
+        ``thrust_n``, ``winch_force_n``: what the hold applied last (the compensator starts
+        there and the manager sees them as applied); ``None`` keeps the last commanded.
+        """
         self._force_engage = True
+        if thrust_n is not None:
+            self._thrust_n = float(thrust_n)
+        if winch_force_n is not None:
+            self._winch_n = float(winch_force_n)
 
     # --- commands ------------------------------------------------------------------------------
 

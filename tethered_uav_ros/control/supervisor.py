@@ -849,7 +849,9 @@ class ControlSupervisor:
             return Mode.SAFE_HOLD
         t = estimate.stamp_s - self._epoch_s
         if self.operation is not None:
-            self.operation.reengage()
+            # As below: the law's compensator restarts at the held thrust and winch force.
+            thrust, winch = self._blend(now_s)
+            self.operation.reengage(thrust, winch)
             self._hold = None
             self._events.append(Event('info', f'estimate fresh again: the operation resumes '
                                       f'at t={t:.3f} s (phase {self.operation.phase.value})'))
