@@ -214,7 +214,7 @@ class OperationConfig:
                                      'feet touching, body aligned', unit='m', above=0.0,
                                      max=2.0, name='standing_height')
     yaw_rad: float = param(0.0, description='ZYX yaw during take-off and landing', unit='rad',
-                           min=-math.pi, max=math.pi, name='yaw')
+                           min=-math.pi, max=math.pi, name='yaw_rad')
     flight_q: tuple = param((2.0, 0.9, 0.0), description='flight point (l, phi, delta)',
                             unit='m, rad, rad', rules=(vector(3),))
     flight_link_force_n: float = param(4.0, description='link force f_L at the flight point '

@@ -143,7 +143,7 @@ class MissionParams:
     flight_hold_s: float = 10.0
     #: In FLIGHT fly the tension profile and figure-eight of ``reference/trajectory`` around
     #: ``setpoint`` over ``flight_hold_s`` (``setpoint`` must be the controller's flight
-    #: point ``operation.flight_q``, ``operation.flight_link_force``, ``operation.yaw``: the
+    #: point ``operation.flight_q``, ``operation.flight_link_force``, ``operation.yaw_rad``: the
     #: trajectory leaves and returns to it, and the approach starts there); false: hold it.
     flight_trajectory: bool = False
     #: Landing request to ``operation/landed``, at most [s] (a deck's touchdown window is
