@@ -285,3 +285,30 @@ def test_every_imu_sample_publishes_an_estimate_when_asked():
     stamps = [o.estimate.t_s for o in feeder.outputs if not o.by_watchdog]
     # IMU at 100 Hz, publish_rate_hz 50 (the default schedule would give every other one).
     assert len(stamps) >= 39 and np.allclose(np.diff(stamps), PERIOD_S)
+
+
+def test_an_estimate_is_at_its_imu_sample_when_an_encoder_sample_is_newer():
+    """Encoders 4 ms ahead of the IMU sample that makes the estimate due (arrived first): the
+    estimate is at the IMU time, its l channel predicted back from the encoder time. The
+    back step checked against the first-order formulation ``l - dt l'``."""
+    core = make(every_imu_sample=True)
+    speed_m_s, lead_s = 0.5, 0.004
+    for k in range(80):
+        t_now = now(k)
+        core.on_platform(t_now, stamp(k), PLATFORM)
+        core.on_inputs(t_now, AppliedInputs(stamp(k), THRUST_N, 0.0, -LINK_FORCE_N, 0.0))
+        core.on_mag(t_now, stamp(k), MAG_FLU)
+        t_encoder = stamp(k) + lead_s
+        core.on_link_length(t_now, LinkLengthMeasurement(
+            t_encoder, Q[0] + speed_m_s * (t_encoder - STAMP0_S)))
+        core.on_gimbal(t_now, GimbalMeasurement(t_encoder, Q[1], Q[2]))
+        output = core.on_imu(t_now, imu(k))
+    assert output is not None and output.estimate.t_s == stamp(79)
+    hgo = core.observer.hgo
+    assert hgo.time(0) == stamp(79) + lead_s
+    z = hgo.z
+    assert z[0, 1] > 0.5 * speed_m_s  # the channel moves: a missing back step shows
+    # Second-order term of the step: dt^2 / 2 |l''| <= 8e-6 * 10 m/s^2 (the model's l'' at
+    # this hover is far smaller), so 1e-4 m separates it from the 1 mm a missing step leaves.
+    assert abs(output.estimate.state.q[0] - (z[0, 0] - lead_s * z[0, 1])) < 1e-4
+    assert abs(z[0, 0] - output.estimate.state.q[0]) > 0.5 * lead_s * speed_m_s

@@ -198,13 +198,11 @@ def test_sitl_latency_is_measured_from_the_imu_sample_of_each_command(flights, c
     assert markdown.index('## Real-time path') < markdown.index('## Tracking')
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    'the estimator stamps an estimate with the newest sample, an encoder sample when one is '
-    'newer than the IMU sample that triggered it (about half the estimates in flight): the '
-    'bridge matches such commands to the preceding IMU sample, not by their exact stamp (the '
-    'float-seconds rebuild of the stamps in the estimator and the controller is within the '
-    '0.5 us match tolerance)'))
 def test_sitl_every_command_carries_the_exact_stamp_of_its_imu_sample(flights):
+    """The estimator copies the IMU sample's stamp into the estimate it makes due, the
+    controller copies the estimate's into the command: the bridge matches every measured
+    command to its sample exactly (before, about half the estimates carried a newer encoder
+    sample's stamp and matched only the preceding IMU sample)."""
     proc, run_dir, summary = flights('cable')
     assert summary is not None, _explain(proc, run_dir)
     matches = summary['realtime']['latency_matches']

@@ -9,18 +9,19 @@ that stamp and measures send time minus receive time, both on the bridge's own c
 
 Matching (the kinds are counted apart, so a broken stamp chain shows at once):
 
-- ``exact``: a sample with the command's stamp, to within ``tolerance_ns``. The tolerance
-  absorbs what a stamp loses when a node rebuilds it from float seconds (float64 seconds of
+- ``exact``: a sample with the command's stamp, to within ``tolerance_ns``. The estimator and
+  the controller copy the stamp unchanged; the tolerance absorbs what a stamp loses when a
+  node rebuilds it from float seconds (float64 seconds of
   the system clock, ~1.8e9 s, have a resolution of 2.4e-7 s: two round trips lose at most
   ~0.3 us); it is half the shortest spacing of two samples (the bridge keeps stamps at least
   1 us apart), and the nearest sample wins.
 - ``preceding``: no sample has the stamp, and the newest sample stamped before it (at most
-  ``preceding_s`` before) was received before the command was sent. An estimator that
-  stamps its estimate with a newer encoder sample (the estimate is predicted to that
-  encoder time) still computed it from the newest IMU sample it had, which is this one,
-  unless a later IMU sample was received by the bridge but not yet by the estimator (then
-  the latency is under-estimated by at most one IMU period). Counted so the chain can be
-  fixed to give ``exact`` matches only.
+  ``preceding_s`` before) was received before the command was sent. A producer that stamps
+  a command later than its IMU sample (an estimate predicted to a newer encoder time) still
+  computed it from the newest IMU sample it had, which is this one, unless a later IMU
+  sample was received by the bridge but not yet by the estimator (then the latency is
+  under-estimated by at most one IMU period). Counted apart so a broken chain shows: the
+  nodes copy the IMU stamp, and a flight gives ``exact`` matches only.
 - ``repeated``: the sample was already answered (a controller hold re-sends the last
   estimate's stamp); not measured again.
 - ``unmatched``: none of these (an unstamped command, a stamp from another clock, a sample

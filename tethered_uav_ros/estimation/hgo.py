@@ -266,11 +266,16 @@ class ChainHighGainObserver:
             z[0] = _wrap(z[0])
         return z
 
-    def predict_channel(self, channel: int, t_s: float) -> list:
-        """``channel``'s estimate at ``t_s`` (floats) by the exact open-loop step."""
+    def predict_channel(self, channel: int, t_s: float, back_s: float = 0.0) -> list:
+        """``channel``'s estimate at ``t_s`` (floats) by the exact open-loop step.
+
+        A ``t_s`` before the channel's time by at most ``back_s`` is predicted back by the
+        same step (an encoder sample newer than the IMU sample an estimate is published
+        for); further back, or with ``back_s = 0``, the channel's estimate is returned.
+        """
         z = self._z[channel]
         dt = t_s - self._t[channel]
-        if not dt > 0.0:
+        if not (dt > 0.0 or 0.0 > dt >= -back_s):
             return list(z)
         return self._saturate(channel, _taylor(z, self._forcing[channel], dt))
 
@@ -842,9 +847,15 @@ class GeneralObserver:
         return history[0][1], history[0][2]
 
     def _predicted(self, t_s: float) -> list:
-        """Each channel's ``[y, y']`` at ``t_s`` (a default for the uninitialised ones)."""
+        """Each channel's ``[y, y']`` at ``t_s`` (a default for the uninitialised ones).
+
+        A channel whose encoder sample is newer than ``t_s`` by up to one encoder period
+        (``max_sample_period_s``) is predicted back to ``t_s``: the estimate published for
+        an IMU sample is the state at that sample's time, whichever encoder came last.
+        """
         hgo = self.hgo
-        return [hgo.predict_channel(ch, t_s) if hgo.initialized(ch) else
+        back_s = self.config.max_sample_period_s
+        return [hgo.predict_channel(ch, t_s, back_s) if hgo.initialized(ch) else
                 [self._default_length() if ch == 0 else 0.0, 0.0] for ch in range(3)]
 
     def _sigma(self, t_s: float) -> list:

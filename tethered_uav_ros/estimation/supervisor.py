@@ -17,10 +17,12 @@ clock of the stamps.
   the caller initialised the observer (the in-process runner's prior); the planar observer
   needs no start-up.
 - **Schedule.** An IMU sample at least ``(1 - 0.25) / publish_rate_hz`` after the last
-  published stamp is due: the estimate is predicted to the newest accepted sample and
-  published. The watchdog (:meth:`EstimatorSupervisor.on_watchdog`, called by a timer)
-  publishes while no IMU sample was accepted for ``max(0.1 s, 1 / publish_rate_hz)``. A stamp
-  is never published twice.
+  published stamp is due: the estimate is predicted to that IMU sample's time and published
+  with its stamp, so every command computed from it carries the stamp of the IMU sample it
+  answers (docs/mavlink.md, "IMU-to-setpoint latency"); an encoder sample newer than it is
+  already in the observer and predicted back to the IMU time. The watchdog
+  (:meth:`EstimatorSupervisor.on_watchdog`, called by a timer) publishes while no IMU sample
+  was accepted for ``max(0.1 s, 1 / publish_rate_hz)``. A stamp is never published twice.
 - **Gap ladder** (issue of the degraded modes; thresholds in docs/nodes.md). The needed inputs
   are the IMU, the needed encoders and, in general mode with ``platform_required``, the
   platform. Each is *fresh* up to its stale timeout. A needed input older than its timeout
@@ -289,7 +291,7 @@ class EstimatorSupervisor:
                 and meas.t_s < self._last_due_s + (1.0 - JITTER_FRACTION) * self._period_s):
             return None
         self._last_due_s = meas.t_s
-        return self._publish(now_s, by_watchdog=False)
+        return self._publish(now_s, by_watchdog=False, t_s=meas.t_s)
 
     def on_link_length(self, now_s: float, meas: LinkLengthMeasurement) -> bool:
         """A winch encoder sample; False if out of order."""
@@ -483,7 +485,9 @@ class EstimatorSupervisor:
             self._set_health(Quality.WITHHELD, (), self._published_stamp_s, str(exc))
             return None
 
-    def _publish(self, now_s: float, by_watchdog: bool) -> EstimateOutput | None:
+    def _publish(self, now_s: float, by_watchdog: bool,
+                 t_s: float | None = None) -> EstimateOutput | None:
+        """The estimate at ``t_s`` (the triggering IMU sample's time), else at the newest."""
         self._note_gap(now_s)
         quality, degraded_by, reason = self.quality(now_s)
         if quality is Quality.WITHHELD:
@@ -492,7 +496,8 @@ class EstimatorSupervisor:
             return None
         if not self.initialized:
             return None
-        t_s = self._t_estimate
+        if t_s is None:
+            t_s = self._t_estimate
         if 'imu' in degraded_by and by_watchdog:
             # Bridging an IMU gap: predict to the receive time on the sensors' clock.
             t_s = max(t_s, self._t_estimate + (now_s - self._t_estimate_at_s))

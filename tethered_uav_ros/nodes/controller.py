@@ -24,8 +24,8 @@ first message: disarmed if some node publishes the topic, armed if none does, a 
 
 Triggering: the callback that completes a new estimate runs the supervisor's step (at most
 ``rate_hz``, module doc of the supervisor), so every command follows its estimate with no timer
-wait and carries its stamp; a watchdog timer at 20 Hz steps only once the estimate is stale
-(``stale_timeout.estimate_s``): the safe hold and its stream. Modes, the
+wait and carries its header stamp unchanged; a watchdog timer at 20 Hz steps only once the
+estimate is stale (``stale_timeout.estimate_s``): the safe hold and its stream. Modes, the
 pre-arm hold, the safe hold and the resume are those of the supervisor (docs/nodes.md). In
 ``DISENGAGED`` nothing is published; in the hold modes the command topics and
 ``controller/compensator``; in ``TRACKING`` and ``DEGRADED`` also ``controller/reference`` and
@@ -48,6 +48,7 @@ from collections import deque
 from dataclasses import dataclass, replace
 from typing import Any, Mapping
 
+from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import AccelStamped, TwistStamped, WrenchStamped
 from nav_msgs.msg import Odometry
@@ -432,7 +433,10 @@ class ControllerNode(Node):
         self._update_armed_view()
         started = time.perf_counter()
         output = self.supervisor.on_estimate(time.monotonic(), estimate)
-        self._publish(output, started)
+        # A step on this estimate carries its stamp unchanged (no float round trip): the
+        # bridge matches the command to the IMU sample by it.
+        self._publish(output, started, msg.header.stamp
+                      if output is not None and output.stamp_s == stamp_s else None)
 
     def _on_health(self, msg: DiagnosticArray) -> None:
         try:
@@ -547,14 +551,21 @@ class ControllerNode(Node):
         started = time.perf_counter()
         self._publish(self.supervisor.on_watchdog(time.monotonic()), started)
 
-    def _publish(self, output: SupervisorOutput | None, started_s: float) -> None:
-        """Publish a step's command (and, tracking, the reference and error); log events."""
+    def _publish(self, output: SupervisorOutput | None, started_s: float,
+                 stamp: Time | None = None) -> None:
+        """Publish a step's command (and, tracking, the reference and error); log events.
+
+        ``stamp``: the header stamp of the estimate the step used, copied into every header
+        (else the stamp is rebuilt from ``output.stamp_s``).
+        """
         if output is not None:
             if output.mode in LAW_MODES:
                 self._step_ms = 1e3 * (time.perf_counter() - started_s)
                 self._max_step_ms = max(self._max_step_ms, self._step_ms)
                 self._step_rate.tick()
-            command, stamp = output.command, seconds_to_stamp(output.stamp_s)
+            command = output.command
+            if stamp is None:
+                stamp = seconds_to_stamp(output.stamp_s)
             self._rates_pub.publish(body_rate_thrust(stamp, command.body_rates_flu,
                                                      command.thrust_n, self.base_frame_id))
             self._wrench_pub.publish(wrench(stamp, command.thrust_n, command.torque_flu_nm,

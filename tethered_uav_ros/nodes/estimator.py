@@ -16,8 +16,10 @@ receive time (``time.monotonic``), publishes what the supervisor returns and rep
 Subscribes ``imu/data``, ``imu/mag``, ``winch/joint_state``, ``gimbal/joint_state``,
 ``platform/odom``, ``platform/accel`` (sensor-data QoS) and ``controller/compensator`` (the
 applied thrust, its rate and the winch force). Publishes ``tether/state`` and
-``vehicle/odom`` (sensor-data QoS) at ``publish_rate_hz`` on the IMU stamps, stamped with the
-time of the newest accepted sample (predicted beyond it only while an IMU gap is bridged), in
+``vehicle/odom`` (sensor-data QoS) at ``publish_rate_hz`` on the IMU stamps, each at the time
+of the IMU sample that made it due and carrying that sample's header stamp unchanged (the
+watchdog's estimates: the newest accepted sample's time, predicted beyond it only while an
+IMU gap is bridged), in
 the world frame of the platform's odometry (``p_R = p_C + l R_C d`` lives where ``p_C`` does;
 ``odom``, REP-105's continuous frame, before the first one), or in ``world_frame_id`` when
 that is set, and then ``platform/odom`` in any other frame is rejected; and
@@ -46,6 +48,7 @@ from dataclasses import dataclass, fields
 from typing import Any, Mapping
 
 import numpy as np
+from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import AccelStamped
 from nav_msgs.msg import Odometry
@@ -418,7 +421,9 @@ class EstimatorNode(Node):
         except (MalformedMessage, ValueError) as exc:
             self._reject('imu', exc)
             return
-        self._publish(self.core.on_imu(time.monotonic(), sample))
+        # An estimate this sample makes due is at its time: its header copies the sample's
+        # stamp (no float round trip), so the bridge matches the command to the sample.
+        self._publish(self.core.on_imu(time.monotonic(), sample), msg.header.stamp)
 
     def _on_winch(self, msg: JointState) -> None:
         self._rates['winch'].tick()
@@ -493,20 +498,25 @@ class EstimatorNode(Node):
         """The publish step without IMU samples (the supervisor decides)."""
         self._publish(self.core.on_watchdog(time.monotonic()))
 
-    def _publish(self, output: EstimateOutput | None) -> None:
-        """Publish ``estimator/health`` if it changed, then the estimate (if any)."""
+    def _publish(self, output: EstimateOutput | None, imu_stamp: Time | None = None) -> None:
+        """Publish ``estimator/health`` if it changed, then the estimate (if any).
+
+        ``imu_stamp``: the header stamp of the IMU sample that made the estimate due (the
+        estimate is at its time); the watchdog's estimates are stamped from their time.
+        """
         self._report()
         if output is None:
             return
         estimate = output.estimate
+        stamp = imu_stamp if imu_stamp is not None else estimate.t_s
         platform = self.core.platform if self.mode == 'general' else PlatformState.static()
-        self._tether_pub.publish(tether_joint_state(estimate.t_s, estimate.state,
+        self._tether_pub.publish(tether_joint_state(stamp, estimate.state,
                                                     estimate.link_force_n))
         odom_rate_hz = self.settings.vehicle_odom_rate_hz
         # A quarter period of slack on the stamps, as the estimate's own schedule.
         if odom_rate_hz <= 0.0 or estimate.t_s >= self._odom_stamp_s + 0.75 / odom_rate_hz:
             self._odom_stamp_s = estimate.t_s
-            self._odom_pub.publish(vehicle_odometry(estimate.t_s, estimate.state, platform,
+            self._odom_pub.publish(vehicle_odometry(stamp, estimate.state, platform,
                                                     self.world_frame_id, self.base_frame_id))
         self._markers.offer(estimate.t_s, self.world_frame_id,
                             lambda markers: flight_state_from_estimate(
