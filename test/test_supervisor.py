@@ -361,8 +361,8 @@ def test_dt_is_the_mean_interval_and_the_rate_is_bounded():
                is not None for i in range(1, 41)]
     assert stepped == [i % 2 == 1 for i in range(1, 41)]
     assert all(dt == pytest.approx(PERIOD_S) for _, dt in law.updates)
-    # Estimates 40 ms apart: dt follows the mean interval towards 40 ms; a gap (> 3 periods)
-    # is left out of the mean.
+    # Estimates 40 ms apart: dt follows the mean interval towards 40 ms; a gap (longer than
+    # estimate_timeout_s, 0.1 s) is left out of the mean.
     base = 0.4
     for i in range(1, 60):
         sup.on_estimate(now(0) + base + 0.04 * i,
@@ -391,6 +391,23 @@ def test_references_go_through_the_reference_manager_in_supervisor_time():
     times, values = np.array([0.5, 1.0]), np.array([[2.2], [2.3]])
     decision = sup.trajectory(('link_length',), times, values, stamp_s=0.0)
     assert not decision.accepted and 'runs until' in decision.reason
+
+
+def test_dt_is_the_mean_held_time_when_estimates_are_slower_than_the_rate_and_jitter():
+    """Control on every estimate asked at 50 Hz (20 ms), estimates 10 and 70 ms apart in turn
+    (a loaded estimator): each command is held 40 ms on average, and the law integrates its
+    compensator over dt, so dt is 40 ms. A mean of the intervals up to 3 periods (60 ms),
+    as before, left the 70 ms ones out and gave 10 ms: the compensator at a quarter speed."""
+    sup, law = engaged(every_estimate=True)
+    t = 0.0
+    for i in range(1, 201):
+        t += 0.01 if i % 2 else 0.07
+        sup.on_platform(now(0) + t, PLATFORM)
+        sup.on_estimate(now(0) + t, StateEstimate(STAMP0_S + t, STATE, LINK_FORCE_N))
+    # The running mean (weight 0.1) of a 2-periodic sequence swings by about the weight
+    # times half the difference (0.1 * 30 ms) around the mean: 40 ms within 4 ms.
+    assert sup.dt_s == pytest.approx(0.04, abs=4e-3)
+    assert law.updates[-1][1] == pytest.approx(0.04, abs=4e-3)
 
 
 @pytest.mark.parametrize('every_estimate', [False, True])

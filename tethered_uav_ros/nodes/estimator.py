@@ -297,8 +297,7 @@ class EstimatorNode(Node):
 
         self._tether_pub = self.create_publisher(JointState, 'tether/state', SENSOR)
         self._odom_pub = self.create_publisher(Odometry, 'vehicle/odom', SENSOR)
-        self._markers = MarkerPublisher(self, 'tether/markers', self.params.link, 'estimate',
-                                        thrust_topic='controller/compensator')
+        self._markers = MarkerPublisher(self, 'tether/markers', self.params.link, 'estimate')
         self._health_pub = self.create_publisher(DiagnosticArray, 'estimator/health', LATCHED)
         # Shallow queues on purpose (SENSOR, depth 5 = 50 ms of a 100 Hz stream): a node that
         # falls behind drops old samples instead of working through a backlog, which would
@@ -491,6 +490,8 @@ class EstimatorNode(Node):
             self._reject('inputs', exc)
             return
         self.core.on_inputs(time.monotonic(), inputs)
+        # The markers draw this thrust: one callback per command, not a second subscription.
+        self._markers.note_thrust(inputs.thrust_n)
 
     # --- publishing ------------------------------------------------------------------------
 

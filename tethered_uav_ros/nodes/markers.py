@@ -6,9 +6,9 @@ by :func:`~tethered_uav_ros.viz.scene.build_scene` and converted here by
 :func:`scene_markers`. The node offers a state at its own publish point
 (:meth:`MarkerPublisher.offer`, with a function that builds it, called only when a marker set
 is due), so the markers carry the stamp and frame of the data they show and no TF tree is
-needed. The publisher subscribes to ``controller/reference`` for the reference point and,
-when asked (the estimator, which does not know the thrust), to ``controller/compensator`` for
-the thrust.
+needed. The publisher subscribes to ``controller/reference`` for the reference point; a node
+that receives ``controller/compensator`` anyway (the estimator) hands it the thrust
+(:meth:`MarkerPublisher.note_thrust`), so the topic costs no second callback per command.
 
 Every marker set is complete (fixed ``ns``/``id``, action ADD, which replaces the previous
 marker of that ``ns``/``id``), in the data's world frame, with a lifetime of
@@ -227,11 +227,9 @@ class MarkerPublisher:
         topic: the marker topic (``sim/truth/markers``, ``tether/markers``).
         link: the link parameters (colour thresholds).
         who: ``truth`` or ``estimate`` (text prefix, vehicle colour).
-        thrust_topic: ``controller/compensator`` to draw its thrust (None: the state has it).
     """
 
     def __init__(self, node: Node, topic: str, link: LinkParams, who: str,
-                 thrust_topic: str | None = None,
                  clock: Callable[[], float] = time.monotonic) -> None:
         self.link = link
         self.who = who
@@ -239,7 +237,6 @@ class MarkerPublisher:
         self.published = 0
         self.skipped = 0
         self._node = node
-        self._thrust_topic = thrust_topic
         self._clock = clock
         self._reference: Mapping[str, float] = {}
         self._reference_at = -math.inf
@@ -261,9 +258,6 @@ class MarkerPublisher:
             self._pub = node.create_publisher(MarkerArray, self.topic, MARKERS_QOS)
             node.create_subscription(JointState, 'controller/reference', self._on_reference,
                                      SENSOR)
-            if self._thrust_topic is not None:
-                node.create_subscription(JointState, self._thrust_topic, self._on_thrust,
-                                         SENSOR)
 
     def _on_reference(self, msg: JointState) -> None:
         reference = reference_from_msg(msg)
@@ -271,11 +265,10 @@ class MarkerPublisher:
             self._reference = reference
             self._reference_at = self._clock()
 
-    def _on_thrust(self, msg: JointState) -> None:
-        if len(msg.position) == len(msg.name) and 'thrust' in msg.name:
-            value = float(msg.position[list(msg.name).index('thrust')])
-            if math.isfinite(value):
-                self._thrust_n, self._thrust_at = value, self._clock()
+    def note_thrust(self, thrust_n: float) -> None:
+        """The newest ``controller/compensator`` thrust [N], from the owning node's callback."""
+        if math.isfinite(thrust_n):
+            self._thrust_n, self._thrust_at = float(thrust_n), self._clock()
 
     @property
     def reference(self) -> Mapping[str, float] | None:
@@ -286,7 +279,7 @@ class MarkerPublisher:
 
     @property
     def thrust_n(self) -> float | None:
-        """The newest ``controller/compensator`` thrust [N], or None (none or too old)."""
+        """The newest noted thrust [N] (:meth:`note_thrust`), or None (none or too old)."""
         if self._clock() - self._thrust_at > INPUT_TIMEOUT_S:
             return None
         return self._thrust_n
