@@ -17,8 +17,10 @@
 
 from __future__ import annotations
 
+import cProfile
 import functools
 import inspect
+import os
 import sys
 import threading
 import time
@@ -43,6 +45,8 @@ SHUTDOWN_RACE_WAIT_S = 0.5
 #: ``spin_once`` timeout of the events loop [s]: how often the loop looks at the context
 #: when nothing happens (an idle wake-up costs nothing measurable at 10 Hz).
 DEFAULT_SPIN_TIMEOUT_S = 0.1
+#: Environment variable: a directory to write each node's cProfile of its spin to.
+PROFILE_DIR_ENV = 'TETHERED_UAV_PROFILE_DIR'
 #: The executors :func:`run_node` offers.
 EXECUTORS = ('single', 'events')
 
@@ -225,6 +229,30 @@ def spin_until_stopped(spin: Callable[[], None]) -> None:
             raise
 
 
+def _profiled(name: str, spin: Callable[[], None]) -> Callable[[], None]:
+    """``spin`` under cProfile when :data:`PROFILE_DIR_ENV` names a directory.
+
+    The profile of the spinning thread (every callback of the node) is written to
+    ``<dir>/<name>.prof`` when the spin ends (``python -m pstats`` reads it). The times are
+    the thread's CPU time (``time.thread_time``), so a node that waits for a core on a busy
+    machine is not charged for the wait; cProfile times every Python call and slows the
+    node: read the shares of its time, not its rates.
+    """
+    directory = os.environ.get(PROFILE_DIR_ENV, '')
+    if not directory:
+        return spin
+
+    def profiled() -> None:
+        profile = cProfile.Profile(time.thread_time)
+        try:
+            profile.runcall(spin)
+        finally:
+            Path(directory).mkdir(parents=True, exist_ok=True)
+            profile.dump_stats(str(Path(directory) / f'{name}.prof'))
+
+    return profiled
+
+
 def run_node(node_factory: Callable[[], Node], args: Sequence[str] | None = None, *,
              node_name: str | None = None, description: str | None = None,
              parameters: Iterable[ParameterEntry] = (), executor: str = 'events') -> None:
@@ -278,8 +306,8 @@ def run_node(node_factory: Callable[[], Node], args: Sequence[str] | None = None
         sys.exit(EXIT_INVALID_PARAMETER)
     composed = ComposedProcess([node]) if executor == 'events' else None
     try:
-        spin_until_stopped(functools.partial(rclpy.spin, node) if composed is None
-                           else composed.spin)
+        spin_until_stopped(_profiled(name, functools.partial(rclpy.spin, node)
+                                     if composed is None else composed.spin))
     finally:
         if composed is not None:
             composed.shutdown()
