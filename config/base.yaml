@@ -76,6 +76,10 @@
     mode: general              # general (IMU + 3 encoders) | planar (IMU only)
     publish_rate_hz: 33.3      # Hz, tether/state and vehicle/odom: every 3rd IMU sample
                                # (each message costs every subscriber ~0.5 ms of CPU)
+    vehicle_odom_rate_hz: 50.0 # Hz, at most: vehicle/odom is for users and the analysis
+                               # (the controller reads tether/state); at estimates faster
+                               # than this it is decimated (building and publishing it was
+                               # ~1/3 of the estimator's IMU callback at 250 Hz)
     observer:
       min_link_force_n: 2.0      # N; below it the attitude is predicted only (4.106): (4.80)
                                  # uses the commanded thrust, which leads the produced one by

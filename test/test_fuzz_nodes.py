@@ -79,13 +79,15 @@ def _stamp(rng: np.random.Generator, msg) -> None:
     """A stamp: now (most), a little behind the previous one, zero, far ahead, far behind, or
     random.
 
-    "Now" stamps strictly increase whatever the speed of the loop (two calls can read the
-    same clock value), so how many samples pass the order check depends on the seed alone,
-    not on the load of the machine; the step back of 5 ms exercises the order check.
+    "Now" stamps increase by at least 0.6 ms whatever the speed of the loop (two calls can
+    read the same clock value; imu_ingest rejects IMU samples less than 1/max_rate = 0.5 ms
+    apart), so how many samples pass the order and rate checks depends on the seed alone,
+    not on the load of the machine (the run time of the callbacks had spaced them before
+    their suppressed warnings got cheap); the step back of 5 ms exercises the order check.
     """
     choice = rng.random()
     if choice < 0.55:
-        t = _LAST_NOW[0] = max(time.time(), _LAST_NOW[0] + 1e-6)
+        t = _LAST_NOW[0] = max(time.time(), _LAST_NOW[0] + 6e-4)
     elif choice < 0.6:
         t = _LAST_NOW[0] - 0.005
     elif choice < 0.7:

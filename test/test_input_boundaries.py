@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from fakes import MemoryLink
-from tethered_uav_ros.core.health import StampGate, StampLimits
+from tethered_uav_ros.core.health import LogThrottle, StampGate, StampLimits
 from tethered_uav_ros.drivers.mavlink_bridge import (BridgeCallbacks, BridgeConfig,
                                                      MavlinkBridgeCore)
 from tethered_uav_ros.estimation.imu_preprocessing import (ImuIngestConfig, ImuPreprocessor,
@@ -204,3 +204,18 @@ def test_stamp_gate_names_the_offset_and_the_limit(stamp_s, receive_s, reason):
 def test_an_unstamped_command_passes_where_allowed():
     gate = StampGate(StampLimits(), allow_unstamped=True)
     assert gate.check(0.0, 1e9) is None and gate.counts()['unstamped'] == 1
+
+
+def test_log_throttle_is_due_once_per_period_and_counts_the_rest():
+    """The check a per-message warning makes before calling the logger (LogThrottle)."""
+    clock = [100.0]
+    throttle = LogThrottle(5.0, clock=lambda: clock[0])
+    assert throttle.due()
+    clock[0] += 4.999
+    assert not throttle.due() and not throttle.due()
+    assert throttle.suppressed == 2
+    clock[0] += 0.001
+    assert throttle.due() and throttle.suppressed == 0
+    for bad in (0.0, -1.0, float('nan'), float('inf')):
+        with pytest.raises(ValueError, match='period_s'):
+            LogThrottle(bad)

@@ -81,8 +81,11 @@ def expected_rates_hz(config_name: str) -> dict[str, float]:
         monitor_hz = ctrl_hz / max(1, math.ceil(0.75 * ctrl_hz / monitor_hz))
     else:
         monitor_hz = ctrl_hz
+    # vehicle/odom: decimated the same way to vehicle_odom_rate_hz (0: every estimate).
+    odom_hz = est.get('vehicle_odom_rate_hz', 0.0)
+    odom_hz = est_hz / max(1, math.ceil(0.75 * est_hz / odom_hz)) if odom_hz else est_hz
     return {
-        'tether/state': est_hz, 'vehicle/odom': est_hz,
+        'tether/state': est_hz, 'vehicle/odom': odom_hz,
         'sim/truth/tether_state': sim_hz, 'sim/truth/vehicle_odom': sim_hz,
         'sim/truth/wrench': sim_hz, 'platform/odom': sim_hz,
         'controller/reference': monitor_hz, 'controller/error': monitor_hz,

@@ -6,6 +6,9 @@
   or in the past, :class:`StampLimits`) is rejected and counted. The gate keeps no state of
   the stamps it accepts, so one bad stamp never affects the next sample: a sensor stamped
   one hour ahead once is rejected, and the next normal sample passes.
+- :class:`LogThrottle`: whether a repeated log line is due (at most once per period), checked
+  before the logger is called: a throttled rclpy log call costs ~0.5 ms of CPU even when it
+  prints nothing (it looks up its call site first), which a per-message path cannot afford.
 
 Every node that receives stamped data checks it with a :class:`StampGate` (through
 ``tethered_uav_ros.ros.messages.StampCheck``) before it reaches a core that orders samples by
@@ -49,6 +52,36 @@ class RateMeter:
         while self._times and self._times[0] <= now - self._window_s:
             self._times.popleft()
         return len(self._times) / self._window_s
+
+
+class LogThrottle:
+    """At most one log line per ``period_s`` (monotonic time): ``if throttle.due(): log(...)``.
+
+    rclpy's ``throttle_duration_sec`` decides after the logger has found its caller (the
+    ``inspect`` module, ~0.5 ms of CPU per call measured on the 2-core machine), so a
+    rejected sample at the IMU rate spent more on its suppressed warning than the sample's
+    whole processing; this check costs a clock read. The first call is due.
+    """
+
+    def __init__(self, period_s: float = 5.0,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        if not (math.isfinite(period_s) and period_s > 0.0):
+            raise ValueError(f'period_s={period_s!r}: must be finite and > 0')
+        self.period_s = period_s
+        self._clock = clock
+        self._last = -math.inf
+        #: Calls that were not due since the last due one (the lines not printed).
+        self.suppressed = 0
+
+    def due(self) -> bool:
+        """Whether a line is due now (then the period starts again)."""
+        now = self._clock()
+        if now - self._last < self.period_s:
+            self.suppressed += 1
+            return False
+        self._last = now
+        self.suppressed = 0
+        return True
 
 
 class Staleness:

@@ -70,7 +70,7 @@ from tethered_uav_ros.control.supervisor import (LAW_MODES, ControlSupervisor, M
                                                  StateEstimate, SupervisorConfig,
                                                  SupervisorOutput)
 from tethered_uav_ros.core.flatness import FlatnessMap
-from tethered_uav_ros.core.health import DiagnosticsSettings, StampLimits
+from tethered_uav_ros.core.health import DiagnosticsSettings, LogThrottle, StampLimits
 from tethered_uav_ros.core.specs import FRAME_NAME, check_fields, param, require, vector
 from tethered_uav_ros.nodes.conversions import (
     body_rate_thrust, compensator_joint_state, health_from_msg,
@@ -299,6 +299,8 @@ class ControllerNode(Node):
                            'platform/accel': 0, 'reference/setpoint': 0,
                            'reference/trajectory': 0, 'estimator/health': 0}
         self._armed: bool | None = None
+        # One line per 5 s and topic, decided before the logger is called (LogThrottle).
+        self._malformed_log = {topic: LogThrottle() for topic in self._malformed}
         self._rejected_reported = 0
         self._step_rate = RateMeter()
         self._monitor_stamp_s = -math.inf
@@ -425,8 +427,8 @@ class ControllerNode(Node):
             state, link_force = tether_state_from_msg(msg)
         except (MalformedMessage, ValueError) as exc:
             self._malformed['tether/state'] += 1
-            self.get_logger().warn(f'malformed estimate dropped: {exc}',
-                                   throttle_duration_sec=5.0)
+            if self._malformed_log['tether/state'].due():
+                self.get_logger().warn(f'malformed estimate dropped: {exc}')
             return
         stamp_s = stamp_to_seconds(msg.header.stamp)
         estimate = StateEstimate(stamp_s, state, link_force, self._degraded_by_at(stamp_s))
@@ -443,8 +445,8 @@ class ControllerNode(Node):
             stamp_s, quality, degraded_by = health_from_msg(msg)
         except MalformedMessage as exc:
             self._malformed['estimator/health'] += 1
-            self.get_logger().warn(f'malformed estimator/health dropped: {exc}',
-                                   throttle_duration_sec=5.0)
+            if self._malformed_log['estimator/health'].due():
+                self.get_logger().warn(f'malformed estimator/health dropped: {exc}')
             return
         if quality == 'withheld' and not degraded_by:
             degraded_by = ('withheld',)
@@ -467,8 +469,8 @@ class ControllerNode(Node):
             platform = platform_state_from_msgs(msg, accel)
         except (MalformedMessage, ValueError) as exc:
             self._malformed['platform/odom'] += 1
-            self.get_logger().warn(f'malformed platform/odom dropped: {exc}',
-                                   throttle_duration_sec=5.0)
+            if self._malformed_log['platform/odom'].due():
+                self.get_logger().warn(f'malformed platform/odom dropped: {exc}')
             return
         self.supervisor.on_platform(time.monotonic(), platform)
 

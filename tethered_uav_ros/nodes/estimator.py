@@ -56,7 +56,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import Imu, JointState, MagneticField
 
 from tethered_uav_ros.core.errors import InvalidParameterError
-from tethered_uav_ros.core.health import DiagnosticsSettings, StampLimits
+from tethered_uav_ros.core.health import DiagnosticsSettings, LogThrottle, StampLimits
 from tethered_uav_ros.core.platform import PlatformState
 from tethered_uav_ros.core.specs import FRAME_NAME, Rule, check_fields, param, require, vector
 from tethered_uav_ros.estimation.attitude import AttitudeFilterConfig
@@ -291,6 +291,7 @@ class EstimatorNode(Node):
         self.core = EstimatorSupervisor(self.params, observer,
                                         self._supervisor_config(self.tuning))
         self._rates = {name: RateMeter() for name in INPUTS}
+        self._reject_log = LogThrottle()
         self._accel_msg: AccelStamped | None = None
         self._health_published = None
         self._odom_stamp_s = -math.inf
@@ -393,8 +394,8 @@ class EstimatorNode(Node):
 
     def _reject(self, name: str, exc: Exception) -> None:
         self.core.count_malformed(name)
-        self.get_logger().warn(f'malformed {name} message dropped: {exc}',
-                               throttle_duration_sec=5.0)
+        if self._reject_log.due():
+            self.get_logger().warn(f'malformed {name} message dropped: {exc}')
 
     def _on_mag(self, msg: MagneticField) -> None:
         self._rates['mag'].tick()

@@ -22,7 +22,7 @@ from typing import Any, Mapping
 from rclpy.node import Node
 from sensor_msgs.msg import Imu, MagneticField
 
-from tethered_uav_ros.core.health import DiagnosticsSettings, StampLimits
+from tethered_uav_ros.core.health import DiagnosticsSettings, LogThrottle, StampLimits
 from tethered_uav_ros.core.specs import FRAME_NAME, check_fields, param
 from tethered_uav_ros.estimation.imu_preprocessing import (ImuIngestConfig, ImuPreprocessor,
                                                            Rejected, source_frame_for)
@@ -73,6 +73,8 @@ class ImuIngestNode(Node):
         self.preprocessor = ImuPreprocessor(self.config)
         self._imu_rate = RateMeter()
         self._mag_rate = RateMeter()
+        # Rejections at the sample rate: one line per 5 s, decided before the logger is called.
+        self._imu_log, self._mag_log = LogThrottle(), LogThrottle()
         self._imu_stale = Staleness(self.settings.stale_timeout_s)
         self._mag_stale = Staleness(self.settings.stale_timeout_s)
         self._reported_rejections = 0
@@ -112,8 +114,9 @@ class ImuIngestNode(Node):
             (stamp_to_seconds(msg.header.stamp), (a.x, a.y, a.z), (w.x, w.y, w.z)),
             source_frame_for(msg.header.frame_id, self.config.source_frame))
         if isinstance(result, Rejected):
-            self.get_logger().warn(f'IMU sample rejected ({result.cause.value}): '
-                                   f'{result.detail}', throttle_duration_sec=5.0)
+            if self._imu_log.due():
+                self.get_logger().warn(f'IMU sample rejected ({result.cause.value}): '
+                                       f'{result.detail}')
             return
         if not result.calibrated:
             return
@@ -141,8 +144,9 @@ class ImuIngestNode(Node):
             (stamp_to_seconds(msg.header.stamp), (m.x, m.y, m.z)),
             source_frame_for(msg.header.frame_id, self.config.source_frame))
         if isinstance(result, Rejected):
-            self.get_logger().warn(f'magnetometer sample rejected ({result.cause.value}): '
-                                   f'{result.detail}', throttle_duration_sec=5.0)
+            if self._mag_log.due():
+                self.get_logger().warn(f'magnetometer sample rejected ({result.cause.value}): '
+                                       f'{result.detail}')
             return
         out = MagneticField()
         out.header.stamp = msg.header.stamp

@@ -84,7 +84,7 @@ from sensor_msgs.msg import Imu, MagneticField
 from std_msgs.msg import Bool, Float64MultiArray, MultiArrayDimension, String
 from std_srvs.srv import SetBool, Trigger
 
-from tethered_uav_ros.core.health import DiagnosticsSettings, StampLimits
+from tethered_uav_ros.core.health import DiagnosticsSettings, LogThrottle, StampLimits
 from tethered_uav_ros.core.latency import EXACT, PRECEDING, REPEATED, UNMATCHED, SampleLatency
 from tethered_uav_ros.core.specs import FRAME_NAME, check_fields, param
 from tethered_uav_ros.drivers.mavlink_bridge import (TUNABLE_FIELDS, BridgeCallbacks,
@@ -211,6 +211,8 @@ class MavlinkBridgeNode(Node):
         self._stamps_from_timesync = 0
         self._implausible_imu_stamps = 0
         self._cmd_rejected = 0
+        # Per-command warnings: one line per 2 s, decided before the logger is called.
+        self._nonfinite_log, self._clamped_log = LogThrottle(2.0), LogThrottle(2.0)
         self._armed: bool | None = None
         self._mode: str | None = None
         self._acks: dict[str, str] = {}
@@ -362,8 +364,9 @@ class MavlinkBridgeNode(Node):
         if not plausible:
             return
         if not finite:
-            self.get_logger().error(f'{self.NODE_NAME}: rejected non-finite command {values}',
-                                    throttle_duration_sec=2.0)
+            if self._nonfinite_log.due():
+                self.get_logger().error(f'{self.NODE_NAME}: rejected non-finite command '
+                                        f'{values}')
             return
         self.startup.arrived(COMMAND_TOPIC)
         with self.device.lock:
@@ -376,11 +379,11 @@ class MavlinkBridgeNode(Node):
                 now, np.array([w.x, w.y, w.z]), f,
                 tag=msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec)
             self._wake_if_due_earlier(now)
-        if clamped:
+        if clamped and self._clamped_log.due():
             self.get_logger().warn(
                 f'{self.NODE_NAME}: body rates {values[:3]} rad/s exceed vehicle.max_body_rate '
                 f'= {self.core.config.max_body_rate_rad_s} rad/s: scaled down to it. Check the '
-                'controller (gains, estimate).', throttle_duration_sec=2.0)
+                'controller (gains, estimate).')
 
     def _ros_stamp_ns(self, time_usec: int, receive_s: float) -> int:
         """ROS time [ns] of an autopilot sample: TIMESYNC-mapped, else the receive time."""

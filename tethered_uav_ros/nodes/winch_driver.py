@@ -48,7 +48,7 @@ from typing import Any, Mapping
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
-from tethered_uav_ros.core.health import DiagnosticsSettings, StampLimits
+from tethered_uav_ros.core.health import DiagnosticsSettings, LogThrottle, StampLimits
 from tethered_uav_ros.drivers.device_link import DeviceLinkConfig, ReconnectBackoff
 from tethered_uav_ros.drivers.winch import (CommandLimits, CommandSupervisor, WinchDriverConfig,
                                             next_deadline_s)
@@ -116,6 +116,8 @@ class WinchDriverNode(Node):
         self._stamps = StampCheck(self, declare_config(self, StampLimits,
                                                        apply=self._apply_stamp_limits),
                                   allow_unstamped=True)
+        # Per-command warnings: one line per 5 s, decided before the logger is called.
+        self._rejected_log, self._clamped_log = LogThrottle(), LogThrottle()
         diagnostics = declare_config(self, DiagnosticsSettings)
         self._backoff = ReconnectBackoff(self.link.reconnect_min_s, self.link.reconnect_max_s)
         self._period_s = 1.0 / self.config.feedback_rate_hz
@@ -193,10 +195,10 @@ class WinchDriverNode(Node):
             force_n = joint_values(msg, [LINK_LENGTH], required=('effort',))[LINK_LENGTH].effort
         except MalformedMessage as exc:
             self._count('rejected_commands')
-            self.get_logger().warn(
-                f'{self.NODE_NAME}: rejected winch/command ({exc}); it needs name '
-                f"'{LINK_LENGTH}' with a finite effort = taubar_W [N]. Check the publisher.",
-                throttle_duration_sec=5.0)
+            if self._rejected_log.due():
+                self.get_logger().warn(
+                    f'{self.NODE_NAME}: rejected winch/command ({exc}); it needs name '
+                    f"'{LINK_LENGTH}' with a finite effort = taubar_W [N]. Check the publisher.")
             return
         self.startup.arrived('winch/command')
         # Only stored: the device thread applies it on its next cycle.
@@ -204,12 +206,11 @@ class WinchDriverNode(Node):
             clamps = self.supervisor.clamps
             torque_nm = self.supervisor.command(force_n, now_s)
             clamped = self.supervisor.clamps > clamps
-        if clamped:
+        if clamped and self._clamped_log.due():
             self.get_logger().warn(
                 f'{self.NODE_NAME}: winch force {force_n:.4g} N needs '
                 f'{self.geometry.motor_torque_nm(force_n):.4g} N m, clamped to {torque_nm:.4g} '
-                'N m (torque_limit_nm). Reduce the commanded force or raise the limit.',
-                throttle_duration_sec=5.0)
+                'N m (torque_limit_nm). Reduce the commanded force or raise the limit.')
 
     # --- device cycle (device thread) ----------------------------------------------------
 

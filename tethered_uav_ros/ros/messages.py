@@ -17,7 +17,7 @@ from builtin_interfaces.msg import Time
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
-from tethered_uav_ros.core.health import StampGate, StampLimits
+from tethered_uav_ros.core.health import LogThrottle, StampGate, StampLimits
 
 
 class MalformedMessage(Exception):
@@ -121,6 +121,7 @@ class StampCheck:
     def __init__(self, node: Node, limits: StampLimits, allow_unstamped: bool = False) -> None:
         self._node = node
         self.gate = StampGate(limits, allow_unstamped)
+        self._log = LogThrottle()
 
     @property
     def limits(self) -> StampLimits:
@@ -137,8 +138,8 @@ class StampCheck:
         reason = self.gate.check(stamp_to_seconds(stamp), receive_s)
         if reason is None:
             return True
-        self._node.get_logger().warn(
-            f'{self._node.get_name()}: dropped a {topic} message: {reason}. Check the '
-            "publisher's clock (all nodes must stamp with one clock).",
-            throttle_duration_sec=5.0)
+        if self._log.due():
+            self._node.get_logger().warn(
+                f'{self._node.get_name()}: dropped a {topic} message: {reason}. Check the '
+                "publisher's clock (all nodes must stamp with one clock).")
         return False
