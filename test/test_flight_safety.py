@@ -140,6 +140,23 @@ def test_node_watch_sees_a_dead_a_zombie_and_a_reused_pid(tmp_path):
     assert fs.read_pids(tmp_path / 'missing') == {}
 
 
+def test_node_watch_knows_the_composed_process_by_its_module(tmp_path):
+    """launch_stack.sh --compose names the process ``composed``; its command line runs
+    ``tethered_uav_ros.ros.composition`` (before, the watch looked for ``nodes.composed``
+    and every composed flight ended at once with "node composed ... died")."""
+    pids = tmp_path / 'pids'
+    composed = subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(60)',
+                                 'tethered_uav_ros.ros.composition',
+                                 'tethered_uav_ros.nodes.estimator'])
+    try:
+        pids.write_text(f'composed {composed.pid}\n')
+        assert fs.NodeWatch(pids).dead(0.0) == []
+    finally:
+        composed.kill()
+        composed.wait()
+    assert fs.NodeWatch(pids).dead(0.0) == [('composed', composed.pid)]
+
+
 def test_node_watch_grace_allows_a_restart(tmp_path):
     pids = tmp_path / 'pids'
     pids.write_text('controller 999999999\n')

@@ -195,6 +195,12 @@ def process_alive(pid: int, module_hint: str = '', proc: Path = Path('/proc')) -
     return not module_hint or module_hint in cmdline
 
 
+#: The launcher's name of the process that runs composed nodes (``scripts/launch_stack.sh
+#: --compose``) and the module its command line names (not ``nodes.composed``).
+COMPOSED_PROCESS = 'composed'
+COMPOSED_MODULE = 'ros.composition'
+
+
 class NodeWatch:
     """The nodes of a launcher's ``pids`` file, checked against ``/proc``.
 
@@ -218,7 +224,8 @@ class NodeWatch:
         self.pids = read_pids(self.pid_file)
         dead = []
         for name, pid in self.pids.items():
-            if process_alive(pid, self._format.format(name=name), self._proc):
+            hint = COMPOSED_MODULE if name == COMPOSED_PROCESS else self._format.format(name=name)
+            if process_alive(pid, hint, self._proc):
                 self._gone_since.pop(name, None)
                 continue
             since = self._gone_since.setdefault(name, now_s)
