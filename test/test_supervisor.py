@@ -362,7 +362,7 @@ def test_dt_is_the_mean_interval_and_the_rate_is_bounded():
     assert stepped == [i % 2 == 1 for i in range(1, 41)]
     assert all(dt == pytest.approx(PERIOD_S) for _, dt in law.updates)
     # Estimates 40 ms apart: dt follows the mean interval towards 40 ms; a gap (longer than
-    # estimate_timeout_s, 0.1 s) is left out of the mean.
+    # 3 times dt and than estimate_timeout_s, 0.1 s) is left out of the mean.
     base = 0.4
     for i in range(1, 60):
         sup.on_estimate(now(0) + base + 0.04 * i,
@@ -394,20 +394,32 @@ def test_references_go_through_the_reference_manager_in_supervisor_time():
 
 
 def test_dt_is_the_mean_held_time_when_estimates_are_slower_than_the_rate_and_jitter():
-    """Control on every estimate asked at 50 Hz (20 ms), estimates 10 and 70 ms apart in turn
-    (a loaded estimator): each command is held 40 ms on average, and the law integrates its
-    compensator over dt, so dt is 40 ms. A mean of the intervals up to 3 periods (60 ms),
-    as before, left the 70 ms ones out and gave 10 ms: the compensator at a quarter speed."""
-    sup, law = engaged(every_estimate=True)
-    t = 0.0
-    for i in range(1, 201):
-        t += 0.01 if i % 2 else 0.07
+    """Control on every estimate asked at 250 Hz (4 ms), estimates 4-20 ms apart (uniform,
+    seeded: a loaded estimator): each command is held 12 ms on average and the law
+    integrates its compensator over dt, so dt is 12 ms. A gap threshold of 3 control periods
+    (12 ms), as before, kept only the intervals below it and gave 8 ms. A stall (0.15 s,
+    under the estimate timeout) is still left out."""
+    sup, law = make(rate_hz=250.0, every_estimate=True, estimate_timeout_s=0.2)
+    sup.armed = True
+    sup.on_platform(now(0), PLATFORM)
+    sup.on_estimate(now(0), StateEstimate(STAMP0_S, STATE, LINK_FORCE_N))
+    assert sup.engage(now(0))[0]
+    rng = np.random.default_rng(1012)
+    t, means = 0.0, []
+    for interval in rng.uniform(0.004, 0.020, 600):
+        t += interval
         sup.on_platform(now(0) + t, PLATFORM)
         sup.on_estimate(now(0) + t, StateEstimate(STAMP0_S + t, STATE, LINK_FORCE_N))
-    # The running mean (weight 0.1) of a 2-periodic sequence swings by about the weight
-    # times half the difference (0.1 * 30 ms) around the mean: 40 ms within 4 ms.
-    assert sup.dt_s == pytest.approx(0.04, abs=4e-3)
-    assert law.updates[-1][1] == pytest.approx(0.04, abs=4e-3)
+        means.append(sup.dt_s)
+    # The running mean (weight 0.1) of uniform intervals has a standard deviation of
+    # sqrt(0.1 / 1.9) * 4.6 ms = 1.1 ms; its median over the last 400 steps is within 1 ms.
+    assert float(np.median(means[200:])) == pytest.approx(0.012, abs=1e-3)
+    assert law.updates[-1][1] == sup.dt_s
+    before = sup.dt_s
+    t += 0.15
+    sup.on_platform(now(0) + t, PLATFORM)
+    sup.on_estimate(now(0) + t, StateEstimate(STAMP0_S + t, STATE, LINK_FORCE_N))
+    assert sup.dt_s == before
 
 
 @pytest.mark.parametrize('every_estimate', [False, True])

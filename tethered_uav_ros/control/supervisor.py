@@ -89,6 +89,9 @@ from tethered_uav_ros.core.platform import PlatformState
 MIN_STEP_PERIODS = 0.75
 #: Weight of a new estimate interval in the running mean that is the controller's dt.
 DT_WEIGHT = 0.1
+#: Estimate intervals longer than this many times ``max(control period, dt)`` are gaps, not
+#: the estimate rate (and never longer than the estimate timeout).
+MAX_INTERVAL_PERIODS = 3.0
 #: With a stale estimate the watchdog steps when no step ran for this many control periods.
 WATCHDOG_PERIODS = 1.5
 #: A resume that found no feasible rebase is tried again after this long [s].
@@ -415,12 +418,13 @@ class ControlSupervisor:
         (weight :data:`DT_WEIGHT`) of the intervals between stepped stamps: the time each
         command was actually held, over which the law integrates its compensator. An
         interval shorter than :data:`MIN_STEP_PERIODS` control periods is skipped (unless
-        ``every_estimate``); one longer than ``estimate_timeout_s`` is a gap (the watchdog's
-        hold took over) and left out of the mean. Every other interval counts: with
-        estimates slower than ``rate_hz`` and jittering (250 Hz asked, ~95 Hz delivered on a
-        loaded machine, intervals of 4-30 ms) a mean of the short intervals alone was half
-        the held time, and the compensator integrated at half speed (a 30 cm oscillation in
-        length after the release in a SITL flight).
+        ``every_estimate``); one longer than :data:`MAX_INTERVAL_PERIODS` times the larger
+        of the control period and the current ``dt`` (and than ``estimate_timeout_s``) is a
+        gap, a stall, and left out of the mean. The threshold follows ``dt``: with estimates
+        slower than ``rate_hz`` and jittering (250 Hz asked, ~95 Hz delivered on a loaded
+        machine, intervals of 4-30 ms) a threshold of 3 control periods kept only the short
+        intervals, ``dt`` was half the held time and the compensator integrated at half
+        speed (a 30 cm oscillation in length after the release in a SITL flight).
         """
         if self.estimate is not None and estimate.stamp_s <= self.estimate.stamp_s:
             return None
@@ -430,7 +434,9 @@ class ControlSupervisor:
         interval_s = estimate.stamp_s - self._stepped_stamp_s
         if not self.config.every_estimate and interval_s < MIN_STEP_PERIODS * self._period_s:
             return None
-        if interval_s <= self.config.estimate_timeout_s:
+        gap_s = min(MAX_INTERVAL_PERIODS * max(self._period_s, self.dt_s),
+                    self.config.estimate_timeout_s)
+        if interval_s <= gap_s:
             self.dt_s += DT_WEIGHT * (interval_s - self.dt_s)
         self._stepped_stamp_s = estimate.stamp_s
         self._stepped = estimate
