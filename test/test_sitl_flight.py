@@ -81,8 +81,11 @@ def expected_rates_hz(config_name: str) -> dict[str, float]:
         monitor_hz = ctrl_hz / max(1, math.ceil(0.75 * ctrl_hz / monitor_hz))
     else:
         monitor_hz = ctrl_hz
+    # vehicle/odom: decimated the same way to vehicle_odom_rate_hz (0: every estimate).
+    odom_hz = est.get('vehicle_odom_rate_hz', 0.0)
+    odom_hz = est_hz / max(1, math.ceil(0.75 * est_hz / odom_hz)) if odom_hz else est_hz
     return {
-        'tether/state': est_hz, 'vehicle/odom': est_hz,
+        'tether/state': est_hz, 'vehicle/odom': odom_hz,
         'sim/truth/tether_state': sim_hz, 'sim/truth/vehicle_odom': sim_hz,
         'sim/truth/wrench': sim_hz, 'platform/odom': sim_hz,
         'controller/reference': monitor_hz, 'controller/error': monitor_hz,
@@ -198,13 +201,11 @@ def test_sitl_latency_is_measured_from_the_imu_sample_of_each_command(flights, c
     assert markdown.index('## Real-time path') < markdown.index('## Tracking')
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    'the estimator stamps an estimate with the newest sample, an encoder sample when one is '
-    'newer than the IMU sample that triggered it (about half the estimates in flight): the '
-    'bridge matches such commands to the preceding IMU sample, not by their exact stamp (the '
-    'float-seconds rebuild of the stamps in the estimator and the controller is within the '
-    '0.5 us match tolerance)'))
 def test_sitl_every_command_carries_the_exact_stamp_of_its_imu_sample(flights):
+    """The estimator copies the IMU sample's stamp into the estimate it makes due, the
+    controller copies the estimate's into the command: the bridge matches every measured
+    command to its sample exactly (before, about half the estimates carried a newer encoder
+    sample's stamp and matched only the preceding IMU sample)."""
     proc, run_dir, summary = flights('cable')
     assert summary is not None, _explain(proc, run_dir)
     matches = summary['realtime']['latency_matches']

@@ -29,8 +29,8 @@ if not, the supervisor's ``FAILSAFE_HOLD`` (the winch at the failsafe link force
 
 Triggering: the callback that completes a new estimate runs the supervisor's step (at most
 ``rate_hz``, module doc of the supervisor), so every command follows its estimate with no timer
-wait and carries its stamp; a watchdog timer at 20 Hz steps only once the estimate is stale
-(``stale_timeout.estimate_s``): the safe hold and its stream. Modes, the
+wait and carries its header stamp unchanged; a watchdog timer at 20 Hz steps only once the
+estimate is stale (``stale_timeout.estimate_s``): the safe hold and its stream. Modes, the
 pre-arm hold, the safe hold and the resume are those of the supervisor (docs/nodes.md). In
 ``DISENGAGED`` nothing is published; in the hold modes the command topics and
 ``controller/compensator``; in ``TRACKING`` and ``DEGRADED`` also ``controller/reference`` and
@@ -67,6 +67,7 @@ from collections import deque
 from dataclasses import dataclass, replace
 from typing import Any, Mapping
 
+from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import AccelStamped, TwistStamped, WrenchStamped
 from nav_msgs.msg import Odometry
@@ -94,7 +95,7 @@ from tethered_uav_ros.control.supervisor import (LAW_MODES, ControlSupervisor, M
                                                  SupervisorOutput)
 from tethered_uav_ros.core.errors import InvalidParameterError
 from tethered_uav_ros.core.flatness import FlatnessMap
-from tethered_uav_ros.core.health import DiagnosticsSettings, StampLimits
+from tethered_uav_ros.core.health import DiagnosticsSettings, LogThrottle, StampLimits
 from tethered_uav_ros.core.specs import (FRAME_NAME, check_fields, param, require, shared,
                                          vector)
 from tethered_uav_ros.estimation.disturbance import DisturbanceObserverConfig
@@ -312,6 +313,8 @@ class ControllerNode(Node):
                            'platform/accel': 0, 'reference/setpoint': 0,
                            'reference/trajectory': 0, 'estimator/health': 0}
         self._armed: bool | None = None
+        # One line per 5 s and topic, decided before the logger is called (LogThrottle).
+        self._malformed_log = {topic: LogThrottle() for topic in self._malformed}
         self._rejected_reported = 0
         self._step_rate = RateMeter()
         self._monitor_stamp_s = -math.inf
@@ -556,23 +559,26 @@ class ControllerNode(Node):
             state, link_force = tether_state_from_msg(msg)
         except (MalformedMessage, ValueError) as exc:
             self._malformed['tether/state'] += 1
-            self.get_logger().warn(f'malformed estimate dropped: {exc}',
-                                   throttle_duration_sec=5.0)
+            if self._malformed_log['tether/state'].due():
+                self.get_logger().warn(f'malformed estimate dropped: {exc}')
             return
         stamp_s = stamp_to_seconds(msg.header.stamp)
         estimate = StateEstimate(stamp_s, state, link_force, self._degraded_by_at(stamp_s))
         self._update_armed_view()
         started = time.perf_counter()
         output = self.supervisor.on_estimate(time.monotonic(), estimate)
-        self._publish(output, started)
+        # A step on this estimate carries its stamp unchanged (no float round trip): the
+        # bridge matches the command to the IMU sample by it.
+        self._publish(output, started, msg.header.stamp
+                      if output is not None and output.stamp_s == stamp_s else None)
 
     def _on_health(self, msg: DiagnosticArray) -> None:
         try:
             stamp_s, quality, degraded_by = health_from_msg(msg)
         except MalformedMessage as exc:
             self._malformed['estimator/health'] += 1
-            self.get_logger().warn(f'malformed estimator/health dropped: {exc}',
-                                   throttle_duration_sec=5.0)
+            if self._malformed_log['estimator/health'].due():
+                self.get_logger().warn(f'malformed estimator/health dropped: {exc}')
             return
         if quality == 'withheld' and not degraded_by:
             degraded_by = ('withheld',)
@@ -595,8 +601,8 @@ class ControllerNode(Node):
             platform = platform_state_from_msgs(msg, accel)
         except (MalformedMessage, ValueError) as exc:
             self._malformed['platform/odom'] += 1
-            self.get_logger().warn(f'malformed platform/odom dropped: {exc}',
-                                   throttle_duration_sec=5.0)
+            if self._malformed_log['platform/odom'].due():
+                self.get_logger().warn(f'malformed platform/odom dropped: {exc}')
             return
         self.supervisor.on_platform(time.monotonic(), platform)
 
@@ -687,14 +693,21 @@ class ControllerNode(Node):
         started = time.perf_counter()
         self._publish(self.supervisor.on_watchdog(time.monotonic()), started)
 
-    def _publish(self, output: SupervisorOutput | None, started_s: float) -> None:
-        """Publish a step's command (and, tracking, the reference and error); log events."""
+    def _publish(self, output: SupervisorOutput | None, started_s: float,
+                 stamp: Time | None = None) -> None:
+        """Publish a step's command (and, tracking, the reference and error); log events.
+
+        ``stamp``: the header stamp of the estimate the step used, copied into every header
+        (else the stamp is rebuilt from ``output.stamp_s``).
+        """
         if output is not None:
             if output.mode in LAW_MODES:
                 self._step_ms = 1e3 * (time.perf_counter() - started_s)
                 self._max_step_ms = max(self._max_step_ms, self._step_ms)
                 self._step_rate.tick()
-            command, stamp = output.command, seconds_to_stamp(output.stamp_s)
+            command = output.command
+            if stamp is None:
+                stamp = seconds_to_stamp(output.stamp_s)
             self._rates_pub.publish(body_rate_thrust(stamp, command.body_rates_flu,
                                                      command.thrust_n, self.base_frame_id))
             self._wrench_pub.publish(wrench(stamp, command.thrust_n, command.torque_flu_nm,

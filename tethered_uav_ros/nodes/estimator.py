@@ -16,8 +16,10 @@ receive time (``time.monotonic``), publishes what the supervisor returns and rep
 Subscribes ``imu/data``, ``imu/mag``, ``winch/joint_state``, ``gimbal/joint_state``,
 ``platform/odom``, ``platform/accel`` (sensor-data QoS) and ``controller/compensator`` (the
 applied thrust, its rate and the winch force). Publishes ``tether/state`` and
-``vehicle/odom`` (sensor-data QoS) at ``publish_rate_hz`` on the IMU stamps, stamped with the
-time of the newest accepted sample (predicted beyond it only while an IMU gap is bridged), in
+``vehicle/odom`` (sensor-data QoS) at ``publish_rate_hz`` on the IMU stamps, each at the time
+of the IMU sample that made it due and carrying that sample's header stamp unchanged (the
+watchdog's estimates: the newest accepted sample's time, predicted beyond it only while an
+IMU gap is bridged), in
 the world frame of the platform's odometry (``p_R = p_C + l R_C d`` lives where ``p_C`` does;
 ``odom``, REP-105's continuous frame, before the first one), or in ``world_frame_id`` when
 that is set, and then ``platform/odom`` in any other frame is rejected; and
@@ -46,6 +48,7 @@ from dataclasses import dataclass, fields
 from typing import Any, Mapping
 
 import numpy as np
+from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import AccelStamped
 from nav_msgs.msg import Odometry
@@ -54,7 +57,7 @@ from sensor_msgs.msg import Imu, JointState, MagneticField
 from std_msgs.msg import String
 
 from tethered_uav_ros.core.errors import InvalidParameterError
-from tethered_uav_ros.core.health import DiagnosticsSettings, StampLimits
+from tethered_uav_ros.core.health import DiagnosticsSettings, LogThrottle, StampLimits
 from tethered_uav_ros.core.platform import PlatformState
 from tethered_uav_ros.core.specs import FRAME_NAME, Rule, check_fields, param, shared
 from tethered_uav_ros.control.operation import GROUND_PHASES
@@ -237,14 +240,14 @@ class EstimatorNode(Node):
         self.core = EstimatorSupervisor(self.params, observer,
                                         self._supervisor_config(self.tuning))
         self._rates = {name: RateMeter() for name in INPUTS}
+        self._reject_log = LogThrottle()
         self._accel_msg: AccelStamped | None = None
         self._health_published = None
         self._odom_stamp_s = -math.inf
 
         self._tether_pub = self.create_publisher(JointState, 'tether/state', SENSOR)
         self._odom_pub = self.create_publisher(Odometry, 'vehicle/odom', SENSOR)
-        self._markers = MarkerPublisher(self, 'tether/markers', self.params.link, 'estimate',
-                                        thrust_topic='controller/compensator')
+        self._markers = MarkerPublisher(self, 'tether/markers', self.params.link, 'estimate')
         self._health_pub = self.create_publisher(DiagnosticArray, 'estimator/health', LATCHED)
         # Shallow queues on purpose (SENSOR, depth 5 = 50 ms of a 100 Hz stream): a node that
         # falls behind drops old samples instead of working through a backlog, which would
@@ -348,8 +351,8 @@ class EstimatorNode(Node):
 
     def _reject(self, name: str, exc: Exception) -> None:
         self.core.count_malformed(name)
-        self.get_logger().warn(f'malformed {name} message dropped: {exc}',
-                               throttle_duration_sec=5.0)
+        if self._reject_log.due():
+            self.get_logger().warn(f'malformed {name} message dropped: {exc}')
 
     def _on_mag(self, msg: MagneticField) -> None:
         self._rates['mag'].tick()
@@ -375,7 +378,9 @@ class EstimatorNode(Node):
         except (MalformedMessage, ValueError) as exc:
             self._reject('imu', exc)
             return
-        self._publish(self.core.on_imu(time.monotonic(), sample))
+        # An estimate this sample makes due is at its time: its header copies the sample's
+        # stamp (no float round trip), so the bridge matches the command to the sample.
+        self._publish(self.core.on_imu(time.monotonic(), sample), msg.header.stamp)
 
     def _on_winch(self, msg: JointState) -> None:
         self._rates['winch'].tick()
@@ -455,6 +460,8 @@ class EstimatorNode(Node):
             self._reject('inputs', exc)
             return
         self.core.on_inputs(time.monotonic(), inputs)
+        # The markers draw this thrust: one callback per command, not a second subscription.
+        self._markers.note_thrust(inputs.thrust_n)
 
     # --- publishing ------------------------------------------------------------------------
 
@@ -462,20 +469,25 @@ class EstimatorNode(Node):
         """The publish step without IMU samples (the supervisor decides)."""
         self._publish(self.core.on_watchdog(time.monotonic()))
 
-    def _publish(self, output: EstimateOutput | None) -> None:
-        """Publish ``estimator/health`` if it changed, then the estimate (if any)."""
+    def _publish(self, output: EstimateOutput | None, imu_stamp: Time | None = None) -> None:
+        """Publish ``estimator/health`` if it changed, then the estimate (if any).
+
+        ``imu_stamp``: the header stamp of the IMU sample that made the estimate due (the
+        estimate is at its time); the watchdog's estimates are stamped from their time.
+        """
         self._report()
         if output is None:
             return
         estimate = output.estimate
+        stamp = imu_stamp if imu_stamp is not None else estimate.t_s
         platform = self.core.platform if self.mode == 'general' else PlatformState.static()
-        self._tether_pub.publish(tether_joint_state(estimate.t_s, estimate.state,
+        self._tether_pub.publish(tether_joint_state(stamp, estimate.state,
                                                     estimate.link_force_n))
         odom_rate_hz = self.settings.vehicle_odom_rate_hz
         # A quarter period of slack on the stamps, as the estimate's own schedule.
         if odom_rate_hz <= 0.0 or estimate.t_s >= self._odom_stamp_s + 0.75 / odom_rate_hz:
             self._odom_stamp_s = estimate.t_s
-            self._odom_pub.publish(vehicle_odometry(estimate.t_s, estimate.state, platform,
+            self._odom_pub.publish(vehicle_odometry(stamp, estimate.state, platform,
                                                     self.world_frame_id, self.base_frame_id))
         self._markers.offer(estimate.t_s, self.world_frame_id,
                             lambda markers: flight_state_from_estimate(
