@@ -271,3 +271,13 @@ def test_reentry_without_estimator_health_and_with_the_old_controller_status():
     assert fs.estimate_healthy(view, None, 3.0, 2.5) == 'controller stale_stopped'
     # Diagnostics older than status_max_age_s count as missing.
     assert fs.estimate_healthy(view, None, 10.0, 2.5) == 'no estimates being published'
+
+
+def test_a_position_error_beyond_the_bound_or_not_finite_is_a_diverged_flight():
+    assert fs.diverged({'link_length': 0.02, 'elevation': -0.3, 'link_force': 50.0}, 1.0) == ''
+    why = fs.diverged({'link_length': -6.1, 'elevation': 0.2, 'azimuth': 1.5}, 1.0)
+    assert 'link_length' in why and 'azimuth' in why and 'elevation' not in why, why
+    # A force error is not a position error: 50 N off the tension profile is not a fall.
+    assert fs.diverged({'link_force': 50.0}, 1.0) == ''
+    assert 'elevation' in fs.diverged({'elevation': float('nan')}, 1.0)
+    assert fs.diverged({}, 1.0) == ''

@@ -445,6 +445,8 @@ class FakeStack:
         self.q = [0.3, 0.0, 0.0] if landed else [2.0, 0.8, 0.0]
         self.thrust_n = 0.0 if landed else 16.0
         self.stall_after_s = stall_after_s
+        #: What the fake controller publishes on controller/error (link_length, elevation).
+        self.tracking_error = [0.01, -0.02]
         self.armed_at: float | None = None
         self.ticks = 0
         self.setpoints: list[JointState] = []
@@ -559,7 +561,7 @@ class FakeStack:
             command.twist.linear.z = self.thrust_n
             self.cmd_pub.publish(command)
             self.error_pub.publish(self._joint_state(now, ['link_length', 'elevation'],
-                                                     [0.01, -0.02]))
+                                                     self.tracking_error))
 
     def spin_while(self, process: subprocess.Popen, timeout_s: float, every=None) -> None:
         deadline = time.monotonic() + timeout_s
@@ -685,6 +687,24 @@ def test_mission_fails_when_the_stack_stops_commanding(fake_stack, isolated_ros_
                                   str(_mission_config(tmp_path)), '--duration', '20')
     assert status == mission.EXIT_STALLED, output
     assert 'the flight stalled: no controller command reached the bridge for' in output
+    assert 'arm(False)' not in stack.calls and 'ENDED AIRBORNE' in output, output
+
+
+def test_mission_fails_a_flight_whose_vehicle_left_its_reference(
+        fake_stack, isolated_ros_env, tmp_path):
+    """Every node alive, every counter growing, but the link length 6.1 m off its reference
+    (a fall after a failsafe re-entry, as measured in SITL): exit 5 naming it, no disarm."""
+    stack = fake_stack()
+
+    def diverge_in_flight(_process):
+        if stack.armed_at is not None and time.monotonic() - stack.armed_at > 0.5:
+            stack.tracking_error = [-6.1, 0.3]
+    status, output = _run_mission(stack, isolated_ros_env, tmp_path, '--config',
+                                  str(_mission_config(tmp_path)), '--duration', '20',
+                                  every=diverge_in_flight)
+    assert status == mission.EXIT_ABORTED, output
+    assert ('the vehicle left its reference: |error link_length| = 6.1 > max_tracking_error 1'
+            in output), output
     assert 'arm(False)' not in stack.calls and 'ENDED AIRBORNE' in output, output
 
 

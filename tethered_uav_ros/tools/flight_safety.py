@@ -334,6 +334,28 @@ class Liveness:
         return stale
 
 
+#: The outputs whose tracking error shows a vehicle that left its reference [m, rad, rad].
+POSITION_OUTPUTS = ('link_length', 'elevation', 'azimuth')
+
+
+def diverged(error: Mapping[str, float], bound: float) -> str:
+    """Why the controller's tracking error says the flight diverged, or ``''``.
+
+    ``error``: the latest ``controller/error`` (output name -> reference minus estimate).
+    A position error of ``link_length`` [m], ``elevation`` or ``azimuth`` [rad] above
+    ``bound``, or not finite, is a vehicle that left its reference (a fall, a law resumed far
+    from its plan): measured in SITL, such flights went on to 6 m of length error and below
+    the anchor while every node stayed alive and every counter kept growing.
+    """
+    far = [(name, abs(float(error[name]))) for name in POSITION_OUTPUTS if name in error]
+    far = [(name, value) for name, value in far if not value <= bound]
+    if not far:
+        return ''
+    return ('the vehicle left its reference: '
+            + ', '.join(f'|error {name}| = {value:.3g}' for name, value in far)
+            + f' > max_tracking_error {bound:g}')
+
+
 def describe_stale(stale: Sequence[tuple[str, float]]) -> str:
     """One line for the operator: what stopped and for how long."""
     return '; '.join(f'{EVIDENCE_MEANING[name]} for {age:.1f} s' for name, age in stale)

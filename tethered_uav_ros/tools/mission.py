@@ -46,7 +46,8 @@ disarms only a vehicle on its feet (``grounded``, ``tension_up`` or landed).
 In flight it judges live evidence, not latched state: every node of the launcher's ``pids``
 file alive (``--pids``), and the counters of the nodes' ``/diagnostics`` growing (commands
 reaching the bridge, setpoints sent, estimates published, autopilot messages) within
-``liveness_timeout_s``. When the autopilot's failsafe leaves OFFBOARD, the mission waits for a
+``liveness_timeout_s``, and the tracking error of ``controller/error`` within
+``max_tracking_error``. When the autopilot's failsafe leaves OFFBOARD, the mission waits for a
 fresh setpoint stream, a healthy estimate (``estimator/health`` nominal, or the estimator's
 diagnostics when that topic is absent) and a tracking controller held for ``reentry.settle_s``
 and then requests OFFBOARD again (``reentry.attempts`` within ``reentry.timeout_s``; else it
@@ -122,6 +123,9 @@ class MissionParams:
     waypoint_dt_s: float = 0.5
     #: Counters of /diagnostics that stop growing for this long fail the flight [s].
     liveness_timeout_s: float = 3.0
+    #: A tracking error of link_length [m], elevation or azimuth [rad] above this fails the
+    #: flight: the vehicle left its reference although every node is alive.
+    max_tracking_error: float = 1.0
     #: A node of the pids file may be gone this long before the flight fails [s] (0:
     #: fail-stop; a launcher that restarts nodes needs its restart delay plus the start-up).
     node_grace_s: float = 0.0
@@ -153,6 +157,7 @@ class MissionParams:
     def __post_init__(self) -> None:
         positive = ('duration_s', 'stack_timeout_s', 'service_timeout_s', 'retry_delay_s',
                     'progress_period_s', 'period_s', 'waypoint_dt_s', 'liveness_timeout_s',
+                    'max_tracking_error',
                     'landing_timeout_s', 'take_off_timeout_s', 'flight_hold_s',
                     'operation_landing_timeout_s')
         for name in positive:
@@ -719,6 +724,10 @@ class Mission:
             raise MissionError(EXIT_STALLED, f'the flight stalled: {describe_stale(stale)}')
         if c.armed is False:
             raise MissionError(EXIT_ABORTED, 'the vehicle disarmed during the mission')
+        from tethered_uav_ros.tools.flight_safety import diverged
+        why = diverged(c.error, self.params.max_tracking_error)
+        if why:
+            raise MissionError(EXIT_ABORTED, why)
         if c.mode == 'OFFBOARD':
             self._offboard_seen = True
             if self.reentry.lost_s is not None:
