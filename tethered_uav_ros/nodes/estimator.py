@@ -489,7 +489,8 @@ class EstimatorNode(Node):
             self._odom_stamp_s = estimate.t_s
             self._odom_pub.publish(vehicle_odometry(stamp, estimate.state, platform,
                                                     self.world_frame_id, self.base_frame_id))
-        self._markers.offer(estimate.t_s, self.world_frame_id,
+        # The markers carry the estimate's own stamp, so a viewer pairs them with it.
+        self._markers.offer(stamp, self.world_frame_id,
                             lambda markers: flight_state_from_estimate(
                                 estimate.t_s, estimate.state, platform, estimate.link_force_n,
                                 markers.thrust_n, markers.reference))

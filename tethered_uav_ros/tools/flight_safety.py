@@ -343,12 +343,13 @@ def diverged(error: Mapping[str, float], bound: float) -> str:
 
     ``error``: the latest ``controller/error`` (output name -> reference minus estimate).
     A position error of ``link_length`` [m], ``elevation`` or ``azimuth`` [rad] above
-    ``bound``, or not finite, is a vehicle that left its reference (a fall, a law resumed far
-    from its plan): measured in SITL, such flights went on to 6 m of length error and below
-    the anchor while every node stayed alive and every counter kept growing.
+    ``bound`` is a vehicle that left its reference (a fall, a law resumed far from its plan):
+    measured in SITL, such flights went on to 6 m of length error and below the anchor while
+    every node stayed alive and every counter kept growing. NaN is the controller's "no error
+    of this output" (the operation's phases on the feet track no flat output) and is skipped.
     """
     far = [(name, abs(float(error[name]))) for name in POSITION_OUTPUTS if name in error]
-    far = [(name, value) for name, value in far if not value <= bound]
+    far = [(name, value) for name, value in far if value > bound]
     if not far:
         return ''
     return ('the vehicle left its reference: '
