@@ -138,6 +138,13 @@ tl_log "config=$CONFIG_FILE ns=/$NAMESPACE nodes='${NODE_LIST[*]}' run_dir=$RUN_
     "composed='${COMPOSED[*]:-none}'" \
     "ROS_DOMAIN_ID=$ROS_DOMAIN_ID ROS_AUTOMATIC_DISCOVERY_RANGE=$ROS_AUTOMATIC_DISCOVERY_RANGE"
 
+if [[ " ${NODE_LIST[*]} " == *" recorder "* ]]; then
+    # Written before any node starts: a topic it refuses must not leave nodes running.
+    # Without --record the recorder still needs a bag path and topics: record everything.
+    ((${#RECORD_TOPICS[@]} > 0)) || read -r -a RECORD_TOPICS <<<"$TL_DEFAULT_RECORD_TOPICS"
+    tl_write_recorder_params "$RUN_DIR/recorder.yaml" "/$NAMESPACE/recorder" \
+        "$RUN_DIR/bag" "${RECORD_TOPICS[@]}"
+fi
 tl_supervisor_init "$RUN_DIR/pids" "$RUN_DIR/status"
 for node in "${NODE_LIST[@]}"; do
     [[ "$node" =~ ^[A-Za-z_][A-Za-z0-9_]*$ ]] \
@@ -157,13 +164,7 @@ for node in "${NODE_LIST[@]}"; do
                  --params-file "$CONFIG_FILE")
     fi
     [[ -z "$EXTRA_PARAMS" ]] || command+=(--params-file "$EXTRA_PARAMS")
-    if [[ "$node" == recorder ]]; then
-        # Without --record the recorder still needs a bag path and topics: record everything.
-        ((${#RECORD_TOPICS[@]} > 0)) || read -r -a RECORD_TOPICS <<<"$TL_DEFAULT_RECORD_TOPICS"
-        tl_write_recorder_params "$RUN_DIR/recorder.yaml" "/$NAMESPACE/recorder" \
-            "$RUN_DIR/bag" "${RECORD_TOPICS[@]}"
-        command+=(--params-file "$RUN_DIR/recorder.yaml")
-    fi
+    [[ "$node" != recorder ]] || command+=(--params-file "$RUN_DIR/recorder.yaml")
     command+=(-r "__ns:=/$NAMESPACE")
     tl_start "$name" "$RUN_DIR/logs/$name.log" "${command[@]}"
 done

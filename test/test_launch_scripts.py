@@ -409,6 +409,24 @@ def test_record_option_writes_recorder_params_for_the_namespace(
     assert argv[-4:] == ['--params-file', str(run_dir / 'recorder.yaml'), '-r', '__ns:=/tether']
 
 
+def test_a_refused_record_topic_exits_2_before_any_node_starts(
+        isolated_ros_env, stand_ins, tmp_path):
+    """A topic without a known type is refused before a node is started: none is left running
+    (the recorder's params were written inside the start loop, after the nodes before it)."""
+    pkg, out = stand_ins
+    env = _launch_env(isolated_ros_env, stand_ins)
+    run_dir = tmp_path / 'run'
+    result = subprocess.run(['bash', str(LAUNCH), 'cable', '--no-setup', '--module-prefix',
+                             'standins', '--nodes', 'well', '--run-dir', str(run_dir),
+                             '--record', 'no/such_topic'], env=env, capture_output=True,
+                            text=True, timeout=EXIT_TIMEOUT_S)
+    assert result.returncode == 2, result.stderr
+    assert "topic 'no/such_topic' has no default type" in result.stderr, result.stderr
+    assert not (out / 'well.json').exists(), 'a node was started before the refusal'
+    pids = run_dir / 'pids'
+    assert not pids.exists() or not pids.read_text().strip(), pids.read_text()
+
+
 # --------------------------------------------------------------------------------------------
 # record_bag.sh with the real recorder node, and the mission against a fake stack
 # --------------------------------------------------------------------------------------------
