@@ -273,7 +273,7 @@ def test_reentry_without_estimator_health_and_with_the_old_controller_status():
     assert fs.estimate_healthy(view, None, 10.0, 2.5) == 'no estimates being published'
 
 
-def test_a_position_error_beyond_the_bound_or_not_finite_is_a_diverged_flight():
+def test_a_position_error_beyond_the_bound_is_a_diverged_flight_and_nan_is_no_error():
     assert fs.diverged({'link_length': 0.02, 'elevation': -0.3, 'link_force': 50.0}, 1.0) == ''
     why = fs.diverged({'link_length': -6.1, 'elevation': 0.2, 'azimuth': 1.5}, 1.0)
     assert 'link_length' in why and 'azimuth' in why and 'elevation' not in why, why
