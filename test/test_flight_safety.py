@@ -283,3 +283,13 @@ def test_a_position_error_beyond_the_bound_is_a_diverged_flight_and_nan_is_no_er
     assert fs.diverged({'elevation': float('nan')}, 1.0) == ''
     assert 'elevation' in fs.diverged({'elevation': float('inf')}, 1.0)
     assert fs.diverged({}, 1.0) == ''
+
+
+def test_reentry_needs_the_estimate_near_the_hold_point():
+    plan = (2.0, 0.8, 0.0)
+    assert fs.near_plan((2.1, 0.7, 0.3), plan, 0.5) == ''
+    # The state of a measured failed re-entry: the deck had moved on under PX4's hold.
+    why = fs.near_plan((3.07, 2.52, 0.1), plan, 0.5)
+    assert 'more than reentry.max_offset 0.5' in why and '1.72' in why, why
+    assert 'no estimate' in fs.near_plan(None, plan, 0.5)
+    assert fs.near_plan((2.0, float('nan'), 0.0), plan, 0.5) != ''

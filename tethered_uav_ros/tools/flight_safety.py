@@ -378,6 +378,12 @@ class ReentryConfig:
     attempts: int = param(3, description='OFFBOARD requests per loss', unit='1', min=1, max=20)
     status_max_age_s: float = param(2.5, description='a /diagnostics status older than this '
                                     'counts as missing', unit='s', above=0.0, max=30.0)
+    max_offset: float = param(0.5, description='OFFBOARD is requested only with the estimate '
+                              "within this of the mission's hold point in link_length [m], "
+                              'elevation and azimuth [rad]: a law resumed far from its plan '
+                              'diverged in SITL (a deck that moved on under the autopilot\'s '
+                              'hold); else the autopilot keeps its failsafe', unit='m or rad',
+                              above=0.0, max=10.0)
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -433,6 +439,25 @@ def estimate_healthy(view: DiagnosticsView, health_quality: str | None, now_s: f
           or values.get('status') not in ('tracking', 'saturated')):
         return f"controller {values.get('status', 'unknown')}"
     return ''
+
+
+def near_plan(q: Sequence[float] | None, q_plan: Sequence[float], max_offset: float) -> str:
+    """Why the estimate ``q`` (l [m], phi, delta [rad]) is too far from ``q_plan``, or ``''``.
+
+    The re-entry's third condition (:class:`ReentryConfig` ``max_offset``): measured in the
+    fault table, flights whose OFFBOARD came back 2-8 s after a bridge or link stall, with the
+    moving deck gone on under the autopilot's position hold, resumed from l 3.07 m and phi
+    2.52 rad against the plan's 2.0 m and 0.8 rad and fell.
+    """
+    if q is None:
+        return 'no estimate (tether/state) yet'
+    offsets = [abs(float(a) - float(b)) for a, b in zip(q, q_plan)]
+    if all(offset <= max_offset for offset in offsets):
+        return ''
+    shown = ', '.join(f'{float(v):.3g}' for v in q)
+    planned = ', '.join(f'{float(v):.3g}' for v in q_plan)
+    return (f'the estimate (l, phi, delta) = ({shown}) is {max(offsets):.3g} from the hold '
+            f'point ({planned}), more than reentry.max_offset {max_offset:g}')
 
 
 class ReentryGate:

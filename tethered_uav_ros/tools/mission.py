@@ -396,6 +396,7 @@ class MissionClient:
         #: The latest estimator/health quality (None: that topic has not published).
         self.health_quality: str | None = None
         self._evidence: list[Any] = []
+        self._state_raw: bytes | None = None
         self._detector: Any = None
         self._SENSOR, self._JointState, self._TwistStamped = SENSOR, JointState, TwistStamped
         self._Bool, self._String = Bool, String
@@ -499,6 +500,7 @@ class MissionClient:
         names = ('link_length', 'elevation', 'azimuth')
 
         def on_state(raw: bytes) -> None:
+            self._state_raw = raw
             if self._detector is None:
                 return
             msg = deserialize_message(raw, self._JointState)
@@ -531,6 +533,19 @@ class MissionClient:
                                           on_command, self._SENSOR, raw=True),
             self.node.create_subscription(self._Bool, contact_topic, on_contact, self._SENSOR,
                                           raw=True)]
+
+    def latest_q(self) -> list[float] | None:
+        """(l, phi, delta) of the newest ``tether/state`` (after :meth:`prepare_landing`)."""
+        if self._state_raw is None:
+            return None
+        from rclpy.serialization import deserialize_message
+
+        msg = deserialize_message(self._state_raw, self._JointState)
+        try:
+            return [msg.position[list(msg.name).index(n)]
+                    for n in ('link_length', 'elevation', 'azimuth')]
+        except (ValueError, IndexError):
+            return None
 
     def watch_landing(self, detector: Any, contact_topic: str) -> None:
         """Feed ``detector`` from the estimate, the commands and the contact topic from now on.
@@ -739,7 +754,8 @@ class Mission:
 
     def _recover_offboard(self, now: float) -> None:
         """After the failsafe left OFFBOARD: re-enter it once stream and estimate are healthy."""
-        from tethered_uav_ros.tools.flight_safety import estimate_healthy, stream_fresh
+        from tethered_uav_ros.tools.flight_safety import (estimate_healthy, near_plan,
+                                                          stream_fresh)
 
         c, gate = self.client, self.reentry
         if gate.lost_s is None:
@@ -752,8 +768,10 @@ class Mission:
                                f'it was not regained within {gate.config.timeout_s} s with '
                                f'{gate.requests} request(s): {gate.reason}')
         max_age = gate.config.status_max_age_s
+        plan = [self.params.setpoint[n] for n in ('link_length', 'elevation', 'azimuth')]
         if not gate.ready(now, stream_fresh(c.diagnostics, now, max_age),
-                          estimate_healthy(c.diagnostics, c.health_quality, now, max_age)):
+                          estimate_healthy(c.diagnostics, c.health_quality, now, max_age)
+                          or near_plan(c.latest_q(), plan, gate.config.max_offset)):
             return
         gate.requested(now)
         self.offboard_requests += 1
