@@ -149,6 +149,11 @@ def test_bridge_stop_1_5_s_the_failsafe_hold_keeps_the_vehicle_up_with_the_winch
     assert slack and min(slack) >= -1.0 - 1e-6, (min(slack, default=None), _explain(outcome))
 
 
+def test_the_force_bound_of_the_verdict_comes_from_the_stacked_config():
+    """``link.force_max`` lives in config/base.yaml; the per-link file alone has none."""
+    assert fi.link_force_max_n('cable') == 30.0
+
+
 def test_the_udp_link_proxy_relays_both_ways_and_cuts_the_link_on_request():
     """No ROS: an 'autopilot' and a 'bridge' socket on loopback talk through the relay."""
     import socket

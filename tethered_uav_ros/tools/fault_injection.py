@@ -206,6 +206,17 @@ def _hog(duration_s: float) -> list[subprocess.Popen]:
     return [subprocess.Popen([sys.executable, '-c', code]) for _ in range(os.cpu_count() or 2)]
 
 
+def link_force_max_n(config: str) -> float:
+    """``link.force_max`` [N] of ``config/<config>.yaml`` read over ``config/base.yaml``.
+
+    The stack, not the file alone: the shared bound lives in the base file, and reading only
+    the per-link file gave no bound at all (the force check of every fault passed unseen).
+    """
+    from tethered_uav_ros.core.params import load_system_params
+
+    return float(load_system_params(REPO_ROOT / 'config' / f'{config}.yaml').link.force_max_n)
+
+
 def _bag_checks(run_dir: Path, outcome: Outcome, force_max_n: float) -> None:
     """Height, link force and disarms from the bag (a broken bag is a note, not a crash)."""
     from rosbags.rosbag2 import Reader
@@ -273,8 +284,6 @@ def run_fault(fault: Fault, config: str, duration_s: float, out_dir: Path,
               env: dict[str, str] | None = None,
               log: Callable[[str], None] = print) -> Outcome:
     """Fly once with ``fault`` and judge the outcome (module docstring)."""
-    import yaml
-
     run_dir = out_dir / fault.name
     run_dir.mkdir(parents=True, exist_ok=True)
     out_path = run_dir / 'run_sim.out'
@@ -282,10 +291,7 @@ def run_fault(fault: Fault, config: str, duration_s: float, out_dir: Path,
     env = dict(os.environ if env is None else env)
     env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     env.setdefault('TETHERED_UAV_PROGRESS', 'off')
-    config_file = REPO_ROOT / 'config' / f'{config}.yaml'
-    document = yaml.safe_load(config_file.read_text()) if config_file.is_file() else {}
-    force_max_n = float(document.get('/**', {}).get('ros__parameters', {}).get('link', {}).get(
-        'force_max', math.inf))
+    force_max_n = link_force_max_n(config)
     hogs: list[subprocess.Popen] = []
     proxy = UdpLinkProxy() if fault.kind == 'link_loss' else None
     proxy_args = ([] if proxy is None else
