@@ -16,6 +16,7 @@ bridge flight is judged twice: during PX4's hold (airborne, the winch slack: ass
 as a whole (the recovery after the re-entry: an expected failure, its marker says why).
 """
 
+import json
 import math
 from pathlib import Path
 
@@ -147,6 +148,27 @@ def test_bridge_stop_1_5_s_the_failsafe_hold_keeps_the_vehicle_up_with_the_winch
     winch = _series(outcome.run_dir, '/tether/winch/command', lambda m: m.effort[0])
     slack = [w for t, w in winch if start_s + 0.5 <= t <= back]
     assert slack and min(slack) >= -1.0 - 1e-6, (min(slack, default=None), _explain(outcome))
+
+
+def test_bridge_stop_1_5_s_the_mission_then_recovers_or_holds_under_control(bridge_stop):
+    """After PX4's failsafe the whole flight stays airborne: OFFBOARD again, or a named abort.
+
+    Before the re-entry gate's ``max_offset``, the mission re-entered OFFBOARD from a state
+    the moving deck had carried far from the plan, and 3 of 4 such flights fell.
+    """
+    outcome = bridge_stop
+    assert outcome.passed, _explain(outcome)
+    modes = [m for _, m in _series(outcome.run_dir, '/tether/mavlink/mode', lambda m: m.data)]
+    first = modes.index('OFFBOARD')
+    assert any(m != 'OFFBOARD' for m in modes[first:]), modes  # PX4's failsafe acted
+    assert outcome.disarms_in_air == 0 and outcome.min_height_m > 0.3, _explain(outcome)
+    result = json.loads((outcome.run_dir / 'mission.json').read_text())
+    if outcome.exit_code == 0:
+        # Recovered: OFFBOARD re-entered after a fresh stream, a healthy estimate near the plan.
+        assert modes[-1] == 'OFFBOARD' and result['offboard_reentries'] >= 1, (modes, result)
+    else:
+        # Or ended in a controlled hold, named.
+        assert result['vehicle'] == 'airborne, armed, holding' and outcome.failure, result
 
 
 def test_the_force_bound_of_the_verdict_comes_from_the_stacked_config():

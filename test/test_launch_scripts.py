@@ -465,6 +465,7 @@ class FakeStack:
         self.stall_after_s = stall_after_s
         #: What the fake controller publishes on controller/error (link_length, elevation).
         self.tracking_error = [0.01, -0.02]
+        self.refuse_offboard = False
         self.armed_at: float | None = None
         self.ticks = 0
         self.setpoints: list[JointState] = []
@@ -553,6 +554,9 @@ class FakeStack:
 
     def _offboard(self, _request, response):
         self.calls.append('set_offboard')
+        if self.refuse_offboard:
+            response.success, response.message = False, 'COMMAND_ACK denied'
+            return response
         self.mode_pub.publish(self.String(data='OFFBOARD'))
         response.success, response.message = True, 'OFFBOARD'
         return response
@@ -705,6 +709,26 @@ def test_mission_fails_when_the_stack_stops_commanding(fake_stack, isolated_ros_
                                   str(_mission_config(tmp_path)), '--duration', '20')
     assert status == mission.EXIT_STALLED, output
     assert 'the flight stalled: no controller command reached the bridge for' in output
+    assert 'arm(False)' not in stack.calls and 'ENDED AIRBORNE' in output, output
+
+
+def test_a_flight_that_ends_in_the_autopilots_failsafe_is_not_a_success(
+        fake_stack, isolated_ros_env, tmp_path):
+    """PX4's failsafe leaves OFFBOARD and it is not regained before the mission's time is up:
+    exit 5 naming the failsafe (it was reported as success), no disarm in the air."""
+    stack = fake_stack()
+
+    def failsafe_in_flight(_process):
+        if (stack.armed_at is not None and not stack.refuse_offboard
+                and time.monotonic() - stack.armed_at > 0.5):
+            stack.refuse_offboard = True
+            stack.mode_pub.publish(stack.String(data='AUTO.LOITER'))
+    status, output = _run_mission(stack, isolated_ros_env, tmp_path, '--config',
+                                  str(_mission_config(tmp_path)), '--duration', '3',
+                                  every=failsafe_in_flight)
+    assert status == mission.EXIT_ABORTED, output
+    assert ('the flight ended with the autopilot in its failsafe (mode AUTO.LOITER)'
+            in output), output
     assert 'arm(False)' not in stack.calls and 'ENDED AIRBORNE' in output, output
 
 

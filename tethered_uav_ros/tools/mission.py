@@ -839,6 +839,12 @@ class Mission:
         self.log(f'trajectory: {len(trajectory.points)} waypoints over '
                  f'{p.trajectory_duration_s:.1f} s')
         self._fly(p.trajectory_duration_s)
+        if self.reentry.lost_s is not None:
+            # The mission's time is up while the autopilot still flies its own failsafe: the
+            # flight did not do what it was for, whatever the vehicle does now.
+            raise MissionError(EXIT_ABORTED, 'the flight ended with the autopilot in its '
+                               f'failsafe (mode {c.mode}), OFFBOARD not regained: '
+                               f'{self.reentry.reason or "no re-entry yet"}')
         rms = {n: math.sqrt(s / c.error_count) for n, s in c.error_sq_sum.items()}
         self.log('done; RMS tracking error over the mission: '
                  + (' '.join(f'{n}={v:.3g}' for n, v in rms.items()) or 'no controller/error'))
