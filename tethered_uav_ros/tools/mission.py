@@ -495,26 +495,13 @@ class MissionClient:
             return
         from rclpy.serialization import deserialize_message
 
-        from tethered_uav_ros.ros.messages import MalformedMessage, joint_values
-
-        names = ('link_length', 'elevation', 'azimuth')
-
         def on_state(raw: bytes) -> None:
             self._state_raw = raw
             if self._detector is None:
                 return
-            msg = deserialize_message(raw, self._JointState)
-            # Only q and q' are read: tether/state carries f_L in the effort of link_length
-            # and NaN in the other efforts, which joint_values refuses for a requested name
-            # (every estimate was dropped so, and the landed check never had one).
-            msg.effort = []
-            try:
-                values = joint_values(msg, names, required=('position', 'velocity'))
-            except MalformedMessage:
-                return
-            self._detector.observe_estimate(time.monotonic(),
-                                            [values[n].position for n in names],
-                                            [values[n].velocity for n in names])
+            q_and_rate = self._q_and_rate(raw)
+            if q_and_rate is not None:
+                self._detector.observe_estimate(time.monotonic(), *q_and_rate)
 
         def on_command(raw: bytes) -> None:
             if self._detector is not None:
@@ -534,18 +521,28 @@ class MissionClient:
             self.node.create_subscription(self._Bool, contact_topic, on_contact, self._SENSOR,
                                           raw=True)]
 
-    def latest_q(self) -> list[float] | None:
-        """(l, phi, delta) of the newest ``tether/state`` (after :meth:`prepare_landing`)."""
-        if self._state_raw is None:
-            return None
+    def _q_and_rate(self, raw: bytes) -> tuple[list[float], list[float]] | None:
+        """``q`` (l, phi, delta) and ``q'`` of a serialized ``tether/state``, or None."""
         from rclpy.serialization import deserialize_message
 
-        msg = deserialize_message(self._state_raw, self._JointState)
+        from tethered_uav_ros.ros.messages import MalformedMessage, joint_values
+
+        names = ('link_length', 'elevation', 'azimuth')
+        msg = deserialize_message(raw, self._JointState)
+        # Only q and q' are read: tether/state carries f_L in the effort of link_length and
+        # NaN in the other efforts, which joint_values refuses for a requested name (every
+        # estimate was dropped so, and the landed check never had one).
+        msg.effort = []
         try:
-            return [msg.position[list(msg.name).index(n)]
-                    for n in ('link_length', 'elevation', 'azimuth')]
-        except (ValueError, IndexError):
+            values = joint_values(msg, names, required=('position', 'velocity'))
+        except MalformedMessage:
             return None
+        return [values[n].position for n in names], [values[n].velocity for n in names]
+
+    def latest_q(self) -> list[float] | None:
+        """(l, phi, delta) of the newest ``tether/state`` (after :meth:`prepare_landing`)."""
+        q_and_rate = None if self._state_raw is None else self._q_and_rate(self._state_raw)
+        return None if q_and_rate is None else q_and_rate[0]
 
     def watch_landing(self, detector: Any, contact_topic: str) -> None:
         """Feed ``detector`` from the estimate, the commands and the contact topic from now on.
