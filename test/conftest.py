@@ -121,3 +121,18 @@ def processes() -> Iterator[list]:
     yield started
     for proc in started:
         proc.kill_if_running()
+
+
+@pytest.fixture
+def fake_stack(isolated_ros_env):
+    """Make in-process fakes of the stack (``test_launch_scripts.FakeStack``); closed after."""
+    from test_launch_scripts import FakeStack
+
+    stacks = []
+
+    def make(**kwargs):
+        stacks.append(FakeStack(**kwargs))
+        return stacks[-1]
+    yield make
+    for stack in stacks:
+        stack.close()

@@ -602,18 +602,6 @@ class FakeStack:
         rclpy.try_shutdown(context=self.context)
 
 
-@pytest.fixture
-def fake_stack(isolated_ros_env):
-    stacks = []
-
-    def make(**kwargs):
-        stacks.append(FakeStack(**kwargs))
-        return stacks[-1]
-    yield make
-    for stack in stacks:
-        stack.close()
-
-
 def _mission_config(tmp_path: Path) -> Path:
     config = tmp_path / 'mission.yaml'
     config.write_text(textwrap.dedent('''\
@@ -866,51 +854,3 @@ def test_record_bag_sh_records_with_the_real_recorder_and_stops_cleanly(
     assert counts['/tether/mavlink/armed'] == 1  # latched, published before the recorder
     assert counts['/tether/tether/state'] > 0 and counts['/tether/mavlink/imu/raw'] > 0
     assert 'closed' in log.read_text()
-
-
-def _operation_config(tmp_path: Path) -> Path:
-    config = tmp_path / 'operation.yaml'
-    config.write_text(textwrap.dedent('''\
-        /**/mission:
-          ros__parameters:
-            engage_settle_s: 1.1
-            progress_period_s: 0.5
-            retry_delay_s: 0.1
-            attempts: 2
-            operation: true
-            flight_hold_s: 0.5
-            take_off_timeout_s: 5.0
-            operation_landing_timeout_s: 5.0
-        '''))
-    return config
-
-
-def test_mission_operation_takes_off_lands_and_disarms_on_operation_landed(
-        fake_stack, isolated_ros_env, tmp_path):
-    """The whole operation: arm on the deck, take-off, flight, landing, disarm when the
-    controller reports operation/landed (no setpoint or trajectory is published)."""
-    stack = fake_stack(landed=True, operation='nominal')
-    result = tmp_path / 'result.json'
-    status, output = _run_mission(stack, isolated_ros_env, tmp_path, '--config',
-                                  str(_operation_config(tmp_path)), '--result', str(result))
-    assert status == 0, output
-    assert stack.calls == ['engage(True)', 'set_offboard', 'arm(True)', 'take_off', 'land',
-                           'arm(False)', 'engage(False)'], output
-    assert not stack.setpoints and not stack.trajectories
-    outcome = json.loads(result.read_text())
-    assert outcome['vehicle'] == mission.LEFT_LANDED and outcome['status'] == 0, outcome
-    assert outcome['operation_phases'] == [
-        'grounded', 'tension_up', 'thrust_ramp', 'climb', 'flight', 'approach', 'wait_window',
-        'descent', 'ramp_down', 'landed'], outcome
-    assert 'operation/landed (the controller: from the estimate): mavlink/arm(false)' in output
-
-
-def test_mission_operation_abort_in_the_air_fails_and_never_disarms(
-        fake_stack, isolated_ros_env, tmp_path):
-    stack = fake_stack(operation='abort')
-    status, output = _run_mission(stack, isolated_ros_env, tmp_path, '--config',
-                                  str(_operation_config(tmp_path)))
-    assert status == mission.EXIT_ABORTED, output
-    assert 'the operation aborted into its hold' in output, output
-    assert 'arm(False)' not in stack.calls and 'land' not in stack.calls, stack.calls
-    assert 'ENDED AIRBORNE, NOT DISARMED (operation phase abort_hold)' in output, output
