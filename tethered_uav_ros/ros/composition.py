@@ -47,7 +47,7 @@ from tethered_uav_ros.ros.parameters import (ParameterError, undeclared_paramete
                                              use_command_line)
 from tethered_uav_ros.ros.process import (DEFAULT_SPIN_TIMEOUT_S, EXIT_INVALID_PARAMETER,
                                           ComposedProcess, params_file_problem, params_files,
-                                          spin_until_stopped)
+                                          requested_stop, spin_until_stopped)
 
 NODES_PACKAGE = 'tethered_uav_ros.nodes'
 PROG = 'composition'
@@ -155,6 +155,9 @@ def main(argv: Sequence[str] | None = None) -> None:
         rclpy.logging.get_logger(PROG).info(f'{PROG}: {len(nodes)} nodes in one process; '
                                             f'{composed.describe()}')
         spin_until_stopped(composed.spin)
+    except BaseException as exc:
+        if not requested_stop(exc):
+            raise
     finally:
         if composed is not None:
             composed.shutdown()

@@ -229,6 +229,20 @@ def spin_until_stopped(spin: Callable[[], None]) -> None:
             raise
 
 
+def requested_stop(exc: BaseException) -> bool:
+    """Whether ``exc``, raised between ``rclpy.init`` and the end of the spin, is a signal's stop.
+
+    rclpy's handler is installed by ``rclpy.init``; a SIGINT / SIGTERM that lands while the
+    nodes or their executor are still being built raises ``KeyboardInterrupt`` there, or
+    shuts the context down under a half-built node so that its next publisher or timer
+    raises. Both are the same stop as one during the spin (exit 0); any other error (and
+    ``SystemExit``) is not.
+    """
+    if isinstance(exc, KeyboardInterrupt):
+        return True
+    return isinstance(exc, Exception) and shutting_down(SHUTDOWN_RACE_WAIT_S)
+
+
 def _profiled(name: str, spin: Callable[[], None]) -> Callable[[], None]:
     """``spin`` under cProfile when :data:`PROFILE_DIR_ENV` names a directory.
 
@@ -287,6 +301,25 @@ def run_node(node_factory: Callable[[], Node], args: Sequence[str] | None = None
     except rclpy_implementation.RCLError as exc:
         # rcl's own argument and params-file errors: its first line names the cause.
         _exit_invalid(name, f'cannot start: {str(exc).splitlines()[0]}')
+    node = composed = None
+    try:
+        node = _build_node(name, node_factory)
+        composed = ComposedProcess([node]) if executor == 'events' else None
+        spin_until_stopped(_profiled(name, functools.partial(rclpy.spin, node)
+                                     if composed is None else composed.spin))
+    except BaseException as exc:
+        if not requested_stop(exc):
+            raise
+    finally:
+        if composed is not None:
+            composed.shutdown()
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+def _build_node(name: str, node_factory: Callable[[], Node]) -> Node:
+    """Build the node; exit :data:`EXIT_INVALID_PARAMETER` on an invalid or unknown parameter."""
     try:
         node = node_factory()
     except (ParameterError, InvalidParameterValueException, InvalidParameterTypeException,
@@ -304,12 +337,4 @@ def run_node(node_factory: Callable[[], Node], args: Sequence[str] | None = None
         node.destroy_node()
         rclpy.try_shutdown()
         sys.exit(EXIT_INVALID_PARAMETER)
-    composed = ComposedProcess([node]) if executor == 'events' else None
-    try:
-        spin_until_stopped(_profiled(name, functools.partial(rclpy.spin, node)
-                                     if composed is None else composed.spin))
-    finally:
-        if composed is not None:
-            composed.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown()
+    return node
