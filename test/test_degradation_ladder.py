@@ -128,14 +128,20 @@ def test_a_long_gap_holds_safely_keeps_the_cable_taut_and_resumes_from_the_estim
     assert np.all(log.winch_force_n[hold] < -PARAMS.link.force_min_n)
     assert log.link_force_n[hold].min() > PARAMS.link.force_min_n
     assert_taut_airborne_and_smooth(log)
-    # The plan went on during the hold; the resume starts from the estimate and fades back
-    # into the plan over 3 s, the law braking the swing the vehicle had. Measured max errors
-    # after the resume 0.072 m, 0.031, 0.17 rad, 0.16 N, 0.026 rad; in the last second (the
-    # fade over) 7.7e-3 m, 0.021, 0.055 rad, 0.010 N, 7.6e-3 rad.
+    # The plan went on during the hold; the resume replans from the estimate's values and
+    # derivatives (the law's xi: the swing the vehicle had, so the law's error starts at
+    # zero) and fades back into the plan over 3 s. Bumpless: in the first 0.2 s measured max
+    # errors 1.1e-3 m, 7e-4, 8e-4 rad, 0.061 N (the estimate's link force), 1.4e-3 rad (the
+    # rebase on values only, before the replan: 0.26 m/s of length rate error at once).
+    # Measured max errors after the resume 0.020 m, 0.028, 4.0e-3 rad, 0.061 N, 0.023 rad
+    # (values only: 0.072 m, 0.031, 0.17 rad, 0.16 N, 0.026 rad); in the last second (the
+    # fade over) 0.017 m, 0.017, 2.1e-3 rad, 8.6e-3 N, 5.9e-3 rad.
     resumed = log.t >= changes[3][0]
+    first = resumed & (log.t < changes[3][0] + 0.2)
+    bump = np.abs(log.error[first]).max(axis=0)
+    assert np.all(bump < [0.005, 0.003, 0.003, 0.2, 0.005]), dict(zip(log.output_names, bump))
     after = np.abs(log.error[resumed]).max(axis=0)
-    assert np.all(after < [0.25, 0.1, 0.5, 0.5, 0.08]), dict(zip(log.output_names, after))
+    assert np.all(after < [0.08, 0.1, 0.05, 0.2, 0.08]), dict(zip(log.output_names, after))
     late = log.t >= log.t[-1] - 1.0
     worst = np.abs(log.error[late]).max(axis=0)
-    assert np.all(worst < [0.03, 0.06, 0.15, 0.03, 0.025]), dict(zip(log.output_names, worst))
-    assert np.all(worst[:3] < 0.8 * after[:3])
+    assert np.all(worst < [0.05, 0.06, 0.15, 0.03, 0.025]), dict(zip(log.output_names, worst))

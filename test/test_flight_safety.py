@@ -293,3 +293,29 @@ def test_reentry_needs_the_estimate_near_the_hold_point():
     assert 'more than reentry.max_offset 0.5' in why and '1.72' in why, why
     assert 'no estimate' in fs.near_plan(None, plan, 0.5)
     assert fs.near_plan((2.0, float('nan'), 0.0), plan, 0.5) != ''
+
+
+def test_reentry_accepts_a_far_state_only_with_a_feasible_replan_of_the_controller():
+    """Far from the plan the third condition holds when the controller's resume has a
+    feasible replan from the estimate (``resume_replan``); refused, it names both reasons."""
+    plan, far = (2.0, 0.8, 0.0), (3.07, 2.52, 0.1)
+    view = fs.DiagnosticsView()
+    assert 'no recent controller diagnostics' in fs.replan_feasible(view, 1.0, 2.5)
+    view.observe(1.0, 'controller: control', 2, 'failsafe_hold: autopilot in AUTO.LOITER',
+                 {'mode': 'failsafe_hold', 'waiting_for_offboard': 'True',
+                  'resume_replan': 'no feasible replan from the estimate: infeasible during '
+                                   'the fade: thrust_max at t+0.4 s'})
+    why = fs.reachable(far, plan, 0.5, fs.replan_feasible(view, 1.0, 2.5))
+    assert 'more than reentry.max_offset 0.5' in why and 'thrust_max at t+0.4 s' in why, why
+    view.observe(2.0, 'controller: control', 2, 'failsafe_hold: autopilot in AUTO.LOITER',
+                 {'mode': 'failsafe_hold', 'waiting_for_offboard': 'True',
+                  'resume_replan': 'feasible'})
+    assert fs.replan_feasible(view, 2.0, 2.5) == ''
+    assert fs.reachable(far, plan, 0.5, fs.replan_feasible(view, 2.0, 2.5)) == ''
+    # A report older than status_max_age_s does not count; near the plan it is not needed.
+    assert fs.reachable(far, plan, 0.5, fs.replan_feasible(view, 5.0, 2.5)) != ''
+    assert fs.reachable((2.1, 0.7, 0.3), plan, 0.5, 'no recent controller diagnostics') == ''
+    # A controller without the report (an older build) keeps the near-plan rule.
+    old = fs.DiagnosticsView()
+    old.observe(1.0, 'controller: control', 2, 'failsafe_hold', {'mode': 'failsafe_hold'})
+    assert 'reports no resume replan' in fs.replan_feasible(old, 1.0, 2.5)

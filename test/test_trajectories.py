@@ -365,6 +365,49 @@ def test_rebased_starts_at_the_offset_and_fades_into_its_source():
         Rebased(source, offset=[1.0], t0=1.0, duration=1.0)
 
 
+def test_rebased_with_derivatives_starts_at_the_state_and_ends_c4_on_its_source():
+    """The replan's form: from a measured jet at t0 back onto the source."""
+    source = CASES["sinusoid"][0]
+    offset = np.array([1.5, -0.4])
+    derivatives = np.array([[-0.8, 0.3], [2.0, -1.0], [-5.0, 4.0]])
+    rebased = Rebased(source, offset=offset, t0=1.0, duration=2.0, derivatives=derivatives)
+    start, plain = rebased.evaluate(1.0), source.evaluate(1.0)
+    np.testing.assert_allclose(start[0], plain[0] + offset, atol=1e-12)
+    np.testing.assert_allclose(start[1:4], plain[1:4] + derivatives, atol=1e-9)
+    # The 4th derivative, not given, is the source's.
+    np.testing.assert_allclose(start[4], plain[4], atol=1e-9)
+    np.testing.assert_array_equal(rebased.evaluate_many([3.0, 4.0, 10.0]),
+                                  source.evaluate_many([3.0, 4.0, 10.0]))
+    # An independent formulation: the Hermite fade as numpy.polynomial's degree-9 solution
+    # of its 10 conditions, per channel, against the jets.
+    taus = np.linspace(0.0, 1.0, 9)
+    for j in range(2):
+        conditions = np.zeros((10, 10))
+        targets = np.zeros(10)
+        for k in range(5):
+            conditions[k] = [math.perm(i, k) * 0.0 ** (i - k) if i >= k else 0.0
+                             for i in range(10)]
+            conditions[5 + k] = [math.perm(i, k) if i >= k else 0.0 for i in range(10)]
+            targets[k] = ([0.0] + list(derivatives[:, j]) + [0.0])[k] * 2.0 ** k
+        fade = Polynomial(np.linalg.solve(conditions, targets))
+        for k in range(MAX_ORDER + 1):
+            expected = (source.evaluate_many(1.0 + 2.0 * taus, k)[:, k, j]
+                        + fade.deriv(k)(taus) / 2.0 ** k)
+            expected += (offset[j] * (k == 0) - offset[j]
+                         * npoly.polyval(taus, npoly.polyder(SMOOTHSTEP_COEFFS, k)) / 2.0 ** k)
+            np.testing.assert_allclose(rebased.evaluate_many(1.0 + 2.0 * taus, k)[:, k, j],
+                                       expected, atol=1e-8)
+    # C^4 at the end of the fade: 1e-7 s before it the fading terms are gone to every order
+    # (the 4th derivative vanishes linearly; 1e-4 bounds it).
+    before = 3.0 - 1e-7
+    _assert_within(rebased.evaluate(before) - source.evaluate(before), 1e-4, "at the end:")
+    assert Rebased(source, offset, 1.0, 2.0).derivatives.shape == (0, 2)
+    with pytest.raises(ValueError, match="derivatives"):
+        Rebased(source, offset=offset, t0=1.0, duration=1.0, derivatives=[1.0])
+    with pytest.raises(ValueError, match="derivatives"):
+        Rebased(source, offset=offset, t0=1.0, duration=1.0, derivatives=np.ones((5, 2)))
+
+
 def test_stacked_and_select():
     rest = RestToRest(("link_length",), 0.0, 2.0, [1.0], [2.0])
     eight = FigureEightOnSphere(0.7, 0.2, 0.4, 6.0)

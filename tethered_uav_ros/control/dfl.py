@@ -594,6 +594,42 @@ class DflController(KernelBacked):
                link_force_estimate: float | None = None,
                thrust_n: float | None = None) -> None:
         """Initialise the compensator from the current state (class docstring)."""
+        self._compensator = self._engaged_compensator(state, platform, link_force_estimate,
+                                                      thrust_n)
+        self._engaged = True
+        self._hold = False
+        self._has_previous = 0.0
+        self._integral = [0.0] * len(self.output_names)
+        self._integral_reset = 1.0
+
+    def output_derivatives(self, state: TetherState, platform: PlatformState,
+                           link_force_estimate: float | None = None,
+                           thrust_n: float | None = None) -> np.ndarray:
+        """The outputs' 1st..3rd derivatives the law sees after :meth:`engage` with these.
+
+        Rows 1st, 2nd, 3rd derivative (columns ``output_names``) of the model's ``xi`` on the
+        state and the compensator :meth:`engage` would start (thrust and winch force, zero
+        rates); NaN from each output's relative degree on (``f_L`` and ``psi`` have 2). A
+        reference that starts with these has the law's error (4.10) zero in every component:
+        the resume's replan. Nothing changes.
+        """
+        compensator = self._engaged_compensator(state, platform, link_force_estimate,
+                                                thrust_n)
+        extended = np.concatenate([state.q, state.q_dot,
+                                   state.rotation_wr.reshape(-1, order='F'), state.omega_r,
+                                   compensator])
+        vector = np.zeros_like(self._x['platform'])
+        pack_platform_vector(platform, vector)
+        _, _, xi, _ = self.model.evaluate(extended, vector)
+        rows = np.full((3, len(self.output_names)), math.nan)
+        for j, (jet, degree) in enumerate(zip(xi, self._degrees)):
+            rows[:degree - 1, j] = np.asarray(jet, dtype=float)[1:4]
+        return rows
+
+    def _engaged_compensator(self, state: TetherState, platform: PlatformState,
+                             link_force_estimate: float | None,
+                             thrust_n: float | None) -> list:
+        """The compensator :meth:`engage` starts (thrust, its rate 0, winch force, rate 0)."""
         limits = self.limits
         f_l = 0.0 if link_force_estimate is None else float(link_force_estimate)
         if not np.isfinite(f_l):
@@ -617,12 +653,7 @@ class DflController(KernelBacked):
         if self._active:
             compensator += [float(np.clip(-f_l, -limits.winch_force_max_n,
                                           limits.winch_force_max_n)), 0.0]
-        self._compensator = compensator
-        self._engaged = True
-        self._hold = False
-        self._has_previous = 0.0
-        self._integral = [0.0] * len(self.output_names)
-        self._integral_reset = 1.0
+        return compensator
 
     def update(self, t: float, state: TetherState, platform: PlatformState,
                reference: FlatOutputs, dt: float) -> Command:

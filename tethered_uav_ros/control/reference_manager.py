@@ -7,18 +7,20 @@ through this class, and never jumps:
 
 - :meth:`ReferenceManager.hold`: the current outputs held (link force clipped into its
   bounds), checked at ``t`` (engage);
-- :meth:`ReferenceManager.ramp_in`: from the outputs as estimated at the arming, a C4
-  transition of ``transition_duration_s`` to the target (a setpoint received before, else the
-  current outputs with the link force clipped); only the target is checked, the ramp into the
-  feasible set is exempt from the link-force bound by construction;
-- :meth:`ReferenceManager.rebase`: after a hold without estimates, from the outputs as
-  estimated now back to the plan (a setpoint schedule or a trajectory, which went on during
-  the hold): an offset that starts at the outputs fades out C4 over ``transition_duration_s``
-  (:class:`~tethered_uav_ros.core.trajectories.Rebased`), so the plan goes on where it is by
-  now. If the plan is infeasible after the fade, the current outputs (link force clipped)
-  are held instead, with the same fade. The reference is the plan plus the fade: setpoints
-  and trajectories that arrive during the fade change the plan by the rules below (relative
-  to the plan) and keep the fade;
+- :meth:`ReferenceManager.ramp_in`: from the outputs and their derivatives as estimated at
+  the arming, a C4 transition of ``transition_duration_s`` to the target (a setpoint received
+  before, else the current outputs with the link force clipped); only the target is checked,
+  the ramp into the feasible set is exempt from the link-force bound by construction;
+- :meth:`ReferenceManager.rebase` (the replan; :meth:`ReferenceManager.plan_rebase` plans it
+  without taking it): after a hold, from the outputs and their derivatives as estimated now
+  back to the plan (a setpoint schedule or a trajectory, which went on during the hold): an
+  offset in value and derivatives that starts at the state fades out C4 over
+  ``transition_duration_s``, or over a multiple of it (:data:`REPLAN_STRETCHES`) when that is
+  infeasible (:class:`~tethered_uav_ros.core.trajectories.Rebased`), so the plan goes on where
+  it is by now. If the plan is infeasible after every stretch, the current outputs (link force
+  clipped) are held instead, with the longest fade. The reference is the plan plus the fade:
+  setpoints and trajectories that arrive during the fade change the plan by the rules below
+  (relative to the plan) and keep the fade;
 - :meth:`ReferenceManager.setpoint` (``reference/setpoint``): a C4 transition from the current
   reference (:class:`~tethered_uav_ros.core.trajectories.SetpointSchedule`); NaN keeps a
   channel; the yaw goes the short way;
@@ -51,7 +53,7 @@ import numpy as np
 
 from tethered_uav_ros.core.flatness import (FlatnessMap, FlatOutputs, check_feasibility,
                                             flat_outputs_from_jet)
-from tethered_uav_ros.core.frames import wrap_angle
+from tethered_uav_ros.core.frames import link_direction, wrap_angle
 from tethered_uav_ros.core.params import SystemParams
 from tethered_uav_ros.core.platform import PlatformState
 from tethered_uav_ros.core.specs import check_fields, param, require
@@ -61,8 +63,19 @@ from tethered_uav_ros.core.trajectories import (Constant, Rebased, SetpointSched
 #: ``source`` values: no reference yet, a setpoint schedule, a trajectory (or a given plan
 #: that is not a schedule).
 SOURCES = ('none', 'setpoint', 'trajectory')
-#: Instants at which the fade of a rebase is checked (its polynomial is of degree 9).
+#: Instants per ``transition_duration_s`` at which the fade of a rebase is checked (its
+#: polynomials are of degree 9).
 FADE_CHECK_SAMPLES = 10
+#: A rebase that is infeasible over ``transition_duration_s`` is tried over these multiples
+#: of it, in order (the first feasible is taken): the faster fades first, so a short gap
+#: rejoins the plan soon, and a state far from the plan (after the autopilot's failsafe on a
+#: moving deck: 1-3 m and 1.7 rad away, moving at 1 m/s) gets the time it needs.
+REPLAN_STRETCHES = (1, 2, 4)
+#: The shortest replan takes at least the distance from the vehicle's position to the plan's
+#: (relative to the anchor) divided by this mean speed [m/s] (the peak of a C4 fade is 315/128
+#: of its mean). In SITL a replan over 3 s from 3.5 m away (mean 1.2 m/s), feasible, was
+#: overshot by 0.6 rad in elevation, towards the deck, by the loop with its latency.
+REPLAN_MEAN_SPEED_M_S = 0.5
 
 
 @dataclass(frozen=True)
@@ -151,6 +164,23 @@ class Decision:
 
     accepted: bool
     reason: str = ''
+
+
+@dataclass(frozen=True)
+class Replan:
+    """A rebase planned by :meth:`ReferenceManager.plan_rebase` (not taken yet).
+
+    Attributes:
+        reason: empty when feasible, else why not.
+        what: what the reference does (for the log).
+        fade: the faded reference (without the offsets), ``None`` when infeasible.
+        hold: the held outputs that become the plan (the fallback), ``None`` for the plan.
+    """
+
+    reason: str
+    what: str = ''
+    fade: Rebased | None = None
+    hold: SetpointSchedule | None = None
 
 
 class ReferenceManager:
@@ -277,14 +307,26 @@ class ReferenceManager:
         self._ramp_in_until_s = -math.inf
         self._from_hold = False
 
-    def ramp_in(self, values: np.ndarray, t: float, platform: PlatformState) -> tuple[str, str]:
-        """From the outputs ``values`` at ``t`` to the target (module docstring).
+    def ramp_in(self, values: np.ndarray, t: float, platform: PlatformState,
+                derivatives: np.ndarray | None = None) -> tuple[str, str]:
+        """From the state at ``t`` to the target (module docstring).
 
+        ``values``: the outputs; ``derivatives``: rows of their 1st, 2nd, ... derivatives (at
+        most the 4th; NaN or ``None``: not known, taken as 0), with which the ramp starts (a
+        :class:`~tethered_uav_ros.core.trajectories.Rebased` derivative offset fading out C4
+        with the ramp, issue 10: the reference starts at the state the vehicle is in).
         Returns ``(reason, what)``: ``reason`` is empty when the ramp was taken, ``what``
         describes it.
         """
         if not np.all(np.isfinite(values)):
             return f'outputs {self._named(values)} are not all defined', ''
+        n = len(self.names)
+        rows = (np.zeros((0, n)) if derivatives is None
+                else np.nan_to_num(np.array(derivatives, dtype=float, ndmin=2), nan=0.0))
+        if rows.ndim != 2 or rows.shape[1] != n or len(rows) > 4 \
+                or not np.all(np.isfinite(rows)):
+            return f'output derivatives {rows.tolist()}: must be at most 4 rows of {n} ' \
+                'finite or NaN values', ''
         # The plan is without the offsets: it starts at the outputs less the offsets.
         offsets = self.offset_values(t)
         if self._from_hold or self.source != 'setpoint':
@@ -298,56 +340,102 @@ class ReferenceManager:
         reason = self.check(self._with_offsets(schedule), end, end, platform)
         if reason:
             return reason, ''
-        self._fade = None
+        self._fade = (Rebased(schedule, np.zeros(n), t, duration, rows) if np.any(rows)
+                      else None)
         self._set(schedule, 'setpoint', schedule.t_end)
         self._ramp_in_until_s = end
         return '', f'reaching {self._named(target)} in {duration:g} s'
 
-    def rebase(self, values: np.ndarray, t: float,
-               platform: PlatformState) -> tuple[str, str]:
-        """Back to the plan from the outputs ``values`` at ``t``: ``(reason, what)``.
+    def rebase(self, values: np.ndarray, t: float, platform: PlatformState,
+               derivatives: np.ndarray | None = None) -> tuple[str, str]:
+        """Back to the plan from the outputs ``values`` (and ``derivatives``) at ``t``.
+
+        Takes :meth:`plan_rebase`'s reference, the replan; returns ``(reason, what)``
+        (``reason`` empty when it was taken; else nothing changes).
+        """
+        replan = self.plan_rebase(values, t, platform, derivatives)
+        if replan.reason:
+            return replan.reason, ''
+        if replan.hold is not None:
+            self._set(replan.hold, 'setpoint', -math.inf)
+        self._fade = replan.fade
+        self.reference = self._with_offsets(replan.fade)
+        self._ramp_in_until_s = t + replan.fade.duration
+        return '', replan.what
+
+    def plan_rebase(self, values: np.ndarray, t: float, platform: PlatformState,
+                    derivatives: np.ndarray | None = None) -> Replan:
+        """The reference from the state at ``t`` back to the plan, checked; nothing changes.
 
         The plan (a setpoint schedule or a trajectory) goes on as it was; an offset that
-        starts at the outputs fades out C4 over ``transition_duration_s``, so the reference
-        keeps the plan's rates and stays between the outputs and the plan. Checked: the fade
-        at :data:`FADE_CHECK_SAMPLES` instants without the link-force bounds (a slack cable
-        starts outside them, by construction) and its end with every bound; the plan after it
-        was checked when it was taken (this keeps the resume quick: a full check of a 10 s
-        trajectory costs ~0.4 s on a loaded 2-core machine, long enough for the next
-        estimate to go stale). If that fails, the current outputs held (link force clipped)
-        with the same fade; if that fails too, ``reason`` says why and nothing changes.
-        ``what`` describes the reference taken.
+        starts at the state fades out C4 over ``transition_duration_s``, or longer when the
+        vehicle is far from the plan's position (at :data:`REPLAN_MEAN_SPEED_M_S` on the
+        straight line between the two) (:class:`~tethered_uav_ros.core.trajectories.
+        Rebased`): in value ``y - y_plan(t)``,
+        and in the derivatives ``derivatives`` gives (rows: the outputs' 1st, 2nd, ...
+        derivatives at ``t``, at most the 4th; NaN or ``None``: not known, the plan's is
+        taken). With the rates the reference starts moving as the state does; with the
+        derivatives below each output's relative degree (the DFL^a's ``xi``, from the state
+        and the compensator) the law's error (4.10) starts at zero in every component, so the
+        resume is bumpless whatever the swing. If that is infeasible, the fade is tried over
+        :data:`REPLAN_STRETCHES` times the duration (a state far from the plan, e.g. after
+        the autopilot's failsafe on a moving deck, needs longer than a short gap). Checked:
+        the fade at :data:`FADE_CHECK_SAMPLES` instants per ``transition_duration_s``
+        without the link-force bounds (a slack cable starts outside them, by construction)
+        and its end with every bound; the plan after it was checked when it was taken (this
+        keeps the resume quick: a full check of a 10 s trajectory costs ~0.4 s on a loaded
+        2-core machine, long enough for the next estimate to go stale). If no stretch is
+        feasible, the current outputs held (link force clipped) with the longest fade; if
+        that fails too, ``reason`` says why.
         """
+        values = np.asarray(values, dtype=float)
         if not np.all(np.isfinite(values)):
-            return f'outputs {self._named(values)} are not all defined', ''
-        duration = self.config.transition_duration_s
+            return Replan(f'outputs {self._named(values)} are not all defined')
+        n = len(self.names)
+        known = (np.zeros((0, n)) if derivatives is None
+                 else np.array(derivatives, dtype=float, ndmin=2))
+        if known.ndim != 2 or known.shape[1] != n or len(known) > 4 \
+                or np.any(np.isinf(known)):
+            return Replan(f'output derivatives {known.tolist()}: must be at most 4 rows of '
+                          f'{n} finite or NaN values')
+        measured = ~np.isnan(known)
         offsets = self.offset_values(t)
-        current = self._plan_values(t) + offsets
-        fade = Rebased(self.plan, self._unwrapped(values, current) - current, t, duration)
-        reason = self._check_fade(fade, t, platform)
-        what = f'the {self.source} with a fading offset {self._named(fade.offset)}'
-        if reason:
-            held = self.clipped_link_force(values)
-            hold = SetpointSchedule(self.names, held - offsets)
-            fallback = Rebased(hold, self._unwrapped(values, held) - held, t, duration)
-            fallback_reason = self._check_fade(fallback, t, platform)
-            if fallback_reason:
-                return (f'the plan is {reason}; holding the current outputs is '
-                        f'{fallback_reason}'), ''
-            fade, what = fallback, (f'holding the current outputs {self._named(held)} '
-                                    f'(the plan is {reason})')
-            self._set(hold, 'setpoint', -math.inf)
-        self._fade = fade
-        self.reference = self._with_offsets(fade)
-        self._ramp_in_until_s = t + duration
-        return '', what
+        jet = np.asarray(self._with_offsets(self.plan).evaluate(t, len(known)))
+        current = jet[0]
+        rows = np.where(measured, known - jet[1:], 0.0)
+        reasons = []
+        shortest = max(self.config.transition_duration_s,
+                       self._distance_m(values, current) / REPLAN_MEAN_SPEED_M_S)
+        for stretch in REPLAN_STRETCHES:
+            duration = stretch * shortest
+            fade = Rebased(self.plan, self._unwrapped(values, current) - current, t, duration,
+                           rows)
+            reason = self._check_fade(fade, t, platform)
+            if not reason:
+                return Replan('', f'the {self.source} with a fading offset '
+                              f'{self._named(fade.offset)} (from the estimate\'s '
+                              f'{len(known)} derivatives) over {duration:g} s', fade)
+            reasons.append(f'over {duration:g} s {reason}')
+        duration = REPLAN_STRETCHES[-1] * shortest
+        held = self.clipped_link_force(values)
+        hold = SetpointSchedule(self.names, held - offsets)
+        fallback = Rebased(hold, self._unwrapped(values, held) - held, t, duration,
+                           np.where(measured, known, 0.0))
+        fallback_reason = self._check_fade(fallback, t, platform)
+        if fallback_reason:
+            return Replan(f'the plan is {"; ".join(reasons)}; holding the current outputs is '
+                          f'{fallback_reason}')
+        return Replan('', f'holding the current outputs {self._named(held)} (the plan is '
+                      f'{reasons[-1]})', fallback, hold)
 
     def _check_fade(self, fade: Rebased, t: float, platform: PlatformState) -> str:
-        """Empty if ``fade`` is feasible on ``[t, t + duration]`` (rebase docstring)."""
+        """Empty if ``fade`` is feasible on ``[t, t + duration]`` (:meth:`plan_rebase`)."""
         end = t + fade.duration
         reference = self._with_offsets(fade)
+        samples = FADE_CHECK_SAMPLES * max(1, round(fade.duration
+                                                    / self.config.transition_duration_s))
         report = check_feasibility(self.flatness, reference, lambda _t: platform, t, end,
-                                   fade.duration / FADE_CHECK_SAMPLES)
+                                   fade.duration / samples)
         during = [v for v in report.violations if not v.bound.startswith('link_force')]
         if during:
             return 'infeasible during the fade: ' + '; '.join(
@@ -504,7 +592,7 @@ class ReferenceManager:
         fade = self._fade
         if fade is None:
             return plan
-        return Rebased(plan, fade.offset, fade.t0, fade.duration)
+        return Rebased(plan, fade.offset, fade.t0, fade.duration, fade.derivatives)
 
     def _shaped(self, plan: Trajectory) -> Trajectory:
         """What is tracked for ``plan``: it with the fade of the last rebase, plus the offsets."""
@@ -521,6 +609,21 @@ class ReferenceManager:
         """Where the plan comes to rest (its value at ``t`` if it never ends)."""
         end = self.plan.t_end
         return self._plan_values(end if math.isfinite(end) else t)
+
+    def _distance_m(self, values: np.ndarray, other: np.ndarray) -> float:
+        """Distance [m] between the vehicle positions (relative to the anchor) of two outputs.
+
+        From ``link_length`` (else the fixed length), ``elevation`` and ``azimuth`` (0 when
+        the output set lacks it); 0 for an output set without the elevation.
+        """
+        if 'elevation' not in self.names:
+            return 0.0
+
+        def position(row: np.ndarray) -> np.ndarray:
+            channel = dict(zip(self.names, row))
+            length = channel.get('link_length', self.fixed_length_m or 0.0)
+            return length * link_direction(channel['elevation'], channel.get('azimuth', 0.0))
+        return float(np.linalg.norm(position(values) - position(other)))
 
     def _unwrapped(self, values: np.ndarray, near: np.ndarray) -> np.ndarray:
         """``values`` with the yaw moved by whole turns to within pi of ``near``'s yaw."""

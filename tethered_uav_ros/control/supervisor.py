@@ -53,10 +53,15 @@ Transitions with an entry action (:data:`ENTRY_ACTIONS`; all others only change 
   ``safe_hold_blend_s``. It streams for as long as the estimate stays away: the vehicle keeps
   flying and the link taut, and PX4 stays in OFFBOARD.
 - ``SAFE_HOLD -> TRACKING`` (a fresh, nominal estimate): tracking resumes without a new
-  engage: the reference is rebased on the outputs as estimated now, an offset fading out C4
-  into the plan, which went on during the hold
-  (:meth:`~tethered_uav_ros.control.reference_manager.ReferenceManager.rebase`), and the
-  compensator restarts at the held thrust. If no feasible rebase exists the hold goes on
+  engage: the reference is replanned from the outputs and their derivatives as estimated
+  now (the DFL's own: values, rates and, with the compensator the resume starts, the 2nd
+  and 3rd derivatives of the link length and angles; so the law's error starts at zero), an
+  offset fading out C4 into the plan, which went on during the hold
+  (:meth:`~tethered_uav_ros.control.reference_manager.ReferenceManager.rebase`, stretched in
+  time when the state is far), and the compensator restarts at the held thrust. While a hold
+  waits, :meth:`ControlSupervisor.resume_replan` says whether such a replan from the newest
+  estimate is feasible (what the mission's OFFBOARD re-entry asks of a state far from the
+  plan). If no feasible rebase exists the hold goes on
   (retried every :data:`RESUME_RETRY_S`). A fresh but degraded estimate (``SAFE_HOLD ->
   DEGRADED``) keeps the hold: after a withheld gap the estimator reports its estimate as
   ``recovering`` while the observer re-converges, and a rebase on that transient would make
@@ -119,6 +124,9 @@ MAX_INTERVAL_PERIODS = 3.0
 WATCHDOG_PERIODS = 1.5
 #: A resume that found no feasible rebase is tried again after this long [s].
 RESUME_RETRY_S = 1.0
+#: :meth:`ControlSupervisor.resume_replan` plans again at most this often [s] (a plan is a
+#: few milliseconds of feasibility checks; the diagnostics that report it run at ~1 Hz).
+REPLAN_CHECK_S = 0.5
 #: The planar output set (Sect. 4.6.4).
 PLANAR_NAMES = ('elevation', 'thrust_angle')
 
@@ -441,6 +449,7 @@ class ControlSupervisor:
         self._hold: _SafeHold | None = None
         self._resume_after_s = -math.inf
         self._resume_failure = ''
+        self._replan_check = (-math.inf, '')
         self._events: list[Event] = []
 
     # --- run-time changes -------------------------------------------------------------------
@@ -528,6 +537,31 @@ class ControlSupervisor:
                 and not self.stale_reason(now_s) and not self.estimate.degraded
                 and (self._stream_at_s is None
                      or now_s - self._stream_at_s <= self.config.stream_timeout_s))
+
+    def resume_replan(self, now_s: float) -> str:
+        """Empty if resuming from the newest estimate now has a feasible replan, else why not.
+
+        Asked while a hold waits for the autopilot (:meth:`waiting_for_offboard`; the
+        mission's OFFBOARD re-entry reads it from the node's diagnostics): the replan
+        :meth:`~tethered_uav_ros.control.reference_manager.ReferenceManager.plan_rebase` of
+        the resume, from the estimate's outputs and rates, planned and checked but not taken
+        (the resume plans again from the estimate it steps on). Computed at most every
+        :data:`REPLAN_CHECK_S` and kept until then.
+        """
+        if self.mode not in (Mode.SAFE_HOLD, Mode.FAILSAFE_HOLD) or self.estimate is None:
+            return f'not holding (mode {self.mode.value})'
+        if self.operation is not None:
+            return ''
+        cached_at, reason = self._replan_check
+        if now_s - cached_at < REPLAN_CHECK_S:
+            return reason
+        measured = self._measured(self.estimate)
+        derivatives = self._derivatives(self.estimate, measured, self._blend(now_s)[0])
+        replan = self.reference.plan_rebase(measured_values(self.names, measured), self.t_now(),
+                                            self.platform, derivatives)
+        reason = replan.reason and f'no feasible replan from the estimate: {replan.reason}'
+        self._replan_check = (now_s, reason)
+        return reason
 
     def on_estimate(self, now_s: float, estimate: StateEstimate) -> SupervisorOutput | None:
         """A new estimate, received at ``now_s``: the step, unless too soon or disengaged.
@@ -794,6 +828,25 @@ class ControlSupervisor:
         return measured_outputs(self.names, estimate.state, self.platform.rotation_wc,
                                 estimate.link_force_n)
 
+    def _derivatives(self, estimate: StateEstimate, measured: dict,
+                     thrust_n: float) -> np.ndarray:
+        """Rows of the outputs' derivatives at ``estimate`` for a law engaged at ``thrust_n``.
+
+        The law's own (``output_derivatives``: the DFL's ``xi``, 1st..3rd derivatives on the
+        state and the compensator its engage starts), so a replan that starts with them
+        resumes bumplessly; for a law without them, or where they are not finite, the rates
+        of :func:`measured_outputs` (NaN: not given).
+        """
+        rates = np.array([[measured[name][1] for name in self.names]])
+        of_law = getattr(self.controller, 'output_derivatives', None)
+        if of_law is None:
+            return rates
+        try:
+            rows = of_law(estimate.state, self.platform, estimate.link_force_n, thrust_n)
+        except (ValueError, ArithmeticError):
+            return rates
+        return rows if not np.any(np.isinf(rows)) else rates
+
     def _output(self, estimate: StateEstimate, command: Command,
                 jet: np.ndarray | None = None) -> SupervisorOutput:
         t = estimate.stamp_s - self._epoch_s
@@ -918,8 +971,10 @@ class ControlSupervisor:
             self._events.append(Event('info', f'armed at t={t:.3f} s: the operation commands '
                                       f'(phase {self.operation.phase.value})'))
             return wanted
-        values = measured_values(self.names, self._measured(estimate))
-        reason, what = self.reference.ramp_in(values, t, self.platform)
+        measured = self._measured(estimate)
+        values = measured_values(self.names, measured)
+        derivatives = self._derivatives(estimate, measured, self.hover_thrust_n)
+        reason, what = self.reference.ramp_in(values, t, self.platform, derivatives)
         if reason:
             self.disengage(f'armed, but tracking cannot start: {reason}')
             return Mode.DISENGAGED
@@ -1008,15 +1063,17 @@ class ControlSupervisor:
             self._events.append(Event('info', f'estimate fresh again: the operation resumes '
                                       f'at t={t:.3f} s (phase {self.operation.phase.value})'))
             return wanted
-        values = measured_values(self.names, self._measured(estimate))
-        reason, what = self.reference.rebase(values, t, self.platform)
+        measured = self._measured(estimate)
+        values = measured_values(self.names, measured)
+        thrust, _ = self._blend(now_s)
+        derivatives = self._derivatives(estimate, measured, thrust)
+        reason, what = self.reference.rebase(values, t, self.platform, derivatives)
         if reason:
             self._resume_after_s = now_s + RESUME_RETRY_S
             self._resume_failure = self.reason = f'cannot resume: {reason}'
             self._events.append(Event('error', f'estimate fresh again, but {self.reason}; the '
                                       f'safe hold goes on (next try in {RESUME_RETRY_S:g} s)'))
             return Mode.SAFE_HOLD
-        thrust, _ = self._blend(now_s)
         self.controller.engage(t, estimate.state, self.platform,
                                link_force_estimate=estimate.link_force_n, thrust_n=thrust)
         self._hold = None

@@ -1055,18 +1055,24 @@ class SetpointSchedule(_TrajectoryBase):
 class Rebased(_TrajectoryBase):
     """``source`` shifted by ``offset`` at ``t0``, the shift fading out C^4 over ``duration``.
 
-    ``y(t) = y_source(t) + offset (1 - s((t - t0) / duration))`` with the smoothstep ``s`` of
-    :func:`smoothstep_c4`: at ``t0`` the value is ``y_source(t0) + offset`` (choose
-    ``offset = y_now - y_source(t0)`` to start from a measured ``y_now``) with the source's
-    derivatives, and from ``t0 + duration`` on it is the source itself; in between it stays
-    between the two. The fading term has zero 1st..4th derivatives at both ends, so the
-    reference stays C^4. Before ``t0`` the full offset applies.
+    ``y(t) = y_source(t) + offset (1 - s(tau)) + h(tau)``, ``tau = (t - t0) / duration``, with
+    the smoothstep ``s`` of :func:`smoothstep_c4` and ``h`` the degree-9 polynomial (one per
+    channel) that starts with the 1st..k-th derivatives ``derivatives`` (rows, physical time,
+    ``k <= 4``; the rest zero) and no value, and ends with zero value and 1st..4th derivatives
+    at ``tau = 1`` (10 conditions: the Hermite segment of :class:`SetpointSchedule`). So at
+    ``t0`` the jet is the source's plus ``offset`` in value and ``derivatives`` in the
+    derivatives: choose ``offset = y_now - y_source(t0)`` and ``derivatives[k-1] = y_now^(k)
+    - y_source^(k)(t0)`` to start from a measured state (``derivatives`` ``None``: the
+    source's derivatives). From ``t0 + duration`` on it is the source itself, joined C^4.
+    With no ``derivatives`` it stays between the source and the shifted source. Before
+    ``t0`` the full offset applies (and no derivative offset).
     """
 
     source: Trajectory
     offset: np.ndarray
     t0: float
     duration: float
+    derivatives: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.source, Trajectory):
@@ -1079,6 +1085,21 @@ class Rebased(_TrajectoryBase):
             raise ValueError(f"duration={self.duration!r}: must be > 0 (a zero-length fade "
                              "would be a jump)")
         object.__setattr__(self, "duration", duration)
+        rows = np.zeros((0, n)) if self.derivatives is None else np.array(
+            self.derivatives, dtype=float, ndmin=2)
+        if rows.ndim != 2 or rows.shape[1] != n or rows.shape[0] > MAX_ORDER \
+                or not np.all(np.isfinite(rows)):
+            raise ValueError(f"derivatives={self.derivatives!r}: must be finite, at most "
+                             f"{MAX_ORDER} rows (1st..4th derivative) of {n} values")
+        object.__setattr__(self, "derivatives", rows)
+        tables = None
+        if np.any(rows):
+            jets = np.zeros((MAX_ORDER + 1, n))
+            jets[1:1 + len(rows)] = rows
+            tables = np.array([_derivative_table(_hermite_to_rest(jets[:, j], 0.0, duration))
+                               for j in range(n)])
+        # d^k h / dtau^k as Horner tables (n, 10, 5): evaluated at every control step.
+        object.__setattr__(self, "_tables", tables)
 
     @property
     def names(self) -> tuple[str, ...]:  # type: ignore[override]
@@ -1096,12 +1117,19 @@ class Rebased(_TrajectoryBase):
         return max(self.t0 + self.duration, self.source.t_end)
 
     def _jets(self, ts: np.ndarray, order: int) -> np.ndarray:
-        fade = smoothstep_c4((ts - self.t0) / self.duration, order)
+        tau = (ts - self.t0) / self.duration
+        fade = smoothstep_c4(tau, order)
         scale = self.duration ** np.arange(order + 1)
         # d^k/dt^k of (1 - s(tau)) = [k == 0] - s^(k)(tau) / duration^k.
         weights = -fade / scale[:, None]
         weights[0] += 1.0
-        return self.source.evaluate_many(ts, order) + weights.T[:, :, None] * self.offset
+        jets = self.source.evaluate_many(ts, order) + weights.T[:, :, None] * self.offset
+        if self._tables is not None:
+            inside = (tau >= 0.0) & (tau < 1.0)
+            powers = np.where(inside, tau, 0.0)[:, None] ** np.arange(_TERMS)
+            derivative = np.einsum('mj,njk->mkn', powers, self._tables[:, :, :order + 1])
+            jets = jets + np.where(inside[:, None, None], derivative / scale[:, None], 0.0)
+        return jets
 
 
 __all__ = [

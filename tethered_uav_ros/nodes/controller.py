@@ -766,10 +766,15 @@ class ControllerNode(Node):
         law = sup.last_law_command
         command_status = 'none' if sup.last_command is None else sup.last_command.status
         backend, backend_reason = self._backend()
+        now = time.monotonic()
+        waiting = sup.waiting_for_offboard(now)
+        # The replan a resume would fly from the estimate now (the mission's re-entry asks it
+        # of a state far from its plan); planned only while the hold waits for OFFBOARD.
+        replan = (sup.resume_replan(now) or 'feasible') if waiting else 'not waiting'
         values = {'controller': self.kind, 'output': self.output, 'backend': backend,
                   'backend_reason': backend_reason, 'engaged': sup.engaged,
                   'mode': sup.mode.value, 'reason': sup.reason,
-                  'waiting_for_offboard': sup.waiting_for_offboard(time.monotonic()),
+                  'waiting_for_offboard': waiting, 'resume_replan': replan,
                   'command_status': command_status, 'reference_source': reference.source,
                   'rate_hz': self._step_rate.rate_hz(), 'dt_s': sup.dt_s,
                   'watchdog_steps': sup.watchdog_steps, 'step_time_ms': self._step_ms,

@@ -27,6 +27,13 @@ an :class:`~tethered_uav_ros.estimation.supervisor.EstimatorSupervisor` (the ``e
 node's core, the observer initialised by the caller), so sensor gaps (``sensor_gaps``) walk the
 same ladder as on the vehicle: bridged by prediction (DEGRADED), then withheld (the
 supervisor's SAFE_HOLD), then resumed.
+
+In an autopilot hold (``autopilot_holds``, a window of the autopilot's offboard-loss failsafe)
+the supervisor is told that the autopilot is in ``AUTO.LOITER`` and the rotors fly PX4's
+position hold instead of the command (:class:`~tethered_uav_ros.sim.px4_emulator.
+PositionHold`, the SITL emulator's, on the true position and velocity, through the rate loop
+of ``px4_rate_loop``); the winch still follows the command (the supervisor's FAILSAFE_HOLD).
+At the end of the window the autopilot is in ``OFFBOARD`` again and the supervisor resumes.
 """
 
 from __future__ import annotations
@@ -42,7 +49,7 @@ from tethered_uav_ros.control.base import Command
 from tethered_uav_ros.control.supervisor import (ControlSupervisor, StateEstimate,
                                                  SupervisorConfig, SupervisorOutput)
 from tethered_uav_ros.core.errors import SingularityError
-from tethered_uav_ros.core.frames import hat
+from tethered_uav_ros.core.frames import hat, vector_frd_to_flu
 from tethered_uav_ros.core.measurements import AppliedInputs
 from tethered_uav_ros.core.model import Inputs, TetherState
 from tethered_uav_ros.core.outputs import measured_outputs, measured_values, output_errors
@@ -51,8 +58,10 @@ from tethered_uav_ros.core.platform import PlatformState
 from tethered_uav_ros.core.trajectories import Trajectory
 from tethered_uav_ros.estimation.supervisor import (EstimatorSupervisor,
                                                     EstimatorSupervisorConfig)
+from tethered_uav_ros.protocols.mavlink_px4 import ThrustModel
 from tethered_uav_ros.sim.actuators import RateLoop, RateLoopGains, RotorActuators
 from tethered_uav_ros.sim.plant import LINK_MODELS, CartesianPlant, PlantConfig
+from tethered_uav_ros.sim.px4_emulator import EmulatorConfig, PositionHold
 from tethered_uav_ros.sim.platform_motion import PlatformMotion
 from tethered_uav_ros.sim.sensors import (GimbalEncoderModel, ImuModel, SensorSuite,
                                           WinchEncoderModel)
@@ -330,6 +339,16 @@ class _Actuation:
             wanted = Inputs(wanted.thrust_n, torque, wanted.winch_force_n)
         return self.rotors.update(self.dt, wanted)
 
+    def hold_inputs(self, hold: PositionHold, command: Command, t_period: float, t: float,
+                    plant: CartesianPlant) -> Inputs:
+        """The autopilot's position hold on the rotors, the command's winch force."""
+        state = plant.state
+        rates_frd, thrust = hold.update(state.position_w, state.velocity_w, state.rotation_wr,
+                                        self.dt)
+        torque = self.rate_loop.torque(vector_frd_to_flu(rates_frd), state.omega_r, self.dt)
+        winch = command.inputs_profile(t_period)(t).winch_force_n
+        return self.rotors.update(self.dt, Inputs(thrust, torque, winch))
+
 
 def run_closed_loop(params: SystemParams, controller, reference: Trajectory,
                     platform_motion: PlatformMotion, initial_state: TetherState,
@@ -342,7 +361,8 @@ def run_closed_loop(params: SystemParams, controller, reference: Trajectory,
                     estimator_config: EstimatorSupervisorConfig | None = None,
                     sensor_gaps: Sequence[tuple[float, float]] = (),
                     trace: list | None = None,
-                    plant_disturbance=None) -> ClosedLoopLog:
+                    plant_disturbance=None,
+                    autopilot_holds: Sequence[tuple[float, float]] = ()) -> ClosedLoopLog:
     """Fly ``controller`` on the Cartesian plant of ``params`` (module docstring).
 
     Args:
@@ -382,6 +402,8 @@ def run_closed_loop(params: SystemParams, controller, reference: Trajectory,
         plant_disturbance: ``None`` or a :class:`~tethered_uav_ros.sim.disturbances.
             PlantDisturbance` (wind, gusts, thrust-model error) acting on the plant only; the
             estimator gets the unscaled inputs.
+        autopilot_holds: ``(start_s, end_s)`` windows of the autopilot's failsafe hold
+            (module docstring; needs ``actuators='px4_rate_loop'``).
 
     A :class:`SingularityError` or ``FloatingPointError`` of the plant ends the run early
     (``completed = False``, ``failure`` names it); the log holds what was flown.
@@ -397,6 +419,10 @@ def run_closed_loop(params: SystemParams, controller, reference: Trajectory,
     if not isinstance(reference, Trajectory):
         raise ValueError(f'reference={reference!r}: must be a Trajectory of the channels '
                          f'{names}')
+    holds = tuple((float(a), float(b)) for a, b in autopilot_holds)
+    if holds and config.actuators != 'px4_rate_loop':
+        raise ValueError(f'autopilot_holds={holds!r}: the autopilot hold flies through the '
+                         "rate loop (actuators='px4_rate_loop')")
     period = config.control_period_s
     law = _TimedLaw(controller)
     supervisor = ControlSupervisor(params, law, supervisor_config or SupervisorConfig(
@@ -420,6 +446,10 @@ def run_closed_loop(params: SystemParams, controller, reference: Trajectory,
         core.on_platform(0.0, 0.0, platform_motion.state(0.0))
         core.start_given(0.0)
     gaps = tuple((float(a), float(b)) for a, b in sensor_gaps)
+    weight = params.vehicle.mass_kg * params.gravity_m_s2
+    position_hold = PositionHold(EmulatorConfig(ThrustModel(params.vehicle.thrust_max_n),
+                                                weight))
+    autopilot_mode = None
     rows: dict = {key: [] for key in ('t', 'q', 'q_dot', 'f_l', 'ref', 'meas', 'thrust',
                                       'rates', 'torque', 'winch', 'status', 'mode', 'timing')}
     failure = ''
@@ -429,6 +459,14 @@ def run_closed_loop(params: SystemParams, controller, reference: Trajectory,
         platform = platform_motion.state(t)
         supervisor.on_platform(t, platform)
         true_state = plant.tether_state()
+        if holds:
+            in_hold = any(a <= t < b for a, b in holds)
+            mode = 'AUTO.LOITER' if in_hold else 'OFFBOARD'
+            if mode != autopilot_mode:
+                autopilot_mode = mode
+                supervisor.on_autopilot_mode(mode, t)
+                position_hold.reset()
+            supervisor.on_autopilot_stream(t)
         estimate = _seen(core, config, rng, t, true_state)
         law.update_s = math.nan
         if k == 0:
@@ -449,7 +487,11 @@ def run_closed_loop(params: SystemParams, controller, reference: Trajectory,
         try:
             for j in range(config.substeps):
                 t_step = t + j * plant.config.dt_s
-                source = plant_source = actuation.inputs(command, t, t_step, plant)
+                if autopilot_mode == 'AUTO.LOITER':
+                    source = plant_source = actuation.hold_inputs(position_hold, command, t,
+                                                                  t_step, plant)
+                else:
+                    source = plant_source = actuation.inputs(command, t, t_step, plant)
                 if plant_disturbance is not None:
                     plant.set_external_force(plant_disturbance.force_w(t_step))
                     plant_source = plant_disturbance.scaled(source)

@@ -378,12 +378,14 @@ class ReentryConfig:
     attempts: int = param(3, description='OFFBOARD requests per loss', unit='1', min=1, max=20)
     status_max_age_s: float = param(2.5, description='a /diagnostics status older than this '
                                     'counts as missing', unit='s', above=0.0, max=30.0)
-    max_offset: float = param(0.5, description='OFFBOARD is requested only with the estimate '
+    max_offset: float = param(0.5, description='OFFBOARD is requested with the estimate '
                               "within this of the mission's hold point in link_length [m], "
-                              'elevation and azimuth [rad]: a law resumed far from its plan '
-                              'diverged in SITL (a deck that moved on under the autopilot\'s '
-                              'hold); else the autopilot keeps its failsafe', unit='m or rad',
-                              above=0.0, max=10.0)
+                              'elevation and azimuth [rad], or farther when the controller '
+                              'reports a feasible replan from the estimate (resume_replan): '
+                              'a law resumed far from its plan without one diverged in SITL '
+                              "(a deck that moved on under the autopilot's hold); else the "
+                              'autopilot keeps its failsafe', unit='m or rad', above=0.0,
+                              max=10.0)
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -458,6 +460,38 @@ def near_plan(q: Sequence[float] | None, q_plan: Sequence[float], max_offset: fl
     planned = ', '.join(f'{float(v):.3g}' for v in q_plan)
     return (f'the estimate (l, phi, delta) = ({shown}) is {max(offsets):.3g} from the hold '
             f'point ({planned}), more than reentry.max_offset {max_offset:g}')
+
+
+def replan_feasible(view: DiagnosticsView, now_s: float, max_age_s: float) -> str:
+    """'' when the controller reports a feasible replan for its resume now, else why not.
+
+    The controller's ``control`` status carries ``resume_replan`` while its hold waits for
+    OFFBOARD: ``feasible`` when the replan from the current estimate (values and rates of the
+    outputs) back to the plan passes the feasibility check
+    (``ControlSupervisor.resume_replan``), else the check's reason.
+    """
+    control = view.status('controller', 'control', now_s, max_age_s)
+    if control is None:
+        return 'no recent controller diagnostics'
+    replan = control[2].get('resume_replan')
+    if replan is None:
+        return 'the controller reports no resume replan'
+    return '' if replan == 'feasible' else f'controller: {replan}'
+
+
+def reachable(q: Sequence[float] | None, q_plan: Sequence[float], max_offset: float,
+              why_no_replan: str) -> str:
+    """The re-entry's third condition: '' when the plan is reachable from the estimate ``q``.
+
+    Near the plan (:func:`near_plan`), or far from it with a feasible replan of the
+    controller's resume (``why_no_replan`` empty, :func:`replan_feasible`): the resume then
+    flies a reference from the state the vehicle is in back to the plan, instead of a law
+    starting with the whole offset as its error. Else both reasons.
+    """
+    far = near_plan(q, q_plan, max_offset)
+    if not far or not why_no_replan:
+        return ''
+    return f'{far}, and {why_no_replan}'
 
 
 class ReentryGate:

@@ -751,8 +751,8 @@ class Mission:
 
     def _recover_offboard(self, now: float) -> None:
         """After the failsafe left OFFBOARD: re-enter it once stream and estimate are healthy."""
-        from tethered_uav_ros.tools.flight_safety import (estimate_healthy, near_plan,
-                                                          stream_fresh)
+        from tethered_uav_ros.tools.flight_safety import (estimate_healthy, reachable,
+                                                          replan_feasible, stream_fresh)
 
         c, gate = self.client, self.reentry
         if gate.lost_s is None:
@@ -768,7 +768,8 @@ class Mission:
         plan = [self.params.setpoint[n] for n in ('link_length', 'elevation', 'azimuth')]
         if not gate.ready(now, stream_fresh(c.diagnostics, now, max_age),
                           estimate_healthy(c.diagnostics, c.health_quality, now, max_age)
-                          or near_plan(c.latest_q(), plan, gate.config.max_offset)):
+                          or reachable(c.latest_q(), plan, gate.config.max_offset,
+                                       replan_feasible(c.diagnostics, now, max_age))):
             return
         gate.requested(now)
         self.offboard_requests += 1
