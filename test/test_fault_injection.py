@@ -154,7 +154,10 @@ def test_bridge_stop_1_5_s_the_mission_then_recovers_or_holds_under_control(brid
     """After PX4's failsafe the whole flight stays airborne: OFFBOARD again, or a named abort.
 
     Before the re-entry gate's ``max_offset``, the mission re-entered OFFBOARD from a state
-    the moving deck had carried far from the plan, and 3 of 4 such flights fell.
+    the moving deck had carried far from the plan, and 3 of 4 such flights fell. With the
+    replan the gate also accepts a far state the controller can replan from; a recovery
+    must then show the controller tracking again (once, the resume found no feasible replan
+    in OFFBOARD, held 16 s, and the flight was reported a success).
     """
     outcome = bridge_stop
     assert outcome.passed, _explain(outcome)
@@ -163,11 +166,19 @@ def test_bridge_stop_1_5_s_the_mission_then_recovers_or_holds_under_control(brid
     assert any(m != 'OFFBOARD' for m in modes[first:]), modes  # PX4's failsafe acted
     assert outcome.disarms_in_air == 0 and outcome.min_height_m > 0.3, _explain(outcome)
     result = json.loads((outcome.run_dir / 'mission.json').read_text())
+    control = [v.get('mode') for v in _statuses(outcome.run_dir, '/diagnostics', 'control')]
+    held = control.index('failsafe_hold') if 'failsafe_hold' in control else None
+    assert held is not None, control  # the controller saw the autopilot's failsafe
     if outcome.exit_code == 0:
-        # Recovered: OFFBOARD re-entered after a fresh stream, a healthy estimate near the plan.
+        # Recovered: OFFBOARD re-entered (a fresh stream, a healthy estimate near the plan or
+        # with a feasible replan) and the controller tracked again, to the end.
         assert modes[-1] == 'OFFBOARD' and result['offboard_reentries'] >= 1, (modes, result)
+        assert 'tracking' in control[held:] and control[-1] in ('tracking', 'degraded'), \
+            control
     else:
-        # Or ended in a controlled hold, named.
+        # Or ended in a controlled hold, the reason named (OFFBOARD not regained: the gate's
+        # reason; or regained and then failed: the vehicle left its reference, the
+        # controller did not track).
         assert result['vehicle'] == 'airborne, armed, holding' and outcome.failure, result
 
 

@@ -319,3 +319,18 @@ def test_reentry_accepts_a_far_state_only_with_a_feasible_replan_of_the_controll
     old = fs.DiagnosticsView()
     old.observe(1.0, 'controller: control', 2, 'failsafe_hold', {'mode': 'failsafe_hold'})
     assert 'reports no resume replan' in fs.replan_feasible(old, 1.0, 2.5)
+
+
+def test_a_controller_holding_in_offboard_is_named_and_a_tracking_one_is_not():
+    """The mission fails a flight whose controller holds in OFFBOARD beyond
+    ``reentry.track_timeout_s`` (measured: a resume with no feasible replan held 16 s and
+    the flight was reported a success)."""
+    view = fs.DiagnosticsView()
+    assert fs.controller_holding(view, 1.0, 2.5) == ''
+    view.observe(1.0, 'controller: control', 2, 'safe_hold: cannot resume',
+                 {'mode': 'safe_hold', 'reason': 'cannot resume: the plan is infeasible'})
+    why = fs.controller_holding(view, 1.0, 2.5)
+    assert why == 'controller safe_hold: cannot resume: the plan is infeasible', why
+    view.observe(2.0, 'controller: control', 0, 'tracking', {'mode': 'tracking'})
+    assert fs.controller_holding(view, 2.0, 2.5) == ''
+    assert fs.ReentryConfig().track_timeout_s == 3.0

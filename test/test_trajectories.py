@@ -401,6 +401,14 @@ def test_rebased_with_derivatives_starts_at_the_state_and_ends_c4_on_its_source(
     # (the 4th derivative vanishes linearly; 1e-4 bounds it).
     before = 3.0 - 1e-7
     _assert_within(rebased.evaluate(before) - source.evaluate(before), 1e-4, "at the end:")
+    # A shorter derivative window: the same start, the derivative offsets gone after it.
+    short = Rebased(source, offset, 1.0, 2.0, derivatives, derivative_duration=0.5)
+    np.testing.assert_allclose(short.evaluate(1.0), start, atol=1e-9)
+    np.testing.assert_allclose(short.evaluate_many([1.6, 2.5]),
+                               Rebased(source, offset, 1.0, 2.0).evaluate_many([1.6, 2.5]),
+                               atol=1e-12)
+    with pytest.raises(ValueError, match="derivative_duration"):
+        Rebased(source, offset, 1.0, 2.0, derivatives, derivative_duration=3.0)
     assert Rebased(source, offset, 1.0, 2.0).derivatives.shape == (0, 2)
     with pytest.raises(ValueError, match="derivatives"):
         Rebased(source, offset=offset, t0=1.0, duration=1.0, derivatives=[1.0])

@@ -374,12 +374,15 @@ class ReferenceManager:
         Rebased`): in value ``y - y_plan(t)``,
         and in the derivatives ``derivatives`` gives (rows: the outputs' 1st, 2nd, ...
         derivatives at ``t``, at most the 4th; NaN or ``None``: not known, the plan's is
-        taken). With the rates the reference starts moving as the state does; with the
-        derivatives below each output's relative degree (the DFL^a's ``xi``, from the state
-        and the compensator) the law's error (4.10) starts at zero in every component, so the
-        resume is bumpless whatever the swing. If that is infeasible, the fade is tried over
-        :data:`REPLAN_STRETCHES` times the duration (a state far from the plan, e.g. after
-        the autopilot's failsafe on a moving deck, needs longer than a short gap). Checked:
+        taken), their offsets fading within ``transition_duration_s`` also when the value's
+        fade is longer (their excursion grows with the fade's duration to the power of their
+        order: over 15-30 s, the jerk of a vehicle in the autopilot's hold carried the
+        length below its minimum). With the rates the reference starts moving as the state
+        does; with the derivatives below each output's relative degree (the DFL^a's ``xi``,
+        from the state and the compensator) the law's error (4.10) starts at zero in every
+        component, so the resume is bumpless whatever the swing. If that is infeasible, the
+        fade is tried over :data:`REPLAN_STRETCHES` times the duration (a state far from the
+        plan, e.g. after the autopilot's failsafe on a moving deck, needs longer). Checked:
         the fade at :data:`FADE_CHECK_SAMPLES` instants per ``transition_duration_s``
         without the link-force bounds (a slack cable starts outside them, by construction)
         and its end with every bound; the plan after it was checked when it was taken (this
@@ -409,7 +412,7 @@ class ReferenceManager:
         for stretch in REPLAN_STRETCHES:
             duration = stretch * shortest
             fade = Rebased(self.plan, self._unwrapped(values, current) - current, t, duration,
-                           rows)
+                           rows, min(duration, self.config.transition_duration_s))
             reason = self._check_fade(fade, t, platform)
             if not reason:
                 return Replan('', f'the {self.source} with a fading offset '
@@ -420,7 +423,8 @@ class ReferenceManager:
         held = self.clipped_link_force(values)
         hold = SetpointSchedule(self.names, held - offsets)
         fallback = Rebased(hold, self._unwrapped(values, held) - held, t, duration,
-                           np.where(measured, known, 0.0))
+                           np.where(measured, known, 0.0),
+                           min(duration, self.config.transition_duration_s))
         fallback_reason = self._check_fade(fallback, t, platform)
         if fallback_reason:
             return Replan(f'the plan is {"; ".join(reasons)}; holding the current outputs is '
@@ -592,7 +596,8 @@ class ReferenceManager:
         fade = self._fade
         if fade is None:
             return plan
-        return Rebased(plan, fade.offset, fade.t0, fade.duration, fade.derivatives)
+        return Rebased(plan, fade.offset, fade.t0, fade.duration, fade.derivatives,
+                       fade.derivative_duration)
 
     def _shaped(self, plan: Trajectory) -> Trajectory:
         """What is tracked for ``plan``: it with the fade of the last rebase, plus the offsets."""

@@ -1059,7 +1059,10 @@ class Rebased(_TrajectoryBase):
     the smoothstep ``s`` of :func:`smoothstep_c4` and ``h`` the degree-9 polynomial (one per
     channel) that starts with the 1st..k-th derivatives ``derivatives`` (rows, physical time,
     ``k <= 4``; the rest zero) and no value, and ends with zero value and 1st..4th derivatives
-    at ``tau = 1`` (10 conditions: the Hermite segment of :class:`SetpointSchedule`). So at
+    after ``derivative_duration`` (default ``duration``; at most it: 10 conditions, the
+    Hermite segment of :class:`SetpointSchedule`). A short ``derivative_duration`` bounds
+    what the derivatives do: the excursion of ``h`` grows with the duration to the power of
+    the derivative's order. So at
     ``t0`` the jet is the source's plus ``offset`` in value and ``derivatives`` in the
     derivatives: choose ``offset = y_now - y_source(t0)`` and ``derivatives[k-1] = y_now^(k)
     - y_source^(k)(t0)`` to start from a measured state (``derivatives`` ``None``: the
@@ -1073,6 +1076,7 @@ class Rebased(_TrajectoryBase):
     t0: float
     duration: float
     derivatives: np.ndarray | None = None
+    derivative_duration: float | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.source, Trajectory):
@@ -1092,11 +1096,17 @@ class Rebased(_TrajectoryBase):
             raise ValueError(f"derivatives={self.derivatives!r}: must be finite, at most "
                              f"{MAX_ORDER} rows (1st..4th derivative) of {n} values")
         object.__setattr__(self, "derivatives", rows)
+        window = duration if self.derivative_duration is None else _check_scalar(
+            "derivative_duration", self.derivative_duration)
+        if not 0.0 < window <= duration:
+            raise ValueError(f"derivative_duration={self.derivative_duration!r}: must be in "
+                             f"(0, duration={duration}]")
+        object.__setattr__(self, "derivative_duration", window)
         tables = None
         if np.any(rows):
             jets = np.zeros((MAX_ORDER + 1, n))
             jets[1:1 + len(rows)] = rows
-            tables = np.array([_derivative_table(_hermite_to_rest(jets[:, j], 0.0, duration))
+            tables = np.array([_derivative_table(_hermite_to_rest(jets[:, j], 0.0, window))
                                for j in range(n)])
         # d^k h / dtau^k as Horner tables (n, 10, 5): evaluated at every control step.
         object.__setattr__(self, "_tables", tables)
@@ -1125,10 +1135,13 @@ class Rebased(_TrajectoryBase):
         weights[0] += 1.0
         jets = self.source.evaluate_many(ts, order) + weights.T[:, :, None] * self.offset
         if self._tables is not None:
-            inside = (tau >= 0.0) & (tau < 1.0)
-            powers = np.where(inside, tau, 0.0)[:, None] ** np.arange(_TERMS)
+            window = self.derivative_duration
+            u = (ts - self.t0) / window
+            inside = (u >= 0.0) & (u < 1.0)
+            powers = np.where(inside, u, 0.0)[:, None] ** np.arange(_TERMS)
             derivative = np.einsum('mj,njk->mkn', powers, self._tables[:, :, :order + 1])
-            jets = jets + np.where(inside[:, None, None], derivative / scale[:, None], 0.0)
+            divisors = window ** np.arange(order + 1)
+            jets = jets + np.where(inside[:, None, None], derivative / divisors[:, None], 0.0)
         return jets
 
 

@@ -387,8 +387,26 @@ class ReentryConfig:
                               'autopilot keeps its failsafe', unit='m or rad', above=0.0,
                               max=10.0)
 
+    track_timeout_s: float = param(3.0, description='in OFFBOARD, a controller that holds '
+                                   '(safe_hold, failsafe_hold: no feasible replan, no estimate) '
+                                   'longer than this fails the flight: the autopilot takes its '
+                                   'hold commands, which do not hold a position', unit='s',
+                                   above=0.0, max=60.0)
+
     def __post_init__(self) -> None:
         check_fields(self)
+
+
+def controller_holding(view: DiagnosticsView, now_s: float, max_age_s: float) -> str:
+    """The controller's hold and its reason while it holds instead of tracking, else ''.
+
+    From its ``control`` status (``mode`` ``safe_hold`` or ``failsafe_hold``); '' when it
+    tracks or the status is missing (the liveness judges a silent controller).
+    """
+    control = view.status('controller', 'control', now_s, max_age_s)
+    if control is None or control[2].get('mode') not in ('safe_hold', 'failsafe_hold'):
+        return ''
+    return f"controller {control[2]['mode']}: {control[2].get('reason', control[1])}"
 
 
 def stream_fresh(view: DiagnosticsView, now_s: float, max_age_s: float) -> str:

@@ -618,6 +618,7 @@ class Mission:
         self._next_progress_s = 0.0
         self._armed_at_s = time.monotonic()
         self._offboard_seen = False
+        self._holding_since: float | None = None
         self._trajectory_start_s: float | None = None
         self._trajectory_shape: tuple[list[str], np.ndarray, np.ndarray] | None = None
         self._operation_phase: str | None = None
@@ -746,8 +747,31 @@ class Mission:
                 self.log(f'back in OFFBOARD after {now - self.reentry.lost_s:.1f} s')
                 self.phase('flying')
             self.reentry.recovered()
+            self._check_tracking(now)
         elif self._offboard_seen and c.mode is not None:
             self._recover_offboard(now)
+
+    def _check_tracking(self, now: float) -> None:
+        """In OFFBOARD the controller tracks; a hold longer than ``track_timeout_s`` fails.
+
+        The autopilot flies the hold's commands (zero rates, a quasi-static thrust), which do
+        not hold a position: measured in SITL, a controller whose replan after a failsafe
+        re-entry was infeasible held for 16 s while the cable ran out to 8 m, and the flight
+        was reported a success (``controller/error`` is not published in a hold).
+        """
+        from tethered_uav_ros.tools.flight_safety import controller_holding
+
+        config = self.params.reentry
+        why = controller_holding(self.client.diagnostics, now, config.status_max_age_s)
+        if not why:
+            self._holding_since = None
+            return
+        if self._holding_since is None:
+            self._holding_since = now
+        elif now - self._holding_since > config.track_timeout_s:
+            raise MissionError(EXIT_ABORTED, f'the autopilot is in OFFBOARD but the controller '
+                               f'has not tracked for {now - self._holding_since:.1f} s '
+                               f'(> reentry.track_timeout_s {config.track_timeout_s:g}): {why}')
 
     def _recover_offboard(self, now: float) -> None:
         """After the failsafe left OFFBOARD: re-enter it once stream and estimate are healthy."""
