@@ -49,9 +49,12 @@ reaching the bridge, setpoints sent, estimates published, autopilot messages) wi
 ``liveness_timeout_s``, and the tracking error of ``controller/error`` within
 ``max_tracking_error``. When the autopilot's failsafe leaves OFFBOARD, the mission waits for a
 fresh setpoint stream, a healthy estimate (``estimator/health`` nominal, or the estimator's
-diagnostics when that topic is absent) and a tracking controller held for ``reentry.settle_s``
-and then requests OFFBOARD again (``reentry.attempts`` within ``reentry.timeout_s``; else it
-aborts into the hold). It publishes its phase on ``mission/phase`` (latched ``String``).
+diagnostics when that topic is absent), a tracking controller and the plan reachable (the
+estimate within ``reentry.max_offset`` of the hold point, or the controller's
+``resume_replan`` feasible) held for ``reentry.settle_s`` and then requests OFFBOARD again
+(``reentry.attempts`` within ``reentry.timeout_s``; else it aborts into the hold). In
+OFFBOARD a controller that holds instead of tracking for ``reentry.track_timeout_s`` fails
+the flight. It publishes its phase on ``mission/phase`` (latched ``String``).
 
 While waiting for the stack, a progress bar on a terminal names what is still missing
 (``tools/progress.py``). Progress (flight time and time left, |tracking error| per output from
