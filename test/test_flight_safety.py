@@ -333,4 +333,8 @@ def test_a_controller_holding_in_offboard_is_named_and_a_tracking_one_is_not():
     assert why == 'controller safe_hold: cannot resume: the plan is infeasible', why
     view.observe(2.0, 'controller: control', 0, 'tracking', {'mode': 'tracking'})
     assert fs.controller_holding(view, 2.0, 2.5) == ''
+    # The failsafe hold is the re-entry's business (the autopilot is not taking commands;
+    # the mission's latched mode may still say OFFBOARD during a link cut).
+    view.observe(3.0, 'controller: control', 2, 'failsafe_hold', {'mode': 'failsafe_hold'})
+    assert fs.controller_holding(view, 3.0, 2.5) == ''
     assert fs.ReentryConfig().track_timeout_s == 3.0

@@ -387,10 +387,10 @@ class ReentryConfig:
                               'autopilot keeps its failsafe', unit='m or rad', above=0.0,
                               max=10.0)
 
-    track_timeout_s: float = param(3.0, description='in OFFBOARD, a controller that holds '
-                                   '(safe_hold, failsafe_hold: no feasible replan, no estimate) '
-                                   'longer than this fails the flight: the autopilot takes its '
-                                   'hold commands, which do not hold a position', unit='s',
+    track_timeout_s: float = param(3.0, description='in OFFBOARD, a controller in its safe '
+                                   'hold (no feasible replan at the resume, no estimate) longer '
+                                   'than this fails the flight: the autopilot takes the hold '
+                                   'commands, which do not hold a position', unit='s',
                                    above=0.0, max=60.0)
 
     def __post_init__(self) -> None:
@@ -398,13 +398,15 @@ class ReentryConfig:
 
 
 def controller_holding(view: DiagnosticsView, now_s: float, max_age_s: float) -> str:
-    """The controller's hold and its reason while it holds instead of tracking, else ''.
+    """The controller's safe hold and its reason while it holds instead of tracking, else ''.
 
-    From its ``control`` status (``mode`` ``safe_hold`` or ``failsafe_hold``); '' when it
-    tracks or the status is missing (the liveness judges a silent controller).
+    From its ``control`` status (``mode`` ``safe_hold``: the autopilot takes its commands,
+    but it has no estimate or no feasible replan to resume with); '' when it tracks, in its
+    failsafe hold (the autopilot is not taking the commands: the re-entry's business) or
+    when the status is missing (the liveness judges a silent controller).
     """
     control = view.status('controller', 'control', now_s, max_age_s)
-    if control is None or control[2].get('mode') not in ('safe_hold', 'failsafe_hold'):
+    if control is None or control[2].get('mode') != 'safe_hold':
         return ''
     return f"controller {control[2]['mode']}: {control[2].get('reason', control[1])}"
 

@@ -751,11 +751,13 @@ class Mission:
                 self.phase('flying')
             self.reentry.recovered()
             self._check_tracking(now)
-        elif self._offboard_seen and c.mode is not None:
-            self._recover_offboard(now)
+        else:
+            self._holding_since = None
+            if self._offboard_seen and c.mode is not None:
+                self._recover_offboard(now)
 
     def _check_tracking(self, now: float) -> None:
-        """In OFFBOARD the controller tracks; a hold longer than ``track_timeout_s`` fails.
+        """In OFFBOARD the controller tracks; a safe hold beyond ``track_timeout_s`` fails.
 
         The autopilot flies the hold's commands (zero rates, a quasi-static thrust), which do
         not hold a position: measured in SITL, a controller whose replan after a failsafe
