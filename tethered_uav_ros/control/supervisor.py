@@ -973,8 +973,11 @@ class ControlSupervisor:
             return wanted
         measured = self._measured(estimate)
         values = measured_values(self.names, measured)
-        derivatives = self._derivatives(estimate, measured, self.hover_thrust_n)
-        reason, what = self.reference.ramp_in(values, t, self.platform, derivatives)
+        # The measured rates only: with the law's 2nd and 3rd derivatives too (a prediction
+        # from the hover thrust and a slack link) the ramp-in of the SITL link-cut flights
+        # peaked at 18-37 N of link force 1 s after the arming (10 N without derivatives).
+        rates = np.array([[measured[name][1] for name in self.names]])
+        reason, what = self.reference.ramp_in(values, t, self.platform, rates)
         if reason:
             self.disengage(f'armed, but tracking cannot start: {reason}')
             return Mode.DISENGAGED
