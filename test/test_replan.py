@@ -162,7 +162,7 @@ def test_after_the_autopilots_hold_the_resume_replans_from_the_far_state_and_con
     np.testing.assert_allclose(reference[1][:3], state.q_dot, atol=1e-9)
     # Bumpless: measured max errors in the first 0.2 s after the resume 1.6e-4 m, 1.5e-4 and
     # 3.0e-4 rad (bounds 30x: estimation noise). The rebase on values only (before the
-    # replan) reached 0.36 m of length error after this resume, the replan 0.039 m.
+    # replan) reached 0.36 m of length error after this resume, the replan 0.015 m.
     first = (log.t >= resumed_s) & (log.t < resumed_s + 0.2)
     bump = np.abs(log.error[first][:, :3]).max(axis=0)
     assert np.all(bump < [0.005, 0.005, 0.01]), bump
@@ -172,8 +172,8 @@ def test_after_the_autopilots_hold_the_resume_replans_from_the_far_state_and_con
                for q, t in zip(log.q, log.t)]
     assert min(heights) > 1.0 and log.link_force_n.max() < PARAMS.link.force_max_n
     # Tracked all the way back from 1.3 rad away and on the plan after the fade (6.75 s):
-    # measured max errors after the resume 0.024 m, 0.016, 0.012 rad, 0.076 N, 8.4e-3 rad,
-    # in the last 2 s 7.6e-3 m, 0.012, 3.3e-3 rad, 2.3e-3 N, 6.7e-3 rad; bounds about 3x.
+    # measured max errors after the resume 0.015 m, 0.010, 0.010 rad, 0.033 N, 8.4e-3 rad,
+    # in the last 2 s 6.0e-3 m, 9.8e-3, 3.7e-3 rad, 2.1e-3 N, 6.4e-3 rad; bounds 3-5x.
     after = np.abs(log.error[log.t >= resumed_s]).max(axis=0)
     assert np.all(after < [0.08, 0.05, 0.04, 0.25, 0.03]), dict(zip(log.output_names, after))
     late = log.t >= log.t[-1] - 2.0
