@@ -49,9 +49,12 @@ reaching the bridge, setpoints sent, estimates published, autopilot messages) wi
 ``liveness_timeout_s``, and the tracking error of ``controller/error`` within
 ``max_tracking_error``. When the autopilot's failsafe leaves OFFBOARD, the mission waits for a
 fresh setpoint stream, a healthy estimate (``estimator/health`` nominal, or the estimator's
-diagnostics when that topic is absent) and a tracking controller held for ``reentry.settle_s``
-and then requests OFFBOARD again (``reentry.attempts`` within ``reentry.timeout_s``; else it
-aborts into the hold). It publishes its phase on ``mission/phase`` (latched ``String``).
+diagnostics when that topic is absent), a tracking controller and the plan reachable (the
+estimate within ``reentry.max_offset`` of the hold point, or the controller's
+``resume_replan`` feasible) held for ``reentry.settle_s`` and then requests OFFBOARD again
+(``reentry.attempts`` within ``reentry.timeout_s``; else it aborts into the hold). In
+OFFBOARD a controller that holds instead of tracking for ``reentry.track_timeout_s`` fails
+the flight. It publishes its phase on ``mission/phase`` (latched ``String``).
 
 While waiting for the stack, a progress bar on a terminal names what is still missing
 (``tools/progress.py``). Progress (flight time and time left, |tracking error| per output from
@@ -618,6 +621,7 @@ class Mission:
         self._next_progress_s = 0.0
         self._armed_at_s = time.monotonic()
         self._offboard_seen = False
+        self._holding_since: float | None = None
         self._trajectory_start_s: float | None = None
         self._trajectory_shape: tuple[list[str], np.ndarray, np.ndarray] | None = None
         self._operation_phase: str | None = None
@@ -746,13 +750,38 @@ class Mission:
                 self.log(f'back in OFFBOARD after {now - self.reentry.lost_s:.1f} s')
                 self.phase('flying')
             self.reentry.recovered()
-        elif self._offboard_seen and c.mode is not None:
-            self._recover_offboard(now)
+            self._check_tracking(now)
+        else:
+            self._holding_since = None
+            if self._offboard_seen and c.mode is not None:
+                self._recover_offboard(now)
+
+    def _check_tracking(self, now: float) -> None:
+        """In OFFBOARD the controller tracks; a safe hold beyond ``track_timeout_s`` fails.
+
+        The autopilot flies the hold's commands (zero rates, a quasi-static thrust), which do
+        not hold a position: measured in SITL, a controller whose replan after a failsafe
+        re-entry was infeasible held for 16 s while the cable ran out to 8 m, and the flight
+        was reported a success (``controller/error`` is not published in a hold).
+        """
+        from tethered_uav_ros.tools.flight_safety import controller_holding
+
+        config = self.params.reentry
+        why = controller_holding(self.client.diagnostics, now, config.status_max_age_s)
+        if not why:
+            self._holding_since = None
+            return
+        if self._holding_since is None:
+            self._holding_since = now
+        elif now - self._holding_since > config.track_timeout_s:
+            raise MissionError(EXIT_ABORTED, f'the autopilot is in OFFBOARD but the controller '
+                               f'has not tracked for {now - self._holding_since:.1f} s '
+                               f'(> reentry.track_timeout_s {config.track_timeout_s:g}): {why}')
 
     def _recover_offboard(self, now: float) -> None:
         """After the failsafe left OFFBOARD: re-enter it once stream and estimate are healthy."""
-        from tethered_uav_ros.tools.flight_safety import (estimate_healthy, near_plan,
-                                                          stream_fresh)
+        from tethered_uav_ros.tools.flight_safety import (estimate_healthy, reachable,
+                                                          replan_feasible, stream_fresh)
 
         c, gate = self.client, self.reentry
         if gate.lost_s is None:
@@ -768,7 +797,8 @@ class Mission:
         plan = [self.params.setpoint[n] for n in ('link_length', 'elevation', 'azimuth')]
         if not gate.ready(now, stream_fresh(c.diagnostics, now, max_age),
                           estimate_healthy(c.diagnostics, c.health_quality, now, max_age)
-                          or near_plan(c.latest_q(), plan, gate.config.max_offset)):
+                          or reachable(c.latest_q(), plan, gate.config.max_offset,
+                                       replan_feasible(c.diagnostics, now, max_age))):
             return
         gate.requested(now)
         self.offboard_requests += 1
