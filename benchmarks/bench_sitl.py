@@ -1,7 +1,9 @@
 """SITL benchmark: the default mission flown by ``scripts/run_sim.sh``, separate vs composed.
 
 Each variant is one flight of ``scripts/run_sim.sh CONFIG --duration S --ports free
---compose ...`` (its own run directory and ROS domain), optionally beside a CPU hog: a process
+--compose ... --handoff ...`` (its own run directory and ROS domain), optionally at other
+rates (``--rate HZ``: HIGHRES_IMU, estimates and control all at HZ, through an extra params
+file, ``run_sim.sh --params``), optionally beside a CPU hog: a process
 that keeps ``--hog`` of one core busy for the whole flight (busy 7 ms, idle 3 ms at 0.7), as
 other work on a companion computer would. Read from the flight's ``report/summary.json``
 (``tools/analyze_bag.py``), per variant:
@@ -19,11 +21,15 @@ the same invocation. The machine's other load is printed before and after (``os.
 on a shared machine compare ratios within one invocation, and repeat (``--repeat``).
 
 Variants (``--variants``, comma-separated): ``separate`` (every node its own process),
-``composed`` (imu_ingest, estimator, controller in one process), ``composed+bridge`` (and the
-MAVLink bridge); each with ``:hog`` for the CPU-hog flight.
+``composed`` (imu_ingest, estimator, controller in one process, delivering to each other over
+DDS), ``direct`` (the same process, ``imu/data`` and ``tether/state`` handed from node to node
+in the publishing call: ``ros/handoff.py``), ``composed+bridge`` and ``direct+bridge`` (and
+the MAVLink bridge in that process, on its own thread); each with ``:hog`` for the CPU-hog
+flight.
 
-Usage: ``python benchmarks/bench_sitl.py [--config cable] [--duration 20]
-[--variants separate,composed,separate:hog,composed:hog] [--repeat 1] [--hog 0.7]``.
+Usage: ``python benchmarks/bench_sitl.py [--config cable] [--duration 20] [--rate HZ]
+[--variants separate,composed,direct,separate:hog,composed:hog,direct:hog] [--repeat 1]
+[--hog 0.7]``.
 """
 
 from __future__ import annotations
@@ -45,8 +51,13 @@ from tethered_uav_ros.tools.progress import Progress
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 RUN_SIM = REPO_ROOT / 'scripts' / 'run_sim.sh'
-COMPOSE = {'separate': 'none', 'composed': 'imu_ingest estimator controller',
-           'composed+bridge': 'imu_ingest estimator controller mavlink_bridge'}
+CHAIN = 'imu_ingest estimator controller'
+HANDED_OFF = 'imu/data tether/state'
+#: Variant -> (run_sim.sh --compose, --handoff).
+COMPOSE = {'separate': ('separate', 'none'), 'composed': (CHAIN, 'none'),
+           'direct': (CHAIN, HANDED_OFF),
+           'composed+bridge': (f'{CHAIN} mavlink_bridge', 'none'),
+           'direct+bridge': (f'{CHAIN} mavlink_bridge', HANDED_OFF)}
 #: Targets of the real-time fast path (issue "Real-time fast path"), printed next to the
 #: figures.
 TARGETS = {'rate_fraction': 0.95, 'p50_ms': 3.0, 'p99_ms': 8.0, 'cpu_total': 130.0,
@@ -64,7 +75,28 @@ def hog(fraction: float, stop: multiprocessing.Event) -> None:
         time.sleep(idle_s)
 
 
-def fly(config: str, duration_s: float, variant: str, hog_fraction: float, work: Path) -> dict:
+def rate_params(rate_hz: float, path: Path) -> Path:
+    """A params file that runs HIGHRES_IMU at ``rate_hz`` and estimation and control on every
+    IMU sample (the 250 Hz configuration at ``--rate 250``)."""
+    path.write_text(f'''# bench_sitl.py --rate {rate_hz:g}: the IMU at that rate, estimation and
+# control on every IMU sample.
+/**/mavlink_bridge:
+  ros__parameters:
+    highres_imu_rate_hz: {float(rate_hz)}
+/**/estimator:
+  ros__parameters:
+    publish_rate_hz: {float(rate_hz)}
+    publish_every_imu_sample: true
+/**/controller:
+  ros__parameters:
+    rate_hz: {float(rate_hz)}
+    step_every_estimate: true
+''')
+    return path
+
+
+def fly(config: str, duration_s: float, variant: str, hog_fraction: float, work: Path,
+        extra_params: Path | None = None) -> dict:
     """One flight; the summary's figures."""
     kind, _, load = variant.partition(':')
     run_dir = work / f'{variant.replace(":", "_").replace("+", "_")}_{time.monotonic_ns()}'
@@ -78,8 +110,10 @@ def fly(config: str, duration_s: float, variant: str, hog_fraction: float, work:
     started = time.monotonic()
     try:
         proc = subprocess.run(['bash', str(RUN_SIM), config, '--duration', str(duration_s),
-                               '--ports', 'free', '--compose', COMPOSE[kind], '--run-dir',
-                               str(run_dir)], cwd=REPO_ROOT, env=env, stdout=subprocess.PIPE,
+                               '--ports', 'free', '--compose', COMPOSE[kind][0],
+                               '--handoff', COMPOSE[kind][1], '--run-dir', str(run_dir),
+                               *(['--params', str(extra_params)] if extra_params else [])],
+                              cwd=REPO_ROOT, env=env, stdout=subprocess.PIPE,
                               stderr=subprocess.STDOUT, text=True, stdin=subprocess.DEVNULL)
     finally:
         stop.set()
@@ -161,7 +195,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     parser.add_argument('--config', default='cable')
     parser.add_argument('--duration', type=float, default=20.0, help='flight after arming [s]')
-    parser.add_argument('--variants', default='separate,composed,separate:hog,composed:hog')
+    parser.add_argument('--variants',
+                        default='separate,composed,direct,separate:hog,composed:hog,direct:hog')
+    parser.add_argument('--rate', type=float, default=None,
+                        help='HIGHRES_IMU, estimate and control rate [Hz] (default: the config)')
     parser.add_argument('--repeat', type=int, default=1)
     parser.add_argument('--hog', type=float, default=0.7, help='fraction of a core')
     parser.add_argument('--keep', action='store_true', help='keep the run directories')
@@ -172,13 +209,15 @@ def main() -> None:
         if kind not in COMPOSE or load not in ('', 'hog'):
             parser.error(f'unknown variant {variant!r}')
     work = Path(tempfile.mkdtemp(prefix='bench_sitl_'))
-    print(f'load average before: {os.getloadavg()}; runs in {work}', flush=True)
+    extra = rate_params(args.rate, work / 'rate.yaml') if args.rate else None
+    print(f'load average before: {os.getloadavg()}; runs in {work}'
+          + (f'; rates {args.rate:g} Hz' if args.rate else ''), flush=True)
     results = []
     progress = Progress(args.repeat * len(variants), 'bench_sitl', unit='flights')
     for repeat in range(args.repeat):
         for variant in variants:
             progress.set_status(f'flight {repeat + 1}/{args.repeat} {variant}')
-            result = fly(args.config, args.duration, variant, args.hog, work)
+            result = fly(args.config, args.duration, variant, args.hog, work, extra)
             progress.print(f"flight {repeat + 1}/{args.repeat} {variant}: exit "
                            f"{result['exit']}, {result['wall_s']:.0f} s: "
                            + ' / '.join(result['tail']))
@@ -186,7 +225,7 @@ def main() -> None:
             results.append(result)
     progress.close()
     print(f'load average after: {os.getloadavg()}')
-    print_table(results, configured_imu_rate(args.config))
+    print_table(results, args.rate or configured_imu_rate(args.config))
     (work / 'bench_sitl.json').write_text(json.dumps(results, indent=2))
     print(f'\nraw figures: {work / "bench_sitl.json"}')
     if not args.keep:

@@ -3,10 +3,11 @@
 usage: ``python benchmarks/soak.py [--config cable] [--duration 600] [--period 5]
 [--run-dir DIR]``
 
-Flies ``scripts/run_sim.sh CONFIG --duration S --ports free`` and samples every node of the
-run's ``pids`` file every ``--period`` seconds: RSS (``VmRSS`` of ``/proc/PID/status``) and
-CPU (``utime + stime`` of ``/proc/PID/stat``). After the flight it prints, per node, the RSS
-at the arming, at the end and its growth (goal: < 5 MB per node), the mean CPU share of one
+Flies ``scripts/run_sim.sh CONFIG --duration S --ports free`` and samples every process of
+the run's ``pids`` file (a node's own, or ``composed`` for the nodes the launch runs in one
+process) every ``--period`` seconds: RSS (``VmRSS`` of ``/proc/PID/status``) and
+CPU (``utime + stime`` of ``/proc/PID/stat``). After the flight it prints, per process, the RSS
+at the arming, at the end and its growth (goal: < 5 MB per process), the mean CPU share of one
 core, and, from the bag, the gaps between consecutive ``cmd/body_rate_thrust`` commands
 (receive times in the bag) against the control period ``1 / rate_hz`` of the config's
 controller (goal: no gap > 3 periods). Writes ``DIR/soak.json`` and ``DIR/soak_rss.png``.
@@ -55,6 +56,7 @@ def command_gaps(bag: Path, topic: str = '/tether/cmd/body_rate_thrust') -> list
 def main() -> int:
     """Fly, sample, print the figures; 1 when a goal is missed or the flight failed."""
     from tethered_uav_ros.core.params import load_params_document
+    from tethered_uav_ros.tools.flight_safety import read_pids
 
     parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     parser.add_argument('--config', default='cable')
@@ -85,12 +87,8 @@ def main() -> int:
             if armed_s is None and 'setpoint {' in (run_dir / 'run_sim.out').read_text(
                     errors='replace'):
                 armed_s = now
-            pids = {}
-            if (run_dir / 'pids').is_file():
-                for line in (run_dir / 'pids').read_text().splitlines():
-                    name, pid = line.split()
-                    pids[name] = int(pid)
-            for name, pid in pids.items():
+            # One entry per process: a node's own, or `composed` for the nodes run together.
+            for name, pid in read_pids(run_dir / 'pids').items():
                 value = sample(pid)
                 if value is not None:
                     series.setdefault(name, []).append((now - start, *value))

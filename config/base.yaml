@@ -30,6 +30,15 @@
       passive_torque: 0.0                     # N m, tau_W' (passive only)
       fixed_length: 0.0                       # m (fixed only)
       max_torque: 0.5                         # N m, |tau_W| bound of the winch motor
+# --- how the launchers start the nodes (scripts/launch_stack.sh, scripts/run_sim.sh; no
+# node reads this block) ---
+/**/launch:
+  ros__parameters:
+    compose: [imu_ingest, estimator, controller]  # one process, `composed`, for the IMU ->
+                                 # estimate -> command chain (docs/launching.md "Composed fast
+                                 # path"); `separate`: every node in its own process (also
+                                 # `--compose separate` of the launchers). The bridge stays
+                                 # apart: composing it measured no better
 # --- per-node blocks, keyed /**/<node> so they apply in any namespace; every other
 # parameter keeps the default its node declares (run a node
 # with --help to see them all, with units and ranges) ---

@@ -3,7 +3,8 @@
 #
 # usage: scripts/launch_stack.sh CONFIG [--ns NAME] [--nodes "a b c"] [--run-dir DIR]
 #            [--params FILE] [--timeout S] [--no-setup] [--module-prefix PREFIX]
-#            [--restart N] [--restart-delay S] [--compose "a b c" | --compose none]
+#            [--restart N] [--restart-delay S] [--compose "a b c" | --compose separate]
+#            [--handoff "TOPIC TOPIC" | --handoff none]
 #            [--record [TOPIC...]]
 #
 #   CONFIG           config/<CONFIG>.yaml or a path to a params file (every node gets it).
@@ -11,8 +12,11 @@
 #   --nodes "a b"    the nodes to start, in order (default: the configuration's node set, see
 #                    tl_default_nodes in scripts/lib_launch.sh).
 #   --run-dir DIR    logs/<node>.log, pids, status, the recorder's params and bag/ go here
-#                    (default: runs/<date>-<time>-<config> in the repository).
-#   --params FILE    an extra params file given to every node after CONFIG (its values win).
+#                    (default: runs/<date>-<time>-<config> in the repository). pids has a
+#                    line `NAME PID` per process, and the composed process's nodes after
+#                    its PID: `composed PID imu_ingest estimator controller`.
+#   --params FILE    an extra params file given to every node after CONFIG (its values win);
+#                    repeatable (a later file wins).
 #   --timeout S      seconds (integer) of each stop stage: SIGINT, then SIGTERM, then SIGKILL
 #                    (default: 10).
 #   --no-setup       do not run scripts/setup_venv.sh (the venv must exist).
@@ -22,16 +26,23 @@
 #   --restart-delay S  seconds (integer) before a restart (default 1).
 #   --compose "a b"  run these nodes of the set in one process named `composed`
 #                    (tethered_uav_ros.ros.composition: EventsExecutor, nodes with guard
-#                    conditions or coroutines on a thread of their own); `none` = every node
-#                    in its own process. Default: `compose` of the config's `/**/launch`
-#                    block, else none.
+#                    conditions or coroutines on a thread of their own); `separate` (or
+#                    `none`) = every node in its own process. Default: `compose` of the
+#                    `/**/launch` block of the params files (config/base.yaml composes
+#                    imu_ingest estimator controller; CONFIG or --params may override it),
+#                    else separate.
+#   --handoff "T T"  topics the composed process hands from node to node directly, in the
+#                    publishing call (tethered_uav_ros/ros/handoff.py; they are still
+#                    published); `none`: over DDS only. Default: `handoff` of the
+#                    `/**/launch` block, else none.
 #   --record [T...]  record topics T (default: every project topic) to RUN_DIR/bag; adds the
 #                    recorder node if the node set lacks it. Must be the last option.
 #
 # Every node runs as
 #   python -m PREFIX.<node> --ros-args --params-file CONFIG [--params-file FILE] -r __ns:=/NS
 # and the composed ones as
-#   python -m tethered_uav_ros.ros.composition a b c --ros-args (the same arguments)
+#   python -m tethered_uav_ros.ros.composition a b c --handoff T,T --ros-args (the same
+#   arguments)
 # Environment: ROS_DOMAIN_ID (default 42) and ROS_AUTOMATIC_DISCOVERY_RANGE (default LOCALHOST;
 # SUBNET to split the stack over machines, see docs/launching.md) are passed on unchanged.
 #
@@ -62,13 +73,14 @@ shift
 NAMESPACE=$TL_DEFAULT_NAMESPACE
 NODES=""
 RUN_DIR=""
-EXTRA_PARAMS=""
+EXTRA_PARAMS=()
 STOP_TIMEOUT_S=$TL_DEFAULT_STOP_TIMEOUT_S
 SKIP_SETUP=0
 MODULE_PREFIX=tethered_uav_ros.nodes
 RECORD=0
 RECORD_TOPICS=()
 COMPOSE=""
+HANDOFF=""
 
 need_value() {
     [[ $# -ge 2 && -n "$2" ]] || tl_die "$TL_EXIT_USAGE" "$1 needs a value (see --help)"
@@ -79,13 +91,14 @@ while [[ $# -gt 0 ]]; do
         --ns) need_value "$@"; NAMESPACE="${2#/}"; shift 2 ;;
         --nodes) need_value "$@"; NODES=$2; shift 2 ;;
         --run-dir) need_value "$@"; RUN_DIR=$2; shift 2 ;;
-        --params) need_value "$@"; EXTRA_PARAMS=$2; shift 2 ;;
+        --params) need_value "$@"; EXTRA_PARAMS+=("$2"); shift 2 ;;
         --timeout) need_value "$@"; STOP_TIMEOUT_S=$2; shift 2 ;;
         --no-setup) SKIP_SETUP=1; shift ;;
         --module-prefix) need_value "$@"; MODULE_PREFIX=$2; shift 2 ;;
         --restart) need_value "$@"; TL_MAX_RESTARTS=$2; shift 2 ;;
         --restart-delay) need_value "$@"; TL_RESTART_DELAY_S=$2; shift 2 ;;
         --compose) need_value "$@"; COMPOSE=$2; shift 2 ;;
+        --handoff) need_value "$@"; HANDOFF=$2; shift 2 ;;
         --record) RECORD=1; shift; RECORD_TOPICS=("$@"); break ;;
         -h | --help) usage; exit 0 ;;
         *) tl_die "$TL_EXIT_USAGE" "unknown argument '$1' (see --help)" ;;
@@ -100,8 +113,9 @@ done
     || tl_die "$TL_EXIT_USAGE" "--restart-delay $TL_RESTART_DELAY_S: must be a whole number of seconds"
 [[ "$NAMESPACE" =~ ^[A-Za-z][A-Za-z0-9_/]*$ ]] \
     || tl_die "$TL_EXIT_USAGE" "--ns $NAMESPACE: must be a ROS namespace (letters, digits, _, /)"
-[[ -z "$EXTRA_PARAMS" || -f "$EXTRA_PARAMS" ]] \
-    || tl_die "$TL_EXIT_USAGE" "--params $EXTRA_PARAMS: no such file"
+for extra in "${EXTRA_PARAMS[@]}"; do
+    [[ -f "$extra" ]] || tl_die "$TL_EXIT_USAGE" "--params $extra: no such file"
+done
 
 CONFIG_FILE="$(tl_resolve_config "$ROOT" "$CONFIG_ARG")"
 # Every params file is stacked on the shared values (docs/interfaces.md, "Parameter files").
@@ -121,12 +135,20 @@ if [[ -z "$RUN_DIR" ]]; then
 fi
 mkdir -p "$RUN_DIR/logs"
 RUN_DIR="$(realpath "$RUN_DIR")"
-[[ -z "$EXTRA_PARAMS" ]] || EXTRA_PARAMS="$(realpath "$EXTRA_PARAMS")"
+for i in "${!EXTRA_PARAMS[@]}"; do
+    EXTRA_PARAMS[i]="$(realpath "${EXTRA_PARAMS[i]}")"
+done
 
 tl_setup_venv "$ROOT" "$SKIP_SETUP"
 tl_ros_env
-[[ -n "$COMPOSE" ]] || COMPOSE="$(tl_config_compose "$CONFIG_FILE")"
-[[ "$COMPOSE" != none ]] || COMPOSE=""
+[[ -n "$COMPOSE" ]] \
+    || COMPOSE="$(tl_config_launch compose "$BASE_CONFIG_FILE" "$CONFIG_FILE" "${EXTRA_PARAMS[@]}")"
+[[ -n "$HANDOFF" ]] \
+    || HANDOFF="$(tl_config_launch handoff "$BASE_CONFIG_FILE" "$CONFIG_FILE" "${EXTRA_PARAMS[@]}")"
+HANDOFF="${HANDOFF:-none}"
+[[ "$HANDOFF" =~ ^[A-Za-z0-9_/\ ]+$ ]] \
+    || tl_die "$TL_EXIT_USAGE" "handoff '$HANDOFF': topic names separated by spaces, or none"
+[[ "$COMPOSE" != none && "$COMPOSE" != separate ]] || COMPOSE=""
 # The composed nodes of this node set (in the set's order); fewer than two: none.
 COMPOSED=()
 for node in "${NODE_LIST[@]}"; do
@@ -135,7 +157,7 @@ done
 ((${#COMPOSED[@]} >= 2)) || COMPOSED=()
 tl_log "config=$CONFIG_FILE ns=/$NAMESPACE nodes='${NODE_LIST[*]}' run_dir=$RUN_DIR" \
     "restarts=$TL_MAX_RESTARTS" \
-    "composed='${COMPOSED[*]:-none}'" \
+    "composed='${COMPOSED[*]:-none}' handoff='$HANDOFF'" \
     "ROS_DOMAIN_ID=$ROS_DOMAIN_ID ROS_AUTOMATIC_DISCOVERY_RANGE=$ROS_AUTOMATIC_DISCOVERY_RANGE"
 
 if [[ " ${NODE_LIST[*]} " == *" recorder "* ]]; then
@@ -154,16 +176,20 @@ for node in "${NODE_LIST[@]}"; do
         # The composed process starts where its first node would.
         [[ "$node" == "${COMPOSED[0]}" ]] || continue
         name=composed
+        TL_MEMBERS[composed]="${COMPOSED[*]}"
         command=("$TL_PYTHON" -m tethered_uav_ros.ros.composition)
         for member in "${COMPOSED[@]}"; do
             command+=("$MODULE_PREFIX.$member")
         done
+        command+=(--handoff "$(tr ' ' , <<<"$HANDOFF")")
         command+=(--ros-args --params-file "$BASE_CONFIG_FILE" --params-file "$CONFIG_FILE")
     else
         command=("$TL_PYTHON" -m "$MODULE_PREFIX.$node" --ros-args --params-file "$BASE_CONFIG_FILE"
                  --params-file "$CONFIG_FILE")
     fi
-    [[ -z "$EXTRA_PARAMS" ]] || command+=(--params-file "$EXTRA_PARAMS")
+    for extra in "${EXTRA_PARAMS[@]}"; do
+        command+=(--params-file "$extra")
+    done
     [[ "$node" != recorder ]] || command+=(--params-file "$RUN_DIR/recorder.yaml")
     command+=(-r "__ns:=/$NAMESPACE")
     tl_start "$name" "$RUN_DIR/logs/$name.log" "${command[@]}"

@@ -152,20 +152,26 @@ tl_default_nodes() {
     esac
 }
 
-# tl_config_compose CONFIG_FILE: the `compose` entry of the config's `/**/launch` block (a
-# list or a space-separated string of node names; empty when absent).
-tl_config_compose() {
-    "$TL_PYTHON" - "$1" <<'COMPOSE_PY'
+# tl_config_launch KEY FILE...: the entry KEY of the `/**/launch` block of the stacked params
+# files (the last file that has it wins, as for a node's parameter), a list printed as
+# space-separated words; empty when no file has it. Keys: `compose` (node names, or
+# `separate`: every node in its own process) and `handoff` (topics handed directly from node
+# to node inside the composed process, or `none`).
+tl_config_launch() {
+    "$TL_PYTHON" - "$@" <<'LAUNCH_PY'
 import sys
 
 import yaml
 
-with open(sys.argv[1], encoding='utf-8') as stream:
-    document = yaml.safe_load(stream) or {}
-block = (document.get('/**/launch') or {}).get('ros__parameters') or {}
-value = block.get('compose', '')
+key, value = sys.argv[1], ''
+for path in sys.argv[2:]:
+    with open(path, encoding='utf-8') as stream:
+        document = yaml.safe_load(stream) or {}
+    block = (document.get('/**/launch') or {}).get('ros__parameters') or {}
+    if key in block:
+        value = block[key]
 print(' '.join(value) if isinstance(value, list) else str(value))
-COMPOSE_PY
+LAUNCH_PY
 }
 
 # tl_write_recorder_params FILE NODE_FQN BAG_PATH TOPIC...: the recorder node's params file.
@@ -216,6 +222,8 @@ TL_PIDS=()
 declare -gA TL_STATUS=()
 #: Per node: its command (for a restart), its log, its current PID, its restarts so far.
 declare -gA TL_COMMAND=() TL_LOG=() TL_CURRENT=() TL_RESTARTED=()
+#: Per process that runs several nodes (the composed one): the names of its nodes.
+declare -gA TL_MEMBERS=()
 #: Restarts allowed per node after it exits on its own (0: fail-stop), and the delay [s].
 TL_MAX_RESTARTS=${TL_MAX_RESTARTS:-0}
 TL_RESTART_DELAY_S=${TL_RESTART_DELAY_S:-1}
@@ -239,7 +247,9 @@ tl_supervisor_init() {
     trap 'TL_STOP_SIGNAL=TERM' TERM
 }
 
-# tl_start NAME LOG COMMAND...: start COMMAND in the background, output to LOG.
+# tl_start NAME LOG COMMAND...: start COMMAND in the background, output to LOG. The pids file
+# gets `NAME PID` and, for a process that runs several nodes (TL_MEMBERS[NAME]), their names
+# after it: `composed PID imu_ingest estimator controller`.
 tl_start() {
     local name=$1 log=$2
     shift 2
@@ -257,7 +267,7 @@ tl_start() {
     TL_COMMAND[$name]="$(printf '%q ' "$@")"
     TL_LOG[$name]=$log
     TL_CURRENT[$name]=$pid
-    echo "$name $pid" >>"$TL_PID_FILE"
+    echo "$name $pid${TL_MEMBERS[$name]:+ ${TL_MEMBERS[$name]}}" >>"$TL_PID_FILE"
     tl_log "started $name (pid $pid, log $log)"
 }
 

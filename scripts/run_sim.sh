@@ -2,7 +2,8 @@
 # The simulated tethered flight, the project's main job.
 #
 # usage: scripts/run_sim.sh [CONFIG] [--duration S] [--run-dir DIR] [--ports free]
-#                           [--replay-fps F] [--compose "a b c" | none]
+#                           [--replay-fps F] [--compose "a b c" | separate] [--params FILE]
+#                           [--handoff "TOPIC TOPIC" | none]
 #                           [--mavlink-proxy AUTOPILOT_PORT:BRIDGE_PORT]
 #        scripts/run_sim.sh [CONFIG] --in-process [SCENARIO ARGS...]
 #
@@ -16,9 +17,16 @@
 #                  with --ports free: the autopilot's MAVLink goes through a UDP proxy that the
 #                  caller runs (tools/fault_injection.py, to cut the link): the emulator sends
 #                  to 127.0.0.1:A, the bridge listens on 127.0.0.1:B.
-#   --compose "a b" | none
-#                  run these nodes in one process (scripts/launch_stack.sh --compose); default:
-#                  the config's `/**/launch` block.
+#   --compose "a b" | separate
+#                  run these nodes in one process (scripts/launch_stack.sh --compose), or
+#                  every node in its own process; default: the `/**/launch` block of the
+#                  params files (config/base.yaml: imu_ingest, estimator and controller in
+#                  one process, `composed`).
+#   --handoff "T T" | none
+#                  topics the composed process hands from node to node directly
+#                  (scripts/launch_stack.sh --handoff); default: the `/**/launch` block.
+#   --params FILE  an extra params file for every node, after CONFIG (its values win;
+#                  repeatable), e.g. other rates; the mission reads CONFIG alone.
 #   --sitl         accepted for compatibility: the software-in-the-loop flight is the default.
 #   --replay-fps F frames per second of bag time of the report's 3D replay (default: that of
 #                  tools/analyze_bag.py, 10); the CI flights use fewer to save rendering time.
@@ -84,6 +92,7 @@ PORTS=config
 MAVLINK_PROXY=""
 ANALYSIS_ARGS=()
 COMPOSE_ARGS=()
+EXTRA_ARGS=()
 while [[ $# -gt 0 ]]; do
     case "$1" in
         --duration) DURATION_S=$2; shift 2 ;;
@@ -93,8 +102,14 @@ while [[ $# -gt 0 ]]; do
                 || { echo "run_sim.sh: --ports takes 'free' or 'config'" >&2; exit 2; }
             PORTS=$2; shift 2 ;;
         --compose)
-            [[ -n "${2:-}" ]] || { echo "run_sim.sh: --compose takes node names or 'none'" >&2; exit 2; }
-            COMPOSE_ARGS=(--compose "$2"); shift 2 ;;
+            [[ -n "${2:-}" ]] || { echo "run_sim.sh: --compose takes node names or 'separate'" >&2; exit 2; }
+            COMPOSE_ARGS+=(--compose "$2"); shift 2 ;;
+        --handoff)
+            [[ -n "${2:-}" ]] || { echo "run_sim.sh: --handoff takes topic names or 'none'" >&2; exit 2; }
+            COMPOSE_ARGS+=(--handoff "$2"); shift 2 ;;
+        --params)
+            [[ -f "${2:-}" ]] || { echo "run_sim.sh: --params takes an existing params file" >&2; exit 2; }
+            EXTRA_ARGS+=(--params "$(realpath "$2")"); shift 2 ;;
         --sitl) shift ;;
         --mavlink-proxy)
             [[ "${2:-}" =~ ^[0-9]+:[0-9]+$ ]] \
@@ -184,7 +199,7 @@ INTERRUPTED=""
 trap 'INTERRUPTED=INT' INT
 trap 'INTERRUPTED=TERM' TERM
 "$ROOT/scripts/launch_stack.sh" "$CONFIG" --run-dir "$RUN_DIR" --no-setup "${PORT_PARAMS[@]}" \
-    "${COMPOSE_ARGS[@]}" --record "${TOPICS[@]}" > "$RUN_DIR/launch.log" 2>&1 < /dev/null &
+    "${COMPOSE_ARGS[@]}" "${EXTRA_ARGS[@]}" --record "${TOPICS[@]}" > "$RUN_DIR/launch.log" 2>&1 < /dev/null &
 LAUNCHER=$!
 rm -f "$RUN_DIR/mission.json"
 "$PYTHON" -m tethered_uav_ros.tools.mission --config "$CONFIG" --duration "$DURATION_S" \

@@ -8,9 +8,12 @@ node set in one real process, and the same commands as separate processes for th
 - As a process: ``imu_ingest estimator controller mavlink_bridge`` in one process answer a
   parameter set, the controller's service and the bridge's coroutine services, and exit 0 on
   SIGINT; a bad parameter of one of them exits 2.
+- The direct handoff (``ros/handoff.py``): the subscriber in the process gets the same message
+  object inside the publishing call, and only there; the topic is still published over DDS;
+  a handoff that would re-enter its publisher is refused.
 - Parity: a deterministic lock-step replay (each step's inputs, then the IMU sample, then the
   wait for that sample's estimate or command) gives the same commands, stamp by stamp, from the
-  composed process and from three separate processes.
+  composed process (over DDS and with the direct handoff) and from three separate processes.
 """
 
 from __future__ import annotations
@@ -201,6 +204,86 @@ def test_guard_conditions_and_coroutines_go_to_the_wait_set_thread(context):
         rclpy.try_shutdown()
 
 
+def test_a_handed_off_topic_reaches_the_callback_in_the_publishing_call_and_dds_too(context):
+    """``ros.handoff.link_in_process``: the subscriber in the process gets the very message
+    object inside ``publish`` (before it returns) and only there (its DDS subscription is
+    gone); a subscriber outside the link still gets it over DDS; a raw subscription and a
+    topic without an in-process publisher are left alone."""
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+    from std_msgs.msg import Int32
+
+    from tethered_uav_ros.ros import handoff
+
+    upstream = Node('handoff_upstream', context=context)
+    downstream = Node('handoff_downstream', context=context)
+    outside = Node('handoff_outside', context=context)
+    pub = upstream.create_publisher(Int32, 'handoff_topic', 10)
+    handed: list[tuple[Int32, bool]] = []
+    in_publish = threading.local()
+    downstream.create_subscription(
+        Int32, 'handoff_topic', lambda m: handed.append((m, getattr(in_publish, 'on', False))),
+        10)
+    raw: list[bytes] = []
+    downstream.create_subscription(Int32, 'handoff_topic', raw.append, 10, raw=True)
+    downstream.create_subscription(Int32, 'handoff_elsewhere', lambda m: None, 10)
+    over_dds: list[int] = []
+    outside.create_subscription(Int32, 'handoff_topic', lambda m: over_dds.append(m.data), 10)
+    links = handoff.link_in_process([upstream, downstream],
+                                    ['handoff_topic', 'handoff_elsewhere'])
+    assert [link.describe() for link in links] == [
+        '/handoff_topic: handoff_upstream -> handoff_downstream']
+    # The plain subscription is gone; the raw one and the other topic's stay.
+    assert sorted((s.topic_name, s.raw) for s in downstream.subscriptions) == [
+        ('/handoff_elsewhere', False), ('/handoff_topic', True)]
+    executor = SingleThreadedExecutor(context=context)
+    for node in (upstream, downstream, outside):
+        executor.add_node(node)
+    try:
+        assert spin_until(lambda: executor.spin_once(timeout_sec=0.01),
+                          lambda: pub.get_subscription_count() >= 2)
+        messages = [Int32(data=k) for k in range(3)]
+        for msg in messages:
+            in_publish.on = True
+            pub.publish(msg)
+            in_publish.on = False
+        # Handed off at once, the same objects, inside publish.
+        assert [(m is msg, inside) for (m, inside), msg in zip(handed, messages)] == [
+            (True, True)] * 3
+        assert spin_until(lambda: executor.spin_once(timeout_sec=0.01),
+                          lambda: len(over_dds) == 3 and len(raw) == 3)
+        assert over_dds == [0, 1, 2] and len(handed) == 3  # never twice
+    finally:
+        executor.shutdown()
+        for node in (upstream, downstream, outside):
+            node.destroy_node()
+
+
+def test_a_handoff_that_would_publish_back_into_its_publisher_is_refused(context):
+    """estimator -> controller (tether/state) with controller -> estimator
+    (controller/compensator) handed off would re-enter the estimator's callback."""
+    from rclpy.node import Node
+    from std_msgs.msg import Int32
+
+    from tethered_uav_ros.ros import handoff
+
+    a, b = Node('handoff_a', context=context), Node('handoff_b', context=context)
+    a.create_publisher(Int32, 'forward', 10)
+    b.create_subscription(Int32, 'forward', lambda m: None, 10)
+    b.create_publisher(Int32, 'back', 10)
+    a.create_subscription(Int32, 'back', lambda m: None, 10)
+    try:
+        with pytest.raises(ValueError, match='publish back into'):
+            handoff.link_in_process([a, b], ['forward', 'back'])
+        # Nothing was changed by the refused call.
+        assert len(list(a.subscriptions)) == 1 and len(list(b.subscriptions)) == 1
+        assert [link.topic for link in handoff.link_in_process([a, b], ['forward'])] == [
+            '/forward']
+    finally:
+        a.destroy_node()
+        b.destroy_node()
+
+
 def test_node_class_is_found_by_its_node_name():
     from tethered_uav_ros.nodes.controller import ControllerNode
     from tethered_uav_ros.nodes.imu_ingest import ImuIngestNode
@@ -214,9 +297,10 @@ def test_node_class_is_found_by_its_node_name():
 
 # --- the node set in one process --------------------------------------------------------------
 
-def composed_process(nodes, env, log_dir, params_path, name='composed') -> CommandProcess:
+def composed_process(nodes, env, log_dir, params_path, name='composed',
+                     handoff: str = 'none') -> CommandProcess:
     command = [sys.executable, '-m', 'tethered_uav_ros.ros.composition', *nodes,
-               '--ros-args', '--params-file', str(params_path)]
+               '--handoff', handoff, '--ros-args', '--params-file', str(params_path)]
     return CommandProcess(name, command, env, log_dir, REPO_ROOT)
 
 
@@ -492,19 +576,25 @@ def test_composed_and_separate_processes_give_the_same_commands(isolated_ros_env
                                                                     str(params)])
                 for node in ('imu_ingest', 'estimator', 'controller')]
 
-    def composed(params):
+    def composed(params, handoff='none'):
         return [composed_process(['imu_ingest', 'estimator', 'controller'], isolated_ros_env,
-                                 params.parent, params)]
+                                 params.parent, params, handoff=handoff)]
 
-    (tmp_path / 'separate').mkdir()
-    (tmp_path / 'composed').mkdir()
+    def direct(params):
+        return composed(params, 'imu/data,tether/state')
+
+    for name in ('separate', 'composed', 'direct'):
+        (tmp_path / name).mkdir()
     apart = _replay(separate, isolated_ros_env, tmp_path / 'separate', processes)
     together = _replay(composed, isolated_ros_env, tmp_path / 'composed', processes)
-    assert set(apart) == set(together)
+    handed = _replay(direct, isolated_ros_env, tmp_path / 'direct', processes)
+    assert set(apart) == set(together) == set(handed)
     values_apart = np.array([apart[k] for k in sorted(apart)])
     values_together = np.array([together[k] for k in sorted(together)])
+    values_handed = np.array([handed[k] for k in sorted(handed)])
     # The commands move (the replay's motion reaches them), so equality is not trivial.
     assert np.ptp(values_apart[:, 3]) > 1e-3 and np.ptp(values_apart[:, :3]) > 1e-4
     # The same samples in the same order through the same code: the same floating-point
-    # results, bit for bit.
+    # results, bit for bit, whether the nodes meet over DDS or by the direct handoff.
     np.testing.assert_array_equal(values_together, values_apart)
+    np.testing.assert_array_equal(values_handed, values_apart)

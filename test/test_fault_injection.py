@@ -2,10 +2,12 @@
 ``scripts/run_sim.sh`` with one fault each, judged from the exit status, the mission's result,
 the report and the bag (the simulator's true link state and ``mavlink/armed``).
 
-- controller ``kill -9``: the flight fails with a non-zero exit naming the node, and the
-  vehicle is never disarmed above the deck;
-- estimator SIGSTOP 1.5 s: the estimate goes DEGRADED (``estimator/health``, the controller's
-  ``mode``), then tracking resumes without a new engage;
+- ``kill -9`` of the composed process (the default launch runs imu_ingest, estimator and
+  controller in one process, ``composed``): the flight fails with a non-zero exit naming that
+  process, and the vehicle is never disarmed above the deck;
+- estimator SIGSTOP 1.5 s, in the separate launch (``--compose separate``: the estimator its
+  own process, so the stop hits it alone): the estimate goes DEGRADED (``estimator/health``,
+  the controller's ``mode``), then tracking resumes without a new engage;
 - bridge SIGSTOP 1.5 s: PX4's failsafe leaves OFFBOARD, the vehicle stays airborne and the
   mission re-enters OFFBOARD (or ends in a controlled hold), never disarming in the air.
 
@@ -70,27 +72,32 @@ def _modes(run_dir: Path) -> list[str]:
                 for c, _, raw in reader.messages(connections=connections)]
 
 
-def test_controller_kill_9_fails_the_flight_naming_it_without_a_disarm_in_the_air(
+def test_composed_process_kill_9_fails_the_flight_naming_it_without_a_disarm_in_the_air(
         tmp_path, ros_domain_id):
-    outcome = _fly(fi.Fault('kill9_controller', 'kill9', 'controller', expect='fails_named'),
+    outcome = _fly(fi.Fault('kill9_composed', 'kill9', 'composed', expect='fails_named'),
                    tmp_path, ros_domain_id)
     assert outcome.passed, _explain(outcome)
+    # The process that was killed ran the three nodes of the chain, and the table says so.
+    assert outcome.process_nodes == ('imu_ingest', 'estimator', 'controller'), _explain(
+        outcome)
+    assert fi.process_label(outcome) == 'composed (imu_ingest+estimator+controller)'
     assert outcome.exit_code == 6, _explain(outcome)
-    assert 'node controller' in outcome.failure, _explain(outcome)
-    assert 'run_sim.sh: FLIGHT FAILED (exit 6): node controller' in outcome.output
+    assert 'node composed' in outcome.failure, _explain(outcome)
+    assert 'run_sim.sh: FLIGHT FAILED (exit 6): node composed' in outcome.output
     # Airborne all along (the simulator flew on under the autopilot's failsafe hold), never
     # disarmed above the deck, and the mission said it left the vehicle holding.
     assert outcome.disarms_in_air == 0 and outcome.min_height_m > 0.3, _explain(outcome)
     assert outcome.vehicle == 'airborne, armed, holding', _explain(outcome)
     summary = (outcome.run_dir / 'report' / 'summary.md').read_text().splitlines()
-    assert summary[2].startswith('**FLIGHT FAILED: node controller'), summary[:4]
+    assert summary[2].startswith('**FLIGHT FAILED: node composed'), summary[:4]
 
 
 def test_estimator_stop_1_5_s_degrades_then_tracks_again_without_a_new_engage(
         tmp_path, ros_domain_id):
-    outcome = _fly(fi.Fault('stop1.5_estimator', 'stop', 'estimator', 1.5, expect='recovers'),
-                   tmp_path, ros_domain_id)
+    outcome = _fly(fi.Fault('stop1.5_estimator', 'stop', 'estimator', 1.5, expect='recovers',
+                            launch=fi.SEPARATE), tmp_path, ros_domain_id)
     assert outcome.passed and outcome.exit_code == 0, _explain(outcome)
+    assert outcome.process_nodes == ('estimator',), _explain(outcome)
     qualities = [s.get('quality') for s in _statuses(outcome.run_dir, '/tether/estimator/health',
                                                      'estimate quality')]
     assert 'nominal' in qualities and qualities[-1] == 'nominal', qualities
@@ -169,6 +176,21 @@ def test_bridge_stop_1_5_s_the_mission_then_recovers_or_holds_under_control(brid
     else:
         # Or ended in a controlled hold, named.
         assert result['vehicle'] == 'airborne, armed, holding' and outcome.failure, result
+
+
+def test_the_fault_set_names_processes_of_the_launch_it_flies():
+    """The default launch composes the chain: its faults hit ``composed``; the chain's
+    per-node faults fly the separate launch; every fault name is unique."""
+    assert fi.composed_nodes('cable') == ('imu_ingest', 'estimator', 'controller')
+    faults = {f.name: f for f in fi.all_faults('cable')}
+    assert len(faults) == len(fi.all_faults('cable'))
+    assert faults['kill9_composed'].node == 'composed' and faults['kill9_composed'].launch == ''
+    assert faults['stop5_composed'].duration_s == 5.0
+    for node in ('imu_ingest', 'estimator', 'controller'):
+        assert faults[f'kill9_{node}'].launch == fi.SEPARATE
+        assert faults[f'stop1.5_{node}'].launch == fi.SEPARATE
+    for node in ('sim', 'mavlink_bridge', 'recorder'):
+        assert faults[f'kill9_{node}'].launch == ''
 
 
 def test_the_force_bound_of_the_verdict_comes_from_the_stacked_config():

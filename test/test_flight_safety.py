@@ -157,6 +157,42 @@ def test_node_watch_knows_the_composed_process_by_its_module(tmp_path):
     assert fs.NodeWatch(pids).dead(0.0) == [('composed', composed.pid)]
 
 
+def test_node_watch_names_the_nodes_of_the_composed_process_and_asks_it_for_them(tmp_path):
+    """The composed line of the pids file lists its nodes: the watch says the controller is
+    dead when that process is, and names the nodes with it; a node's own process is named
+    alone."""
+    pids = tmp_path / 'pids'
+    composed = subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(60)',
+                                 'tethered_uav_ros.ros.composition'])
+    bridge = subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(60)',
+                               'tethered_uav_ros.nodes.mavlink_bridge'])
+    try:
+        pids.write_text(f'mavlink_bridge {bridge.pid}\n'
+                        f'composed {composed.pid} imu_ingest estimator controller\n')
+        assert fs.read_pid_file(pids) == {
+            'mavlink_bridge': (bridge.pid, ('mavlink_bridge',)),
+            'composed': (composed.pid, ('imu_ingest', 'estimator', 'controller'))}
+        assert fs.read_pids(pids) == {'mavlink_bridge': bridge.pid, 'composed': composed.pid}
+        assert fs.process_of('estimator', fs.read_pid_file(pids)) == 'composed'
+        assert fs.process_of('mavlink_bridge', fs.read_pid_file(pids)) == 'mavlink_bridge'
+        assert fs.process_of('gimbal_driver', fs.read_pid_file(pids)) is None
+        watch = fs.NodeWatch(pids)
+        assert not watch.runs_dead_node('controller', 0.0)
+        composed.kill()
+        composed.wait()
+        assert watch.runs_dead_node('controller', 0.0)
+        assert not watch.runs_dead_node('mavlink_bridge', 0.0)
+        [(name, pid)] = watch.dead(0.0)
+        assert watch.describe(name, pid) == (
+            f'composed [imu_ingest estimator controller] (pid {composed.pid})')
+        assert watch.describe('mavlink_bridge', bridge.pid) == (
+            f'mavlink_bridge (pid {bridge.pid})')
+    finally:
+        for proc in (composed, bridge):
+            proc.kill()
+            proc.wait()
+
+
 def test_node_watch_grace_allows_a_restart(tmp_path):
     pids = tmp_path / 'pids'
     pids.write_text('controller 999999999\n')

@@ -160,8 +160,9 @@ class Launcher:
 
 
 def _pids(run_dir: Path) -> dict[str, int]:
+    """``name -> pid``; a line is ``NAME PID``, or ``NAME PID NODE...`` (the composed one)."""
     lines = (run_dir / 'pids').read_text().split('\n')
-    return {name: int(pid) for name, pid in (line.split() for line in lines if line)}
+    return {parts[0]: int(parts[1]) for parts in (line.split() for line in lines if line)}
 
 
 def _alive(pid: int) -> bool:
@@ -358,6 +359,8 @@ def test_composed_nodes_run_as_one_process_with_the_composition_command(
     pids = _pids(run_dir)
     cleanup_pids.extend(pids.values())
     assert list(pids) == ['well', 'composed'], pids
+    # The composed process's line names the nodes it runs.
+    assert f'composed {pids["composed"]} plain well2\n' in (run_dir / 'pids').read_text()
     log = (run_dir / 'logs' / 'composed.log').read_text()
     assert "node 'standins.plain'" in log and 'NODE_NAME' in log, log
     stderr = launcher.stderr()

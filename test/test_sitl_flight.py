@@ -2,10 +2,11 @@
 
 Each test runs ``scripts/run_sim.sh CONFIG --duration 20`` (the main job) as a user does: the
 simulator node (plant, moving platform, PX4-like autopilot over MAVLink/UDP, ODrive-ASCII
-winch and encoder board over TCP, all on 127.0.0.1), the whole node set in separate
-processes, the mission client (engage, OFFBOARD, arm, setpoint, trajectory relative to the
-moving platform, disarm), the bag recorder, and the offline analysis of that bag. The
-assertions read the analysis' ``summary.json`` (tracking and link force against the
+winch and encoder board over TCP, all on 127.0.0.1), the whole node set as the launchers
+start it by default (imu_ingest, estimator and controller in one process, ``composed``; the
+others each in its own), the mission client (engage, OFFBOARD, arm, setpoint, trajectory
+relative to the moving platform, disarm), the bag recorder, and the offline analysis of that
+bag. The assertions read the analysis' ``summary.json`` (tracking and link force against the
 simulator's ground truth, estimator errors, message rates) and the bag itself.
 
 The flights use free ports (``--ports free``) and the session's ROS domain, so they keep out
@@ -141,6 +142,11 @@ def test_sitl_flight_reaches_and_tracks_the_reference(flights, config_name):
     assert proc.returncode == 0, _explain(proc, run_dir)
     assert 'mission' in proc.stdout and 'success' in proc.stdout, _explain(proc, run_dir)
     assert summary is not None, _explain(proc, run_dir)
+    # The default launch: the chain in one process (config/base.yaml's /**/launch block).
+    processes = [line.split() for line in (run_dir / 'pids').read_text().splitlines()]
+    assert ['imu_ingest', 'estimator', 'controller'] in [p[2:] for p in processes
+                                                         if p[0] == 'composed'], processes
+    assert not {'imu_ingest', 'estimator', 'controller'} & {p[0] for p in processes}
     tracking = summary['tracking']
     for name, bound in TRACKING_RMS_BOUNDS.items():
         assert tracking[name]['n'] > 0.5 * FLIGHT_S * expected_rates_hz(config_name)[

@@ -1,7 +1,7 @@
 """Several node executables in one process, on the cheapest executor that serves each node.
 
 usage: ``python -m tethered_uav_ros.ros.composition NODE [NODE ...] [--spin-timeout S]
---ros-args --params-file FILE ... -r __ns:=/NS``
+[--handoff TOPIC,TOPIC | --handoff none] --ros-args --params-file FILE ... -r __ns:=/NS``
 
 ``NODE`` is the module name of a node of ``tethered_uav_ros.nodes`` (``imu_ingest``,
 ``estimator``, ``controller``, ``mavlink_bridge``, ...) or a dotted module path. The runner is
@@ -10,6 +10,11 @@ subclass whose ``NODE_NAME`` is the node's name (the class the module's ``main``
 :func:`~tethered_uav_ros.ros.process.run_node`) and builds it with its own constructor, so
 every node keeps its parameters (its block of the params file), topics, services,
 diagnostics and exit codes, and stays startable alone. The nodes still talk over topics.
+
+``--handoff imu/data,tether/state`` (default ``none``) also hands those topics from their
+publisher to their subscribers in this process directly, in the publishing call, with the same
+message object (:mod:`tethered_uav_ros.ros.handoff`; every topic is still published). The
+launchers pass the ``handoff`` entry of the config's ``/**/launch`` block.
 
 Executors (measured in this build of rclpy, ``docs/launching.md`` "Composed fast path"):
 
@@ -43,11 +48,12 @@ from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValu
 from rclpy.impl.implementation_singleton import rclpy_implementation
 from rclpy.node import Node
 
+from tethered_uav_ros.ros.handoff import link_in_process
 from tethered_uav_ros.ros.parameters import (ParameterError, undeclared_parameters,
                                              use_command_line)
 from tethered_uav_ros.ros.process import (DEFAULT_SPIN_TIMEOUT_S, EXIT_INVALID_PARAMETER,
-                                          ComposedProcess, params_file_problem, params_files,
-                                          spin_until_stopped)
+                                          ComposedProcess, needs_wait_set_executor,
+                                          params_file_problem, params_files, spin_until_stopped)
 
 NODES_PACKAGE = 'tethered_uav_ros.nodes'
 PROG = 'composition'
@@ -85,7 +91,7 @@ def split_arguments(argv: Sequence[str]) -> tuple[list[str], list[str]]:
 def usage() -> str:
     """The ``--help`` text."""
     return (f'usage: python -m tethered_uav_ros.ros.composition NODE [NODE ...] '
-            f'[--spin-timeout S] [--ros-args ...]\n\n{__doc__}')
+            f'[--spin-timeout S] [--handoff TOPIC,TOPIC | none] [--ros-args ...]\n\n{__doc__}')
 
 
 def _fatal(text: str) -> None:
@@ -110,6 +116,16 @@ def main(argv: Sequence[str] | None = None) -> None:
             print(f'{PROG}: --spin-timeout needs a number of seconds in (0, 1]',
                   file=sys.stderr)
             sys.exit(EXIT_INVALID_PARAMETER)
+        del own[index:index + 2]
+    handoff: list[str] = []
+    if '--handoff' in own:
+        index = own.index('--handoff')
+        if index + 1 >= len(own) or own[index + 1].startswith('-'):
+            print(f'{PROG}: --handoff needs topic names (comma-separated) or none',
+                  file=sys.stderr)
+            sys.exit(EXIT_INVALID_PARAMETER)
+        value = own[index + 1]
+        handoff = [] if value == 'none' else [t for t in value.split(',') if t]
         del own[index:index + 2]
     try:
         classes = [node_class(name) for name in own]
@@ -151,9 +167,19 @@ def main(argv: Sequence[str] | None = None) -> None:
                        f'node?). Run `{name} --help` for its parameters and fix the file.')
                 status = EXIT_INVALID_PARAMETER
                 return
+        logger = rclpy.logging.get_logger(PROG)
+        try:
+            links = link_in_process([n for n in nodes if not needs_wait_set_executor(n)],
+                                    handoff)
+        except ValueError as exc:
+            _fatal(f'--handoff {",".join(handoff)}: {exc}. Hand off only the forward chain '
+                   '(imu/data,tether/state).')
+            status = EXIT_INVALID_PARAMETER
+            return
         composed = ComposedProcess(nodes, spin_timeout_s)
-        rclpy.logging.get_logger(PROG).info(f'{PROG}: {len(nodes)} nodes in one process; '
-                                            f'{composed.describe()}')
+        logger.info(f'{PROG}: {len(nodes)} nodes in one process; {composed.describe()}; '
+                    'handed off in the process: '
+                    + ('; '.join(link.describe() for link in links) or 'none'))
         spin_until_stopped(composed.spin)
     finally:
         if composed is not None:

@@ -6,13 +6,23 @@ usage: ``python benchmarks/fault_injection.py [--config cable] [--duration 25] [
 Each fault is one ``scripts/run_sim.sh CONFIG --duration S --run-dir DIR/NAME --ports free``
 flight. Once the mission has armed and published its setpoint (``setpoint {`` in its
 output) the fault is injected ``at_s`` later, by PID from the run's ``pids`` file (only
-processes of that run are ever signalled):
+processes of that run are ever signalled).
 
-- ``kill9_<node>``: SIGKILL. Expected: the flight fails (exit != 0) naming the node, and the
-  vehicle is never disarmed above the deck.
-- ``stop1.5_<node>``, ``stop5_<node>``: SIGSTOP, then SIGCONT after 1.5 s / 5 s. Expected:
-  never disarmed in the air, still airborne, the link force within ``link.force_max``; the
-  table says whether the flight recovered (exit 0) or failed naming the cause.
+A fault hits a process, and what a process is depends on the launch. By default the
+launchers compose ``imu_ingest``, ``estimator`` and ``controller`` into one process,
+``composed`` (the ``/**/launch`` block of ``config/base.yaml``); a signal to it hits all three
+at once, so its faults are named ``kill9_composed``, ``stop1.5_composed`` and
+``stop5_composed``, and the table's ``process`` column lists the nodes it ran. The per-node
+faults of those three nodes (``kill9_estimator``, ``stop1.5_controller``, ...) fly the
+separate launch (``run_sim.sh --compose separate``: each node its own process; the table's
+``launch`` column says ``separate``). The other nodes have their own process in both.
+
+- ``kill9_<process>``: SIGKILL. Expected: the flight fails (exit != 0) naming the process,
+  and the vehicle is never disarmed above the deck.
+- ``stop1.5_<process>``, ``stop5_<process>``: SIGSTOP, then SIGCONT after 1.5 s / 5 s.
+  Expected: never disarmed in the air, still airborne, the link force within
+  ``link.force_max``; the table says whether the flight recovered (exit 0) or failed naming
+  the cause.
 - ``link_loss2_mavlink``: the MAVLink link between the bridge and the autopilot is cut for
   2 s (both directions): the flight runs with ``--mavlink-proxy`` through a
   :class:`UdpLinkProxy` that drops every packet meanwhile. Expected: as for a stop.
@@ -56,6 +66,10 @@ REPO_ROOT = Path(__file__).resolve().parents[2]
 RUN_SIM = REPO_ROOT / 'scripts' / 'run_sim.sh'
 NODES = ('sim', 'winch_driver', 'gimbal_driver', 'imu_ingest', 'estimator', 'controller',
          'mavlink_bridge', 'recorder')
+#: The launcher's name of the process that runs the composed nodes (scripts/launch_stack.sh).
+COMPOSED = 'composed'
+#: ``launch`` of a fault that needs every node in its own process (``run_sim.sh --compose``).
+SEPARATE = 'separate'
 #: A flight that hangs fails after this long [s] (start-up, flight, stop, analysis).
 RUN_TIMEOUT_S = 300.0
 #: Height above the anchor up to which a disarm may be a landing [m] (LandedConfig's).
@@ -66,9 +80,12 @@ DROP_SIGNALS = {'winch': signal.SIGUSR1, 'gimbal': signal.SIGUSR2}
 
 @dataclass(frozen=True)
 class Fault:
-    """One fault: its ``kind``, node, duration and (``drop_tcp``) device.
+    """One fault: its ``kind``, process, duration, (``drop_tcp``) device and launch.
 
-    Kinds: kill9, stop, link_loss, drop_tcp, cpu_hog, sigint, sigterm.
+    Kinds: kill9, stop, link_loss, drop_tcp, cpu_hog, sigint, sigterm. ``node`` is the name of
+    the process in the run's ``pids`` file: a node's name, or ``composed``. ``launch``: ''
+    for the config's launch (composed by default), ``separate`` for every node in its own
+    process.
     """
 
     name: str
@@ -77,16 +94,43 @@ class Fault:
     duration_s: float = 0.0
     device: str = ''
     at_s: float = 4.0
+    launch: str = ''
     #: 'fails_named' (exit != 0 naming the node), 'safe' (airborne, never disarmed in the
     #: air), 'interrupted' (exit 130 / 143, stop within 2 s), 'recovers' (safe and exit 0).
     expect: str = 'safe'
 
 
-def all_faults() -> list[Fault]:
-    """The whole set of the module docstring."""
-    faults = [Fault(f'kill9_{n}', 'kill9', n, expect='fails_named') for n in NODES]
+def composed_nodes(config: str) -> tuple[str, ...]:
+    """The nodes the launchers compose for ``config``; empty for ``separate``.
+
+    ``compose`` of the stacked ``/**/launch`` block, as ``scripts/launch_stack.sh`` reads it.
+    """
+    from tethered_uav_ros.core.params import load_params_document
+
+    document = load_params_document(REPO_ROOT / 'config' / f'{config}.yaml')
+    value = ((document.get('/**/launch') or {}).get('ros__parameters') or {}).get('compose', '')
+    names = tuple(value) if isinstance(value, list) else tuple(str(value).split())
+    names = tuple(n for n in names if n in NODES and n != 'recorder')
+    return names if len(names) >= 2 else ()
+
+
+def all_faults(config: str = 'cable') -> list[Fault]:
+    """The whole set of the module docstring, for the launch of ``config``."""
+    composed = composed_nodes(config)
+    processes = [n for n in NODES if n not in composed]
+    if composed:
+        processes.insert(NODES.index(composed[0]), COMPOSED)
+
+    def each(make) -> list[Fault]:
+        # The processes of the config's launch, then the composed nodes one by one, apart.
+        return ([make(p, '') for p in processes]
+                + [make(n, SEPARATE) for n in NODES if n in composed])
+
+    faults = each(lambda n, launch: Fault(f'kill9_{n}', 'kill9', n, expect='fails_named',
+                                          launch=launch))
     for duration in (1.5, 5.0):
-        faults += [Fault(f'stop{duration:g}_{n}', 'stop', n, duration) for n in NODES]
+        faults += each(lambda n, launch, d=duration: Fault(f'stop{d:g}_{n}', 'stop', n, d,
+                                                           launch=launch))
     faults += [Fault('link_loss2_mavlink', 'link_loss', duration_s=2.0)]
     faults += [Fault(f'drop_tcp_{d}', 'drop_tcp', 'sim', device=d) for d in DROP_SIGNALS]
     faults += [Fault('cpu_hog', 'cpu_hog', duration_s=10.0, expect='recovers'),
@@ -114,6 +158,9 @@ class Outcome:
     problems: list[str] = field(default_factory=list)
     output: str = ''
     run_dir: Path = Path()
+    #: The nodes the faulted process ran (from the run's ``pids`` file), e.g.
+    #: ``('imu_ingest', 'estimator', 'controller')`` for ``composed``.
+    process_nodes: tuple[str, ...] = ()
 
     @property
     def passed(self) -> bool:
@@ -180,16 +227,10 @@ class UdpLinkProxy:
         self._bridge_side.close()
 
 
-def _pids(run_dir: Path) -> dict[str, int]:
-    pids: dict[str, int] = {}
-    try:
-        for line in (run_dir / 'pids').read_text().splitlines():
-            parts = line.split()
-            if len(parts) == 2 and parts[1].isdigit():
-                pids[parts[0]] = int(parts[1])
-    except OSError:
-        pass
-    return pids
+def _pids(run_dir: Path) -> dict[str, tuple[int, tuple[str, ...]]]:
+    from tethered_uav_ros.tools.flight_safety import read_pid_file
+
+    return read_pid_file(run_dir / 'pids')
 
 
 def _alive(pid: int) -> bool:
@@ -299,7 +340,8 @@ def run_fault(fault: Fault, config: str, duration_s: float, out_dir: Path,
     with open(out_path, 'w') as sink:
         proc = subprocess.Popen(
             ['bash', str(RUN_SIM), config, '--duration', str(duration_s), '--run-dir',
-             str(run_dir), '--ports', 'free', '--replay-fps', '1', *proxy_args], cwd=REPO_ROOT,
+             str(run_dir), '--ports', 'free', '--replay-fps', '1', *proxy_args,
+             *(['--compose', fault.launch] if fault.launch else [])], cwd=REPO_ROOT,
             env=env, stdout=sink, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
     stopped: list[int] = []
     try:
@@ -311,9 +353,12 @@ def run_fault(fault: Fault, config: str, duration_s: float, out_dir: Path,
             outcome.problems.append('the flight never armed')
         else:
             time.sleep(fault.at_s)
-            pid = _pids(run_dir).get(fault.node) if fault.node else None
+            pid, outcome.process_nodes = _pids(run_dir).get(fault.node, (None, ())) \
+                if fault.node else (None, ())
+            inside = ('' if outcome.process_nodes in ((), (fault.node,))
+                      else f' [{" ".join(outcome.process_nodes)}]')
             log(f'fault {fault.name}: injecting'
-                + (f' into {fault.node} (pid {pid})' if fault.node else '')
+                + (f' into {fault.node}{inside} (pid {pid})' if fault.node else '')
                 + (f' ({fault.device})' if fault.device else ''))
             sent_s = time.monotonic()
             if fault.kind == 'kill9' and pid:
@@ -343,7 +388,8 @@ def run_fault(fault: Fault, config: str, duration_s: float, out_dir: Path,
                     time.sleep(0.05)
                 outcome.stop_s = time.monotonic() - sent_s
             elif fault.node:
-                outcome.problems.append(f'no pid of {fault.node} in {run_dir / "pids"}')
+                outcome.problems.append(f'no process {fault.node} in {run_dir / "pids"} (a '
+                                        'composed node has none of its own: see --list)')
         outcome.exit_code = proc.wait(timeout=max(deadline - time.monotonic(), 1.0))
     except subprocess.TimeoutExpired:
         outcome.problems.append(f'run_sim.sh did not end within {RUN_TIMEOUT_S} s')
@@ -358,7 +404,7 @@ def run_fault(fault: Fault, config: str, duration_s: float, out_dir: Path,
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-        for pid in _pids(run_dir).values():
+        for pid, _ in _pids(run_dir).values():
             if _alive(pid):
                 os.kill(pid, signal.SIGKILL)
     outcome.output = out_path.read_text(errors='replace')
@@ -412,14 +458,25 @@ def _judge(outcome: Outcome, force_max_n: float) -> None:
         outcome.problems.append(f'exit {code} without a named failure')
 
 
+def process_label(outcome: Outcome) -> str:
+    """The faulted process and the nodes it ran: ``composed (imu_ingest+estimator+controller)``."""
+    name, nodes = outcome.fault.node, outcome.process_nodes
+    if not name:
+        return ''
+    return name if nodes in ((), (name,)) else f'{name} ({"+".join(nodes)})'
+
+
 def table(outcomes: Sequence[Outcome]) -> str:
-    """The results as a Markdown table."""
-    lines = ['| fault | exit | vehicle | stop [s] | min height [m] | f_L min..max [N] | '
-             'disarms in air | failure | verdict |', '|---|---|---|---|---|---|---|---|---|']
+    """The results as a Markdown table; launch ``default`` is the config's (composed)."""
+    lines = ['| fault | launch | process | exit | vehicle | stop [s] | min height [m] | '
+             'f_L min..max [N] | disarms in air | failure | verdict |',
+             '|---|---|---|---|---|---|---|---|---|---|---|']
     for o in outcomes:
         verdict = 'PASS' if o.passed else 'FAIL: ' + '; '.join(o.problems)
         stop = '' if math.isnan(o.stop_s) else f'{o.stop_s:.2f}'
-        lines.append(f'| {o.fault.name} | {o.exit_code} | {o.vehicle} | {stop} | '
+        launch = o.fault.launch or 'default'
+        lines.append(f'| {o.fault.name} | {launch} | {process_label(o)} | {o.exit_code} | '
+                     f'{o.vehicle} | {stop} | '
                      f'{o.min_height_m:.2f} | {o.min_link_force_n:.1f}..{o.max_link_force_n:.1f}'
                      f' | {o.disarms_in_air} | {o.failure[:80]} | {verdict} |')
     return '\n'.join(lines)
@@ -436,10 +493,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument('--only', nargs='*', default=None, help='fault names to run')
     parser.add_argument('--list', action='store_true', help='list the faults and exit')
     args = parser.parse_args(argv)
-    faults = all_faults()
+    faults = all_faults(args.config)
     if args.list:
         print('\n'.join(f'{f.name}: {f.kind} {f.node} {f.duration_s or ""} -> {f.expect}'
-                        for f in faults))
+                        f' (launch: {f.launch or "default"})' for f in faults))
         return 0
     if args.only:
         unknown = sorted(set(args.only) - {f.name for f in faults})

@@ -17,8 +17,9 @@ rule here is tested without a stack (``test/test_flight_safety.py``):
   something else carries it), and ``contact`` true if ``require_contact`` (false evidence
   always vetoes). Anything unknown or stale counts as *not landed*: in doubt the motors stay
   on.
-- :class:`NodeWatch`: every node the launcher started is still alive (its PID from the
-  launcher's ``pids`` file, not a zombie, still running the node's module).
+- :class:`NodeWatch`: every process the launcher started is still alive (its PID from the
+  launcher's ``pids`` file, not a zombie, still running the node's module or, for the
+  composed process, the composition runner; a composed process's nodes are named with it).
 - :class:`Liveness`: live evidence that the flight is being flown: counters of the nodes'
   ``/diagnostics`` that must keep growing (commands reaching the bridge, setpoints sent to
   the autopilot, estimates published, autopilot messages received), instead of latched
@@ -163,18 +164,33 @@ class LandedDetector:
 # --- node processes -----------------------------------------------------------------------
 
 
-def read_pids(path: Path) -> dict[str, int]:
-    """``name -> pid`` from a launcher's ``pids`` file (the last line of a name wins)."""
-    pids: dict[str, int] = {}
+def read_pid_file(path: Path) -> dict[str, tuple[int, tuple[str, ...]]]:
+    """``name -> (pid, nodes)`` from a launcher's ``pids`` file (the last line of a name wins).
+
+    A line is ``NAME PID`` for a process that runs the node ``NAME``, or ``NAME PID NODE...``
+    for one that runs several (``composed 4242 imu_ingest estimator controller``, written by
+    ``scripts/launch_stack.sh``); ``nodes`` is ``(NAME,)`` for the first kind.
+    """
+    processes: dict[str, tuple[int, tuple[str, ...]]] = {}
     try:
         text = Path(path).read_text()
     except OSError:
-        return pids
+        return processes
     for line in text.splitlines():
         parts = line.split()
-        if len(parts) == 2 and parts[1].isdigit():
-            pids[parts[0]] = int(parts[1])
-    return pids
+        if len(parts) >= 2 and parts[1].isdigit():
+            processes[parts[0]] = (int(parts[1]), tuple(parts[2:]) or (parts[0],))
+    return processes
+
+
+def read_pids(path: Path) -> dict[str, int]:
+    """``name -> pid`` of every process of a launcher's ``pids`` file (:func:`read_pid_file`)."""
+    return {name: pid for name, (pid, _) in read_pid_file(path).items()}
+
+
+def process_of(node: str, processes: Mapping[str, tuple[int, tuple[str, ...]]]) -> str | None:
+    """The name of the process of :func:`read_pid_file` that runs ``node`` (None: none)."""
+    return next((name for name, (_, nodes) in processes.items() if node in nodes), None)
 
 
 def process_alive(pid: int, module_hint: str = '', proc: Path = Path('/proc')) -> bool:
@@ -202,10 +218,12 @@ COMPOSED_MODULE = 'ros.composition'
 
 
 class NodeWatch:
-    """The nodes of a launcher's ``pids`` file, checked against ``/proc``.
+    """The processes of a launcher's ``pids`` file, checked against ``/proc``.
 
-    A node counts as dead once it has been gone for longer than ``grace_s`` (0: at once); a
-    launcher that restarts nodes writes the new PID to the file, which ends the grace.
+    A process counts as dead once it has been gone for longer than ``grace_s`` (0: at once);
+    a launcher that restarts nodes writes the new PID to the file, which ends the grace. The
+    composed process runs several nodes: :meth:`runs_dead_node` and :meth:`describe` name
+    them, so a mission that asks whether the controller lives asks its process.
     """
 
     def __init__(self, pid_file: Path, grace_s: float = 0.0, proc: Path = Path('/proc'),
@@ -218,10 +236,14 @@ class NodeWatch:
         self._format = module_format
         self._gone_since: dict[str, float] = {}
         self.pids: dict[str, int] = {}
+        #: Process name -> the nodes it runs (``(name,)`` for a node's own process).
+        self.nodes: dict[str, tuple[str, ...]] = {}
 
     def dead(self, now_s: float) -> list[tuple[str, int]]:
-        """``(name, pid)`` of every node dead for longer than the grace."""
-        self.pids = read_pids(self.pid_file)
+        """``(process name, pid)`` of every process dead for longer than the grace."""
+        processes = read_pid_file(self.pid_file)
+        self.pids = {name: pid for name, (pid, _) in processes.items()}
+        self.nodes = {name: nodes for name, (_, nodes) in processes.items()}
         dead = []
         for name, pid in self.pids.items():
             hint = COMPOSED_MODULE if name == COMPOSED_PROCESS else self._format.format(name=name)
@@ -232,6 +254,16 @@ class NodeWatch:
             if now_s - since >= self.grace_s:
                 dead.append((name, pid))
         return dead
+
+    def runs_dead_node(self, node: str, now_s: float) -> bool:
+        """The process that runs ``node`` (its own or the composed one) is dead."""
+        return any(node in self.nodes.get(name, (name,)) for name, _ in self.dead(now_s))
+
+    def describe(self, name: str, pid: int) -> str:
+        """``controller (pid 12)``, or ``composed [imu_ingest estimator controller] (pid 12)``."""
+        nodes = self.nodes.get(name, (name,))
+        inside = '' if nodes == (name,) else f' [{" ".join(nodes)}]'
+        return f'{name}{inside} (pid {pid})'
 
 
 # --- live evidence from /diagnostics --------------------------------------------------------

@@ -723,7 +723,7 @@ class Mission:
             return
         dead = self.nodes.dead(time.monotonic())
         if dead:
-            names = ', '.join(f'{name} (pid {pid})' for name, pid in dead)
+            names = ', '.join(self.nodes.describe(name, pid) for name, pid in dead)
             raise MissionError(EXIT_NODE_DIED, f'node {names} of the stack died')
 
     def _check_in_flight(self) -> None:
@@ -930,7 +930,7 @@ class Mission:
     def _controller_commanding(self) -> bool:
         """The controller's process lives and its commands still reach the bridge."""
         now = time.monotonic()
-        if self.nodes is not None and 'controller' in dict(self.nodes.dead(now)):
+        if self.nodes is not None and self.nodes.runs_dead_node('controller', now):
             return False
         return 'commands' not in dict(self.liveness.stale(now))
 
