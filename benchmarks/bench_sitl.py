@@ -23,7 +23,9 @@ on a shared machine compare ratios within one invocation, and repeat (``--repeat
 Variants (``--variants``, comma-separated): ``separate`` (every node its own process),
 ``composed`` (imu_ingest, estimator, controller in one process, delivering to each other over
 DDS), ``direct`` (the same process, ``imu/data`` and ``tether/state`` handed from node to node
-in the publishing call: ``ros/handoff.py``), ``composed+bridge`` and ``direct+bridge`` (and
+in the publishing call: ``ros/handoff.py``), ``direct-state`` (only ``tether/state`` handed
+off: the estimator keeps taking ``imu/data`` from its queue, in arrival order with the
+encoders), ``composed+bridge`` and ``direct+bridge`` (and
 the MAVLink bridge in that process, on its own thread); each with ``:hog`` for the CPU-hog
 flight.
 
@@ -55,7 +57,7 @@ CHAIN = 'imu_ingest estimator controller'
 HANDED_OFF = 'imu/data tether/state'
 #: Variant -> (run_sim.sh --compose, --handoff).
 COMPOSE = {'separate': ('separate', 'none'), 'composed': (CHAIN, 'none'),
-           'direct': (CHAIN, HANDED_OFF),
+           'direct': (CHAIN, HANDED_OFF), 'direct-state': (CHAIN, 'tether/state'),
            'composed+bridge': (f'{CHAIN} mavlink_bridge', 'none'),
            'direct+bridge': (f'{CHAIN} mavlink_bridge', HANDED_OFF)}
 #: Targets of the real-time fast path (issue "Real-time fast path"), printed next to the

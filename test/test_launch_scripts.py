@@ -370,6 +370,50 @@ def test_composed_nodes_run_as_one_process_with_the_composition_command(
     assert not any(_alive(p) for p in pids.values())
 
 
+def test_the_launch_block_of_the_params_files_composes_and_separate_undoes_it(
+        isolated_ros_env, stand_ins, tmp_path, cleanup_pids):
+    """``compose`` and ``handoff`` of the ``/**/launch`` block, read from the stacked files
+    (the last ``--params`` that has them wins over config/base.yaml's chain), start the
+    composition with the handoff; ``--compose separate`` starts every node apart although
+    the files compose. Two ``--params`` files both reach every node, in order."""
+    env = _launch_env(isolated_ros_env, stand_ins)
+    _, out = stand_ins
+    compose = tmp_path / 'compose.yaml'
+    compose.write_text('/**/launch:\n  ros__parameters:\n    compose: [plain, well2]\n'
+                       '    handoff: [a/b, c]\n')
+    other = tmp_path / 'other.yaml'
+    other.write_text('/**:\n  ros__parameters:\n    x: 1\n')
+    run_dir = tmp_path / 'composed'
+    launcher = Launcher(['cable', '--no-setup', '--module-prefix', 'standins', '--nodes',
+                         'well plain well2', '--params', str(compose), '--params', str(other),
+                         '--run-dir', str(run_dir), '--timeout', '5'], env, tmp_path)
+    assert launcher.wait() == 3, launcher.stderr()
+    cleanup_pids.extend(_pids(run_dir).values())
+    assert list(_pids(run_dir)) == ['well', 'composed']
+    assert "composed='plain well2' handoff='a/b c'" in launcher.stderr()
+    command = (run_dir / 'logs' / 'composed.log').read_text()
+    assert "node 'standins.plain'" in command, command
+
+    run_dir = tmp_path / 'separate'
+    launcher = Launcher(['cable', '--no-setup', '--module-prefix', 'standins', '--nodes',
+                         'well well2', '--params', str(compose), '--params', str(other),
+                         '--compose', 'separate', '--run-dir', str(run_dir), '--timeout', '5'],
+                        env, tmp_path)
+    assert _wait_for(lambda: (out / 'well2.json').exists() and len(_pids(run_dir)) == 2), \
+        launcher.stderr()
+    pids = _pids(run_dir)
+    cleanup_pids.extend(pids.values())
+    assert list(pids) == ['well', 'well2'], pids
+    assert "composed='none'" in launcher.stderr()
+    seen = json.loads((out / 'well2.json').read_text())
+    assert seen['argv'] == ['--ros-args', '--params-file', str(REPO_ROOT / 'config' / 'base.yaml'),
+                            '--params-file', str(REPO_ROOT / 'config' / 'cable.yaml'),
+                            '--params-file', str(compose), '--params-file', str(other), '-r',
+                            '__ns:=/tether'], seen['argv']
+    launcher.process.send_signal(signal.SIGINT)
+    assert launcher.wait() == 0, launcher.stderr()
+
+
 def test_usage_errors_exit_2(isolated_ros_env, tmp_path):
     for args, message in ((['no_such_config', '--no-setup'], "config 'no_such_config'"),
                           (['cable', '--no-setup', '--timeout', 'x'], '--timeout x'),

@@ -74,9 +74,9 @@ def expected_rates_hz(config_name: str) -> dict[str, float]:
     ctrl, bridge = _node_block(config, 'controller'), _node_block(config, 'mavlink_bridge')
     winch = _node_block(config, 'winch_driver')
     sim_hz, est_hz, ctrl_hz = sim['publish_rate_hz'], est['publish_rate_hz'], ctrl['rate_hz']
-    # controller/reference and /error: decimated to monitor_rate_hz (node default 10 Hz) on
-    # the estimate stamps, each at least 0.75 / monitor_rate_hz after the last: every n-th
-    # step.
+    # controller/reference, /error and cmd/wrench: decimated to monitor_rate_hz (node default
+    # 10 Hz) on the estimate stamps, each at least 0.75 / monitor_rate_hz after the last:
+    # every n-th step.
     monitor_hz = ctrl.get('monitor_rate_hz', 10.0)
     if monitor_hz:
         monitor_hz = ctrl_hz / max(1, math.ceil(0.75 * ctrl_hz / monitor_hz))
@@ -91,7 +91,7 @@ def expected_rates_hz(config_name: str) -> dict[str, float]:
         'sim/truth/wrench': sim_hz, 'platform/odom': sim_hz,
         'controller/reference': monitor_hz, 'controller/error': monitor_hz,
         'controller/compensator': ctrl_hz, 'cmd/body_rate_thrust': ctrl_hz,
-        'cmd/wrench': ctrl_hz, 'winch/command': ctrl_hz,
+        'cmd/wrench': monitor_hz, 'winch/command': ctrl_hz,
         # The winch driver's default feedback rate (50 Hz) unless the file sets one.
         'winch/joint_state': winch.get('feedback_rate_hz', 50.0),
         'gimbal/joint_state': sim['gimbal']['rate_hz'],

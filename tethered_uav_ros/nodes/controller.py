@@ -32,9 +32,12 @@ Triggering: the callback that completes a new estimate runs the supervisor's ste
 wait and carries its header stamp unchanged; a watchdog timer at 20 Hz steps only once the
 estimate is stale (``stale_timeout.estimate_s``): the safe hold and its stream. Modes, the
 pre-arm hold, the safe hold and the resume are those of the supervisor (docs/nodes.md). In
-``DISENGAGED`` nothing is published; in the hold modes the command topics and
-``controller/compensator``; in ``TRACKING`` and ``DEGRADED`` also ``controller/reference`` and
-``controller/error``.
+``DISENGAGED`` nothing is published; in the hold modes ``cmd/body_rate_thrust``,
+``winch/command``, ``controller/compensator`` on every step and ``cmd/wrench`` (for users and
+bags; no node reads it) at ``monitor_rate_hz``; in ``TRACKING`` and ``DEGRADED`` also
+``controller/reference`` and ``controller/error`` at ``monitor_rate_hz``. Each publish costs
+~0.6 ms of CPU, so a step publishes the three topics that drive the bridge, the winch and the
+estimator, and the monitoring topics only when due.
 
 The whole operation (``operation.enabled``, docs/operation.md): the supervisor hosts an
 :class:`~tethered_uav_ros.control.operation_host.OperationHost` (take-off from the platform,
@@ -186,9 +189,10 @@ class ControllerTuning:
                                             tunable=True)
     torque_max_nm: float = shared(ActuatorLimits, 'torque_max_nm')
     stream_timeout_s: float = shared(SupervisorConfig, 'stream_timeout_s')
-    monitor_rate_hz: float = param(10.0, description='rate of controller/reference and '
-                                   'controller/error while tracking (decimated: the error is '
-                                   'computed only for a published step); 0 = every step',
+    monitor_rate_hz: float = param(10.0, description='rate of controller/reference, '
+                                   'controller/error (while tracking) and cmd/wrench '
+                                   '(decimated: the error is computed only for a published '
+                                   'step); 0 = every step',
                                    unit='Hz', min=0.0, max=1000.0, tunable=True)
 
     def __post_init__(self) -> None:
@@ -710,8 +714,10 @@ class ControllerNode(Node):
                 stamp = seconds_to_stamp(output.stamp_s)
             self._rates_pub.publish(body_rate_thrust(stamp, command.body_rates_flu,
                                                      command.thrust_n, self.base_frame_id))
-            self._wrench_pub.publish(wrench(stamp, command.thrust_n, command.torque_flu_nm,
-                                            self.base_frame_id))
+            monitor = self._monitor_due(output.stamp_s)
+            if monitor:
+                self._wrench_pub.publish(wrench(stamp, command.thrust_n, command.torque_flu_nm,
+                                                self.base_frame_id))
             winch = command.winch_force_n
             if winch is not None and self.params.actuator.mode == 'active':
                 self._winch_pub.publish(winch_command(stamp, winch))
@@ -719,7 +725,7 @@ class ControllerNode(Node):
                 stamp, command.thrust_n, command.thrust_rate_n_s,
                 0.0 if winch is None else winch,
                 0.0 if winch is None else command.winch_force_rate_n_s))
-            if output.mode in LAW_MODES and self._monitor_due(output.stamp_s):
+            if output.mode in LAW_MODES and monitor:
                 self._reference_pub.publish(joint_state(stamp, self.names,
                                                         position=output.reference[0],
                                                         velocity=output.reference[1]))
@@ -730,7 +736,7 @@ class ControllerNode(Node):
         self._log_events()
 
     def _monitor_due(self, stamp_s: float) -> bool:
-        """Whether controller/reference and /error are due at ``stamp_s`` (monitor_rate_hz)."""
+        """Whether the monitoring topics are due at ``stamp_s`` (monitor_rate_hz)."""
         rate_hz = self.tuning.monitor_rate_hz
         # On the estimate stamps, with a quarter period of slack as the estimator's schedule:
         # steps at exactly the rate with stamp jitter are all published.
