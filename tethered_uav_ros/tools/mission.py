@@ -43,8 +43,9 @@ and disengage. The operation's phases are mirrored on ``mission/phase`` and writ
 result (``operation_phases``); ``abort_hold`` fails the flight. After a failure the ending
 disarms only a vehicle on its feet (``grounded``, ``tension_up`` or landed).
 
-In flight it judges live evidence, not latched state: every node of the launcher's ``pids``
-file alive (``--pids``), and the counters of the nodes' ``/diagnostics`` growing (commands
+In flight it judges live evidence, not latched state: every process of the launcher's
+``pids`` file alive (``--pids``; the composed process runs several nodes and is named with
+them), and the counters of the nodes' ``/diagnostics`` growing (commands
 reaching the bridge, setpoints sent, estimates published, autopilot messages) within
 ``liveness_timeout_s``, and the tracking error of ``controller/error`` within
 ``max_tracking_error``. When the autopilot's failsafe leaves OFFBOARD, the mission waits for a
