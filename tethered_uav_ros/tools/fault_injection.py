@@ -388,8 +388,13 @@ def run_fault(fault: Fault, config: str, duration_s: float, out_dir: Path,
                     time.sleep(0.05)
                 outcome.stop_s = time.monotonic() - sent_s
             elif fault.node:
-                outcome.problems.append(f'no process {fault.node} in {run_dir / "pids"} (a '
-                                        'composed node has none of its own: see --list)')
+                from tethered_uav_ros.tools.flight_safety import process_of
+
+                host = process_of(fault.node, _pids(run_dir))
+                outcome.problems.append(
+                    f'no process {fault.node} in {run_dir / "pids"}' + (
+                        f' ({fault.node} runs in {host}: fault {host}, or fly the separate '
+                        'launch)' if host else ''))
         outcome.exit_code = proc.wait(timeout=max(deadline - time.monotonic(), 1.0))
     except subprocess.TimeoutExpired:
         outcome.problems.append(f'run_sim.sh did not end within {RUN_TIMEOUT_S} s')
