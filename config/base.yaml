@@ -38,13 +38,13 @@
                                  # estimate -> command chain (docs/launching.md "Composed fast
                                  # path"); `separate`: every node in its own process (also
                                  # `--compose separate` of the launchers). The bridge stays
-                                 # apart: with it the latency tail was longer (p99 44 vs 18 ms)
+                                 # apart: with it no flight measured clearly better
     handoff: none                # or [imu/data, tether/state]: handed from node to node in
-                                 # the process (ros/handoff.py); not the default: it did not
-                                 # measure better, and imu/data then overtakes the encoder
-                                 # samples queued behind it after a stall, which the
-                                 # estimator's arrival-time staleness (0.1 s) may read as an
-                                 # encoder gap (docs/launching.md "Composed fast path")
+                                 # the process (ros/handoff.py); not the default: cheaper per
+                                 # message, but the flights did not measure better, and
+                                 # imu/data then overtakes the encoder samples queued behind
+                                 # it after a stall, which the estimator's arrival-time
+                                 # staleness (0.1 s) may read as an encoder gap
 # --- per-node blocks, keyed /**/<node> so they apply in any namespace; every other
 # parameter keeps the default its node declares (run a node
 # with --help to see them all, with units and ranges) ---

@@ -200,9 +200,10 @@ def test_sitl_latency_is_measured_from_the_imu_sample_of_each_command(flights, c
     # of 600-1900 in flights on the loaded machine); a broken chain would leave all unmatched.
     assert matches['unmatched'] <= 0.1 * measured, matches
     assert 0.0 < stats['p50_ms'] <= stats['p90_ms'] <= stats['p99_ms'] <= stats['max_ms']
-    # Every process of the stack reported its CPU.
-    assert {'sim', 'mavlink_bridge', 'recorder', 'controller', 'estimator'} <= set(
-        realtime['cpu_percent']), realtime['cpu_percent']
+    # Every process of the stack reported its CPU; composed nodes share one key (a+b+c).
+    reported = {node for key in realtime['cpu_percent'] for node in key.split('+')}
+    assert {'sim', 'mavlink_bridge', 'recorder', 'controller', 'estimator',
+            'imu_ingest'} <= reported, realtime['cpu_percent']
     markdown = (run_dir / 'report' / 'summary.md').read_text()
     assert markdown.index('## Real-time path') < markdown.index('## Tracking')
 
