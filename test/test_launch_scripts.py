@@ -394,13 +394,17 @@ def test_the_launch_block_of_the_params_files_composes_and_separate_undoes_it(
     command = (run_dir / 'logs' / 'composed.log').read_text()
     assert "node 'standins.plain'" in command, command
 
+    # What the first launch's stand-in left must not answer for the second one.
+    for left in out.glob('well*'):
+        left.unlink()
     run_dir = tmp_path / 'separate'
     launcher = Launcher(['cable', '--no-setup', '--module-prefix', 'standins', '--nodes',
                          'well well2', '--params', str(compose), '--params', str(other),
                          '--compose', 'separate', '--run-dir', str(run_dir), '--timeout', '5'],
                         env, tmp_path)
-    assert _wait_for(lambda: (out / 'well2.json').exists() and len(_pids(run_dir)) == 2), \
-        launcher.stderr()
+    # Both stand-ins up (their SIGINT handler installed) before the stop.
+    assert _wait_for(lambda: (out / 'well.json').exists() and (out / 'well2.json').exists()
+                     and len(_pids(run_dir)) == 2), launcher.stderr()
     pids = _pids(run_dir)
     cleanup_pids.extend(pids.values())
     assert list(pids) == ['well', 'well2'], pids
