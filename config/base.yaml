@@ -30,6 +30,21 @@
       passive_torque: 0.0                     # N m, tau_W' (passive only)
       fixed_length: 0.0                       # m (fixed only)
       max_torque: 0.5                         # N m, |tau_W| bound of the winch motor
+# --- how the launchers start the nodes (scripts/launch_stack.sh, scripts/run_sim.sh; no
+# node reads this block) ---
+/**/launch:
+  ros__parameters:
+    compose: [imu_ingest, estimator, controller]  # one process, `composed`, for the IMU ->
+                                 # estimate -> command chain (docs/launching.md "Composed fast
+                                 # path"); `separate`: every node in its own process (also
+                                 # `--compose separate` of the launchers). The bridge stays
+                                 # apart: with it no flight measured clearly better
+    handoff: none                # or [imu/data, tether/state]: handed from node to node in
+                                 # the process (ros/handoff.py); not the default: cheaper per
+                                 # message, but the flights did not measure better, and
+                                 # imu/data then overtakes the encoder samples queued behind
+                                 # it after a stall, which the estimator's arrival-time
+                                 # staleness (0.1 s) may read as an encoder gap
 # --- per-node blocks, keyed /**/<node> so they apply in any namespace; every other
 # parameter keeps the default its node declares (run a node
 # with --help to see them all, with units and ranges) ---

@@ -2,10 +2,11 @@
 
 Each test runs ``scripts/run_sim.sh CONFIG --duration 20`` (the main job) as a user does: the
 simulator node (plant, moving platform, PX4-like autopilot over MAVLink/UDP, ODrive-ASCII
-winch and encoder board over TCP, all on 127.0.0.1), the whole node set in separate
-processes, the mission client (engage, OFFBOARD, arm, setpoint, trajectory relative to the
-moving platform, disarm), the bag recorder, and the offline analysis of that bag. The
-assertions read the analysis' ``summary.json`` (tracking and link force against the
+winch and encoder board over TCP, all on 127.0.0.1), the whole node set as the launchers
+start it by default (imu_ingest, estimator and controller in one process, ``composed``; the
+others each in its own), the mission client (engage, OFFBOARD, arm, setpoint, trajectory
+relative to the moving platform, disarm), the bag recorder, and the offline analysis of that
+bag. The assertions read the analysis' ``summary.json`` (tracking and link force against the
 simulator's ground truth, estimator errors, message rates) and the bag itself.
 
 The flights use free ports (``--ports free``) and the session's ROS domain, so they keep out
@@ -73,9 +74,9 @@ def expected_rates_hz(config_name: str) -> dict[str, float]:
     ctrl, bridge = _node_block(config, 'controller'), _node_block(config, 'mavlink_bridge')
     winch = _node_block(config, 'winch_driver')
     sim_hz, est_hz, ctrl_hz = sim['publish_rate_hz'], est['publish_rate_hz'], ctrl['rate_hz']
-    # controller/reference and /error: decimated to monitor_rate_hz (node default 10 Hz) on
-    # the estimate stamps, each at least 0.75 / monitor_rate_hz after the last: every n-th
-    # step.
+    # controller/reference, /error and cmd/wrench: decimated to monitor_rate_hz (node default
+    # 10 Hz) on the estimate stamps, each at least 0.75 / monitor_rate_hz after the last:
+    # every n-th step.
     monitor_hz = ctrl.get('monitor_rate_hz', 10.0)
     if monitor_hz:
         monitor_hz = ctrl_hz / max(1, math.ceil(0.75 * ctrl_hz / monitor_hz))
@@ -90,7 +91,7 @@ def expected_rates_hz(config_name: str) -> dict[str, float]:
         'sim/truth/wrench': sim_hz, 'platform/odom': sim_hz,
         'controller/reference': monitor_hz, 'controller/error': monitor_hz,
         'controller/compensator': ctrl_hz, 'cmd/body_rate_thrust': ctrl_hz,
-        'cmd/wrench': ctrl_hz, 'winch/command': ctrl_hz,
+        'cmd/wrench': monitor_hz, 'winch/command': ctrl_hz,
         # The winch driver's default feedback rate (50 Hz) unless the file sets one.
         'winch/joint_state': winch.get('feedback_rate_hz', 50.0),
         'gimbal/joint_state': sim['gimbal']['rate_hz'],
@@ -141,6 +142,11 @@ def test_sitl_flight_reaches_and_tracks_the_reference(flights, config_name):
     assert proc.returncode == 0, _explain(proc, run_dir)
     assert 'mission' in proc.stdout and 'success' in proc.stdout, _explain(proc, run_dir)
     assert summary is not None, _explain(proc, run_dir)
+    # The default launch: the chain in one process (config/base.yaml's /**/launch block).
+    processes = [line.split() for line in (run_dir / 'pids').read_text().splitlines()]
+    assert ['imu_ingest', 'estimator', 'controller'] in [p[2:] for p in processes
+                                                         if p[0] == 'composed'], processes
+    assert not {'imu_ingest', 'estimator', 'controller'} & {p[0] for p in processes}
     tracking = summary['tracking']
     for name, bound in TRACKING_RMS_BOUNDS.items():
         assert tracking[name]['n'] > 0.5 * FLIGHT_S * expected_rates_hz(config_name)[
@@ -194,9 +200,10 @@ def test_sitl_latency_is_measured_from_the_imu_sample_of_each_command(flights, c
     # of 600-1900 in flights on the loaded machine); a broken chain would leave all unmatched.
     assert matches['unmatched'] <= 0.1 * measured, matches
     assert 0.0 < stats['p50_ms'] <= stats['p90_ms'] <= stats['p99_ms'] <= stats['max_ms']
-    # Every process of the stack reported its CPU.
-    assert {'sim', 'mavlink_bridge', 'recorder', 'controller', 'estimator'} <= set(
-        realtime['cpu_percent']), realtime['cpu_percent']
+    # Every process of the stack reported its CPU; composed nodes share one key (a+b+c).
+    reported = {node for key in realtime['cpu_percent'] for node in key.split('+')}
+    assert {'sim', 'mavlink_bridge', 'recorder', 'controller', 'estimator',
+            'imu_ingest'} <= reported, realtime['cpu_percent']
     markdown = (run_dir / 'report' / 'summary.md').read_text()
     assert markdown.index('## Real-time path') < markdown.index('## Tracking')
 

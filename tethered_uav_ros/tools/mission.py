@@ -43,8 +43,9 @@ and disengage. The operation's phases are mirrored on ``mission/phase`` and writ
 result (``operation_phases``); ``abort_hold`` fails the flight. After a failure the ending
 disarms only a vehicle on its feet (``grounded``, ``tension_up`` or landed).
 
-In flight it judges live evidence, not latched state: every node of the launcher's ``pids``
-file alive (``--pids``), and the counters of the nodes' ``/diagnostics`` growing (commands
+In flight it judges live evidence, not latched state: every process of the launcher's
+``pids`` file alive (``--pids``; the composed process runs several nodes and is named with
+them), and the counters of the nodes' ``/diagnostics`` growing (commands
 reaching the bridge, setpoints sent, estimates published, autopilot messages) within
 ``liveness_timeout_s``, and the tracking error of ``controller/error`` within
 ``max_tracking_error``. When the autopilot's failsafe leaves OFFBOARD, the mission waits for a
@@ -727,7 +728,7 @@ class Mission:
             return
         dead = self.nodes.dead(time.monotonic())
         if dead:
-            names = ', '.join(f'{name} (pid {pid})' for name, pid in dead)
+            names = ', '.join(self.nodes.describe(name, pid) for name, pid in dead)
             raise MissionError(EXIT_NODE_DIED, f'node {names} of the stack died')
 
     def _check_in_flight(self) -> None:
@@ -960,7 +961,7 @@ class Mission:
     def _controller_commanding(self) -> bool:
         """The controller's process lives and its commands still reach the bridge."""
         now = time.monotonic()
-        if self.nodes is not None and 'controller' in dict(self.nodes.dead(now)):
+        if self.nodes is not None and self.nodes.runs_dead_node('controller', now):
             return False
         return 'commands' not in dict(self.liveness.stale(now))
 
