@@ -200,6 +200,20 @@ def _alive(pid: int) -> bool:
     return stat[stat.rfind(')') + 2:][:1] not in ('Z', 'X')
 
 
+def _signal(pid: int, signum: int) -> bool:
+    """Send ``signum`` to ``pid``; False when the process has already gone.
+
+    Between a check that a process lives and the signal it may exit (the launcher stops every
+    node within 1 s of a failure): a ``ProcessLookupError`` there ended the whole table
+    (kill9_mavlink_bridge, in the cleanup after its flight).
+    """
+    try:
+        os.kill(pid, signum)
+    except ProcessLookupError:
+        return False
+    return True
+
+
 def _hog(duration_s: float) -> list[subprocess.Popen]:
     code = ('import time\n'
             f'end = time.monotonic() + {duration_s}\nwhile time.monotonic() < end: pass')
@@ -316,19 +330,21 @@ def run_fault(fault: Fault, config: str, duration_s: float, out_dir: Path,
                 + (f' into {fault.node} (pid {pid})' if fault.node else '')
                 + (f' ({fault.device})' if fault.device else ''))
             sent_s = time.monotonic()
-            if fault.kind == 'kill9' and pid:
-                os.kill(pid, signal.SIGKILL)
+            if fault.kind in ('kill9', 'stop') and pid and not _alive(pid):
+                outcome.problems.append(f'{fault.node} (pid {pid}) had exited before the fault')
+            elif fault.kind == 'kill9' and pid:
+                _signal(pid, signal.SIGKILL)
             elif fault.kind == 'stop' and pid:
-                os.kill(pid, signal.SIGSTOP)
-                stopped.append(pid)
+                if _signal(pid, signal.SIGSTOP):
+                    stopped.append(pid)
                 time.sleep(fault.duration_s)
-                os.kill(pid, signal.SIGCONT)
-                stopped.remove(pid)
+                _signal(pid, signal.SIGCONT)
+                stopped.clear()
             elif fault.kind == 'link_loss' and proxy is not None:
                 proxy.cut(fault.duration_s)
                 time.sleep(fault.duration_s)
             elif fault.kind == 'drop_tcp' and pid:
-                os.kill(pid, DROP_SIGNALS[fault.device])
+                _signal(pid, DROP_SIGNALS[fault.device])
             elif fault.kind == 'cpu_hog':
                 hogs = _hog(fault.duration_s)
             elif fault.kind in ('sigint', 'sigterm'):
@@ -349,7 +365,7 @@ def run_fault(fault: Fault, config: str, duration_s: float, out_dir: Path,
         outcome.problems.append(f'run_sim.sh did not end within {RUN_TIMEOUT_S} s')
     finally:
         for pid in stopped:
-            os.kill(pid, signal.SIGCONT)
+            _signal(pid, signal.SIGCONT)
         for hog in hogs:
             hog.kill()
             hog.wait()
@@ -360,7 +376,7 @@ def run_fault(fault: Fault, config: str, duration_s: float, out_dir: Path,
             proc.wait()
         for pid in _pids(run_dir).values():
             if _alive(pid):
-                os.kill(pid, signal.SIGKILL)
+                _signal(pid, signal.SIGKILL)
     outcome.output = out_path.read_text(errors='replace')
     _judge(outcome, force_max_n)
     return outcome
