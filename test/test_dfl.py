@@ -21,6 +21,7 @@ The controllers run on the generated, compiled law whenever this machine has a C
 
 from __future__ import annotations
 
+import math
 import shutil
 from types import SimpleNamespace
 
@@ -201,7 +202,7 @@ def run(output: str, params: SystemParams, trajectory: Sinusoid, horizon_s: floa
     controller = DflController(params, output, **kw)
     controller.engage(0.0, initial, SHIP.state(0.0), link_force_estimate=nominal.link_force,
                       thrust_n=nominal.inputs.thrust_n)
-    times, errors, forces, commands = [], [], [], []
+    times, errors, forces, commands, states = [], [], [], [], []
     hold_since = None
     for k in range(int(round(horizon_s / DT_S))):
         t = k * DT_S
@@ -222,6 +223,7 @@ def run(output: str, params: SystemParams, trajectory: Sinusoid, horizon_s: floa
         errors.append(error)
         forces.append(link_force)
         commands.append(command)
+        states.append((state, platform))
         if command.status == 'singularity_hold' and hold_since is None:
             hold_since = t
         if hold_since is not None and stop_after_hold_s is not None \
@@ -229,7 +231,7 @@ def run(output: str, params: SystemParams, trajectory: Sinusoid, horizon_s: floa
             break
     return {'t': np.array(times), 'error': np.array(errors), 'link_force': np.array(forces),
             'commands': commands, 'names': names, 'controller': controller,
-            'hold_since': hold_since}
+            'hold_since': hold_since, 'states': states}
 
 
 def assert_exact_tracking(result: dict, settle_s: float = 4.0) -> None:
@@ -345,10 +347,20 @@ def test_reference_towards_azimuth_pole_holds_and_never_nan():
     assert commands[first - 1].singularity_margin >= 1.0 > commands[first].singularity_margin
     held = commands[first:]
     assert all(c.status == 'singularity_hold' for c in held)
-    # The hold keeps the last good thrust with zero rate and drives towards level attitude.
-    assert all(c.thrust_n == held[0].thrust_n and c.thrust_rate_n_s == 0.0 for c in held)
-    assert held[0].thrust_n == pytest.approx(commands[first - 1].thrust_at(DT_S), abs=1e-9)
-    assert all(c.winch_force_rate_n_s == 0.0 for c in held)
+    # The hold keeps the height while it levels the vehicle, with zero thrust rate and the
+    # winch force held (the last good thrust, kept before, could be below the weight).
+    assert all(c.thrust_rate_n_s == 0.0 and c.winch_force_rate_n_s == 0.0 for c in held)
+    assert all(c.winch_force_n == held[0].winch_force_n for c in held)
+    vehicle = params.vehicle
+    for command, (state, platform) in zip(held, result['states'][first:]):
+        # Closed form: f_R z_R,z = F_z, F = m (g e3 + p_C'') + f_L d_W, f_L = -taubar_W,
+        # z_R,z at least cos(max_tilt), within the thrust bounds (1e-9 N: rounding).
+        d_w = platform.rotation_wc @ link_direction(state.q[1], state.q[2])
+        force_z = (vehicle.mass_kg * (params.gravity_m_s2 + platform.acceleration_w[2])
+                   - command.winch_force_n * d_w[2])
+        cosine = max(state.rotation_wr[2, 2], math.cos(vehicle.max_tilt_rad))
+        expected = min(max(force_z / cosine, vehicle.thrust_min_n), vehicle.thrust_max_n)
+        assert command.thrust_n == pytest.approx(expected, abs=1e-9)
     assert_all_finite(commands)
     assert result['controller'].holding
 

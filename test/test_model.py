@@ -165,3 +165,70 @@ def test_platform_vector_round_trip():
 def test_default_config_builds_a_model():
     params = load_system_params(config_path('cable'))
     assert SymbolicModel(params).dynamics.n_in() == 3
+
+
+# --- the holds' thrust: the vertical balance (core.model.hold_thrust_n) -----------------------
+
+#: The vehicle of config/base.yaml: 1.5 kg, thrust 0.5..35 N, max_tilt 1.0 rad.
+HOLD_VEHICLE = VehicleParams(mass_kg=1.5, inertia_kg_m2=np.diag([0.029, 0.029, 0.055]),
+                             thrust_min_n=0.5, thrust_max_n=35.0, max_tilt_rad=1.0)
+
+
+def _tilted(tilt_rad: float, yaw_rad: float = 0.3) -> np.ndarray:
+    """A rotation whose z_R is tilted by ``tilt_rad`` from the vertical (towards +x_W)."""
+    return rotation_from_euler_zyx(yaw_rad, 0.0, 0.0) @ rotation_from_euler_zyx(
+        0.0, tilt_rad, 0.0)
+
+
+@pytest.mark.parametrize('tilt_rad', [0.0, 0.3, 0.9])
+def test_the_hold_thrust_balances_the_weight_vertically_whatever_the_tilt(tilt_rad):
+    """Closed form: ``f_R cos(tilt) = m g`` for the weight alone, up to ``max_tilt`` (1.0 rad).
+
+    The projection ``z_R . F`` (the quasi-static thrust the holds used) is ``m g cos(tilt)``:
+    at 0.9 rad 9.1 N of a 14.7 N weight, and the vehicle sinks.
+    """
+    vehicle = HOLD_VEHICLE
+    weight_w = np.array([0.0, 0.0, vehicle.mass_kg * G])
+    rotation = _tilted(tilt_rad)
+    assert rotation[2, 2] == pytest.approx(np.cos(tilt_rad), abs=1e-12)
+    thrust = model.hold_thrust_n(rotation, weight_w, vehicle)
+    # 1e-9 N: rounding of the rotation's entries only.
+    assert thrust == pytest.approx(vehicle.mass_kg * G / np.cos(tilt_rad), abs=1e-9)
+    assert thrust * rotation[2, 2] == pytest.approx(vehicle.mass_kg * G, abs=1e-9)
+    projection = float(rotation[:, 2] @ weight_w)
+    assert projection == pytest.approx(vehicle.mass_kg * G * np.cos(tilt_rad), abs=1e-9)
+
+
+def test_the_hold_thrust_adds_the_link_pull_and_stops_at_max_tilt_and_the_bounds():
+    vehicle = HOLD_VEHICLE
+    # A cable at elevation 0.8 rad pulling 5 N: F_z = m g + 5 sin(0.8) (d_W points from the
+    # anchor to the vehicle; the tension pulls it back, the thrust must give +f_L d_W).
+    force_w = np.array([5.0 * np.cos(0.8), 0.0, vehicle.mass_kg * G + 5.0 * np.sin(0.8)])
+    level = np.eye(3)
+    assert model.hold_thrust_n(level, force_w, vehicle) == pytest.approx(force_w[2], abs=1e-12)
+    # Beyond max_tilt the thrust of max_tilt: F_z / cos(1.0), and never more than thrust_max.
+    beyond = model.hold_thrust_n(_tilted(1.3), force_w, vehicle)
+    assert beyond == pytest.approx(force_w[2] / np.cos(1.0), abs=1e-9)
+    upside_down = model.hold_thrust_n(_tilted(np.pi), force_w, vehicle)
+    assert upside_down == pytest.approx(force_w[2] / np.cos(1.0), abs=1e-9)
+    heavy = np.array([0.0, 0.0, 30.0])
+    assert model.hold_thrust_n(_tilted(0.9), heavy, vehicle) == vehicle.thrust_max_n
+    # A link pushing up harder than the weight, or no number: the lower bound, finite.
+    assert model.hold_thrust_n(level, np.array([0.0, 0.0, -2.0]), vehicle) == 0.5
+    assert model.hold_thrust_n(level, np.array([0.0, 0.0, np.nan]), vehicle) == 0.5
+    assert model.hold_thrust_n(np.full((3, 3), np.nan), force_w, vehicle) == pytest.approx(
+        force_w[2] / np.cos(1.0), abs=1e-9)
+
+
+def test_the_quasi_static_force_is_the_thrust_vector_of_the_equilibrium():
+    """``F = m (g e3 + p_C'') + f_L d_W``; its projection on ``z_R`` is the quasi-static thrust."""
+    params = system()
+    state = model.TetherState(q=[2.0, 0.8, 0.1], q_dot=np.zeros(3),
+                              rotation_wr=_tilted(0.4), omega_r=np.zeros(3))
+    platform = PlatformState.static()
+    force_w = model.quasi_static_force_w(state, platform, 5.0, params)
+    d_w = np.array([np.cos(0.1) * np.cos(0.8), -np.sin(0.1), np.cos(0.1) * np.sin(0.8)])
+    np.testing.assert_allclose(force_w, params.vehicle.mass_kg * G * np.array([0, 0, 1.0])
+                               + 5.0 * d_w, atol=1e-12)
+    assert model.quasi_static_thrust_n(state, platform, 5.0, params) == pytest.approx(
+        float(state.rotation_wr[:, 2] @ force_w), abs=1e-12)

@@ -59,6 +59,10 @@ ZERO_TURNS = 100.0
 LENGTH_AT_ZERO_M = 5.0
 TORQUE_LIMIT_NM = 0.2
 SAFE_TORQUE_NM = 0.02
+#: The winch's stale command ramps to the failsafe link force, a cable's link.force_min of
+#: tension: taubar_W = -1.5 N, at the motor direction * taubar_W * r_W / gear = +0.015 N m.
+LINK_FORCE_MIN_N = 1.5
+STALE_TORQUE_NM = DIRECTION * -LINK_FORCE_MIN_N * RADIUS_M / GEAR
 METRES_PER_TURN = DIRECTION * 2.0 * math.pi * RADIUS_M / GEAR
 
 
@@ -132,6 +136,8 @@ def winch_params(url: str, actuator_mode: str = 'active', extra: str = '') -> st
     actuator:
       mode: {actuator_mode}
       radius: {RADIUS_M}
+    link:
+      force_min: {LINK_FORCE_MIN_N}
 winch_driver:
   ros__parameters:
     port_url: {url}
@@ -185,11 +191,12 @@ def _supervisor() -> CommandSupervisor:
     geometry = WinchGeometry(RADIUS_M, DIRECTION, ZERO_TURNS, LENGTH_AT_ZERO_M, GEAR)
     limits = CommandLimits(TORQUE_LIMIT_NM, command_timeout_s=0.3, hold_time_s=0.6,
                            safe_torque_nm=SAFE_TORQUE_NM, ramp_rate_nm_s=0.3)
-    return CommandSupervisor(geometry, limits, start_s=0.0)
+    return CommandSupervisor(geometry, limits, start_s=0.0, stale_force_n=-LINK_FORCE_MIN_N)
 
 
 def test_command_supervisor_converts_clamps_holds_then_ramps():
     sup = _supervisor()
+    assert math.isclose(STALE_TORQUE_NM, 0.015, rel_tol=1e-12)
     # Before any command: a ramp from 0 to the safe torque (0.02 N m at 0.3 N m/s: 1/15 s).
     assert sup.output(0.0) == (0.0, 'waiting_command')
     assert sup.output(1.0) == (SAFE_TORQUE_NM, 'waiting_command')
@@ -198,17 +205,53 @@ def test_command_supervisor_converts_clamps_holds_then_ramps():
     assert sup.output(10.25) == (sup.commanded_torque_nm, 'ok')
     assert sup.output(10.85) == (sup.commanded_torque_nm, 'stale_hold')
     torque, phase = sup.output(11.0)
-    # 0.1 s into the ramp at 0.3 N m/s: 0.03 N m from -0.075 towards +0.02.
+    # 0.1 s into the ramp at 0.3 N m/s: 0.03 N m from -0.075 towards the stale torque.
     assert phase == 'stale_ramp' and math.isclose(torque, -0.045, rel_tol=1e-9)
-    assert sup.output(20.0) == (SAFE_TORQUE_NM, 'stale_ramp')
-    # -40 N needs +0.4 N m: clamped to the limit and counted; a new command ends the ramp.
+    # Not the idle drum of safe_torque_nm: the cable's force_min of tension.
+    assert sup.output(20.0) == (STALE_TORQUE_NM, 'stale_ramp')
+    # -40 N needs +0.4 N m: clamped to the limit and counted (the ramp back: the next test).
     assert sup.command(-40.0, 30.0) == TORQUE_LIMIT_NM and sup.clamps == 1
-    assert sup.output(30.1) == (TORQUE_LIMIT_NM, 'ok')
-    assert math.isclose(sup.command(-2.5, 31.0), 0.025, rel_tol=1e-12) and sup.clamps == 1
+    assert math.isclose(sup.command(-2.5, 30.1), 0.025, rel_tol=1e-12) and sup.clamps == 1
     with pytest.raises(ValueError, match='winch_force_n=nan'):
         sup.command(math.nan, 32.0)
     with pytest.raises(ValueError, match='safe_torque_nm=0.5'):
         CommandLimits(0.2, 0.3, 0.6, 0.5, 0.3)
+
+
+def test_command_supervisor_ramps_back_from_the_stale_torque_and_holds_what_it_applied():
+    """The first command after a stale one does not step the drum torque (a stalled controller).
+
+    Before, the stale ramp ended at an idle drum (0 N m) and the first command after the stall
+    was applied at once: in SITL the cable went slack while the vehicle flew on, and the
+    command snapped it taut again (``stop1.5_controller``).
+    """
+    sup = _supervisor()
+    assert math.isclose(sup.command(-5.0, 0.0), 0.05, rel_tol=1e-12)
+    assert sup.output(0.1) == (0.05, 'ok')  # an ordinary command is applied at once
+    assert sup.output(5.0) == (STALE_TORQUE_NM, 'stale_ramp')
+    # Back after the stall with -15 N (0.15 N m): from 0.015 N m at 0.3 N m/s.
+    sup.command(-15.0, 5.0)
+    assert sup.output(5.0) == (STALE_TORQUE_NM, 'resume_ramp')
+    torque, phase = sup.output(5.2)
+    assert phase == 'resume_ramp' and math.isclose(torque, 0.075, rel_tol=1e-9)
+    # A command during the ramp restarts it from the torque applied then (0.075 N m).
+    sup.command(-20.0, 5.2)
+    torque, phase = sup.output(5.4)
+    assert phase == 'resume_ramp' and math.isclose(torque, 0.135, rel_tol=1e-9)
+    # Again at 5.5 s (from 0.165 N m), reached 0.12 s later: the command itself, and the next
+    # one at once.
+    sup.command(-20.0, 5.5)
+    assert sup.output(5.62) == (TORQUE_LIMIT_NM, 'ok')
+    sup.command(-3.0, 5.62)
+    assert sup.output(5.62) == (sup.commanded_torque_nm, 'ok')
+    # Stale again in the middle of a ramp back: the torque applied when it turned stale is
+    # held, not the command it was ramping to.
+    sup.output(20.0)
+    sup.command(-15.0, 20.0)
+    assert sup.output(20.4) == (sup.output(20.3)[0], 'stale_hold')
+    assert math.isclose(sup.output(20.4)[0], STALE_TORQUE_NM + 0.09, rel_tol=1e-9)
+    with pytest.raises(ValueError, match='stale_force_n=inf'):
+        CommandSupervisor(sup.geometry, sup.limits, 0.0, stale_force_n=math.inf)
 
 
 def test_reconnect_backoff_doubles_up_to_the_bound_and_resets():
@@ -273,14 +316,14 @@ def test_winch_driver_units_signs_clamps_malformed_and_stale_hold_then_ramp(
         before = len(torques.values())
         history = probe.diag_history[WINCH_DIAG]
         start = len(history)
-        assert probe.spin_until(lambda: near(emulator.commanded_torque_nm, SAFE_TORQUE_NM)
+        assert probe.spin_until(lambda: near(emulator.commanded_torque_nm, STALE_TORQUE_NM)
                                 and probe.diag(WINCH_DIAG, 'state') == 'stale_ramp')
         states = [h['state'] for h in history[start:]]
         assert 'stale_hold' in states and 'stale_ramp' in states
         assert states.index('stale_hold') < states.index('stale_ramp'), states
         ramp = torques.values()[before:]
-        # 0.2 -> 0.02 N m at 0.3 N m/s takes 0.6 s: several intermediate values, decreasing.
-        assert len(ramp) >= 3 and near(ramp[-1], SAFE_TORQUE_NM), ramp
+        # 0.2 -> 0.015 N m at 0.3 N m/s takes 0.62 s: several intermediate values, decreasing.
+        assert len(ramp) >= 3 and near(ramp[-1], STALE_TORQUE_NM), ramp
         assert all(b < a for a, b in zip([TORQUE_LIMIT_NM] + ramp, ramp)), ramp
         assert probe.diagnostics[WINCH_DIAG]['_level'] == '1'
         assert node.alive()

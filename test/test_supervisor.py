@@ -172,9 +172,11 @@ def test_prearm_hold_then_tracking_from_the_estimate_at_the_arming():
     output = feed(sup, 1)
     command = output.command
     assert output.mode is Mode.PREARM_HOLD and is_hold(command)
-    assert command.thrust_n == pytest.approx(MASS * G) and command.winch_force_n == 0.0
+    # The winch keeps the cable taut at link.force_min (1 N): an idle drum let it go slack
+    # before the release, and the ramp-in snapped it taut (30-40 N in SITL).
+    assert command.thrust_n == pytest.approx(MASS * G) and command.winch_force_n == -1.0
     assert law.updates == []
-    # The vehicle was held with a slack cable; it is armed with the estimate elsewhere.
+    # The vehicle was held; it is armed with the estimate elsewhere.
     moved = TetherState(q=Q + [0.05, -0.02, 0.0], q_dot=np.zeros(3),
                         rotation_wr=STATE.rotation_wr, omega_r=np.zeros(3))
     sup.armed = True
@@ -271,6 +273,30 @@ def test_safe_hold_blends_to_hover_with_the_link_force_and_keeps_streaming(degra
     assert len(law.engages) == 1
     errors = [e for e in sup.drain_events() if e.level == 'error']
     assert len(errors) == 1 and 'safe hold' in errors[0].text
+
+
+def test_a_safe_hold_from_a_badly_tilted_attitude_keeps_the_height():
+    """The hold thrust balances vertically the weight and the link's pull (closed form).
+
+    Tilted 0.9 rad away from the link (within vehicle.max_tilt, 1.0 rad): ``f_R = (m g +
+    f_L d_W,z) / cos(0.9)``, 29.4 N. The projection ``z_R . F`` the hold used before is 8.6 N,
+    far below the 14.7 N weight: the hold sank with zero rates keeping the tilt.
+    """
+    sup, _ = engaged()
+    axis = np.array([-np.sin(0.9), 0.0, np.cos(0.9)])
+    tilted = TetherState(q=Q, q_dot=np.zeros(3), omega_r=np.zeros(3),
+                         rotation_wr=rotation_from_thrust_axis_and_yaw(axis, YAW))
+    feed(sup, 1, state=tilted)
+    assert sup.on_watchdog(now(1) + 0.15).mode is Mode.SAFE_HOLD
+    held = sup.on_watchdog(now(1) + 0.15 + 1.0)  # after the 0.5 s blend
+    assert held.mode is Mode.SAFE_HOLD and is_hold(held.command)
+    force_z = MASS * G + LINK_FORCE_N * D_W[2]
+    expected = force_z / np.cos(0.9)
+    # 1e-9 N: rounding; the vertical component is the weight plus the link's pull.
+    assert held.command.thrust_n == pytest.approx(expected, abs=1e-9)
+    assert held.command.thrust_n * tilted.rotation_wr[2, 2] == pytest.approx(force_z, abs=1e-9)
+    projection = float(tilted.rotation_wr[:, 2] @ THRUST_VECTOR)
+    assert projection == pytest.approx(8.62, abs=0.01) and expected > MASS * G
 
 
 def test_safe_hold_resumes_from_the_estimate_without_a_new_engage():
@@ -439,8 +465,10 @@ def test_the_rate_bound_and_stepping_on_every_estimate(every_estimate):
 
 #: The failsafe link force of config/cable.yaml: link.force_min (1 N), the bound nearest 0.
 FAILSAFE_FORCE_N = PARAMS.link.force_min_n
-#: The quasi-static thrust with that force along the link: z_R . (m g e3 + f d_W) (4.10).
-FAILSAFE_THRUST_N = float(STATE.rotation_wr[:, 2] @ (MASS * G * E3 + FAILSAFE_FORCE_N * D_W))
+#: The hold thrust with that force along the link: the vertical component of
+#: m g e3 + f d_W (4.5) over that of the last z_R, which is tilted for the 5 N of tracking (the
+#: projection z_R . F, 15.28 N, is short of holding the height: 15.70 N).
+FAILSAFE_THRUST_N = float((MASS * G * E3 + FAILSAFE_FORCE_N * D_W)[2] / STATE.rotation_wr[2, 2])
 
 
 @pytest.mark.parametrize('bounds, expected', [((1.0, 30.0), 1.0), ((-20.0, 20.0), 0.0),

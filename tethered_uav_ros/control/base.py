@@ -19,7 +19,8 @@ import numpy as np
 from tethered_uav_ros.control.extended_model import RELATIVE_DEGREES
 from tethered_uav_ros.core.frames import (E3, rotation_from_thrust_axis_and_yaw, vee,
                                           yaw_from_rotation)
-from tethered_uav_ros.core.model import Inputs, TetherState
+from tethered_uav_ros.core.model import (Inputs, TetherState, hold_thrust_n,
+                                         quasi_static_force_w)
 from tethered_uav_ros.core.params import SystemParams
 from tethered_uav_ros.core.platform import PlatformState
 from tethered_uav_ros.core.specs import check_fields, param
@@ -363,6 +364,25 @@ def clamp_rate_norm(rates_flu: np.ndarray, max_rate_rad_s: float) -> tuple[np.nd
     if norm > max_rate_rad_s:
         return rates_flu * (max_rate_rad_s / norm), True
     return rates_flu, False
+
+
+def singularity_hold_thrust_n(state: TetherState, platform: PlatformState | None,
+                              winch_force_n: float | None, params: SystemParams) -> float:
+    """The thrust of every controller's singularity hold [N]: the height kept while levelling.
+
+    :func:`~tethered_uav_ros.core.model.hold_thrust_n` (the vertical balance, within the thrust
+    bounds and ``vehicle.max_tilt``) of the weight, the platform's acceleration and the link
+    force at rest, ``f_L = -taubar_W`` (4.6) with ``winch_force_n`` the winch force the hold
+    keeps (an active winch's last command, a passive one's constant force; ``None``, a fixed
+    link: ``f_L = 0``, the weight alone). The holds had kept the last compensator thrust,
+    which can be below the weight (10.1 N for a 14.7 N vehicle in SITL, and it fell).
+    ``platform`` ``None`` is a platform at rest. Always finite.
+    """
+    platform = PlatformState.static() if platform is None else platform
+    link_force_n = 0.0 if winch_force_n is None else -float(winch_force_n)
+    with np.errstate(over='ignore', invalid='ignore'):
+        force_w = quasi_static_force_w(state, platform, link_force_n, params)
+    return hold_thrust_n(state.rotation_wr, force_w, params.vehicle)
 
 
 def level_hold(state: TetherState, inertia: np.ndarray, attitude_gain_1_s: float,

@@ -21,7 +21,8 @@ import casadi as ca
 import numpy as np
 
 from tethered_uav_ros.control.base import (ActuatorLimits, Command, PoleGains, check_update,
-                                           clamp_rate_norm, level_hold)
+                                           clamp_rate_norm, level_hold,
+                                           singularity_hold_thrust_n)
 from tethered_uav_ros.control.extended_model import (MARGIN_NAMES, OUTPUT_SETS,
                                                      REQUIRED_ACTUATOR_MODE, ROTATION_MODELS,
                                                      ExtendedModel, parametric_model)
@@ -629,7 +630,7 @@ class DflController(KernelBacked):
         """The command for ``[t, t + dt]`` (4.54)-(4.56); advances the compensator by ``dt``."""
         dt = check_update('DflController', self._engaged, dt)
         if self._hold:
-            return self._hold_command(state)
+            return self._hold_command(state, platform)
         packed = self._x['reference']
         q = np.asarray(reference.q, dtype=float)
         if q.ndim != 2 or q.shape[0] < 5:
@@ -653,7 +654,7 @@ class DflController(KernelBacked):
         """
         dt = check_update('DflController', self._engaged, dt)
         if self._hold:
-            return self._hold_command(state)
+            return self._hold_command(state, platform)
         names = tuple(trajectory.names)
         plan = self._trajectory_plans.get(names)
         if plan is None:
@@ -749,21 +750,28 @@ class DflController(KernelBacked):
         self._compensator[1] = 0.0
         if self._active:
             self._compensator[3] = 0.0
-        return self._hold_command(state)
+        return self._hold_command(state, self._platform)
 
-    def _hold_command(self, state: TetherState) -> Command:
+    def _hold_command(self, state: TetherState, platform: PlatformState | None) -> Command:
         limits = self.limits
         rates, torque = level_hold(state, self._inertia, limits.hold_attitude_gain_1_s,
                                    limits.hold_rate_gain_1_s, limits.body_rate_max_rad_s,
                                    limits.torque_max_nm)
         comp = self._compensator
         winch = dict(winch_force_n=None, winch_force_rate_n_s=None)
+        actuator = self.params.actuator
+        held = actuator.passive_force_n if actuator.mode == 'passive' else None
         if self._active:
+            held = comp[2]
             winch = dict(winch_force_n=comp[2], winch_force_rate_n_s=0.0,
                          winch_force_accel_n_s2=0.0,
                          winch_force_bounds_n=(-limits.winch_force_max_n,
                                                limits.winch_force_max_n))
-        return Command(thrust_n=comp[0], thrust_rate_n_s=0.0, body_rates_flu=rates,
+        # The height is kept while levelling, with the link force the winch holds; the
+        # compensator's thrust at the entry could be below the weight.
+        thrust = min(max(singularity_hold_thrust_n(state, platform, held, self.params),
+                         limits.thrust_min_n), limits.thrust_max_n)
+        return Command(thrust_n=thrust, thrust_rate_n_s=0.0, body_rates_flu=rates,
                        torque_flu_nm=torque, status='singularity_hold',
                        singularity_margin=self._margin,
                        thrust_bounds_n=(limits.thrust_min_n, limits.thrust_max_n), **winch)

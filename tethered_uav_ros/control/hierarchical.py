@@ -53,7 +53,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from tethered_uav_ros.control.base import (ActuatorLimits, Command, check_update, clamp_rate_norm,
-                                           level_hold)
+                                           level_hold, singularity_hold_thrust_n)
 from tethered_uav_ros.control.extended_model import OUTPUT_SETS
 from tethered_uav_ros.core.errors import SingularityError
 from tethered_uav_ros.core.flatness import FlatnessMap
@@ -201,6 +201,8 @@ class HierarchicalController:
         self._active = output in ('a', 'b')
         self._last_thrust = self.limits.thrust_min_n
         self._last_winch = 0.0
+        #: The platform of the last update (the singularity hold's thrust balances its motion).
+        self._platform: PlatformState | None = None
         self._engaged = False
 
     def engage(self, t: float, state: TetherState, platform: PlatformState,
@@ -237,6 +239,7 @@ class HierarchicalController:
                reference: FlatOutputs, dt: float) -> Command:
         """The command for ``[t, t + dt]``: (4.34)-(4.42) (module docstring)."""
         dt = check_update('HierarchicalController', self._engaged, dt)
+        self._platform = platform
         try:
             nominal = self.flatness_map.evaluate(reference, platform)
             check_regular(state.q)
@@ -337,7 +340,11 @@ class HierarchicalController:
                                    limits.torque_max_nm)
         winch = self._winch(self._last_winch) if self._active else dict(
             winch_force_n=None, winch_force_rate_n_s=None)
-        return Command(thrust_n=self._last_thrust, thrust_rate_n_s=0.0, body_rates_flu=rates,
+        # The height is kept while levelling (the last thrust could be below the weight).
+        held = self._last_winch if self._active else self.params.actuator.passive_force_n
+        thrust = min(max(singularity_hold_thrust_n(state, self._platform, held, self.params),
+                         limits.thrust_min_n), limits.thrust_max_n)
+        return Command(thrust_n=thrust, thrust_rate_n_s=0.0, body_rates_flu=rates,
                        torque_flu_nm=torque, status='singularity_hold',
                        singularity_margin=margin if np.isfinite(margin) else 0.0,
                        thrust_bounds_n=(limits.thrust_min_n, limits.thrust_max_n), **winch)

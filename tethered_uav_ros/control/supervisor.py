@@ -11,13 +11,15 @@ Modes (:class:`Mode`) and what each commands:
 
 ========================  ========================================================================
 ``DISENGAGED``            nothing (before engage, after disengage or a stop)
-``PREARM_HOLD``           hover thrust ``m g``, zero body rates and torque, zero winch force
+``PREARM_HOLD``           hover thrust ``m g``, zero body rates and torque, the winch at the
+                          failsafe link force (a cable taut at ``force_min``)
 ``TRACKING``              the control law on the reference (estimate nominal)
 ``DEGRADED``              the control law on the reference; the estimate is degraded (the
                           estimator bridges a sensor gap, or re-converges after one)
-``SAFE_HOLD``             no fresh estimate: the quasi-static thrust of the last valid estimate
-                          with the last link-force feed-forward (blended in from the last
-                          command), zero body rates and torque, the winch holding that force
+``SAFE_HOLD``             no fresh estimate: the thrust that balances vertically the weight and
+                          the last link-force feed-forward at the last valid estimate (blended
+                          in from the last command), zero body rates and torque, the winch
+                          holding that force
 ``FAILSAFE_HOLD``         the autopilot does not take the commands (it is armed but not in
                           OFFBOARD, or its stream through the bridge is stale): the winch goes
                           to the failsafe link force :func:`failsafe_link_force_n` (blended
@@ -101,9 +103,9 @@ from tethered_uav_ros.control.extended_model import OUTPUT_SETS
 from tethered_uav_ros.control.reference_manager import (Decision, ReferenceConfig,
                                                         ReferenceManager, ReferenceOffsets)
 from tethered_uav_ros.core.flatness import FlatnessMap
-from tethered_uav_ros.core.model import TetherState, quasi_static_thrust_n
+from tethered_uav_ros.core.model import TetherState, hold_thrust_n, quasi_static_force_w
 from tethered_uav_ros.core.outputs import measured_outputs, measured_values, tracking_error
-from tethered_uav_ros.core.params import SystemParams
+from tethered_uav_ros.core.params import SystemParams, failsafe_link_force_n
 from tethered_uav_ros.core.platform import PlatformState
 from tethered_uav_ros.core.specs import check_fields, param, require
 
@@ -186,17 +188,6 @@ OFFBOARD = 'OFFBOARD'
 MODE_CONFIRM_S = 1.5
 
 
-def failsafe_link_force_n(force_min_n: float, force_max_n: float) -> float:
-    """The link force [N] the winch holds while the autopilot flies its own failsafe.
-
-    The bound of ``[link.force_min, link.force_max]`` nearest to zero (0 when the range holds
-    it): the least pull or push the link may have. A cable keeps ``force_min`` (taut, but too
-    little to drag the vehicle against the autopilot's position hold), a bar is left without
-    force, a strut keeps its smallest push.
-    """
-    return min(max(0.0, force_min_n), force_max_n)
-
-
 def output_of(names: Sequence[str]) -> str:
     """The output set (``a``, ``b``, ``c``, ``fixed``, ``planar``) whose channels are ``names``."""
     names = tuple(names)
@@ -255,7 +246,8 @@ class SupervisorConfig:
                                     '(false: a platform at rest at the origin until the first '
                                     'one)', unit='bool')
     hold_until_armed: bool = param(True, description='while mavlink/armed is false, stream the '
-                                   'hold command (hover thrust, zero rates, zero winch force) '
+                                   'hold command (hover thrust, zero rates, the winch at the '
+                                   'failsafe link force) '
                                    'instead of tracking; tracking starts on arming',
                                    unit='bool')
     stale_hold_s: float = param(0.5, description='while disarmed: how long the pre-arm hold '
@@ -829,7 +821,14 @@ class ControlSupervisor:
     def _prearm_command(self, now_s: float, estimate: StateEstimate) -> SupervisorOutput:
         if self.operation is not None and self.operation.on_ground:
             return self._output(estimate, self.operation.ground_hold())
-        return self._output(estimate, self._hold_command(self.hover_thrust_n, 0.0, 0.0, 0.0))
+        # The winch keeps the link at its failsafe force (a cable taut at force_min), not
+        # idle: with an idle drum the cable went slack while the vehicle was held or drifted
+        # after the arming, and the ramp-in's growing pull then reeled the slack in and
+        # snapped it taut (SITL: 30-40 N peaks at the release, the energy of the pull over
+        # the slack, sqrt(2 F s k) for a stiff cable, whatever the drum's inertia).
+        link = self.params.link
+        winch = -failsafe_link_force_n(link.force_min_n, link.force_max_n)
+        return self._output(estimate, self._hold_command(self.hover_thrust_n, 0.0, winch, 0.0))
 
     def _law_command(self, now_s: float, estimate: StateEstimate) -> SupervisorOutput:
         t = estimate.stamp_s - self._epoch_s
@@ -956,8 +955,12 @@ class ControlSupervisor:
     def _start_hold(self, now_s: float, wanted: Mode, force: float | None) -> Mode:
         """A hold from the last valid estimate with link force ``force`` (None: the last one).
 
-        The thrust is the quasi-static thrust (hover with that force along the last ``z_R``);
-        thrust and winch force blend in from the last command.
+        The thrust's vertical component balances the weight, the platform's acceleration and
+        the link force's pull at the last valid estimate (:func:`~tethered_uav_ros.core.model.
+        hold_thrust_n`: ``F_z / cos`` of the tilt of ``z_R``, up to ``vehicle.max_tilt``,
+        within the thrust bounds); thrust and winch force blend in from the last command.
+        The projection ``z_R . F`` used before fell with the tilt of ``z_R`` off ``F`` and
+        let a hold from a tilted attitude sink (zero rates keep that attitude).
         """
         params, link = self.params, self.params.link
         if self._basis is not None:
@@ -970,8 +973,9 @@ class ControlSupervisor:
             force = 0.0 if basis.link_force_n is None else basis.link_force_n
         force = min(max(force, link.force_min_n), link.force_max_n)
         vehicle = params.vehicle
-        thrust = quasi_static_thrust_n(basis.state, platform, force, params)
-        thrust = min(max(thrust, vehicle.thrust_min_n), vehicle.thrust_max_n)
+        thrust = hold_thrust_n(basis.state.rotation_wr,
+                               quasi_static_force_w(basis.state, platform, force, params),
+                               vehicle)
         winch = None
         if self._active:
             limit = params.actuator.max_force_n
@@ -984,8 +988,8 @@ class ControlSupervisor:
         self._hold = _SafeHold(now_s, thrust_from, thrust, winch_from, winch)
         what = 'safe hold' if wanted is Mode.SAFE_HOLD else 'failsafe hold'
         text = (f'{self.reason}: {what}: thrust {thrust_from:.3g} -> {thrust:.3g} N over '
-                f'{self.config.safe_hold_blend_s:g} s (hover with the link force {force:.3g} N '
-                'along the last z_R), zero body rates')
+                f'{self.config.safe_hold_blend_s:g} s (the weight and the link force '
+                f'{force:.3g} N balanced vertically), zero body rates')
         if winch is not None:
             text += f', winch force {winch_from:.3g} -> {winch:.3g} N'
         until = ('the estimate returns' if wanted is Mode.SAFE_HOLD else

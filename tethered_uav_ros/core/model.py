@@ -20,6 +20,7 @@ controllers, and :mod:`tethered_uav_ros.sim.plant` an independent Cartesian form
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -209,15 +210,56 @@ def link_coordinates(position_w: np.ndarray, platform: PlatformState) -> np.ndar
                      -np.arcsin(np.clip(r_c[1] / length, -1.0, 1.0))])
 
 
+def quasi_static_force_w(state: TetherState, platform: PlatformState, link_force_n: float,
+                         params: SystemParams) -> np.ndarray:
+    """``m (g e3 + p_C'') + f_L d_W`` [N] (world): the thrust vector of (4.5) at rest on the link.
+
+    The force the rotors must give to balance the weight, the platform's acceleration and
+    the link force ``f_L`` (along ``d_W = R_C d``) with ``q' = q'' = 0``.
+    """
+    d_w = platform.rotation_wc @ link_direction(state.q[1], state.q[2])
+    return (params.vehicle.mass_kg * (params.gravity_m_s2 * E3 + platform.acceleration_w)
+            + float(link_force_n) * d_w)
+
+
 def quasi_static_thrust_n(state: TetherState, platform: PlatformState, link_force_n: float,
                           params: SystemParams) -> float:
     """``z_R . (m (g e3 + p_C'') + f_L d_W)`` [N]: the translation (4.5) at rest on the link.
 
     The thrust along the current ``z_R`` that balances the weight, the platform's acceleration
     and the link force ``f_L`` (along ``d_W = R_C d``) with ``q' = q'' = 0``; the
-    compensators of the controllers start from it (docs/controllers.md, Engage).
+    compensators of the controllers start from it (docs/controllers.md, Engage). A hold
+    uses :func:`hold_thrust_n` instead: this projection shrinks with the tilt of ``z_R``
+    off the force and lets a tilted vehicle sink.
     """
-    d_w = platform.rotation_wc @ link_direction(state.q[1], state.q[2])
-    force = (params.vehicle.mass_kg * (params.gravity_m_s2 * E3 + platform.acceleration_w)
-             + float(link_force_n) * d_w)
-    return float(state.rotation_wr[:, 2] @ force)
+    return float(state.rotation_wr[:, 2] @ quasi_static_force_w(state, platform, link_force_n,
+                                                                params))
+
+
+def hold_thrust_n(rotation_wr: np.ndarray, force_w: np.ndarray, vehicle) -> float:
+    """Thrust [N] along ``z_R`` whose vertical component balances that of ``force_w``.
+
+    ``f_R = F_z / max(z_R . e3, cos(max_tilt))``, clamped to ``[thrust_min, thrust_max]`` of
+    ``vehicle`` (:class:`~tethered_uav_ros.core.params.VehicleParams`); ``force_w`` is what
+    the thrust must give at rest, :func:`quasi_static_force_w` (4.5): the weight plus the
+    platform's acceleration plus the link force's pull. The holds (the supervisor's safe and
+    failsafe holds, the controllers' singularity holds) command it with zero body rates or
+    while levelling: the height is kept whatever the attitude, where the projection
+    ``z_R . F`` (:func:`quasi_static_thrust_n`) falls with the cosine of the tilt off ``F``
+    (a hold from a tilted attitude sank). Beyond ``max_tilt`` the thrust is that of
+    ``max_tilt`` (the vertical balance would ask for ever more thrust, and most of it would
+    push sideways); a ``z_R`` at or below the horizontal with ``max_tilt >= pi / 2`` gets the
+    thrust bound. ``F_z <= 0`` (the link pushes the vehicle up harder than its weight) or
+    not a number gets the lower bound: the result is always finite.
+    """
+    lower, upper = vehicle.thrust_min_n, vehicle.thrust_max_n
+    vertical_n = float(force_w[2])
+    if not vertical_n > 0.0:
+        return lower
+    cosine = float(rotation_wr[2, 2])
+    if not cosine >= math.cos(vehicle.max_tilt_rad):
+        # Tilted beyond max_tilt (or an attitude that is not a number).
+        cosine = math.cos(vehicle.max_tilt_rad)
+    if not cosine > 0.0:
+        return upper
+    return min(max(vertical_n / cosine, lower), upper)

@@ -138,6 +138,20 @@ class LinkParams:
         return self.link_type in ('strut', 'bar')
 
 
+def failsafe_link_force_n(force_min_n: float, force_max_n: float) -> float:
+    """The link force [N] the winch holds when nobody commands it the link force to track.
+
+    The bound of ``[link.force_min, link.force_max]`` nearest to zero (0 when the range holds
+    it): the least pull or push the link may have. A cable keeps ``force_min`` (taut, but too
+    little to drag the vehicle against the autopilot's position hold), a bar is left without
+    force, a strut keeps its smallest push. The controller's ``FAILSAFE_HOLD`` commands it
+    while the autopilot flies its own failsafe; the winch driver ramps to it when its command
+    is stale (``drivers/winch.py``), so the drum follows the vehicle on a taut link instead of
+    spinning free.
+    """
+    return min(max(0.0, force_min_n), force_max_n)
+
+
 @dataclass(frozen=True)
 class ActuatorParams:
     """The link actuator (winch or telescopic actuator), (4.6) and Table 4.3.

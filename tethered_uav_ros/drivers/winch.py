@@ -7,7 +7,7 @@ The node ``tethered_uav_ros.nodes.winch_driver`` adapts this to ``winch/command`
 - :class:`WinchDriverConfig`: the device link, the geometry and the cycle (read-only);
 - :class:`CommandLimits`: torque limit, stale timeouts and the ramp (tunable at run time);
 - :class:`CommandSupervisor`: force commands -> clamped motor torque, with the hold and the
-  ramp to a safe torque when commands stop;
+  ramp to the stale link force when commands stop, and the ramp back when they return;
 - :func:`next_deadline_s`: the cycle's absolute deadline grid.
 """
 
@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from tethered_uav_ros.core.params import ActuatorParams
+from tethered_uav_ros.core.params import ActuatorParams, LinkParams
 from tethered_uav_ros.core.specs import FINITE, check_fields, param, require, shared
 from tethered_uav_ros.protocols.odrive_ascii import WinchGeometry
 
@@ -51,6 +51,10 @@ class WinchDriverConfig:
                       unit='choice', choices=MODES)
     actuator_mode: str = shared(ActuatorParams, 'mode', 'actuator.')
     actuator_radius_m: float = shared(ActuatorParams, 'radius_m', 'actuator.')
+    #: The shared ``link.force_min`` / ``link.force_max``: the stale link force is the bound
+    #: nearest to zero (:func:`~tethered_uav_ros.core.params.failsafe_link_force_n`).
+    link_force_min_n: float = shared(LinkParams, 'force_min_n', 'link.')
+    link_force_max_n: float = shared(LinkParams, 'force_max_n', 'link.')
     direction: int = param(1, description='+1 if positive motor turns unwind the drum (l '
                            'grows), else -1', unit='sign', choices=(1, -1))
     zero_turns: float = param(0.0, description='motor position at which the link length is '
@@ -78,6 +82,8 @@ class WinchDriverConfig:
                 self.watchdog_timeout_s,
                 f'must be >= {MIN_FEEDS_PER_WATCHDOG_PERIOD:g} / feedback_rate_hz '
                 f'({self.feedback_rate_hz!r} Hz): each cycle feeds the watchdog')
+        require(self.link_force_max_n > self.link_force_min_n, 'link.force_max',
+                self.link_force_max_n, 'must be > link.force_min')
         require(not (self.mode == 'active' and self.actuator_mode != 'active'), 'mode',
                 self.mode, f"must not be 'active' when actuator.mode is {self.actuator_mode!r}"
                 " (use 'auto' or 'read_only')")
@@ -102,9 +108,10 @@ class CommandLimits:
         torque_limit_nm: bound of ``|motor torque|``; larger commands are clamped [N m].
         command_timeout_s: a command older than this is stale [s].
         hold_time_s: a stale command is held this long before the ramp [s].
-        safe_torque_nm: motor torque reached after a stale command and before the first
-            one [N m], ``|safe| <= torque_limit_nm``.
-        ramp_rate_nm_s: rate of the ramp to ``safe_torque_nm`` [N m/s].
+        safe_torque_nm: motor torque reached before the first command [N m],
+            ``|safe| <= torque_limit_nm`` (after a stale one the winch goes to the stale link
+            force instead: :class:`CommandSupervisor`).
+        ramp_rate_nm_s: rate of the ramps to the stale torque and back [N m/s].
     """
 
     torque_limit_nm: float = param(0.5, description='bound of |motor torque|; larger '
@@ -114,11 +121,13 @@ class CommandLimits:
                                      unit='s', min=0.001, max=10.0, tunable=True)
     hold_time_s: float = param(0.5, description='a stale command is held this long before '
                                'the ramp', unit='s', min=0.0, max=60.0, tunable=True)
-    safe_torque_nm: float = param(0.0, description='motor torque reached after a stale '
-                                  'command (and before the first one)', unit='N m',
+    safe_torque_nm: float = param(0.0, description='motor torque reached before the first '
+                                  'command (after a stale one: the torque of the stale link '
+                                  'force, link.force_min for a cable)', unit='N m',
                                   min=-100.0, max=100.0, tunable=True)
-    ramp_rate_nm_s: float = param(0.5, description='rate of the ramp to safe_torque_nm',
-                                  unit='N m/s', min=1.0e-6, max=1000.0, tunable=True)
+    ramp_rate_nm_s: float = param(0.5, description='rate of the ramps to the stale torque and '
+                                  'back to the commands when they return', unit='N m/s',
+                                  min=1.0e-6, max=1000.0, tunable=True)
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -142,34 +151,62 @@ class CommandSupervisor:
     apply at a time ``now_s`` (monotonic seconds), by the age of the last command:
 
     - ``ok``: age <= ``command_timeout_s``: the commanded torque;
-    - ``stale_hold``: up to ``hold_time_s`` longer: still the commanded torque, so a late
-      command does not make the winch jerk;
-    - ``stale_ramp``: then a ramp at ``ramp_rate_nm_s`` to ``safe_torque_nm``, kept after;
+    - ``stale_hold``: up to ``hold_time_s`` longer: still the torque applied when the command
+      turned stale, so a late command does not make the winch jerk;
+    - ``stale_ramp``: then a ramp at ``ramp_rate_nm_s`` to the stale torque, the torque of
+      the winch force ``stale_force_n`` (clamped to the limit), kept after. The node gives
+      the failsafe link force, ``-failsafe_link_force_n(link.force_min, link.force_max)``
+      (a cable: ``force_min`` of tension), not an idle drum: with zero torque a stalled
+      controller left the drum free, the cable went slack while the vehicle flew on, and
+      the first command after the stall snapped it taut (SITL, ``stop1.5_controller``);
+    - ``resume_ramp``: the first command after a stale one is approached from the torque
+      applied at that moment at ``ramp_rate_nm_s`` (a command during the ramp restarts it
+      from the torque applied then), then ``ok``: the controller's first command after a
+      stall need not match what the winch does, and a step in drum torque is a step in
+      the link force;
     - ``waiting_command``: before the first command, a ramp from 0 (the torque the axis is
-      armed with) to ``safe_torque_nm``, counted from ``start_s``.
+      armed with) to ``safe_torque_nm``, counted from ``start_s``; the first command is
+      applied at once.
 
-    The ramp is a function of time, not of the number of calls, so the cycle rate does not
-    change it. :meth:`reconfigure` takes new :class:`CommandLimits` at run time; the last
+    The ramps are functions of time, not of the number of calls, so the cycle rate does not
+    change them. :meth:`reconfigure` takes new :class:`CommandLimits` at run time; the last
     command is re-clamped to the new torque limit.
     """
 
-    def __init__(self, geometry: WinchGeometry, limits: CommandLimits, start_s: float) -> None:
+    def __init__(self, geometry: WinchGeometry, limits: CommandLimits, start_s: float,
+                 stale_force_n: float = 0.0) -> None:
         if not isinstance(limits, CommandLimits):
             raise ValueError(f'limits={limits!r}: must be CommandLimits')
+        if not math.isfinite(stale_force_n):
+            raise ValueError(f'stale_force_n={stale_force_n!r}: must be finite')
         self.geometry = geometry
         self.limits = limits
+        #: The winch force ``taubar_W`` [N] a stale command ramps to.
+        self.stale_force_n = float(stale_force_n)
         self._start_s = float(start_s)
         self._command_s: float | None = None
+        #: ``(start [s], torque [N m])`` of the ramp back to the commands, or None.
+        self._resume: tuple[float, float] | None = None
         self.commanded_force_n = math.nan
         self.commanded_torque_nm = 0.0
         self.clamps = 0
+
+    def _clamp(self, torque_nm: float) -> float:
+        limit = self.limits.torque_limit_nm
+        return max(-limit, min(limit, torque_nm))
+
+    @property
+    def stale_torque_nm(self) -> float:
+        """Motor torque [N m] of ``stale_force_n``, clamped to ``torque_limit_nm``."""
+        return self._clamp(self.geometry.motor_torque_nm(self.stale_force_n))
 
     def reconfigure(self, limits: CommandLimits) -> None:
         """Use ``limits`` from now on (the command in force is clamped to the new limit)."""
         self.limits = limits
         if self._command_s is not None:
-            limit = limits.torque_limit_nm
-            self.commanded_torque_nm = max(-limit, min(limit, self.commanded_torque_nm))
+            self.commanded_torque_nm = self._clamp(self.commanded_torque_nm)
+        if self._resume is not None:
+            self._resume = (self._resume[0], self._clamp(self._resume[1]))
 
     def command(self, winch_force_n: float, now_s: float) -> float:
         """Accept a command ``taubar_W`` [N] received at ``now_s``; return the motor torque."""
@@ -181,14 +218,29 @@ class CommandSupervisor:
             # A finite force can still overflow to an infinite torque: clamp it too.
             torque_nm = math.copysign(limit, torque_nm)
             self.clamps += 1
+        resume_from = None
+        if self._command_s is not None:
+            applied, phase = self.output(now_s)
+            if phase != 'ok':
+                # Back from a stale command, or still on the way back: from what is applied.
+                resume_from = applied
         self.commanded_force_n = float(winch_force_n)
         self.commanded_torque_nm = torque_nm
         self._command_s = float(now_s)
+        self._resume = None if resume_from is None else (float(now_s), resume_from)
         return torque_nm
 
     def command_age_s(self, now_s: float) -> float:
         """Seconds since the last command (``inf`` before the first)."""
         return math.inf if self._command_s is None else now_s - self._command_s
+
+    def _commanded_at(self, now_s: float) -> float:
+        """The torque the last command gives at ``now_s`` (the ramp back, then the command)."""
+        if self._resume is None:
+            return self.commanded_torque_nm
+        start_s, from_nm = self._resume
+        return _approach(from_nm, self.commanded_torque_nm,
+                         self.limits.ramp_rate_nm_s * max(0.0, now_s - start_s))
 
     def output(self, now_s: float) -> tuple[float, str]:
         """Motor torque to apply at ``now_s`` [N m] and the phase name (see the class)."""
@@ -199,12 +251,14 @@ class CommandSupervisor:
                     'waiting_command')
         age_s = now_s - self._command_s
         if age_s <= limits.command_timeout_s:
-            return self.commanded_torque_nm, 'ok'
+            torque_nm = self._commanded_at(now_s)
+            return torque_nm, 'ok' if torque_nm == self.commanded_torque_nm else 'resume_ramp'
+        held_nm = self._commanded_at(self._command_s + limits.command_timeout_s)
         ramp_s = age_s - limits.command_timeout_s - limits.hold_time_s
         if ramp_s <= 0.0:
-            return self.commanded_torque_nm, 'stale_hold'
-        return (_approach(self.commanded_torque_nm, limits.safe_torque_nm,
-                          limits.ramp_rate_nm_s * ramp_s), 'stale_ramp')
+            return held_nm, 'stale_hold'
+        return (_approach(held_nm, self.stale_torque_nm, limits.ramp_rate_nm_s * ramp_s),
+                'stale_ramp')
 
 
 def next_deadline_s(deadline_s: float, period_s: float, now_s: float) -> float:

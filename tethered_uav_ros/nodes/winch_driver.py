@@ -13,10 +13,12 @@ A thin adapter of the ROS-free core :mod:`tethered_uav_ros.drivers.winch` (confi
   turns ``winch/command`` (name ``link_length``, effort = ``taubar_W`` [N], (4.6)) into the
   motor torque ``direction * taubar_W * r_W / gear_ratio``, clamped to ``torque_limit_nm``. The
   torque is re-sent every cycle, which also feeds the watchdog. A command older than
-  ``command_timeout_s`` is held for ``hold_time_s``, then ramped to ``safe_torque_nm`` at
-  ``ramp_rate_nm_s`` (:class:`CommandSupervisor`). These limits are tunable at run time
-  (``ros2 param set``); a command whose stamp is implausibly far from its receive time
-  (``stamp_limits.*``; a zero stamp counts as unstamped) is dropped and counted;
+  ``command_timeout_s`` is held for ``hold_time_s``, then ramped at ``ramp_rate_nm_s`` to the
+  torque of the failsafe link force (the bound of ``link.force_min`` / ``link.force_max``
+  nearest to zero: a cable stays taut at ``force_min``), and the first command after that is
+  ramped in from the torque applied then (:class:`CommandSupervisor`). These limits are
+  tunable at run time (``ros2 param set``); a command whose stamp is implausibly far from its
+  receive time (``stamp_limits.*``; a zero stamp counts as unstamped) is dropped and counted;
 - in read-only mode (the passive and fixed setups) it never writes to the device;
 - reports rates, command staleness, clamps, rejected commands, the device error code, missing
   replies and link state on ``/diagnostics``, and reconnects with a bounded exponential backoff
@@ -49,6 +51,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
 from tethered_uav_ros.core.health import DiagnosticsSettings, LogThrottle, StampLimits
+from tethered_uav_ros.core.params import failsafe_link_force_n
 from tethered_uav_ros.drivers.device_link import DeviceLinkConfig, ReconnectBackoff
 from tethered_uav_ros.drivers.winch import (CommandLimits, CommandSupervisor, WinchDriverConfig,
                                             next_deadline_s)
@@ -114,7 +117,8 @@ class WinchDriverNode(Node):
         self.geometry = self.config.geometry()
         self.supervisor = CommandSupervisor(
             self.geometry, declare_config(self, CommandLimits, apply=self._apply_limits),
-            start_s=time.monotonic())
+            start_s=time.monotonic(), stale_force_n=-failsafe_link_force_n(
+                self.config.link_force_min_n, self.config.link_force_max_n))
         self._stamps = StampCheck(self, declare_config(self, StampLimits,
                                                        apply=self._apply_stamp_limits),
                                   allow_unstamped=True)
@@ -452,7 +456,7 @@ class WinchDriverNode(Node):
         now_s = time.monotonic()
         state = self.state()
         level = {'ok': OK, 'waiting_command': WARN, 'stale_hold': WARN,
-                 'stale_ramp': WARN}.get(state, ERROR)
+                 'stale_ramp': WARN, 'resume_ramp': WARN}.get(state, ERROR)
         if level == OK and self._feedback_stale.level(now_s) > OK:
             level = WARN
         stats = self._client.stats if self._client is not None else None
