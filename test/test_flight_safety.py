@@ -2,6 +2,8 @@
 the OFFBOARD re-entry gate. Time is passed in, so nothing here sleeps or depends on load."""
 
 import math
+import os
+import signal
 import subprocess
 import sys
 
@@ -138,6 +140,28 @@ def test_node_watch_sees_a_dead_a_zombie_and_a_reused_pid(tmp_path):
             proc.kill()
             proc.wait()
     assert fs.read_pids(tmp_path / 'missing') == {}
+
+
+def test_node_watch_takes_a_forked_launcher_subshell_for_a_starting_node(tmp_path):
+    """Before its exec a node's PID shows the launcher's command line: starting, not dead.
+
+    Before, at load 20, a flight failed 1.1 s after the start with "node controller ...
+    died" while the controller was still being started (fault table, kill9_gimbal_driver).
+    """
+    pids = tmp_path / 'pids'
+    # A bash subshell that never execs: its command line is its parent's.
+    launcher = subprocess.Popen(['bash', '-c', '( while :; do sleep 0.05; done ) & echo $!; '
+                                 'wait'], stdout=subprocess.PIPE, text=True)
+    try:
+        subshell = int(launcher.stdout.readline())
+        pids.write_text(f'controller {subshell}\n')
+        assert fs.process_alive(subshell, 'nodes.controller')
+        assert fs.NodeWatch(pids).dead(0.0) == []
+    finally:
+        os.kill(subshell, signal.SIGKILL)
+        launcher.kill()
+        launcher.wait()
+    assert fs.NodeWatch(pids).dead(0.0) == [('controller', subshell)]
 
 
 def test_node_watch_knows_the_composed_process_by_its_module(tmp_path):

@@ -180,19 +180,28 @@ def read_pids(path: Path) -> dict[str, int]:
 def process_alive(pid: int, module_hint: str = '', proc: Path = Path('/proc')) -> bool:
     """``pid`` runs (not a zombie, not gone) and, if given, its command line names the hint.
 
-    The hint (``nodes.controller``) guards against a PID that the kernel reused.
+    The hint (``nodes.controller``) guards against a PID that the kernel reused. A process
+    whose command line is its parent's has been forked and not yet run its program (the
+    launcher writes ``$!`` of its subshell, which then execs the node): it is starting, so
+    alive. Without that, on a machine at load 20 the mission saw the launcher's command
+    line under a node's PID 1.1 s after the start and failed the flight with "node
+    controller ... died" before any node had run (fault table, kill9_gimbal_driver).
     """
     try:
         stat = (proc / str(pid) / 'stat').read_text()
-        cmdline = (proc / str(pid) / 'cmdline').read_bytes().replace(b'\0', b' ').decode(
-            errors='replace')
+        cmdline = (proc / str(pid) / 'cmdline').read_bytes()
     except OSError:
         return False
     # The state follows the parenthesised command name, which may itself hold spaces.
-    state = stat[stat.rfind(')') + 2:][:1]
-    if state in ('Z', 'X', 'x'):
+    fields = stat[stat.rfind(')') + 2:].split()
+    if not fields or fields[0] in ('Z', 'X', 'x'):
         return False
-    return not module_hint or module_hint in cmdline
+    if not module_hint or module_hint in cmdline.replace(b'\0', b' ').decode(errors='replace'):
+        return True
+    try:
+        return cmdline == (proc / fields[1] / 'cmdline').read_bytes()
+    except (OSError, IndexError):
+        return False
 
 
 #: The launcher's name of the process that runs composed nodes (``scripts/launch_stack.sh
