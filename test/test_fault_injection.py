@@ -4,6 +4,8 @@ the report and the bag (the simulator's true link state and ``mavlink/armed``).
 
 - controller ``kill -9``: the flight fails with a non-zero exit naming the node, and the
   vehicle is never disarmed above the deck;
+- controller SIGSTOP 1.5 s: the link stays taut (the winch driver's stale command ramps to
+  the failsafe tension) and within ``link.force_max``;
 - estimator SIGSTOP 1.5 s: the estimate goes DEGRADED (``estimator/health``, the controller's
   ``mode``), then tracking resumes without a new engage;
 - bridge SIGSTOP 1.5 s: PX4's failsafe leaves OFFBOARD, the vehicle stays airborne and the
@@ -102,6 +104,31 @@ def test_estimator_stop_1_5_s_degrades_then_tracks_again_without_a_new_engage(
     assert 'tracking' in after_fault[last_hold:], modes
     assert 'disengaged' not in after_fault, modes
     assert outcome.output.count('controller/engage(true): ok') == 1, _explain(outcome)
+
+
+def test_controller_stop_1_5_s_keeps_the_link_taut_and_within_its_bounds(
+        tmp_path, ros_domain_id):
+    """SIGSTOP of the controller: the winch driver ramps to the failsafe tension, not idle.
+
+    Before (winch stale target 0 N m, pre-arm winch 0 N): the drum went idle 0.9 s into the
+    stall, the cable was slack (truth f_L 0.00 N for 0.45 s) and the first command after the
+    stall snapped it taut; such snaps peaked at 30-64 N, above link.force_max (30 N).
+    """
+    outcome = _fly(fi.Fault('stop1.5_controller', 'stop', 'controller', 1.5), tmp_path,
+                   ros_domain_id)
+    assert outcome.passed, _explain(outcome)  # airborne, never disarmed, f_L <= 30 N
+    commands = [t for t, _ in _series(outcome.run_dir, '/tether/winch/command',
+                                      lambda m: m.effort[0])]
+    # The stall: the longest gap between two winch commands (1.5 s less the recorder's own
+    # delays on the loaded machine, at least 0.8 s).
+    gap, start_s, end_s = max((b - a, a, b) for a, b in zip(commands, commands[1:]))
+    assert gap >= 0.8, gap
+    forces = [f for t, f in _series(outcome.run_dir, '/tether/sim/truth/tether_state',
+                                    lambda m: m.effort[list(m.name).index('link_length')])
+              if start_s <= t <= end_s + 2.0]
+    # Taut through the stall and the 2 s after it: 0.2 N, a fifth of the 1 N failsafe
+    # tension, leaves room for the drum's transients (0.58 N was the least seen).
+    assert forces and min(forces) > 0.2, (min(forces, default=None), _explain(outcome))
 
 
 @pytest.fixture(scope='module')
