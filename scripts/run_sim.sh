@@ -271,7 +271,12 @@ if [[ -n "$died" ]]; then
 fi
 if [[ $mission_rc -ne 0 && -z "$INTERRUPTED" ]]; then
     failure="${failure:+$failure; }mission exit $mission_rc: ${mission_reason:-no result}"
-    status_rc=$mission_rc
+    # A mission this script stopped because a node died exits 130 (its interrupted code)
+    # unless it saw the death itself first: the flight failed because of the node (6), nobody
+    # interrupted it (kill9_imu_ingest ended "FLIGHT FAILED (exit 130)" in the fault table).
+    if [[ -z "$died" || -z "$forwarded" || $mission_rc -ne 130 ]]; then
+        status_rc=$mission_rc
+    fi
 elif [[ -n "$INTERRUPTED" ]]; then
     failure="${failure:+$failure; }interrupted by SIG$INTERRUPTED"
 fi
