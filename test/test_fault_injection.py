@@ -240,6 +240,8 @@ def test_the_udp_link_proxy_relays_both_ways_and_cuts_the_link_on_request():
             time.sleep(1.0)  # the cut is over (not a timed assertion: only its end is waited)
             autopilot.sendto(b'back', ('127.0.0.1', proxy.autopilot_port))
             assert receive(bridge)[0] == b'back'
-            assert proxy.dropped == 2 and proxy.forwarded == 3
         finally:
             proxy.close()
+    # After close (the relay's thread joined): the thread counts a packet after sending it, so
+    # a count read as soon as the packet arrived could still miss it (forwarded 2 of 3, seen).
+    assert proxy.dropped == 2 and proxy.forwarded == 3
