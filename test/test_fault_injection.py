@@ -133,7 +133,7 @@ def test_controller_stop_1_5_s_keeps_the_link_taut_and_within_its_bounds(
                                     lambda m: m.effort[list(m.name).index('link_length')])
               if start_s <= t <= failsafe_s]
     # 0.2 N, a fifth of the 1 N failsafe tension: room for the drum's transients (the least
-    # seen in 3 flights: 0.44 N). After PX4's hold the drum, paying out at ~1 m/s under
+    # seen in 5 flights: 0.40 N). After PX4's hold the drum, paying out at ~1 m/s under
     # 1 N, can overrun the stopped vehicle for a moment (0 N seen, 3 N at the take-up).
     assert forces and min(forces) > 0.2, (min(forces, default=None), _explain(outcome))
 
