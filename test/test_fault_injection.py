@@ -5,9 +5,12 @@ the report and the bag (the simulator's true link state and ``mavlink/armed``).
 - ``kill -9`` of the composed process (the default launch runs imu_ingest, estimator and
   controller in one process, ``composed``): the flight fails with a non-zero exit naming that
   process, and the vehicle is never disarmed above the deck;
-- estimator SIGSTOP 1.5 s, in the separate launch (``--compose separate``: the estimator its
-  own process, so the stop hits it alone): the estimate goes DEGRADED (``estimator/health``,
-  the controller's ``mode``), then tracking resumes without a new engage;
+- controller SIGSTOP 1.5 s, in the separate launch (``--compose separate``: the controller
+  its own process): the link stays taut (the winch driver's stale command ramps to the
+  failsafe tension) and within ``link.force_max``;
+- estimator SIGSTOP 1.5 s, in the separate launch: the estimate goes DEGRADED
+  (``estimator/health``, the controller's ``mode``), then tracking resumes without a new
+  engage;
 - bridge SIGSTOP 1.5 s: PX4's failsafe leaves OFFBOARD, the vehicle stays airborne and the
   mission re-enters OFFBOARD (or ends in a controlled hold), never disarming in the air.
 
@@ -109,6 +112,38 @@ def test_estimator_stop_1_5_s_degrades_then_tracks_again_without_a_new_engage(
     assert 'tracking' in after_fault[last_hold:], modes
     assert 'disengaged' not in after_fault, modes
     assert outcome.output.count('controller/engage(true): ok') == 1, _explain(outcome)
+
+
+def test_controller_stop_1_5_s_keeps_the_link_taut_and_within_its_bounds(
+        tmp_path, ros_domain_id):
+    """SIGSTOP of the controller: the winch driver ramps to the failsafe tension, not idle.
+
+    Before (winch stale target 0 N m): the drum went idle 0.9 s into the stall while PX4
+    still flew the last setpoint, the cable was slack (truth f_L 0.00 N for 0.45 s) and the
+    first command after the stall snapped it taut; such snaps peaked at 30-64 N, above
+    link.force_max (30 N).
+    """
+    outcome = _fly(fi.Fault('stop1.5_controller', 'stop', 'controller', 1.5,
+                            launch=fi.SEPARATE), tmp_path, ros_domain_id)
+    assert outcome.passed, _explain(outcome)  # airborne, never disarmed, f_L <= 30 N
+    commands = [t for t, _ in _series(outcome.run_dir, '/tether/winch/command',
+                                      lambda m: m.effort[0])]
+    # The stall: the longest gap between two winch commands (1.5 s less the recorder's own
+    # delays on the loaded machine, at least 0.8 s).
+    gap, start_s, _ = max((b - a, a, b) for a, b in zip(commands, commands[1:]))
+    assert gap >= 0.8, gap
+    # Until PX4's offboard-loss failsafe (COM_OF_LOSS_T after the bridge stops streaming) the
+    # vehicle flies the last setpoint, and the winch alone keeps the link taut.
+    failsafe_s = next((t for t, mode in _series(outcome.run_dir, '/tether/mavlink/mode',
+                                                lambda m: m.data)
+                       if t > start_s and mode != 'OFFBOARD'), start_s + gap)
+    forces = [f for t, f in _series(outcome.run_dir, '/tether/sim/truth/tether_state',
+                                    lambda m: m.effort[list(m.name).index('link_length')])
+              if start_s <= t <= failsafe_s]
+    # 0.2 N, a fifth of the 1 N failsafe tension: room for the drum's transients (the least
+    # seen in 5 flights: 0.40 N). After PX4's hold the drum, paying out at ~1 m/s under
+    # 1 N, can overrun the stopped vehicle for a moment (0 N seen, 3 N at the take-up).
+    assert forces and min(forces) > 0.2, (min(forces, default=None), _explain(outcome))
 
 
 @pytest.fixture(scope='module')
@@ -239,6 +274,8 @@ def test_the_udp_link_proxy_relays_both_ways_and_cuts_the_link_on_request():
             time.sleep(1.0)  # the cut is over (not a timed assertion: only its end is waited)
             autopilot.sendto(b'back', ('127.0.0.1', proxy.autopilot_port))
             assert receive(bridge)[0] == b'back'
-            assert proxy.dropped == 2 and proxy.forwarded == 3
         finally:
             proxy.close()
+    # After close (the relay's thread joined): the thread counts a packet after sending it, so
+    # a count read as soon as the packet arrived could still miss it (forwarded 2 of 3, seen).
+    assert proxy.dropped == 2 and proxy.forwarded == 3
