@@ -21,15 +21,21 @@
 (f) Steady error under a constant disturbance (2 N wind, mass +10 %, constant reference).
 
 Usage: ``python benchmarks/bench_controllers.py [--out results/bench_controllers/]
-[--duration 8] [--sections abcdef]``; on a terminal a progress bar counts the runs and the
-time left.
+[--duration 8] [--sections abcdef] [--jobs N]``; on a terminal a progress bar counts the runs
+and the time left. ``--jobs`` (default: the CPU count) flies the runs of (d) in that many
+processes (``concurrent.futures``); the figures do not depend on it (each run is seeded on
+its own), only the wall time does. (d) also writes ``robust_ratios.png`` (the two ratios
+per row against the targets).
 """
 
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import dataclasses
 import functools
+import math
+import os
 import time
 from pathlib import Path
 
@@ -218,6 +224,9 @@ def q_rms(log) -> float:
     return max(log.metrics.rms_error[n] for n in Q_NAMES)
 
 
+ROBUST_KEYS = ('HC^a', 'HC^a+I', 'robust DFL^a')
+#: Targets of the robust DFL^a's ratios to the better HC variant (docs/robust_control.md).
+TARGET_RATIO_Q, TARGET_RATIO_FORCE = 0.2, 0.5
 ROBUST_HELP = """(d) Robustness table: each row one plant condition the controllers do not
 know, flown by HC^a, HC^a + I (``ki_q = 9``) and the robust DFL^a (``control/robust.py``:
 integral action, its own disturbance observer, at rate level the identified rate loop and
@@ -251,15 +260,6 @@ def robust_rows(rate_fit, motor_lag_s: float) -> list:
     return rows
 
 
-def robust_dfl(params, rate_level: bool, rate_fit, motor_lag_s: float):
-    """The robust DFL^a of the table: torque model, or at rate level the fitted loop."""
-    if not rate_level:
-        return RobustDflController(params, 'a')
-    return RobustDflController(params, 'a', rotation_model='rate',
-                               rate_loop_bandwidth_rad_s=np.array(rate_fit.bandwidth_rad_s),
-                               config=RobustDflConfig(thrust_lag_s=motor_lag_s))
-
-
 def identify_px4_like_loop(config: ClosedLoopConfig, motor_lag_s: float):
     """Fit the simulator's PX4-like loop from a doublet manoeuvre (tools/identify_rate_loop)."""
     t = np.arange(0.0, 4.8, config.plant_dt_s)
@@ -270,8 +270,58 @@ def identify_px4_like_loop(config: ClosedLoopConfig, motor_lag_s: float):
     return fit_rate_loop(t, command, measured)
 
 
-def run_robust_table(ideal: ClosedLoopConfig, out: Path, progress: Progress) -> dict:
-    print(ROBUST_HELP.splitlines()[0])
+def _robust_factory(key: str, rate_level: bool, bandwidth, lag: float):
+    """The controller ``key`` of a robustness row (built in the worker that flies it)."""
+    params = make_params()
+    if key == 'HC^a':
+        return HierarchicalController(params, 'a')
+    if key == 'HC^a+I':
+        return HierarchicalController(params, 'a', gains=HierarchicalGains(ki_q=9.0))
+    if not rate_level:
+        return RobustDflController(params, 'a')
+    return RobustDflController(params, 'a', rotation_model='rate',
+                               rate_loop_bandwidth_rad_s=np.asarray(bandwidth),
+                               config=RobustDflConfig(thrust_lag_s=lag))
+
+
+@dataclasses.dataclass(frozen=True)
+class RobustRun:
+    """What one run of the robustness table keeps (picklable, small)."""
+
+    label: str
+    key: str
+    q_rms: float
+    force_rms_n: float
+    completed: bool
+    failure: str
+    wall_s: float
+    step_time_median_s: float
+    step_time_p99_s: float
+
+
+def _fly_robust_row(task: tuple) -> RobustRun:
+    """Fly one (row, controller) of the table; module level so a process pool can run it."""
+    label, key, scales, disturbance, config, rate_level, bandwidth, lag = task
+    rng = np.random.default_rng(7) if config.sensors == 'noisy' else None
+    state, nominal = initial(make_params())
+    start = time.perf_counter()
+    log = run_closed_loop(make_params(**scales), _robust_factory(key, rate_level, bandwidth, lag),
+                          AGGRESSIVE, SHIP, state, config, rng=rng,
+                          link_force_estimate=nominal.link_force,
+                          initial_thrust_n=nominal.inputs.thrust_n,
+                          plant_disturbance=disturbance)
+    wall = time.perf_counter() - start
+    metrics = log.metrics
+    return RobustRun(label, key, q_rms(log) if log.completed else math.inf,
+                     metrics.rms_error['link_force'] if log.completed else math.inf,
+                     log.completed, log.failure, wall, metrics.step_time_median_s,
+                     metrics.step_time_p99_s)
+
+
+def run_robust_table(ideal: ClosedLoopConfig, out: Path, progress: Progress,
+                     jobs: int = 1) -> dict:
+    """Fly every (row, controller) of the table, ``jobs`` runs at a time (processes)."""
+    print(ROBUST_HELP.splitlines()[0] + f' ({jobs} job{"s" if jobs > 1 else ""})')
     motor_lag = 0.025
     fits = {lag: identify_px4_like_loop(ideal, lag) for lag in (0.02, 0.025, 0.03)}
     for lag, fit in fits.items():
@@ -279,22 +329,48 @@ def run_robust_table(ideal: ClosedLoopConfig, out: Path, progress: Progress) -> 
               f'{[round(v, 1) for v in fit.bandwidth_rad_s]} rad/s, T_d '
               f'{[round(1e3 * v) for v in fit.dead_time_s]} ms, fit error '
               f'{[round(100 * v, 1) for v in fit.relative_error]} % of the rate RMS')
-    params = make_params()
-    results = {}
+    tasks = []
     for label, scales, disturbance, changes, rate_level in robust_rows(fits, motor_lag):
         config = dataclasses.replace(ideal, **changes)
         lag = changes.get('motor_time_constant_s', motor_lag)
-        factories = (('HC^a', lambda: HierarchicalController(params, 'a')),
-                     ('HC^a+I', lambda: HierarchicalController(
-                         params, 'a', gains=HierarchicalGains(ki_q=9.0))),
-                     ('robust DFL^a', lambda: robust_dfl(params, rate_level, fits[lag], lag)))
-        for key, factory in factories:
-            rng = np.random.default_rng(7) if config.sensors == 'noisy' else None
-            results[(label, key)] = fly(f'd_{key}_{label}', factory(), config, out,
-                                        progress=progress,
-                                        plant_params=make_params(**scales), rng=rng,
-                                        plot=False, disturbance=disturbance)
-    return results
+        bandwidth = tuple(fits[lag].bandwidth_rad_s)
+        for key in ROBUST_KEYS:
+            tasks.append((label, key, scales, disturbance, config, rate_level, bandwidth, lag))
+    # The robust DFL and the rate-loop rows take longest: start them first.
+    order = sorted(range(len(tasks)), key=lambda i: (tasks[i][1] != 'robust DFL^a',
+                                                     not tasks[i][5]))
+    # The generated kernels are built (or found in the cache) once here, not per worker.
+    _robust_factory('robust DFL^a', False, None, 0.0)
+    _robust_factory('robust DFL^a', True, tasks[-1][6], motor_lag)
+    results = {}
+
+    def collect(run: RobustRun) -> None:
+        results[(run.label, run.key)] = run
+        status = 'ok' if run.completed else f'FAILED ({run.failure})'
+        progress.print(f'  d_{run.key}_{run.label:<24s} {run.wall_s:6.1f} s wall, {status}')
+        progress.advance()
+
+    if jobs <= 1:
+        for i in order:
+            progress.set_status(f'{tasks[i][1]} {tasks[i][0]}')
+            collect(_fly_robust_row(tasks[i]))
+    else:
+        with concurrent.futures.ProcessPoolExecutor(max_workers=jobs) as pool:
+            futures = [pool.submit(_fly_robust_row, tasks[i]) for i in order]
+            for future in concurrent.futures.as_completed(futures):
+                collect(future.result())
+    labels = list(dict.fromkeys(task[0] for task in tasks))
+    return {(label, key): results[(label, key)] for label in labels for key in ROBUST_KEYS}
+
+
+def robust_ratios(results: dict) -> dict:
+    """``label -> (ratio q, ratio f_L)``: robust DFL^a over the better HC variant."""
+    ratios = {}
+    for label in dict.fromkeys(label for label, _ in results):
+        runs = [results[(label, key)] for key in ROBUST_KEYS]
+        ratios[label] = (runs[2].q_rms / min(run.q_rms for run in runs[:2]),
+                         runs[2].force_rms_n / min(run.force_rms_n for run in runs[:2]))
+    return ratios
 
 
 def print_robust_table(results: dict) -> None:
@@ -302,15 +378,41 @@ def print_robust_table(results: dict) -> None:
     print('| case | HC^a q | HC^a+I q | robust DFL^a q | ratio q | HC^a f_L | HC^a+I f_L | '
           'robust DFL^a f_L | ratio f_L |')
     print('|---|---|---|---|---|---|---|---|---|')
-    labels = list(dict.fromkeys(label for label, _ in results))
-    for label in labels:
-        logs = [results[(label, key)] for key in ('HC^a', 'HC^a+I', 'robust DFL^a')]
-        qs = [q_rms(log) if log.completed else float('inf') for log in logs]
-        forces = [log.metrics.rms_error['link_force'] if log.completed else float('inf')
-                  for log in logs]
-        print(f'| {label} | {qs[0]:.2e} | {qs[1]:.2e} | {qs[2]:.2e} | '
-              f'{qs[2] / min(qs[:2]):.3f} | {forces[0]:.2e} | {forces[1]:.2e} | '
-              f'{forces[2]:.2e} | {forces[2] / min(forces[:2]):.3f} |')
+    ratios = robust_ratios(results)
+    for label, (ratio_q, ratio_f) in ratios.items():
+        runs = [results[(label, key)] for key in ROBUST_KEYS]
+        qs, forces = [run.q_rms for run in runs], [run.force_rms_n for run in runs]
+        print(f'| {label} | {qs[0]:.2e} | {qs[1]:.2e} | {qs[2]:.2e} | {ratio_q:.3f} | '
+              f'{forces[0]:.2e} | {forces[1]:.2e} | {forces[2]:.2e} | {ratio_f:.3f} |')
+    met_q = [label for label, (ratio_q, _) in ratios.items() if ratio_q <= TARGET_RATIO_Q]
+    met_f = [label for label, (_, ratio_f) in ratios.items() if ratio_f <= TARGET_RATIO_FORCE]
+    print(f'target ratio q <= {TARGET_RATIO_Q}: {len(met_q)} of {len(ratios)} rows; '
+          f'ratio f_L <= {TARGET_RATIO_FORCE}: {len(met_f)} of {len(ratios)} rows')
+
+
+def plot_robust_ratios(results: dict, path: Path) -> None:
+    """Bar chart of the two ratios per row (log scale) with the targets."""
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    ratios = robust_ratios(results)
+    labels = list(ratios)
+    x = np.arange(len(labels))
+    fig, ax = plt.subplots(figsize=(11, 4.8))
+    ax.bar(x - 0.2, [ratios[label][0] for label in labels], 0.4, label='max q RMS ratio')
+    ax.bar(x + 0.2, [ratios[label][1] for label in labels], 0.4, label='f_L RMS ratio')
+    ax.axhline(TARGET_RATIO_Q, color='C0', linestyle='--', label=f'target q {TARGET_RATIO_Q}')
+    ax.axhline(TARGET_RATIO_FORCE, color='C1', linestyle='--',
+               label=f'target f_L {TARGET_RATIO_FORCE}')
+    ax.axhline(1.0, color='k', linewidth=0.8)
+    ax.set_yscale('log')
+    ax.set_xticks(x, labels, rotation=35, ha='right')
+    ax.set_ylabel('robust DFL^a / best HC')
+    ax.set_title('Robustness table: robust DFL^a over the better of HC^a and HC^a + I')
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def steady_error_check(duration_s: float = 12.0) -> None:
@@ -345,7 +447,11 @@ def main() -> None:
     parser.add_argument('--out', default='results/bench_controllers/')
     parser.add_argument('--duration', type=float, default=8.0, help='simulated s per run')
     parser.add_argument('--sections', default='abcdef', help='which sections to run')
+    parser.add_argument('--jobs', type=int, default=os.cpu_count() or 1,
+                        help='processes flying the rows of (d) at once (default: the CPU count)')
     args = parser.parse_args()
+    if args.jobs < 1:
+        parser.error(f'--jobs={args.jobs}: must be >= 1')
     sections = set(args.sections)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -394,7 +500,7 @@ def main() -> None:
         logs['dfl_rate_id_px4'] = run('c_dfl_a_rate_model_identified_px4', DflController(
             params, 'a', rotation_model='rate', rate_loop_bandwidth_rad_s=identified), rate_cfg,
             out)
-    robust = run_robust_table(ideal, out, progress) if 'd' in sections else {}
+    robust = run_robust_table(ideal, out, progress, args.jobs) if 'd' in sections else {}
     progress.close()
 
     print()
@@ -425,18 +531,21 @@ def main() -> None:
                   f'{logs[key].metrics.rms_error["link_force"]:.2e} N')
     if robust:
         print_robust_table(robust)
+        plot_robust_ratios(robust, out / 'robust_ratios.png')
+        print(f'row ratios plotted in {(out / "robust_ratios.png").resolve()}')
     if logs:
         print('(e) controller step time [us] (median / p99)')
         timed = [(logs[key], label) for key, label in (
             ('hc', 'HC^a'), ('dfl', 'DFL^a'), ('se3', 'in-file SE(3)'),
             ('rotorpy', 'RotorPy SE3Control'), ('dfl_rate_px4', 'DFL^a rate model'))
             if key in logs]
+        timed = [(label, log.metrics.step_time_median_s, log.metrics.step_time_p99_s)
+                 for log, label in timed]
         if robust:
-            timed.append((robust[('ideal', 'robust DFL^a')], 'robust DFL^a'))
-        for log, label in timed:
-            metrics = log.metrics
-            print(f'  {label:<18s} {1e6 * metrics.step_time_median_s:7.0f} / '
-                  f'{1e6 * metrics.step_time_p99_s:7.0f}')
+            run = robust[('ideal', 'robust DFL^a')]
+            timed.append(('robust DFL^a', run.step_time_median_s, run.step_time_p99_s))
+        for label, median, p99 in timed:
+            print(f'  {label:<18s} {1e6 * median:7.0f} / {1e6 * p99:7.0f}')
     if 'f' in sections:
         steady_error_check()
     print(f'PNG files in {out.resolve()}')

@@ -277,3 +277,45 @@ def test_an_external_disturbance_source_exits_2_naming_the_rule(isolated_ros_env
     finally:
         node.kill_if_running()
     assert 'robust.disturbance_source' in node.stderr() and 'external' in node.stderr()
+
+
+def test_an_observer_slower_than_its_eps_allows_exits_2_naming_the_rule(isolated_ros_env,
+                                                                        tmp_path):
+    # 25 Hz: the observer would step every 40 ms with eps = 20 ms (the default), twice the
+    # period the discretised gains of its chains are validated for.
+    text = params_text(True).replace('rate_hz: 50.0', 'rate_hz: 25.0')
+    node = NodeProcess('controller', isolated_ros_env, tmp_path, params_text=text)
+    try:
+        assert node.process.wait(timeout=START_TIMEOUT_S) == 2
+    finally:
+        node.kill_if_running()
+    stderr = node.stderr()
+    assert 'disturbance.eps_s=0.02' in stderr and 'rate_hz=25' in stderr, stderr
+
+
+def test_a_live_eps_below_the_step_period_is_refused(isolated_ros_env):
+    # 25 Hz (40 ms steps) with eps = 50 ms starts; max_sample_period_s = 10 ms lets the
+    # observer config's own rule accept eps = 30 ms, which the step period refuses.
+    import rclpy
+    from tethered_uav_ros.core.params import params_file_args
+    from tethered_uav_ros.nodes.controller import ControllerNode
+    from tethered_uav_ros.ros.parameters import use_command_line
+    args = ['--ros-args', *params_file_args('cable'), '-p', 'robust.enabled:=true',
+            '-p', 'rate_hz:=25.0', '-p', 'disturbance.eps_s:=0.05',
+            '-p', 'disturbance.max_sample_period_s:=0.01']
+    use_command_line(args)
+    rclpy.init(args=args)
+    try:
+        node = ControllerNode()
+        try:
+            observer = node.controller.observer
+            ok, reason = _set(node, 'disturbance.eps_s', 0.03)
+            assert not ok and 'disturbance.eps_s' in reason and 'rate_hz=25' in reason, reason
+            assert observer.config.eps_s == 0.05
+            assert _set(node, 'disturbance.eps_s', 0.04) == (True, '')
+            assert observer.config.eps_s == 0.04
+        finally:
+            node.destroy_node()
+    finally:
+        rclpy.try_shutdown()
+        use_command_line([])

@@ -30,7 +30,8 @@ from tethered_uav_ros.core.frames import E3, link_direction
 from tethered_uav_ros.core.model import TetherState
 from tethered_uav_ros.core.params import SystemParams
 from tethered_uav_ros.core.platform import PLATFORM_VECTOR_SIZE, PlatformState
-from tethered_uav_ros.core.symbolic import (EXTERNAL_FORCE_SLICE, MODEL_CONSTANT_SIZE,
+from tethered_uav_ros.core.symbolic import (EXTERNAL_FORCE_SLICE, MODEL_CONSTANT_LAYOUT,
+                                            MODEL_CONSTANT_SIZE,
                                             STATE_SIZE, THRUST_SCALE_INDEX, ModelConstants,
                                             pack_platform_vector)
 
@@ -43,6 +44,11 @@ MIN_THRUST_SCALE, MAX_THRUST_SCALE = 0.5, 2.0
 #: Largest thrust lag [s] the command may lead (:attr:`DflController.thrust_lag_s`).
 MAX_THRUST_LAG_S = 0.2
 _UNBOUNDED = (-math.inf, math.inf)
+#: Indices of ``mass_kg`` and ``jbar_kg`` in :data:`~tethered_uav_ros.core.symbolic.
+#: MODEL_CONSTANT_LAYOUT`.
+_CONSTANT_NAMES = [name for name, _ in MODEL_CONSTANT_LAYOUT]
+_MASS_INDEX, _JBAR_INDEX = (sum(size for _, size in MODEL_CONSTANT_LAYOUT[
+    :_CONSTANT_NAMES.index(name)]) for name in ('mass_kg', 'jbar_kg'))
 _JET_FIELDS = {'link_force': 'force', 'thrust_angle': 'thrust_angle', 'yaw': 'yaw'}
 
 
@@ -214,7 +220,9 @@ class DflLaw:
     ``s``, the platform vector, the model constants and ``K_w`` (so one library serves every
     vehicle), the reference jets (output by output, ``y_d .. y_d^(r)``), the gain
     coefficients ``a_{i,k}`` (output by output, ``k = 0..r-1``), ``virtual_input_offset``
-    (added to ``v`` of (4.56): integral action or a disturbance estimate enter there), the
+    (added to ``v`` of (4.56): integral action or a disturbance estimate enter there),
+    ``angular_acceleration_offset`` (an estimated residual ``rho_w`` of ``omega_R'``, cancelled
+    in the rotational input: ``tau_R - J rho_w`` or ``omega_cmd - K_w^-1 rho_w``), the
     limits (:data:`_LIMIT_NAMES`) and guards, ``dt``, the previous ``ubar`` and whether there
     is one. Gains, limits and offsets are inputs, so changing them never regenerates code.
     Outputs: whether the extended model's values and all values are finite (1 / 0), the
@@ -248,7 +256,8 @@ def dfl_law(output: str, rotation_model: str) -> DflLaw:
         ('model', MODEL_CONSTANT_SIZE), ('rate_loop_bandwidth', 3), ('rate_loop_inverse', 1),
         ('reference', sum(r + 1 for r in degrees)), ('gains', sum(degrees)),
         ('base_gains', sum(degrees)), ('integral_gains', n), ('integral_limit', n),
-        ('virtual_input_offset', n), ('limits', len(_LIMIT_NAMES)),
+        ('virtual_input_offset', n), ('angular_acceleration_offset', 3),
+        ('limits', len(_LIMIT_NAMES)),
         ('guards', len(margin_names)), ('integral', n), ('integral_reset', 1),
         ('dt', 1), ('previous_ubar', n), ('has_previous', 1)))
     x = ca.SX.sym('x', inputs.size)
@@ -297,7 +306,11 @@ def dfl_law(output: str, rotation_model: str) -> DflLaw:
     inertia = ModelConstants.from_vector(theta, REQUIRED_ACTUATOR_MODE[output]).inertia
     gyroscopic = ca.cross(omega, inertia @ omega)
     w = applied[1:4]
+    # An estimated angular-acceleration residual rho_w (omega_R' = model + rho_w, robust DFL)
+    # is cancelled in the rotational input: tau - J rho_w, or omega_cmd - K_w^-1 rho_w.
+    rho_w = part['angular_acceleration_offset']
     if rotation_model == 'torque':
+        w = w - inertia @ rho_w
         torque = ca.fmin(ca.fmax(w, -limits['torque_max_nm']), limits['torque_max_nm'])
         torque_clamped = ca.logic_or(ca.logic_or(torque[0] != w[0], torque[1] != w[1]),
                                      torque[2] != w[2])
@@ -309,7 +322,7 @@ def dfl_law(output: str, rotation_model: str) -> DflLaw:
             limits['body_rate_max_rad_s'])
         rotation_saturated = ca.logic_or(torque_clamped, rate_clamped)
     else:
-        rates, rotation_saturated = _clamp_norm(w, limits['body_rate_max_rad_s'])
+        rates, rotation_saturated = _clamp_norm(w - rho_w / k_w, limits['body_rate_max_rad_s'])
         torque = inertia @ (k_w * (rates - omega)) + gyroscopic
     thrust_rate, thrust_accel, thrust_end, thrust_end_rate, thrust_saturated = \
         _clamped_polynomial(comp[0], comp[1], applied[0], dt, limits['thrust_min_n'],
@@ -527,6 +540,24 @@ class DflController(KernelBacked):
         self._x['virtual_input_offset'][:] = values
 
     @property
+    def angular_acceleration_offset(self) -> np.ndarray:
+        """``rho_w`` [rad/s^2, FLU] cancelled in the rotational input (zero unless set).
+
+        The residual of ``omega_R'`` against the model, ``omega_R' = omega_R'_model + rho_w``
+        (an inertia error, a torque disturbance): the torque model commands ``tau_R - J rho_w``
+        (and the rates from it), the rate model ``omega_cmd - K_w^-1 rho_w``.
+        """
+        return self._x['angular_acceleration_offset'].copy()
+
+    @angular_acceleration_offset.setter
+    def angular_acceleration_offset(self, offset) -> None:
+        values = np.asarray(offset, dtype=float).reshape(-1)
+        if values.shape != (3,) or not np.all(np.isfinite(values)):
+            raise ValueError(f'angular_acceleration_offset={offset!r}: must be 3 finite '
+                             'values [rad/s^2] (FLU)')
+        self._x['angular_acceleration_offset'][:] = values
+
+    @property
     def integral(self) -> np.ndarray:
         """The integrals of the output errors, one per output (zero without integral action).
 
@@ -562,6 +593,37 @@ class DflController(KernelBacked):
         """``(external_force_w_n, thrust_scale)`` fed forward now."""
         model = self._x['model']
         return model[EXTERNAL_FORCE_SLICE].copy(), float(model[THRUST_SCALE_INDEX])
+
+    @property
+    def inertias(self) -> tuple[float, float]:
+        """``(m [kg], Jbar_W [kg])`` of the law's model (the parameters' values unless set)."""
+        model = self._x['model']
+        return float(model[_MASS_INDEX]), float(model[_JBAR_INDEX])
+
+    def set_inertias(self, mass_kg: float, jbar_kg: float) -> None:
+        """Fly with the mass and ``Jbar_W`` (4.6) given from the next step on (robust DFL).
+
+        Estimates of them enter ``b``, ``E`` and the output derivatives like the disturbance
+        estimate (:meth:`set_disturbance_estimate`).
+        """
+        mass, jbar = float(mass_kg), float(jbar_kg)
+        if not (math.isfinite(mass) and mass > 0.0):
+            raise ValueError(f'mass_kg={mass_kg!r}: must be finite and > 0')
+        if not (math.isfinite(jbar) and jbar >= 0.0):
+            raise ValueError(f'jbar_kg={jbar_kg!r}: must be finite and >= 0')
+        model = self._x['model']
+        model[_MASS_INDEX], model[_JBAR_INDEX] = mass, jbar
+
+    def reference_derivative(self, name: str, order: int) -> float:
+        """Derivative ``order`` of output ``name``'s reference at the last step (0 before)."""
+        for channel, degree, piece in self._reference_plan:
+            if channel == name:
+                if not 0 <= order <= degree:
+                    raise ValueError(f'reference_derivative({name!r}, {order}): order must '
+                                     f'be in [0, {degree}]')
+                return float(self._x['reference'][piece.start + order])
+        raise ValueError(f'reference_derivative: no output {name!r} (outputs '
+                         f'{self.output_names})')
 
     @property
     def thrust_lag_s(self) -> float:

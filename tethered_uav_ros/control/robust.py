@@ -33,12 +33,17 @@ import numpy as np
 from tethered_uav_ros.control.base import Command, PoleGains
 from tethered_uav_ros.control.dfl import MAX_THRUST_LAG_S, DflController, DflLimits
 from tethered_uav_ros.control.extended_model import RELATIVE_DEGREES
-from tethered_uav_ros.core.model import TetherState
+from tethered_uav_ros.core.errors import InvalidParameterError
 from tethered_uav_ros.core.params import SystemParams
 from tethered_uav_ros.core.platform import PlatformState
 from tethered_uav_ros.core.specs import check_fields, param
-from tethered_uav_ros.estimation.disturbance import (DisturbanceEstimate, DisturbanceObserver,
-                                                     DisturbanceObserverConfig)
+from tethered_uav_ros.core.frames import E3, link_direction
+from tethered_uav_ros.core.model import TetherState, acceleration_bias, link_jacobian
+from tethered_uav_ros.estimation.disturbance import (AngularResidualObserver,
+                                                     DisturbanceEstimate, DisturbanceObserver,
+                                                     DisturbanceObserverConfig,
+                                                     InertiaEstimator)
+from tethered_uav_ros.estimation.hgo import check_sampling
 
 DISTURBANCE_SOURCES = ('controller', 'external', 'off')
 
@@ -67,6 +72,25 @@ class RobustDflConfig:
     thrust_lag_s: float = param(0.0, description="time constant of the rotors' thrust lag "
                                 'the command leads (0: none)', unit='s', min=0.0,
                                 max=MAX_THRUST_LAG_S, tunable=True)
+    angular_observer: bool = param(True, description="estimate the residual of omega_R' "
+                                   '(inertia error, torque disturbance) from the gyro and '
+                                   'cancel it in the rotational input', unit='switch')
+    angular_eps_s: float = param(0.005, description='eps of the angular-residual observer: '
+                                 'double pole at -1/eps', unit='s', above=0.0, max=1.0,
+                                 tunable=True)
+    estimate_inertias: bool = param(False, description='estimate the vehicle mass and the '
+                                    'winch inertia Jbar_W from the estimated force and the '
+                                    'accelerations (active winch, own observer)',
+                                    unit='switch')
+    inertia_memory_s: float = param(2.0, description='memory of the mass and winch-inertia '
+                                    'estimates (forgetting)', unit='s', above=0.0, max=1000.0,
+                                    tunable=True)
+    inertia_prior: float = param(0.3, description='prior standard deviation of the mass and '
+                                 'winch-inertia errors, relative to their values', unit='1',
+                                 above=0.0, max=1.0)
+    max_angular_residual_rad_s2: float = param(50.0, description='bound of the cancelled '
+                                               "omega_R' residual, per axis", unit='rad/s^2',
+                                               above=0.0, max=1000.0)
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -85,6 +109,34 @@ def robust_gains(gains: PoleGains, config: RobustDflConfig, names) -> PoleGains:
     if not config.integral_action:
         return PoleGains(gains.poles)
     return gains.with_integral({name: config.integral_pole(name) for name in names})
+
+
+def check_observer_sampling(config: RobustDflConfig, disturbance: DisturbanceObserverConfig,
+                            step_period_s: float, period_source: str = 'the step period') -> None:
+    """The robust law's own observer steps once per control step: ``eps`` must allow it.
+
+    With ``config.enabled`` and ``disturbance_source = 'controller'`` the
+    :class:`~tethered_uav_ros.estimation.disturbance.DisturbanceObserver` gets one sample per
+    step, so ``step_period_s`` is its sample period and must satisfy the rule of the
+    high-gain observers, ``T <= MAX_PERIOD_OVER_EPS * eps`` (:func:`~tethered_uav_ros.
+    estimation.hgo.check_sampling`; beyond it the discretised gains of (4.85) are outside
+    what they were validated for, and the estimate peaks or lags). Nothing is checked when
+    the observer does not run. ``period_source`` says where the period comes from (e.g.
+    ``'1/rate_hz = 0.03 s'``), for the message.
+
+    :raises InvalidParameterError: naming ``disturbance.eps_s``, its value and the rule.
+    """
+    if not config.enabled or config.disturbance_source != 'controller':
+        return
+    try:
+        check_sampling('disturbance.eps_s', disturbance.eps_s, step_period_s)
+    except InvalidParameterError as exc:
+        raise InvalidParameterError(
+            exc.name, exc.value,
+            f'{exc.rule}: the robust DFL steps its disturbance observer once per control '
+            f'step ({period_source}); raise disturbance.eps_s (and '
+            'disturbance.max_sample_period_s) to at least that period, or step faster') \
+            from exc
 
 
 def make_dfl_controller(params: SystemParams, output: str, gains: PoleGains | None = None,
@@ -145,6 +197,21 @@ class RobustDflController:
                 params, disturbance if disturbance is not None else DisturbanceObserverConfig(),
                 codegen=codegen, generated=generated_observer)
         self._t_observed: float | None = None
+        self.angular = None
+        if self.config.angular_observer:
+            self.angular = AngularResidualObserver(self.config.angular_eps_s,
+                                                   self.config.max_angular_residual_rad_s2)
+        self._inertia = params.vehicle.inertia
+        self._bandwidth = np.asarray(self.dfl.model.bandwidth_vector, dtype=float)
+        self._rotational_input: np.ndarray | None = None
+        self.inertias = None
+        self._mass, self._jbar = params.vehicle.mass_kg, params.actuator.jbar_kg
+        if (self.config.estimate_inertias and self.observer is not None
+                and self.dfl.output in ('a', 'b') and self._jbar > 0.0):
+            prior = self.config.inertia_prior
+            self.inertias = InertiaEstimator(prior * self._mass, prior * self._jbar,
+                                             self.config.inertia_memory_s, 0.5 * self._mass,
+                                             0.5 * self._jbar)
 
     @property
     def backend(self) -> str:
@@ -190,13 +257,18 @@ class RobustDflController:
         (``enabled``, ``integral_action``, ``disturbance_source``) build a different law:
         changing them raises ``ValueError``.
         """
-        for name in ('enabled', 'integral_action', 'disturbance_source'):
+        for name in ('enabled', 'integral_action', 'disturbance_source', 'angular_observer',
+                     'max_angular_residual_rad_s2', 'estimate_inertias', 'inertia_prior'):
             if getattr(config, name) != getattr(self.config, name):
                 raise ValueError(f'robust.{name}={getattr(config, name)!r}: read-only, '
                                  'restart to change it')
         self.config = config
         self.gains = self._base_gains
         self.dfl.thrust_lag_s = config.thrust_lag_s
+        if self.angular is not None:
+            self.angular.eps_s = config.angular_eps_s
+        if self.inertias is not None:
+            self.inertias.memory_s = config.inertia_memory_s
 
     @property
     def holding(self) -> bool:
@@ -228,14 +300,21 @@ class RobustDflController:
         if self.observer is not None:
             self.observer.initialize(t, state.q, state.q_dot)
             self.dfl.set_disturbance_estimate()
+        if self.inertias is not None:
+            self.inertias.reset()
+            self.dfl.set_inertias(self._mass, self._jbar)
         self._t_observed = None
+        if self.angular is not None:
+            self.angular.initialize(t, state.omega_r)
+            self.dfl.angular_acceleration_offset = np.zeros(3)
+        self._rotational_input = None
         self.dfl.engage(t, state, platform, link_force_estimate, thrust_n)
 
     def update(self, t: float, state: TetherState, platform: PlatformState, reference,
                dt: float) -> Command:
         """Observer step on ``state`` with the thrust and winch force acting now, then the law."""
         self._observe(t, state, platform)
-        return self.dfl.update(t, state, platform, reference, dt)
+        return self._applied(state, self.dfl.update(t, state, platform, reference, dt))
 
     def update_from_trajectory(self, t: float, state: TetherState, platform: PlatformState,
                                trajectory, dt: float) -> Command:
@@ -244,9 +323,47 @@ class RobustDflController:
         As :meth:`DflController.update_from_trajectory`.
         """
         self._observe(t, state, platform)
-        return self.dfl.update_from_trajectory(t, state, platform, trajectory, dt)
+        return self._applied(state, self.dfl.update_from_trajectory(t, state, platform,
+                                                                    trajectory, dt))
+
+    def _applied(self, state: TetherState, command: Command) -> Command:
+        """Give the angular-residual observer the rotational input of ``command``."""
+        if self.angular is not None:
+            self._rotational_input = (command.torque_flu_nm if self.dfl.rotation_model ==
+                                      'torque' else command.body_rates_flu)
+            self.angular.set_input(self._model_angular_accel(state.omega_r))
+        return command
+
+    def _model_angular_accel(self, omega: np.ndarray) -> np.ndarray:
+        """The nominal ``omega_R'`` at ``omega`` with the held rotational input."""
+        held = self._rotational_input
+        if self.dfl.rotation_model == 'torque':
+            inertia = self._inertia
+            return np.linalg.solve(inertia, held - np.cross(omega, inertia @ omega))
+        return self._bandwidth * (held - omega)
+
+    def _separate_inertias(self, t: float, state: TetherState, platform: PlatformState,
+                           force: np.ndarray) -> np.ndarray:
+        """Mass and winch inertia out of the split's force; returns the force to feed."""
+        # The accelerations of the last step's reference (q'') at the measured (q, q'):
+        # noise-free, and the outputs' own while they track.
+        q_ddot = np.array([self.dfl.reference_derivative(name, 2)
+                           for name in ('link_length', 'elevation', 'azimuth')])
+        accel_w = platform.rotation_wc @ (link_jacobian(state.q) @ q_ddot + acceleration_bias(
+            state.q, state.q_dot, platform))
+        d_w = platform.rotation_wc @ link_direction(state.q[1], state.q[2])
+        estimator = self.inertias
+        estimator.update(t, force, accel_w, d_w, q_ddot[0])
+        mass_error = estimator.mass_error_kg
+        self.dfl.set_inertias(self._mass + mass_error,
+                              self._jbar + estimator.winch_inertia_error_kg)
+        return estimator.force_w_n + mass_error * self.params.gravity_m_s2 * E3
 
     def _observe(self, t: float, state: TetherState, platform: PlatformState) -> None:
+        if self.angular is not None:
+            end = (None if self._rotational_input is None
+                   else self._model_angular_accel(state.omega_r))
+            self.dfl.angular_acceleration_offset = self.angular.update(t, state.omega_r, end)
         if self.observer is None:
             return
         compensator = self.dfl.compensator
@@ -255,5 +372,7 @@ class RobustDflController:
                              float(winch), platform)
         self._t_observed = float(t)
         force, scale = self.observer.feedforward()
+        if self.inertias is not None:
+            force = self._separate_inertias(t, state, platform, force)
         if np.all(np.isfinite(force)) and math.isfinite(scale):
             self.dfl.set_disturbance_estimate(force, scale)

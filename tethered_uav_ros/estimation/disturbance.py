@@ -593,3 +593,195 @@ class DisturbanceObserver:
             link_force_correction_n=0.0 if self._fixed else
             self.params.actuator.jbar_kg * residual[0],
             converged=settled)
+
+
+class AngularResidualObserver:
+    """Extended HGO on the rotational dynamics (4.3): the residual of ``omega_R'`` per axis.
+
+    (4.84)-(4.85) estimate the translational chains from the encoders; the same construction
+    on the gyro, per FLU axis ``i`` with ``x_i = (omega_i, rho_w,i)``::
+
+        omega_i' = a_i + rho_w,i,   rho_w,i' = 0,   w_i = omega_i                (4.3) extended
+        a = J^-1 (tau_R - omega_R x J omega_R)   (torque model)
+        a = K_w (omega_cmd - omega_R)            (rate model)
+
+    with ``a`` the NOMINAL model's angular acceleration for the rotational input applied over
+    the period (held, as the controller holds it) and ``rho_w`` the lumped residual: an
+    inertia error (``J`` off by ``dJ`` makes ``rho_w = (J_true^-1 J - I) a`` plus a gyroscopic
+    part: a gain error on the angular acceleration), a torque disturbance (``J_true^-1
+    tau_d``: a centre of mass off the thrust axis, rotor mismatch), a rate loop that is not
+    the first-order model. Discrete predictor-corrector per control step ``T``::
+
+        omega^- = omega^ + (a + rho^) T,   e = omega_meas - omega^-
+        omega^ = omega^- + k_1 e,   rho^ = rho^ + k_2 e,
+        k_1 = 1 - p^2,   k_2 = (1 - p)^2 / T,   p = exp(-T / eps)
+
+    which places both eigenvalues of the error dynamics at ``p``, the image of the double
+    continuous pole ``-1/eps`` of ``s^2 + (2/eps) s + 1/eps^2`` (the HGO gains ``alpha =
+    (2, 1)`` of (4.85)) for any period, so a varying ``T`` needs no new discretisation.
+
+    What it cannot separate: the causes above from one another (one residual per axis); only
+    their sum is cancelled, which is what the control needs. It lags a residual that varies:
+    for ``rho_w`` growing at the rate ``r`` the estimate trails by about ``2 eps r``. Gyro noise
+    ``sigma`` per sample reaches ``rho^`` as about ``k_2 sigma``; the bound ``max_residual``
+    limits what it can command while the chains settle.
+    """
+
+    def __init__(self, eps_s: float, max_residual_rad_s2: float) -> None:
+        if not (math.isfinite(eps_s) and eps_s > 0.0):
+            raise ValueError(f'AngularResidualObserver.eps_s={eps_s!r}: must be finite and > 0')
+        if not (math.isfinite(max_residual_rad_s2) and max_residual_rad_s2 > 0.0):
+            raise ValueError(f'AngularResidualObserver.max_residual_rad_s2='
+                             f'{max_residual_rad_s2!r}: must be finite and > 0')
+        self.eps_s = float(eps_s)
+        self.max_residual_rad_s2 = float(max_residual_rad_s2)
+        self._omega = np.zeros(3)
+        self._residual = np.zeros(3)
+        self._accel = np.zeros(3)
+        self._t: Optional[float] = None
+
+    @property
+    def residual(self) -> np.ndarray:
+        """``rho_w^`` [rad/s^2] (FLU), zeros before the first step."""
+        return self._residual.copy()
+
+    def initialize(self, t_s: float, omega_flu: Sequence[float]) -> None:
+        """Start at the measured rates with zero residual and no input yet."""
+        self._t = float(t_s)
+        self._omega = np.array(omega_flu, dtype=float)
+        self._residual = np.zeros(3)
+        self._accel = np.zeros(3)
+
+    def set_input(self, model_accel_rad_s2: Sequence[float]) -> None:
+        """The nominal ``a`` [rad/s^2] of the input applied from the last sample on."""
+        accel = np.asarray(model_accel_rad_s2, dtype=float)
+        self._accel = accel if np.all(np.isfinite(accel)) else np.zeros(3)
+
+    def update(self, t_s: float, omega_flu: Sequence[float],
+               model_accel_end_rad_s2: Optional[Sequence[float]] = None) -> np.ndarray:
+        """One corrected step to ``t_s`` with the gyro ``omega_flu``; returns ``rho_w^``.
+
+        ``model_accel_end_rad_s2``: ``a`` at ``t_s`` with the held input and the new rates;
+        given, the interval's model term is the trapezoidal mean of the two ends (the start
+        value alone leaves ``a' T / 2``, e.g. of the gyroscopic term, in the residual).
+        A first sample, a period that is not positive or longer than ``FORGET_AFTER_EPS eps``,
+        or a rate that is not finite restarts the observer at the measurement.
+        """
+        t_s = float(t_s)
+        omega = np.asarray(omega_flu, dtype=float)
+        accel = self._accel
+        if model_accel_end_rad_s2 is not None:
+            end = np.asarray(model_accel_end_rad_s2, dtype=float)
+            if np.all(np.isfinite(end)):
+                accel = 0.5 * (accel + end)
+        if self._t is None or not np.all(np.isfinite(omega)):
+            if np.all(np.isfinite(omega)):
+                self.initialize(t_s, omega)
+            return self.residual
+        dt = t_s - self._t
+        if not (_TIME_TOLERANCE_S < dt <= FORGET_AFTER_EPS * self.eps_s):
+            if dt > _TIME_TOLERANCE_S:
+                self.initialize(t_s, omega)
+            return self.residual
+        p = math.exp(-dt / self.eps_s)
+        predicted = self._omega + (accel + self._residual) * dt
+        innovation = omega - predicted
+        self._omega = predicted + (1.0 - p * p) * innovation
+        bound = self.max_residual_rad_s2
+        self._residual = np.clip(self._residual + ((1.0 - p) ** 2 / dt) * innovation,
+                                 -bound, bound)
+        self._t = t_s
+        return self.residual
+
+
+class InertiaEstimator:
+    """The vehicle's mass and the winch's ``Jbar_W`` of (4.6) from the estimated force.
+
+    A winch-inertia error ``dJ`` (true ``Jbar_W + dJ``) is the winch-side force
+    ``delta_W = -dJ l''`` in (4.6), ``Jbar_W l'' = taubar_W + f_L + delta_W``. Solving (4.10)
+    with it moves only ``l''``, by ``delta_W / (m + Jbar_W)``, so the residual force of the
+    observer (:func:`residual_force_w`) carries it as the force ``delta_W d_W`` along the link:
+    from the encoders it is a force on the vehicle along the link. Fed forward as such, the law
+    models the link force wrong by ``delta_W`` (4.6), the error of the winch-inertia rows. A
+    mass error ``dm`` acts on the vehicle as ``-dm (p_R'' + g e3)``: along the link it looks
+    like the winch's inertia, across it and in the weight it does not. With ``y = F_ext^`` (the
+    split's force, ``F_W``), the vehicle's acceleration ``p_R''`` and the link acceleration
+    ``l''`` (of the reference: noise-free, the outputs' own while they track)::
+
+        y = c - dm p_R'' - dJ l'' d_W + noise,   theta = (c, dm, dJ),   c in R^3
+
+    by recursive least squares with exponential forgetting (memory ``memory_s``; unit
+    measurement noise, N^2; priors ``mass_prior_kg``, ``winch_prior_kg``): ``c`` takes a force
+    that follows neither (wind, and the weight of a mass error, ``-dm g e3``). The law then
+    gets the mass ``m + dm^``, ``Jbar_W + dJ^`` and the force ``c^ + dm^ g e3``.
+
+    What it cannot separate: anything else proportional to ``p_R''`` or to ``l'' d_W`` (a
+    force varying with the vehicle's or the link's acceleration, drag on the reel at the same
+    phase). Mass and winch inertia are told apart only by the accelerations across the link
+    (a link that swings): with a purely radial motion both are the radial inertia
+    ``(m + Jbar_W) l''``, and the split follows the priors. It needs a varying acceleration;
+    at rest the estimates stay where they are (the forgetting only spreads their covariance,
+    bounded by the priors). A mass error also reaches the force / thrust-scale split first
+    (:class:`DisturbanceObserver`): what the split takes as ``k_T`` this estimator does not see.
+    """
+
+    def __init__(self, mass_prior_kg: float, winch_prior_kg: float, memory_s: float,
+                 max_mass_error_kg: float, max_winch_error_kg: float) -> None:
+        for name, value in (('mass_prior_kg', mass_prior_kg),
+                            ('winch_prior_kg', winch_prior_kg), ('memory_s', memory_s),
+                            ('max_mass_error_kg', max_mass_error_kg),
+                            ('max_winch_error_kg', max_winch_error_kg)):
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f'InertiaEstimator.{name}={value!r}: must be finite and > 0')
+        self.memory_s = float(memory_s)
+        self._prior = np.array([100.0, 100.0, 100.0, mass_prior_kg ** 2, winch_prior_kg ** 2])
+        self._bound = np.array([max_mass_error_kg, max_winch_error_kg])
+        self.reset()
+
+    @property
+    def mass_error_kg(self) -> float:
+        """``dm^`` [kg] (0 before the first update)."""
+        return float(self._theta[3])
+
+    @property
+    def winch_inertia_error_kg(self) -> float:
+        """``dJ^`` [kg] (0 before the first update)."""
+        return float(self._theta[4])
+
+    @property
+    def force_w_n(self) -> np.ndarray:
+        """``c^`` [N] in ``F_W``: the force that follows neither acceleration."""
+        return self._theta[:3].copy()
+
+    def reset(self) -> None:
+        """Back to zero errors with the prior covariance."""
+        self._theta = np.zeros(5)
+        self._covariance = np.diag(self._prior)
+        self._t: Optional[float] = None
+
+    def update(self, t_s: float, force_w_n: Sequence[float], vehicle_accel_w_m_s2,
+               link_direction_w: Sequence[float], link_accel_m_s2: float) -> None:
+        """One step with the split's force, ``p_R''``, ``d_W`` and ``l''``."""
+        y = np.asarray(force_w_n, dtype=float)
+        regressor = np.hstack((np.eye(3), -np.asarray(vehicle_accel_w_m_s2,
+                                                      dtype=float).reshape(3, 1),
+                               -float(link_accel_m_s2)
+                               * np.asarray(link_direction_w, dtype=float).reshape(3, 1)))
+        if not (np.all(np.isfinite(y)) and np.all(np.isfinite(regressor))):
+            return
+        t_s = float(t_s)
+        dt = 0.0 if self._t is None else max(0.0, t_s - self._t)
+        self._t = t_s
+        covariance = self._covariance * math.exp(dt / self.memory_s)
+        # The forgetting never takes a variance beyond its prior (no excitation): the row and
+        # column scaled alike, so the covariance stays positive semi-definite.
+        scale = np.sqrt(np.minimum(1.0, self._prior / np.diag(covariance)))
+        covariance = covariance * np.outer(scale, scale)
+        gain = covariance @ regressor.T @ np.linalg.inv(
+            np.eye(3) + regressor @ covariance @ regressor.T)
+        theta = self._theta + gain @ (y - regressor @ self._theta)
+        theta[3:] = np.clip(theta[3:], -self._bound, self._bound)
+        covariance = covariance - gain @ regressor @ covariance
+        if np.all(np.isfinite(theta)) and np.all(np.isfinite(covariance)):
+            self._theta = theta
+            self._covariance = 0.5 * (covariance + covariance.T)

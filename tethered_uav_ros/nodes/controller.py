@@ -89,7 +89,7 @@ from tethered_uav_ros.control.planar_sfl import (PlanarSflController, PlanarSflG
 from tethered_uav_ros.control.reference_manager import (Decision, ReferenceConfig,
                                                         ReferenceOffsets)
 from tethered_uav_ros.control.robust import (RobustDflConfig, RobustDflController,
-                                             make_dfl_controller)
+                                             check_observer_sampling, make_dfl_controller)
 from tethered_uav_ros.control.supervisor import (LAW_MODES, ControlSupervisor, Mode,
                                                  StateEstimate, SupervisorConfig,
                                                  SupervisorOutput)
@@ -374,11 +374,18 @@ class ControllerNode(Node):
         robust = declare_config(self, RobustDflConfig, prefix='robust.',
                                 apply=self._apply_robust if kind == 'dfl' else None)
         disturbance = declare_config(self, DisturbanceObserverConfig, prefix='disturbance.',
-                                     apply=self._apply_disturbance if kind == 'dfl' else None)
+                                     apply=self._apply_disturbance if kind == 'dfl' else None,
+                                     check=self._check_disturbance if kind == 'dfl' else None)
+        self._robust = robust
         if robust.enabled and robust.disturbance_source == 'external':
             raise ParameterError('robust.disturbance_source', 'external',
                                  "no topic brings the controller node an external estimate: "
                                  "'controller' (its own observer) or 'off'")
+        if kind == 'dfl':
+            try:
+                self._check_disturbance(disturbance)
+            except InvalidParameterError as exc:
+                raise ParameterError(exc.name, exc.value, exc.rule) from exc
         torque_max = self.tuning.torque_max_nm
         try:
             if kind == 'dfl':
@@ -502,6 +509,14 @@ class ControllerNode(Node):
         # Integral poles and thrust lag; the integrals and the compensator are kept.
         self.controller.retune(config)
         self._tuned('robust.*')
+
+    def _check_disturbance(self, config: DisturbanceObserverConfig) -> None:
+        # The observer steps with the law, at most rate_hz (the fastest the node steps; with
+        # step_every_estimate the estimates set the rate and rate_hz is the one the user
+        # declares for it).
+        period = 1.0 / self.rate_hz
+        check_observer_sampling(self._robust, config, period,
+                                f'1/rate_hz = {period:.4g} s, rate_hz={self.rate_hz:g}')
 
     def _apply_disturbance(self, config: DisturbanceObserverConfig) -> None:
         observer = getattr(self.controller, 'observer', None)
