@@ -225,6 +225,10 @@ def q_rms(log) -> float:
 
 
 ROBUST_KEYS = ('HC^a', 'HC^a+I', 'robust DFL^a')
+#: The robust DFL^a with its mass and winch-inertia estimate (``estimate_inertias``, off by
+#: default), flown on the rows of :data:`INERTIA_ROWS` only.
+INERTIA_KEY = 'robust DFL^a, inertias'
+INERTIA_ROWS = ('ideal', 'mass +10%', 'mass -10%', 'winch J +20%', 'winch J -20%', 'wind 2 N')
 #: Targets of the robust DFL^a's ratios to the better HC variant (docs/robust_control.md).
 TARGET_RATIO_Q, TARGET_RATIO_FORCE = 0.2, 0.5
 ROBUST_HELP = """(d) Robustness table: each row one plant condition the controllers do not
@@ -277,11 +281,12 @@ def _robust_factory(key: str, rate_level: bool, bandwidth, lag: float):
         return HierarchicalController(params, 'a')
     if key == 'HC^a+I':
         return HierarchicalController(params, 'a', gains=HierarchicalGains(ki_q=9.0))
+    config = RobustDflConfig(enabled=True, estimate_inertias=key == INERTIA_KEY)
     if not rate_level:
-        return RobustDflController(params, 'a')
+        return RobustDflController(params, 'a', config=config)
     return RobustDflController(params, 'a', rotation_model='rate',
                                rate_loop_bandwidth_rad_s=np.asarray(bandwidth),
-                               config=RobustDflConfig(thrust_lag_s=lag))
+                               config=dataclasses.replace(config, thrust_lag_s=lag))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -334,11 +339,11 @@ def run_robust_table(ideal: ClosedLoopConfig, out: Path, progress: Progress,
         config = dataclasses.replace(ideal, **changes)
         lag = changes.get('motor_time_constant_s', motor_lag)
         bandwidth = tuple(fits[lag].bandwidth_rad_s)
-        for key in ROBUST_KEYS:
+        for key in ROBUST_KEYS + ((INERTIA_KEY,) if label in INERTIA_ROWS else ()):
             tasks.append((label, key, scales, disturbance, config, rate_level, bandwidth, lag))
     # The robust DFL and the rate-loop rows take longest: start them first.
-    order = sorted(range(len(tasks)), key=lambda i: (tasks[i][1] != 'robust DFL^a',
-                                                     not tasks[i][5]))
+    order = sorted(range(len(tasks)), key=lambda i: (
+        tasks[i][1] not in ('robust DFL^a', INERTIA_KEY), not tasks[i][5]))
     # The generated kernels are built (or found in the cache) once here, not per worker.
     _robust_factory('robust DFL^a', False, None, 0.0)
     _robust_factory('robust DFL^a', True, tasks[-1][6], motor_lag)
@@ -359,8 +364,7 @@ def run_robust_table(ideal: ClosedLoopConfig, out: Path, progress: Progress,
             futures = [pool.submit(_fly_robust_row, tasks[i]) for i in order]
             for future in concurrent.futures.as_completed(futures):
                 collect(future.result())
-    labels = list(dict.fromkeys(task[0] for task in tasks))
-    return {(label, key): results[(label, key)] for label in labels for key in ROBUST_KEYS}
+    return {(task[0], task[1]): results[(task[0], task[1])] for task in tasks}
 
 
 def robust_ratios(results: dict) -> dict:
@@ -371,6 +375,22 @@ def robust_ratios(results: dict) -> dict:
         ratios[label] = (runs[2].q_rms / min(run.q_rms for run in runs[:2]),
                          runs[2].force_rms_n / min(run.force_rms_n for run in runs[:2]))
     return ratios
+
+
+def print_inertia_rows(results: dict) -> None:
+    """The rows flown also with the mass and winch-inertia estimate on."""
+    print('robust DFL^a with estimate_inertias (off in the table above): max q RMS, f_L RMS '
+          'and the ratios to the better HC variant')
+    print('| case | q | ratio q | f_L | ratio f_L |')
+    print('|---|---|---|---|---|')
+    for label in INERTIA_ROWS:
+        if (label, INERTIA_KEY) not in results:
+            continue
+        run = results[(label, INERTIA_KEY)]
+        best_q = min(results[(label, key)].q_rms for key in ROBUST_KEYS[:2])
+        best_f = min(results[(label, key)].force_rms_n for key in ROBUST_KEYS[:2])
+        print(f'| {label} | {run.q_rms:.2e} | {run.q_rms / best_q:.3f} | '
+              f'{run.force_rms_n:.2e} | {run.force_rms_n / best_f:.3f} |')
 
 
 def print_robust_table(results: dict) -> None:
@@ -473,7 +493,7 @@ def main() -> None:
     rate_cfg = dataclasses.replace(ideal, actuators='px4_rate_loop')
     logs = {}
     runs = ((8 + int(have_rotorpy)) if sections & set('abce') else 0) + (
-        3 * len(robust_rows(None, 0.025)) if 'd' in sections else 0)
+        3 * len(robust_rows(None, 0.025)) + len(INERTIA_ROWS) if 'd' in sections else 0)
     progress = Progress(max(runs, 1), 'bench_controllers')
     run = functools.partial(fly, progress=progress)
 
@@ -531,6 +551,7 @@ def main() -> None:
                   f'{logs[key].metrics.rms_error["link_force"]:.2e} N')
     if robust:
         print_robust_table(robust)
+        print_inertia_rows(robust)
         plot_robust_ratios(robust, out / 'robust_ratios.png')
         print(f'row ratios plotted in {(out / "robust_ratios.png").resolve()}')
     if logs:

@@ -21,7 +21,8 @@ from tethered_uav_ros.core.flatness import FlatnessMap, flat_outputs_from_trajec
 from tethered_uav_ros.core.model import TetherState
 from tethered_uav_ros.core.params import ActuatorParams, LinkParams, SystemParams, VehicleParams
 from tethered_uav_ros.core.trajectories import Sinusoid
-from tethered_uav_ros.estimation.disturbance import DisturbanceObserverConfig
+from tethered_uav_ros.estimation.disturbance import (AngularResidualObserver,
+                                                     DisturbanceObserverConfig, InertiaEstimator)
 from tethered_uav_ros.sim.disturbances import GustModel, PlantDisturbance
 from tethered_uav_ros.sim.platform_motion import ConstantVelocityPlatform
 from tethered_uav_ros.tools.closed_loop import ClosedLoopConfig, run_closed_loop
@@ -232,3 +233,78 @@ def test_generated_observer_step_gives_the_step_by_step_numbers(output, split):
     assert estimates[0].thrust_scale == pytest.approx(estimates[1].thrust_scale, abs=1e-9)
     # The estimate is not trivially zero (the flight has a force to find).
     assert np.linalg.norm(estimates[0].external_force_w_n) > 0.1
+
+
+def test_angular_residual_observer_places_its_poles_and_finds_a_constant_residual():
+    """Closed form: the error contracts with the double eigenvalue p = exp(-T/eps) per step.
+
+    Exact rates of ``omega' = a + rho`` (a and rho constant, so the prediction with the true
+    residual is exact): the error ``(omega^ - omega, rho^ - rho)`` obeys ``e_k+1 = M e_k``
+    with ``M`` having the double eigenvalue ``p``; after ``n`` steps its size is below
+    ``(1 + n (1 - p) / p) p^n`` times the start (a Jordan block), which bounds the test.
+    """
+    eps, dt, accel, rho = 0.01, 0.002, np.array([1.0, -2.0, 0.5]), np.array([3.0, -1.5, 0.7])
+    observer = AngularResidualObserver(eps, 50.0)
+    omega0 = np.array([0.1, 0.2, -0.3])
+    observer.initialize(0.0, omega0)
+    observer.set_input(accel)
+    p = np.exp(-dt / eps)
+    steps = 60
+    for k in range(1, steps + 1):
+        t = k * dt
+        observer.update(t, omega0 + (accel + rho) * t)
+    bound = (1.0 + steps * (1.0 - p) / p) * p ** steps * np.linalg.norm(rho) / dt
+    assert np.linalg.norm(observer.residual - rho) < bound
+    assert np.linalg.norm(observer.residual - rho) < 2e-2 * np.linalg.norm(rho)
+    with pytest.raises(ValueError, match='eps_s'):
+        AngularResidualObserver(0.0, 50.0)
+
+
+def test_inertia_estimator_recovers_mass_and_winch_inertia_from_exact_forces():
+    """Synthetic force ``c - dm p'' - dJ l'' d`` with accelerations across and along the link.
+
+    Noise-free and persistently exciting (three frequencies), so least squares converges to
+    the true values but for the prior's pull: with unit measurement noise its information
+    ``1/prior^2`` against the data's ``sum l''^2`` (about 2900 kg^-2 here) shrinks ``dJ`` by
+    ``1/(1 + 2900 prior^2)``, 3 % with a 0.1 kg prior (measured), 3.4e-4 with the weak
+    priors used here; 5e-3 relative, while a wrong split (the mass read as winch inertia) is
+    off by 100 %.
+    """
+    estimator = InertiaEstimator(2.0, 1.0, 50.0, 1.0, 0.2)
+    c, dm, dj = np.array([1.6, 1.2, -0.5]), 0.15, -0.05
+    for k in range(4000):
+        t = k * 2e-3
+        accel = np.array([np.sin(2.5 * t), np.cos(1.7 * t), 0.5 * np.sin(3.1 * t)])
+        direction = np.array([np.cos(0.3 * np.sin(t)), 0.0, np.sin(0.3 * np.sin(t))])
+        link_accel = 1.2 * np.sin(1.57 * t)
+        force = c - dm * accel - dj * link_accel * direction
+        estimator.update(t, force, accel, direction, link_accel)
+    assert estimator.mass_error_kg == pytest.approx(dm, rel=5e-3)
+    assert estimator.winch_inertia_error_kg == pytest.approx(dj, rel=5e-3)
+    np.testing.assert_allclose(estimator.force_w_n, c, rtol=5e-3)
+
+
+@pytest.mark.parametrize('angular', [True, False])
+def test_an_inertia_error_is_absorbed_only_with_the_angular_observer(angular):
+    """+20 % inertia on the plant, torque model: the angular observer removes most of it.
+
+    Measured (4.5 s, max over the last 0.5 s of the q and f_L errors): with the observer
+    about 1e-5, without it 1e-4..1e-3 (the gain error on the angular acceleration); the
+    thresholds sit between with a factor of 3 on each side.
+    """
+    params = make_params()
+    vehicle = params.vehicle
+    heavy = SystemParams(
+        vehicle=VehicleParams(mass_kg=vehicle.mass_kg,
+                              inertia_kg_m2=tuple(map(tuple, 1.2 * vehicle.inertia)),
+                              thrust_min_n=0.5, thrust_max_n=35.0),
+        link=params.link, actuator=params.actuator)
+    controller = RobustDflController(params, 'a', config=RobustDflConfig(
+        enabled=True, angular_observer=angular))
+    log = fly(controller, plant_params=heavy)
+    assert log.completed, log.failure
+    worst = max(late_error(log, 4.0)[name] for name in NAMES['a'][:4])
+    if angular:
+        assert worst < 3e-5, worst
+    else:
+        assert worst > 1e-4, worst

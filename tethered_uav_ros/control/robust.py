@@ -15,12 +15,21 @@ generated law or as inputs of it:
   ``disturbance_estimate``);
 - the rotors' thrust lag (the command leads it, :attr:`DflController.thrust_lag_s`) and,
   with the rate model, the rate loop identified from the autopilot
-  (``rate_loop_bandwidth_rad_s``, ``tools/identify_rate_loop.py``).
+  (``rate_loop_bandwidth_rad_s``, ``tools/identify_rate_loop.py``);
+- the residual of ``omega_R'`` (an extended state on (4.3), :class:`~tethered_uav_ros.
+  estimation.disturbance.AngularResidualObserver` on the gyro), cancelled in the rotational
+  input (:attr:`DflController.angular_acceleration_offset`): an inertia error, a torque
+  disturbance, the rate loop's difference from its first-order model;
+- optionally (``estimate_inertias``, off) the mass and the winch's ``Jbar_W`` (4.6)
+  (:class:`~tethered_uav_ros.estimation.disturbance.InertiaEstimator`) in the law's model,
+  which takes a winch-inertia error out of the fed-forward force.
 
 :class:`RobustDflConfig` holds the switches and poles (specs of ``core/specs.py``);
 :func:`robust_gains` turns them into the :class:`PoleGains` of the law;
 :func:`make_dfl_controller` is what a node calls (a plain :class:`DflController` while
-``enabled`` is false). ``docs/robust_control.md`` has the equations and measured figures.
+``enabled`` is false); :func:`check_observer_sampling` is the node's rule between its step
+period and the observer's ``eps``. ``docs/robust_control.md`` has the equations and
+measured figures.
 """
 
 from __future__ import annotations
@@ -177,6 +186,8 @@ class RobustDflController:
     Attributes:
         dfl: the wrapped :class:`DflController`.
         observer: the :class:`DisturbanceObserver` or ``None``.
+        angular: the :class:`AngularResidualObserver` (``angular_observer``) or ``None``.
+        inertias: the :class:`InertiaEstimator` (``estimate_inertias``) or ``None``.
     """
 
     def __init__(self, params: SystemParams, output: str = 'a', gains: PoleGains | None = None,
@@ -250,7 +261,9 @@ class RobustDflController:
         self.dfl.limits = limits
 
     def retune(self, config: RobustDflConfig) -> None:
-        """Apply a new ``config`` at the next step: integral poles and thrust lag only.
+        """Apply a new ``config`` at the next step: integral poles, thrust lag and memories.
+
+        ``angular_eps_s`` and ``inertia_memory_s`` change too (the estimators' states kept).
 
         The integrals and the compensator are kept (a new pole changes the command by what
         the new gains make of the same errors, as a new error pole does). The switches
