@@ -213,6 +213,7 @@ class RobustDflController:
             self.angular = AngularResidualObserver(self.config.angular_eps_s,
                                                    self.config.max_angular_residual_rad_s2)
         self._inertia = params.vehicle.inertia
+        self._inertia_inverse = np.linalg.inv(self._inertia)
         self._bandwidth = np.asarray(self.dfl.model.bandwidth_vector, dtype=float)
         self._rotational_input: np.ndarray | None = None
         self.inertias = None
@@ -351,8 +352,12 @@ class RobustDflController:
         """The nominal ``omega_R'`` at ``omega`` with the held rotational input."""
         held = self._rotational_input
         if self.dfl.rotation_model == 'torque':
-            inertia = self._inertia
-            return np.linalg.solve(inertia, held - np.cross(omega, inertia @ omega))
+            # J^-1 (tau - omega x J omega), the cross product written out (numpy's cross
+            # costs more than the rest of the step's arithmetic at this size).
+            wx, wy, wz = omega.tolist()
+            hx, hy, hz = (self._inertia @ omega).tolist()
+            gyro = np.array((wy * hz - wz * hy, wz * hx - wx * hz, wx * hy - wy * hx))
+            return self._inertia_inverse @ (held - gyro)
         return self._bandwidth * (held - omega)
 
     def _separate_inertias(self, t: float, state: TetherState, platform: PlatformState,

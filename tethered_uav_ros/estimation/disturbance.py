@@ -655,7 +655,7 @@ class AngularResidualObserver:
     def set_input(self, model_accel_rad_s2: Sequence[float]) -> None:
         """The nominal ``a`` [rad/s^2] of the input applied from the last sample on."""
         accel = np.asarray(model_accel_rad_s2, dtype=float)
-        self._accel = accel if np.all(np.isfinite(accel)) else np.zeros(3)
+        self._accel = accel if math.isfinite(float(accel.sum())) else np.zeros(3)
 
     def update(self, t_s: float, omega_flu: Sequence[float],
                model_accel_end_rad_s2: Optional[Sequence[float]] = None) -> np.ndarray:
@@ -672,10 +672,11 @@ class AngularResidualObserver:
         accel = self._accel
         if model_accel_end_rad_s2 is not None:
             end = np.asarray(model_accel_end_rad_s2, dtype=float)
-            if np.all(np.isfinite(end)):
+            if math.isfinite(float(end.sum())):
                 accel = 0.5 * (accel + end)
-        if self._t is None or not np.all(np.isfinite(omega)):
-            if np.all(np.isfinite(omega)):
+        finite = math.isfinite(float(omega.sum()))
+        if self._t is None or not finite:
+            if finite:
                 self.initialize(t_s, omega)
             return self.residual
         dt = t_s - self._t
@@ -688,8 +689,8 @@ class AngularResidualObserver:
         innovation = omega - predicted
         self._omega = predicted + (1.0 - p * p) * innovation
         bound = self.max_residual_rad_s2
-        self._residual = np.clip(self._residual + ((1.0 - p) ** 2 / dt) * innovation,
-                                 -bound, bound)
+        self._residual = np.minimum(np.maximum(
+            self._residual + ((1.0 - p) ** 2 / dt) * innovation, -bound), bound)
         self._t = t_s
         return self.residual
 
