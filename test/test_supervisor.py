@@ -497,10 +497,6 @@ def test_autopilot_out_of_offboard_gives_the_failsafe_hold_then_resumes_on_offbo
         assert output.mode is Mode.FAILSAFE_HOLD and is_hold(output.command)
     assert output.command.winch_force_n == pytest.approx(-FAILSAFE_FORCE_N)
     assert output.command.thrust_n == pytest.approx(FAILSAFE_THRUST_N, abs=1e-9)
-    # The observers are told the autopilot's thrust, not this ignored command: the last one
-    # it flew (the tracking command), held.
-    assert abs(last.thrust_n - FAILSAFE_THRUST_N) > 0.1
-    assert (output.applied_thrust_n, output.applied_thrust_rate_n_s) == (last.thrust_n, 0.0)
     assert len(law.engages) == 1
     errors = [e.text for e in sup.drain_events() if e.level == 'error']
     assert len(errors) == 1 and 'failsafe hold' in errors[0] and '-1 N' in errors[0]
@@ -513,8 +509,6 @@ def test_autopilot_out_of_offboard_gives_the_failsafe_hold_then_resumes_on_offbo
     k = k_blended + 20
     output = feed(sup, k)
     assert output.mode is Mode.TRACKING and output.command.thrust_n == LAW_THRUST_N
-    assert (output.applied_thrust_n, output.applied_thrust_rate_n_s) == (
-        output.command.thrust_n, output.command.thrust_rate_n_s)
     assert len(law.engages) == 2
     assert law.engages[1]['thrust'] == pytest.approx(FAILSAFE_THRUST_N)
 

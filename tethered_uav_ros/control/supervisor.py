@@ -339,14 +339,6 @@ class SupervisorOutput:
         reference: rows value and rate of the reference at ``t_s``, one column per channel.
         error, error_rate: ``reference - measured`` and its rate on the estimate (angles
             wrapped; NaN where a rate is not measured).
-        applied_thrust_n, applied_thrust_rate_n_s: the thrust the rotors are taken to apply,
-            for the observers' inputs (``controller/compensator``): the command's, except in
-            ``FAILSAFE_HOLD``, where the autopilot flies its own hold and ignores the command;
-            there the last thrust commanded before it (the autopilot's hover is the nearest
-            known value), rate 0. The observer's measured attitude (4.80) divides the thrust
-            error by ``|f_L|``: at the failsafe link force (1 N for the cable) the hold's own
-            thrust command, a few tenths of a newton off the autopilot's, tilted the estimate
-            0.23-0.34 rad in SITL bridge stalls, and no resume then held its reference.
 
     ``reference``, ``error`` and ``error_rate`` are computed on first access, from the jet
     the law used (a hold evaluates the reference only then): an adapter that publishes them
@@ -355,12 +347,8 @@ class SupervisorOutput:
 
     def __init__(self, stamp_s: float, t_s: float, mode: Mode, command: Command,
                  reference: Callable[[], np.ndarray], measured: Callable[[], dict],
-                 names: tuple[str, ...],
-                 applied_thrust: tuple[float, float] | None = None) -> None:
+                 names: tuple[str, ...]) -> None:
         self.stamp_s, self.t_s, self.mode, self.command = stamp_s, t_s, mode, command
-        self.applied_thrust_n, self.applied_thrust_rate_n_s = (
-            (command.thrust_n, command.thrust_rate_n_s) if applied_thrust is None
-            else applied_thrust)
         self._reference_of, self._measured_of, self._names = reference, measured, names
 
     @functools.cached_property
@@ -433,8 +421,6 @@ class ControlSupervisor:
         self.armed = True
         #: The autopilot's mode name (the node's mavlink/mode); None: not known, not judged.
         self.autopilot_mode: str | None = None
-        #: The last thrust commanded outside FAILSAFE_HOLD [N] (SupervisorOutput).
-        self._applied_thrust_n: float | None = None
         self._mode_at_s = -math.inf
         self._stream_at_s: float | None = None
         self._stream_back_at_s = -math.inf
@@ -868,13 +854,8 @@ class ControlSupervisor:
             return measured_outputs(self.names, estimate.state, platform.rotation_wc,
                                     estimate.link_force_n)
 
-        if self.mode is not Mode.FAILSAFE_HOLD or self._applied_thrust_n is None:
-            self._applied_thrust_n = command.thrust_n
-            applied = None
-        else:
-            applied = (self._applied_thrust_n, 0.0)
         return SupervisorOutput(estimate.stamp_s, t, self.mode, command, reference_rows,
-                                measured, self.names, applied)
+                                measured, self.names)
 
     # --- commands of the modes -------------------------------------------------------------
 

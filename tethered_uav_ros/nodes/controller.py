@@ -737,7 +737,7 @@ class ControllerNode(Node):
             if winch is not None and self.params.actuator.mode == 'active':
                 self._winch_pub.publish(winch_command(stamp, winch))
             self._compensator_pub.publish(compensator_joint_state(
-                stamp, output.applied_thrust_n, output.applied_thrust_rate_n_s,
+                stamp, command.thrust_n, command.thrust_rate_n_s,
                 0.0 if winch is None else winch,
                 0.0 if winch is None else command.winch_force_rate_n_s))
             if output.mode in LAW_MODES and monitor:
