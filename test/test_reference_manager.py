@@ -163,3 +163,116 @@ def test_references_during_a_fade_change_the_plan_under_it():
     assert decision.accepted, decision.reason
     assert manager.source == 'trajectory' and manager.busy_until_s == pytest.approx(4.2)
     np.testing.assert_allclose(manager.values(4.2), [2.5, 0.8, 0.1, 5.0, 0.3], atol=1e-6)
+
+
+class CountingCheck:
+    """``check_feasibility`` of the reference manager, recording each call's samples."""
+
+    def __init__(self, monkeypatch: pytest.MonkeyPatch) -> None:
+        from tethered_uav_ros.control import reference_manager
+
+        self.calls: list[tuple[float, float, float]] = []
+        self._original = reference_manager.check_feasibility
+        monkeypatch.setattr(reference_manager, 'check_feasibility', self)
+
+    def __call__(self, flatness_map, reference, platform_motion, t_start, t_end, dt):
+        self.calls.append((t_start, t_end, dt))
+        return self._original(flatness_map, reference, platform_motion, t_start, t_end, dt)
+
+    @staticmethod
+    def samples(call: tuple[float, float, float]) -> int:
+        t_start, t_end, dt = call
+        return int(math.floor((t_end - t_start) / dt + 1e-9)) + 1
+
+
+def long_trajectory(duration_s: float = 590.0, dt_s: float = 0.5,
+                    force_from_s: float = math.inf) -> tuple:
+    """The soak's shape: a slow figure-eight with a tension profile, a waypoint every 0.5 s.
+
+    1181 waypoints over 590 s (the soak of ``benchmarks/soak.py``); from ``force_from_s`` on
+    the link force ramps to 40 N, above ``link.force_max`` (30 N).
+    """
+    t = dt_s * np.arange(int(round(duration_s / dt_s)) + 1)
+    envelope = np.sin(np.pi * t / duration_s) ** 4
+    force = 5.0 + 1.0 * envelope * 0.5 * (1.0 - np.cos(2 * np.pi * t / 20.0))
+    force = np.where(t < force_from_s, force,
+                     5.0 + 35.0 * np.clip((t - force_from_s) / 5.0, 0.0, 1.0))
+    values = np.column_stack([0.8 + 0.05 * envelope * np.sin(4 * np.pi * t / 20.0),
+                              0.1 + 0.1 * envelope * np.sin(2 * np.pi * t / 20.0), force])
+    return ('elevation', 'azimuth', 'link_force'), t, values
+
+
+LONG = ReferenceConfig(transition_duration_s=1.0, feasibility_horizon_s=120.0,
+                       feasibility_dt_s=0.02, feasibility_ahead_s=1.0,
+                       feasibility_step_samples=10)
+#: Samples one check may take: the arrival stretch (ahead / dt + 1) or a step's samples.
+MOST_SAMPLES = max(round(LONG.feasibility_ahead_s / LONG.feasibility_dt_s) + 1,
+                   LONG.feasibility_step_samples)
+
+
+def test_a_long_trajectory_is_taken_after_bounded_work_and_checked_before_it_is_tracked(
+        monkeypatch):
+    # The soak's trajectory: its whole horizon (120 s at 0.02 s: 6001 samples, ~3 s of work)
+    # was checked in the callback that received it, and the control loop stood still.
+    counting = CountingCheck(monkeypatch)
+    manager = ReferenceManager(PARAMS, NAMES, 'a', FLATNESS, LONG)
+    assert manager.hold(HOVER, 0.0, PLATFORM) == ''
+    counting.calls.clear()
+    joints, times, values = long_trajectory()
+    decision = manager.trajectory(joints, times, values, 1.0, 1.0, PLATFORM)
+    assert decision.accepted, decision.reason
+    assert [counting.samples(c) for c in counting.calls] == [MOST_SAMPLES]
+    assert counting.calls[0][0] == pytest.approx(1.0)
+    # Stepped at the control period (33.3 Hz): each step checks a bounded stretch, and the
+    # checked stretch stays feasibility_ahead_s ahead of the time until the horizon's end.
+    period = 0.03
+    checked_until = counting.calls[0][1]
+    for k in range(1, 1200):
+        t = 1.0 + k * period
+        counting.calls.clear()
+        assert manager.check_ahead(t, PLATFORM) == ''
+        for call in counting.calls:
+            assert counting.samples(call) <= MOST_SAMPLES
+            # Contiguous on the check's grid: no instant skipped (1e-9: rounding of t).
+            assert call[0] <= checked_until + LONG.feasibility_dt_s + 1e-9
+            checked_until = call[1]
+        assert checked_until >= min(t + LONG.feasibility_ahead_s, 121.0) - 1e-9
+    # The whole horizon was checked, then nothing more.
+    assert checked_until == pytest.approx(121.0)
+    assert counting.calls == [] and manager.rejected == 0 and manager.refused_ahead == 0
+
+
+def test_a_violation_found_ahead_stops_the_reference_before_it_is_used(monkeypatch):
+    manager = ReferenceManager(PARAMS, NAMES, 'a', FLATNESS, LONG)
+    assert manager.hold(HOVER, 0.0, PLATFORM) == ''
+    # Feasible for 30 s, then the link force goes above its bound: taken on arrival.
+    joints, times, values = long_trajectory(force_from_s=30.0)
+    assert manager.trajectory(joints, times, values, 0.0, 0.0, PLATFORM).accepted
+    period, t, refused = 0.03, 0.0, ''
+    while not refused:
+        t += period
+        refused = manager.check_ahead(t, PLATFORM)
+    # Found well before the bound is crossed (at 30 s the force is still 5 N; the thrust
+    # bound, 35 N, is crossed first, ~2.8 s later), by the step checks running ahead of
+    # the time.
+    assert t < 30.0 - LONG.transition_duration_s
+    assert 'infeasible: thrust_max at t+' in refused and 'refused before it is used' in refused
+    assert manager.rejected == 1 and manager.refused_ahead == 1
+    assert manager.last_rejection == f'reference: {refused}'
+    assert manager.source == 'trajectory'
+    assert manager.busy_until_s == pytest.approx(t + LONG.transition_duration_s)
+    # C4 where the stop begins (the jet moves by ~2e-9 times the 5th derivative), at rest
+    # where it was after transition_duration_s, and feasible from then on: the infeasible
+    # part is never the reference.
+    np.testing.assert_allclose(manager.jet(t - 1e-9, 4), manager.jet(t + 1e-9, 4), atol=1e-4)
+    rest = manager.jet(t + 5.0, 4)
+    np.testing.assert_allclose(rest[0], manager.values(t), atol=TOL)
+    np.testing.assert_allclose(rest[1:], 0.0, atol=TOL)
+    from tethered_uav_ros.core.flatness import check_feasibility
+    report = check_feasibility(FLATNESS, manager.reference, lambda _t: PLATFORM, t, t + 60.0,
+                               0.02)
+    assert report.feasible, report.violations
+    # After the stop, setpoints start from where it rests.
+    assert manager.setpoint(np.array([2.1, math.nan, math.nan, math.nan, math.nan]),
+                            t + 2.0, PLATFORM).accepted
+    np.testing.assert_allclose(manager.values(t + 2.0), rest[0], atol=TOL)

@@ -16,7 +16,7 @@ from scipy.interpolate import make_interp_spline
 
 from tethered_uav_ros.core.trajectories import (
     MAX_ORDER, Constant, FigureEightOnSphere, Rebased, RestToRest, SetpointSchedule, Sinusoid,
-    Stacked, Trajectory, Transition, WaypointSpline, select, smoothstep_c4)
+    Stacked, Stopped, Trajectory, Transition, WaypointSpline, select, smoothstep_c4)
 
 SMOOTHSTEP_COEFFS = np.array([0, 0, 0, 0, 0, 126, -420, 540, -315, 70], dtype=float)
 
@@ -484,3 +484,29 @@ def test_spline_pieces_equal_the_b_spline():
     expected = np.stack([reference(ts, nu=k) for k in range(MAX_ORDER + 1)], axis=1)
     scales = _row_scales(spline, list(times))
     _assert_within(spline.evaluate_many(ts) - expected, 1e-12 * scales)
+
+
+def test_stopped_follows_its_source_then_comes_to_rest_c4_where_it_was():
+    source = Sinusoid(("a", "b"), offset=[1.0, -2.0], amplitude=[0.5, 0.2],
+                      frequency_hz=[0.3, 0.7], phase_rad=[0.1, 1.0])
+    t0, duration = 2.0, 1.5
+    stop = Stopped(source, t0, duration)
+    assert stop.t_end == t0 + duration and stop.names == ("a", "b")
+    # Before t0 it is the source; at t0 the source's full jet (to the 4th derivative).
+    np.testing.assert_array_equal(stop.evaluate(1.0), source.evaluate(1.0))
+    np.testing.assert_allclose(stop.evaluate(t0), source.evaluate(t0), atol=1e-9)
+    # At and after the end: at rest at the source's value at t0.
+    for t in (t0 + duration, t0 + 10.0):
+        jet = stop.evaluate(t)
+        np.testing.assert_allclose(jet[0], source.evaluate(t0, 0)[0], atol=1e-9)
+        np.testing.assert_allclose(jet[1:], 0.0, atol=1e-9)
+    # The derivative rows are the derivatives of the value row (central differences of the
+    # degree-9 segment: h = 1e-5 s gives ~1e-9 truncation, rounding 1e-16 / h^k per row).
+    t, h = t0 + 0.6, 1e-5
+    for k in range(1, 5):
+        diff = (stop.evaluate(t + h, 4)[k - 1] - stop.evaluate(t - h, 4)[k - 1]) / (2 * h)
+        np.testing.assert_allclose(diff, stop.evaluate(t, 4)[k], rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(stop.evaluate_many([1.0, t, 9.0]),
+                               np.stack([stop.evaluate(x) for x in (1.0, t, 9.0)]), atol=1e-12)
+    with pytest.raises(ValueError, match="duration"):
+        Stopped(source, t0, 0.0)

@@ -36,9 +36,24 @@ through this class, and never jumps:
 Every new reference is checked by :func:`~tethered_uav_ros.core.flatness.check_feasibility`
 over ``[start, min(end, start + feasibility_horizon_s)]`` every ``feasibility_dt_s`` with the
 platform held at its current state (the start is after a ramp-in or rebase in progress: before
-its end the reference starts outside the feasible set on purpose). An infeasible, malformed
-or ill-timed reference (a trajectory while a transition runs, a setpoint while a trajectory
-runs) is rejected with its reason and the previous one is kept.
+its end the reference starts outside the feasible set on purpose), in bounded pieces so that
+no call blocks the control loop (a 120 s horizon is 6000 samples, ~3 s of work on a loaded
+2-core machine; measured in the 10-minute SITL soak, where the controller stopped commanding
+for 3.2 s):
+
+- on arrival, ``[start, start + feasibility_ahead_s]`` of a trajectory (at most
+  ``feasibility_ahead_s / feasibility_dt_s + 1`` samples), the whole transition of a setpoint
+  and the whole move of the offsets (stopping the plan would not stop them): an infeasible,
+  malformed or ill-timed reference (a trajectory while a transition runs, a setpoint while a
+  trajectory runs) is rejected with its reason and the previous one is kept;
+- the rest by :meth:`ReferenceManager.check_ahead`, which the supervisor calls at every step
+  of the law: the next ``feasibility_step_samples`` samples, more only to keep the checked
+  stretch ``feasibility_ahead_s`` ahead of the current time, so every instant is checked
+  before it is tracked. A violation found ahead refuses the rest of the reference before it
+  is used: it is counted and named like a rejection, and the reference is brought to rest
+  C4 over ``transition_duration_s`` where it is now
+  (:class:`~tethered_uav_ros.core.trajectories.Stopped`; the infeasible part is never
+  tracked).
 """
 
 from __future__ import annotations
@@ -56,7 +71,8 @@ from tethered_uav_ros.core.params import SystemParams
 from tethered_uav_ros.core.platform import PlatformState
 from tethered_uav_ros.core.specs import check_fields, param, require
 from tethered_uav_ros.core.trajectories import (Constant, Rebased, SetpointSchedule, Stacked,
-                                                Summed, Trajectory, WaypointSpline, select)
+                                                Stopped, Summed, Trajectory, WaypointSpline,
+                                                select)
 
 #: ``source`` values: no reference yet, a setpoint schedule, a trajectory (or a given plan
 #: that is not a schedule).
@@ -79,6 +95,11 @@ class ReferenceConfig:
         feasibility_horizon_s: longest stretch of a new reference that is checked [s]
             (``feasibility.horizon_s``; 0 checks its start only).
         feasibility_dt_s: sampling period of the check [s] (``feasibility.dt_s``).
+        feasibility_ahead_s: stretch checked when a reference arrives, and the lead the check
+            keeps on the current time afterwards [s] (``feasibility.ahead_s``).
+        feasibility_step_samples: samples checked ahead at each step of the law
+            (``feasibility.step_samples``; their stretch must exceed a control period, so
+            the check gains on the time).
         start_tolerance: a trajectory whose first point is at its start time must begin this
             close to the current reference (SI units of each channel; not a node parameter).
     """
@@ -93,6 +114,14 @@ class ReferenceConfig:
     feasibility_dt_s: float = param(0.02, description='sampling period of the feasibility '
                                     'check', unit='s', min=1e-3, max=1.0,
                                     name='feasibility.dt_s')
+    feasibility_ahead_s: float = param(1.0, description='stretch of a new reference checked '
+                                       'when it arrives, and the lead of the check on the '
+                                       'current time afterwards', unit='s', min=0.0, max=10.0,
+                                       name='feasibility.ahead_s')
+    feasibility_step_samples: int = param(10, description='samples of the reference checked '
+                                          'ahead at each step of the control law',
+                                          unit='samples', min=1, max=1000,
+                                          name='feasibility.step_samples')
     start_tolerance: float = param(1e-3, description='a trajectory whose first point is at its '
                                    'start time must begin this close to the current reference',
                                    unit='SI unit of each channel', above=0.0, max=1.0)
@@ -191,6 +220,14 @@ class ReferenceManager:
         self._from_hold = False
         #: The offsets over time (a SetpointSchedule of the channels), None while all are 0.
         self._offsets: SetpointSchedule | None = None
+        #: ``(checked_until_s, end_s)`` of the reference still to be checked ahead, or None.
+        self._ahead: tuple[float, float] | None = None
+        #: What the last :meth:`check` left to check ahead (taken with its reference).
+        self._unchecked: tuple[float, float] | None = None
+        #: Samples evaluated by the feasibility checks (the work they took).
+        self.checked_samples = 0
+        #: References refused by :meth:`check_ahead` (also counted in ``rejected``).
+        self.refused_ahead = 0
 
     @property
     def flatness(self) -> FlatnessMap:
@@ -233,17 +270,82 @@ class ReferenceManager:
             target[i] = min(max(target[i], link.force_min_n), link.force_max_n)
         return target
 
-    def check(self, reference, t_start: float, t_end: float, platform: PlatformState) -> str:
-        """Empty if ``reference`` is feasible on ``[t_start, t_end]`` (horizon-bounded)."""
+    def check(self, reference, t_start: float, t_end: float, platform: PlatformState,
+              whole_until_s: float = -math.inf) -> str:
+        """Empty if ``reference`` is feasible on its first stretch (module docstring).
+
+        Of ``[t_start, end]``, ``end = min(t_end, t_start + feasibility_horizon_s)``, the
+        stretch up to ``t_start + feasibility_ahead_s`` or ``whole_until_s``, whichever is
+        later, is checked now (a move of the offsets or a setpoint transition is checked
+        whole: stopping the plan would not stop it); the rest is left in :attr:`_unchecked`
+        for :meth:`check_ahead` once ``reference`` is taken.
+        """
         horizon = self.config.feasibility_horizon_s
-        end = min(t_end, t_start + horizon) if math.isfinite(t_end) else t_start
+        end = max(min(t_end, t_start + horizon) if math.isfinite(t_end) else t_start, t_start)
+        first = min(end, max(t_start + self.config.feasibility_ahead_s, whole_until_s))
+        reason = self._checked(reference, t_start, first, platform)
+        self._unchecked = (first, end) if first < end and not reason else None
+        return reason
+
+    def _checked(self, reference, t_start: float, t_end: float, platform: PlatformState,
+                 since_s: float | None = None, dt: float | None = None) -> str:
+        """Empty if ``reference`` is feasible on ``[t_start, t_end]``, else the violations.
+
+        Sampled every ``dt`` (default ``feasibility_dt_s``); times are named from ``since_s``
+        (default ``t_start``).
+        """
+        dt = self.config.feasibility_dt_s if dt is None else dt
         report = check_feasibility(self.flatness, reference, lambda _t: platform, t_start,
-                                   max(end, t_start), self.config.feasibility_dt_s)
+                                   t_end, dt)
+        self.checked_samples += int(math.floor((t_end - t_start) / dt + 1e-9)) + 1
         if report.feasible:
             return ''
-        parts = [f'{v.bound} at t+{v.t_s - t_start:.3g} s: value {v.value:.4g}, limit '
+        since = t_start if since_s is None else since_s
+        parts = [f'{v.bound} at t+{v.t_s - since:.3g} s: value {v.value:.4g}, limit '
                  f'{v.limit:.4g}' for v in report.violations]
         return 'infeasible: ' + '; '.join(parts)
+
+    def check_ahead(self, t: float, platform: PlatformState) -> str:
+        """Check the next stretch of the reference at ``t`` [s]; '' or what was refused.
+
+        At most ``max(feasibility_step_samples, feasibility_ahead_s / feasibility_dt_s + 1)``
+        samples: the next ``feasibility_step_samples`` after the checked stretch, or up to
+        ``t + feasibility_ahead_s`` if it is behind that (after a hold, when the law did not
+        step). On a violation the reference is brought to rest where it is at ``t``
+        (:class:`~tethered_uav_ros.core.trajectories.Stopped` over
+        ``transition_duration_s``), the plan with it, and the refusal is counted and named.
+        """
+        if self._ahead is None or self.reference is None:
+            return ''
+        checked, end = self._ahead
+        dt = self.config.feasibility_dt_s
+        start = max(checked + dt, t)
+        if start > end:
+            self._ahead = None
+            return ''
+        stop = min(end, max(start + (self.config.feasibility_step_samples - 1) * dt,
+                            t + self.config.feasibility_ahead_s))
+        reason = self._checked(self.reference, start, stop, platform, since_s=t)
+        self._ahead = (stop, end) if stop < end else None
+        if not reason:
+            return ''
+        what = f'the {self.source} is {reason}'
+        # The plan stops, the fade of a rebase and the offsets go on as they were: the
+        # reference stays C4. The stop is a trajectory until its end (no setpoint may replace
+        # it while it moves); later references start from where it rests.
+        stopped = Stopped(self.plan, t, self.config.transition_duration_s)
+        self._unchecked = None
+        self._set(stopped, 'trajectory', stopped.t_end)
+        rest = self._named(np.asarray(self.reference.evaluate(stopped.t_end, 0))[0])
+        stop_reason = self._checked(self.reference, t, stopped.t_end, platform,
+                                    dt=stopped.duration / FADE_CHECK_SAMPLES)
+        what += (f'; refused before it is used: the reference comes to rest at {rest} in '
+                 f'{stopped.duration:g} s')
+        if stop_reason:
+            what += f' (the stop is {stop_reason})'
+        self.reject('reference', what)
+        self.refused_ahead += 1
+        return what
 
     # --- references set by the supervisor ----------------------------------------------------
 
@@ -273,6 +375,7 @@ class ReferenceManager:
         source = 'setpoint' if isinstance(plan, SetpointSchedule) else 'trajectory'
         self._offsets_at_rest()
         self._fade = None
+        self._unchecked = None
         self._set(plan, source, plan.t_end)
         self._ramp_in_until_s = -math.inf
         self._from_hold = False
@@ -379,7 +482,8 @@ class ReferenceManager:
                 values[i] = current[i] + wrap_angle(values[i] - current[i])
         plan = schedule.append(t, values, self.config.transition_duration_s)
         candidate = self._shaped(plan)
-        reason = self.check(candidate, max(t, self._ramp_in_until_s), candidate.t_end, platform)
+        reason = self.check(candidate, max(t, self._ramp_in_until_s), candidate.t_end, platform,
+                            whole_until_s=candidate.t_end)
         if reason:
             return self.reject(what, reason)
         self._set(plan, 'setpoint', plan.t_end)
@@ -481,20 +585,26 @@ class ReferenceManager:
         candidate = Summed(self._faded(self.plan), offsets)
         plan_end = self.plan.t_end
         end = max(t + duration, plan_end if math.isfinite(plan_end) else -math.inf)
-        reason = self.check(candidate, max(t, self._ramp_in_until_s), end, platform)
+        reason = self.check(candidate, max(t, self._ramp_in_until_s), end, platform,
+                            whole_until_s=t + duration)
         if reason:
             return self.reject(what, f'{self._named(target)}: {reason}')
         if not dry_run:
             self._offsets = offsets
             self.reference = candidate
+            self._ahead, self._unchecked = self._unchecked, None
         return Decision(True)
 
     # --- helpers -----------------------------------------------------------------------------
 
     def _set(self, plan: Trajectory, source: str, busy_until_s: float) -> None:
-        """A new plan; the reference is it plus the fade of a rebase, if one is set."""
+        """A new plan; the reference is it plus the fade of a rebase, if one is set.
+
+        What the last :meth:`check` (of this plan) left unchecked is checked ahead from now.
+        """
         self.plan = plan
         self.reference = self._shaped(plan)
+        self._ahead, self._unchecked = self._unchecked, None
         self._schedule = plan if isinstance(plan, SetpointSchedule) else None
         self.source = source
         self.busy_until_s = busy_until_s

@@ -835,6 +835,7 @@ class ControlSupervisor:
         t = estimate.stamp_s - self._epoch_s
         if self.operation is not None:
             return self._operation_command(t, estimate)
+        self._check_ahead(t)
         jet = self.reference.jet(t, 4)
         command = self.controller.update(t, estimate.state, self.platform,
                                          self.reference.flat_outputs(jet), self.dt_s)
@@ -842,6 +843,15 @@ class ControlSupervisor:
         output = self._output(estimate, command, jet)
         self._basis = (estimate, self.platform, jet[0])
         return output
+
+    def _check_ahead(self, t: float) -> None:
+        """The reference's next stretch checked before it is tracked (bounded work a step).
+
+        A violation brings the reference to rest (reference manager's ``check_ahead``).
+        """
+        refused = self.reference.check_ahead(t, self.platform)
+        if refused:
+            self._events.append(Event('error', f'reference: {refused}'))
 
     def _operation_command(self, t: float, estimate: StateEstimate) -> SupervisorOutput:
         """The operation host's command; in FLIGHT the reference manager's plan (y^a)."""
@@ -851,6 +861,7 @@ class ControlSupervisor:
             if host.flight_from_references is False:
                 self._fly_references_in_flight(t)
             if host.flight_from_references:
+                self._check_ahead(t)
                 jet = self.reference.jet(t, 4)
         command = host.command(t, estimate.state, self.platform, self.dt_s)
         self.last_law_command = command

@@ -1104,8 +1104,71 @@ class Rebased(_TrajectoryBase):
         return self.source.evaluate_many(ts, order) + weights.T[:, :, None] * self.offset
 
 
+@dataclass(frozen=True, eq=False)
+class Stopped(_TrajectoryBase):
+    """``source`` until ``t0``, then brought to rest C^4 over ``duration`` where it was at ``t0``.
+
+    From ``t0`` each channel follows the degree-9 polynomial that starts with the source's jet
+    at ``t0`` (value and derivatives 1..4) and arrives at rest at the source's value at ``t0``
+    ``duration`` later (the segment of :class:`SetpointSchedule`), then stays there: the
+    reference stays C^4 (as (4.22)-(4.23) need) and nothing of the source after ``t0`` is
+    used. From rest it is the source held at ``t0``.
+    """
+
+    source: Trajectory
+    t0: float
+    duration: float
+    _coeffs: np.ndarray = field(init=False, repr=False)
+    _goal: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.source, Trajectory):
+            raise ValueError(f"source={self.source!r}: must implement Trajectory")
+        object.__setattr__(self, "t0", _check_scalar("t0", self.t0))
+        duration = _check_scalar("duration", self.duration)
+        if duration <= 0.0:
+            raise ValueError(f"duration={self.duration!r}: must be > 0 (a zero-length stop "
+                             "would be a jump of the derivatives)")
+        object.__setattr__(self, "duration", duration)
+        jet = np.asarray(self.source.evaluate(self.t0, MAX_ORDER), dtype=float)
+        object.__setattr__(self, "_goal", jet[0].copy())
+        object.__setattr__(self, "_coeffs", np.array(
+            [_hermite_to_rest(jet[:, c], float(jet[0, c]), duration)
+             for c in range(jet.shape[1])]))
+
+    @property
+    def names(self) -> tuple[str, ...]:  # type: ignore[override]
+        """The source's channels."""
+        return tuple(self.source.names)
+
+    @property
+    def t_start(self) -> float:
+        """The source's start [s]."""
+        return self.source.t_start
+
+    @property
+    def t_end(self) -> float:
+        """End of the stop [s]."""
+        return self.t0 + self.duration
+
+    def _jets(self, ts: np.ndarray, order: int) -> np.ndarray:
+        out = np.zeros((len(ts), order + 1, len(self._goal)))
+        out[:, 0, :] = self._goal
+        before = ts < self.t0
+        if np.any(before):
+            out[before] = self.source.evaluate_many(ts[before], order)
+        during = ~before & (ts < self.t0 + self.duration)
+        if np.any(during):
+            tau = (ts[during] - self.t0) / self.duration
+            durations = np.full(tau.shape, self.duration)
+            for c, coeffs in enumerate(self._coeffs):
+                out[during, :, c] = _polynomial_jets(np.tile(coeffs, (tau.size, 1)), tau,
+                                                     durations, order)
+        return out
+
+
 __all__ = [
     "MAX_ORDER", "SPLINE_DEGREE", "Trajectory", "Constant", "RestToRest", "Sinusoid",
     "FigureEightOnSphere", "WaypointSpline", "Stacked", "Selected", "select", "Transition",
-    "SetpointSchedule", "Rebased", "Summed", "smoothstep_c4",
+    "SetpointSchedule", "Rebased", "Stopped", "Summed", "smoothstep_c4",
 ]

@@ -157,6 +157,8 @@ class ControllerSettings:
     platform_required: bool = shared(SupervisorConfig, 'platform_required')
     feasibility_horizon_s: float = shared(ReferenceConfig, 'feasibility_horizon_s')
     feasibility_dt_s: float = shared(ReferenceConfig, 'feasibility_dt_s')
+    feasibility_ahead_s: float = shared(ReferenceConfig, 'feasibility_ahead_s')
+    feasibility_step_samples: int = shared(ReferenceConfig, 'feasibility_step_samples')
     base_frame_id: str = param('base_link', description='frame_id of the commands (FLU body)',
                                unit='frame name', rules=(FRAME_NAME,))
 
@@ -477,7 +479,10 @@ class ControllerNode(Node):
             stream_timeout_s=tuning.stream_timeout_s,
             reference=ReferenceConfig(transition_duration_s=tuning.transition_duration_s,
                                       feasibility_horizon_s=settings.feasibility_horizon_s,
-                                      feasibility_dt_s=settings.feasibility_dt_s))
+                                      feasibility_dt_s=settings.feasibility_dt_s,
+                                      feasibility_ahead_s=settings.feasibility_ahead_s,
+                                      feasibility_step_samples=(
+                                          settings.feasibility_step_samples)))
 
     # --- live tuning (docs/node_infrastructure.md): each takes effect at the next step -----
 
