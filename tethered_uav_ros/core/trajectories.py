@@ -233,6 +233,8 @@ def _polynomial_jets(coeffs: np.ndarray, tau: np.ndarray, duration: np.ndarray,
 _TERMS = _HERMITE_DEGREE + 1
 _DERIVATIVE_FACTORS = np.array([[_falling_factorial(k + j, k) for k in range(MAX_ORDER + 1)]
                                 for j in range(_TERMS)])
+#: ``_SHIFT[j, k] = k + j``: the coefficient index of row ``j`` of the ``k``-th derivative.
+_SHIFT = np.arange(_TERMS)[:, None] + np.arange(MAX_ORDER + 1)[None, :]
 
 
 def _derivative_table(coefficients: np.ndarray) -> np.ndarray:
@@ -246,6 +248,17 @@ def _derivative_table(coefficients: np.ndarray) -> np.ndarray:
     padded[:_TERMS] = coefficients
     shifted = np.array([[padded[k + j] for k in range(MAX_ORDER + 1)] for j in range(_TERMS)])
     return shifted * _DERIVATIVE_FACTORS
+
+
+def _derivative_tables(coefficients: np.ndarray) -> np.ndarray:
+    """:func:`_derivative_table` of every row of ``coefficients`` (..., 10): (..., 10, 5).
+
+    The same products, vectorised: a 1181-waypoint spline's 3540 tables took ~110 ms one by
+    one, which blocked the controller's callback that received the trajectory.
+    """
+    padded = np.zeros(coefficients.shape[:-1] + (_TERMS + MAX_ORDER,))
+    padded[..., :_TERMS] = coefficients
+    return padded[..., _SHIFT] * _DERIVATIVE_FACTORS
 
 
 def _duration_powers(duration: float) -> list:
@@ -663,8 +676,7 @@ class WaypointSpline(_TrajectoryBase):
         left = times[:-1]
         taylor = np.stack([spline(left, nu=j) / math.factorial(j)
                            for j in range(SPLINE_DEGREE + 1)], axis=-1)
-        tables = np.array([[_derivative_table(taylor[i, c]) for c in range(n)]
-                           for i in range(left.size)])
+        tables = _derivative_tables(taylor)
         tables.setflags(write=False)
         object.__setattr__(self, "_tables", tables)
         object.__setattr__(self, "_times_list", times.tolist())
