@@ -123,6 +123,10 @@ _HEALTH_DEPTH = 8
 #: Watchdog period [s]: half the bridge's default command_timeout_s (0.1 s), so the command
 #: stream never pauses long enough to be called stale while the estimate is fresh.
 _WATCHDOG_PERIOD_S = 0.05
+#: Longest time from SIGINT / SIGTERM to the exit [s] (``run_node``'s ``stop_deadline_s``): a
+#: fault flight's controller outlived the launcher's SIGINT and SIGTERM stages (10 s each)
+#: and was SIGKILLed (status 137); within the first stage, the stacks show where it hung.
+STOP_DEADLINE_S = 3.0
 #: Reasons of DISENGAGED that are no failure.
 _QUIET_REASONS = ('not engaged', 'disengaged by request')
 _POLES_4 = vector(4, below=0.0)
@@ -823,7 +827,8 @@ class ControllerNode(Node):
 
 def main(args: list[str] | None = None) -> None:
     """Console-script entry point ``controller``."""
-    run_node(ControllerNode, args, parameters=CONTROLLER_PARAMETERS)
+    run_node(ControllerNode, args, parameters=CONTROLLER_PARAMETERS,
+             stop_deadline_s=STOP_DEADLINE_S)
 
 
 if __name__ == '__main__':

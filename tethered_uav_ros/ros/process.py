@@ -12,12 +12,16 @@
 - an invalid parameter makes the process log one FATAL line naming the parameter, the value
   and the rule and exit with :data:`EXIT_INVALID_PARAMETER`; so does a parameter the node
   does not declare;
-- SIGINT and SIGTERM end the spin cleanly with exit code 0.
+- SIGINT and SIGTERM end the spin cleanly with exit code 0; with ``stop_deadline_s`` the
+  process ends at most that long after the stop request even when a callback or the
+  clean-up hangs (:func:`watch_stop`: the stacks of its threads on stderr, exit code
+  :data:`EXIT_STOP_DEADLINE`), before the launcher's escalation to SIGTERM and SIGKILL.
 """
 
 from __future__ import annotations
 
 import cProfile
+import faulthandler
 import functools
 import inspect
 import os
@@ -49,6 +53,10 @@ DEFAULT_SPIN_TIMEOUT_S = 0.1
 PROFILE_DIR_ENV = 'TETHERED_UAV_PROFILE_DIR'
 #: The executors :func:`run_node` offers.
 EXECUTORS = ('single', 'events')
+#: Exit code of a process that did not end within its stop deadline (:func:`watch_stop`).
+EXIT_STOP_DEADLINE = 124
+#: How often :func:`watch_stop` looks at the context [s].
+STOP_POLL_S = 0.1
 
 
 def _help_requested(argv: Sequence[str]) -> bool:
@@ -229,6 +237,35 @@ def spin_until_stopped(spin: Callable[[], None]) -> None:
             raise
 
 
+def watch_stop(name: str, deadline_s: float, context=None,
+               exit_process: Callable[[int], None] = os._exit) -> threading.Thread:
+    """End the process ``deadline_s`` [s] after its stop request if it is still running then.
+
+    A daemon thread looks at ``context`` (default: rclpy's) every :data:`STOP_POLL_S`; once it
+    is shut down (SIGINT / SIGTERM) the process has ``deadline_s`` to end: rclpy's SIGTERM
+    lets a running callback run to its end, and its SIGINT (a KeyboardInterrupt) ends neither
+    C code nor a callback that catches it. Still running then (a
+    callback that does not return, a clean-up that hangs), the thread writes one line naming
+    the node and the stacks of every thread to stderr, and calls ``exit_process`` with
+    :data:`EXIT_STOP_DEADLINE`: the stop stays bounded, and the log shows where it hung.
+    """
+    context = rclpy.get_default_context() if context is None else context
+
+    def watch() -> None:
+        while context.ok():
+            time.sleep(STOP_POLL_S)
+        time.sleep(deadline_s)
+        print(f'{name}: still running {deadline_s:g} s after the stop request; exiting with '
+              f'code {EXIT_STOP_DEADLINE} without a clean shutdown. Where each thread was:',
+              file=sys.stderr, flush=True)
+        faulthandler.dump_traceback(file=sys.stderr, all_threads=True)
+        exit_process(EXIT_STOP_DEADLINE)
+
+    thread = threading.Thread(target=watch, name='stop_deadline', daemon=True)
+    thread.start()
+    return thread
+
+
 def _profiled(name: str, spin: Callable[[], None]) -> Callable[[], None]:
     """``spin`` under cProfile when :data:`PROFILE_DIR_ENV` names a directory.
 
@@ -255,7 +292,8 @@ def _profiled(name: str, spin: Callable[[], None]) -> Callable[[], None]:
 
 def run_node(node_factory: Callable[[], Node], args: Sequence[str] | None = None, *,
              node_name: str | None = None, description: str | None = None,
-             parameters: Iterable[ParameterEntry] = (), executor: str = 'events') -> None:
+             parameters: Iterable[ParameterEntry] = (), executor: str = 'events',
+             stop_deadline_s: float | None = None) -> None:
     """Start rclpy, build the node and spin it until SIGINT / SIGTERM (exit code 0).
 
     ``executor``: ``'events'`` (the default) spins a :class:`ComposedProcess` of the one
@@ -268,6 +306,10 @@ def run_node(node_factory: Callable[[], Node], args: Sequence[str] | None = None
     core dataclass' ``ValueError``) is reported as a FATAL line
     ``"<node>: invalid parameter <name>=<value>: <rule>. Fix it in the params file ..."`` and the
     process exits with :data:`EXIT_INVALID_PARAMETER`.
+
+    ``stop_deadline_s``: once the node is built, :func:`watch_stop` bounds the time from the
+    stop request to the exit (None: unbounded, for a node whose clean-up must finish, such as
+    the recorder closing its bag).
     """
     if executor not in EXECUTORS:
         raise ValueError(f'executor={executor!r}: must be one of {EXECUTORS}')
@@ -304,6 +346,8 @@ def run_node(node_factory: Callable[[], Node], args: Sequence[str] | None = None
         node.destroy_node()
         rclpy.try_shutdown()
         sys.exit(EXIT_INVALID_PARAMETER)
+    if stop_deadline_s is not None:
+        watch_stop(name, stop_deadline_s)
     composed = ComposedProcess([node]) if executor == 'events' else None
     try:
         spin_until_stopped(_profiled(name, functools.partial(rclpy.spin, node)
