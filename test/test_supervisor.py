@@ -538,3 +538,44 @@ def test_a_bridge_stall_goes_safe_hold_then_failsafe_hold_and_disarmed_is_prearm
     sup.armed = False
     assert feed(sup, 200).mode is Mode.PREARM_HOLD
     assert len(law.engages) == 1
+
+
+def test_each_step_checks_the_reference_ahead_and_a_violation_stops_it_before_use():
+    sup, _ = engaged(reference=ReferenceConfig(transition_duration_s=1.0,
+                                               feasibility_horizon_s=120.0,
+                                               feasibility_ahead_s=0.5,
+                                               feasibility_step_samples=10))
+    feed(sup, 5)
+    before = sup.reference.checked_samples
+    # Feasible for 8 s, then the link force ramps to 40 N (> link.force_max 30 N): only the
+    # first 0.5 s is checked on arrival, so it is taken.
+    times = np.arange(0.0, 40.5, 0.5)
+    force = np.where(times < 8.0, LINK_FORCE_N,
+                     LINK_FORCE_N + (40.0 - LINK_FORCE_N) * np.clip((times - 8.0) / 2, 0, 1))
+    decision = sup.trajectory(('link_force',), times + 0.5, force[:, None], stamp_s=0.0)
+    assert decision.accepted, decision.reason
+    checked = sup.reference.checked_samples
+    assert checked - before == 26
+    sup.drain_events()
+    k, events = 5, []
+    while not any('refused before it is used' in e.text for e in events) and k < 200:
+        k += 1
+        feed(sup, k)
+        events += sup.drain_events()
+        # Each step of the law checks at most its step's samples (10: the check gains 0.2 s
+        # a 0.02 s period, and stays ahead of the time), the refusing one its stop too (11).
+        refusing = any('refused before it is used' in e.text for e in events)
+        assert sup.reference.checked_samples - checked <= 10 + (11 if refusing else 0)
+        checked = sup.reference.checked_samples
+    (event,) = [e for e in events if 'refused before it is used' in e.text]
+    assert event.level == 'error'
+    assert event.text.startswith('reference: the trajectory is infeasible')
+    # Found while the reference was still at its start (the ramp begins 8.5 s after it).
+    t = k * PERIOD_S
+    assert t < 8.5 - 1.0
+    assert sup.reference.rejected == 1 and sup.reference.refused_ahead == 1
+    # At rest where it was when refused (5 N up to the spline's ringing before the ramp,
+    # < 1e-3 N), never on the ramp.
+    np.testing.assert_allclose(sup.reference.values(t + 30.0), sup.reference.values(t),
+                               atol=1e-9)
+    assert abs(sup.reference.values(t + 30.0)[3] - LINK_FORCE_N) < 1e-3

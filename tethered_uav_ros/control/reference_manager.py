@@ -311,9 +311,11 @@ class ReferenceManager:
         At most ``max(feasibility_step_samples, feasibility_ahead_s / feasibility_dt_s + 1)``
         samples: the next ``feasibility_step_samples`` after the checked stretch, or up to
         ``t + feasibility_ahead_s`` if it is behind that (after a hold, when the law did not
-        step). On a violation the reference is brought to rest where it is at ``t``
+        step). On a violation the plan is brought to rest where it is at ``t``
         (:class:`~tethered_uav_ros.core.trajectories.Stopped` over
-        ``transition_duration_s``), the plan with it, and the refusal is counted and named.
+        ``transition_duration_s``; the stop is reported, not refused, if it is infeasible at
+        one of its :data:`FADE_CHECK_SAMPLES` + 1 instants), and the refusal is counted and
+        named.
         """
         if self._ahead is None or self.reference is None:
             return ''
