@@ -9,7 +9,9 @@ CPU (``utime + stime`` of ``/proc/PID/stat``). After the flight it prints, per n
 at the arming, at the end and its growth (goal: < 5 MB per node), the mean CPU share of one
 core, and, from the bag, the gaps between consecutive ``cmd/body_rate_thrust`` commands
 (receive times in the bag) against the control period ``1 / rate_hz`` of the config's
-controller (goal: no gap > 3 periods). Writes ``DIR/soak.json`` and ``DIR/soak_rss.png``.
+controller (goal: no gap > 3 periods), and the machine's 1-minute load average over the flight
+(median and maximum: other work on the machine stretches the gaps). Writes ``DIR/soak.json``
+and ``DIR/soak_rss.png``.
 """
 
 import argparse
@@ -18,6 +20,7 @@ import math
 import os
 from pathlib import Path
 import random
+import statistics
 import subprocess
 import sys
 import time
@@ -75,6 +78,7 @@ def main() -> int:
          str(args.duration), '--run-dir', str(run_dir), '--ports', 'free', '--replay-fps', '0.2'],
         cwd=REPO_ROOT, env=env, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
     series: dict[str, list[tuple[float, float, float]]] = {}
+    loads: list[float] = []
     armed_s = None
     start = time.monotonic()
     from tethered_uav_ros.tools.progress import Progress
@@ -90,6 +94,7 @@ def main() -> int:
                 for line in (run_dir / 'pids').read_text().splitlines():
                     name, pid = line.split()
                     pids[name] = int(pid)
+            loads.append(os.getloadavg()[0])
             for name, pid in pids.items():
                 value = sample(pid)
                 if value is not None:
@@ -116,7 +121,7 @@ def main() -> int:
         print(f'{name:16s} {first[1]:15.1f} {last[1]:13.1f} {growth:12.2f} {cpu:13.1f}')
     gaps = command_gaps(run_dir / 'bag') if (run_dir / 'bag' / 'metadata.yaml').is_file() else []
     period_s = 1.0 / rate_hz
-    # Gaps from the arming on: before it the controller streams its pre-arm hold only.
+    # Every gap of the bag, the pre-arm hold's stream included (PX4 needs it as much).
     worst = max(gaps) if gaps else math.nan
     over = sum(g > 3 * period_s for g in gaps)
     report.update({'control_period_s': period_s, 'commands': len(gaps) + 1,
@@ -124,6 +129,11 @@ def main() -> int:
     print(f'commands: {len(gaps) + 1}, worst gap {worst * 1e3:.0f} ms = '
           f'{worst / period_s:.1f} control periods ({period_s * 1e3:.0f} ms); '
           f'{over} gaps > 3 periods')
+    if loads:
+        report.update({'load_1min_median': statistics.median(loads),
+                       'load_1min_max': max(loads)})
+        print(f'load average (1 min) during the run: median {statistics.median(loads):.1f}, '
+              f'max {max(loads):.1f} on {os.cpu_count()} cores')
     (run_dir / 'soak.json').write_text(json.dumps(report, indent=2))
     os.environ.setdefault('MPLBACKEND', 'Agg')
     import matplotlib.pyplot as plt
