@@ -1,13 +1,19 @@
 """A long SITL flight: memory and CPU of every node, and the command gaps.
 
 usage: ``python benchmarks/soak.py [--config cable] [--duration 600] [--period 5]
-[--run-dir DIR]``
+[--run-dir DIR] [--warm-up 30]``
 
 Flies ``scripts/run_sim.sh CONFIG --duration S --ports free`` and samples every node of the
-run's ``pids`` file every ``--period`` seconds: RSS (``VmRSS`` of ``/proc/PID/status``) and
-CPU (``utime + stime`` of ``/proc/PID/stat``). After the flight it prints, per node, the RSS
-at the arming, at the end and its growth (goal: < 5 MB per node), the mean CPU share of one
-core, and, from the bag, the gaps between consecutive ``cmd/body_rate_thrust`` commands
+run's ``pids`` file every ``--period`` seconds: RSS (``VmRSS`` of ``/proc/PID/status``), its
+anonymous part (``RssAnon``: the heap; the file-backed part drops when the kernel reclaims
+shared-library pages of a busy machine, which is no freed memory) and CPU (``utime + stime``
+of ``/proc/PID/stat``). After the flight it prints, per node, the RSS and the anonymous RSS
+from ``--warm-up`` seconds after the arming (the trajectory is taken then: its spline's
+tables are a step of a few MB, no growth) to the mission's end (its ``done``, ``FAILED`` or
+``ENDED`` line; the stop after it frees memory), their growth and the least-squares slope of
+the anonymous RSS per 10 minutes (goal: growth < 5 MB per node, either measure), the mean CPU
+share of one core, and, from the bag, the gaps between consecutive ``cmd/body_rate_thrust``
+commands
 (receive times in the bag) against the control period ``1 / rate_hz`` of the config's
 controller (goal: no gap > 3 periods), and the machine's 1-minute load average over the flight
 (median and maximum: other work on the machine stretches the gaps). Writes ``DIR/soak.json``
@@ -29,19 +35,32 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 PAGE_TICKS = os.sysconf('SC_CLK_TCK')
 
 
-def sample(pid: int) -> tuple[float, float] | None:
-    """``(RSS [MB], CPU time [s])`` of a process, None when it is gone."""
+def sample(pid: int) -> tuple[float, float, float] | None:
+    """``(RSS [MB], anonymous RSS [MB], CPU time [s])`` of a process, None when it is gone."""
     try:
         status = Path(f'/proc/{pid}/status').read_text()
         stat = Path(f'/proc/{pid}/stat').read_text()
     except OSError:
         return None
-    rss_kb = next((int(line.split()[1]) for line in status.splitlines()
-                   if line.startswith('VmRSS:')), None)
-    if rss_kb is None:  # a zombie has no memory left to measure
+    kb = {line.split(':')[0]: int(line.split()[1]) for line in status.splitlines()
+          if line.startswith(('VmRSS:', 'RssAnon:'))}
+    if 'VmRSS' not in kb:  # a zombie has no memory left to measure
         return None
     fields = stat[stat.rfind(')') + 2:].split()
-    return rss_kb / 1024.0, (int(fields[11]) + int(fields[12])) / PAGE_TICKS
+    return (kb['VmRSS'] / 1024.0, kb.get('RssAnon', 0) / 1024.0,
+            (int(fields[11]) + int(fields[12])) / PAGE_TICKS)
+
+
+def slope_per_10_min(points: list[tuple[float, float]]) -> float:
+    """Least-squares slope of ``(t [s], value)`` points, per 600 s (nan for < 2 points)."""
+    if len(points) < 2:
+        return math.nan
+    ts, values = [p[0] for p in points], [p[1] for p in points]
+    t_mean, v_mean = statistics.fmean(ts), statistics.fmean(values)
+    var = sum((t - t_mean) ** 2 for t in ts)
+    if var == 0.0:
+        return math.nan
+    return 600.0 * sum((t - t_mean) * (v - v_mean) for t, v in zip(ts, values)) / var
 
 
 def command_gaps(bag: Path, topic: str = '/tether/cmd/body_rate_thrust') -> list[float]:
@@ -64,6 +83,8 @@ def main() -> int:
     parser.add_argument('--duration', type=float, default=600.0)
     parser.add_argument('--period', type=float, default=5.0)
     parser.add_argument('--run-dir', type=Path, default=None)
+    parser.add_argument('--warm-up', type=float, default=30.0,
+                        help='seconds after the arming before the memory baseline')
     args = parser.parse_args()
     run_dir = args.run_dir or REPO_ROOT / 'runs' / time.strftime('soak-%Y%m%d-%H%M%S')
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -77,18 +98,21 @@ def main() -> int:
         ['bash', str(REPO_ROOT / 'scripts' / 'run_sim.sh'), args.config, '--duration',
          str(args.duration), '--run-dir', str(run_dir), '--ports', 'free', '--replay-fps', '0.2'],
         cwd=REPO_ROOT, env=env, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
-    series: dict[str, list[tuple[float, float, float]]] = {}
+    series: dict[str, list[tuple[float, float, float, float]]] = {}
     loads: list[float] = []
-    armed_s = None
+    armed_s = ended_s = None
     start = time.monotonic()
     from tethered_uav_ros.tools.progress import Progress
 
     with Progress(args.duration + 30.0, 'soak', unit='s') as progress:
         while proc.poll() is None:
             now = time.monotonic()
-            if armed_s is None and 'setpoint {' in (run_dir / 'run_sim.out').read_text(
-                    errors='replace'):
+            text = (run_dir / 'run_sim.out').read_text(errors='replace')
+            if armed_s is None and 'setpoint {' in text:
                 armed_s = now
+            if ended_s is None and any(f'] {word}' in text
+                                       for word in ('done', 'FAILED', 'ENDED')):
+                ended_s = now
             pids = {}
             if (run_dir / 'pids').is_file():
                 for line in (run_dir / 'pids').read_text().splitlines():
@@ -105,20 +129,29 @@ def main() -> int:
     out.close()
     code = proc.returncode
     t_armed = (armed_s - start) if armed_s else 0.0
-    report: dict = {'exit': code, 'duration_s': args.duration, 'nodes': {}}
+    t_base = t_armed + args.warm_up
+    t_ended = (ended_s - start) if ended_s else math.inf
+    report: dict = {'exit': code, 'duration_s': args.duration, 'nodes': {},
+                    'window_s': [t_base, t_ended]}
     print(f'soak: run_sim.sh exit {code}; {args.duration:.0f} s flight; run in {run_dir}')
-    print(f"{'node':16s} {'RSS armed [MB]':>15s} {'RSS end [MB]':>13s} {'growth [MB]':>12s} "
-          f"{'CPU [% core]':>13s}")
+    print(f'memory from {args.warm_up:g} s after the arming to the mission\'s end: '
+          f'{min(t_ended, time.monotonic() - start) - t_base:.0f} s')
+    print(f"{'node':16s} {'RSS [MB]':>9s} {'growth':>7s} {'anon [MB]':>10s} {'growth':>7s} "
+          f"{'anon/10min':>11s} {'CPU [% core]':>13s}")
     worst_growth = 0.0
     for name, values in sorted(series.items()):
-        flight = [v for v in values if v[0] >= t_armed] or values
+        flight = [v for v in values if t_base <= v[0] <= t_ended] or values
         first, last = flight[0], flight[-1]
-        growth = last[1] - first[1]
-        cpu = 100.0 * (last[2] - first[2]) / max(last[0] - first[0], 1e-9)
-        worst_growth = max(worst_growth, growth)
-        report['nodes'][name] = {'rss_armed_mb': first[1], 'rss_end_mb': last[1],
-                                 'growth_mb': growth, 'cpu_percent': cpu}
-        print(f'{name:16s} {first[1]:15.1f} {last[1]:13.1f} {growth:12.2f} {cpu:13.1f}')
+        growth, anon_growth = last[1] - first[1], last[2] - first[2]
+        slope = slope_per_10_min([(v[0], v[2]) for v in flight])
+        cpu = 100.0 * (last[3] - first[3]) / max(last[0] - first[0], 1e-9)
+        worst_growth = max(worst_growth, growth, anon_growth)
+        report['nodes'][name] = {'rss_start_mb': first[1], 'rss_end_mb': last[1],
+                                 'growth_mb': growth, 'anon_start_mb': first[2],
+                                 'anon_end_mb': last[2], 'anon_growth_mb': anon_growth,
+                                 'anon_slope_mb_per_10min': slope, 'cpu_percent': cpu}
+        print(f'{name:16s} {last[1]:9.1f} {growth:7.2f} {last[2]:10.1f} {anon_growth:7.2f} '
+              f'{slope:11.2f} {cpu:13.1f}')
     gaps = command_gaps(run_dir / 'bag') if (run_dir / 'bag' / 'metadata.yaml').is_file() else []
     period_s = 1.0 / rate_hz
     # Every gap of the bag, the pre-arm hold's stream included (PX4 needs it as much).
@@ -142,6 +175,8 @@ def main() -> int:
     for name, values in sorted(series.items()):
         ax.plot([v[0] for v in values], [v[1] for v in values], label=name)
     ax.axvline(t_armed, color='k', ls=':', label='armed')
+    ax.axvspan(t_base, min(t_ended, ax.get_xlim()[1]), color='0.9', zorder=0,
+               label='memory window')
     ax.set_xlabel('time [s]')
     ax.set_ylabel('RSS [MB]')
     ax.legend(fontsize=7, ncol=3)
