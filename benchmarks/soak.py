@@ -130,6 +130,12 @@ def main() -> int:
     t_armed = (armed_s - start) if armed_s else 0.0
     t_base = t_armed + args.warm_up
     t_ended = (ended_s - start) if ended_s else math.inf
+    if t_ended <= t_base + args.period:
+        # A flight that ended within the warm-up: its whole flight (short, and with the
+        # trajectory's step: say so rather than judge an empty window).
+        print(f'soak: the mission ended {t_ended - t_armed:.0f} s after the arming, within '
+              f'the {args.warm_up:g} s warm-up: memory from the arming on')
+        t_base = t_armed
     report: dict = {'exit': code, 'duration_s': args.duration, 'nodes': {},
                     'window_s': [t_base, t_ended]}
     print(f'soak: run_sim.sh exit {code}; {args.duration:.0f} s flight; run in {run_dir}')
@@ -139,7 +145,9 @@ def main() -> int:
           f"{'anon/10min':>11s} {'CPU [% core]':>13s}")
     worst_growth = 0.0
     for name, values in sorted(series.items()):
-        flight = [v for v in values if t_base <= v[0] <= t_ended] or values
+        flight = [v for v in values if t_base <= v[0] <= t_ended]
+        if not flight:
+            continue
         first, last = flight[0], flight[-1]
         growth, anon_growth = last[1] - first[1], last[2] - first[2]
         slope = slope_per_10_min([(v[0], v[2]) for v in flight])
