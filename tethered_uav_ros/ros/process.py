@@ -244,10 +244,10 @@ def watch_stop(name: str, deadline_s: float, context=None,
     A daemon thread looks at ``context`` (default: rclpy's) every :data:`STOP_POLL_S`; once it
     is shut down (SIGINT / SIGTERM) the process has ``deadline_s`` to end: rclpy's SIGTERM
     lets a running callback run to its end, and its SIGINT (a KeyboardInterrupt) ends neither
-    C code nor a callback that catches it. Still running then (a
-    callback that does not return, a clean-up that hangs), the thread writes one line naming
-    the node and the stacks of every thread to stderr, and calls ``exit_process`` with
-    :data:`EXIT_STOP_DEADLINE`: the stop stays bounded, and the log shows where it hung.
+    C code nor a callback that catches it. Still running then (a callback that does not
+    return, a clean-up that hangs), the thread writes one line naming the node and the stacks
+    of every thread to stderr, and calls ``exit_process`` with :data:`EXIT_STOP_DEADLINE`: the
+    stop stays bounded, and the log shows where it hung.
     """
     context = rclpy.get_default_context() if context is None else context
 
