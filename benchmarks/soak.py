@@ -5,11 +5,11 @@ usage: ``python benchmarks/soak.py [--config cable] [--duration 600] [--period 5
 
 Flies ``scripts/run_sim.sh CONFIG --duration S --ports free`` and samples every node of the
 run's ``pids`` file every ``--period`` seconds: RSS (``VmRSS`` of ``/proc/PID/status``), its
-anonymous part (``RssAnon``: the heap; the file-backed part drops when the kernel reclaims
-shared-library pages of a busy machine, which is no freed memory) and CPU (``utime + stime``
-of ``/proc/PID/stat``). After the flight it prints, per node, the RSS and the anonymous RSS
-from ``--warm-up`` seconds after the arming (the trajectory is taken then: its spline's
-tables are a step of a few MB, no growth) to the mission's end (its ``done``, ``FAILED`` or
+anonymous part (``RssAnon``: the heap, where a leak grows; the file-backed rest is the mapped
+libraries) and CPU (``utime + stime`` of ``/proc/PID/stat``). After the flight it prints, per
+node, the RSS and the anonymous RSS from ``--warm-up`` seconds after the arming (the
+trajectory is taken then: its spline's tables are a step of a few MB, no growth) to the
+mission's end (its ``done``, ``FAILED`` or
 ``ENDED`` line; the stop after it frees memory), their growth and the least-squares slope of
 the anonymous RSS per 10 minutes (goal: growth < 5 MB per node, either measure), the mean CPU
 share of one core, and, from the bag, the gaps between consecutive ``cmd/body_rate_thrust``
