@@ -9,14 +9,13 @@ anonymous part (``RssAnon``: the heap, where a leak grows; the file-backed rest 
 libraries) and CPU (``utime + stime`` of ``/proc/PID/stat``). After the flight it prints, per
 node, the RSS and the anonymous RSS from ``--warm-up`` seconds after the arming (the
 trajectory is taken then: its spline's tables are a step of a few MB, no growth) to the
-mission's end (its ``done``, ``FAILED`` or
-``ENDED`` line; the stop after it frees memory), their growth and the least-squares slope of
-the anonymous RSS per 10 minutes (goal: growth < 5 MB per node, either measure), the mean CPU
-share of one core, and, from the bag, the gaps between consecutive ``cmd/body_rate_thrust``
-commands (receive times in the bag) against the control period ``1 / rate_hz`` of the config's
-controller (goal: no gap > 3 periods), and the machine's 1-minute load average over the flight
-(median and maximum: other work on the machine stretches the gaps). Writes ``DIR/soak.json``
-and ``DIR/soak_rss.png``.
+mission's end (its ``done``, ``FAILED`` or ``ENDED`` line; the stop after it frees memory),
+their growth and the least-squares slope of the anonymous RSS per 10 minutes (goal: growth
+< 5 MB per node, either measure), the mean CPU share of one core, and, from the bag, the gaps
+between consecutive ``cmd/body_rate_thrust`` commands (receive times in the bag) against the
+control period ``1 / rate_hz`` of the config's controller (goal: no gap > 3 periods), and the
+machine's 1-minute load average over the flight (median and maximum: other work on the
+machine stretches the gaps). Writes ``DIR/soak.json`` and ``DIR/soak_rss.png``.
 """
 
 import argparse
