@@ -233,6 +233,8 @@ def _polynomial_jets(coeffs: np.ndarray, tau: np.ndarray, duration: np.ndarray,
 _TERMS = _HERMITE_DEGREE + 1
 _DERIVATIVE_FACTORS = np.array([[_falling_factorial(k + j, k) for k in range(MAX_ORDER + 1)]
                                 for j in range(_TERMS)])
+#: ``_SHIFT[j, k] = k + j``: the coefficient index of row ``j`` of the ``k``-th derivative.
+_SHIFT = np.arange(_TERMS)[:, None] + np.arange(MAX_ORDER + 1)[None, :]
 
 
 def _derivative_table(coefficients: np.ndarray) -> np.ndarray:
@@ -246,6 +248,17 @@ def _derivative_table(coefficients: np.ndarray) -> np.ndarray:
     padded[:_TERMS] = coefficients
     shifted = np.array([[padded[k + j] for k in range(MAX_ORDER + 1)] for j in range(_TERMS)])
     return shifted * _DERIVATIVE_FACTORS
+
+
+def _derivative_tables(coefficients: np.ndarray) -> np.ndarray:
+    """:func:`_derivative_table` of every row of ``coefficients`` (..., 10): (..., 10, 5).
+
+    The same products, vectorised: a 1181-waypoint spline's 3540 tables took ~110 ms one by
+    one, which blocked the controller's callback that received the trajectory.
+    """
+    padded = np.zeros(coefficients.shape[:-1] + (_TERMS + MAX_ORDER,))
+    padded[..., :_TERMS] = coefficients
+    return padded[..., _SHIFT] * _DERIVATIVE_FACTORS
 
 
 def _duration_powers(duration: float) -> list:
@@ -663,8 +676,7 @@ class WaypointSpline(_TrajectoryBase):
         left = times[:-1]
         taylor = np.stack([spline(left, nu=j) / math.factorial(j)
                            for j in range(SPLINE_DEGREE + 1)], axis=-1)
-        tables = np.array([[_derivative_table(taylor[i, c]) for c in range(n)]
-                           for i in range(left.size)])
+        tables = _derivative_tables(taylor)
         tables.setflags(write=False)
         object.__setattr__(self, "_tables", tables)
         object.__setattr__(self, "_times_list", times.tolist())
@@ -1145,8 +1157,71 @@ class Rebased(_TrajectoryBase):
         return jets
 
 
+@dataclass(frozen=True, eq=False)
+class Stopped(_TrajectoryBase):
+    """``source`` until ``t0``, then brought to rest C^4 over ``duration`` where it was at ``t0``.
+
+    From ``t0`` each channel follows the degree-9 polynomial that starts with the source's jet
+    at ``t0`` (value and derivatives 1..4) and arrives at rest at the source's value at ``t0``
+    ``duration`` later (the segment of :class:`SetpointSchedule`), then stays there: the
+    reference stays C^4 (as (4.22)-(4.23) need) and nothing of the source after ``t0`` is
+    used. From rest it is the source held at ``t0``.
+    """
+
+    source: Trajectory
+    t0: float
+    duration: float
+    _coeffs: np.ndarray = field(init=False, repr=False)
+    _goal: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.source, Trajectory):
+            raise ValueError(f"source={self.source!r}: must implement Trajectory")
+        object.__setattr__(self, "t0", _check_scalar("t0", self.t0))
+        duration = _check_scalar("duration", self.duration)
+        if duration <= 0.0:
+            raise ValueError(f"duration={self.duration!r}: must be > 0 (a zero-length stop "
+                             "would be a jump of the derivatives)")
+        object.__setattr__(self, "duration", duration)
+        jet = np.asarray(self.source.evaluate(self.t0, MAX_ORDER), dtype=float)
+        object.__setattr__(self, "_goal", jet[0].copy())
+        object.__setattr__(self, "_coeffs", np.array(
+            [_hermite_to_rest(jet[:, c], float(jet[0, c]), duration)
+             for c in range(jet.shape[1])]))
+
+    @property
+    def names(self) -> tuple[str, ...]:  # type: ignore[override]
+        """The source's channels."""
+        return tuple(self.source.names)
+
+    @property
+    def t_start(self) -> float:
+        """The source's start [s]."""
+        return self.source.t_start
+
+    @property
+    def t_end(self) -> float:
+        """End of the stop [s]."""
+        return self.t0 + self.duration
+
+    def _jets(self, ts: np.ndarray, order: int) -> np.ndarray:
+        out = np.zeros((len(ts), order + 1, len(self._goal)))
+        out[:, 0, :] = self._goal
+        before = ts < self.t0
+        if np.any(before):
+            out[before] = self.source.evaluate_many(ts[before], order)
+        during = ~before & (ts < self.t0 + self.duration)
+        if np.any(during):
+            tau = (ts[during] - self.t0) / self.duration
+            durations = np.full(tau.shape, self.duration)
+            for c, coeffs in enumerate(self._coeffs):
+                out[during, :, c] = _polynomial_jets(np.tile(coeffs, (tau.size, 1)), tau,
+                                                     durations, order)
+        return out
+
+
 __all__ = [
     "MAX_ORDER", "SPLINE_DEGREE", "Trajectory", "Constant", "RestToRest", "Sinusoid",
     "FigureEightOnSphere", "WaypointSpline", "Stacked", "Selected", "select", "Transition",
-    "SetpointSchedule", "Rebased", "Summed", "smoothstep_c4",
+    "SetpointSchedule", "Rebased", "Stopped", "Summed", "smoothstep_c4",
 ]

@@ -126,6 +126,10 @@ _HEALTH_DEPTH = 8
 #: Watchdog period [s]: half the bridge's default command_timeout_s (0.1 s), so the command
 #: stream never pauses long enough to be called stale while the estimate is fresh.
 _WATCHDOG_PERIOD_S = 0.05
+#: Longest time from SIGINT / SIGTERM to the exit [s] (``run_node``'s ``stop_deadline_s``): a
+#: fault flight's controller outlived the launcher's SIGINT and SIGTERM stages (10 s each)
+#: and was SIGKILLed (status 137); within the first stage, the stacks show where it hung.
+STOP_DEADLINE_S = 3.0
 #: Reasons of DISENGAGED that are no failure.
 _QUIET_REASONS = ('not engaged', 'disengaged by request')
 _POLES_4 = vector(4, below=0.0)
@@ -160,6 +164,8 @@ class ControllerSettings:
     platform_required: bool = shared(SupervisorConfig, 'platform_required')
     feasibility_horizon_s: float = shared(ReferenceConfig, 'feasibility_horizon_s')
     feasibility_dt_s: float = shared(ReferenceConfig, 'feasibility_dt_s')
+    feasibility_ahead_s: float = shared(ReferenceConfig, 'feasibility_ahead_s')
+    feasibility_step_samples: int = shared(ReferenceConfig, 'feasibility_step_samples')
     base_frame_id: str = param('base_link', description='frame_id of the commands (FLU body)',
                                unit='frame name', rules=(FRAME_NAME,))
 
@@ -281,6 +287,8 @@ class ControllerNode(Node):
     """Controllers of Table 4.4: estimate + reference -> thrust, body rates, winch force."""
 
     NODE_NAME = 'controller'
+    #: The composed process that runs this node bounds its stop the same way (composition).
+    STOP_DEADLINE_S = STOP_DEADLINE_S
 
     def __init__(self) -> None:
         super().__init__(self.NODE_NAME)
@@ -488,7 +496,10 @@ class ControllerNode(Node):
             stream_timeout_s=tuning.stream_timeout_s,
             reference=ReferenceConfig(transition_duration_s=tuning.transition_duration_s,
                                       feasibility_horizon_s=settings.feasibility_horizon_s,
-                                      feasibility_dt_s=settings.feasibility_dt_s))
+                                      feasibility_dt_s=settings.feasibility_dt_s,
+                                      feasibility_ahead_s=settings.feasibility_ahead_s,
+                                      feasibility_step_samples=(
+                                          settings.feasibility_step_samples)))
 
     # --- live tuning (docs/node_infrastructure.md): each takes effect at the next step -----
 
@@ -844,7 +855,8 @@ class ControllerNode(Node):
 
 def main(args: list[str] | None = None) -> None:
     """Console-script entry point ``controller``."""
-    run_node(ControllerNode, args, parameters=CONTROLLER_PARAMETERS)
+    run_node(ControllerNode, args, parameters=CONTROLLER_PARAMETERS,
+             stop_deadline_s=STOP_DEADLINE_S)
 
 
 if __name__ == '__main__':

@@ -54,7 +54,7 @@ from tethered_uav_ros.ros.parameters import (ParameterError, undeclared_paramete
 from tethered_uav_ros.ros.process import (DEFAULT_SPIN_TIMEOUT_S, EXIT_INVALID_PARAMETER,
                                           ComposedProcess, needs_wait_set_executor,
                                           params_file_problem, params_files, requested_stop,
-                                          spin_until_stopped)
+                                          spin_until_stopped, watch_stop)
 
 NODES_PACKAGE = 'tethered_uav_ros.nodes'
 PROG = 'composition'
@@ -177,6 +177,10 @@ def main(argv: Sequence[str] | None = None) -> None:
                    '(imu/data,tether/state).')
             status = EXIT_INVALID_PARAMETER
             return
+        deadlines = [cls.STOP_DEADLINE_S for cls in classes if hasattr(cls, 'STOP_DEADLINE_S')]
+        if deadlines:
+            # The stop of the process is bounded by its slowest node's (run_node's for one).
+            watch_stop(PROG, max(deadlines))
         composed = ComposedProcess(nodes, spin_timeout_s)
         logger.info(f'{PROG}: {len(nodes)} nodes in one process; {composed.describe()}; '
                     'handed off in the process: '
