@@ -197,6 +197,27 @@ def test_prearm_hold_then_tracking_from_the_estimate_at_the_arming():
     assert feed(sup, 4).mode is Mode.TRACKING and len(law.engages) == 2
 
 
+def test_the_ramp_in_at_the_arming_starts_from_the_values_without_the_release_rates():
+    """At the release the rates are those of a slack link reeled in, not a motion to go on.
+
+    Ramped in with them (l' -0.2 m/s here), the SITL reference's link length went to 1.55 m
+    and its link force to -1.4 N within 0.8 s, and the vehicle fell.
+    """
+    sup, _ = engaged(armed=False)
+    feed(sup, 1)
+    reeled_in = TetherState(q=Q, q_dot=np.array([-0.2, 0.05, 0.0]),
+                            rotation_wr=STATE.rotation_wr, omega_r=np.zeros(3))
+    sup.armed = True
+    assert feed(sup, 2, state=reeled_in).mode is Mode.TRACKING
+    t = 2 * PERIOD_S
+    values, rates = sup.reference.jet(t, 1)
+    np.testing.assert_allclose(values[:3], Q, atol=1e-9)
+    np.testing.assert_allclose(rates, 0.0, atol=1e-12)
+    # The length moves only towards its target (no setpoint: it stays where it was).
+    lengths = [sup.reference.values(t + dt)[0] for dt in np.linspace(0.0, 3.0, 31)]
+    assert min(lengths) == pytest.approx(Q[0], abs=1e-9)
+
+
 def test_arming_without_defined_outputs_stops_before_any_flight():
     sup, law = engaged(armed=False)
     sup.armed = True

@@ -983,11 +983,15 @@ class ControlSupervisor:
             return wanted
         measured = self._measured(estimate)
         values = measured_values(self.names, measured)
-        # The measured rates only: with the law's 2nd and 3rd derivatives too (a prediction
-        # from the hover thrust and a slack link) the ramp-in of the SITL link-cut flights
-        # peaked at 18-37 N of link force 1 s after the arming (10 N without derivatives).
-        rates = np.array([[measured[name][1] for name in self.names]])
-        reason, what = self.reference.ramp_in(values, t, self.platform, rates)
+        # From the values alone, with no derivative offset. The vehicle is released here from
+        # the pre-arm hold: its measured rates are those of a slack link being reeled in
+        # (l' about -0.2 m/s, f_L' of the snap), not of a motion to continue. Ramped in with
+        # them, the reference's link force went to -1.4 N and its length to 1.55 m within
+        # 0.8 s, the winch paid out and the vehicle fell (SITL, 5 of the 9 stalls of 1.5 s
+        # in the fault table, every one within 2 s of the arming); with the law's 2nd and 3rd
+        # derivatives too the link force peaked at 18-37 N. The resume's replan keeps the
+        # law's derivatives: there the vehicle is flying under the law.
+        reason, what = self.reference.ramp_in(values, t, self.platform)
         if reason:
             self.disengage(f'armed, but tracking cannot start: {reason}')
             return Mode.DISENGAGED
