@@ -11,19 +11,25 @@ from __future__ import annotations
 
 import functools
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from tethered_uav_ros.control.operation import (ContactForceEstimator, DeckMotionPredictor,
-                                                OperationConfig, q_jet_from_point_jet,
-                                                surface_angle_jet, surface_normal_derivatives)
+                                                OperationConfig, OperationInputs,
+                                                OperationManager, point_c_from_q,
+                                                q_jet_from_point_jet, surface_angle_jet,
+                                                surface_normal_derivatives)
+from tethered_uav_ros.core.flatness import FlatOutputs, yb_from_ya
 from tethered_uav_ros.core.frames import E3, rot_y
+from tethered_uav_ros.core.model import TetherState
 from tethered_uav_ros.core.params import config_path, load_system_params
 from tethered_uav_ros.sim.platform_motion import ShipPlatform, StaticPlatform
 from tethered_uav_ros.tools import landing_campaign
-from tethered_uav_ros.tools.operation import (OperationScenario, plot_operation,
-                                              run_free_flying_landing, run_operation)
+from tethered_uav_ros.tools.operation import (OperationScenario, operation_config,
+                                              plot_operation, run_free_flying_landing,
+                                              run_operation)
 
 PARAMS = load_system_params(config_path('cable'))
 MASS, G = PARAMS.vehicle.mass_kg, PARAMS.gravity_m_s2
@@ -85,6 +91,90 @@ def test_the_surface_angle_of_a_static_slope_is_the_slope():
     # The link points downhill (x_C): the normal leans away from the anchor by the slope.
     assert theta[0] == pytest.approx(alpha, abs=1e-12)
     assert np.allclose(theta[1:], 0.0, atol=1e-9)
+
+
+def _deck_manager(seconds: float = 10.0):
+    """The deck scenario's manager with ``seconds`` of platform history at 250 Hz."""
+    scenario = OperationScenario(surface='deck')
+    deck = scenario.platform()
+    manager = OperationManager(PARAMS, operation_config(scenario), 0.0, moving_deck=True)
+    steps = int(round(seconds / 0.004))
+    for k in range(steps):
+        manager.predictor.add(k * 0.004, deck.state(k * 0.004))
+    return manager, deck, (steps - 1) * 0.004
+
+
+def test_the_deck_touchdown_tension_puts_the_thrust_on_the_predicted_deck_normal():
+    manager, deck, now = _deck_manager()
+    config = manager.config
+    point = manager.touchdown_point_c(config.standing_height_m)
+    q = q_jet_from_point_jet(np.vstack((point, np.zeros((4, 3)))))
+    # The touchdown at the deck's next roll peak in P_L (where the tension is largest and
+    # the angle stationary), as WAIT_WINDOW times it.
+    leads = np.arange(0.5, 12.0, 0.01)
+    angles = [surface_angle_jet(deck.state(now + lead), q)[0] for lead in leads]
+    lead = float(leads[int(np.argmax(angles))])
+    force = manager.touchdown_force(deck.state(now), lead)
+    assert force > manager.f_min_n  # above the clamp: the test is not of the clamp
+    future = deck.state(now + lead)
+    flat = FlatOutputs(q=q, force=np.array([force, 0.0, 0.0]),
+                       yaw=np.array([config.yaw_rad, 0.0, 0.0]))
+    theta = yb_from_ya(manager.map_a, flat, future).thrust_angle[0]
+    # The y^a hover at that tension, on the true deck of the predicted instant, has its thrust
+    # on the deck normal. Error sources: the predictor's (0.08 deg, the test above) and the
+    # deck's acceleration taken from now instead of then (heave 0.19 m/s^2 and the roll's
+    # 0.06 m/s^2 at 1 m change the hover's balance by ~2 % of g, ~0.1 deg of angle at a
+    # 2.6 N tension), 8.3 s ahead here. Measured 0.25 deg; bound 0.5 deg, a sixth of the
+    # 3 deg target.
+    assert math.degrees(abs(theta - surface_angle_jet(future, q)[0])) < 0.5
+    assert manager.descent_output == 'a'
+
+
+def test_the_deck_descent_is_timed_from_the_measured_height():
+    manager, deck, now = _deck_manager(1.0)
+    config = manager.config
+    nominal = (config.clearance_m / config.descent_rate_m_s
+               + 0.5 * config.descent_ramp_time_s)
+    hold = config.standing_height_m + config.clearance_m
+
+    def inputs_at(height_m: float, platform) -> OperationInputs:
+        x, y = config.touchdown_xy_c_m
+        point = np.array([x, y, height_m])
+        q = np.array([np.linalg.norm(point), math.atan2(height_m, x),
+                      -math.asin(y / np.linalg.norm(point))])
+        assert point_c_from_q(q) == pytest.approx(point, abs=1e-12)
+        estimate = TetherState(q=q, q_dot=np.zeros(3), rotation_wr=np.eye(3),
+                               omega_r=np.zeros(3))
+        return OperationInputs(t_s=now, estimate=estimate, platform=platform,
+                               specific_force_flu=np.array([0.0, 0.0, G]), thrust_n=MASS * G,
+                               winch_force_n=-2.0, encoder_q=q)
+
+    platform = deck.state(now)
+    # At the held pose: the nominal time; 6 cm above it (the steady offset the descent's
+    # ramp keeps): 0.06 m / 0.12 m/s = 0.5 s later (exact: the constant-rate descent).
+    assert manager.descent_lead_s(inputs_at(hold, platform)) == pytest.approx(nominal, abs=1e-9)
+    assert manager.descent_lead_s(inputs_at(hold + 0.06, platform)) == pytest.approx(
+        nominal + 0.06 / config.descent_rate_m_s, abs=1e-9)
+    # A static slope keeps the nominal timing (the y^b blend of its thrust angle).
+    slope = OperationManager(PARAMS, OperationConfig(), math.radians(30.0))
+    static = StaticPlatform(rotation_wc=rot_y(math.radians(30.0))).state(0.0)
+    assert slope.descent_lead_s(inputs_at(hold + 0.06, static)) == pytest.approx(nominal)
+    assert slope.descent_output == 'b'
+
+
+def test_the_lift_off_measures_the_thrust_gain_on_the_heaving_deck():
+    # The campaign's seed 5 without its wind: 4.5 % lighter, 1.2 % less thrust than the
+    # model. The deck heaves 0.3 m at 0.8 rad/s (+-0.19 m/s^2, 2 % of g): the model's hover
+    # thrust is taken at the lift-off instant; taken at the thrust ramp's start, as before,
+    # it gave a gain 5.1 % off on this deck (measured).
+    scenario = replace(landing_campaign.draw_scenario(5, 'deck', 0.0, robust_dfl=False),
+                       wind_n=(0.0, 0.0, 0.0), gust_std_n=0.0)
+    metrics = run_operation(scenario, max_time_s=30.0).metrics
+    true = (1.0 + scenario.mass_error) / (1.0 + scenario.thrust_error)
+    # Error sources left: the lift-off's acceleration correction from one accelerometer
+    # sample (the IMU's noise, ~0.07 m/s^2, 0.5 % of g) and the tension's share. Measured
+    # -0.13 %; bound 1 %, a fifth of the error before.
+    assert abs(metrics.thrust_gain / true - 1.0) < 0.01, metrics.thrust_gain
 
 
 def test_operation_config_rejects_bad_values():

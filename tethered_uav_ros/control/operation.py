@@ -35,7 +35,8 @@ THRUST_RAMP    direct     thrust ramps towards 1.15 x the surface-aligned hover 
                           centre of mass ``lift_off_rise_m`` above its resting height (on the
                           ground ``N^`` is model-based: the accelerometer reads the deck's
                           motion whatever the thrust, so a thrust or mass error biases it);
-                          the thrust command at that instant over the model's hover thrust is
+                          the thrust command at that instant over the model's hover thrust at
+                          that instant (it follows the deck's acceleration) is
                           the **thrust gain** the host applies to the tracking law's thrust
                           from then on (it absorbs mass and thrust-model errors: the DFL has
                           no integral action, issue 15).
@@ -60,9 +61,17 @@ APPROACH       y^b / y^a  to the pre-touchdown pose ``clearance`` above the touc
 WAIT_WINDOW    y^b / y^a  hold that pose until the predicted touchdown instant falls where the
                           deck's tilt out of ``P_L`` (which ``theta_A`` cannot follow: the link
                           cannot push sideways) is smallest (:class:`DeckMotionPredictor`).
-DESCENT        y^b        along the surface normal at the constant rate ``descent_rate``, with
-                          ``theta_A`` blended from the held angle into the surface's by the
-                          predicted touchdown instant (it follows the deck as it moves), until
+DESCENT        y^b / y^a  along the surface normal at the constant rate ``descent_rate``.
+                          Static slope: y^b, ``theta_A`` blended from the held angle into the
+                          surface's by the predicted touchdown instant. Moving deck: y^a, the
+                          tension blended from the hold's into the one whose hover puts the
+                          thrust on the deck normal at the predicted touchdown instant
+                          (:meth:`OperationManager.touchdown_force`): the alignment by timing,
+                          the cable regulated (y^b, which leaves the tension to the model,
+                          let the cable go slack in the descent under the campaign's gusts,
+                          seeds 3 and 4). The
+                          predicted instant counts from the encoders' height at the descent's
+                          start (:meth:`OperationManager.descent_lead_s`). Until
                           contact is detected from the estimator: ``N^`` above
                           ``contact_normal_n``, or the estimated normal rate stalled (above
                           ``stall_fraction`` of the commanded one) while the reference still
@@ -664,6 +673,7 @@ class OperationManager:
         self.hold_tension_n = (config.hold_tension_n if config.hold_tension_n > 0.0
                                else max(m * g * math.sin(abs(self.slope_rad)), self.f_min_n))
         self.aligned = moving_deck or abs(self.slope_rad) >= config.min_aligned_slope_rad
+        self.moving_deck = bool(moving_deck)
         # Flat ground: the plans near the surface run at the reduced tension flat_tension, so
         # their feasibility reports bound f_L by it instead of link.force_min (the trade-off
         # of the module docstring); elsewhere the blends keep f_L above f_min.
@@ -697,6 +707,7 @@ class OperationManager:
         self._abort_reference: FlatOutputs | None = None
         self._take_off_at: float | None = None
         self._touchdown_predicted_s = 0.0
+        self._touchdown_force_n = 0.0
         self._stall_since: float | None = None
         self.thrust_gain = 1.0
         self._rest_height: float | None = None
@@ -881,6 +892,23 @@ class OperationManager:
         cfg = self.config
         return cfg.clearance_m / cfg.descent_rate_m_s + 0.5 * cfg.descent_ramp_time_s
 
+    def descent_lead_s(self, inputs: OperationInputs) -> float:
+        """The predicted time from the descent's start to the touchdown [s].
+
+        Static surfaces: the nominal one. A moving deck: from the encoders' height of the
+        centre of mass now, not the held pose's: the vehicle follows the descent's ramp with
+        the offset it holds (the DFL's steady error under the gusts and the residual model
+        error, 5-15 cm in the campaign), so it touches down ``offset / descent_rate`` later
+        than the nominal instant, and the deck's roll has moved on by then.
+        """
+        nominal = self._nominal_descent_s()
+        if not self.moving_deck:
+            return nominal
+        cfg = self.config
+        q = inputs.estimate.q if inputs.encoder_q is None else inputs.encoder_q
+        offset = float(point_c_from_q(q)[2]) - (cfg.standing_height_m + cfg.clearance_m)
+        return max(0.5 * cfg.descent_ramp_time_s, nominal + offset / cfg.descent_rate_m_s)
+
     def descent_reference(self, t_s: float, platform: PlatformState) -> FlatOutputs:
         """The constant-normal-rate descent at ``t_s`` (C4 start from the held pose).
 
@@ -904,9 +932,43 @@ class OperationManager:
                                yaw=np.array([cfg.yaw_rad, 0.0, 0.0]))
         duration = self._touchdown_predicted_s - self._descent_start_s
         blend_tau = min(max((t_s - self._descent_start_s) / duration, 0.0), 1.0)
+        if self.moving_deck:
+            # y^a: the tension blended from the hold's into the surface-aligned hover's at the
+            # predicted touchdown instant; the thrust angle follows from it (DESCENT in the
+            # module docstring).
+            force = _blend(np.array([self.f_min_n + 1.0, 0.0, 0.0]),
+                           np.array([self._touchdown_force_n, 0.0, 0.0]), blend_tau, duration)
+            return FlatOutputs(q=q_jet, force=force, yaw=np.array([cfg.yaw_rad, 0.0, 0.0]))
         theta = _blend(self._hold_theta, self._surface_theta(q_jet, platform), blend_tau,
                        duration)
         return FlatOutputs(q=q_jet, thrust_angle=theta, yaw=np.array([cfg.yaw_rad, 0.0, 0.0]))
+
+    @property
+    def descent_output(self) -> str:
+        """The output of DESCENT: ``y^b`` on a static slope, ``y^a`` on a deck or flat ground."""
+        return 'b' if self.aligned and not self.moving_deck else 'a'
+
+    def touchdown_force(self, platform: PlatformState, lead_s: float) -> float:
+        """The tension that puts the thrust on the deck's normal at the predicted touchdown.
+
+        The surface angle in ``P_L`` predicted (:class:`DeckMotionPredictor`) ``lead_s``
+        ahead (the predicted touchdown instant); the ``y^b`` hover at the touchdown point
+        with that thrust angle (the current platform state for the rest of the deck's
+        motion); its ``f_L``,
+        clamped to ``[f_min + margin, 0.9 max winch force]``.
+        """
+        cfg = self.config
+        point = self.touchdown_point_c(cfg.standing_height_m)
+        theta, _ = self._predicted_angles(np.array([lead_s]), platform, point)
+        q = q_jet_from_point_jet(np.vstack((point, np.zeros((4, 3)))))
+        try:
+            hover = self.map_b.evaluate(FlatOutputs(
+                q=q, thrust_angle=np.array([float(theta[0]), 0.0, 0.0]),
+                yaw=np.array([cfg.yaw_rad, 0.0, 0.0])), platform)
+        except SingularityError:
+            return self.f_min_n
+        return float(min(max(hover.link_force, self.f_min_n),
+                         0.9 * self.params.actuator.max_force_n))
 
     def _settled(self, inputs: OperationInputs) -> bool:
         """Flat ground: the hold's tension lowered and the vehicle still at the held pose."""
@@ -935,19 +997,19 @@ class OperationManager:
             self.config.standing_height_m), np.zeros((4, 3)))))
         return float(self._min_tension_theta(q, platform)[0])
 
-    def _window_start(self, t_s: float, platform: PlatformState) -> float:
+    def _window_start(self, t_s: float, platform: PlatformState, lead_s: float) -> float:
         """When to start the descent (module docstring, WAIT_WINDOW).
 
         On a static surface: now. On a moving deck: the wait (up to ``max_window_wait``)
-        whose predicted touchdown instant has the surface's angle in ``P_L`` at least
-        ``theta_min + 2 deg`` (the cable keeps ``f_min`` with the thrust on the normal) and
-        the smallest predicted tilt out of ``P_L``.
+        whose predicted touchdown instant (``lead_s`` after the descent's start) has the
+        surface's angle in ``P_L`` at least ``theta_min + 2 deg`` (the cable keeps ``f_min``
+        with the thrust on the normal) and the smallest predicted tilt out of ``P_L``.
         """
         if self._static(platform) or not self.aligned:
             return t_s
         cfg = self.config
         waits = np.arange(0.0, cfg.max_window_wait_s, 0.05)
-        theta, out = self._predicted_angles(waits + self._nominal_descent_s(), platform,
+        theta, out = self._predicted_angles(waits + lead_s, platform,
                                             self.touchdown_point_c(cfg.standing_height_m))
         usable = theta >= self._theta_min_now(platform) + math.radians(2.0)
         if not np.any(usable):
@@ -1070,9 +1132,12 @@ class OperationManager:
             if self._held(height > self._rest_height + cfg.lift_off_rise_m, t):
                 self.lift_off_s = t
                 # The thrust that just balanced the weight: the command minus what the
-                # measured acceleration off the deck says was in excess (m a_n).
+                # measured acceleration off the deck says was in excess (m a_n), over the
+                # model's hover thrust at this instant: on a moving deck the hover thrust
+                # follows the deck's acceleration (heave 0.3 m at 0.8 rad/s: +-2 % of g), so
+                # the value of the ramp's start was up to 4 % off at the lift-off.
                 excess = m * self._normal_acceleration(inputs, normal_w)
-                self.thrust_gain = (thrust - excess) / self._hover_thrust_n
+                self.thrust_gain = (thrust - excess) / self._ground_hover_thrust(inputs)
                 try:
                     self._plan = self._plan_climb(t, inputs.estimate.q, platform)
                 except ValueError as error:
@@ -1120,11 +1185,14 @@ class OperationManager:
             elif self._descent_start_s is None and (
                     self._static(platform)
                     or self.predictor.history_span_s >= cfg.min_history_s):
-                self._descent_start_s = self._window_start(t, platform)
+                self._descent_start_s = self._window_start(t, platform,
+                                                           self.descent_lead_s(inputs))
             if self._descent_start_s is not None and t >= self._descent_start_s:
                 self._descent_h0 = cfg.standing_height_m + cfg.clearance_m
                 self._descent_start_s = t
-                self._touchdown_predicted_s = t + self._nominal_descent_s()
+                lead = self.descent_lead_s(inputs)
+                self._touchdown_predicted_s = t + lead
+                self._touchdown_force_n = self.touchdown_force(platform, lead)
                 self._enter(Phase.DESCENT, t)
                 return self.update(inputs)
             return self._command(inputs, self._hold_output, self._hold(t))
@@ -1156,7 +1224,7 @@ class OperationManager:
             if elapsed > nominal + cfg.descent_timeout_s:
                 return self._abort(inputs, f'no contact detected after {elapsed:.1f} s of '
                                    f'descent (N^ = {n_hat:.2f} N)')
-            return self._command(inputs, 'b' if self.aligned else 'a',
+            return self._command(inputs, self.descent_output,
                                  self.descent_reference(t, platform))
         if phase == Phase.RAMP_DOWN:
             share = min(1.0, elapsed / cfg.ramp_down_time_s)

@@ -7,6 +7,7 @@ noise (the default IMU; always on), then flies
 
 - the tethered vehicle: the whole operation of :func:`~tethered_uav_ros.tools.operation.
   run_operation` (take-off, which measures the thrust gain, a short flight, the landing),
+  with the robust DFL in the tracking phases (``--plain-dfl``: the plain one),
 - the free-flying one: :func:`~tethered_uav_ros.tools.operation.run_free_flying_landing`
   (SE(3) position control, level, same descent and contact detection, no link),
 
@@ -40,7 +41,8 @@ from tethered_uav_ros.tools.operation import (OperationScenario, run_free_flying
 ENGINES = ('local', 'dask')
 
 
-def draw_scenario(seed: int, surface: str, slope_deg: float) -> OperationScenario:
+def draw_scenario(seed: int, surface: str, slope_deg: float,
+                  robust_dfl: bool = True) -> OperationScenario:
     """The scenario of run ``seed`` (module docstring), reproducible from the seed alone."""
     rng = np.random.default_rng(seed)
     scale = rng.uniform(0.8, 1.0)
@@ -55,12 +57,12 @@ def draw_scenario(seed: int, surface: str, slope_deg: float) -> OperationScenari
         thrust_error=float(rng.uniform(-0.05, 0.05)),
         wind_n=tuple(float(v) for v in np.append(rng.uniform(-0.7, 0.7, 2), 0.0)),
         gust_std_n=float(rng.uniform(0.2, 1.0)), noise=True, flight_time_s=2.0,
-        seed=int(seed))
+        seed=int(seed), robust_dfl=robust_dfl)
 
 
-def one_run(seed: int, surface: str, slope_deg: float) -> dict:
+def one_run(seed: int, surface: str, slope_deg: float, robust_dfl: bool = True) -> dict:
     """Both vehicles on the scenario of ``seed``; their metrics as plain dicts."""
-    scenario = draw_scenario(seed, surface, slope_deg)
+    scenario = draw_scenario(seed, surface, slope_deg, robust_dfl)
     started = time.perf_counter()
     tethered = run_operation(scenario).metrics
     free = run_free_flying_landing(scenario).metrics
@@ -68,12 +70,14 @@ def one_run(seed: int, surface: str, slope_deg: float) -> dict:
             'wall_s': time.perf_counter() - started}
 
 
-def run_local(seeds, surface: str, slope_deg: float, workers: int, progress: Progress) -> list:
+def run_local(seeds, surface: str, slope_deg: float, workers: int, progress: Progress,
+              robust_dfl: bool = True) -> list:
     """The runs on a local process pool."""
     from concurrent.futures import ProcessPoolExecutor, as_completed
     results = []
     with ProcessPoolExecutor(max_workers=workers) as pool:
-        futures = [pool.submit(one_run, seed, surface, slope_deg) for seed in seeds]
+        futures = [pool.submit(one_run, seed, surface, slope_deg, robust_dfl)
+                   for seed in seeds]
         for future in as_completed(futures):
             results.append(future.result())
             progress.advance()
@@ -81,7 +85,7 @@ def run_local(seeds, surface: str, slope_deg: float, workers: int, progress: Pro
 
 
 def run_dask(seeds, surface: str, slope_deg: float, workers: int, scheduler: str | None,
-             progress: Progress) -> list:
+             progress: Progress, robust_dfl: bool = True) -> list:
     """The runs on Dask: a local cluster of ``workers`` processes, or ``scheduler``'s."""
     from dask.distributed import Client, LocalCluster, as_completed
     if scheduler:
@@ -94,7 +98,7 @@ def run_dask(seeds, surface: str, slope_deg: float, workers: int, scheduler: str
         client = Client(cluster)
     try:
         futures = client.map(one_run, list(seeds), surface=surface, slope_deg=slope_deg,
-                             pure=False)
+                             robust_dfl=robust_dfl, pure=False)
         results = []
         for future in as_completed(futures):
             results.append(future.result())
@@ -182,18 +186,23 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument('--target', type=float, default=0.99,
                         help='required tethered success rate')
     parser.add_argument('--out', default='results/landing_campaign')
+    parser.add_argument('--plain-dfl', action='store_true',
+                        help='the tethered vehicle flies the plain DFL (default: the robust)')
     args = parser.parse_args(argv)
     if args.runs < 1 or args.workers < 1:
         parser.error('--runs and --workers must be >= 1')
     seeds = range(args.first_seed, args.first_seed + args.runs)
     progress = Progress(args.runs, 'campaign', unit='runs')
+    robust = not args.plain_dfl
     print(f'campaign: {args.runs} seeded runs on the {args.surface}, engine {args.engine} '
-          f'({args.workers} workers)', flush=True)
+          f'({args.workers} workers), tethered: {"robust" if robust else "plain"} DFL',
+          flush=True)
     if args.engine == 'local':
-        results = run_local(seeds, args.surface, args.slope_deg, args.workers, progress)
+        results = run_local(seeds, args.surface, args.slope_deg, args.workers, progress,
+                            robust)
     else:
         results = run_dask(seeds, args.surface, args.slope_deg, args.workers, args.scheduler,
-                           progress)
+                           progress, robust)
     progress.close()
     results.sort(key=lambda r: r['seed'])
     summary = summarize(results)

@@ -8,7 +8,11 @@ platform's surface (a static slope or a rolling, pitching, heaving deck), with
   the loop: the general observer (Sect. 4.7) in the air, the ground estimator
   (``estimation/ground.py``) on the feet; contact and lift-off are detected from the
   normal-force estimate (IMU, thrust, winch-side link force), never from the truth;
-- the DFL of Table 4.4 (``y^a`` / ``y^b`` as the phase asks, torque model) at 250 Hz;
+- the DFL of Table 4.4 (``y^a`` / ``y^b`` as the phase asks, torque model) at 250 Hz, or
+  with ``robust_dfl`` the robust DFL of ``control/robust.py`` (integral action and the
+  feed-forward of its disturbance observer's force and thrust-scale estimate): the gusts
+  of the campaign (0.2-1 N) moved the plain law's vehicle up to 0.5 m sideways off the
+  touchdown point over the deck;
 - model errors: the plant's mass and thrust differ from the controller's by
   ``mass_error`` and ``thrust_error`` (relative);
 - optional wind: a mean force and Gauss-Markov gusts on the vehicle.
@@ -36,10 +40,10 @@ from typing import Callable
 
 import numpy as np
 
-from tethered_uav_ros.control.dfl import DflController
 from tethered_uav_ros.control.operation import (GROUND_PHASES, ContactForceEstimator,
                                                 OperationCommand, OperationConfig,
                                                 OperationInputs, OperationManager, Phase)
+from tethered_uav_ros.control.robust import RobustDflConfig, make_dfl_controller
 from tethered_uav_ros.core.errors import SingularityError
 from tethered_uav_ros.core.flatness import FlatOutputs
 from tethered_uav_ros.core.frames import E3, rot_y, rotation_from_thrust_axis_and_yaw, vee
@@ -93,6 +97,8 @@ class OperationScenario:
             vertically) [N], [s].
         friction: Coulomb ``mu`` of the feet on the surface.
         land_only: start in the air at the flight point (FLIGHT) instead of on the surface.
+        robust_dfl: the tracking phases fly the robust DFL (``control/robust.py``, its
+            defaults) instead of the plain one.
         flight_time_s: time in FLIGHT before the landing [s].
         seed: the sensors' and the gusts' generator.
         config: the system configuration (``config/`` name).
@@ -135,6 +141,8 @@ class OperationScenario:
                             unit='1', min=0.0, max=10.0)
     land_only: bool = param(False, description='start in the air at the flight point',
                             unit='bool')
+    robust_dfl: bool = param(False, description='fly the robust DFL (integral action, '
+                             'disturbance feed-forward) in the tracking phases', unit='bool')
     flight_time_s: float = param(4.0, description='time in FLIGHT before the landing',
                                  unit='s', min=0.0, max=600.0)
     seed: int = param(0, description='seed of the sensors and the gusts', unit='1', min=0,
@@ -185,6 +193,8 @@ class LandingMetrics:
             of a land-only run) to the disarm [N]; NaN for the free-flying vehicle.
         take_off_slide_m: in-plane displacement on the surface before lift-off [m] (NaN if
             the run started in the air).
+        thrust_gain: the lift-off's measured thrust gain (``OperationCommand.thrust_gain``;
+            NaN without a lift-off); the true one is ``(1 + mass_error) / (1 + thrust_error)``.
         success: landed, no tip-over, slide <= 5 cm, touchdown <= 0.3 m/s.
         failure: why the phase machine aborted, or a plant fault ('' if none).
     """
@@ -199,6 +209,7 @@ class LandingMetrics:
     take_off_slide_m: float
     success: bool
     failure: str
+    thrust_gain: float = math.nan
 
 
 @dataclass(frozen=True, eq=False)
@@ -426,7 +437,9 @@ def run_operation(scenario: OperationScenario, max_time_s: float = 90.0,
     suite = _sensor_suite(scenario, rng_sensors)
     sensors = _Sensors()
     gusts = _Gusts(scenario, rng_gusts)
-    controllers = {'a': DflController(model, 'a'), 'b': DflController(model, 'b')}
+    robust = RobustDflConfig(enabled=scenario.robust_dfl)
+    controllers = {output: make_dfl_controller(model, output, rotation_model='torque',
+                                               config=robust) for output in ('a', 'b')}
     inertia = model.vehicle.inertia
     thrust_scale = 1.0 + scenario.thrust_error
     thrust_cmd, winch_cmd, thrust_rate = thrust0, winch0, 0.0
@@ -536,6 +549,8 @@ def run_operation(scenario: OperationScenario, max_time_s: float = 90.0,
                                              f'(phase {manager.phase.value})')
     metrics = _metrics(rows, landing_start, tension_from, landed, failure, manager.lift_off_s,
                        True)
+    if manager.lift_off_s is not None:
+        metrics = replace(metrics, thrust_gain=float(manager.thrust_gain))
     reports = {name: duration for name, (duration, _) in manager.reports.items()}
     return OperationResult(scenario, True, _columns(rows), metrics,
                            tuple(manager.phase_log), reports)
