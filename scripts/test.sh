@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Run the whole test suite (or a selection: extra arguments go to pytest, e.g.
-# `scripts/test.sh -k lint`) in the project's venv, isolated from other ROS traffic.
+# `scripts/test.sh -k lint`, or test files: `scripts/test.sh test/test_lint.py -q`) in the
+# project's venv, isolated from other ROS traffic.
 # Exits non-zero when a test fails and also when pytest collected no test at all.
 set -euo pipefail
 
@@ -18,8 +19,14 @@ export MPLBACKEND=Agg
 
 echo "test.sh: ROS_DOMAIN_ID=$ROS_DOMAIN_ID ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST" >&2
 
+# The whole of test/ unless the arguments name tests themselves (given with test/ as well,
+# pytest would run every module and the named ones on top).
+targets=(test/)
+for arg in "$@"; do
+    [[ "$arg" == test/* || "$arg" == ./test/* ]] && targets=() && break
+done
 rc=0
-"$ROOT/.venv/bin/python" -m pytest test/ --timeout=600 "$@" || rc=$?
+"$ROOT/.venv/bin/python" -m pytest "${targets[@]}" --timeout=600 "$@" || rc=$?
 if [[ $rc -eq 5 ]]; then
     echo "test.sh: error: pytest collected no tests (exit code 5)" >&2
     exit 1

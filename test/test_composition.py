@@ -423,7 +423,7 @@ SETTLE_S = 0.05
 class Replay(RosProbe):
     """Publishes the hover's inputs with a slow, known motion; waits for each step's output."""
 
-    def __init__(self) -> None:
+    def __init__(self, handed_off: tuple[str, ...] = ()) -> None:
         from geometry_msgs.msg import AccelStamped, TwistStamped
         from nav_msgs.msg import Odometry
         from rosgraph_msgs.msg import Clock
@@ -431,6 +431,9 @@ class Replay(RosProbe):
 
         from tethered_uav_ros.ros.qos import SENSOR
         super().__init__('test_replay', WAIT_S, 0.002, ready_s=START_TIMEOUT_S)
+        #: Topics the composed process hands off directly: their subscriber in the process has
+        #: no DDS subscription (ros/handoff.py), so the graph cannot show it.
+        self.handed_off = handed_off
         self.pubs = {
             'imu': self.node.create_publisher(Imu, 'mavlink/imu/raw', SENSOR),
             'mag': self.node.create_publisher(MagneticField, 'mavlink/imu/mag', SENSOR),
@@ -478,13 +481,20 @@ class Replay(RosProbe):
     def graph_ready(self) -> bool:
         node = self.node
         inner = ('imu/data', 'imu/mag', 'tether/state', 'vehicle/odom', 'controller/compensator')
+        # Over DDS only: a handed-off subscriber is no longer in the graph. Without this the
+        # handoff's readiness held only while the graph still showed the subscriptions the
+        # handoff had just destroyed (a race the replay won or lost by its start-up time).
+
+        def subscribers(topic: str, over_dds: int) -> int:
+            return over_dds - (1 if topic in self.handed_off else 0)
+
         return (all(p.get_subscription_count() >= 1 for p in self.pubs.values())
                 # tether/state: this probe and the controller (which needs nothing else of
                 # the estimate); vehicle/odom: this probe.
                 and node.count_publishers('tether/state') >= 1
-                and node.count_subscribers('tether/state') >= 2
-                and all(node.count_publishers(t) >= 1 and node.count_subscribers(t) >= 1
-                        for t in inner)
+                and node.count_subscribers('tether/state') >= subscribers('tether/state', 2)
+                and all(node.count_publishers(t) >= 1
+                        and node.count_subscribers(t) >= subscribers(t, 1) for t in inner)
                 and node.count_publishers('cmd/body_rate_thrust') >= 1
                 # Every node's time source listens to /clock (the first /clock message makes
                 # each timer fire once: that must happen before the replay starts).
@@ -554,12 +564,12 @@ class Replay(RosProbe):
         return {k: self.commands[self.stamp_ns(k)] for k in range(first, first + STEPS)}
 
 
-def _replay(start, isolated_ros_env, tmp_path, processes) -> dict:
+def _replay(start, isolated_ros_env, tmp_path, processes, handed_off=()) -> dict:
     params = tmp_path / 'parity.yaml'
     params.write_text(cable_params_text() + PARITY_BLOCK)
     procs = start(params)
     processes.extend(procs)
-    replay = Replay()
+    replay = Replay(handed_off)
     try:
         commands = replay.run()
     finally:
@@ -580,14 +590,16 @@ def test_composed_and_separate_processes_give_the_same_commands(isolated_ros_env
         return [composed_process(['imu_ingest', 'estimator', 'controller'], isolated_ros_env,
                                  params.parent, params, handoff=handoff)]
 
+    handed_off = ('imu/data', 'tether/state')
+
     def direct(params):
-        return composed(params, 'imu/data,tether/state')
+        return composed(params, ','.join(handed_off))
 
     for name in ('separate', 'composed', 'direct'):
         (tmp_path / name).mkdir()
     apart = _replay(separate, isolated_ros_env, tmp_path / 'separate', processes)
     together = _replay(composed, isolated_ros_env, tmp_path / 'composed', processes)
-    handed = _replay(direct, isolated_ros_env, tmp_path / 'direct', processes)
+    handed = _replay(direct, isolated_ros_env, tmp_path / 'direct', processes, handed_off)
     assert set(apart) == set(together) == set(handed)
     values_apart = np.array([apart[k] for k in sorted(apart)])
     values_together = np.array([together[k] for k in sorted(together)])
