@@ -213,8 +213,12 @@ def test_fuzz_mavlink_bridge_command_callback_and_autopilot_input(isolated_ros_e
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
         sock.bind(('127.0.0.1', 0))
         port = sock.getsockname()[1]
+    # The "now" stamps run ahead of the clock by up to 0.6 ms per case when the loop is faster
+    # than that (_stamp); the default 0.5 s future limit then refused a number of commands
+    # that depended on the machine's speed (a full suite run sent exactly 100, the bound).
+    # 60 s keeps every drifted "now" plausible and still refuses the stamps an hour ahead.
     params = (f'/**/mavlink_bridge:\n  ros__parameters:\n    connection_url: '
-              f'udpin:127.0.0.1:{port}\n')
+              f'udpin:127.0.0.1:{port}\n    stamp_limits:\n      max_future_s: 60.0\n')
     with in_process(MavlinkBridgeNode, params, tmp_path) as node:
         link = MemoryLink()
         imu_out = node._imu_pub = CapturingPublisher()
