@@ -54,7 +54,7 @@ from tethered_uav_ros.ros.parameters import (ParameterError, undeclared_paramete
 from tethered_uav_ros.ros.process import (DEFAULT_SPIN_TIMEOUT_S, EXIT_INVALID_PARAMETER,
                                           ComposedProcess, needs_wait_set_executor,
                                           params_file_problem, params_files, requested_stop,
-                                          spin_until_stopped, watch_stop)
+                                          spin_until_stopped, tear_down, watch_stop)
 
 NODES_PACKAGE = 'tethered_uav_ros.nodes'
 PROG = 'composition'
@@ -190,11 +190,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         if not requested_stop(exc):
             raise
     finally:
-        if composed is not None:
-            composed.shutdown()
-        for node in reversed(nodes):
-            node.destroy_node()
-        rclpy.try_shutdown()
+        tear_down(composed, nodes)
         if status:
             sys.exit(status)
 

@@ -355,11 +355,16 @@ def run_node(node_factory: Callable[[], Node], args: Sequence[str] | None = None
         if not requested_stop(exc):
             raise
     finally:
-        if composed is not None:
-            composed.shutdown()
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+        tear_down(composed, [] if node is None else [node])
+
+
+def tear_down(composed: ComposedProcess | None, nodes: Sequence[Node]) -> None:
+    """Stop the executors, destroy the nodes (the last built first) and shut rclpy down."""
+    if composed is not None:
+        composed.shutdown()
+    for node in reversed(nodes):
+        node.destroy_node()
+    rclpy.try_shutdown()
 
 
 def _build_node(name: str, node_factory: Callable[[], Node]) -> Node:
