@@ -112,6 +112,14 @@ def _check_scalar(field_name: str, value: float) -> float:
     return result
 
 
+def _check_duration(value: float, what: str) -> float:
+    """A finite duration > 0 [s]; ``what`` a zero length would be (named in the error)."""
+    duration = _check_scalar("duration", value)
+    if duration <= 0.0:
+        raise ValueError(f"duration={value!r}: must be > 0 (a zero-length {what})")
+    return duration
+
+
 def _check_vector(field_name: str, value: ArrayLike, n: int, *,
                   allow_nan: bool = False) -> np.ndarray:
     """A read-only float copy of shape ``(n,)``; a scalar is broadcast to every channel."""
@@ -864,10 +872,7 @@ class Transition:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "time", _check_scalar("time", self.time))
-        duration = _check_scalar("duration", self.duration)
-        if duration <= 0.0:
-            raise ValueError(f"duration={self.duration!r}: must be > 0 (a zero-length "
-                             "transition would be a jump)")
+        duration = _check_duration(self.duration, "transition would be a jump")
         object.__setattr__(self, "duration", duration)
         setpoint = np.array(self.setpoint, dtype=float)
         if setpoint.ndim != 1 or setpoint.shape[0] == 0:
@@ -1096,10 +1101,7 @@ class Rebased(_TrajectoryBase):
         n = len(tuple(self.source.names))
         object.__setattr__(self, "offset", _check_vector("offset", self.offset, n))
         object.__setattr__(self, "t0", _check_scalar("t0", self.t0))
-        duration = _check_scalar("duration", self.duration)
-        if duration <= 0.0:
-            raise ValueError(f"duration={self.duration!r}: must be > 0 (a zero-length fade "
-                             "would be a jump)")
+        duration = _check_duration(self.duration, "fade would be a jump")
         object.__setattr__(self, "duration", duration)
         rows = np.zeros((0, n)) if self.derivatives is None else np.array(
             self.derivatives, dtype=float, ndmin=2)
@@ -1178,10 +1180,7 @@ class Stopped(_TrajectoryBase):
         if not isinstance(self.source, Trajectory):
             raise ValueError(f"source={self.source!r}: must implement Trajectory")
         object.__setattr__(self, "t0", _check_scalar("t0", self.t0))
-        duration = _check_scalar("duration", self.duration)
-        if duration <= 0.0:
-            raise ValueError(f"duration={self.duration!r}: must be > 0 (a zero-length stop "
-                             "would be a jump of the derivatives)")
+        duration = _check_duration(self.duration, "stop would be a jump of the derivatives")
         object.__setattr__(self, "duration", duration)
         jet = np.asarray(self.source.evaluate(self.t0, MAX_ORDER), dtype=float)
         object.__setattr__(self, "_goal", jet[0].copy())
